@@ -1,0 +1,1 @@
+"""The labvolt daemon: supervisor, executor, Zenoh API, journal, command line."""

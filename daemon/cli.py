@@ -1,0 +1,46 @@
+"""`labvolt` command line: one console script, one small module per subcommand.
+
+Each module in `daemon.commands` exposes `HELP`, `add_arguments(parser)` and
+`run(args) -> int`; modules are imported only when their subcommand runs, so
+`labvolt plan` never pays for Zenoh or Textual imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# subcommand name -> module in daemon.commands (the one place to register one)
+COMMANDS: dict[str, str] = {
+    "plan": "plan",
+}
+
+
+def _help_of(module_name: str) -> str:
+    module = importlib.import_module(f"daemon.commands.{module_name}")
+    return str(getattr(module, "HELP", ""))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="labvolt",
+        description="Hardware-in-the-loop controller for the Lab-Volt 5250 robot arm.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(f"daemon.commands.{module_name}")
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args._run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

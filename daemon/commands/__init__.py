@@ -1,0 +1,1 @@
+"""One module per `labvolt` subcommand (see daemon/cli.py)."""

@@ -1,0 +1,1 @@
+"""Bezier + particle-swarm motion planner: pure numpy/scipy, no I/O."""

@@ -1,0 +1,1 @@
+"""Textual terminal UI, a Zenoh client of the daemon."""
