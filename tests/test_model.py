@@ -1,0 +1,161 @@
+"""The arm model: kinematics round trips, limits that always hold, calibration."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.labvolt5250.model import (
+    AXES,
+    ArmModel,
+    JointLimitViolation,
+    JointPosition,
+    Unreachable,
+)
+
+ARM = ArmModel()
+angles = st.floats(min_value=-179.0, max_value=179.0, allow_nan=False)
+
+
+def _poses_within_limits() -> st.SearchStrategy[JointPosition]:
+    lim = ARM.limits
+
+    def build(b: float, s: float, er: float, wr: float) -> JointPosition:
+        e = s + er
+        return JointPosition(b, s, e, e + wr)
+
+    return st.builds(
+        build,
+        st.floats(lim.base_deg.low, lim.base_deg.high),
+        st.floats(lim.shoulder_deg.low, lim.shoulder_deg.high),
+        st.floats(lim.elbow_rel_deg.low, lim.elbow_rel_deg.high),
+        st.floats(lim.wrist_pitch_rel_deg.low, lim.wrist_pitch_rel_deg.high),
+    )
+
+
+def test_documented_forward_kinematics() -> None:
+    # r = 360.4 cos s + 228.5 cos e + 165.4 cos w + 3 ; z = 384 + ... (mm, LABVOLT5250.md)
+    s, e, w, b = 40.0, -30.0, -90.0, 25.0
+    rs, es, ws, bs = (math.radians(v) for v in (s, e, w, b))
+    r = 360.4 * math.cos(rs) + 228.5 * math.cos(es) + 165.4 * math.cos(ws) + 3
+    z = 384 + 360.4 * math.sin(rs) + 228.5 * math.sin(es) + 165.4 * math.sin(ws)
+    expected = np.array([r * math.cos(bs), r * math.sin(bs), z]) / 10.0
+    got = ARM.fk(JointPosition(b, s, e, w))
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+
+
+def test_home_is_zero_counts_and_within_limits() -> None:
+    home = ARM.home()
+    assert (home.base, home.shoulder, home.elbow, home.wrist_pitch) == (0.0, 108.0, 0.0, 0.0)
+    ARM.check_limits(home)
+    assert ARM.to_counts(home) == (0, 0, 0, 0, 0, 0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_poses_within_limits())
+def test_ik_of_fk_reaches_the_point_and_keeps_limits(pose: JointPosition) -> None:
+    p = ARM.fk(pose)
+    solutions = ARM.ik(p, pose.wrist_pitch)
+    assert solutions, "a pose within the limits must be found again"
+    for sol in solutions:
+        np.testing.assert_allclose(ARM.fk(sol), p, atol=1e-9)
+        ARM.check_limits(sol)  # never outside the limits
+        # the same tool direction; over the top its absolute angle may read 360 deg more
+        turns = (sol.wrist_pitch - pose.wrist_pitch) / 360.0
+        assert turns == pytest.approx(round(turns), abs=1e-9)
+    # the same pose is among them (to 1e-5 deg: at full stretch the two branches meet and
+    # arccos near 1 loses half the digits)
+    assert any(np.allclose(sol.as_array(), pose.as_array(), atol=1e-5) for sol in solutions)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-80, 80), st.floats(-80, 80), st.floats(-20, 110), st.floats(-180, 180))
+def test_ik_never_returns_a_pose_outside_the_limits(x: float, y: float, z: float, w: float) -> None:
+    try:
+        solutions = ARM.ik([x, y, z], w)
+    except (Unreachable, JointLimitViolation) as err:
+        assert str(err)  # a typed reason a person can read
+        return
+    for sol in solutions:
+        assert ARM.limit_excess_deg(sol.as_array())[0] == 0.0
+        np.testing.assert_allclose(ARM.fk(sol), [x, y, z], atol=1e-9)
+
+
+def test_out_of_reach_is_typed() -> None:
+    with pytest.raises(Unreachable, match="out of the arm's reach"):
+        ARM.ik([200.0, 0.0, 30.0], -90.0)
+
+
+def test_joint_limit_reason_names_the_limit() -> None:
+    # The paper's case 1 goal with the tool straight down needs too much wrist bend.
+    with pytest.raises(JointLimitViolation, match="wrist_pitch relative to elbow"):
+        ARM.ik([54.521, 20.685, 15.028], -90.0)
+
+
+def test_check_limits_names_the_joint() -> None:
+    with pytest.raises(JointLimitViolation, match="base"):
+        ARM.check_limits(JointPosition(170.0, 40.0, 0.0, -30.0))
+    with pytest.raises(JointLimitViolation, match="elbow relative to shoulder"):
+        ARM.check_limits(JointPosition(0.0, 110.0, -30.0, -60.0))
+    with pytest.raises(JointLimitViolation, match="gripper_mm"):
+        ARM.check_limits(JointPosition(0.0, 40.0, 0.0, -30.0, 0.0, 200.0))
+    with pytest.raises(JointLimitViolation, match="not finite"):
+        ARM.check_limits(JointPosition(math.nan, 40.0, 0.0, -30.0))
+
+
+@given(_poses_within_limits(), st.floats(-300, 300), st.floats(0, 100))
+def test_counts_round_trip_to_within_one_count(
+    pose: JointPosition, roll: float, grip: float
+) -> None:
+    full = JointPosition(pose.base, pose.shoulder, pose.elbow, pose.wrist_pitch, roll, grip)
+    counts = ARM.to_counts(full)
+    back = ARM.from_counts(counts)
+    assert ARM.to_counts(back) == counts
+    for name in AXES:
+        cal = ARM.calibration.axis(name)
+        value = full.gripper_mm if name == "gripper" else getattr(full, name)
+        assert abs(getattr(back, name if name != "gripper" else "gripper_mm") - value) <= (
+            0.5 / abs(cal.counts_per_unit) + 1e-12
+        )
+
+
+def test_documented_count_limits() -> None:
+    ranges = dict(zip(AXES, ARM.count_ranges(), strict=True))
+    # shoulder -30 .. 120 deg at 659.785 counts/deg from 108 deg; LABVOLT5250 quotes -91058 .. 7928
+    assert ranges["shoulder"][0] == pytest.approx(-91058, abs=10)
+    assert ranges["shoulder"][1] == pytest.approx(7928, abs=15)
+    assert ranges["base"] == (-102267, 102267)
+    assert ranges["gripper"][1] <= 115000
+
+
+def test_calibration_is_a_setting() -> None:
+    other = ArmModel.model_validate(
+        {"calibration": {"shoulder": {"counts_per_unit": 666.67, "value_at_zero": 105.0}}}
+    )
+    assert other.from_counts((0, 0, 0, 0, 0, 0)).shoulder == 105.0
+    with pytest.raises(ValueError, match="low"):
+        ArmModel.model_validate({"limits": {"base_deg": {"low": 10, "high": -10}}})
+    with pytest.raises(ValueError, match="Extra inputs"):
+        ArmModel.model_validate({"geometry": {"uper_arm_cm": 30}})
+
+
+def test_link_points_chain_lengths() -> None:
+    q = np.array([[10.0, 50.0, -20.0, -90.0], [-100.0, 100.0, 30.0, 60.0]])
+    pts = ARM.link_points(q)
+    g = ARM.geometry
+    np.testing.assert_allclose(np.linalg.norm(pts[:, 1] - pts[:, 0], axis=1), g.upper_arm_cm)
+    np.testing.assert_allclose(np.linalg.norm(pts[:, 2] - pts[:, 1], axis=1), g.forearm_cm)
+    np.testing.assert_allclose(pts[:, 3], ARM.fk_array(q))
+    np.testing.assert_allclose(pts[:, 0], [[0, 0, g.shoulder_height_cm]] * 2)
+
+
+def test_over_the_top_solution_exists_behind_the_base() -> None:
+    # A point behind the base, high up, reachable by leaning the shoulder back past vertical.
+    pose = JointPosition(0.0, 115.0, 100.0, 60.0)
+    p = ARM.fk(pose)
+    sols = ARM.ik(p, 60.0)
+    assert any(np.allclose(s.as_array(), pose.as_array(), atol=1e-6) for s in sols)
