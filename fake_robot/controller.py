@@ -1,0 +1,526 @@
+"""The 5250 controller as a pure state machine: commands and simulated time in, replies out.
+
+No clock, thread or port here (the server owns those): `handle(cmd, now)` answers one command,
+`advance(now)` runs the axes up to `now` and returns the asynchronous lines (`>END`, `>LIMIT`,
+`>STEP`, `>GRIP_CLOSED`). Time is in seconds of simulated time; it must never go backwards.
+
+The arm is modelled physically: `true` counts are where the axes really are in the homed frame
+(the frame of the calibration and of the limit switches), and the encoders report
+`true - offset`. At power-on the encoders read zero wherever the arm stands (`power_on_counts`);
+HARDHOME drives to the true zero and clears the offset. So before homing the reported counts are
+relative to the power-on pose, exactly why the limits "hold only after HARDHOME".
+
+Behaviours nobody has confirmed on a real controller (LABVOLT5250.md "assumed") are settings in
+`ControllerSettings`, with the choice made here documented next to each.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.labvolt5250.model import AXES, ArmModel
+from drivers.labvolt5250.protocol import (
+    ClearEstop,
+    Command,
+    End,
+    Err,
+    EstopReply,
+    Free,
+    GetPos,
+    GripClosed,
+    GripObject,
+    HardHome,
+    LimitReply,
+    Move,
+    Ok,
+    Position,
+    ProtocolError,
+    Remote,
+    Reply,
+    Run,
+    Shutdown,
+    Status,
+    StatusReport,
+    Step,
+    Stop,
+    Torque,
+    UnknownCommand,
+)
+
+GRIPPER, WRIST_ROLL, WRIST_PITCH, ELBOW, SHOULDER, BASE = range(6)
+SWITCHED_AXES = (WRIST_PITCH, ELBOW, SHOULDER, BASE)
+"""Axes with end-of-travel switches; the gripper has none and the roll only a centre switch."""
+
+Counts6 = tuple[int, int, int, int, int, int]
+
+
+class ControllerSettings(BaseModel):
+    """Every behaviour of the emulated controller that is assumed rather than known."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # Assumed: speed % maps linearly to joint speed, this fast at 99 %.
+    max_joint_speed_deg_s: float = Field(default=60.0, gt=0)
+    # Assumed: the gripper's speed at 99 %.
+    max_gripper_speed_mm_s: float = Field(default=20.0, gt=0)
+    # Assumed (LABVOLT5250.md): a RUN during a move replaces the target and only the last RUN
+    # ends with >END. "queue" finishes each RUN in turn (one >END each); "refuse" answers >ERR.
+    run_during_move: Literal["replace", "queue", "refuse"] = "replace"
+    # Assumed: RUN before HARDHOME moves in counts relative to the power-on pose (the real
+    # controller seems to allow it; only its limits are meaningless); "refuse" answers >ERR.
+    run_before_home: Literal["allow", "refuse"] = "allow"
+    # Assumed: how a latched e-stop refuses motion commands: with >ESTOP or with >ERR.
+    estop_refusal: Literal["estop", "err"] = "estop"
+    # Assumed: commands before REMOTE are answered >ERR; False accepts them.
+    require_remote: bool = True
+    # Simulated duration of HARDHOME (real arm: up to ~30 s) and the >STEP lines it sends.
+    hardhome_duration_s: float = Field(default=3.0, ge=0)
+    hardhome_steps: tuple[str, ...] = ("1", "2", "3", "4", "5", "6")
+    # The limit switches sit this far beyond the calibrated limits (degrees of overtravel).
+    switch_overtravel_deg: float = Field(default=2.0, ge=0)
+    # The wrist-roll centre switch reads closed within this many degrees of zero.
+    roll_centre_width_deg: float = Field(default=1.0, ge=0)
+    # Where the arm stands at power-on, in true (homed-frame) counts; the encoders read 0 there.
+    power_on_counts: tuple[int, int, int, int, int, int] = (0, 0, 0, 0, 0, 0)
+    # Width (mm) at which the gripper meets an object (>GRIP_OBJECT, then >GRIP_CLOSED);
+    # None: nothing between the fingers, the gripper closes fully.
+    grip_object_mm: float | None = None
+    # The two undecoded integers at the end of a P line.
+    position_extra: tuple[int, int] = (0, 0)
+    # Collision sampling step along a motion (simulated seconds).
+    collision_step_s: float = Field(default=0.005, gt=0)
+
+
+class SphereLike(Protocol):
+    @property
+    def center_cm(self) -> Sequence[float]: ...
+    @property
+    def radius_cm(self) -> float: ...
+
+
+class SceneLike(Protocol):
+    """What the controller needs of planner.scene.Scene (kept structural: no planner import)."""
+
+    @property
+    def obstacles(self) -> Sequence[SphereLike]: ...
+    @property
+    def table_z_cm(self) -> float: ...
+
+
+LINKS = ("upper_arm", "forearm", "gripper")
+
+
+@dataclass(frozen=True)
+class CollisionEvent:
+    """One sampled moment at which a link penetrates an obstacle (index) or the table (None)."""
+
+    t: float
+    link: str
+    obstacle: int | None
+    depth_cm: float
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "link": self.link,
+            "obstacle": "table" if self.obstacle is None else self.obstacle,
+            "depth_cm": round(self.depth_cm, 4),
+        }
+
+
+@dataclass
+class _Motion:
+    """Constant-velocity segment of all axes (true counts); `t1 = inf` for a jog."""
+
+    kind: Literal["run", "jog", "home"]
+    t0: float
+    t1: float
+    start: np.ndarray
+    target: np.ndarray
+    velocity: np.ndarray
+    speed: int
+    jog_axis: int | None = None
+    jog_dir: int = 0
+    steps_sent: int = 0
+
+
+class Controller:
+    """The emulated controller. Not thread-safe: the server serialises calls."""
+
+    def __init__(
+        self,
+        settings: ControllerSettings | None = None,
+        arm: ArmModel | None = None,
+        scene: SceneLike | None = None,
+    ) -> None:
+        self.settings = settings or ControllerSettings()
+        self.arm = arm or ArmModel()
+        self.scene = scene
+        cal = [self.arm.calibration.axis(name) for name in AXES]
+        self._counts_per_unit = np.array([abs(c.counts_per_unit) for c in cal])
+        unit_speed = [self.settings.max_gripper_speed_mm_s] + [
+            self.settings.max_joint_speed_deg_s
+        ] * 5
+        self._vmax99 = self._counts_per_unit * np.array(unit_speed)
+        over = self.settings.switch_overtravel_deg * self._counts_per_unit
+        ranges = self.arm.count_ranges()
+        self._switch_lo = np.array([lo for lo, _ in ranges], dtype=float) - over
+        self._switch_hi = np.array([hi for _, hi in ranges], dtype=float) + over
+        self._gripper_open = float(ranges[GRIPPER][1])
+        self._true = np.array(self.settings.power_on_counts, dtype=float)
+        self._offset = self._true.copy()
+        self._now = 0.0
+        self._motion: _Motion | None = None
+        self._queue: list[tuple[int, np.ndarray]] = []
+        self.remote = not self.settings.require_remote
+        self.homed = False
+        self.estop = False
+        self.torque = True
+        self.stuck: set[int] = set()
+        self.tripped: set[int] = set()
+        self.collisions: list[CollisionEvent] = []
+        self._last_collision_t = -math.inf
+
+    # ---- observation ------------------------------------------------------------------
+
+    @property
+    def now(self) -> float:
+        return self._now
+
+    @property
+    def counts(self) -> Counts6:
+        """What the encoders report (controller order)."""
+        c = np.rint(self._true - self._offset).astype(int)
+        return (int(c[0]), int(c[1]), int(c[2]), int(c[3]), int(c[4]), int(c[5]))
+
+    @property
+    def moving(self) -> bool:
+        return self._motion is not None
+
+    def limit_mask(self) -> int:
+        """Bit n: axis n's switch closed (bit 1: the wrist-roll centre switch)."""
+        mask = 0
+        for axis in SWITCHED_AXES:
+            if (
+                self._true[axis] <= self._switch_lo[axis]
+                or self._true[axis] >= self._switch_hi[axis]
+            ):
+                mask |= 1 << axis
+        centre = self.settings.roll_centre_width_deg * self._counts_per_unit[WRIST_ROLL]
+        if abs(self._true[WRIST_ROLL]) <= centre:
+            mask |= 1 << WRIST_ROLL
+        for axis in self.tripped:
+            mask |= 1 << axis
+        return mask
+
+    # ---- commands ---------------------------------------------------------------------
+
+    def handle(self, cmd: Command | UnknownCommand | ProtocolError, now: float) -> list[Reply]:
+        """Answer one received command at simulated time `now` (async lines first)."""
+        out = self.advance(now)
+        out += self._answer(cmd)
+        return out
+
+    def _answer(self, cmd: Command | UnknownCommand | ProtocolError) -> list[Reply]:
+        if isinstance(cmd, UnknownCommand | ProtocolError):
+            return [Err()]
+        if isinstance(cmd, Remote):
+            self.remote = True
+            return [Ok()]
+        if not self.remote:
+            return [Err()]
+        if isinstance(cmd, GetPos):
+            return [Position(self.counts, self.settings.position_extra)]
+        if isinstance(cmd, Status):
+            return [StatusReport(self.limit_mask(), self.counts)]
+        if isinstance(cmd, ClearEstop):
+            self.estop = False
+            return [Ok()]
+        if isinstance(cmd, Stop):
+            self._halt()
+            return [Ok()]
+        if isinstance(cmd, Free):
+            self._halt()
+            self.torque = False
+            return [Ok()]
+        if isinstance(cmd, Torque):
+            self.torque = True
+            return [Ok()]
+        if isinstance(cmd, Shutdown):
+            self._halt()
+            self.remote = not self.settings.require_remote
+            return [Ok()]
+        # motion commands
+        if self.estop:
+            return [EstopReply() if self.settings.estop_refusal == "estop" else Err()]
+        if not self.torque:
+            return [Err()]
+        if isinstance(cmd, HardHome):
+            return self._start_home()
+        if isinstance(cmd, Run):
+            return self._run(cmd)
+        return self._jog(cmd)
+
+    def _halt(self) -> None:
+        self._motion = None
+        self._queue.clear()
+
+    def _busy_homing(self) -> bool:
+        return self._motion is not None and self._motion.kind == "home"
+
+    def _start_home(self) -> list[Reply]:
+        if self._busy_homing():
+            return [Err()]
+        self._halt()
+        duration = self.settings.hardhome_duration_s
+        target = np.zeros(6)
+        target[GRIPPER] = self._true[GRIPPER]  # the gripper is not homed on a switch
+        delta = target - self._true
+        velocity = delta / duration if duration > 0 else np.zeros(6)
+        self._motion = _Motion(
+            "home", self._now, self._now + duration, self._true.copy(), target, velocity, 0
+        )
+        self.homed = False
+        return self.advance(self._now)
+
+    def _run(self, cmd: Run) -> list[Reply]:
+        if self._busy_homing():
+            return [Err()]
+        if not self.homed and self.settings.run_before_home == "refuse":
+            return [Err()]
+        target = np.array(cmd.counts, dtype=float) + self._offset
+        target[GRIPPER] = min(max(target[GRIPPER], 0.0), self._gripper_open)
+        active = self._motion is not None and self._motion.kind == "run"
+        if active and self.settings.run_during_move == "refuse":
+            return [Err()]
+        if active and self.settings.run_during_move == "queue":
+            self._queue.append((cmd.speed, target))
+            return []
+        self._start_run(cmd.speed, target)
+        return self.advance(self._now)
+
+    def _start_run(self, speed: int, target: np.ndarray) -> None:
+        delta = target - self._true
+        delta[list(self.stuck)] = 0.0
+        vmax = self._vmax99 * speed / 99.0
+        duration = float(np.max(np.abs(delta) / vmax))
+        velocity = delta / duration if duration > 0 else np.zeros(6)
+        self._motion = _Motion(
+            "run", self._now, self._now + duration, self._true.copy(), target, velocity, speed
+        )
+
+    def _jog(self, cmd: Move) -> list[Reply]:
+        if self._busy_homing():
+            return [Err()]
+        self._halt()
+        velocity = np.zeros(6)
+        if cmd.axis not in self.stuck:
+            velocity[cmd.axis] = cmd.direction * self._vmax99[cmd.axis] * cmd.speed / 99.0
+        t1 = math.inf
+        target = self._true.copy()
+        if cmd.axis == GRIPPER:
+            closed = self._gripper_close_target() if cmd.direction < 0 else self._gripper_open
+            target[GRIPPER] = closed
+            dist = abs(closed - self._true[GRIPPER])
+            speed = abs(velocity[GRIPPER])
+            t1 = self._now + (dist / speed if speed > 0 else math.inf)
+            if dist == 0:
+                velocity[GRIPPER] = 0.0
+        self._motion = _Motion(
+            "jog",
+            self._now,
+            t1,
+            self._true.copy(),
+            target,
+            velocity,
+            cmd.speed,
+            cmd.axis,
+            cmd.direction,
+        )
+        return [Ok(), *self.advance(self._now)]
+
+    def _gripper_close_target(self) -> float:
+        mm = self.settings.grip_object_mm
+        if mm is None:
+            return 0.0
+        return min(self._true[GRIPPER], mm * self._counts_per_unit[GRIPPER])
+
+    # ---- faults (the server's injection API) ------------------------------------------
+
+    def press_estop(self, now: float) -> list[Reply]:
+        """The red button: motion stops at once, >ESTOP is sent, the latch holds."""
+        out = self.advance(now)
+        self._halt()
+        self.estop = True
+        return [*out, EstopReply()]
+
+    def trip_limit(self, axis: int, now: float) -> list[Reply]:
+        """A switch closes (or a collision pushes the arm onto one): motion stops, >LIMIT."""
+        out = self.advance(now)
+        self._halt()
+        self.tripped.add(axis)
+        return [*out, LimitReply()]
+
+    def release_limit(self, axis: int) -> None:
+        self.tripped.discard(axis)
+
+    def set_stuck(self, axis: int, stuck: bool, now: float) -> list[Reply]:
+        """A stuck axis stops following; its move never arrives, so no >END until released."""
+        out = self.advance(now)
+        if stuck:
+            self.stuck.add(axis)
+        else:
+            self.stuck.discard(axis)
+        m = self._motion
+        if m is not None and m.kind == "run":
+            self._start_run(m.speed, m.target)  # re-plan from where the axes really are
+        elif m is not None and stuck:
+            m.start, m.t0 = self._true.copy(), self._now
+            m.velocity[axis] = 0.0
+        return out
+
+    # ---- time -------------------------------------------------------------------------
+
+    def advance(self, now: float) -> list[Reply]:
+        """Run the axes up to `now`; returns the lines the controller sends on its own."""
+        if now < self._now:
+            now = self._now  # simulated time never runs backwards
+        out: list[Reply] = []
+        while True:
+            m = self._motion
+            if m is None:
+                self._now = now
+                return out
+            t_event, events = self._next_event(m, now)
+            self._sample_collisions(m, self._now, t_event)
+            self._true = self._position_at(m, t_event)
+            self._now = t_event
+            if not events:
+                return out
+            out += self._fire(m, events)
+
+    def _position_at(self, m: _Motion, t: float) -> np.ndarray:
+        if m.kind == "run" and t >= m.t1:
+            pos = m.target.copy()
+            pos[list(self.stuck)] = m.start[list(self.stuck)]
+            return pos
+        return m.start + m.velocity * (min(t, m.t1) - m.t0)
+
+    def _next_event(self, m: _Motion, now: float) -> tuple[float, list[str]]:
+        """Earliest of arrival, a switch reached, a homing step, if not later than `now`."""
+        candidates: list[tuple[float, str]] = [(m.t1, "arrive")]
+        if m.kind == "home":
+            n = len(self.settings.hardhome_steps)
+            if m.steps_sent < n:
+                frac = m.steps_sent / n
+                candidates.append((m.t0 + frac * (m.t1 - m.t0), "step"))
+        else:
+            for axis in SWITCHED_AXES:
+                v = m.velocity[axis]
+                if v == 0:
+                    continue
+                edge = self._switch_hi[axis] if v > 0 else self._switch_lo[axis]
+                t_hit = m.t0 + max(
+                    0.0, (edge - m.start[axis]) / v
+                )  # pushing on a closed switch: now
+                if t_hit < m.t1:
+                    candidates.append((t_hit, "limit"))
+        t = min(c[0] for c in candidates)
+        if t > now:
+            return now, []
+        return t, [kind for tc, kind in candidates if tc == t]
+
+    def _fire(self, m: _Motion, events: list[str]) -> list[Reply]:
+        if "limit" in events:
+            self._halt()
+            return [LimitReply()]
+        if "step" in events:
+            text = self.settings.hardhome_steps[m.steps_sent]
+            m.steps_sent += 1
+            return [Step(text)]
+        # arrival
+        if m.kind == "home":
+            self._motion = None
+            self._offset = np.zeros(6)
+            self._true = m.target.copy()
+            self.homed = True
+            self.tripped.clear()
+            return [End()]
+        if m.kind == "jog":
+            self._motion = None
+            if m.jog_axis == GRIPPER and m.jog_dir < 0:
+                if self.settings.grip_object_mm is not None:
+                    return [GripObject(), GripClosed()]
+                return [GripClosed()]
+            return []  # fully open: the real gripper says nothing (lv5250 notes)
+        if self.stuck and any(self._true[a] != m.target[a] for a in self.stuck):
+            m.t1 = math.inf  # stalled: hold the others, never arrive while stuck
+            m.start, m.t0 = self._true.copy(), self._now
+            m.velocity = np.zeros(6)
+            return []
+        self._motion = None
+        if self._queue:
+            speed, target = self._queue.pop(0)
+            self._start_run(speed, target)
+        return [End()]
+
+    # ---- collisions -------------------------------------------------------------------
+
+    def _sample_collisions(self, m: _Motion, t_a: float, t_b: float) -> None:
+        if self.scene is None or t_b <= self._last_collision_t:
+            return
+        step = self.settings.collision_step_s
+        k0 = math.floor(max(t_a, self._last_collision_t) / step) + 1
+        k1 = math.floor(t_b / step)
+        times = [k * step for k in range(k0, k1 + 1)]
+        if not times:
+            return
+        true = np.array([self._position_at(m, t) for t in times])
+        self.check_collisions(times, true)
+        self._last_collision_t = t_b
+
+    def check_collisions(self, times: Sequence[float], true_counts: np.ndarray) -> None:
+        """Record every penetration of the arm's capsules at the given poses (true counts)."""
+        assert self.scene is not None
+        cal = self.arm.calibration
+        q = np.column_stack(
+            [
+                true_counts[:, BASE] / cal.base.counts_per_unit + cal.base.value_at_zero,
+                true_counts[:, SHOULDER] / cal.shoulder.counts_per_unit
+                + cal.shoulder.value_at_zero,
+                true_counts[:, ELBOW] / cal.elbow.counts_per_unit + cal.elbow.value_at_zero,
+                true_counts[:, WRIST_PITCH] / cal.wrist_pitch.counts_per_unit
+                + cal.wrist_pitch.value_at_zero,
+            ]
+        )
+        pts = self.arm.link_points(q)  # (N, 4, 3)
+        radii = self.arm.radii
+        link_r = (radii.upper_arm_cm, radii.forearm_cm, radii.gripper_cm)
+        table_z = float(self.scene.table_z_cm)
+        found: list[CollisionEvent] = []
+        for li, name in enumerate(LINKS):
+            a, b = pts[:, li, :], pts[:, li + 1, :]
+            depth_table = table_z - (np.minimum(a[:, 2], b[:, 2]) - link_r[li])
+            for n in np.nonzero(depth_table > 0)[0]:
+                found.append(CollisionEvent(times[n], name, None, float(depth_table[n])))
+            for oi, sphere in enumerate(self.scene.obstacles):
+                c = np.asarray(sphere.center_cm, dtype=float)
+                d = _segment_point_distance(a, b, c)
+                depth = link_r[li] + float(sphere.radius_cm) - d
+                for n in np.nonzero(depth > 0)[0]:
+                    found.append(CollisionEvent(times[n], name, oi, float(depth[n])))
+        self.collisions += sorted(found, key=lambda e: e.t)
+
+
+def _segment_point_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    ab = b - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    t = np.where(denom > 0, np.einsum("ij,ij->i", c - a, ab) / np.where(denom > 0, denom, 1), 0)
+    closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    dist: np.ndarray = np.linalg.norm(closest - c, axis=1)
+    return dist
