@@ -1,0 +1,270 @@
+"""The daemon's settings: one pydantic-settings model from a TOML file and `LABVOLT_*` variables.
+
+Precedence: explicit overrides (command-line flags) > environment > TOML file > defaults.
+Nested values use `__` in the environment (`LABVOLT_SERIAL__BAUD=19200`).
+
+Every hardware value that nobody has confirmed on a real controller (LABVOLT5250.md marks
+them *assumed*) is a setting here with a comment saying so, never a constant in code. The
+arm's calibration, geometry and joint limits are the arm model's own pydantic model, embedded
+as `arm` rather than repeated field by field.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import math
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
+
+from drivers.labvolt5250.model import ArmModel
+
+BITS_PER_BYTE = 10  # 8N1: start bit + 8 data bits + stop bit
+LINK_BUDGET_FRACTION = 0.9  # DESIGN.md: refuse a rate whose traffic exceeds 90 % of the link
+
+
+class ConfigError(ValueError):
+    """A setting is invalid; the message is one line naming the field."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
+
+
+class SerialSettings(_Section):
+    """The controller's serial line (8N1 without flow control is *sure* in LABVOLT5250.md)."""
+
+    port: str | None = None  # device path; the daemon's --port overrides it
+    baud: int = Field(9600, gt=0)
+    bytesize: Literal[5, 6, 7, 8] = 8
+    parity: Literal["N", "E", "O", "M", "S"] = "N"
+    stopbits: Literal[1, 2] = 1
+    # assumed: the controller accepts CR (lv5250) and CR LF (MATLAB library); CR is one byte less.
+    line_ending: Literal["CR", "CRLF"] = "CR"
+    reply_timeout_s: float = Field(1.0, gt=0)
+    # assumed: HARDHOME "takes up to ~30 s"; nobody measured the slowest arm.
+    hardhome_timeout_s: float = Field(60.0, gt=0)
+    reconnect_initial_s: float = Field(0.2, gt=0)
+    reconnect_max_s: float = Field(5.0, gt=0)
+
+
+class ControllerSettings(_Section):
+    """Controller behaviours LABVOLT5250.md lists as unknown: all *assumed*, all settings."""
+
+    # assumed: speed % maps linearly to joint speed, this fast at 99 %.
+    max_joint_speed_deg_s: float = Field(60.0, gt=0)
+    # assumed: a RUN received during a move replaces the target at once (newest target wins).
+    run_replaces_target: bool = True
+    # assumed: no command watchdog; an arm given an absolute target just finishes that move.
+    watchdog_s: float | None = None
+    # assumed: fields 2, 9 and 10 of RUN have unknown meaning and are sent as "0", "0", "1".
+    run_fixed_fields: tuple[int, int, int] = (0, 0, 1)
+    # assumed: the controller answers >ERR to a command before REMOTE.
+    err_before_remote: bool = True
+    min_speed_pct: int = Field(1, ge=1, le=99)
+    max_speed_pct: int = Field(99, ge=1, le=99)
+
+    @model_validator(mode="after")
+    def _speed_order(self) -> ControllerSettings:
+        if self.min_speed_pct > self.max_speed_pct:
+            raise ValueError("min_speed_pct must not exceed max_speed_pct")
+        return self
+
+
+class ZenohSettings(_Section):
+    """Where the daemon is reached (DESIGN.md: peer mode on loopback, scouting off)."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = Field(default_factory=list)
+    config_file: Path | None = None  # a standard Zenoh JSON5 file; its values win
+    multicast_scouting: bool = False
+
+
+class PlannerSettings(_Section):
+    """Planning defaults for `cmd/move`; the daemon always plans the whole arm."""
+
+    preset: Literal["default", "paper"] = "default"
+    margin_cm: float = Field(1.0, ge=0)  # clearance kept by every link from every obstacle
+    # assumed joint limits of the time law (the controller's real profile is unknown).
+    joint_speed_deg_s: float = Field(30.0, gt=0)
+    joint_accel_deg_s2: float = Field(60.0, gt=0)
+    tool_speed_cm_s: float = Field(7.5, gt=0)  # the paper's nominal tool speed
+    scene: Path | None = None  # obstacles the daemon starts with
+
+
+class ControlSettings(_Section):
+    """The fixed-rate streaming loop and its safety tolerances."""
+
+    rate_hz: float = Field(10.0, gt=0, le=1000)
+    # a joint further than this from where it was commanded one tick earlier is a fault:
+    # the arm is blocked (collision suspect) and must be homed again.
+    following_error_deg: float = Field(4.0, gt=0)
+    following_error_mm: float = Field(5.0, gt=0)  # the gripper's tolerance
+    position_tolerance_deg: float = Field(0.05, gt=0)  # "arrived" at the end of a motion
+    settle_timeout_s: float = Field(3.0, gt=0)  # after the last setpoint / a STOP
+    max_missed_replies: int = Field(2, ge=1)  # consecutive silent ticks before link_down
+    jog_max_deg: float = Field(10.0, gt=0)
+
+
+class DaemonConfig(BaseSettings):
+    """Everything `labvolt daemon` can be told; see labvolt.toml for a commented example."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="LABVOLT_",
+        env_nested_delimiter="__",
+        extra="forbid",
+        validate_default=True,
+        allow_inf_nan=False,
+    )
+
+    robot: str = Field("arm1", pattern=r"^[A-Za-z0-9_\-]+$")
+    journal: Path = Field(default_factory=lambda: default_data_dir() / "journal.jsonl")
+    log_file: Path | None = None  # JSON lines; None: the data directory's daemon.log
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    serial: SerialSettings = Field(default_factory=SerialSettings)
+    controller: ControllerSettings = Field(default_factory=ControllerSettings)
+    control: ControlSettings = Field(default_factory=ControlSettings)
+    planner: PlannerSettings = Field(default_factory=PlannerSettings)
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    arm: ArmModel = Field(default_factory=ArmModel)
+
+    @field_validator("journal", "log_file", mode="before")
+    @classmethod
+    def _expand(cls, v: Any) -> Any:
+        return Path(v).expanduser() if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _fits_link(self) -> DaemonConfig:
+        check_link_budget(self)
+        return self
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        toml = _TOML_FILE.get()
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if toml is not None:
+            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=toml))
+        return tuple(sources)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.control.rate_hz
+
+
+_TOML_FILE: contextvars.ContextVar[Path | None] = contextvars.ContextVar("toml", default=None)
+
+
+def default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "labvolt"
+
+
+def run_line_max_bytes(cfg: DaemonConfig) -> int:
+    """Longest `RUN s 0 g wr wp el sh ba 0 1` line any allowed setpoint can produce."""
+    ranges = cfg.arm.count_ranges()
+    widths = [max(len(str(int(lo))), len(str(int(hi)))) for lo, hi in ranges]
+    fixed = cfg.controller.run_fixed_fields
+    fields = [len("RUN"), len(str(cfg.controller.max_speed_pct)), len(str(fixed[0])), *widths]
+    fields += [len(str(fixed[1])), len(str(fixed[2]))]
+    return sum(fields) + len(fields) - 1 + _eol_bytes(cfg)
+
+
+def tick_tx_bytes(cfg: DaemonConfig) -> int:
+    """Bytes the daemon sends per control tick: one RUN and one GET POS, worst case."""
+    return run_line_max_bytes(cfg) + len("GET POS") + _eol_bytes(cfg)
+
+
+def tick_rx_bytes(cfg: DaemonConfig) -> int:
+    """Bytes the controller sends per tick, worst case: a `P` line plus an `>END`."""
+    widths = [max(len(str(int(lo))), len(str(int(hi)))) for lo, hi in cfg.arm.count_ranges()]
+    p_line = 1 + sum(w + 1 for w in widths) + 2 * 7 + 2  # two unknown ints, up to 6 digits
+    return p_line + len(">END") + 2 + 2  # CR LF after each line
+
+
+def link_utilization(cfg: DaemonConfig, rate_hz: float | None = None) -> tuple[float, float]:
+    """Fraction of the link used (out, in) by the streaming traffic at `rate_hz`."""
+    rate = cfg.control.rate_hz if rate_hz is None else rate_hz
+    per_byte = BITS_PER_BYTE / cfg.serial.baud
+    return tick_tx_bytes(cfg) * per_byte * rate, tick_rx_bytes(cfg) * per_byte * rate
+
+
+def check_link_budget(cfg: DaemonConfig) -> None:
+    """Refuse a control rate whose per-tick traffic would not fit 90 % of the serial link."""
+    out, inn = link_utilization(cfg)
+    worst = max(out, inn)
+    if worst > LINK_BUDGET_FRACTION:
+        tx = tick_tx_bytes(cfg)
+        rx = tick_rx_bytes(cfg)
+        ms_tx = tx * BITS_PER_BYTE / cfg.serial.baud * 1000
+        period_ms = 1000.0 / cfg.control.rate_hz
+        max_rate = LINK_BUDGET_FRACTION * cfg.serial.baud / (BITS_PER_BYTE * max(tx, rx))
+        raise ValueError(
+            f"control.rate_hz={cfg.control.rate_hz:g} does not fit the link: a tick sends {tx} "
+            f"bytes ({ms_tx:.1f} ms at {cfg.serial.baud} baud) and receives up to {rx} bytes "
+            f"in a {period_ms:.1f} ms period, {worst:.0%} of the link (limit "
+            f"{LINK_BUDGET_FRACTION:.0%}); use at most {math.floor(max_rate * 10) / 10:g} Hz"
+        )
+
+
+def _eol_bytes(cfg: DaemonConfig) -> int:
+    return 1 if cfg.serial.line_ending == "CR" else 2
+
+
+def format_validation_error(err: ValidationError) -> str:
+    """One line naming the first bad field, for start-up refusals."""
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    msg = first["msg"].removeprefix("Value error, ")
+    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"invalid setting {loc}: {msg}{more}" if loc else f"invalid setting {msg}{more}"
+
+
+def load_config(path: Path | str | None = None, **overrides: Any) -> DaemonConfig:
+    """Read settings; any problem raises ConfigError with a one-line message."""
+    toml: Path | None = None
+    if path is not None:
+        toml = Path(path).expanduser()
+        if not toml.is_file():
+            raise ConfigError(f"config file not found: {toml}")
+        try:
+            tomllib.loads(toml.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config file {toml} is not valid TOML: {exc}") from None
+    token = _TOML_FILE.set(toml)
+    try:
+        return DaemonConfig(**_nest(overrides))
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc)) from None
+    finally:
+        _TOML_FILE.reset(token)
+
+
+def _nest(flat: dict[str, Any]) -> dict[str, Any]:
+    """`{"control.rate_hz": 5}` -> `{"control": {"rate_hz": 5}}`; None values are dropped."""
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        if value is None:
+            continue
+        parts = key.split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return out

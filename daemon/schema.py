@@ -1,0 +1,249 @@
+"""The wire contract: pydantic models of every Zenoh message of DESIGN.md.
+
+Requests are strict: unknown fields are refused (a misspelt option must never be silently
+ignored), numbers must be finite, a move has exactly one kind of target. `parse_request`
+turns any bad payload into a RequestError with a one-line message naming the field.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+ErrorCode = Literal[
+    "invalid_request",
+    "unreachable",
+    "joint_limit",
+    "collision",
+    "no_path",
+    "busy",
+    "not_homed",
+    "estop_active",
+    "link_down",
+    "fault",
+]
+ERROR_CODES: tuple[str, ...] = ErrorCode.__args__  # type: ignore[attr-defined]
+
+Mode = Literal["disconnected", "unhomed", "homing", "idle", "moving", "stopping", "estop", "fault"]
+EventKind = Literal[
+    "connected",
+    "disconnected",
+    "homed",
+    "motion_started",
+    "motion_done",
+    "motion_aborted",
+    "fault",
+    "estop",
+    "reset",
+]
+JointName = Literal["base", "shoulder", "elbow", "wrist_pitch", "wrist_roll"]
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+
+
+class Strict(BaseModel):
+    """Base of every request: no coercion of strings to numbers, no unknown fields."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+class Message(BaseModel):
+    """Base of what the daemon publishes (it builds them itself, so no strict parsing)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# ---------------------------------------------------------------- requests
+
+
+class JointsDeg(Strict):
+    base: Finite
+    shoulder: Finite
+    elbow: Finite
+    wrist_pitch: Finite
+    wrist_roll: Finite = 0.0
+
+
+class Target(Strict):
+    """Either a tool point (`xyz_cm`, optional `pitch_deg`) or joint angles, never both."""
+
+    xyz_cm: Vec3 | None = None
+    pitch_deg: Finite | None = None
+    joints_deg: JointsDeg | None = None
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> Target:
+        if (self.xyz_cm is None) == (self.joints_deg is None):
+            raise ValueError("give exactly one of target.xyz_cm or target.joints_deg")
+        if self.pitch_deg is not None and self.xyz_cm is None:
+            raise ValueError("target.pitch_deg only goes with target.xyz_cm")
+        return self
+
+
+class MoveOptions(Strict):
+    preset: Literal["default", "paper"] | None = None
+    speed_scale: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1.0
+    replace: bool = False
+
+
+class MoveRequest(Strict):
+    """`cmd/move` and `cmd/plan`."""
+
+    target: Target
+    options: MoveOptions = MoveOptions()
+
+
+class EmptyRequest(Strict):
+    """`cmd/home`, `cmd/stop`, `cmd/estop`, `cmd/reset`: no fields (an empty payload is fine)."""
+
+
+class GripperRequest(Strict):
+    action: Literal["open", "close"] | None = None
+    mm: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] | None = None
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> GripperRequest:
+        if (self.action is None) == (self.mm is None):
+            raise ValueError("give exactly one of action (open/close) or mm")
+        return self
+
+
+class JogRequest(Strict):
+    joint: JointName
+    delta_deg: Finite
+
+
+class Obstacle(Strict):
+    """A sphere, as in scene files."""
+
+    center_cm: Vec3
+    diameter_cm: Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+
+
+class SceneMessage(Strict):
+    """`cmd/scene` request and `scene` reply."""
+
+    obstacles: tuple[Obstacle, ...]
+
+
+# ---------------------------------------------------------------- replies
+
+
+class ErrorInfo(Message):
+    code: ErrorCode
+    message: str
+
+
+class PlanSummary(Message):
+    control_points_cm: list[tuple[float, float, float]]
+    length_cm: float
+    duration_s: float
+    min_clearance_cm: float
+    arm_clearance_cm: float | None
+    plan_time_s: float
+
+
+class Reply(Message):
+    """Every queryable answers with one of these: ok, or a refusal with its code."""
+
+    ok: bool
+    error: ErrorInfo | None = None
+    motion_id: str | None = None
+    plan: PlanSummary | None = None
+    scene: SceneMessage | None = None
+
+    @classmethod
+    def refuse(cls, code: ErrorCode, message: str) -> Reply:
+        return cls(ok=False, error=ErrorInfo(code=code, message=message))
+
+    def to_json(self) -> bytes:
+        return self.model_dump_json(exclude_none=True).encode()
+
+
+# ---------------------------------------------------------------- publications
+
+
+class MotionInfo(Message):
+    id: str
+    progress: Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+class LinkStats(Message):
+    rate_hz: float
+    period_jitter_p99_ms: float
+    tx_utilization: float
+    errors: int
+
+
+class StateJoints(Message):
+    base: float
+    shoulder: float
+    elbow: float
+    wrist_pitch: float
+    wrist_roll: float
+
+
+class State(Message):
+    seq: int
+    stamp: float
+    mode: Mode
+    joints_deg: StateJoints | None
+    gripper_mm: float | None
+    counts: tuple[int, int, int, int, int, int] | None
+    tcp_cm: tuple[float, float, float] | None
+    setpoint_deg: StateJoints | None
+    motion: MotionInfo | None
+    fault: ErrorInfo | None
+    link: LinkStats
+
+
+class Event(Message):
+    seq: int
+    stamp: float
+    kind: EventKind
+    details: dict[str, Any] = Field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- parsing
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class RequestError(ValueError):
+    """A request payload that cannot be accepted; `code` is always invalid_request."""
+
+    code: ErrorCode = "invalid_request"
+
+
+def parse_request(model: type[M], payload: bytes | str | None) -> M:
+    """Validate one JSON object; an empty payload means `{}`."""
+    text = payload.decode("utf-8", "replace") if isinstance(payload, bytes) else payload
+    if text is None or not text.strip():
+        text = "{}"
+    try:
+        raw = json.loads(text, parse_constant=_refuse_constant)
+    except ValueError as exc:
+        raise RequestError(f"payload is not valid JSON: {exc}") from None
+    if not isinstance(raw, dict):
+        raise RequestError(f"payload must be a JSON object, not {type(raw).__name__}")
+    try:
+        return model.model_validate_json(text)
+    except ValidationError as exc:
+        raise RequestError(describe(exc)) from None
+
+
+def describe(err: ValidationError) -> str:
+    """One line naming the first bad field, e.g. `options.speed_scale: ...`."""
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    msg = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        msg = "unknown field"
+    return f"{loc}: {msg}" if loc else msg
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a finite number")

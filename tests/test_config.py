@@ -1,0 +1,113 @@
+"""Settings: TOML + environment, one-line refusals, the link budget."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from daemon.config import (
+    ConfigError,
+    DaemonConfig,
+    link_utilization,
+    load_config,
+    run_line_max_bytes,
+    tick_tx_bytes,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "labvolt.toml"
+    p.write_text(text)
+    return p
+
+
+def test_example_file_is_valid_and_equals_the_defaults() -> None:
+    assert load_config(REPO / "labvolt.toml") == load_config()
+
+
+def test_toml_values_are_read(tmp_path: Path) -> None:
+    cfg = load_config(
+        write(tmp_path, 'robot = "arm7"\n[control]\nrate_hz = 5\n[arm.geometry]\nforearm_cm = 23\n')
+    )
+    assert cfg.robot == "arm7"
+    assert cfg.control.rate_hz == 5
+    assert cfg.arm.geometry.forearm_cm == 23
+    assert cfg.arm.geometry.upper_arm_cm == DaemonConfig().arm.geometry.upper_arm_cm
+
+
+def test_env_beats_toml_and_overrides_beat_env(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = write(tmp_path, "[control]\nrate_hz = 5\n[serial]\nbaud = 19200\n")
+    monkeypatch.setenv("LABVOLT_CONTROL__RATE_HZ", "8")
+    monkeypatch.setenv("LABVOLT_ARM__TABLE_Z_CM", "-1.5")
+    cfg = load_config(path)
+    assert cfg.control.rate_hz == 8
+    assert cfg.serial.baud == 19200  # TOML kept where env says nothing
+    assert cfg.arm.table_z_cm == -1.5
+    assert load_config(path, **{"control.rate_hz": 2}).control.rate_hz == 2
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("[control]\nrate_hz = -1\n", "control.rate_hz"),
+        ("[serial]\nbuad = 9600\n", "serial.buad"),
+        ("[arm.limits]\nbase_deg = { low = 10, high = -10 }\n", "arm.limits.base_deg"),
+        ("[serial]\nline_ending = 'LF'\n", "serial.line_ending"),
+        ("[planner]\nmargin_cm = nan\n", "planner.margin_cm"),
+        ("[arm.calibration]\nbase = { counts_per_unit = 0 }\n", "arm.calibration.base"),
+    ],
+)
+def test_bad_setting_is_one_line_naming_the_field(tmp_path: Path, text: str, field: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config(write(tmp_path, text))
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert field in msg
+
+
+def test_bad_toml_and_missing_file_are_clear(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(write(tmp_path, "[control\n"))
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_bad_env_value_names_the_field(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LABVOLT_SERIAL__BAUD", "fast")
+    with pytest.raises(ConfigError, match=r"serial\.baud"):
+        load_config()
+
+
+def test_run_line_bound_covers_the_longest_allowed_setpoint() -> None:
+    cfg = load_config()
+    ranges = cfg.arm.count_ranges()
+    longest = [lo if len(str(lo)) >= len(str(hi)) else hi for lo, hi in ranges]
+    line = "RUN 99 0 " + " ".join(str(c) for c in longest) + " 0 1\r"
+    assert run_line_max_bytes(cfg) == len(line)
+    assert tick_tx_bytes(cfg) == len(line) + len("GET POS\r")
+
+
+def test_default_rate_fits_and_a_fast_rate_is_refused_with_numbers() -> None:
+    out, _ = link_utilization(load_config())
+    assert 0.5 < out < 0.9  # ~60 bytes at 10 Hz on 9600 baud
+    with pytest.raises(ConfigError) as err:
+        load_config(**{"control.rate_hz": 20})
+    msg = str(err.value)
+    assert "control.rate_hz=20" in msg and "9600 baud" in msg and "90%" in msg
+    assert "bytes" in msg and "Hz" in msg
+    # the same rate fits a faster link
+    assert load_config(**{"control.rate_hz": 20, "serial.baud": 38400}).control.rate_hz == 20
+
+
+def test_refusal_rate_matches_the_arithmetic() -> None:
+    cfg = load_config()
+    worst = max(link_utilization(cfg, 1.0))
+    limit_hz = 0.9 / worst
+    load_config(**{"control.rate_hz": limit_hz * 0.99})
+    with pytest.raises(ConfigError):
+        load_config(**{"control.rate_hz": limit_hz * 1.01})
