@@ -1,0 +1,527 @@
+"""The fake robot's I/O shell: a raw pty behind a stable symlink, paced like a 9600-baud line.
+
+Everything the controller decides lives in `controller.Controller`; this module only moves
+bytes and time. One thread runs one `select` loop that
+
+* reads what the client wrote and releases it to the command parser one byte per byte-time
+  (a command really takes ~1.04 ms a byte to arrive), on absolute deadlines;
+* advances the controller's simulated time from the wall clock (t = seconds since start);
+* writes replies one byte-time apart, on absolute deadlines (sleeping a fixed time per byte
+  loses ~9 % of the rate here, deadlines lose ~0.1 %: shared/PITFALLS.md);
+* fires the scheduled and injected faults, writes the record and serves the control socket.
+
+`baud=0` turns pacing off (fast tests).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import queue
+import random
+import select
+import socket
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from drivers.labvolt5250.model import ArmModel
+from drivers.labvolt5250.protocol import (
+    LineFramer,
+    ProtocolError,
+    Reply,
+    parse_command_line,
+    reply_text,
+)
+from fake_robot.controller import Controller, ControllerSettings, SceneLike
+from fake_robot.faults import Fault, FaultSpecError, parse_faults
+
+BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
+RECORD_PERIOD_S = 0.02  # counts in the record at 50 Hz
+IDLE_WAKE_S = 0.05
+MOVING_WAKE_S = 0.002
+
+
+@dataclass
+class _Pending:
+    """A reply line waiting for its release time (delay fault)."""
+
+    release: float
+    data: bytes
+    text: str
+
+
+@dataclass(order=True)
+class _Timed:
+    t: float
+    seq: int
+    action: str = field(compare=False)
+    fault: Fault = field(compare=False)
+
+
+class FakeRobotServer:
+    """The emulated controller on a pty at `link_path`; a context manager (thread inside).
+
+    `inject(spec)` adds faults at run time (same grammar as `--faults`, times from now);
+    `control_path` additionally opens a UNIX socket taking one JSON object per line:
+    `{"inject": "estop"}`, `{"state": true}`; each answered with one JSON line.
+    """
+
+    def __init__(
+        self,
+        link_path: str | Path,
+        baud: int = 9600,
+        settings: ControllerSettings | None = None,
+        scene: SceneLike | None = None,
+        faults: str | list[Fault] = "",
+        record: str | Path | None = None,
+        control_path: str | Path | None = None,
+        arm: ArmModel | None = None,
+        seed: int = 0,
+    ) -> None:
+        if baud < 0:
+            raise ValueError(f"baud must be >= 0 (0 = no pacing), got {baud}")
+        self.link_path = Path(link_path)
+        self.baud = baud
+        self.byte_time = BITS_PER_BYTE / baud if baud else 0.0
+        self.controller = Controller(settings, arm, scene)
+        self._initial = parse_faults(faults) if isinstance(faults, str) else list(faults)
+        self._record_path = Path(record) if record else None
+        self._control_path = Path(control_path) if control_path else None
+        self._rng = random.Random(seed)
+        self._lock = threading.RLock()
+        self._inbox: queue.Queue[Fault] = queue.Queue()
+        self._wake_r, self._wake_w = -1, -1
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._master = -1
+        self._slave = -1
+        self._t0 = 0.0
+        self._seq = 0
+        self._timers: list[_Timed] = []
+        self._framer = LineFramer()
+        self._rx: list[tuple[float, int]] = []  # (delivery time, byte) waiting for the parser
+        self._rx_clock = 0.0
+        self._tx = bytearray()
+        self._tx_clock = 0.0
+        self._tx_blocked = False
+        self._pending: list[_Pending] = []
+        self._silent_until = -math.inf
+        self._delay_by = 0.0
+        self._drop_replies = 0
+        self._link_up = False
+        self._record: IO[str] | None = None
+        self._next_sample = 0.0
+        self._collisions_logged = 0
+        self._control: socket.socket | None = None
+        self._clients: dict[int, tuple[socket.socket, bytearray]] = {}
+        self.error: BaseException | None = None
+        self.lines_rx = 0
+        self.lines_tx = 0
+
+    # ---- life cycle -------------------------------------------------------------------
+
+    def start(self) -> FakeRobotServer:
+        """Open the pty and symlink (ready for clients on return), then start the loop thread."""
+        if self._thread is not None:
+            raise RuntimeError("server already started")
+        self._t0 = time.monotonic()
+        self._open_pty()
+        if self._record_path is not None:
+            self._record = self._record_path.open("w", encoding="utf-8")
+        if self._control_path is not None:
+            self._open_control()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        for f in self._initial:
+            self._schedule(f, f.at)
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="fake-robot", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop, close everything and remove the symlink (idempotent)."""
+        self._running = False
+        if self._thread is not None:
+            self._wake()
+            self._thread.join(timeout=5)
+            self._thread = None
+        self._close_pty()
+        for sock, _ in list(self._clients.values()):
+            sock.close()
+        self._clients.clear()
+        if self._control is not None:
+            self._control.close()
+            self._control = None
+            with contextlib.suppress(FileNotFoundError):
+                assert self._control_path is not None
+                self._control_path.unlink()
+        for fd in (self._wake_r, self._wake_w):
+            if fd >= 0:
+                os.close(fd)
+        self._wake_r = self._wake_w = -1
+        if self._record is not None:
+            self._record.close()
+            self._record = None
+
+    def __enter__(self) -> FakeRobotServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ---- public API (any thread) ------------------------------------------------------
+
+    def now(self) -> float:
+        """Seconds since start: the controller's simulated time and the record's `t`."""
+        return time.monotonic() - self._t0
+
+    def inject(self, spec: str | Fault) -> None:
+        """Add faults now (times in the spec count from now). Raises FaultSpecError."""
+        faults = [spec] if isinstance(spec, Fault) else parse_faults(spec)
+        for f in faults:
+            self._inbox.put(f)
+        self._wake()
+
+    @property
+    def link_up(self) -> bool:
+        return self._link_up
+
+    def state(self) -> dict[str, Any]:
+        """A snapshot for tests and the control channel."""
+        with self._lock:
+            c = self.controller
+            return {
+                "t": round(self.now(), 4),
+                "link_up": self._link_up,
+                "counts": list(c.counts),
+                "homed": c.homed,
+                "estop": c.estop,
+                "remote": c.remote,
+                "moving": c.moving,
+                "torque": c.torque,
+                "stuck": sorted(c.stuck),
+                "limit_mask": c.limit_mask(),
+                "collisions": len(c.collisions),
+                "lines_rx": self.lines_rx,
+                "lines_tx": self.lines_tx,
+            }
+
+    def collisions(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [{"t": e.t, **e.as_dict()} for e in self.controller.collisions]
+
+    # ---- pty --------------------------------------------------------------------------
+
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # at once: otherwise early bytes come back echoed (PITFALLS.md)
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        target = os.ttyname(slave)
+        if self.link_path.exists() and not self.link_path.is_symlink():
+            self._close_pty()
+            raise FileExistsError(f"{self.link_path} exists and is not a symlink; not replacing it")
+        tmp = self.link_path.with_name(f".{self.link_path.name}.{os.getpid()}.tmp")
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        os.symlink(target, tmp)
+        os.replace(tmp, self.link_path)
+        self._framer = LineFramer()
+        self._rx.clear()
+        self._tx.clear()
+        self._tx_blocked = False
+        self._pending.clear()
+        self._link_up = True
+
+    def _close_pty(self) -> None:
+        if self._master >= 0:
+            with contextlib.suppress(OSError):
+                target = os.ttyname(self._slave)
+                if os.readlink(self.link_path) == target:
+                    self.link_path.unlink()
+            os.close(self._master)
+            os.close(self._slave)
+        self._master = self._slave = -1
+        self._link_up = False
+
+    # ---- control socket ---------------------------------------------------------------
+
+    def _open_control(self) -> None:
+        assert self._control_path is not None
+        with contextlib.suppress(FileNotFoundError):
+            self._control_path.unlink()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.bind(str(self._control_path))
+        sock.listen(4)
+        sock.setblocking(False)
+        self._control = sock
+
+    def _serve_control(self, ready: list[int]) -> None:
+        if self._control is not None and self._control.fileno() in ready:
+            with contextlib.suppress(BlockingIOError):
+                conn, _ = self._control.accept()
+                conn.setblocking(False)
+                self._clients[conn.fileno()] = (conn, bytearray())
+        for fd in [fd for fd in ready if fd in self._clients]:
+            conn, buf = self._clients[fd]
+            try:
+                data = conn.recv(4096)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                data = b""
+            if not data:
+                conn.close()
+                del self._clients[fd]
+                continue
+            buf += data
+            while b"\n" in buf:
+                line, _, rest = bytes(buf).partition(b"\n")
+                buf[:] = rest
+                answer = self._control_request(line)
+                with contextlib.suppress(OSError):
+                    conn.setblocking(True)
+                    conn.sendall(json.dumps(answer).encode() + b"\n")
+                    conn.setblocking(False)
+
+    def _control_request(self, line: bytes) -> dict[str, Any]:
+        try:
+            req = json.loads(line)
+        except ValueError as exc:
+            return {"ok": False, "error": f"not JSON: {exc}"}
+        if not isinstance(req, dict) or not req.keys() <= {"inject", "state"} or not req:
+            return {"ok": False, "error": 'expected {"inject": SPEC} or {"state": true}'}
+        out: dict[str, Any] = {"ok": True}
+        if "inject" in req:
+            if not isinstance(req["inject"], str):
+                return {"ok": False, "error": "inject takes a fault spec string"}
+            try:
+                for f in parse_faults(req["inject"]):
+                    self._schedule(f, self.now() + f.at)
+            except FaultSpecError as exc:
+                return {"ok": False, "error": str(exc)}
+        if req.get("state"):
+            out["state"] = self.state()
+        return out
+
+    # ---- loop -------------------------------------------------------------------------
+
+    def _wake(self) -> None:
+        if self._wake_w >= 0:
+            with contextlib.suppress(OSError):
+                os.write(self._wake_w, b"x")
+
+    def _run(self) -> None:
+        try:
+            while self._running:
+                self._step()
+        except BaseException as exc:  # surfaced to tests via .error; the loop must not die silently
+            self.error = exc
+            raise
+        finally:
+            if self._record is not None:
+                self._record.flush()
+
+    def _step(self) -> None:
+        fds = [self._wake_r]
+        if self._master >= 0:
+            fds.append(self._master)
+        if self._control is not None:
+            fds.append(self._control.fileno())
+        fds += list(self._clients)
+        want_write = self._tx and (self._tx_blocked or self.byte_time == 0)
+        wfds = [self._master] if self._master >= 0 and want_write else []
+        ready, _writable, _ = select.select(fds, wfds, [], self._timeout())
+        now = self.now()
+        if self._wake_r in ready:
+            with contextlib.suppress(BlockingIOError):
+                os.read(self._wake_r, 4096)
+        while not self._inbox.empty():
+            f = self._inbox.get_nowait()
+            self._schedule(f, now + f.at)
+        if self._master >= 0 and self._master in ready:
+            self._read_pty(now)
+        self._serve_control(ready)
+        with self._lock:
+            self._fire_timers(now)
+            self._deliver_rx(now)
+            self._emit(self.controller.advance(now), now)
+            self._release_pending(now)
+            self._record_tick(now)
+        self._write_tx(now)
+
+    def _timeout(self) -> float:
+        now = self.now()
+        wake = now + (MOVING_WAKE_S if self.controller.moving else IDLE_WAKE_S)
+        if self._rx:
+            wake = min(wake, self._rx[0][0])
+        if self._tx and not self._tx_blocked:
+            wake = min(wake, self._tx_clock + self.byte_time)
+        if self._pending:
+            wake = min(wake, min(p.release for p in self._pending))
+        if self._timers:
+            wake = min(wake, self._timers[0].t)
+        if self._record is not None:
+            wake = min(wake, self._next_sample)
+        return max(0.0, wake - now)
+
+    def _read_pty(self, now: float) -> None:
+        try:
+            data = os.read(self._master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            return  # no client has the port open; nothing to read
+        if now < self._silent_until:
+            return  # a hung controller: what arrives now is lost
+        if self.byte_time == 0:
+            self._feed(data, now)
+            return
+        self._rx_clock = max(self._rx_clock, now)
+        for b in data:
+            self._rx_clock += self.byte_time
+            self._rx.append((self._rx_clock, b))
+
+    def _deliver_rx(self, now: float) -> None:
+        n = 0
+        while n < len(self._rx) and self._rx[n][0] <= now:
+            n += 1
+        if n:
+            data = bytes(b for _, b in self._rx[:n])
+            del self._rx[:n]
+            self._feed(data, now)
+
+    def _feed(self, data: bytes, now: float) -> None:
+        for item in self._framer.feed(data):
+            if isinstance(item, ProtocolError):
+                cmd: Any = item
+                self._log(now, rx=item.raw.decode("ascii", "backslashreplace"))
+            else:
+                cmd = parse_command_line(item)
+                self._log(now, rx=item.decode("ascii", "backslashreplace"))
+            self.lines_rx += 1
+            self._emit(self.controller.handle(cmd, now), now)
+
+    def _emit(self, replies: list[Reply], now: float) -> None:
+        for reply in replies:
+            text = reply_text(reply)
+            if now < self._silent_until:
+                continue
+            if self._drop_replies > 0:
+                self._drop_replies -= 1
+                self._log(now, fault={"kind": "dropreply", "line": text})
+                continue
+            data = text.encode("ascii") + b"\r\n"
+            if self._delay_by > 0:
+                self._pending.append(_Pending(now + self._delay_by, data, text))
+            else:
+                self._queue_tx(data, text, now)
+
+    def _release_pending(self, now: float) -> None:
+        due = [p for p in self._pending if p.release <= now]
+        if due:
+            self._pending = [p for p in self._pending if p.release > now]
+            for p in due:
+                self._queue_tx(p.data, p.text, now)
+
+    def _queue_tx(self, data: bytes, text: str | None, now: float) -> None:
+        if self._master < 0:
+            return  # link down: the line is lost on the unplugged cable
+        if not self._tx:
+            self._tx_clock = max(self._tx_clock, now)
+        self._tx += data
+        if text is not None:
+            self.lines_tx += 1
+            self._log(now, tx=text)
+
+    def _write_tx(self, now: float) -> None:
+        if self._master < 0 or not self._tx:
+            return
+        if self.byte_time == 0:
+            n = len(self._tx)
+        else:
+            # a byte is written once it would have fully arrived over the wire
+            n = min(len(self._tx), int((now - self._tx_clock) / self.byte_time + 1e-9))
+        if n <= 0:
+            return
+        try:
+            written = os.write(self._master, bytes(self._tx[:n]))
+        except (BlockingIOError, InterruptedError):
+            self._tx_blocked = True  # the client is not reading: wait until it drains
+            return
+        except OSError:
+            written = n  # nobody reading: bytes fall off the end of the wire
+        self._tx_blocked = False
+        del self._tx[:written]
+        self._tx_clock += written * self.byte_time
+
+    # ---- faults -----------------------------------------------------------------------
+
+    def _schedule(self, f: Fault, t: float, action: str = "start") -> None:
+        self._seq += 1
+        self._timers.append(_Timed(t, self._seq, action, f))
+        self._timers.sort()
+
+    def _fire_timers(self, now: float) -> None:
+        while self._timers and self._timers[0].t <= now:
+            timed = self._timers.pop(0)
+            self._apply(timed, now)
+
+    def _apply(self, timed: _Timed, now: float) -> None:
+        f, ctl = timed.fault, self.controller
+        if timed.action == "start":
+            self._log(now, fault={"kind": f.kind, "axis": f.axis, "count": f.count})
+        end = now + f.duration
+        if f.kind == "drop":
+            if timed.action == "start":
+                self._close_pty()
+                if math.isfinite(end):
+                    self._schedule(f, end, "end")
+            elif self._master < 0:
+                self._open_pty()
+        elif f.kind == "garbage":
+            noise = bytes(self._rng.randrange(0x80, 0x100) for _ in range(f.count))
+            self._queue_tx(noise + b"\r\n", None, now)
+        elif f.kind == "silence":
+            self._silent_until = max(self._silent_until, end)
+        elif f.kind == "delay":
+            self._delay_by = f.delay if timed.action == "start" else 0.0
+            if timed.action == "start" and math.isfinite(end):
+                self._schedule(f, end, "end")
+        elif f.kind == "dropreply":
+            self._drop_replies += f.count
+        elif f.kind == "stuck":
+            stuck = timed.action == "start"
+            self._emit(ctl.set_stuck(f.axis, stuck, now), now)
+            if stuck and math.isfinite(end):
+                self._schedule(f, end, "end")
+        elif f.kind == "estop":
+            self._emit(ctl.press_estop(now), now)
+        elif f.kind == "limit":
+            self._emit(ctl.trip_limit(f.axis, now), now)
+
+    # ---- record -----------------------------------------------------------------------
+
+    def _log(self, now: float, **entry: Any) -> None:
+        if self._record is not None:
+            self._record.write(json.dumps({"t": round(now, 4), **entry}) + "\n")
+
+    def _record_tick(self, now: float) -> None:
+        if self._record is None:
+            return
+        coll = self.controller.collisions
+        for e in coll[self._collisions_logged :]:
+            self._record.write(json.dumps({"t": round(e.t, 4), "collision": e.as_dict()}) + "\n")
+        self._collisions_logged = len(coll)
+        if now >= self._next_sample:
+            self._log(now, counts=list(self.controller.counts))
+            self._next_sample += RECORD_PERIOD_S
+            if self._next_sample <= now:  # fell behind (a stalled machine): skip, don't burst
+                self._next_sample = now + RECORD_PERIOD_S
