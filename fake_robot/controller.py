@@ -348,7 +348,7 @@ class Controller:
         mm = self.settings.grip_object_mm
         if mm is None:
             return 0.0
-        return min(self._true[GRIPPER], mm * self._counts_per_unit[GRIPPER])
+        return float(min(self._true[GRIPPER], mm * self._counts_per_unit[GRIPPER]))
 
     # ---- faults (the server's injection API) ------------------------------------------
 
@@ -507,13 +507,13 @@ class Controller:
             a, b = pts[:, li, :], pts[:, li + 1, :]
             depth_table = table_z - (np.minimum(a[:, 2], b[:, 2]) - link_r[li])
             for n in np.nonzero(depth_table > 0)[0]:
-                found.append(CollisionEvent(times[n], name, None, float(depth_table[n])))
+                found.append(CollisionEvent(times[int(n)], name, None, float(depth_table[n])))
             for oi, sphere in enumerate(self.scene.obstacles):
                 c = np.asarray(sphere.center_cm, dtype=float)
                 d = _segment_point_distance(a, b, c)
                 depth = link_r[li] + float(sphere.radius_cm) - d
                 for n in np.nonzero(depth > 0)[0]:
-                    found.append(CollisionEvent(times[n], name, oi, float(depth[n])))
+                    found.append(CollisionEvent(times[int(n)], name, oi, float(depth[n])))
         self.collisions += sorted(found, key=lambda e: e.t)
 
 
