@@ -26,6 +26,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
 
 BITS_PER_BYTE = 10  # 8N1: start bit + 8 data bits + stop bit
@@ -40,21 +41,27 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
 
 
-class SerialSettings(_Section):
-    """The controller's serial line (8N1 without flow control is *sure* in LABVOLT5250.md)."""
+class SerialSettings(LinkSettings):
+    """The controller's serial line: the driver's own LinkSettings, plus reply timeouts.
 
-    port: str | None = None  # device path; the daemon's --port overrides it
-    baud: int = Field(9600, gt=0)
-    bytesize: Literal[5, 6, 7, 8] = 8
-    parity: Literal["N", "E", "O", "M", "S"] = "N"
-    stopbits: Literal[1, 2] = 1
-    # assumed: the controller accepts CR (lv5250) and CR LF (MATLAB library); CR is one byte less.
-    line_ending: Literal["CR", "CRLF"] = "CR"
+    8N1 at 9600 baud without flow control is *sure* in LABVOLT5250.md; the line ending
+    (CR or CR LF, both accepted by the controller) is assumed to be free to choose.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    port: str | None = None  # type: ignore[assignment]  # device path; --port overrides it
     reply_timeout_s: float = Field(1.0, gt=0)
     # assumed: HARDHOME "takes up to ~30 s"; nobody measured the slowest arm.
     hardhome_timeout_s: float = Field(60.0, gt=0)
-    reconnect_initial_s: float = Field(0.2, gt=0)
-    reconnect_max_s: float = Field(5.0, gt=0)
+
+    def link(self, port: str | None = None) -> LinkSettings:
+        """The driver's settings for `port` (or the configured one)."""
+        device = port or self.port
+        if not device:
+            raise ConfigError("no serial port: give --port DEVICE or serial.port")
+        fields = self.model_dump(include=set(LinkSettings.model_fields))
+        return LinkSettings(**{**fields, "port": device})
 
 
 class ControllerSettings(_Section):
@@ -70,6 +77,8 @@ class ControllerSettings(_Section):
     run_fixed_fields: tuple[int, int, int] = (0, 0, 1)
     # assumed: the controller answers >ERR to a command before REMOTE.
     err_before_remote: bool = True
+    # assumed: the gripper's speed at 99 %.
+    max_gripper_speed_mm_s: float = Field(20.0, gt=0)
     min_speed_pct: int = Field(1, ge=1, le=99)
     max_speed_pct: int = Field(99, ge=1, le=99)
 

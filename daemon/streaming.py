@@ -1,0 +1,168 @@
+"""Pure pieces of the streaming loop: setpoints along a timed plan, RUN speed, following
+error, and the loop's own statistics. No clock, thread or port: times are passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from daemon.config import ControllerSettings
+from drivers.labvolt5250.model import JointPosition
+
+JOINT_FIELDS = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
+
+
+class Trajectory(Protocol):
+    @property
+    def duration_s(self) -> float: ...
+    def joints_at(self, t: float) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class MotionStream:
+    """A motion as setpoints: the plan's four joints, roll and gripper blended linearly."""
+
+    motion_id: str
+    trajectory: Trajectory
+    start: JointPosition
+    goal: JointPosition
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.trajectory.duration_s)
+
+    def setpoint_at(self, t: float) -> JointPosition:
+        d = self.duration_s
+        tt = min(max(t, 0.0), d)
+        q = np.asarray(self.trajectory.joints_at(tt), dtype=float)
+        f = tt / d if d > 0 else 1.0
+        roll = self.start.wrist_roll + f * (self.goal.wrist_roll - self.start.wrist_roll)
+        grip = self.start.gripper_mm + f * (self.goal.gripper_mm - self.start.gripper_mm)
+        if tt >= d:
+            q = self.goal.as_array()
+        return JointPosition.from_array(q, roll, grip)
+
+    def progress(self, t: float) -> float:
+        d = self.duration_s
+        return 1.0 if d <= 0 else min(max(t / d, 0.0), 1.0)
+
+
+def choose_speed(
+    a: JointPosition, b: JointPosition, within_s: float, ctl: ControllerSettings
+) -> int:
+    """The smallest RUN speed % that moves every axis from a to b within `within_s`.
+
+    Assumes (a setting) that speed % maps linearly to joint speed, `max_joint_speed_deg_s`
+    at 99 %, and that all axes arrive together, paced by the one with the farthest to go.
+    """
+    deltas = np.abs(b.as_array() - a.as_array())
+    joint_time = max(float(deltas.max()), abs(b.wrist_roll - a.wrist_roll))
+    need = max(
+        joint_time / ctl.max_joint_speed_deg_s,
+        abs(b.gripper_mm - a.gripper_mm) / ctl.max_gripper_speed_mm_s,
+    )
+    pct = math.ceil(99.0 * need / within_s - 1e-9) if within_s > 0 else ctl.max_speed_pct
+    return int(min(max(pct, ctl.min_speed_pct), ctl.max_speed_pct))
+
+
+def following_error(
+    measured: JointPosition,
+    recent: Sequence[JointPosition],
+    tol_deg: float,
+    tol_mm: float,
+) -> str | None:
+    """Name the joint that is outside every recent setpoint's band, with its numbers.
+
+    The position read in a tick reflects a moment between the last few setpoints (the
+    link delays both the RUN and the reply), so a joint is in error only when it lies
+    outside [min, max] of those setpoints widened by the tolerance.
+    """
+    if not recent:
+        return None
+    for name in (*JOINT_FIELDS, "gripper_mm"):
+        tol = tol_mm if name == "gripper_mm" else tol_deg
+        values = [getattr(sp, name) for sp in recent]
+        low, high = min(values) - tol, max(values) + tol
+        v = getattr(measured, name)
+        if not low <= v <= high:
+            unit = "mm" if name == "gripper_mm" else "deg"
+            ref = min(values, key=lambda x: abs(x - v))
+            return (
+                f"{name} is at {v:.2f} {unit} but was commanded {ref:.2f} {unit} "
+                f"(following error {abs(v - ref):.2f} > {tol:g} {unit})"
+            )
+    return None
+
+
+@dataclass(frozen=True)
+class LoopReport:
+    ticks: int
+    rate_hz: float
+    jitter_p50_ms: float
+    jitter_p99_ms: float
+    jitter_max_ms: float
+    overruns: int
+    tx_utilization: float
+    errors: int
+
+
+class LoopStats:
+    """Rate, period jitter (wake time minus deadline), overruns and link utilisation."""
+
+    def __init__(self, period_s: float, baud: int, window: int = 600) -> None:
+        self.period_s = period_s
+        self.byte_s = 10.0 / baud
+        self._lateness: deque[float] = deque(maxlen=window)
+        self._wakes: deque[float] = deque(maxlen=window)
+        self._tx: deque[int] = deque(maxlen=window)
+        self.ticks = 0
+        self.overruns = 0
+        self.errors = 0
+        self.total_tx_bytes = 0
+
+    def tick(self, deadline: float, woke: float, tx_bytes: int, overran: bool) -> None:
+        self.ticks += 1
+        self._lateness.append(max(woke - deadline, 0.0))
+        self._wakes.append(woke)
+        self._tx.append(tx_bytes)
+        self.total_tx_bytes += tx_bytes
+        if overran:
+            self.overruns += 1
+
+    def error(self) -> None:
+        self.errors += 1
+
+    def report(self) -> LoopReport:
+        late = np.asarray(self._lateness, dtype=float) * 1000.0
+        if len(self._wakes) >= 2:
+            span = self._wakes[-1] - self._wakes[0]
+            rate = (len(self._wakes) - 1) / span if span > 0 else 0.0
+            tx_util = sum(list(self._tx)[1:]) * self.byte_s / span if span > 0 else 0.0
+        else:
+            rate, tx_util = 0.0, 0.0
+        pct = (lambda p: float(np.percentile(late, p))) if late.size else (lambda p: 0.0)
+        return LoopReport(
+            ticks=self.ticks,
+            rate_hz=rate,
+            jitter_p50_ms=pct(50),
+            jitter_p99_ms=pct(99),
+            jitter_max_ms=float(late.max()) if late.size else 0.0,
+            overruns=self.overruns,
+            tx_utilization=tx_util,
+            errors=self.errors,
+        )
+
+
+def next_deadline(deadline: float, now: float, period: float) -> tuple[float, bool]:
+    """The next absolute deadline after `deadline`; skips whole missed periods (overrun)."""
+    nxt = deadline + period
+    if now <= nxt:
+        return nxt, False
+    missed = math.floor((now - deadline) / period)
+    return deadline + (missed + 1) * period, True

@@ -1,0 +1,87 @@
+"""The streaming loop's pure parts: setpoints, RUN speed, following error, statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from daemon.config import ControllerSettings
+from daemon.streaming import (
+    LoopStats,
+    MotionStream,
+    choose_speed,
+    following_error,
+    next_deadline,
+)
+from drivers.labvolt5250.model import JointPosition
+
+CTL = ControllerSettings()  # 60 deg/s and 20 mm/s at 99 %
+
+
+class Line:
+    """A straight joint-space trajectory (stands in for a plan's)."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, duration: float) -> None:
+        self.a, self.b, self.duration_s = a, b, duration
+
+    def joints_at(self, t: float) -> np.ndarray:
+        return self.a + (self.b - self.a) * (t / self.duration_s)
+
+
+def test_speed_moves_the_farthest_axis_within_the_tick() -> None:
+    a = JointPosition(0, 90, 0, -90)
+    for delta in (0.05, 0.5, 3.0, 5.9):
+        b = JointPosition(0, 90 + delta, 0, -90)
+        pct = choose_speed(a, b, 0.1, CTL)
+        assert delta / (pct / 99 * 60.0) <= 0.1 + 1e-12  # arrives in time
+        if pct > 1:
+            assert delta / ((pct - 1) / 99 * 60.0) > 0.1  # and is the slowest that does
+    assert choose_speed(a, JointPosition(0, 150, 0, -90), 0.1, CTL) == 99  # capped
+    assert choose_speed(a, a, 0.1, CTL) == 1
+    g = choose_speed(a, JointPosition(0, 90, 0, -90, gripper_mm=1.0), 0.1, CTL)
+    assert g == 50  # 1 mm in 0.1 s = 10 mm/s = half of 20 mm/s
+
+
+def test_motion_stream_ends_exactly_at_the_goal() -> None:
+    a = JointPosition(0, 90, 0, -90, wrist_roll=0, gripper_mm=10)
+    b = JointPosition(30, 60, -10, -90, wrist_roll=20, gripper_mm=0)
+    m = MotionStream("m", Line(a.as_array(), b.as_array() + 1e-7, 2.0), a, b)
+    mid = m.setpoint_at(1.0)
+    assert mid.wrist_roll == pytest.approx(10) and mid.gripper_mm == pytest.approx(5)
+    assert m.setpoint_at(5.0) == b
+    assert m.progress(0.5) == pytest.approx(0.25) and m.progress(9) == 1.0
+
+
+def test_following_error_names_the_joint() -> None:
+    recent = [JointPosition(0, 90, 0, -90), JointPosition(0, 92, 0, -90)]
+    assert following_error(JointPosition(0, 91, 0, -90), recent, 4.0, 5.0) is None
+    assert following_error(JointPosition(0, 95.5, 0, -90), recent, 4.0, 5.0) is None
+    msg = following_error(JointPosition(0, 97, 0, -90), recent, 4.0, 5.0)
+    assert msg is not None and msg.startswith("shoulder is at 97.00") and "4 deg" in msg
+    msg = following_error(JointPosition(0, 91, 0, -90, gripper_mm=6), recent, 4.0, 5.0)
+    assert msg is not None and "gripper_mm" in msg
+    assert following_error(JointPosition(0, 0, 0, 0), [], 4.0, 5.0) is None
+
+
+def test_deadlines_do_not_drift_and_overruns_skip() -> None:
+    d, over = next_deadline(10.0, 10.05, 0.1)
+    assert d == pytest.approx(10.1) and not over
+    d, over = next_deadline(10.0, 10.35, 0.1)
+    assert d == pytest.approx(10.4) and over
+    t = 0.0
+    for _ in range(1000):
+        t, _ = next_deadline(t, t, 0.1)
+    assert t == pytest.approx(100.0, abs=1e-9)
+
+
+def test_loop_stats() -> None:
+    s = LoopStats(0.1, 9600)
+    lateness = [0.0005] * 98 + [0.003, 0.010]
+    for k, late in enumerate(lateness):
+        s.tick(k * 0.1, k * 0.1 + late, 60, overran=late > 0.05)
+    r = s.report()
+    assert r.ticks == 100 and r.overruns == 0
+    assert r.jitter_p50_ms == pytest.approx(0.5)
+    assert 0.5 < r.jitter_p99_ms <= 10.0 and r.jitter_max_ms == pytest.approx(10.0)
+    assert r.rate_hz == pytest.approx(10.0, rel=0.01)
+    assert r.tx_utilization == pytest.approx(60 * 10 / 9600 * 10, rel=0.01)
