@@ -307,6 +307,8 @@ class FakeRobotServer:
                     self._schedule(f, self.now() + f.at)
             except FaultSpecError as exc:
                 return {"ok": False, "error": str(exc)}
+            with self._lock:
+                self._fire_timers(self.now())  # "at once" faults show in this answer's state
         if req.get("state"):
             out["state"] = self.state()
         return out

@@ -1,0 +1,110 @@
+"""`labvolt fake-robot`: the controller emulator on a pty, until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from typing import Any
+
+HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-in for the arm)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--link", required=True, help="symlink to create for the device, e.g. /tmp/lv5250"
+    )
+    parser.add_argument(
+        "--baud", type=int, default=9600, help="pacing in baud; 0 = no pacing (default 9600)"
+    )
+    parser.add_argument(
+        "--faults",
+        default="",
+        help='scheduled faults, e.g. "garbage@2s:20,silence@3s:1.5s,drop@5s:2s" '
+        "(grammar in fake_robot/faults.py)",
+    )
+    parser.add_argument(
+        "--scene", help="scene TOML: record collisions of the arm with its obstacles"
+    )
+    parser.add_argument(
+        "--record", help="write a JSON-lines record (rx, tx, counts at 50 Hz, collisions)"
+    )
+    parser.add_argument(
+        "--control", help="UNIX socket for run-time faults and state (one JSON object a line)"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a controller setting (fake_robot.controller.ControllerSettings), "
+        "value as JSON; repeatable",
+    )
+
+
+def _settings(pairs: list[str]) -> Any:
+    from pydantic import ValidationError
+
+    from fake_robot.controller import ControllerSettings
+
+    values: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+        try:
+            values[key.strip()] = json.loads(raw)
+        except ValueError:
+            values[key.strip()] = raw  # a bare word, e.g. run_during_move=queue
+    try:
+        return ControllerSettings(**values)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ValueError(f"--set: {problems}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from fake_robot.faults import FaultSpecError, parse_faults
+    from fake_robot.server import FakeRobotServer
+
+    try:
+        settings = _settings(args.set)
+        faults = parse_faults(args.faults)
+        scene = None
+        if args.scene:
+            from planner.scene import load_scene
+
+            scene = load_scene(args.scene)
+        server = FakeRobotServer(
+            args.link,
+            baud=args.baud,
+            settings=settings,
+            scene=scene,
+            faults=faults,
+            record=args.record,
+            control_path=args.control,
+        )
+        server.start()
+    except (ValueError, FaultSpecError, OSError) as exc:
+        print(f"labvolt fake-robot: {exc}", file=sys.stderr)
+        return 2
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    print(f"fake-robot: {args.link} ready at {args.baud} baud", file=sys.stderr, flush=True)
+    try:
+        while not done.wait(0.2):
+            if server.error is not None:
+                print(f"labvolt fake-robot: server failed: {server.error!r}", file=sys.stderr)
+                return 1
+    finally:
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":  # `python -m daemon.commands.fake_robot`, without the other subcommands
+    _parser = argparse.ArgumentParser(prog="labvolt fake-robot", description=HELP)
+    add_arguments(_parser)
+    sys.exit(run(_parser.parse_args()))

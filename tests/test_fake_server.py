@@ -1,0 +1,239 @@
+"""The fake robot over a real pty with pyserial: pacing, faults, record, control, subprocess."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import serial
+
+from fake_robot.controller import ControllerSettings
+from fake_robot.server import FakeRobotServer
+
+FAST = ControllerSettings(
+    hardhome_duration_s=0.2, max_joint_speed_deg_s=200.0, max_gripper_speed_mm_s=200.0
+)
+
+
+@pytest.fixture
+def link(tmp_path: Path) -> Path:
+    return tmp_path / "lv5250"
+
+
+@pytest.fixture
+def server(link: Path) -> Iterator[FakeRobotServer]:
+    with FakeRobotServer(link, baud=0, settings=FAST) as srv:
+        yield srv
+    assert srv.error is None
+    assert not link.exists()
+
+
+def open_port(link: Path, timeout: float = 1.0) -> serial.Serial:
+    return serial.Serial(str(link), 9600, timeout=timeout)
+
+
+def ask(port: serial.Serial, line: bytes, until: bytes | None = None) -> list[bytes]:
+    """Send one line; collect reply lines up to one starting with `until` (or just one)."""
+    port.write(line)
+    got: list[bytes] = []
+    while True:
+        reply = port.readline()
+        assert reply.endswith(b"\r\n"), f"no complete reply to {line!r}: {got + [reply]!r}"
+        got.append(reply[:-2])
+        if until is None or reply.startswith(until):
+            return got
+
+
+@pytest.mark.parametrize("ending,case", [(b"\r", str.lower), (b"\r\n", str.upper)])
+def test_whole_session_both_endings_and_cases(
+    server: FakeRobotServer, link: Path, ending: bytes, case: object
+) -> None:
+    def cmd(text: str) -> bytes:
+        return case(text).encode() + ending  # type: ignore[operator]
+
+    with open_port(link) as port:
+        assert ask(port, cmd("get pos")) == [b">ERR"]  # before REMOTE
+        assert ask(port, cmd("remote")) == [b">OK"]
+        homing = ask(port, cmd("hardhome"), until=b">END")
+        assert homing[-1] == b">END" and all(x.startswith(b">STEP") for x in homing[:-1])
+        assert ask(port, cmd("get pos")) == [b"P 0 0 0 0 0 0 0 0"]
+        assert ask(port, cmd("run 50 0 20000 500 -1000 2000 -3000 4000 0 1")) == [b">END"]
+        assert ask(port, cmd("get pos")) == [b"P 20000 500 -1000 2000 -3000 4000 0 0"]
+        assert ask(port, cmd("move 50 0 -1"), until=b">GRIP_CLOSED") == [b">OK", b">GRIP_CLOSED"]
+        assert ask(port, cmd("move 20 5 1")) == [b">OK"]
+        assert ask(port, cmd("stop")) == [b">OK"]
+        status = ask(port, cmd("?"))[0].split()
+        assert len(status) == 23 and status[0] == b"?"
+        assert [int(x) for x in status[10:16]][:5] == [0, 500, -1000, 2000, -3000]
+        assert int(status[15]) > 4000  # the base jogged on until STOP
+        assert ask(port, cmd("launch missiles")) == [b">ERR"]
+
+
+def test_line_takes_its_wire_time_at_9600(link: Path) -> None:
+    with FakeRobotServer(link, baud=9600, settings=FAST) as srv, open_port(link, 2.0) as port:
+        line = b"RUN 50 0 0 0 0 0 0 0 0 1 " + b"X" * 24 + b"\r"  # 50 bytes, an unknown command
+        assert len(line) == 50
+        port.write(b"REMOTE\r")
+        assert port.readline() == b">OK\r\n"
+        t = time.monotonic()
+        port.write(line)
+        assert port.readline() == b">ERR\r\n"
+        elapsed = time.monotonic() - t
+        assert elapsed >= (50 + 6) * 10 / 9600  # 50 bytes in, 6 bytes out, 10 bits a byte
+        assert srv.error is None
+
+
+def test_link_drop_and_back_at_same_symlink(server: FakeRobotServer, link: Path) -> None:
+    port = open_port(link, 0.5)
+    assert ask(port, b"REMOTE\r") == [b">OK"]
+    server.inject("drop:0.5s")
+    deadline = time.monotonic() + 2
+    with pytest.raises(serial.SerialException):
+        while time.monotonic() < deadline:
+            port.write(b"GET POS\r")
+            port.readline()
+            time.sleep(0.02)
+    port.close()
+    while not link.exists() and time.monotonic() < deadline + 2:
+        time.sleep(0.02)
+    with open_port(link) as again:
+        assert ask(again, b"GET POS\r") == [b"P 0 0 0 0 0 0 0 0"]  # still in REMOTE: same box
+    assert server.state()["link_up"]
+
+
+def test_garbage_silence_delay_and_dropped_reply(server: FakeRobotServer, link: Path) -> None:
+    with open_port(link, 1.0) as port:
+        assert ask(port, b"REMOTE\r") == [b">OK"]
+        server.inject("garbage:12")
+        noise = port.readline()
+        assert len(noise) == 14 and noise.endswith(b"\r\n")
+        assert all(b >= 0x80 for b in noise[:-2])
+
+        server.inject("silence:0.4s")
+        time.sleep(0.05)
+        port.write(b"GET POS\r")
+        assert port.readline() == b""  # nothing within a second... (timeout 1 s > silence)
+        assert ask(port, b"GET POS\r") == [b"P 0 0 0 0 0 0 0 0"]  # answers again after
+
+        server.inject("delay:0.3s:1s")
+        time.sleep(0.05)
+        t = time.monotonic()
+        assert ask(port, b"GET POS\r") == [b"P 0 0 0 0 0 0 0 0"]
+        assert time.monotonic() - t >= 0.3
+
+        time.sleep(1.0)
+        server.inject("dropreply:1")
+        time.sleep(0.05)
+        port.write(b"GET POS\r")
+        port.write(b"REMOTE\r")
+        assert port.readline() == b">OK\r\n"  # the P line never came
+
+
+def test_estop_limit_and_stuck_axis(server: FakeRobotServer, link: Path) -> None:
+    with open_port(link, 2.0) as port:
+        ask(port, b"REMOTE\r")
+        ask(port, b"HARDHOME\r", until=b">END")
+        server.inject("stuck:base")
+        port.write(b"RUN 99 0 0 0 0 0 -3000 20000 0 1\r")
+        time.sleep(0.5)
+        assert ask(port, b"GET POS\r") == [b"P 0 0 0 0 -3000 0 0 0"]  # the base never follows
+        server.inject("estop")
+        assert ask(port, b"") == [b">ESTOP"]
+        assert ask(port, b"RUN 50 0 0 0 0 0 0 0 0 1\r") == [b">ESTOP"]
+        assert ask(port, b"SET ESTOP 0\r") == [b">OK"]
+        server.inject("limit:elbow")
+        assert ask(port, b"") == [b">LIMIT"]
+        status = ask(port, b"?\r")[0].split()
+        assert int(status[8]) & (1 << 3)
+        assert server.state()["stuck"] == [5]
+
+
+def test_record_has_rx_tx_counts_and_collisions(link: Path, tmp_path: Path) -> None:
+    from drivers.labvolt5250.model import ArmModel, JointPosition
+    from planner.scene import Scene, Sphere
+
+    arm = ArmModel()
+    pose = JointPosition(base=30, shoulder=90, elbow=0, wrist_pitch=-90)
+    scene = Scene(start_cm=arm.fk(pose), goal_cm=arm.fk(pose), obstacles=(Sphere(arm.fk(pose), 2),))
+    record = tmp_path / "rec.jsonl"
+    with (
+        FakeRobotServer(link, baud=0, settings=FAST, scene=scene, record=record),
+        open_port(link) as port,
+    ):
+        ask(port, b"remote\r")
+        ask(port, b"HARDHOME\r", until=b">END")
+        counts = " ".join(map(str, arm.to_counts(pose))).encode()
+        assert ask(port, b"RUN 99 0 " + counts + b" 0 1\r") == [b">END"]
+        time.sleep(0.1)
+    lines = [json.loads(x) for x in record.read_text().splitlines()]
+    first = next(x for x in lines if "counts" in x)
+    assert first == {"t": first["t"], "counts": [0] * 6}
+    assert any(x.get("rx") == "remote" for x in lines)
+    assert any(x.get("tx") == ">END" for x in lines)
+    samples = [x["t"] for x in lines if "counts" in x]
+    assert len(samples) >= 5 and all(0.01 < b - a < 0.05 for a, b in zip(samples, samples[1:]))
+    hits = [x["collision"] for x in lines if "collision" in x]
+    assert hits and hits[-1]["obstacle"] == 0 and hits[-1]["link"] == "gripper"
+    assert all(x["t"] >= 0 for x in lines)
+
+
+def test_refuses_to_replace_a_real_file(tmp_path: Path) -> None:
+    path = tmp_path / "not_a_link"
+    path.write_text("keep me")
+    with pytest.raises(FileExistsError):
+        FakeRobotServer(path, baud=0).start()
+    assert path.read_text() == "keep me"
+
+
+def test_subprocess_with_control_channel(tmp_path: Path) -> None:
+    link, control = tmp_path / "dev", tmp_path / "ctl.sock"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "daemon.commands.fake_robot", "--link", str(link), "--baud", "0"]
+        + ["--control", str(control), "--faults", "garbage@30s", "--set", "hardhome_duration_s=0"],
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while not (link.exists() and control.exists()):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        with open_port(link) as port, socket.socket(socket.AF_UNIX) as ctl:
+            ctl.connect(str(control))
+            ask(port, b"REMOTE\r")
+            ctl.sendall(b'{"inject": "estop", "state": true}\n')
+            answer = json.loads(ctl.makefile().readline())
+            assert answer["ok"] and answer["state"]["estop"] is True
+            assert ask(port, b"") == [b">ESTOP"]
+            ctl.sendall(b'{"inject": "stuck:knee"}\n')
+            answer = json.loads(ctl.makefile().readline())
+            assert not answer["ok"] and "knee" in answer["error"]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert not link.exists() and not control.exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_subprocess_bad_input_is_one_line(tmp_path: Path) -> None:
+    for extra in (["--faults", "drop@soon"], ["--set", "nope=1"], ["--baud", "-5"]):
+        out = subprocess.run(
+            [sys.executable, "-m", "daemon.commands.fake_robot", "--link", str(tmp_path / "d")]
+            + extra,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert out.returncode == 2, out.stderr
+        assert "Traceback" not in out.stderr and out.stderr.count("\n") == 1
