@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -46,7 +47,7 @@ def ask(port: serial.Serial, line: bytes, until: bytes | None = None) -> list[by
     got: list[bytes] = []
     while True:
         reply = port.readline()
-        assert reply.endswith(b"\r\n"), f"no complete reply to {line!r}: {got + [reply]!r}"
+        assert reply.endswith(b"\r\n"), f"no complete reply to {line!r}: {[*got, reply]!r}"
         got.append(reply[:-2])
         if until is None or reply.startswith(until):
             return got
@@ -179,7 +180,7 @@ def test_record_has_rx_tx_counts_and_collisions(link: Path, tmp_path: Path) -> N
     assert any(x.get("rx") == "remote" for x in lines)
     assert any(x.get("tx") == ">END" for x in lines)
     samples = [x["t"] for x in lines if "counts" in x]
-    assert len(samples) >= 5 and all(0.01 < b - a < 0.05 for a, b in zip(samples, samples[1:]))
+    assert len(samples) >= 5 and all(0.01 < b - a < 0.05 for a, b in itertools.pairwise(samples))
     hits = [x["collision"] for x in lines if "collision" in x]
     assert hits and hits[-1]["obstacle"] == 0 and hits[-1]["link"] == "gripper"
     assert all(x["t"] >= 0 for x in lines)
@@ -197,8 +198,21 @@ def test_subprocess_with_control_channel(tmp_path: Path) -> None:
     link, control = tmp_path / "dev", tmp_path / "ctl.sock"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "daemon.commands.fake_robot", "--link", str(link), "--baud", "0"]
-        + ["--control", str(control), "--faults", "garbage@30s", "--set", "hardhome_duration_s=0"],
+        [
+            sys.executable,
+            "-m",
+            "daemon.commands.fake_robot",
+            "--link",
+            str(link),
+            "--baud",
+            "0",
+            "--control",
+            str(control),
+            "--faults",
+            "garbage@30s",
+            "--set",
+            "hardhome_duration_s=0",
+        ],
         stderr=subprocess.PIPE,
         env=env,
     )
@@ -229,8 +243,14 @@ def test_subprocess_with_control_channel(tmp_path: Path) -> None:
 def test_subprocess_bad_input_is_one_line(tmp_path: Path) -> None:
     for extra in (["--faults", "drop@soon"], ["--set", "nope=1"], ["--baud", "-5"]):
         out = subprocess.run(
-            [sys.executable, "-m", "daemon.commands.fake_robot", "--link", str(tmp_path / "d")]
-            + extra,
+            [
+                sys.executable,
+                "-m",
+                "daemon.commands.fake_robot",
+                "--link",
+                str(tmp_path / "d"),
+                *extra,
+            ],
             capture_output=True,
             text=True,
             timeout=30,
