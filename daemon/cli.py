@@ -15,6 +15,7 @@ from collections.abc import Sequence
 # subcommand name -> module in daemon.commands (the one place to register one)
 COMMANDS: dict[str, str] = {
     "plan": "plan",
+    "fake-robot": "fake_robot",
 }
 
 
