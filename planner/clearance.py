@@ -1,0 +1,152 @@
+"""Exact distances between the planned geometry and spherical obstacles.
+
+Curve <-> sphere: the squared distance f(t) = |P(t) - c|^2 is a polynomial of degree 2n,
+so its minimum over [0, 1] is at an end or at a real root of f'(t). All roots come from the
+eigenvalues of f''s companion matrix (batched over curves and spheres, so a whole swarm is
+one LAPACK call), are polished by Newton steps and tried together with both ends. Every
+candidate is a point of the curve, so a spurious one can only raise the minimum it competes
+with, never hide it: the result cannot step over a thin obstacle the way fixed samples do.
+
+Segment/capsule <-> sphere is closed form (projection clipped to the segment).
+Negative clearance means penetration.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from planner.bezier import to_power
+
+FloatArray = NDArray[np.float64]
+
+
+@lru_cache(maxsize=32)
+def _product_scatter(n: int) -> FloatArray:
+    """S with f = S @ vec(a_i . a_j): collects the (n+1)^2 products into degree i+j."""
+    s = np.zeros((2 * n + 1, (n + 1) * (n + 1)))
+    for i in range(n + 1):
+        for j in range(n + 1):
+            s[i + j, i * (n + 1) + j] = 1.0
+    s.setflags(write=False)
+    return s
+
+
+def _powers(t: FloatArray, degree: int) -> FloatArray:
+    """Vandermonde rows t^0..t^degree for every entry of t: shape t.shape + (degree+1,)."""
+    out: FloatArray = np.cumprod(
+        np.concatenate([np.ones((*t.shape, 1)), np.repeat(t[..., None], degree, -1)], -1), -1
+    )
+    return out
+
+
+def curve_center_distances(
+    ctrl: ArrayLike, centers: ArrayLike, newton_steps: int = 2
+) -> tuple[FloatArray, FloatArray]:
+    """Smallest distance from each curve to each point, and the parameter where it occurs.
+
+    ctrl: (n+1, 3) or (S, n+1, 3); centers (K, 3). Returns (S, K) distances and t (shapes
+    without S for a single curve).
+    """
+    p = np.asarray(ctrl, dtype=float)
+    single = p.ndim == 2
+    if single:
+        p = p[None]
+    c = np.asarray(centers, dtype=float).reshape(-1, 3)
+    n = p.shape[1] - 1
+    s_count, k_count = p.shape[0], c.shape[0]
+    if k_count == 0:
+        empty = np.zeros((s_count, 0))
+        return (empty[0], empty[0]) if single else (empty, empty)
+    a = to_power(p)  # (S, n+1, 3)
+    q = np.broadcast_to(a[:, None], (s_count, k_count, n + 1, 3)).copy()
+    q[:, :, 0, :] -= c[None, :, :]
+    prod = np.einsum("skid,skjd->skij", q, q).reshape(s_count, k_count, -1)
+    f = prod @ _product_scatter(n).T  # (S, K, 2n+1), f(t) = sum f_m t^m
+    df = f[..., 1:] * np.arange(1, 2 * n + 1)  # degree 2n-1
+    ddf = df[..., 1:] * np.arange(1, 2 * n)
+    m = 2 * n - 1
+    lead = df[..., -1]
+    scale = np.max(np.abs(df), axis=-1)
+    tiny = np.abs(lead) < 1e-13 * np.maximum(scale, 1e-300)
+    # A vanishing leading coefficient (the curve is really of lower degree) would divide by
+    # zero; nudging it adds only a huge spurious root, far outside [0, 1].
+    lead = np.where(tiny, 1e-13 * np.maximum(scale, 1e-300), lead)
+    roots: FloatArray
+    if m >= 1:
+        comp = np.zeros((s_count, k_count, m, m))
+        comp[..., 0, :] = -df[..., m - 1 :: -1][..., :m] / lead[..., None]
+        if m > 1:
+            idx = np.arange(m - 1)
+            comp[..., idx + 1, idx] = 1.0
+        eig = np.linalg.eigvals(comp)
+        roots = np.clip(eig.real, 0.0, 1.0)
+    else:
+        roots = np.zeros((s_count, k_count, 0))
+    for _ in range(newton_steps):
+        tp = _powers(roots, m)
+        g = np.einsum("skmj,skj->skm", tp, df)
+        h = np.einsum("skmj,skj->skm", tp[..., :-1], ddf)
+        step = np.where(np.abs(h) > 1e-300, g / np.where(h == 0, 1.0, h), 0.0)
+        roots = np.clip(roots - step, 0.0, 1.0)
+    ends = np.broadcast_to(np.array([0.0, 1.0]), (s_count, k_count, 2))
+    cand = np.concatenate([ends, roots], axis=-1)
+    # Distances from the curve points themselves (not from f's coefficients) for accuracy.
+    pts = np.einsum("skmj,skjd->skmd", _powers(cand, n), q)
+    dist = np.linalg.norm(pts, axis=-1)
+    best = np.argmin(dist, axis=-1)
+    dmin = np.take_along_axis(dist, best[..., None], axis=-1)[..., 0]
+    tmin = np.take_along_axis(cand, best[..., None], axis=-1)[..., 0]
+    return (dmin[0], tmin[0]) if single else (dmin, tmin)
+
+
+def curve_sphere_clearance(
+    ctrl: ArrayLike, centers: ArrayLike, radii: ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """Exact clearance of each curve to each sphere surface (negative = inside), and its t."""
+    d, t = curve_center_distances(ctrl, centers)
+    out: FloatArray = d - np.asarray(radii, dtype=float).reshape(-1)
+    return out, t
+
+
+def point_segment_distance(points: ArrayLike, a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """Distance from points (..., 3) to segments a-b (..., 3), broadcasting."""
+    pa = np.asarray(points, dtype=float) - np.asarray(a, dtype=float)
+    ab = np.asarray(b, dtype=float) - np.asarray(a, dtype=float)
+    denom = np.sum(ab * ab, axis=-1)
+    lam = np.clip(np.sum(pa * ab, axis=-1) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    out: FloatArray = np.linalg.norm(pa - lam[..., None] * ab, axis=-1)
+    return out
+
+
+def capsule_sphere_clearance(
+    a: ArrayLike, b: ArrayLike, capsule_radius: ArrayLike, centers: ArrayLike, radii: ArrayLike
+) -> FloatArray:
+    """Clearance of capsules (segments a-b (N, L, 3) with radius (L,)) to spheres (K, 3).
+
+    Returns (N, L, K): surface-to-surface distance, negative when they overlap.
+    """
+    aa = np.asarray(a, dtype=float)[..., None, :]
+    bb = np.asarray(b, dtype=float)[..., None, :]
+    c = np.asarray(centers, dtype=float).reshape(-1, 3)
+    d = point_segment_distance(c, aa, bb)
+    out: FloatArray = (
+        d
+        - np.asarray(capsule_radius, dtype=float).reshape(-1)[:, None]
+        - np.asarray(radii, dtype=float).reshape(-1)
+    )
+    return out
+
+
+def capsule_plane_clearance(
+    a: ArrayLike, b: ArrayLike, capsule_radius: ArrayLike, plane_z: float
+) -> FloatArray:
+    """Height of capsules (N, L) above the horizontal plane z = plane_z (negative = below)."""
+    za = np.asarray(a, dtype=float)[..., 2]
+    zb = np.asarray(b, dtype=float)[..., 2]
+    out: FloatArray = (
+        np.minimum(za, zb) - np.asarray(capsule_radius, dtype=float).reshape(-1) - plane_z
+    )
+    return out

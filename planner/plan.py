@@ -1,0 +1,615 @@
+"""The planning pipeline: scene (or measured pose) + goal + arm -> a checked, timed Plan.
+
+Two presets optimise the inner control points of one Bézier curve (first = start, last = goal):
+
+- `paper`: the paper's method, a particle swarm (planner.pso.PAPER) on the curve of the
+  paper's degree (its initial curve's), cost = true length + a penalty for clearance below
+  the margin, unreachable samples and joint-limit excess along the curve.
+- `default`: deterministic and fast. SLSQP from the straight line on a quartic (degree 4: as
+  close to the true shortest path as degrees 5-12 within 1e-5 relative on the paper's cases,
+  with fewer variables and iterations), minimising the length with the EXACT clearance of
+  each sphere as a constraint (its gradient by the envelope theorem at the nearest point).
+  With the whole arm, the tool point must clear every sphere by margin + gripper radius (a
+  necessary condition, exact); if the sampled whole-arm check or the joint path then fails, a
+  second SLSQP adds those sampled constraints (finite-difference Jacobian).
+
+Whole arm: the tool pitch is interpolated linearly in t from the start pitch to the goal pitch
+(given, or chosen near "pointing down" with 5 deg of slack to every limit), IK is solved on the
+curve's elbow branch, and the upper-arm, forearm and gripper capsules are checked against every
+sphere and the table at the samples of the timing grid. `arm_clearance_cm` is the sampled
+minimum less half the largest link-point move between samples (a conservative allowance for
+what happens between samples).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import minimize as sp_minimize
+
+from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
+from planner import bezier, clearance, pso
+from planner.scene import Scene, Sphere
+from planner.timing import TimingLimits, Trajectory, paper_time_s, time_parametrize
+
+FloatArray = NDArray[np.float64]
+PresetName = Literal["paper", "default"]
+PRESETS: tuple[str, ...] = ("paper", "default")
+DEFAULT_LIMITS = TimingLimits()
+
+DEFAULT_DEGREE = 4
+PREFERRED_PITCH_DEG = -90.0  # tool pointing down, as in most of the paper's poses
+PITCH_SLACK_DEG = 5.0
+OPT_SAMPLES = 100  # samples of the curve seen by the optimisers' sampled checks
+FINAL_SAMPLES = 401  # samples of the timing grid and of the final whole-arm check
+PENALTY = 1e3  # cost per cm (or degree) of constraint violation in the swarm's cost
+SAFETY_CM = 1e-6  # constraints aim this far inside, so the verified clearance is >= margin
+ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (samples ~1 cm apart)
+
+
+class PlanError(Exception):
+    """No plan: .code is unreachable, joint_limit, collision or no_path."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+@dataclass(frozen=True)
+class CurveReport:
+    control_points_cm: FloatArray
+    length_cm: float
+    paper_time_s: float
+    min_clearance_cm: float | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "control_points_cm": self.control_points_cm.tolist(),
+            "length_cm": self.length_cm,
+            "paper_time_s": self.paper_time_s,
+            "min_clearance_cm": self.min_clearance_cm,
+        }
+
+
+@dataclass(frozen=True)
+class Plan:
+    preset: str
+    seed: int
+    control_points_cm: FloatArray
+    length_cm: float
+    paper_time_s: float
+    duration_s: float
+    min_clearance_cm: float | None  # None: no obstacles
+    arm_clearance_cm: float | None  # None: whole arm not checked
+    joint_path_ok: bool
+    plan_time_s: float
+    trajectory: Trajectory
+    pitch_deg: tuple[float, float]
+    margin_cm: float
+    initial: CurveReport | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """The `labvolt plan --json` object of DESIGN.md."""
+        return {
+            "preset": self.preset,
+            "seed": self.seed,
+            "unoptimized": None if self.initial is None else self.initial.to_json(),
+            "optimized": {
+                "control_points_cm": self.control_points_cm.tolist(),
+                "length_cm": self.length_cm,
+                "paper_time_s": self.paper_time_s,
+                "duration_s": self.duration_s,
+                "min_clearance_cm": self.min_clearance_cm,
+                "arm_clearance_cm": self.arm_clearance_cm,
+                "joint_path_ok": self.joint_path_ok,
+            },
+            "plan_time_s": self.plan_time_s,
+        }
+
+
+# ---- the problem: everything the optimisers evaluate --------------------------------------
+
+
+@dataclass
+class _Problem:
+    arm: ArmModel
+    start: FloatArray
+    goal: FloatArray
+    centers: FloatArray
+    radii: FloatArray
+    table_z: float
+    margin: float
+    pitch0: float
+    pitch1: float
+    elbow_up: bool
+    whole_arm: bool
+
+    def link_radii(self) -> FloatArray:
+        r = self.arm.radii
+        return np.array([r.upper_arm_cm, r.forearm_cm, r.gripper_cm])
+
+    def pitches(self, t: FloatArray) -> FloatArray:
+        out: FloatArray = self.pitch0 + (self.pitch1 - self.pitch0) * t
+        return out
+
+    def reach_slack(self, xyz: FloatArray, pitch: FloatArray) -> FloatArray:
+        """cm by which the wrist centre is inside the arm's annulus of reach (<0: out)."""
+        g = self.arm.geometry
+        w = np.radians(pitch)
+        rw = np.hypot(xyz[..., 0], xyz[..., 1]) - g.radial_offset_cm - g.tool_cm * np.cos(w)
+        zw = xyz[..., 2] - g.shoulder_height_cm - g.tool_cm * np.sin(w)
+        d = np.hypot(rw, zw)
+        l1, l2 = g.upper_arm_cm, g.forearm_cm
+        out: FloatArray = np.minimum(l1 + l2 - d, d - abs(l1 - l2))
+        return out
+
+    def sampled(self, pts: FloatArray, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per sample (..., M): reach slack, joint-limit excess and whole-arm clearance.
+
+        pts (..., M, 3) on the curve at parameters t (M,)."""
+        shape = pts.shape[:-1]
+        flat = pts.reshape(-1, 3)
+        pitch = np.broadcast_to(self.pitches(t), shape).reshape(-1)
+        reach = self.reach_slack(flat, pitch)
+        q, _ = self.arm.ik_array(flat, pitch, self.elbow_up)
+        excess = self.arm.limit_excess_deg(q)
+        arm_clr = self.arm_clearance(q) if self.whole_arm else np.full(flat.shape[0], np.inf)
+        return reach.reshape(shape), excess.reshape(shape), arm_clr.reshape(shape)
+
+    def arm_clearance(self, q: FloatArray) -> FloatArray:
+        """Smallest clearance of the three link capsules to spheres and table, per pose."""
+        lp = self.arm.link_points(q)  # (N, 4, 3)
+        a, b = lp[:, :-1], lp[:, 1:]
+        lr = self.link_radii()
+        table = clearance.capsule_plane_clearance(a, b, lr, self.table_z).min(axis=1)
+        if self.centers.shape[0] == 0:
+            out: FloatArray = table
+            return out
+        spheres = clearance.capsule_sphere_clearance(a, b, lr, self.centers, self.radii)
+        out = np.minimum(spheres.min(axis=(1, 2)), table)
+        return out
+
+
+def _check_endpoint(
+    arm: ArmModel, name: str, xyz: FloatArray, pitch: float | None, elbow_up: bool
+) -> float:
+    """The pitch to use at an endpoint, or PlanError naming why there is none."""
+    if pitch is not None:
+        try:
+            arm.ik(xyz, pitch)
+        except JointLimitViolation as err:
+            raise PlanError("joint_limit", f"{name}: {err}") from None
+        except IKError as err:
+            raise PlanError("unreachable", f"{name}: {err}") from None
+        return float(pitch)
+    grid = np.arange(-150.0, 150.5, 1.0)
+    q, ok = arm.ik_array(np.repeat(xyz[None], grid.size, 0), grid, elbow_up)
+    feasible = ok & (arm.limit_excess_deg(q) == 0)
+    if not feasible.any():
+        try:
+            arm.ik(xyz, PREFERRED_PITCH_DEG)
+        except JointLimitViolation as err:
+            raise PlanError(
+                "joint_limit", f"{name}: no tool pitch reaches it within the limits ({err})"
+            ) from None
+        except IKError:
+            pass
+        raise PlanError(
+            "unreachable",
+            f"{name} ({xyz[0]:.2f}, {xyz[1]:.2f}, {xyz[2]:.2f}) cm is out of the arm's reach",
+        )
+    k = round(PITCH_SLACK_DEG)
+    padded = np.pad(feasible, k, constant_values=False)
+    robust = np.array([padded[i : i + 2 * k + 1].all() for i in range(grid.size)])
+    pool = robust if robust.any() else feasible
+    order = np.argsort(np.abs(grid - PREFERRED_PITCH_DEG), kind="stable")
+    best = next(int(i) for i in order if pool[i])
+    return float(grid[best])
+
+
+# ---- evaluation of one curve --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Evaluation:
+    length: float
+    clearance: float | None
+    clearances: FloatArray
+    reach_ok: bool
+    max_excess: float
+    arm_clearance: float | None
+    joints: FloatArray
+    tcp: FloatArray
+    t: FloatArray
+
+
+def _evaluate(prob: _Problem, ctrl: FloatArray) -> _Evaluation:
+    length = bezier.arc_length(ctrl)
+    if prob.centers.shape[0]:
+        clr, _ = clearance.curve_sphere_clearance(ctrl, prob.centers, prob.radii)
+        cmin: float | None = float(clr.min())
+    else:
+        clr, cmin = np.zeros(0), None
+    t = np.linspace(0.0, 1.0, FINAL_SAMPLES)
+    pts = bezier.evaluate(ctrl, t)
+    pitch = prob.pitches(t)
+    reach = prob.reach_slack(pts, pitch)
+    q, _ = prob.arm.ik_array(pts, pitch, prob.elbow_up)
+    excess = prob.arm.limit_excess_deg(q)
+    arm_clr: float | None = None
+    if prob.whole_arm:
+        arm_clr = _refined_arm_clearance(prob, ctrl, t, q)
+    return _Evaluation(
+        length, cmin, clr, bool(np.all(reach >= -1e-9)), float(excess.max()), arm_clr, q, pts, t
+    )
+
+
+def _refined_arm_clearance(prob: _Problem, ctrl: FloatArray, t: FloatArray, q: FloatArray) -> float:
+    """Sampled whole-arm clearance, resampled 32x finer around every sample that could hide
+    the minimum, less half the largest link-point move left between the fine samples."""
+    clr = prob.arm_clearance(q)
+    lp = prob.arm.link_points(q)
+    step = np.linalg.norm(np.diff(lp, axis=0), axis=-1).max(axis=1)  # (N-1,)
+    around = np.maximum(np.concatenate([[0.0], step]), np.concatenate([step, [0.0]]))
+    suspect = np.flatnonzero(clr - around <= clr.min() + 1e-9)
+    best, fine_step = float(clr.min()), 0.0
+    for i in (int(k) for k in suspect):
+        lo, hi = t[max(i - 1, 0)], t[min(i + 1, t.size - 1)]
+        tf = np.linspace(lo, hi, 65)
+        pf = bezier.evaluate(ctrl, tf)
+        qf, _ = prob.arm.ik_array(pf, prob.pitches(tf), prob.elbow_up)
+        best = min(best, float(prob.arm_clearance(qf).min()))
+        lpf = prob.arm.link_points(qf)
+        fine_step = max(fine_step, float(np.linalg.norm(np.diff(lpf, axis=0), axis=-1).max()))
+    return best - 0.5 * fine_step
+
+
+# ---- optimisers ---------------------------------------------------------------------------
+
+
+def _inner_to_ctrl(prob: _Problem, x: FloatArray, n: int) -> FloatArray:
+    xs = np.asarray(x, dtype=float).reshape(-1, n - 1, 3)
+    s = xs.shape[0]
+    ctrl = np.empty((s, n + 1, 3))
+    ctrl[:, 0], ctrl[:, -1], ctrl[:, 1:-1] = prob.start, prob.goal, xs
+    return ctrl
+
+
+def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
+    rule = bezier.LengthRule(n)
+    t = np.linspace(0.0, 1.0, OPT_SAMPLES)
+    basis = bezier.bernstein(n, t)
+    lr_tool = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
+
+    def cost(x: FloatArray) -> FloatArray:
+        ctrl = _inner_to_ctrl(prob, x, n)
+        total = rule.lengths(ctrl)
+        if prob.centers.shape[0]:
+            clr, _ = clearance.curve_sphere_clearance(ctrl, prob.centers, prob.radii)
+            total = total + PENALTY * np.maximum(prob.margin + lr_tool - clr, 0.0).sum(axis=1)
+        pts = np.einsum("mi,sid->smd", basis, ctrl)
+        reach, excess, arm_clr = prob.sampled(pts, t)
+        total = total + PENALTY * np.maximum(-reach, 0.0).sum(axis=1)
+        total = total + PENALTY * excess.sum(axis=1) * 0.1
+        if prob.whole_arm:
+            total = total + PENALTY * np.maximum(prob.margin + ARM_BUFFER_CM - arm_clr, 0.0).sum(
+                axis=1
+            )
+        out: FloatArray = total
+        return out
+
+    return cost
+
+
+def _optimise_paper(
+    prob: _Problem, initial: FloatArray, seed: int, settings: pso.PSOSettings
+) -> FloatArray:
+    n = initial.shape[0] - 1
+    pts = np.vstack([prob.start, prob.goal, prob.centers, initial])
+    lo = np.tile(pts.min(axis=0) - 10.0, n - 1)
+    hi = np.tile(pts.max(axis=0) + 10.0, n - 1)
+    result = pso.minimize(
+        _swarm_cost(prob, n),
+        lo,
+        hi,
+        settings,
+        np.random.default_rng(seed),
+        seeds=initial[1:-1].reshape(1, -1),
+    )
+    out: FloatArray = _inner_to_ctrl(prob, result.x, n)[0]
+    return out
+
+
+def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> FloatArray:
+    rule = bezier.LengthRule(n)
+    base = np.linspace(prob.start, prob.goal, n + 1)
+    start_x = base[1:-1].ravel() if x0 is None else x0
+    need = prob.radii + prob.margin + SAFETY_CM
+    if prob.whole_arm:
+        need = need + prob.arm.radii.gripper_cm
+
+    def full(x: FloatArray) -> FloatArray:
+        p = base.copy()
+        p[1:-1] = x.reshape(-1, 3)
+        return p
+
+    def objective(x: FloatArray) -> tuple[float, FloatArray]:
+        length, grad = rule.gradient(full(x))
+        return length, grad[1:-1].ravel()
+
+    cache: dict[bytes, tuple[FloatArray, FloatArray]] = {}
+
+    def sphere_terms(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        key = x.tobytes()
+        if key not in cache:
+            p = full(x)
+            d, t = clearance.curve_center_distances(p, prob.centers)
+            pts = bezier.evaluate(p, t)
+            unit = (pts - prob.centers) / np.maximum(d, 1e-12)[:, None]
+            b = bezier.bernstein(n, t)[:, 1:-1]
+            jac = (b[:, :, None] * unit[:, None, :]).reshape(len(d), -1)
+            cache.clear()
+            cache[key] = (d - need, jac)
+        return cache[key]
+
+    constraints: list[dict[str, Any]] = []
+    if prob.centers.shape[0]:
+        constraints.append(
+            {
+                "type": "ineq",
+                "fun": lambda x: sphere_terms(x)[0],
+                "jac": lambda x: sphere_terms(x)[1],
+            }
+        )
+    x = start_x
+    if constraints:
+        res = sp_minimize(
+            objective,
+            x,
+            jac=True,
+            method="SLSQP",
+            constraints=constraints,
+            options={"maxiter": 200, "ftol": 1e-9},
+        )
+        x = res.x
+    ev = _evaluate(prob, full(x))
+    arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
+    if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
+        return full(x)
+    # Second stage: sampled reach, joint limits and whole-arm clearance as constraints.
+    t = np.linspace(0.0, 1.0, OPT_SAMPLES)
+    basis = bezier.bernstein(n, t)
+
+    def sampled(x: FloatArray) -> FloatArray:
+        pts = basis @ full(x)
+        reach, excess, arm_clr = prob.sampled(pts, t)
+        parts = [reach - SAFETY_CM, -excess]
+        if prob.whole_arm:
+            parts.append(arm_clr - prob.margin - ARM_BUFFER_CM)
+        out: FloatArray = np.concatenate(parts)
+        return out
+
+    constraints.append({"type": "ineq", "fun": sampled})
+    res = sp_minimize(
+        objective,
+        x,
+        jac=True,
+        method="SLSQP",
+        constraints=constraints,
+        options={"maxiter": 300, "ftol": 1e-9},
+    )
+    return full(res.x)
+
+
+# ---- public entry points ------------------------------------------------------------------
+
+
+def _build(
+    arm: ArmModel,
+    start: FloatArray,
+    goal: FloatArray,
+    obstacles: Sequence[Sphere],
+    table_z: float,
+    margin: float,
+    pitch0: float | None,
+    pitch1: float | None,
+    elbow_up: bool,
+    whole_arm: bool,
+) -> _Problem:
+    if margin < 0 or not np.isfinite(margin):
+        raise PlanError("no_path", f"margin_cm must be a finite number >= 0, got {margin}")
+    centers = np.array([o.center_cm for o in obstacles], dtype=float).reshape(-1, 3)
+    radii = np.array([o.radius_cm for o in obstacles], dtype=float)
+    for name, p in (("start", start), ("goal", goal)):
+        for i, (c, r) in enumerate(zip(centers, radii, strict=True)):
+            if np.linalg.norm(p - c) < r + margin:
+                raise PlanError(
+                    "collision",
+                    f"{name} ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is within {margin:g} cm of "
+                    f"obstacle {i + 1} (centre {np.round(c, 3).tolist()}, radius {r:g} cm)",
+                )
+    p0 = _check_endpoint(arm, "start", start, pitch0, elbow_up)
+    p1 = _check_endpoint(arm, "goal", goal, pitch1, elbow_up)
+    return _Problem(arm, start, goal, centers, radii, table_z, margin, p0, p1, elbow_up, whole_arm)
+
+
+def _finish(
+    prob: _Problem,
+    ctrl: FloatArray,
+    preset: str,
+    seed: int,
+    t_start: float,
+    limits: TimingLimits,
+    initial: CurveReport | None,
+) -> Plan:
+    ev = _evaluate(prob, ctrl)
+    if not ev.reach_ok:
+        raise PlanError("unreachable", "no curve found that stays inside the arm's reach")
+    if ev.max_excess > 0:
+        raise PlanError(
+            "joint_limit",
+            f"the best path breaks a joint limit by {ev.max_excess:.2f} deg along the way",
+        )
+    if ev.clearance is not None and ev.clearance < prob.margin - 1e-9:
+        k = int(np.argmin(ev.clearances))
+        raise PlanError(
+            "collision",
+            f"no path keeps {prob.margin:g} cm from obstacle {k + 1} "
+            f"(centre {np.round(prob.centers[k], 3).tolist()}): best clearance "
+            f"{ev.clearances[k]:.4f} cm",
+        )
+    if ev.arm_clearance is not None and ev.arm_clearance < prob.margin - 1e-9:
+        raise PlanError(
+            "collision",
+            f"no path keeps the whole arm {prob.margin:g} cm from the obstacles and the table "
+            f"(best arm clearance {ev.arm_clearance:.3f} cm)",
+        )
+    traj = time_parametrize(ev.t, ev.joints, ev.tcp, limits)
+    return Plan(
+        preset=preset,
+        seed=seed,
+        control_points_cm=ctrl,
+        length_cm=ev.length,
+        paper_time_s=paper_time_s(ev.length),
+        duration_s=traj.duration_s,
+        min_clearance_cm=ev.clearance,
+        arm_clearance_cm=ev.arm_clearance,
+        joint_path_ok=True,
+        plan_time_s=time.perf_counter() - t_start,
+        trajectory=traj,
+        pitch_deg=(prob.pitch0, prob.pitch1),
+        margin_cm=prob.margin,
+        initial=initial,
+    )
+
+
+def _optimise(
+    prob: _Problem,
+    preset: str,
+    seed: int,
+    initial: FloatArray | None,
+    degree: int | None,
+    swarm: int | None,
+    iterations: int | None,
+) -> FloatArray:
+    if preset == "paper":
+        if initial is None:
+            n = degree or DEFAULT_DEGREE
+            initial = np.vstack([prob.start, prob.centers[: max(n - 1, 0)], prob.goal])
+            if initial.shape[0] < n + 1:
+                initial = np.linspace(prob.start, prob.goal, n + 1)
+        settings = pso.PSOSettings(
+            swarm=swarm or pso.PAPER.swarm, iterations=iterations or pso.PAPER.iterations
+        )
+        return _optimise_paper(prob, initial, seed, settings)
+    if preset == "default":
+        return _optimise_default(prob, degree or DEFAULT_DEGREE)
+    raise PlanError("no_path", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+
+
+def plan_path(
+    scene: Scene,
+    arm: ArmModel,
+    preset: str | None = "default",
+    *,
+    whole_arm: bool | None = None,
+    margin_cm: float | None = None,
+    seed: int | None = None,
+    limits: TimingLimits = DEFAULT_LIMITS,
+) -> Plan:
+    """Plan a scene (the `labvolt plan` command). Arguments override the scene's [planner]."""
+    t0 = time.perf_counter()
+    cfg = scene.planner
+    preset = preset or cfg.preset
+    whole = cfg.whole_arm if whole_arm is None else whole_arm
+    margin = (cfg.margin_cm or 0.0) if margin_cm is None else margin_cm
+    seed_v = cfg.seed if seed is None else seed
+    prob = _build(
+        arm,
+        scene.start_cm,
+        scene.goal_cm,
+        scene.obstacles,
+        scene.table_z_cm,
+        margin,
+        scene.start_pitch_deg,
+        scene.goal_pitch_deg,
+        True,
+        whole,
+    )
+    init = scene.initial_curve()
+    init_report = CurveReport(
+        init,
+        bezier.arc_length(init),
+        paper_time_s(bezier.arc_length(init)),
+        float(clearance.curve_sphere_clearance(init, prob.centers, prob.radii)[0].min())
+        if prob.centers.shape[0]
+        else None,
+    )
+    paper_init = init if (preset == "paper" and cfg.degree is None) else None
+    ctrl = _optimise(prob, preset, seed_v, paper_init, cfg.degree, cfg.swarm, cfg.iterations)
+    return _finish(prob, ctrl, preset, seed_v, t0, limits, init_report)
+
+
+def plan_motion(
+    start: JointPosition,
+    goal: JointPosition | tuple[ArrayLike, float | None],
+    obstacles: Sequence[Sphere],
+    arm: ArmModel,
+    *,
+    preset: str = "default",
+    margin_cm: float = 1.0,
+    limits: TimingLimits = DEFAULT_LIMITS,
+    speed_scale: float = 1.0,
+    seed: int = 0,
+) -> Plan:
+    """Plan from a measured pose to a goal pose or (xyz_cm, pitch_deg | None): the daemon's call.
+
+    The whole arm is always checked. The start's elbow branch is kept along the path.
+    """
+    t0 = time.perf_counter()
+    try:
+        arm.check_limits(start)
+    except JointLimitViolation as err:
+        raise PlanError("joint_limit", f"start pose: {err}") from None
+    start_xyz = arm.fk(start)
+    q_up, _ = arm.ik_array(start_xyz[None], np.array([start.wrist_pitch]), True)
+    elbow_up = bool(np.allclose(q_up[0, 1:3], [start.shoulder, start.elbow], atol=1e-6))
+    if isinstance(goal, JointPosition):
+        try:
+            arm.check_limits(goal)
+        except JointLimitViolation as err:
+            raise PlanError("joint_limit", f"goal pose: {err}") from None
+        goal_xyz = arm.fk(goal)
+        goal_pitch: float | None = float(goal.wrist_pitch)
+    else:
+        goal_xyz = np.asarray(goal[0], dtype=float).reshape(3)
+        goal_pitch = None if goal[1] is None else float(goal[1])
+    if not np.all(np.isfinite(goal_xyz)):
+        raise PlanError("unreachable", "goal is not a finite point")
+    try:
+        scaled = limits.scaled(speed_scale)
+    except ValueError as err:
+        raise PlanError("no_path", str(err)) from None
+    if np.linalg.norm(goal_xyz - start_xyz) < 1e-6:
+        raise PlanError("no_path", "the goal is where the arm already is")
+    prob = _build(
+        arm,
+        start_xyz,
+        goal_xyz,
+        obstacles,
+        arm.table_z_cm,
+        margin_cm,
+        float(start.wrist_pitch),
+        goal_pitch,
+        elbow_up,
+        True,
+    )
+    ctrl = _optimise(prob, preset, seed, None, None, None, None)
+    return _finish(prob, ctrl, preset, seed, t0, scaled, None)

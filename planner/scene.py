@@ -1,0 +1,216 @@
+"""Scenes: start, goal, spherical obstacles and the table plane, read from TOML.
+
+Validation is strict because a scene file is user input that ends up moving an arm: unknown
+keys (a misspelt `margin_cm` must not be silently ignored), wrong types, NaN or infinite
+numbers, and geometrically impossible tasks (start or goal inside an obstacle) all raise
+`SceneError` with a one-line message naming the problem. Reachability needs the arm model and
+is checked by the planner.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+FloatArray = NDArray[np.float64]
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Preset = Literal["paper", "default"]
+
+
+class SceneError(ValueError):
+    """A scene file or dict that cannot be planned; the message is one line for a person."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+class PlannerSettings(_Strict):
+    """The optional [planner] table; None means "the preset decides"."""
+
+    preset: Preset = "default"
+    margin_cm: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    seed: Annotated[int, Field(ge=0)] = 0
+    swarm: Annotated[int, Field(ge=2, le=100_000)] | None = None
+    iterations: Annotated[int, Field(ge=1, le=100_000)] | None = None
+    degree: Annotated[int, Field(ge=2, le=20)] | None = None
+    whole_arm: bool = True
+
+    @field_validator("margin_cm", mode="before")
+    @classmethod
+    def _int_ok(cls, v: Any) -> Any:
+        # TOML writes 1 for 1.0; accept integers for lengths, nothing else loosely.
+        return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+
+
+def _floatify(v: Any) -> Any:
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, int):
+        return float(v)
+    if isinstance(v, list):
+        return [_floatify(x) for x in v]
+    return v
+
+
+class _Pose(_Strict):
+    xyz_cm: Vec3
+    pitch_deg: Finite | None = None
+
+    _f = field_validator("xyz_cm", "pitch_deg", mode="before")(lambda cls, v: _floatify(v))
+
+
+class _Obstacle(_Strict):
+    center_cm: Vec3
+    diameter_cm: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+    _f = field_validator("center_cm", "diameter_cm", mode="before")(lambda cls, v: _floatify(v))
+
+
+class _Table(_Strict):
+    z_cm: Finite = 0.0
+
+    _f = field_validator("z_cm", mode="before")(lambda cls, v: _floatify(v))
+
+
+class _Initial(_Strict):
+    control_points_cm: Annotated[list[Vec3], Field(min_length=2)]
+
+    _f = field_validator("control_points_cm", mode="before")(lambda cls, v: _floatify(v))
+
+
+class _SceneFile(_Strict):
+    start: _Pose
+    goal: _Pose
+    obstacles: list[_Obstacle] = []
+    table: _Table = _Table()
+    initial: _Initial | None = None
+    planner: PlannerSettings = PlannerSettings()
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """An obstacle's spherical envelope (the paper's model of every obstacle)."""
+
+    center_cm: FloatArray
+    radius_cm: float
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.center_cm, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(c)) and math.isfinite(self.radius_cm)) or self.radius_cm <= 0:
+            raise SceneError(f"sphere {c.tolist()} r={self.radius_cm}: not a finite positive size")
+        object.__setattr__(self, "center_cm", c)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A planning task. `initial_control_points_cm` is the unoptimised curve (paper's rule:
+    start, obstacle centres, goal) when the file does not give one."""
+
+    start_cm: FloatArray
+    goal_cm: FloatArray
+    obstacles: tuple[Sphere, ...] = ()
+    table_z_cm: float = 0.0
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
+    initial_control_points_cm: FloatArray | None = None
+    start_pitch_deg: float | None = None
+    goal_pitch_deg: float | None = None
+
+    @property
+    def centers(self) -> FloatArray:
+        return np.array([o.center_cm for o in self.obstacles]).reshape(-1, 3)
+
+    @property
+    def radii(self) -> FloatArray:
+        return np.array([o.radius_cm for o in self.obstacles], dtype=float)
+
+    def initial_curve(self) -> FloatArray:
+        """The paper's initial curve: the obstacle centres as inner control points."""
+        if self.initial_control_points_cm is not None:
+            return np.asarray(self.initial_control_points_cm, dtype=float)
+        return np.vstack([self.start_cm, self.centers, self.goal_cm])
+
+
+def _describe(err: ValidationError) -> str:
+    e = err.errors()[0]
+    where = ".".join(str(p) for p in e["loc"]) or "scene"
+    kind = e["type"]
+    if kind == "missing":
+        return f"missing key '{where}'"
+    if kind == "extra_forbidden":
+        return f"unknown key '{where}'"
+    if kind == "finite_number":
+        return f"'{where}' must be a finite number, got {e.get('input')!r}"
+    return f"'{where}': {e['msg']} (got {e.get('input')!r})"
+
+
+def _inside(point: FloatArray, sphere: Sphere) -> bool:
+    return float(np.linalg.norm(point - sphere.center_cm)) < sphere.radius_cm
+
+
+def parse_scene(data: dict[str, Any]) -> Scene:
+    """Validate a scene dict (as TOML gives it) and build the Scene."""
+    if not isinstance(data, dict):
+        raise SceneError("a scene must be a table of keys")
+    try:
+        raw = _SceneFile.model_validate(data)
+    except ValidationError as err:
+        raise SceneError(_describe(err)) from None
+    obstacles = tuple(Sphere(np.array(o.center_cm), 0.5 * o.diameter_cm) for o in raw.obstacles)
+    start, goal = np.array(raw.start.xyz_cm), np.array(raw.goal.xyz_cm)
+    if np.allclose(start, goal, atol=1e-9):
+        raise SceneError("start and goal are the same point: nothing to plan")
+    for name, p in (("start", start), ("goal", goal)):
+        for i, o in enumerate(obstacles):
+            if _inside(p, o):
+                raise SceneError(
+                    f"{name} {p.round(3).tolist()} is inside obstacle {i + 1} "
+                    f"(centre {o.center_cm.round(3).tolist()}, diameter {2 * o.radius_cm:g} cm)"
+                )
+        if p[2] < raw.table.z_cm:
+            raise SceneError(
+                f"{name} {p.round(3).tolist()} is below the table (z = {raw.table.z_cm:g})"
+            )
+    initial = None
+    if raw.initial is not None:
+        initial = np.array(raw.initial.control_points_cm, dtype=float)
+        if not (np.allclose(initial[0], start) and np.allclose(initial[-1], goal)):
+            raise SceneError("initial.control_points_cm must begin at start and end at goal")
+    return Scene(
+        start_cm=start,
+        goal_cm=goal,
+        obstacles=obstacles,
+        table_z_cm=raw.table.z_cm,
+        planner=raw.planner,
+        initial_control_points_cm=initial,
+        start_pitch_deg=raw.start.pitch_deg,
+        goal_pitch_deg=raw.goal.pitch_deg,
+    )
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a TOML scene file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise SceneError(f"cannot read scene file {p}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"scene file {p} is not UTF-8 text") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise SceneError(f"{p}: not valid TOML: {err}") from None
+    try:
+        return parse_scene(data)
+    except SceneError as err:
+        raise SceneError(f"{p}: {err}") from None
