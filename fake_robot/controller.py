@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.labvolt5250.model import AXES, ArmModel
@@ -99,7 +100,7 @@ class ControllerSettings(BaseModel):
 
 class SphereLike(Protocol):
     @property
-    def center_cm(self) -> Sequence[float]: ...
+    def center_cm(self) -> ArrayLike: ...
     @property
     def radius_cm(self) -> float: ...
 
