@@ -1,0 +1,79 @@
+"""Shared set-up: a fake robot on a real pty and a Driver connected to it through pyserial."""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Literal
+
+from drivers.labvolt5250.driver import Driver, DriverEvent, DriverSettings, ReplyTimeouts
+from drivers.labvolt5250.link import LinkSettings
+from fake_robot.controller import ControllerSettings
+from fake_robot.server import FakeRobotServer
+
+FAST_CONTROLLER = ControllerSettings(
+    hardhome_duration_s=0.2, max_joint_speed_deg_s=200.0, max_gripper_speed_mm_s=200.0
+)
+"""Quick homing and fast axes so whole sessions take well under a second."""
+
+FAST_DRIVER = DriverSettings(
+    timeouts=ReplyTimeouts(ack_s=0.5, position_s=0.3, hardhome_s=5.0, gripper_close_s=3.0),
+    max_joint_speed_deg_s=200.0,
+    max_gripper_speed_mm_s=200.0,
+    resync_quiet_s=0.1,
+)
+
+
+@contextmanager
+def fake_robot_driver(
+    tmp_path: Path,
+    *,
+    baud: int = 0,
+    controller: ControllerSettings = FAST_CONTROLLER,
+    settings: DriverSettings = FAST_DRIVER,
+    line_ending: Literal["CR", "CRLF"] = "CR",
+    faults: str = "",
+) -> Iterator[tuple[FakeRobotServer, Driver]]:
+    """A started server and a connected driver; both stopped (and checked) on exit."""
+    path = tmp_path / "lv5250"
+    link = LinkSettings(
+        port=str(path), line_ending=line_ending, reconnect_initial_s=0.05, reconnect_max_s=0.2
+    )
+    with FakeRobotServer(path, baud=baud, settings=controller, faults=faults) as server:
+        driver = Driver(link, settings=settings)
+        try:
+            driver.start(wait_s=2.0)
+            yield server, driver
+        finally:
+            driver.close()
+    assert server.error is None, server.error
+    assert not path.exists()
+
+
+def wait_event(
+    driver: Driver, match: Callable[[DriverEvent], bool], timeout: float = 2.0
+) -> DriverEvent:
+    """The first queued event that matches (others are dropped); AssertionError on timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise AssertionError("expected driver event did not arrive")
+        try:
+            event, _t = driver.events.get(timeout=left)
+        except queue.Empty:
+            continue
+        if match(event):
+            return event
+
+
+def drain_events(driver: Driver) -> list[DriverEvent]:
+    out: list[DriverEvent] = []
+    while True:
+        try:
+            out.append(driver.events.get_nowait()[0])
+        except queue.Empty:
+            return out
