@@ -16,12 +16,15 @@ from collections.abc import Sequence
 COMMANDS: dict[str, str] = {
     "plan": "plan",
     "fake-robot": "fake_robot",
+    "daemon": "daemon",
+    "home": "client",
+    "stop": "client",
+    "estop": "client",
+    "reset": "client",
+    "state": "client",
+    "move": "client",
 }
 
-
-def _help_of(module_name: str) -> str:
-    module = importlib.import_module(f"daemon.commands.{module_name}")
-    return str(getattr(module, "HELP", ""))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,64 @@
+"""`labvolt daemon --fake`: the fake robot as a child process on its own pty."""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class FakeStartError(RuntimeError):
+    pass
+
+
+@dataclass
+class FakeChild:
+    proc: subprocess.Popen[bytes]
+    link: Path
+    tmpdir: Path
+
+    @classmethod
+    def start(
+        cls, scene: Path | None, record: Path | None, baud: int, timeout: float = 10.0
+    ) -> FakeChild:
+        tmp = Path(tempfile.mkdtemp(prefix="labvolt-fake-"))
+        link = tmp / "lv5250"
+        cmd = [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(link)]
+        cmd += ["--baud", str(baud), "--control", str(tmp / "control.sock")]
+        if scene is not None:
+            cmd += ["--scene", str(scene)]
+        if record is not None:
+            cmd += ["--record", str(record)]
+        proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
+        end = time.monotonic() + timeout
+        while not link.exists():
+            if proc.poll() is not None:
+                err = proc.stderr.read().decode(errors="replace").strip() if proc.stderr else ""
+                raise FakeStartError(f"the fake robot exited: {err.splitlines()[-1:] or '?'}")
+            if time.monotonic() > end:
+                proc.kill()
+                raise FakeStartError("the fake robot did not create its link in time")
+            time.sleep(0.02)
+        return cls(proc, link, tmp)
+
+    @property
+    def control(self) -> Path:
+        return self.tmpdir / "control.sock"
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for p in self.tmpdir.glob("*"):
+            with contextlib.suppress(OSError):
+                p.unlink()
+        with contextlib.suppress(OSError):
+            self.tmpdir.rmdir()
