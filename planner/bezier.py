@@ -24,8 +24,8 @@ CUBIC_MATRIX: FloatArray = np.array(
 
 def _points(ctrl: ArrayLike) -> FloatArray:
     p = np.asarray(ctrl, dtype=float)
-    if p.ndim != 2 or p.shape[0] < 2:
-        raise ValueError(f"control points must be an (n+1, d) array with n >= 1, got {p.shape}")
+    if p.ndim != 2 or p.shape[0] < 1:
+        raise ValueError(f"control points must be an (n+1, d) array, got shape {p.shape}")
     return p
 
 

@@ -1,0 +1,117 @@
+"""Exact clearance against brute force, and the thin obstacle that fixed samples step over."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from planner import bezier, clearance
+from planner.scene import load_scene
+
+SCENES = [load_scene(f"scenes/paper_case{i}.toml") for i in (1, 2)]
+
+
+def _dense_clearance(ctrl: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    pts = bezier.evaluate(ctrl, np.linspace(0, 1, 1_000_001))
+    return np.array([np.linalg.norm(pts - c, axis=1).min() for c in centers]) - radii
+
+
+@pytest.mark.parametrize("scene", SCENES, ids=["case1", "case2"])
+def test_paper_initial_curves_match_a_million_samples(scene) -> None:  # type: ignore[no-untyped-def]
+    ctrl = scene.initial_curve()
+    exact, t = clearance.curve_sphere_clearance(ctrl, scene.centers, scene.radii)
+    dense = _dense_clearance(ctrl, scene.centers, scene.radii)
+    # a million samples are within ~1e-9 cm of the minimum (the distance is flat there)
+    assert np.all(exact <= dense + 1e-9)
+    assert np.allclose(exact, dense, atol=1e-6)
+    # the reported parameter is where that distance is attained
+    at_t = np.linalg.norm(bezier.evaluate(ctrl, t) - scene.centers, axis=1) - scene.radii
+    assert np.allclose(at_t, exact, atol=1e-12)
+
+
+def test_thin_obstacle_between_fixed_samples_is_caught() -> None:
+    ctrl = SCENES[1].initial_curve()
+    samples = np.linspace(0, 1, 101)  # what a fixed-sample checker would look at
+    t_hit = 0.505  # halfway between two of them
+    p = bezier.evaluate(ctrl, [t_hit])[0]
+    tangent = bezier.evaluate(bezier.derivative(ctrl), [t_hit])[0]
+    normal = np.cross(tangent, [0.0, 0.0, 1.0])
+    normal /= np.linalg.norm(normal)
+    center, radius = p + 0.02 * normal, 0.05  # a 1 mm wire the curve passes through
+    sampled = np.linalg.norm(bezier.evaluate(ctrl, samples) - center, axis=1).min() - radius
+    exact, t = clearance.curve_sphere_clearance(ctrl, center[None], [radius])
+    assert sampled > 0.1  # the samples say: comfortably clear
+    assert exact[0] < 0  # it is a collision
+    assert exact[0] == pytest.approx(0.02 - radius, abs=1e-4)
+    assert t[0] == pytest.approx(t_hit, abs=1e-3)
+
+
+def test_swarm_batch_equals_one_curve_at_a_time() -> None:
+    scene = SCENES[1]
+    rng = np.random.default_rng(3)
+    swarm = scene.initial_curve() + rng.normal(0, 3, (20, 7, 3))
+    swarm[:, 0], swarm[:, -1] = scene.start_cm, scene.goal_cm
+    batch, _ = clearance.curve_sphere_clearance(swarm, scene.centers, scene.radii)
+    one = np.array(
+        [clearance.curve_sphere_clearance(c, scene.centers, scene.radii)[0] for c in swarm]
+    )
+    assert batch.shape == (20, 5)
+    assert np.allclose(batch, one, atol=1e-12)
+
+
+coords = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(1, 7).flatmap(lambda n: arrays(np.float64, (n + 1, 3), elements=coords)),
+    arrays(np.float64, (3, 3), elements=coords),
+)
+def test_exact_never_above_samples_and_close_to_dense(
+    ctrl: np.ndarray, centers: np.ndarray
+) -> None:
+    d, _ = clearance.curve_center_distances(ctrl, centers)
+    pts = bezier.evaluate(ctrl, np.linspace(0, 1, 20_001))
+    dense = np.array([np.linalg.norm(pts - c, axis=1).min() for c in centers])
+    assert np.all(d <= dense + 1e-7)  # every candidate is a point of the curve
+    # 20001 samples: the true minimum is at most speed * half a step below them
+    speed = np.linalg.norm(np.diff(pts, axis=0), axis=1).max()
+    assert np.all(d >= dense - speed - 1e-7)
+
+
+def test_degenerate_curves() -> None:
+    point = np.array([[1.0, 2.0, 3.0]] * 5)  # a curve that never moves
+    d, _ = clearance.curve_center_distances(point, [[1.0, 2.0, 7.0]])
+    assert d[0] == pytest.approx(4.0)
+    # repeated control points: the distance polynomial's leading term vanishes
+    line = np.array([[0.0, 0, 0], [0.0, 0, 0], [10.0, 0, 0], [10.0, 0, 0]])
+    d, t = clearance.curve_center_distances(line, [[5.0, 3.0, 0.0]])
+    assert d[0] == pytest.approx(3.0, abs=1e-9)
+    assert t[0] == pytest.approx(0.5, abs=1e-6)
+    assert clearance.curve_center_distances(line, np.zeros((0, 3)))[0].shape == (0,)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, (2, 3), elements=coords), arrays(np.float64, 3, elements=coords))
+def test_segment_distance_against_dense_points(seg: np.ndarray, c: np.ndarray) -> None:
+    pts = seg[0] + np.linspace(0, 1, 100_001)[:, None] * (seg[1] - seg[0])
+    dense = np.linalg.norm(pts - c, axis=1).min()
+    exact = clearance.point_segment_distance(c, seg[0], seg[1])
+    assert exact <= dense + 1e-9
+    assert exact >= dense - np.linalg.norm(seg[1] - seg[0]) / 1e5 - 1e-9
+
+
+def test_capsules_against_spheres_and_table() -> None:
+    a = np.array([[[0.0, 0.0, 10.0], [10.0, 0.0, 10.0]]])  # (N=1, L=2, 3)
+    b = np.array([[[10.0, 0.0, 10.0], [10.0, 0.0, 0.5]]])
+    radii = np.array([1.0, 0.5])
+    centers, r = np.array([[5.0, 3.0, 10.0]]), np.array([1.5])
+    c = clearance.capsule_sphere_clearance(a, b, radii, centers, r)
+    assert c.shape == (1, 2, 1)
+    assert c[0, 0, 0] == pytest.approx(3.0 - 1.0 - 1.5)
+    assert c[0, 1, 0] == pytest.approx(np.hypot(5.0, 3.0) - 0.5 - 1.5)
+    table = clearance.capsule_plane_clearance(a, b, radii, 0.0)
+    assert table[0].tolist() == pytest.approx([9.0, 0.0])

@@ -1,0 +1,118 @@
+"""Scene files: the paper's two cases, and every kind of bad input refused in one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.scene import Scene, SceneError, Sphere, load_scene, parse_scene
+
+GOOD = """
+[start]
+xyz_cm = [22.26, -32.88, 25.56]
+[goal]
+xyz_cm = [54.521, 20.685, 15.028]
+pitch_deg = -60
+[[obstacles]]
+center_cm = [38.17, -23.75, 27.15]
+diameter_cm = 6.5
+"""
+
+
+def test_paper_case1_is_table1_with_section7_diameters() -> None:
+    s = load_scene("scenes/paper_case1.toml")
+    assert s.start_cm.tolist() == [22.26, -32.88, 25.56]
+    assert s.goal_cm.tolist() == [54.521, 20.685, 15.028]
+    assert (2 * s.radii).tolist() == [6.5, 5.5, 4.0]
+    assert s.centers[1].tolist() == [35.039, -8.045, 23.017]
+    # the paper's initial 4th-order curve: start, the three centres, goal
+    assert np.array_equal(s.initial_curve(), np.vstack([s.start_cm, s.centers, s.goal_cm]))
+    assert s.planner.whole_arm is False
+    assert s.planner.margin_cm == 0.0
+
+
+def test_paper_case2_is_table2_with_section8_diameters() -> None:
+    s = load_scene("scenes/paper_case2.toml")
+    assert (2 * s.radii).tolist() == [3.5, 5.5, 3.0, 6.0, 4.7]
+    assert s.initial_curve().shape == (7, 3)  # 6th order
+    assert np.array_equal(s.initial_curve(), np.vstack([s.start_cm, s.centers, s.goal_cm]))
+    assert s.planner.whole_arm is False
+
+
+def test_defaults_and_optional_keys(tmp_path: Path) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(GOOD + "[planner]\nmargin_cm = 1\npreset = 'paper'\nseed = 7\n")
+    s = load_scene(f)
+    assert s.goal_pitch_deg == -60.0 and s.start_pitch_deg is None
+    assert s.planner.margin_cm == 1.0 and s.planner.preset == "paper" and s.planner.seed == 7
+    assert s.planner.whole_arm is True  # the safe default
+    assert s.table_z_cm == 0.0
+    # without [initial], the paper's rule: obstacle centres as inner control points
+    assert s.initial_curve().shape == (3, 3)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        (GOOD.replace("[start]\nxyz_cm = [22.26, -32.88, 25.56]\n", ""), "missing key 'start'"),
+        (GOOD.replace("diameter_cm = 6.5", ""), "obstacles.0.diameter_cm"),
+        (GOOD.replace("diameter_cm = 6.5", "diameter_cm = 'big'"), "obstacles.0.diameter_cm"),
+        (GOOD.replace("diameter_cm = 6.5", "diameter_cm = -1.0"), "diameter_cm"),
+        (GOOD.replace("[38.17, -23.75, 27.15]", "[38.17, nan, 27.15]"), "finite number"),
+        (GOOD.replace("[38.17, -23.75, 27.15]", "[38.17, inf, 27.15]"), "center_cm"),
+        (GOOD.replace("[38.17, -23.75, 27.15]", "[38.17, 27.15]"), "center_cm"),
+        (GOOD.replace("pitch_deg = -60", "pitch_deg = true"), "goal.pitch_deg"),
+        (GOOD.replace("pitch_deg = -60", "pich_deg = -60"), "unknown key 'goal.pich_deg'"),
+        (GOOD + "[planner]\nmargn_cm = 1.0\n", "unknown key 'planner.margn_cm'"),
+        (GOOD + "[planner]\nmargin_cm = nan\n", "planner.margin_cm"),
+        (GOOD + "[planner]\npreset = 'fast'\n", "planner.preset"),
+        (GOOD + "[planner]\nswarm = 1.5\n", "planner.swarm"),
+        (GOOD + "[planner]\nwhole_arm = 1\n", "planner.whole_arm"),
+        ("colour = 'red'\n" + GOOD, "unknown key 'colour'"),
+        (GOOD.replace("[54.521, 20.685, 15.028]", "[38.0, -23.0, 27.0]"), "goal"),
+        (GOOD.replace("[22.26, -32.88, 25.56]", "[38.0, -23.0, 27.0]"), "start"),
+        (GOOD.replace("[54.521, 20.685, 15.028]", "[22.26, -32.88, 25.56]"), "same point"),
+        (GOOD.replace("[54.521, 20.685, 15.028]", "[54.0, 20.0, -3.0]"), "below the table"),
+        (GOOD + "[initial]\ncontrol_points_cm = [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]\n", "start"),
+        ("this is = = not toml", "not valid TOML"),
+    ],
+)
+def test_bad_scenes_give_one_line_naming_the_problem(
+    tmp_path: Path, text: str, needle: str
+) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(SceneError) as info:
+        load_scene(f)
+    message = str(info.value)
+    assert needle in message
+    assert "\n" not in message
+    assert str(f) in message
+
+
+def test_inside_obstacle_message_names_the_obstacle(tmp_path: Path) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(GOOD.replace("[22.26, -32.88, 25.56]", "[38.0, -23.0, 27.0]"))
+    with pytest.raises(SceneError, match=r"inside obstacle 1 .*diameter 6.5 cm"):
+        load_scene(f)
+
+
+def test_missing_file_is_a_scene_error(tmp_path: Path) -> None:
+    with pytest.raises(SceneError, match="cannot read scene file"):
+        load_scene(tmp_path / "nope.toml")
+
+
+def test_parse_scene_refuses_non_tables() -> None:
+    with pytest.raises(SceneError):
+        parse_scene([1, 2])  # type: ignore[arg-type]
+
+
+def test_sphere_and_scene_built_in_code() -> None:
+    s = Scene(start_cm=np.zeros(3), goal_cm=np.ones(3), obstacles=(Sphere(np.ones(3) * 5, 2.0),))
+    assert s.radii.tolist() == [2.0]
+    with pytest.raises(SceneError):
+        Sphere(np.array([0.0, np.nan, 0.0]), 1.0)
+    with pytest.raises(SceneError):
+        Sphere(np.zeros(3), 0.0)
