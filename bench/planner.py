@@ -293,18 +293,9 @@ def _arm_clearance_of(scene: Scene, arm: ArmModel, ctrl: np.ndarray, margin: flo
     Reaches into planner.plan's private problem builder: the benchmark must judge a
     tool-point-only curve by the same rule (pitch law, elbow branch, capsules) as a plan.
     """
-    prob = planning._build(
-        arm,
-        scene.start_cm,
-        scene.goal_cm,
-        scene.obstacles,
-        scene.table_z_cm,
-        margin,
-        scene.start_pitch_deg,
-        scene.goal_pitch_deg,
-        True,
-        True,
-    )
+    where = (scene.start_cm, scene.goal_cm, scene.obstacles, scene.table_z_cm)
+    pitches = (scene.start_pitch_deg, scene.goal_pitch_deg)
+    prob = planning._build(arm, *where, margin, *pitches, True, True)  # elbow up, whole arm
     value = planning._evaluate(prob, ctrl).arm_clearance
     return float("nan") if value is None else float(value)
 
