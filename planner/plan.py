@@ -49,6 +49,7 @@ OPT_SAMPLES = 100  # samples of the curve seen by the optimisers' sampled checks
 FINAL_SAMPLES = 401  # samples of the timing grid and of the final whole-arm check
 PENALTY = 1e3  # cost per cm (or degree) of constraint violation in the swarm's cost
 SAFETY_CM = 1e-6  # constraints aim this far inside, so the verified clearance is >= margin
+LIMIT_BUFFER_DEG = 0.01  # sampled joint-limit constraints aim this far inside
 ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (samples ~1 cm apart)
 
 
@@ -150,8 +151,21 @@ class _Problem:
         out: FloatArray = np.minimum(l1 + l2 - d, d - abs(l1 - l2))
         return out
 
+    def limit_slack(self, q: FloatArray) -> FloatArray:
+        """Signed degrees to the nearest joint limit (absolute and relative), <0 outside.
+
+        `ArmModel.limit_excess_deg` is 0 everywhere inside, which gives an optimiser no slope;
+        this is the same set of limits, signed."""
+        lim = self.arm.limits
+        values = np.stack([q[:, 0], q[:, 1], q[:, 2] - q[:, 1], q[:, 3] - q[:, 2]], axis=1)
+        ranges = (lim.base_deg, lim.shoulder_deg, lim.elbow_rel_deg, lim.wrist_pitch_rel_deg)
+        low = np.array([r.low for r in ranges])
+        high = np.array([r.high for r in ranges])
+        out: FloatArray = np.minimum(values - low, high - values).min(axis=1)
+        return out
+
     def sampled(self, pts: FloatArray, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Per sample (..., M): reach slack, joint-limit excess and whole-arm clearance.
+        """Per sample (..., M): reach slack, joint-limit slack and whole-arm clearance.
 
         pts (..., M, 3) on the curve at parameters t (M,)."""
         shape = pts.shape[:-1]
@@ -159,9 +173,9 @@ class _Problem:
         pitch = np.broadcast_to(self.pitches(t), shape).reshape(-1)
         reach = self.reach_slack(flat, pitch)
         q, _ = self.arm.ik_array(flat, pitch, self.elbow_up)
-        excess = self.arm.limit_excess_deg(q)
+        slack = self.limit_slack(q)
         arm_clr = self.arm_clearance(q) if self.whole_arm else np.full(flat.shape[0], np.inf)
-        return reach.reshape(shape), excess.reshape(shape), arm_clr.reshape(shape)
+        return reach.reshape(shape), slack.reshape(shape), arm_clr.reshape(shape)
 
     def arm_clearance(self, q: FloatArray) -> FloatArray:
         """Smallest clearance of the three link capsules to spheres and table, per pose."""
@@ -295,9 +309,9 @@ def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
             clr, _ = clearance.curve_sphere_clearance(ctrl, prob.centers, prob.radii)
             total = total + PENALTY * np.maximum(prob.margin + lr_tool - clr, 0.0).sum(axis=1)
         pts = np.einsum("mi,sid->smd", basis, ctrl)
-        reach, excess, arm_clr = prob.sampled(pts, t)
+        reach, slack, arm_clr = prob.sampled(pts, t)
         total = total + PENALTY * np.maximum(-reach, 0.0).sum(axis=1)
-        total = total + PENALTY * excess.sum(axis=1) * 0.1
+        total = total + PENALTY * 0.1 * np.maximum(LIMIT_BUFFER_DEG - slack, 0.0).sum(axis=1)
         if prob.whole_arm:
             total = total + PENALTY * np.maximum(prob.margin + ARM_BUFFER_CM - arm_clr, 0.0).sum(
                 axis=1
@@ -324,6 +338,21 @@ def _optimise_paper(
         seeds=initial[1:-1].reshape(1, -1),
     )
     out: FloatArray = _inner_to_ctrl(prob, result.x, n)[0]
+    return out
+
+
+def _slsqp(
+    objective: Any, x0: FloatArray, constraints: list[dict[str, Any]], maxiter: int
+) -> FloatArray:
+    res = sp_minimize(
+        objective,
+        x0,
+        jac=True,
+        method="SLSQP",
+        constraints=constraints,
+        options={"maxiter": maxiter, "ftol": 1e-9},
+    )
+    out: FloatArray = res.x
     return out
 
 
@@ -368,17 +397,7 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
                 "jac": lambda x: sphere_terms(x)[1],
             }
         )
-    x = start_x
-    if constraints:
-        res = sp_minimize(
-            objective,
-            x,
-            jac=True,
-            method="SLSQP",
-            constraints=constraints,
-            options={"maxiter": 200, "ftol": 1e-9},
-        )
-        x = res.x
+    x = _slsqp(objective, start_x, constraints, 200) if constraints else start_x
     ev = _evaluate(prob, full(x))
     arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
     if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
@@ -389,23 +408,15 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
 
     def sampled(x: FloatArray) -> FloatArray:
         pts = basis @ full(x)
-        reach, excess, arm_clr = prob.sampled(pts, t)
-        parts = [reach - SAFETY_CM, -excess]
+        reach, slack, arm_clr = prob.sampled(pts, t)
+        parts = [reach - SAFETY_CM, slack - LIMIT_BUFFER_DEG]
         if prob.whole_arm:
             parts.append(arm_clr - prob.margin - ARM_BUFFER_CM)
         out: FloatArray = np.concatenate(parts)
         return out
 
     constraints.append({"type": "ineq", "fun": sampled})
-    res = sp_minimize(
-        objective,
-        x,
-        jac=True,
-        method="SLSQP",
-        constraints=constraints,
-        options={"maxiter": 300, "ftol": 1e-9},
-    )
-    return full(res.x)
+    return full(_slsqp(objective, x, constraints, 300))
 
 
 # ---- public entry points ------------------------------------------------------------------
