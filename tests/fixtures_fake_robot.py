@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import queue
+import select
 import time
+import tty
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -77,3 +81,34 @@ def drain_events(driver: Driver) -> list[DriverEvent]:
             out.append(driver.events.get_nowait()[0])
         except queue.Empty:
             return out
+
+
+class PtyPeer:
+    """The device end of a pty behind a symlink at `path`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        tmp = path.with_name(path.name + ".tmp")
+        os.symlink(os.ttyname(self.slave), tmp)
+        os.replace(tmp, path)
+
+    def write(self, data: bytes) -> None:
+        os.write(self.master, data)
+
+    def read(self, n: int, timeout: float = 1.0) -> bytes:
+        out = b""
+        deadline = time.monotonic() + timeout
+        while len(out) < n and time.monotonic() < deadline:
+            ready, _, _ = select.select([self.master], [], [], deadline - time.monotonic())
+            if ready:
+                out += os.read(self.master, n - len(out))
+        return out
+
+    def close(self) -> None:
+        if self.path.is_symlink():
+            self.path.unlink()
+        for fd in (self.master, self.slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)

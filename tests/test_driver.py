@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Literal
 
@@ -21,17 +22,24 @@ from drivers.labvolt5250.driver import (
     LinkDown,
     MoveDone,
     NotHomed,
+    PositionReading,
     ProtocolViolation,
     Rejected,
     SetpointRejected,
     Stray,
     Timeout,
 )
-from drivers.labvolt5250.link import LinkLost, LinkUp
+from drivers.labvolt5250.link import LinkLost, LinkSettings, LinkUp
 from drivers.labvolt5250.model import JointPosition
 from drivers.labvolt5250.protocol import Position
 from fake_robot.server import FakeRobotServer
-from tests.fixtures_fake_robot import FAST_DRIVER, drain_events, fake_robot_driver, wait_event
+from tests.fixtures_fake_robot import (
+    FAST_DRIVER,
+    PtyPeer,
+    drain_events,
+    fake_robot_driver,
+    wait_event,
+)
 
 POSE = JointPosition(base=20.0, shoulder=100.0, elbow=-10.0, wrist_pitch=-60.0, wrist_roll=5.0)
 
@@ -382,3 +390,90 @@ def test_hardhome_refused_while_a_run_is_moving(session: tuple[FakeRobotServer, 
     drv.stop()
     drv.hardhome()
     assert drv.read_position().counts == (0, 0, 0, 0, 0, 0)
+
+
+# ---------------------------------------------------------------- matching rules, scripted line
+
+
+@pytest.fixture
+def scripted(tmp_path: Path) -> Iterator[tuple[PtyPeer, Driver]]:
+    """A driver whose far end is a bare pty the test answers by hand."""
+    peer = PtyPeer(tmp_path / "tty")
+    link = LinkSettings(port=str(peer.path), presence_check_s=0.05)
+    settings = FAST_DRIVER.model_copy(update={"require_home": False})
+    drv = Driver(link, settings=settings)
+    try:
+        drv.start(wait_s=2.0)
+        yield peer, drv
+    finally:
+        drv.close()
+        peer.close()
+
+
+def in_thread(fn: Callable[[], object]) -> Future[object]:
+    pool = ThreadPoolExecutor(1)
+    fut = pool.submit(fn)
+    pool.shutdown(wait=False)
+    return fut
+
+
+def test_end_of_a_streamed_run_is_not_taken_for_hardhome(
+    scripted: tuple[PtyPeer, Driver],
+) -> None:
+    peer, drv = scripted
+    fut = in_thread(drv.hardhome)
+    assert peer.read(9) == b"HARDHOME\r"
+    peer.write(b">END\r\n")  # a late >END of an earlier RUN: no >STEP yet, so not homing's
+    time.sleep(0.1)
+    assert not fut.done()
+    assert any(isinstance(e, Stray) for e in drain_events(drv))
+    peer.write(b">STEP 1\r\n>END\r\n")
+    fut.result(1.0)
+    assert drv.homed
+
+
+def test_every_run_ends_when_runs_do_not_replace(tmp_path: Path) -> None:
+    peer = PtyPeer(tmp_path / "tty")
+    settings = FAST_DRIVER.model_copy(update={"require_home": False, "run_replaces_target": False})
+    drv = Driver(LinkSettings(port=str(peer.path)), settings=settings)
+    try:
+        drv.start(wait_s=2.0)
+        drv.run(POSE, 50, wait=False)
+        drv.run(POSE, 50, wait=False)
+        peer.write(b">END\r\n")
+        time.sleep(0.1)
+        assert drv.moving and not any(isinstance(e, MoveDone) for e in drain_events(drv))
+        peer.write(b">END\r\n")
+        wait_event(drv, lambda e: isinstance(e, MoveDone))
+        assert not drv.moving
+    finally:
+        drv.close()
+        peer.close()
+
+
+def test_err_after_a_streamed_run_fails_the_tick_and_resyncs(
+    scripted: tuple[PtyPeer, Driver],
+) -> None:
+    peer, drv = scripted
+    req = drv.stream(POSE, 50)
+    peer.read(60, timeout=0.2)
+    peer.write(b">ERR\r\nP 1 2 3 4 5 6 0 0\r\n")  # the RUN refused, then the GET POS answer
+    with pytest.raises(ControllerError):
+        req.result(1.0)
+    with pytest.raises(Busy):  # a tick never waits for the line to go quiet
+        drv.stream(None, 50)
+    time.sleep(0.15)
+    fut = in_thread(drv.read_position)
+    assert peer.read(8) == b"GET POS\r"
+    peer.write(b"P 7 7 7 7 7 7 0 0\r\n")
+    reading = fut.result(1.0)
+    assert isinstance(reading, PositionReading) and reading.counts == (7,) * 6
+
+
+def test_mangled_position_line_is_never_a_position(scripted: tuple[PtyPeer, Driver]) -> None:
+    peer, drv = scripted
+    fut = in_thread(drv.read_position)
+    assert peer.read(8) == b"GET POS\r"
+    peer.write(b"P 1 2 3 4 5\r\n")  # a P line with fields lost on the wire
+    with pytest.raises(ProtocolViolation):
+        fut.result(1.0)

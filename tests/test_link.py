@@ -6,13 +6,9 @@ what the link itself does with bytes and with a device that vanishes and comes b
 
 from __future__ import annotations
 
-import contextlib
 import itertools
-import os
-import select
 import threading
 import time
-import tty
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -37,37 +33,7 @@ from drivers.labvolt5250.protocol import (
     Run,
     Step,
 )
-
-
-class PtyPeer:
-    """The device end of a pty behind a symlink at `path`."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
-        tmp = path.with_name(path.name + ".tmp")
-        os.symlink(os.ttyname(self.slave), tmp)
-        os.replace(tmp, path)
-
-    def write(self, data: bytes) -> None:
-        os.write(self.master, data)
-
-    def read(self, n: int, timeout: float = 1.0) -> bytes:
-        out = b""
-        deadline = time.monotonic() + timeout
-        while len(out) < n and time.monotonic() < deadline:
-            ready, _, _ = select.select([self.master], [], [], deadline - time.monotonic())
-            if ready:
-                out += os.read(self.master, n - len(out))
-        return out
-
-    def close(self) -> None:
-        if self.path.is_symlink():
-            self.path.unlink()
-        for fd in (self.master, self.slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+from tests.fixtures_fake_robot import PtyPeer
 
 
 class Recorder:

@@ -328,7 +328,7 @@ class Driver:
 
     def __init__(
         self,
-        link: LinkSettings | SerialLink,
+        link: LinkSettings,
         arm: ArmModel | None = None,
         settings: DriverSettings | None = None,
         on_event: EventCallback | None = None,
@@ -339,11 +339,7 @@ class Driver:
         self.events: queue.Queue[tuple[DriverEvent, float]] = queue.Queue(
             self.settings.event_queue_size
         )
-        if isinstance(link, SerialLink):
-            self.link = link
-            link._on_event = self._on_link_event
-        else:
-            self.link = SerialLink(link, self._on_link_event)
+        self.link = SerialLink(link, self._on_link_event)
         self._lock = threading.RLock()
         self._send_lock = threading.Lock()
         self._outstanding: list[Request[object]] = []
