@@ -1,0 +1,213 @@
+"""The pipeline on the paper's scenes and on the daemon's kind of request.
+
+Shortest-path references are computed here independently of the planner: when the straight
+line from start to goal clears every (margin-grown) sphere it is the shortest path; when it
+pierces exactly one, the shortest path is the two tangents plus the great-circle arc in the
+plane through start, goal and that centre (valid while that path clears the other spheres).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.labvolt5250.model import ArmModel, JointPosition
+from planner import bezier, clearance
+from planner.plan import PlanError, plan_motion, plan_path
+from planner.scene import Scene, Sphere, load_scene
+
+ARM = ArmModel()
+CASE1 = load_scene("scenes/paper_case1.toml")
+CASE2 = load_scene("scenes/paper_case2.toml")
+PAPER_WITH_PSO = {"case1": 63.499, "case2": 49.773}
+
+
+def _shortest(scene: Scene, margin: float) -> float:
+    a, b = scene.start_cm, scene.goal_cm
+    radii = scene.radii + margin
+    d, _ = clearance.curve_sphere_clearance(np.array([a, b]), scene.centers, radii)
+    pierced = np.flatnonzero(d < 0)
+    if pierced.size == 0:
+        return float(np.linalg.norm(b - a))
+    assert pierced.size == 1, "reference only covers one pierced sphere"
+    c, r = scene.centers[pierced[0]], radii[pierced[0]]
+    da, db = np.linalg.norm(a - c), np.linalg.norm(b - c)
+    theta = math.acos(float(np.dot(a - c, b - c)) / (da * db))
+    arc = theta - math.acos(r / da) - math.acos(r / db)
+    return math.sqrt(da * da - r * r) + math.sqrt(db * db - r * r) + r * arc
+
+
+def _dense_arm_clearance(scene: Scene, plan) -> float:  # type: ignore[no-untyped-def]
+    """Brute force: 4000 poses along the curve, 200 points on every link, no capsules code."""
+    t = np.linspace(0, 1, 4000)
+    pts = bezier.evaluate(plan.control_points_cm, t)
+    p0, p1 = plan.pitch_deg
+    q, ok = ARM.ik_array(pts, p0 + (p1 - p0) * t)
+    assert ok.all()
+    lp = ARM.link_points(q)
+    radii = [ARM.radii.upper_arm_cm, ARM.radii.forearm_cm, ARM.radii.gripper_cm]
+    lam = np.linspace(0, 1, 200)[None, :, None]
+    best = np.inf
+    for k, r in enumerate(radii):
+        seg = lp[:, k, None, :] + lam * (lp[:, k + 1, None, :] - lp[:, k, None, :])
+        best = min(best, float(seg[..., 2].min()) - r - scene.table_z_cm)
+        for c, rs in zip(scene.centers, scene.radii, strict=True):
+            best = min(best, float(np.linalg.norm(seg - c, axis=-1).min()) - r - rs)
+    return best
+
+
+@pytest.fixture(scope="module")
+def paper_plans() -> dict[str, object]:
+    """The paper preset (150 x 200 evaluations) is run once per case for all its tests."""
+    return {"case1": plan_path(CASE1, ARM, "paper"), "case2": plan_path(CASE2, ARM, "paper")}
+
+
+@pytest.mark.parametrize("case", ["case1", "case2"])
+def test_paper_preset_reproduces_table3(paper_plans, case: str) -> None:  # type: ignore[no-untyped-def]
+    plan = paper_plans[case]
+    assert plan.length_cm <= PAPER_WITH_PSO[case]
+    assert plan.min_clearance_cm >= 0.0
+    assert plan.joint_path_ok
+    assert plan.arm_clearance_cm is None  # whole_arm = false in the paper's scenes
+    assert plan.control_points_cm.shape[0] == (5 if case == "case1" else 7)  # paper's degrees
+
+
+@pytest.mark.parametrize(("case", "scene"), [("case1", CASE1), ("case2", CASE2)])
+@pytest.mark.parametrize(("margin", "tolerance"), [(0.0, 1e-4), (1.0, 1e-3)])
+def test_default_preset_is_nearly_the_true_shortest_path(
+    case: str, scene: Scene, margin: float, tolerance: float
+) -> None:
+    plan = plan_path(scene, ARM, "default", margin_cm=margin)
+    shortest = _shortest(scene, margin)
+    assert plan.length_cm >= shortest - 1e-9  # nothing collision-free is shorter
+    assert (plan.length_cm - shortest) / shortest <= tolerance
+    if margin == 0.0:  # the paper's own setting
+        assert plan.length_cm <= PAPER_WITH_PSO[case]
+    assert plan.min_clearance_cm >= margin
+    assert plan.joint_path_ok
+    # reported numbers are the curve's own
+    assert plan.length_cm == pytest.approx(bezier.arc_length(plan.control_points_cm), abs=1e-9)
+    assert plan.paper_time_s == pytest.approx(plan.length_cm / 7.5)
+    assert np.allclose(plan.control_points_cm[[0, -1]], [scene.start_cm, scene.goal_cm])
+
+
+@pytest.mark.parametrize("scene", [CASE1, CASE2], ids=["case1", "case2"])
+def test_whole_arm_plan_is_collision_free_for_every_link(scene: Scene) -> None:
+    tool_only = plan_path(scene, ARM, "default", whole_arm=False)
+    plan = plan_path(scene, ARM, "default", whole_arm=True)
+    assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 0.0
+    dense = _dense_arm_clearance(scene, plan)
+    assert dense >= plan.arm_clearance_cm - 1e-9  # the reported value is conservative
+    assert dense >= 0.0
+    # the tool-point optimum is not safe for the real arm (the gripper sweeps an obstacle)
+    tool_only_arm = _dense_arm_clearance(scene, tool_only)
+    assert tool_only_arm < 0.0
+    assert plan.length_cm > tool_only.length_cm  # what safety costs
+
+
+def test_unoptimized_curve_is_reported() -> None:
+    plan = plan_path(CASE1, ARM, "default")
+    assert plan.initial is not None
+    assert plan.initial.length_cm == pytest.approx(64.5327, abs=1e-4)
+    assert plan.initial.min_clearance_cm == pytest.approx(0.554354, abs=1e-5)
+
+
+def test_json_has_exactly_the_design_fields() -> None:
+    doc = plan_path(CASE2, ARM, "default").to_json()
+    assert set(doc) == {"preset", "seed", "unoptimized", "optimized", "plan_time_s"}
+    assert set(doc["unoptimized"]) == {
+        "control_points_cm",
+        "length_cm",
+        "paper_time_s",
+        "min_clearance_cm",
+    }
+    assert set(doc["optimized"]) == {
+        "control_points_cm",
+        "length_cm",
+        "paper_time_s",
+        "duration_s",
+        "min_clearance_cm",
+        "arm_clearance_cm",
+        "joint_path_ok",
+    }
+    assert doc["optimized"]["arm_clearance_cm"] is None
+    assert doc["preset"] == "default" and doc["seed"] == 0
+
+
+def test_small_swarm_is_reproducible_and_seed_dependent() -> None:
+    from dataclasses import replace
+
+    small = replace(CASE2, planner=CASE2.planner.model_copy(update={"swarm": 20, "iterations": 15}))
+    a = plan_path(small, ARM, "paper", seed=5)
+    b = plan_path(small, ARM, "paper", seed=5)
+    c = plan_path(small, ARM, "paper", seed=6)
+    assert np.array_equal(a.control_points_cm, b.control_points_cm)
+    assert not np.array_equal(a.control_points_cm, c.control_points_cm)
+
+
+def test_trajectory_follows_the_curve_within_limits() -> None:
+    plan = plan_path(CASE2, ARM, "default")
+    traj = plan.trajectory
+    assert traj.duration_s == plan.duration_s >= plan.paper_time_s
+    assert np.allclose(traj.tcp_at(0), CASE2.start_cm) and np.allclose(
+        traj.tcp_at(traj.duration_s), CASE2.goal_cm
+    )
+    for t in np.linspace(0, traj.duration_s, 37):
+        q = traj.joints_at(t)
+        assert ARM.limit_excess_deg(q[None])[0] == 0.0
+        assert np.allclose(ARM.fk_array(q[None])[0], traj.tcp_at(t), atol=2e-3)
+
+
+def test_plan_motion_from_home_keeps_the_whole_arm_clear() -> None:
+    home = ARM.home()
+    plan = plan_motion(home, (CASE2.goal_cm, None), CASE2.obstacles, ARM, margin_cm=1.0)
+    traj = plan.trajectory
+    assert np.allclose(traj.joints_at(0), home.as_array(), atol=1e-9)  # no jump at the start
+    assert np.allclose(traj.tcp_at(traj.duration_s), CASE2.goal_cm, atol=1e-9)
+    assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 1.0
+    assert plan.min_clearance_cm >= 1.0
+    slow = plan_motion(home, (CASE2.goal_cm, None), CASE2.obstacles, ARM, speed_scale=0.5)
+    assert slow.duration_s > 1.9 * plan.duration_s
+
+
+def test_plan_motion_to_joint_goal_ends_at_that_pose() -> None:
+    goal = JointPosition(base=20.0, shoulder=40.0, elbow=-40.0, wrist_pitch=-90.0)
+    plan = plan_motion(ARM.home(), goal, (), ARM)
+    assert np.allclose(plan.trajectory.joints_at(plan.duration_s), goal.as_array(), atol=1e-6)
+
+
+def test_unreachable_goal_is_named() -> None:
+    with pytest.raises(PlanError) as info:
+        plan_motion(ARM.home(), ([200.0, 0.0, 20.0], None), (), ARM)
+    assert info.value.code == "unreachable"
+    assert "goal" in info.value.message and "reach" in info.value.message
+
+
+def test_goal_needing_a_broken_joint_limit_is_named() -> None:
+    # reachable pointing down only with the wrist bent past its relative limit
+    with pytest.raises(PlanError) as info:
+        plan_motion(ARM.home(), (CASE1.goal_cm, -90.0), (), ARM)
+    assert info.value.code == "joint_limit"
+    assert "wrist_pitch" in info.value.message
+
+
+def test_goal_inside_an_obstacle_is_a_collision() -> None:
+    sphere = Sphere(np.array(CASE2.goal_cm) + [0.0, 0.0, 0.5], 2.0)
+    with pytest.raises(PlanError) as info:
+        plan_motion(ARM.home(), (CASE2.goal_cm, None), (sphere,), ARM)
+    assert info.value.code == "collision"
+    assert "obstacle 1" in info.value.message
+
+
+def test_start_pose_outside_the_limits_is_refused() -> None:
+    bad = JointPosition(base=0.0, shoulder=130.0, elbow=0.0, wrist_pitch=0.0)
+    with pytest.raises(PlanError) as info:
+        plan_motion(bad, (CASE2.goal_cm, None), (), ARM)
+    assert info.value.code == "joint_limit" and "shoulder" in info.value.message
+
+
+def test_unknown_preset_is_refused() -> None:
+    with pytest.raises(PlanError, match="unknown preset"):
+        plan_path(CASE1, ARM, "fastest")
