@@ -100,7 +100,7 @@ def test_straight_line_length_is_the_distance() -> None:
 @given(ctrl_points(2, 8))
 def test_arc_length_against_high_precision_quadrature(p: np.ndarray) -> None:
     d = bezier.derivative(p)
-    ref, err = quad(
+    ref, _ = quad(
         lambda t: float(np.linalg.norm(bezier.evaluate(d, [t])[0])),
         0,
         1,

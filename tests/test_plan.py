@@ -194,7 +194,7 @@ def test_goal_needing_a_broken_joint_limit_is_named() -> None:
 
 
 def test_goal_inside_an_obstacle_is_a_collision() -> None:
-    sphere = Sphere(np.array(CASE2.goal_cm) + [0.0, 0.0, 0.5], 2.0)
+    sphere = Sphere(CASE2.goal_cm + np.array([0.0, 0.0, 0.5]), 2.0)
     with pytest.raises(PlanError) as info:
         plan_motion(ARM.home(), (CASE2.goal_cm, None), (sphere,), ARM)
     assert info.value.code == "collision"
