@@ -116,6 +116,7 @@ class Executor:
         self.position: JointPosition | None = None
         self.setpoint: JointPosition | None = None
         self._sync_wanted = False
+        self._after_sync: list[str] = []
         self._connected = False
         self._missed = 0
         self._awaiting_pos = 0
@@ -290,11 +291,11 @@ class Executor:
             self._emit("connected")
         elif what == "home":
             self._sync_wanted = True
-            self._emit("homed")
+            self._after_sync.append("homed")
         elif what == "reset":
             self._estop.clear()
             self._sync_wanted = True
-            self._emit("reset_done")
+            self._after_sync.append("reset_done")
 
     def _on_position(self, counts: tuple[int, ...], now: float) -> None:
         self.counts = tuple(counts)
@@ -302,6 +303,9 @@ class Executor:
         if self._sync_wanted:
             self._sync_wanted = False
             self.setpoint = self.position  # re-sync: never a jump to a stale setpoint
+            for kind in self._after_sync:  # homed / reset_done count only once re-synced
+                self._emit(kind)
+            self._after_sync.clear()
             self._emit("synced", counts=list(counts))
         m = self._motion
         if m is not None:

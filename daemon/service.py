@@ -424,7 +424,6 @@ class Daemon:
             return self._refused(
                 "cmd/reset", Reply.refuse("link_down", "the controller did not answer SET ESTOP 0")
             )
-        await self._wait_for("synced", self.cfg.serial.reply_timeout_s)
         return Reply(ok=True)
 
     async def on_gripper(self, payload: bytes | None, requester: str | None) -> Reply:
