@@ -214,6 +214,7 @@ def test_link_drop_is_link_down_and_driver_recovers(
 def test_link_drop_fails_pending_request(session: tuple[FakeRobotServer, Driver]) -> None:
     server, drv = session
     server.inject("silence:2s")
+    time.sleep(0.05)  # injected faults take effect on the server's next loop turn
     req = drv.stream(None, 50, timeout=1.5)
     server.inject("drop:0.3s")
     t0 = time.monotonic()
