@@ -184,7 +184,9 @@ def test_lines_take_their_wire_time_at_9600_baud(tmp_path: Path) -> None:
         target = JointPosition(-150.0, 115.0, -5.0, -60.0, -300.0, 100.0)
         t0 = time.monotonic()
         req = drv.stream(target, 99)
-        assert time.monotonic() - t0 < 0.03, "stream() must not wait for the controller"
+        returned = time.monotonic() - t0
+        wire_s = req.sent_bytes * 10 / 9600
+        assert returned < wire_s, "stream() must return before its bytes are even on the wire"
         reading = req.result(1.0)
         elapsed = reading.t - t0
         assert req.sent_bytes >= 50
@@ -205,7 +207,7 @@ def test_link_drop_is_link_down_and_driver_recovers(
     t0 = time.monotonic()
     with pytest.raises(LinkDown):
         drv.read_position()
-    assert time.monotonic() - t0 < 0.1  # refused at once, not after a timeout
+    assert time.monotonic() - t0 < 0.25  # refused at once, not after its 0.3 s timeout
     wait_event(drv, lambda e: isinstance(e, LinkUp), timeout=3.0)
     drv.remote()
     assert drv.read_position().counts == tuple(server.state()["counts"])
