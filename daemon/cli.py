@@ -1,8 +1,9 @@
 """`labvolt` command line: one console script, one small module per subcommand.
 
 Each module in `daemon.commands` exposes `HELP`, `add_arguments(parser)` and
-`run(args) -> int`; modules are imported only when their subcommand runs, so
-`labvolt plan` never pays for Zenoh or Textual imports.
+`run(args) -> int`. The modules themselves are light: they import their heavy
+dependencies (Zenoh, serial, matplotlib) inside `run`, so `labvolt plan` never
+pays for a Zenoh session and `--help` is instant.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ COMMANDS: dict[str, str] = {
     "state": "client",
     "move": "client",
 }
-
 
 
 def build_parser() -> argparse.ArgumentParser:
