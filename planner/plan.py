@@ -177,17 +177,20 @@ class _Problem:
         arm_clr = self.arm_clearance(q) if self.whole_arm else np.full(flat.shape[0], np.inf)
         return reach.reshape(shape), slack.reshape(shape), arm_clr.reshape(shape)
 
-    def arm_clearance(self, q: FloatArray) -> FloatArray:
-        """Smallest clearance of the three link capsules to spheres and table, per pose."""
+    def arm_clearances(self, q: FloatArray) -> FloatArray:
+        """(N, K+1): smallest clearance of the three link capsules to each sphere and (last
+        column) to the table, per pose."""
         lp = self.arm.link_points(q)  # (N, 4, 3)
         a, b = lp[:, :-1], lp[:, 1:]
         lr = self.link_radii()
         table = clearance.capsule_plane_clearance(a, b, lr, self.table_z).min(axis=1)
-        if self.centers.shape[0] == 0:
-            out: FloatArray = table
-            return out
         spheres = clearance.capsule_sphere_clearance(a, b, lr, self.centers, self.radii)
-        out = np.minimum(spheres.min(axis=(1, 2)), table)
+        out: FloatArray = np.concatenate([spheres.min(axis=1), table[:, None]], axis=1)
+        return out
+
+    def arm_clearance(self, q: FloatArray) -> FloatArray:
+        """Smallest clearance of the whole arm to anything, per pose."""
+        out: FloatArray = self.arm_clearances(q).min(axis=1)
         return out
 
 
@@ -407,11 +410,15 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
     basis = bezier.bernstein(n, t)
 
     def sampled(x: FloatArray) -> FloatArray:
+        # One constraint per quantity (the worst sample), not one per sample: SLSQP's QP
+        # grows with the constraint count and the worst sample is what matters.
         pts = basis @ full(x)
-        reach, slack, arm_clr = prob.sampled(pts, t)
-        parts = [reach - SAFETY_CM, slack - LIMIT_BUFFER_DEG]
+        pitch = prob.pitches(t)
+        reach = prob.reach_slack(pts, pitch)
+        q, _ = prob.arm.ik_array(pts, pitch, prob.elbow_up)
+        parts = [[reach.min() - SAFETY_CM], [prob.limit_slack(q).min() - LIMIT_BUFFER_DEG]]
         if prob.whole_arm:
-            parts.append(arm_clr - prob.margin - ARM_BUFFER_CM)
+            parts.append(prob.arm_clearances(q).min(axis=0) - prob.margin - ARM_BUFFER_CM)
         out: FloatArray = np.concatenate(parts)
         return out
 
