@@ -50,6 +50,7 @@ FINAL_SAMPLES = 401  # samples of the timing grid and of the final whole-arm che
 PENALTY = 1e3  # cost per cm (or degree) of constraint violation in the swarm's cost
 SAFETY_CM = 1e-6  # constraints aim this far inside, so the verified clearance is >= margin
 LIMIT_BUFFER_DEG = 0.01  # sampled joint-limit constraints aim this far inside
+SOFTMIN_PER_CM = 30.0
 ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (samples ~1 cm apart)
 
 
@@ -344,6 +345,13 @@ def _optimise_paper(
     return out
 
 
+def _softmin(values: FloatArray, beta: float) -> FloatArray:
+    """Smooth lower bound of the column minima: min - log(N)/beta <= softmin <= min."""
+    m = values.min(axis=0)
+    out: FloatArray = m - np.log(np.exp(-beta * (values - m)).sum(axis=0)) / beta
+    return out
+
+
 def _slsqp(
     objective: Any, x0: FloatArray, constraints: list[dict[str, Any]], maxiter: int
 ) -> FloatArray:
@@ -418,7 +426,9 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         q, _ = prob.arm.ik_array(pts, pitch, prob.elbow_up)
         parts = [[reach.min() - SAFETY_CM], [prob.limit_slack(q).min() - LIMIT_BUFFER_DEG]]
         if prob.whole_arm:
-            parts.append(prob.arm_clearances(q).min(axis=0) - prob.margin - ARM_BUFFER_CM)
+            parts.append(
+                _softmin(prob.arm_clearances(q), SOFTMIN_PER_CM) - prob.margin - ARM_BUFFER_CM
+            )
         out: FloatArray = np.concatenate(parts)
         return out
 
