@@ -424,7 +424,9 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         pitch = prob.pitches(t)
         reach = prob.reach_slack(pts, pitch)
         q, _ = prob.arm.ik_array(pts, pitch, prob.elbow_up)
-        parts = [[reach.min() - SAFETY_CM], [prob.limit_slack(q).min() - LIMIT_BUFFER_DEG]]
+        parts: list[FloatArray] = [
+            np.array([reach.min() - SAFETY_CM, prob.limit_slack(q).min() - LIMIT_BUFFER_DEG])
+        ]
         if prob.whole_arm:
             parts.append(
                 _softmin(prob.arm_clearances(q), SOFTMIN_PER_CM) - prob.margin - ARM_BUFFER_CM
