@@ -20,6 +20,7 @@ if __package__ in (None, ""):
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import argparse
+import os
 import statistics
 import time
 from collections.abc import Sequence
@@ -176,15 +177,19 @@ def _peer_rows(scene: Scene, margin: float, runs: int) -> list[Row]:
 
 
 def _lower_bound_text(lb: ShortestPath, seconds: float) -> str:
+    head = (
+        f"Lower bound (point robot, shortest collision-free path): **{lb.length_cm:.6f} cm** "
+        f"({lb.source}; accuracy ±{lb.accuracy_cm:.1e} cm). Straight line {lb.straight_cm:.6f} cm."
+    )
+    if lb.starts == 0:
+        return head + " The straight line clears every sphere: nothing to optimise."
     poly = ", ".join(f"{n} segments {v:.6f}" for n, v in lb.polyline_cm.items())
     touched = ", ".join(str(j + 1) for j in lb.touched) or "none"
     return (
-        f"Lower bound (point robot, shortest collision-free path): **{lb.length_cm:.6f} cm** "
-        f"({lb.source}; accuracy ±{lb.accuracy_cm:.1e} cm). Straight line {lb.straight_cm:.6f} "
-        f"cm. Polyline (SLSQP, every segment clears every sphere): {poly}; extrapolated "
-        f"{lb.extrapolated_cm:.6f}. Spheres wrapped: {touched}. Local minima from "
-        f"{lb.starts} starts: {', '.join(f'{v:.6f}' for v in lb.local_minima_cm)}. "
-        f"Solved in {seconds:.1f} s."
+        f"{head} Polyline (SLSQP, every segment clears every sphere): {poly}; extrapolated "
+        f"{lb.extrapolated_cm:.6f}. Obstacles wrapped (numbered as in the scene file): "
+        f"{touched}. Local minima from {lb.starts} starts: "
+        f"{', '.join(f'{v:.6f}' for v in lb.local_minima_cm)}. Solved in {seconds:.1f} s."
     )
 
 
@@ -389,7 +394,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for margin in cfg.margins:
             print("\n".join(bench_case(name, scene, arm, cfg, margin)), flush=True)
     print("\n".join(bench_whole_arm(CASES, arm, cfg)), flush=True)
-    print(f"Total benchmark time {time.perf_counter() - t0:.0f} s.")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(
+        f"Total benchmark time {time.perf_counter() - t0:.0f} s; load average {load} "
+        f"on {os.cpu_count()} CPUs (times are wall clock on a shared machine)."
+    )
     return 0
 
 
