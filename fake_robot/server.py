@@ -524,6 +524,7 @@ class FakeRobotServer:
         self._collisions_logged = len(coll)
         if now >= self._next_sample:
             self._log(now, counts=list(self.controller.counts))
+            self._record.flush()  # once per counts tick: live readers see the record
             self._next_sample += RECORD_PERIOD_S
             if self._next_sample <= now:  # fell behind (a stalled machine): skip, don't burst
                 self._next_sample = now + RECORD_PERIOD_S
