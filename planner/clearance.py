@@ -42,6 +42,43 @@ def _powers(t: FloatArray, degree: int) -> FloatArray:
     return out
 
 
+def _nearest(q: FloatArray, newton_steps: int) -> tuple[FloatArray, FloatArray]:
+    """Nearest approach to the origin of a batch of curves in monomial form q (B, n+1, 3)."""
+    b_count, n = q.shape[0], q.shape[1] - 1
+    prod = np.einsum("bid,bjd->bij", q, q).reshape(b_count, -1)
+    f = prod @ _product_scatter(n).T  # (B, 2n+1), f(t) = |P(t) - c|^2 = sum f_m t^m
+    df = f[:, 1:] * np.arange(1, 2 * n + 1)  # degree 2n-1
+    ddf = df[:, 1:] * np.arange(1, 2 * n)
+    m = 2 * n - 1
+    roots: FloatArray = np.zeros((b_count, 0))
+    if m >= 1:
+        lead = df[:, -1]
+        scale = np.maximum(np.max(np.abs(df), axis=-1), 1e-300)
+        # A vanishing leading coefficient (the curve is really of lower degree) would divide
+        # by zero; nudging it adds only a huge spurious root, far outside [0, 1].
+        lead = np.where(np.abs(lead) < 1e-13 * scale, 1e-13 * scale, lead)
+        comp = np.zeros((b_count, m, m))
+        comp[:, 0, :] = -df[:, m - 1 :: -1][:, :m] / lead[:, None]
+        idx = np.arange(m - 1)
+        comp[:, idx + 1, idx] = 1.0
+        roots = np.clip(np.linalg.eigvals(comp).real, 0.0, 1.0)
+        for _ in range(newton_steps):
+            tp = _powers(roots, m)
+            g = np.einsum("bmj,bj->bm", tp, df)
+            h = np.einsum("bmj,bj->bm", tp[..., :-1], ddf)
+            step = np.where(np.abs(h) > 1e-300, g / np.where(h == 0, 1.0, h), 0.0)
+            roots = np.clip(roots - step, 0.0, 1.0)
+    ends = np.broadcast_to(np.array([0.0, 1.0]), (b_count, 2))
+    cand = np.concatenate([ends, roots], axis=-1)
+    # Distances from the curve points themselves (not from f's coefficients) for accuracy.
+    pts = np.einsum("bmj,bjd->bmd", _powers(cand, n), q)
+    dist = np.linalg.norm(pts, axis=-1)
+    best = np.argmin(dist, axis=-1)[:, None]
+    dmin: FloatArray = np.take_along_axis(dist, best, axis=-1)[:, 0]
+    tmin: FloatArray = np.take_along_axis(cand, best, axis=-1)[:, 0]
+    return dmin, tmin
+
+
 def curve_center_distances(
     ctrl: ArrayLike, centers: ArrayLike, newton_steps: int = 2
 ) -> tuple[FloatArray, FloatArray]:
@@ -55,51 +92,16 @@ def curve_center_distances(
     if single:
         p = p[None]
     c = np.asarray(centers, dtype=float).reshape(-1, 3)
-    n = p.shape[1] - 1
     s_count, k_count = p.shape[0], c.shape[0]
     if k_count == 0:
         empty = np.zeros((s_count, 0))
         return (empty[0], empty[0]) if single else (empty, empty)
     a = to_power(p)  # (S, n+1, 3)
-    q = np.broadcast_to(a[:, None], (s_count, k_count, n + 1, 3)).copy()
+    q = np.broadcast_to(a[:, None], (s_count, k_count, *a.shape[1:])).copy()
     q[:, :, 0, :] -= c[None, :, :]
-    prod = np.einsum("skid,skjd->skij", q, q).reshape(s_count, k_count, -1)
-    f = prod @ _product_scatter(n).T  # (S, K, 2n+1), f(t) = sum f_m t^m
-    df = f[..., 1:] * np.arange(1, 2 * n + 1)  # degree 2n-1
-    ddf = df[..., 1:] * np.arange(1, 2 * n)
-    m = 2 * n - 1
-    lead = df[..., -1]
-    scale = np.max(np.abs(df), axis=-1)
-    tiny = np.abs(lead) < 1e-13 * np.maximum(scale, 1e-300)
-    # A vanishing leading coefficient (the curve is really of lower degree) would divide by
-    # zero; nudging it adds only a huge spurious root, far outside [0, 1].
-    lead = np.where(tiny, 1e-13 * np.maximum(scale, 1e-300), lead)
-    roots: FloatArray
-    if m >= 1:
-        comp = np.zeros((s_count, k_count, m, m))
-        comp[..., 0, :] = -df[..., m - 1 :: -1][..., :m] / lead[..., None]
-        if m > 1:
-            idx = np.arange(m - 1)
-            comp[..., idx + 1, idx] = 1.0
-        eig = np.linalg.eigvals(comp)
-        roots = np.clip(eig.real, 0.0, 1.0)
-    else:
-        roots = np.zeros((s_count, k_count, 0))
-    for _ in range(newton_steps):
-        tp = _powers(roots, m)
-        g = np.einsum("skmj,skj->skm", tp, df)
-        h = np.einsum("skmj,skj->skm", tp[..., :-1], ddf)
-        step = np.where(np.abs(h) > 1e-300, g / np.where(h == 0, 1.0, h), 0.0)
-        roots = np.clip(roots - step, 0.0, 1.0)
-    ends = np.broadcast_to(np.array([0.0, 1.0]), (s_count, k_count, 2))
-    cand = np.concatenate([ends, roots], axis=-1)
-    # Distances from the curve points themselves (not from f's coefficients) for accuracy.
-    pts = np.einsum("skmj,skjd->skmd", _powers(cand, n), q)
-    dist = np.linalg.norm(pts, axis=-1)
-    best = np.argmin(dist, axis=-1)
-    dmin = np.take_along_axis(dist, best[..., None], axis=-1)[..., 0]
-    tmin = np.take_along_axis(cand, best[..., None], axis=-1)[..., 0]
-    return (dmin[0], tmin[0]) if single else (dmin, tmin)
+    d, t = _nearest(q.reshape(s_count * k_count, *a.shape[1:]), newton_steps)
+    d, t = d.reshape(s_count, k_count), t.reshape(s_count, k_count)
+    return (d[0], t[0]) if single else (d, t)
 
 
 def curve_sphere_clearance(
