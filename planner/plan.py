@@ -587,6 +587,21 @@ def plan_path(
     return _finish(prob, ctrl, preset, seed_v, t0, limits, init_report)
 
 
+def curve_arm_clearance(
+    scene: Scene, arm: ArmModel, control_points_cm: ArrayLike, margin_cm: float = 0.0
+) -> float:
+    """Whole-arm clearance (cm) of any curve of the scene, judged exactly as a plan's own
+    (same pitch law, elbow branch, capsules and refinement): to ask whether a tool-point-only
+    curve, such as the paper's, would be safe for the real arm."""
+    prob = _build(
+        arm, scene.start_cm, scene.goal_cm, scene.obstacles, scene.table_z_cm, margin_cm,
+        scene.start_pitch_deg, scene.goal_pitch_deg, True, True,
+    )  # fmt: skip
+    value = _evaluate(prob, np.asarray(control_points_cm, dtype=float)).arm_clearance
+    assert value is not None
+    return value
+
+
 def plan_motion(
     start: JointPosition,
     goal: JointPosition | tuple[ArrayLike, float | None],

@@ -15,7 +15,7 @@ import pytest
 
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from planner import bezier, clearance
-from planner.plan import PlanError, plan_motion, plan_path
+from planner.plan import PlanError, curve_arm_clearance, plan_motion, plan_path
 from planner.scene import Scene, Sphere, load_scene
 
 ARM = ArmModel()
@@ -104,6 +104,8 @@ def test_whole_arm_plan_is_collision_free_for_every_link(scene: Scene) -> None:
     # the tool-point optimum is not safe for the real arm (the gripper sweeps an obstacle)
     tool_only_arm = _dense_arm_clearance(scene, tool_only)
     assert tool_only_arm < 0.0
+    judged = curve_arm_clearance(scene, ARM, tool_only.control_points_cm)
+    assert judged <= tool_only_arm + 1e-9
     assert plan.length_cm > tool_only.length_cm  # what safety costs
 
 
