@@ -26,6 +26,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
 
@@ -175,6 +176,23 @@ class DaemonConfig(BaseSettings):
     @property
     def period_s(self) -> float:
         return 1.0 / self.control.rate_hz
+
+    def driver_settings(self) -> DriverSettings:
+        """The driver's session settings, from the one place each value is configured."""
+        ctl, ser, con = self.controller, self.serial, self.control
+        return DriverSettings(
+            timeouts=ReplyTimeouts(
+                ack_s=ser.reply_timeout_s,
+                position_s=ser.reply_timeout_s,
+                hardhome_s=ser.hardhome_timeout_s,
+            ),
+            run_replaces_target=ctl.run_replaces_target,
+            max_joint_speed_deg_s=ctl.max_joint_speed_deg_s,
+            max_gripper_speed_mm_s=ctl.max_gripper_speed_mm_s,
+            following_error_deg=con.following_error_deg,
+            following_error_mm=con.following_error_mm,
+            run_reserved=ctl.run_fixed_fields,
+        )
 
 
 _TOML_FILE: contextvars.ContextVar[Path | None] = contextvars.ContextVar("toml", default=None)

@@ -183,7 +183,7 @@ class Daemon:
             self._event("estop", **d)
         elif kind == "fault":
             self._mode(sup.on_fault(d["kind"], d["message"]))
-            self._journal("fault", **d)
+            self._journal("fault", fault=d["kind"], message=d["message"])
             self._event("fault", **d)
         elif kind == "reset_done":
             self._mode(sup.on_reset())
@@ -218,8 +218,8 @@ class Daemon:
             mode=self.sup.mode,
             joints_deg=_joints(pos),
             gripper_mm=pos.gripper_mm if pos else None,
-            counts=tuple(snap.counts) if snap.counts else None,  # type: ignore[arg-type]
-            tcp_cm=tuple(float(v) for v in self.cfg.arm.fk(pos)) if pos else None,  # type: ignore[arg-type]
+            counts=tuple(snap.counts) if snap.counts else None,
+            tcp_cm=tuple(float(v) for v in self.cfg.arm.fk(pos)) if pos else None,
             setpoint_deg=_joints(snap.setpoint),
             motion=MotionInfo(id=snap.motion_id, progress=snap.progress or 0.0)
             if snap.motion_id
@@ -236,19 +236,19 @@ class Daemon:
         )
         api.publish_state(state)
 
-    def _event(self, kind: str, **details: Any) -> None:
+    def _event(self, kind: str, /, **details: Any) -> None:
         self._event_seq += 1
-        ev = Event(seq=self._event_seq, stamp=time.time(), kind=kind, details=details)  # type: ignore[arg-type]
+        ev = Event(seq=self._event_seq, stamp=time.time(), kind=kind, details=details)
         if self.api is not None:
             self.api.publish_event(ev)
-        log.info("event", kind=kind, **details)
+        log.info("event", event_kind=kind, **details)
 
     def _mode(self, t: Transition | None) -> None:
         if t is not None:
             self._journal("mode", old=t.old, new=t.new, reason=t.reason)
             log.info("mode", old=t.old, new=t.new, reason=t.reason)
 
-    def _journal(self, kind: str, **fields: Any) -> None:
+    def _journal(self, kind: str, /, **fields: Any) -> None:
         self._jpool.submit(self._journal_write, kind, fields)
 
     def _journal_write(self, kind: str, fields: dict[str, Any]) -> None:

@@ -1,12 +1,12 @@
-"""Pure pieces of the streaming loop: setpoints along a timed plan, RUN speed, following
-error, and the loop's own statistics. No clock, thread or port: times are passed in.
+"""Pure pieces of the streaming loop: setpoints along a timed plan, RUN speed and the loop's
+own statistics. No clock, thread or port: times are passed in. (The following-error check
+belongs to the driver, which knows which setpoint each reading answers.)
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -69,35 +69,6 @@ def choose_speed(
     )
     pct = math.ceil(99.0 * need / within_s - 1e-9) if within_s > 0 else ctl.max_speed_pct
     return int(min(max(pct, ctl.min_speed_pct), ctl.max_speed_pct))
-
-
-def following_error(
-    measured: JointPosition,
-    recent: Sequence[JointPosition],
-    tol_deg: float,
-    tol_mm: float,
-) -> str | None:
-    """Name the joint that is outside every recent setpoint's band, with its numbers.
-
-    The position read in a tick reflects a moment between the last few setpoints (the
-    link delays both the RUN and the reply), so a joint is in error only when it lies
-    outside [min, max] of those setpoints widened by the tolerance.
-    """
-    if not recent:
-        return None
-    for name in (*JOINT_FIELDS, "gripper_mm"):
-        tol = tol_mm if name == "gripper_mm" else tol_deg
-        values = [getattr(sp, name) for sp in recent]
-        low, high = min(values) - tol, max(values) + tol
-        v = getattr(measured, name)
-        if not low <= v <= high:
-            unit = "mm" if name == "gripper_mm" else "deg"
-            ref = min(values, key=lambda x: abs(x - v))
-            return (
-                f"{name} is at {v:.2f} {unit} but was commanded {ref:.2f} {unit} "
-                f"(following error {abs(v - ref):.2f} > {tol:g} {unit})"
-            )
-    return None
 
 
 @dataclass(frozen=True)

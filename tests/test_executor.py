@@ -10,7 +10,6 @@ from daemon.streaming import (
     LoopStats,
     MotionStream,
     choose_speed,
-    following_error,
     next_deadline,
 )
 from drivers.labvolt5250.model import JointPosition
@@ -50,17 +49,6 @@ def test_motion_stream_ends_exactly_at_the_goal() -> None:
     assert mid.wrist_roll == pytest.approx(10) and mid.gripper_mm == pytest.approx(5)
     assert m.setpoint_at(5.0) == b
     assert m.progress(0.5) == pytest.approx(0.25) and m.progress(9) == 1.0
-
-
-def test_following_error_names_the_joint() -> None:
-    recent = [JointPosition(0, 90, 0, -90), JointPosition(0, 92, 0, -90)]
-    assert following_error(JointPosition(0, 91, 0, -90), recent, 4.0, 5.0) is None
-    assert following_error(JointPosition(0, 95.5, 0, -90), recent, 4.0, 5.0) is None
-    msg = following_error(JointPosition(0, 97, 0, -90), recent, 4.0, 5.0)
-    assert msg is not None and msg.startswith("shoulder is at 97.00") and "4 deg" in msg
-    msg = following_error(JointPosition(0, 91, 0, -90, gripper_mm=6), recent, 4.0, 5.0)
-    assert msg is not None and "gripper_mm" in msg
-    assert following_error(JointPosition(0, 0, 0, 0), [], 4.0, 5.0) is None
 
 
 def test_deadlines_do_not_drift_and_overruns_skip() -> None:

@@ -45,6 +45,7 @@ from drivers.labvolt5250.link import (
 )
 from drivers.labvolt5250.model import AXES, ArmModel, JointLimitViolation, JointPosition
 from drivers.labvolt5250.protocol import (
+    RUN_RESERVED_DEFAULT,
     SPEED_MAX,
     SPEED_MIN,
     ClearEstop,
@@ -231,6 +232,8 @@ class DriverSettings(BaseModel):
     # gripper_open() drives here with RUN (MOVE +1 has no switch: the worm drive can jam)
     gripper_open_mm: float | None = None  # None: the arm's gripper limit
     gripper_speed: int = Field(50, ge=SPEED_MIN, le=SPEED_MAX)
+    # assumed (LABVOLT5250.md): RUN's fields 2, 9 and 10 have unknown meaning; sent as these
+    run_reserved: tuple[int, int, int] = RUN_RESERVED_DEFAULT
     event_queue_size: int = Field(1024, ge=1)
 
 
@@ -543,7 +546,7 @@ class Driver:
         if setpoint is not None:
             counts = self.check_setpoint(setpoint)
             self._refuse_motion()
-            commands.append(Run(self._speed(speed), counts))
+            commands.append(Run(self._speed(speed), counts, self.settings.run_reserved))
         req: Request[PositionReading] = self._request(
             [*commands, GetPos()],
             "RUN + GET POS" if commands else "GET POS",
@@ -602,7 +605,7 @@ class Driver:
         wait: bool,
         timeout: float | None,
     ) -> None:
-        cmd = Run(self._speed(speed), counts)
+        cmd = Run(self._speed(speed), counts, self.settings.run_reserved)
         self._refuse_motion()
         self._prev_setpoint = None
         if not wait:
