@@ -11,7 +11,10 @@ Two presets optimise the inner control points of one Bézier curve (first = star
   each sphere as a constraint (its gradient by the envelope theorem at the nearest point).
   With the whole arm, the tool point must clear every sphere by margin + gripper radius (a
   necessary condition, exact); if the sampled whole-arm check or the joint path then fails, a
-  second SLSQP adds those sampled constraints (finite-difference Jacobian).
+  second SLSQP adds those sampled constraints (finite-difference Jacobian; the worst sample
+  of each sphere, the table, the limits and the reach, as a smooth lower bound). If the result
+  still cannot be executed, a short converging swarm seeded with it looks for another way
+  round and SLSQP polishes the swarm's best.
 
 Whole arm: the tool pitch is interpolated linearly in t from the start pitch to the goal pitch
 (given, or chosen near "pointing down" with 5 deg of slack to every limit), IK is solved on the
@@ -41,6 +44,8 @@ FloatArray = NDArray[np.float64]
 PresetName = Literal["paper", "default"]
 PRESETS: tuple[str, ...] = ("paper", "default")
 DEFAULT_LIMITS = TimingLimits()
+# The default preset's fallback search when its local optimum fails: a converging swarm.
+FALLBACK_SWARM = pso.PSOSettings(swarm=60, iterations=80, w=0.72, vmax_start=0.2, vmax_end=2e-3)
 
 DEFAULT_DEGREE = 4
 PREFERRED_PITCH_DEG = -90.0  # tool pointing down, as in most of the paper's poses
@@ -470,6 +475,34 @@ def _build(
     return _Problem(arm, start, goal, centers, radii, table_z, margin, p0, p1, elbow_up, whole_arm)
 
 
+def _defect(prob: _Problem, ev: _Evaluation) -> PlanError | None:
+    """Why this curve cannot be executed (the first reason), or None if it can."""
+    if not ev.reach_ok:
+        return PlanError("unreachable", "no curve found that stays inside the arm's reach")
+    if ev.max_excess > 0:
+        worst = ev.joints[int(np.argmax(prob.arm.limit_excess_deg(ev.joints)))]
+        try:
+            prob.arm.check_limits(JointPosition.from_array(worst))
+        except JointLimitViolation as err:
+            return PlanError("joint_limit", f"every path found breaks a joint limit: {err}")
+        return PlanError("joint_limit", "every path found breaks a joint limit")
+    if ev.clearance is not None and ev.clearance < prob.margin - 1e-9:
+        k = int(np.argmin(ev.clearances))
+        return PlanError(
+            "collision",
+            f"no path keeps {prob.margin:g} cm from obstacle {k + 1} "
+            f"(centre {np.round(prob.centers[k], 3).tolist()}): best clearance "
+            f"{ev.clearances[k]:.4f} cm",
+        )
+    if ev.arm_clearance is not None and ev.arm_clearance < prob.margin - 1e-9:
+        return PlanError(
+            "collision",
+            f"no path keeps the whole arm {prob.margin:g} cm from the obstacles and the table "
+            f"(best arm clearance {ev.arm_clearance:.3f} cm)",
+        )
+    return None
+
+
 def _finish(
     prob: _Problem,
     ctrl: FloatArray,
@@ -480,27 +513,9 @@ def _finish(
     initial: CurveReport | None,
 ) -> Plan:
     ev = _evaluate(prob, ctrl)
-    if not ev.reach_ok:
-        raise PlanError("unreachable", "no curve found that stays inside the arm's reach")
-    if ev.max_excess > 0:
-        raise PlanError(
-            "joint_limit",
-            f"the best path breaks a joint limit by {ev.max_excess:.2f} deg along the way",
-        )
-    if ev.clearance is not None and ev.clearance < prob.margin - 1e-9:
-        k = int(np.argmin(ev.clearances))
-        raise PlanError(
-            "collision",
-            f"no path keeps {prob.margin:g} cm from obstacle {k + 1} "
-            f"(centre {np.round(prob.centers[k], 3).tolist()}): best clearance "
-            f"{ev.clearances[k]:.4f} cm",
-        )
-    if ev.arm_clearance is not None and ev.arm_clearance < prob.margin - 1e-9:
-        raise PlanError(
-            "collision",
-            f"no path keeps the whole arm {prob.margin:g} cm from the obstacles and the table "
-            f"(best arm clearance {ev.arm_clearance:.3f} cm)",
-        )
+    defect = _defect(prob, ev)
+    if defect is not None:
+        raise defect
     traj = time_parametrize(ev.t, ev.joints, ev.tcp, limits)
     return Plan(
         preset=preset,
@@ -540,7 +555,16 @@ def _optimise(
         )
         return _optimise_paper(prob, initial, seed, settings)
     if preset == "default":
-        return _optimise_default(prob, degree or DEFAULT_DEGREE)
+        n = degree or DEFAULT_DEGREE
+        ctrl = _optimise_default(prob, n)
+        if _defect(prob, _evaluate(prob, ctrl)) is None:
+            return ctrl
+        # The local optimum from the straight line is not executable: a short swarm looks
+        # for another way round, seeded with that optimum, and SLSQP polishes its best.
+        found = _optimise_paper(prob, ctrl, seed, FALLBACK_SWARM)
+        polished = _optimise_default(prob, n, x0=found[1:-1].ravel())
+        valid = [c for c in (polished, found) if _defect(prob, _evaluate(prob, c)) is None]
+        return min(valid, key=bezier.arc_length) if valid else ctrl
     raise PlanError("no_path", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
 
 

@@ -213,3 +213,39 @@ def test_start_pose_outside_the_limits_is_refused() -> None:
 def test_unknown_preset_is_refused() -> None:
     with pytest.raises(PlanError, match="unknown preset"):
         plan_path(CASE1, ARM, "fastest")
+
+
+def test_default_falls_back_to_a_swarm_when_its_local_optimum_fails(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import planner.plan as planning
+
+    real = planning._optimise_default
+    calls: list[int] = []
+
+    def first_one_fails(prob, n, x0=None):  # type: ignore[no-untyped-def]
+        calls.append(n)
+        if len(calls) == 1:  # pretend SLSQP got stuck on the straight line through sphere 1
+            return np.linspace(prob.start, prob.goal, n + 1)
+        return real(prob, n, x0)
+
+    monkeypatch.setattr(planning, "_optimise_default", first_one_fails)
+    plan = plan_path(CASE2, ARM, "default")
+    assert len(calls) == 2
+    assert plan.min_clearance_cm >= 0.0
+    assert (plan.length_cm - _shortest(CASE2, 0.0)) / _shortest(CASE2, 0.0) <= 1e-4
+
+
+def test_joint_limit_refusal_names_the_limit() -> None:
+    from dataclasses import replace
+
+    import planner.plan as planning
+
+    prob = planning._build(
+        ARM, CASE1.start_cm, CASE1.goal_cm, CASE1.obstacles, 0.0, 0.0, None, None, True, False
+    )
+    ev = planning._evaluate(prob, np.linspace(CASE1.start_cm, CASE1.goal_cm, 5))
+    assert planning._defect(prob, ev) is None
+    joints = ev.joints.copy()
+    joints[200, 0] = 170.0  # one sample with the base past its 155 deg limit
+    err = planning._defect(prob, replace(ev, joints=joints, max_excess=11.0))
+    assert err is not None and err.code == "joint_limit"
+    assert "base would be 170.00" in err.message and "155" in err.message
