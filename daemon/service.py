@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import dataclasses
 import json
 import time
 import tomllib
@@ -65,6 +66,20 @@ def load_obstacles(path: Path) -> tuple[Obstacle, ...]:
         return SceneMessage.model_validate_json(body).obstacles
     except ValueError as exc:
         raise SceneFileError(f"scene {path}: {exc}".splitlines()[0]) from None
+
+
+def goal_inside(xyz: Any, obstacles: tuple[Obstacle, ...], margin_cm: float) -> str | None:
+    """Which obstacle (with the margin) holds the goal's tool point, in words; None if none."""
+    p = np.asarray(xyz, dtype=float)
+    for i, o in enumerate(obstacles):
+        gap = float(np.linalg.norm(p - np.asarray(o.center_cm))) - o.diameter_cm / 2.0
+        if gap < margin_cm:
+            where = "inside" if gap < 0 else f"{gap:.2f} cm from (margin {margin_cm:g} cm)"
+            return (
+                f"the goal ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is {where} obstacle {i + 1} "
+                f"(centre {list(o.center_cm)}, diameter {o.diameter_cm:g} cm)"
+            )
+    return None
 
 
 def spheres(obstacles: tuple[Obstacle, ...]) -> list[Any]:
@@ -133,15 +148,17 @@ class Daemon:
             await self.close()
 
     async def close(self) -> None:
+        loop_report: dict[str, Any] | None = None
         if self.executor is not None:
             ex, self.executor = self.executor, None
             await asyncio.to_thread(ex.close)
+            loop_report = dataclasses.asdict(ex.stats.report())  # the loop's own measurement
         if self.api is not None:
             self.api.close()
             self.api = None
         if self._own_session and self._session is not None:
             await asyncio.to_thread(self._session.close)
-        self._journal("daemon_stopped")
+        self._journal("daemon_stopped", loop=loop_report)
         self._jpool.shutdown(wait=True)
         self.journal.close()
 
@@ -346,6 +363,12 @@ class Daemon:
         return Reply(ok=True, motion_id=motion_id, plan=summary)
 
     def _plan(self, start: JointPosition, goal: Any, req: MoveRequest) -> Any:
+        """Plan, or raise _Refusal with DESIGN.md's code.
+
+        `collision` is for a goal that is itself inside an obstacle's margin; when the goal
+        is fine but no collision-free curve is found, and the same goal plans without the
+        obstacles, the obstacles block every path: `no_path`.
+        """
         from planner.plan import PlanError, plan_motion
         from planner.timing import TimingLimits
 
@@ -355,23 +378,34 @@ class Daemon:
             joint_accel_deg_s2=(p.joint_accel_deg_s2,) * 4,
             tool_speed_cm_s=p.tool_speed_cm_s,
         )
+
+        def attempt(obstacles: tuple[Obstacle, ...]) -> Any:
+            try:
+                return plan_motion(
+                    start, goal, spheres(obstacles), self.cfg.arm,
+                    preset=req.options.preset or p.preset, margin_cm=p.margin_cm,
+                    limits=limits, speed_scale=req.options.speed_scale,
+                )  # fmt: skip
+            except PlanError as exc:
+                raise _Refusal(exc.code, exc.message) from None
+            except JointLimitViolation as exc:
+                raise _Refusal("joint_limit", str(exc)) from None
+            except IKError as exc:
+                raise _Refusal("unreachable", str(exc)) from None
+
+        goal_xyz = self.cfg.arm.fk(goal) if isinstance(goal, JointPosition) else goal[0]
+        inside = goal_inside(goal_xyz, self.obstacles, p.margin_cm)
+        if inside is not None:
+            raise _Refusal("collision", inside)
         try:
-            return plan_motion(
-                start,
-                goal,
-                spheres(self.obstacles),
-                self.cfg.arm,
-                preset=req.options.preset or p.preset,
-                margin_cm=p.margin_cm,
-                limits=limits,
-                speed_scale=req.options.speed_scale,
-            )
-        except PlanError as exc:
-            raise _Refusal(exc.code, exc.message) from None
-        except JointLimitViolation as exc:
-            raise _Refusal("joint_limit", str(exc)) from None
-        except IKError as exc:
-            raise _Refusal("unreachable", str(exc)) from None
+            return attempt(self.obstacles)
+        except _Refusal as blocked:
+            if blocked.code == "no_path" or not self.obstacles:
+                raise
+            attempt(())  # the goal's own problem (reach, limits) is refused as such
+            raise _Refusal(
+                "no_path", f"no collision-free path to the goal: {blocked.message}"
+            ) from None
 
     async def on_home(self, payload: bytes | None, requester: str | None) -> Reply:
         self._request("cmd/home", payload, requester)

@@ -3,16 +3,33 @@
 from __future__ import annotations
 
 import contextlib
+import json
+import socket
 import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 
 class FakeStartError(RuntimeError):
     pass
+
+
+def fake_control(path: Path, request: dict[str, Any]) -> dict[str, Any]:
+    """One request on the fake robot's control socket (`{"inject": SPEC}`, `{"state": true}`)."""
+    with socket.socket(socket.AF_UNIX) as s:
+        s.connect(str(path))
+        s.sendall(json.dumps(request).encode() + b"\n")
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    return dict(json.loads(data))
 
 
 @dataclass

@@ -9,6 +9,7 @@ import json
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -16,6 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from daemon.client import Client
+from daemon.supervise_fake import fake_control
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -59,16 +63,11 @@ class Rig:
     journal: Path
 
     def inject(self, spec: str) -> dict[str, Any]:
-        with socket.socket(socket.AF_UNIX) as s:
-            s.connect(str(self.control))
-            s.sendall(json.dumps({"inject": spec}).encode() + b"\n")
-            data = b""
-            while not data.endswith(b"\n"):
-                chunk = s.recv(4096)
-                if not chunk:
-                    break
-                data += chunk
-        return dict(json.loads(data))
+        return fake_control(self.control, {"inject": spec})
+
+    def state(self) -> dict[str, Any]:
+        """The fake robot's own state, through its control socket."""
+        return dict(fake_control(self.control, {"state": True})["state"])
 
     def records(self) -> list[dict[str, Any]]:
         out = []
@@ -104,3 +103,60 @@ def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
         if daemon is not None:
             _stop(daemon)
         _stop(fake)
+
+
+class Watch:
+    """Everything the daemon publishes, collected from a Zenoh subscriber."""
+
+    def __init__(self, client: Client) -> None:
+        self.lock = threading.Lock()
+        self.states: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        client.subscribe("state", self._state)
+        client.subscribe("events", self._event)
+
+    def _state(self, s: dict[str, Any]) -> None:
+        with self.lock:
+            self.states.append(s)
+
+    def _event(self, e: dict[str, Any]) -> None:
+        with self.lock:
+            self.events.append(e)
+
+    def mode(self) -> str | None:
+        with self.lock:
+            return self.states[-1]["mode"] if self.states else None
+
+    def wait_mode(self, mode: str, timeout: float = 30) -> dict[str, Any]:
+        wait_for(lambda: self.mode() == mode, timeout, f"mode {mode} (now {self.mode()})")
+        return self.states[-1]
+
+    def kinds(self) -> list[str]:
+        with self.lock:
+            return [e["kind"] for e in self.events]
+
+
+@pytest.fixture
+def client(rig: Rig) -> Iterator[Client]:
+    c = Client(connect=[rig.endpoint])
+    try:
+        assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+        yield c
+    finally:
+        c.close()
+
+
+def home(client: Client, watch: Watch) -> None:
+    watch.wait_mode("unhomed", 15)
+    assert client.request("cmd/home")["ok"]
+    watch.wait_mode("idle", 15)
+
+
+def runs(rig: Rig) -> list[tuple[float, list[int]]]:
+    out = []
+    for r in rig.records():
+        rx = r.get("rx", "")
+        if rx.upper().startswith("RUN"):
+            f = rx.split()
+            out.append((r["t"], [int(v) for v in f[3:9]]))
+    return out

@@ -1,0 +1,151 @@
+"""The Zenoh API, request by request: every error code of DESIGN.md produced by a real
+request over a real Zenoh session (the daemon and the fake robot as processes, 9600 baud),
+each answered, none moving the arm (the fake robot's record shows no RUN it caused); and
+the requests that do move it: home from `fault`, jog, gripper; `scene` get/set, `plan`."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from daemon.client import Client
+from drivers.labvolt5250.model import ArmModel
+from tests.conftest import Rig, Watch, home, runs, wait_for
+
+ARM = ArmModel()
+CASE1_GOAL = [54.521, 20.685, 15.028]
+XYZ = {"target": {"xyz_cm": CASE1_GOAL}}
+
+
+def refuse(rig: Rig, client: Client, key: str, body: Any) -> str:
+    """Send a request that must be refused; prove it was answered and sent no RUN."""
+    before = len(runs(rig))
+    reply = client.request(key, body)
+    assert reply["ok"] is False, reply
+    assert reply["error"]["message"], reply
+    time.sleep(0.15)  # a RUN it caused would be on the wire (and in the record) by now
+    assert len(runs(rig)) == before, f"{key} {body!r} was refused but moved the arm"
+    return str(reply["error"]["code"])
+
+
+def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> None:
+    watch = Watch(client)
+    assert refuse(rig, client, "cmd/move", XYZ) == "not_homed"
+    home(client, watch)
+    bad = [
+        "{not json",
+        '{"target": {"xyz_cm": [1, 2, NaN]}}',
+        {"target": {"xyz_cm": CASE1_GOAL}, "optoins": {}},  # a misspelt field
+        {"target": {"xyz_cm": CASE1_GOAL, "joints_deg": {"base": 0, "shoulder": 90,
+                                                          "elbow": 0, "wrist_pitch": 0}}},
+        {"target": {"xyz_cm": CASE1_GOAL}, "options": {"speed_scale": 0}},
+    ]  # fmt: skip
+    for body in bad:
+        assert refuse(rig, client, "cmd/move", body) == "invalid_request", body
+    assert refuse(rig, client, "cmd/jog", {"joint": "knee", "delta_deg": 1}) == "invalid_request"
+    assert refuse(rig, client, "cmd/gripper", {"action": "wave"}) == "invalid_request"
+    assert refuse(rig, client, "cmd/move", {"target": {"xyz_cm": [200, 0, 0]}}) == "unreachable"
+    over = {"target": {"joints_deg": {"base": 0, "shoulder": 150, "elbow": 0, "wrist_pitch": 0}}}
+    assert refuse(rig, client, "cmd/move", over) == "joint_limit"
+    assert refuse(rig, client, "cmd/plan", over) == "joint_limit"
+    inside = {"target": {"xyz_cm": [38.17, -23.75, 27.15]}}  # case 1's first sphere
+    assert refuse(rig, client, "cmd/move", inside) == "collision"
+
+    # a goal enclosed by six spheres: clear itself, but no path reaches it
+    goal = np.array([30.0, 10.0, 20.0])
+    cage = [
+        {"center_cm": list(goal + s * 6.5 * e), "diameter_cm": 10.8}
+        for e in np.eye(3)
+        for s in (1.0, -1.0)
+    ]
+    assert client.request("cmd/scene", {"obstacles": cage})["ok"]
+    assert client.request("scene")["scene"]["obstacles"][0]["diameter_cm"] == 10.8
+    reply = client.request("cmd/move", {"target": {"xyz_cm": list(goal)}})
+    assert reply["error"]["code"] == "no_path", reply
+    assert refuse(rig, client, "cmd/scene", {"obstacles": [{"center_cm": [1, 2]}]}) == (
+        "invalid_request"
+    )
+    assert client.request("cmd/scene", {"obstacles": []})["ok"]
+    assert client.request("scene")["scene"]["obstacles"] == []
+
+    # cmd/plan plans only: a plan comes back, nothing moves, the mode stays idle
+    n = len(runs(rig))
+    plan = client.request("cmd/plan", {"target": {"xyz_cm": list(goal)}})
+    assert plan["ok"] and plan["plan"]["control_points_cm"][-1] == list(goal), plan
+    assert plan["plan"]["length_cm"] > 0 and plan["plan"]["duration_s"] > 0
+    time.sleep(0.2)
+    assert len(runs(rig)) == n and watch.mode() == "idle"
+
+    # busy, then estop_active, then link_down
+    assert client.request("cmd/move", {"target": {"xyz_cm": list(goal)}})["ok"]
+    watch.wait_mode("moving", 5)
+    assert client.request("cmd/move", XYZ)["error"]["code"] == "busy"
+    assert client.request("cmd/home")["error"]["code"] == "busy"
+    assert client.request("cmd/estop")["ok"]
+    watch.wait_mode("estop", 5)
+    assert refuse(rig, client, "cmd/move", XYZ) == "estop_active"
+    assert refuse(rig, client, "cmd/jog", {"joint": "base", "delta_deg": 2}) == "estop_active"
+    assert client.request("cmd/reset")["ok"]
+    watch.wait_mode("idle", 5)
+    rig.inject("drop:3")
+    wait_for(lambda: watch.mode() == "fault", 5, "link-loss fault")
+    assert refuse(rig, client, "cmd/move", XYZ) == "link_down"
+    assert refuse(rig, client, "cmd/gripper", {"action": "open"}) == "link_down"
+    watch.wait_mode("idle", 15)  # reconnected, re-synced to the measured counts
+
+
+def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> None:
+    watch = Watch(client)
+    home(client, watch)
+    fault_seen: list[float] = []
+    client.subscribe("events", lambda e: e["kind"] == "fault" and fault_seen.append(time.time()))
+    assert client.request("cmd/move", XYZ)["ok"]
+    wait_for(lambda: len(runs(rig)) >= 3, 10, "streaming")
+    rig.inject("stuck:base:2s")
+    st = watch.wait_mode("fault", 5)
+    assert st["fault"]["code"] == "fault" and "base" in st["fault"]["message"], st["fault"]
+    assert "following" in st["fault"]["message"]
+    assert fault_seen
+    wait_for(lambda: any("STOP" in r.get("rx", "").upper() for r in rig.records()), 3, "STOP")
+    # the stream stopped within a tick: the record's clock vs ours, via the fake's own `t`
+    t_fake, t_here = rig.state()["t"], time.time()
+    offset = t_here - t_fake
+    last_run = runs(rig)[-1][0] + offset
+    assert last_run <= fault_seen[0] + 0.1 + 0.06, (last_run, fault_seen[0])
+    assert "motion_aborted" in watch.kinds()
+    assert refuse(rig, client, "cmd/move", XYZ) == "fault"
+    time.sleep(2.0)  # the base follows again
+    assert client.request("cmd/home")["ok"]
+    watch.wait_mode("idle", 15)
+    assert st["fault"] is not None and watch.states[-1]["fault"] is None
+
+    # jog: one joint by a small angle, through the same checked stream
+    before = watch.states[-1]["joints_deg"]
+    assert client.request("cmd/jog", {"joint": "base", "delta_deg": 5})["ok"]
+    wait_for(lambda: watch.kinds().count("motion_done") >= 1, 20, "jog done")
+    after = watch.wait_mode("idle", 5)["joints_deg"]
+    assert abs(after["base"] - before["base"] - 5) < 0.1
+    assert abs(after["shoulder"] - before["shoulder"]) < 0.1
+    assert client.request("cmd/jog", {"joint": "wrist_roll", "delta_deg": -8})["ok"]
+    wait_for(lambda: watch.kinds().count("motion_done") >= 2, 20, "roll done")
+    roll = watch.wait_mode("idle", 5)["joints_deg"]["wrist_roll"]
+    assert abs(roll - (after["wrist_roll"] - 8)) < 0.1
+    assert client.request("cmd/jog", {"joint": "base", "delta_deg": 50})["ok"] is False
+
+    # gripper: to a width, then open; the fake robot's own counts agree
+    lim = ARM.limits.gripper_mm
+    assert client.request("cmd/gripper", {"mm": 20.0})["ok"]
+    wait_for(lambda: watch.kinds().count("motion_done") >= 3, 20, "gripper done")
+    assert abs(watch.wait_mode("idle", 5)["gripper_mm"] - 20.0) < 0.1
+    assert client.request("cmd/gripper", {"action": "open"})["ok"]
+    wait_for(lambda: watch.kinds().count("motion_done") >= 4, 20, "gripper open")
+    assert abs(watch.wait_mode("idle", 5)["gripper_mm"] - lim.high) < 0.1
+    wait_for(
+        lambda: abs(ARM.from_counts(rig.state()["counts"]).gripper_mm - lim.high) < 0.1,
+        3,
+        "the fake robot's gripper open",
+    )
+    too_wide = {"mm": lim.high + 5}
+    assert refuse(rig, client, "cmd/gripper", too_wide) == "joint_limit"
