@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(f"daemon.commands.{module_name}")
-        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        text = getattr(module, "HELP_FOR", {}).get(name, module.HELP)
+        p = sub.add_parser(name, help=text, description=text)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser

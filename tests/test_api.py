@@ -9,6 +9,7 @@ import time
 from typing import Any
 
 import numpy as np
+import pytest
 
 from daemon.client import Client
 from drivers.labvolt5250.model import ArmModel
@@ -149,3 +150,17 @@ def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> 
     )
     too_wide = {"mm": lim.high + 5}
     assert refuse(rig, client, "cmd/gripper", too_wide) == "joint_limit"
+
+
+def test_each_client_subcommand_says_what_it_does(capsys: pytest.CaptureFixture[str]) -> None:
+    from daemon.cli import main
+    from daemon.commands.client import HELP
+
+    seen = set()
+    for name in ("home", "stop", "estop", "reset", "state", "move"):
+        with pytest.raises(SystemExit):
+            main([name, "--help"])
+        description = capsys.readouterr().out.split("\n\n")[1]
+        assert HELP not in description
+        seen.add(description)
+    assert len(seen) == 6

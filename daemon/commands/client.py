@@ -13,6 +13,16 @@ from pathlib import Path
 from typing import Any
 
 HELP = "talk to a running daemon over Zenoh (home, stop, estop, reset, state, move)"
+HELP_FOR = {
+    "home": "home the arm (HARDHOME): needed after start-up, a tripped limit or a following error",
+    "stop": "stop the current motion in a controlled way; the arm stays where it stops",
+    "estop": "emergency stop: no further setpoint is sent; motion is refused until reset",
+    "reset": "clear a latched emergency stop or fault (the setpoint re-syncs to the arm first)",
+    "state": "print the daemon's latest state (mode, joints, tool point); --follow for all",
+    "move": "plan a collision-free motion to a tool point (--xyz) or joint angles (--joints) "
+    "and run it",
+}
+"""Per-subcommand help: each of the six says what it does (cli.py falls back to HELP)."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
