@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import dataclasses
+import importlib
 import json
 import time
 import tomllib
@@ -135,6 +136,8 @@ class Daemon:
                 z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting
             )
             self._session = await asyncio.to_thread(zenoh.open, conf)
+        # import the planner (numpy/scipy) now, not inside the first cmd/move's time budget
+        await asyncio.to_thread(importlib.import_module, "planner.plan")
         for mid in self.journal.recovered:
             log.warning("motion_interrupted", motion_id=mid)
         self.api = DaemonApi(self._session, self.cfg.robot, self._handlers(), self._loop)
