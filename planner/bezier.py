@@ -9,6 +9,7 @@ Table 3 "without PSO" numbers are polyline lengths and fall short of the true le
 from __future__ import annotations
 
 from functools import lru_cache
+from itertools import pairwise
 from math import comb
 
 import numpy as np
@@ -92,7 +93,7 @@ def power_matrix(n: int) -> FloatArray:
 def to_power(ctrl: ArrayLike) -> FloatArray:
     """Monomial coefficients (..., n+1, d), lowest order first, of one curve or a batch."""
     p = np.asarray(ctrl, dtype=float)
-    out: FloatArray = np.einsum("ki,...id->...kd", power_matrix(p.shape[-2] - 1), p)
+    out: FloatArray = power_matrix(p.shape[-2] - 1) @ p
     return out
 
 
@@ -108,16 +109,43 @@ def _speed_integral(dctrl: FloatArray, a: float, b: float) -> float:
     return float(0.5 * (b - a) * (_GL_W @ speed))
 
 
-def arc_length(ctrl: ArrayLike, tol: float = 1e-9, t0: float = 0.0, t1: float = 1.0) -> float:
+def _speed_breaks(dctrl: FloatArray) -> FloatArray:
+    """Parameters in (0, 1) where |P'| may have a kink: the critical points of |P'|^2.
+
+    |P'| is smooth wherever P' != 0; where the curve stops (a cusp) it has a corner, which
+    Gauss-Legendre converges on only slowly and an adaptive rule can misjudge. Every such
+    point is a minimum of |P'|^2, so splitting there leaves only smooth pieces.
+    """
+    if dctrl.shape[0] < 2:
+        return np.zeros(0)
+    a = to_power(dctrl)  # P' in monomial form
+    da = to_power(derivative(dctrl))  # P''
+    poly = np.zeros(a.shape[0] + da.shape[0] - 1)
+    for d in range(a.shape[1]):
+        poly = poly + np.polynomial.polynomial.polymul(a[:, d], da[:, d])
+    poly = np.trim_zeros(poly, "b")
+    if poly.size < 2 or not np.any(np.abs(poly) > 1e-300):
+        return np.zeros(0)
+    roots = np.polynomial.polynomial.polyroots(poly)
+    real = roots.real[(np.abs(roots.imag) < 1e-9) & (roots.real > 1e-12) & (roots.real < 1 - 1e-12)]
+    out: FloatArray = np.unique(real)
+    return out
+
+
+def arc_length(ctrl: ArrayLike, tol: float = 1e-9) -> float:
     """True arc length: adaptive Gauss-Legendre on |P'(t)| (absolute error well under tol cm).
 
-    An interval is accepted when its 16-point rule agrees with the sum over its two halves;
-    |P'| is smooth except where the curve stops (|P'| = 0), which the bisection isolates.
+    The interval is first split where |P'| can have corners (see `_speed_breaks`) and into at
+    least four pieces; a piece is accepted when its 16-point rule agrees with the sum over its
+    two halves.
     """
     p = _points(ctrl)
+    if p.shape[0] < 2:
+        return 0.0
     d = derivative(p)
+    edges = np.unique(np.concatenate([np.linspace(0.0, 1.0, 5), _speed_breaks(d)]))
     total = 0.0
-    stack = [(t0, t1, _speed_integral(d, t0, t1), 0)]
+    stack = [(a, b, _speed_integral(d, a, b), 0) for a, b in pairwise(edges)]
     while stack:
         a, b, whole, depth = stack.pop()
         m = 0.5 * (a + b)
@@ -153,7 +181,7 @@ class LengthRule:
 
     def lengths(self, ctrl: ArrayLike) -> FloatArray:
         """Lengths (S,) of a batch (S, n+1, d) (or one curve, then shape ())."""
-        v = np.einsum("qi,...id->...qd", self.dbasis, np.asarray(ctrl, dtype=float))
+        v = self.dbasis @ np.asarray(ctrl, dtype=float)
         out: FloatArray = np.linalg.norm(v, axis=-1) @ self.weights
         return out
 

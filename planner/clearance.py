@@ -18,7 +18,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from planner.bezier import to_power
+from planner.bezier import bernstein, to_power
 
 FloatArray = NDArray[np.float64]
 
@@ -36,16 +36,14 @@ def _product_scatter(n: int) -> FloatArray:
 
 def _powers(t: FloatArray, degree: int) -> FloatArray:
     """Vandermonde rows t^0..t^degree for every entry of t: shape t.shape + (degree+1,)."""
-    out: FloatArray = np.cumprod(
-        np.concatenate([np.ones((*t.shape, 1)), np.repeat(t[..., None], degree, -1)], -1), -1
-    )
+    out: FloatArray = t[..., None] ** np.arange(degree + 1)
     return out
 
 
 def _nearest(q: FloatArray, newton_steps: int) -> tuple[FloatArray, FloatArray]:
     """Nearest approach to the origin of a batch of curves in monomial form q (B, n+1, 3)."""
     b_count, n = q.shape[0], q.shape[1] - 1
-    prod = np.einsum("bid,bjd->bij", q, q).reshape(b_count, -1)
+    prod = (q @ q.transpose(0, 2, 1)).reshape(b_count, -1)
     f = prod @ _product_scatter(n).T  # (B, 2n+1), f(t) = |P(t) - c|^2 = sum f_m t^m
     df = f[:, 1:] * np.arange(1, 2 * n + 1)  # degree 2n-1
     ddf = df[:, 1:] * np.arange(1, 2 * n)
@@ -64,23 +62,24 @@ def _nearest(q: FloatArray, newton_steps: int) -> tuple[FloatArray, FloatArray]:
         roots = np.clip(np.linalg.eigvals(comp).real, 0.0, 1.0)
         for _ in range(newton_steps):
             tp = _powers(roots, m)
-            g = np.einsum("bmj,bj->bm", tp, df)
-            h = np.einsum("bmj,bj->bm", tp[..., :-1], ddf)
+            g = (tp @ df[:, :, None])[..., 0]
+            h = (tp[..., :-1] @ ddf[:, :, None])[..., 0]
             step = np.where(np.abs(h) > 1e-300, g / np.where(h == 0, 1.0, h), 0.0)
             roots = np.clip(roots - step, 0.0, 1.0)
     ends = np.broadcast_to(np.array([0.0, 1.0]), (b_count, 2))
     cand = np.concatenate([ends, roots], axis=-1)
     # Distances from the curve points themselves (not from f's coefficients) for accuracy.
-    pts = np.einsum("bmj,bjd->bmd", _powers(cand, n), q)
+    pts = _powers(cand, n) @ q
     dist = np.linalg.norm(pts, axis=-1)
-    best = np.argmin(dist, axis=-1)[:, None]
-    dmin: FloatArray = np.take_along_axis(dist, best, axis=-1)[:, 0]
-    tmin: FloatArray = np.take_along_axis(cand, best, axis=-1)[:, 0]
+    best = np.argmin(dist, axis=-1)
+    rows = np.arange(b_count)
+    dmin: FloatArray = dist[rows, best]
+    tmin: FloatArray = cand[rows, best]
     return dmin, tmin
 
 
 def curve_center_distances(
-    ctrl: ArrayLike, centers: ArrayLike, newton_steps: int = 2
+    ctrl: ArrayLike, centers: ArrayLike, newton_steps: int = 1
 ) -> tuple[FloatArray, FloatArray]:
     """Smallest distance from each curve to each point, and the parameter where it occurs.
 
@@ -102,6 +101,37 @@ def curve_center_distances(
     d, t = _nearest(q.reshape(s_count * k_count, *a.shape[1:]), newton_steps)
     d, t = d.reshape(s_count, k_count), t.reshape(s_count, k_count)
     return (d[0], t[0]) if single else (d, t)
+
+
+def pair_distances(ctrl: ArrayLike, points: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Smallest distance from curve i (B, n+1, 3) to point i (B, 3): only the pairs asked for."""
+    q = to_power(np.asarray(ctrl, dtype=float)).copy()
+    q[:, 0, :] -= np.asarray(points, dtype=float).reshape(-1, 3)
+    return _nearest(q, 1)
+
+
+def distance_lower_bound(ctrl: ArrayLike, centers: ArrayLike, samples: int = 33) -> FloatArray:
+    """A cheap, certain lower bound (S, K) of curve-to-point distances, for pruning.
+
+    Every point of the curve is within max|P'| h/2 of one of `samples` equally spaced ones
+    (h = their spacing), and max|P'| <= n max|P_i+1 - P_i| (the derivative's control points
+    bound it): so the sampled minimum less that much never exceeds the true distance.
+    """
+    p = np.asarray(ctrl, dtype=float)
+    c = np.asarray(centers, dtype=float).reshape(-1, 3)
+    n = p.shape[1] - 1
+    pts = _sample_basis(n, samples) @ p
+    nearest = np.linalg.norm(pts[:, :, None, :] - c[None, None], axis=-1).min(axis=1)
+    speed = n * np.linalg.norm(np.diff(p, axis=1), axis=-1).max(axis=1)
+    out: FloatArray = nearest - (0.5 / (samples - 1)) * speed[:, None]
+    return out
+
+
+@lru_cache(maxsize=32)
+def _sample_basis(n: int, samples: int) -> FloatArray:
+    b = bernstein(n, np.linspace(0.0, 1.0, samples))
+    b.setflags(write=False)
+    return b
 
 
 def curve_sphere_clearance(

@@ -315,9 +315,16 @@ def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
         ctrl = _inner_to_ctrl(prob, x, n)
         total = rule.lengths(ctrl)
         if prob.centers.shape[0]:
-            clr, _ = clearance.curve_sphere_clearance(ctrl, prob.centers, prob.radii)
-            total = total + PENALTY * np.maximum(prob.margin + lr_tool - clr, 0.0).sum(axis=1)
-        pts = np.einsum("mi,sid->smd", basis, ctrl)
+            # Exact clearance only where a certain lower bound cannot rule a violation out:
+            # the penalty is the same, at about a quarter of the root finding.
+            need = prob.radii + prob.margin + lr_tool
+            rows, cols = np.nonzero(clearance.distance_lower_bound(ctrl, prob.centers) < need)
+            if rows.size:
+                d, _ = clearance.pair_distances(ctrl[rows], prob.centers[cols])
+                short = np.zeros(ctrl.shape[0])
+                np.add.at(short, rows, np.maximum(need[cols] - d, 0.0))
+                total = total + PENALTY * short
+        pts = basis @ ctrl
         reach, slack, arm_clr = prob.sampled(pts, t)
         total = total + PENALTY * np.maximum(-reach, 0.0).sum(axis=1)
         total = total + PENALTY * 0.1 * np.maximum(LIMIT_BUFFER_DEG - slack, 0.0).sum(axis=1)
@@ -598,10 +605,11 @@ def plan_path(
         whole,
     )
     init = scene.initial_curve()
+    init_length = bezier.arc_length(init)
     init_report = CurveReport(
         init,
-        bezier.arc_length(init),
-        paper_time_s(bezier.arc_length(init)),
+        init_length,
+        paper_time_s(init_length),
         float(clearance.curve_sphere_clearance(init, prob.centers, prob.radii)[0].min())
         if prob.centers.shape[0]
         else None,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -99,16 +100,27 @@ def test_straight_line_length_is_the_distance() -> None:
 @settings(max_examples=25, deadline=None)
 @given(ctrl_points(2, 8))
 def test_arc_length_against_high_precision_quadrature(p: np.ndarray) -> None:
+    # QUADPACK on 100 slices, so that no narrow wiggle of |P'| escapes its sampling
     d = bezier.derivative(p)
-    ref, _ = quad(
-        lambda t: float(np.linalg.norm(bezier.evaluate(d, [t])[0])),
-        0,
-        1,
-        epsabs=1e-12,
-        epsrel=1e-13,
-        limit=500,
-    )
+    edges = np.linspace(0, 1, 101)
+    ref = sum(
+        quad(
+            lambda t: float(np.linalg.norm(bezier.evaluate(d, [t])[0])), a, b,
+            epsabs=1e-13, epsrel=1e-13, limit=200,
+        )[0]
+        for a, b in pairwise(edges)
+    )  # fmt: skip
     assert bezier.arc_length(p) == pytest.approx(ref, abs=1e-6)
+
+
+def test_cusps_are_integrated_exactly() -> None:
+    # a curve along y that stops and turns back twice: its length is the total variation of y
+    p = np.array([[0, 14, 0], [0, 0, 0], [0, 14, 0], [0, 15.59375, 0], [0, 0, 0.0]])
+    y = bezier.to_power(p)[:, 1]
+    stops = np.roots(np.polyder(y[::-1]))
+    stops = np.sort(stops[(abs(stops.imag) < 1e-12) & (stops.real > 0) & (stops.real < 1)].real)
+    ys = bezier.evaluate(p, np.concatenate([[0], stops, [1]]))[:, 1]
+    assert bezier.arc_length(p) == pytest.approx(np.abs(np.diff(ys)).sum(), abs=1e-9)
 
 
 def test_fixed_rule_of_the_optimisers_matches_the_adaptive_length() -> None:

@@ -115,3 +115,27 @@ def test_capsules_against_spheres_and_table() -> None:
     assert c[0, 1, 0] == pytest.approx(np.hypot(5.0, 3.0) - 0.5 - 1.5)
     table = clearance.capsule_plane_clearance(a, b, radii, 0.0)
     assert table[0].tolist() == pytest.approx([9.0, 0.0])
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.integers(1, 8).flatmap(lambda n: arrays(np.float64, (n + 1, 3), elements=coords)),
+    arrays(np.float64, (4, 3), elements=coords),
+)
+def test_pruning_bound_never_exceeds_the_true_distance(
+    ctrl: np.ndarray, centers: np.ndarray
+) -> None:
+    exact, _ = clearance.curve_center_distances(ctrl, centers)
+    bound = clearance.distance_lower_bound(ctrl[None], centers)[0]
+    assert np.all(bound <= exact + 1e-9)
+
+
+def test_pair_distances_equal_the_full_table() -> None:
+    scene = SCENES[1]
+    rng = np.random.default_rng(9)
+    swarm = scene.initial_curve() + rng.normal(0, 2, (6, 7, 3))
+    full, t_full = clearance.curve_center_distances(swarm, scene.centers)
+    rows, cols = np.array([0, 2, 5, 5]), np.array([4, 0, 1, 3])
+    d, t = clearance.pair_distances(swarm[rows], scene.centers[cols])
+    assert np.allclose(d, full[rows, cols], atol=1e-12)
+    assert np.allclose(t, t_full[rows, cols], atol=1e-12)
