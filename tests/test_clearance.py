@@ -63,13 +63,11 @@ def test_swarm_batch_equals_one_curve_at_a_time() -> None:
 
 
 coords = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
+curves = st.integers(1, 8).flatmap(lambda n: arrays(np.float64, (n + 1, 3), elements=coords))
 
 
 @settings(max_examples=60, deadline=None)
-@given(
-    st.integers(1, 7).flatmap(lambda n: arrays(np.float64, (n + 1, 3), elements=coords)),
-    arrays(np.float64, (3, 3), elements=coords),
-)
+@given(curves, arrays(np.float64, (3, 3), elements=coords))
 def test_exact_never_above_samples_and_close_to_dense(
     ctrl: np.ndarray, centers: np.ndarray
 ) -> None:
@@ -118,10 +116,7 @@ def test_capsules_against_spheres_and_table() -> None:
 
 
 @settings(max_examples=80, deadline=None)
-@given(
-    st.integers(1, 8).flatmap(lambda n: arrays(np.float64, (n + 1, 3), elements=coords)),
-    arrays(np.float64, (4, 3), elements=coords),
-)
+@given(curves, arrays(np.float64, (4, 3), elements=coords))
 def test_pruning_bound_never_exceeds_the_true_distance(
     ctrl: np.ndarray, centers: np.ndarray
 ) -> None:
