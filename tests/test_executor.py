@@ -1,11 +1,19 @@
-"""The streaming loop's pure parts: setpoints, RUN speed, following error, statistics."""
+"""The streaming loop: its pure parts (setpoints, RUN speed, statistics), and the executor
+on a fake robot over a real pty: the driver alone guards the limits."""
 
 from __future__ import annotations
+
+import json
+import queue
+import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-from daemon.config import ControllerSettings
+from daemon.config import ControllerSettings, load_config
+from daemon.executor import Executor
 from daemon.streaming import (
     LoopStats,
     MotionStream,
@@ -13,6 +21,8 @@ from daemon.streaming import (
     next_deadline,
 )
 from drivers.labvolt5250.model import JointPosition
+from fake_robot.server import FakeRobotServer
+from tests.fixtures_fake_robot import FAST_CONTROLLER
 
 CTL = ControllerSettings()  # 60 deg/s and 20 mm/s at 99 %
 
@@ -73,3 +83,45 @@ def test_loop_stats() -> None:
     assert 0.5 < r.jitter_p99_ms <= 10.0 and r.jitter_max_ms == pytest.approx(10.0)
     assert r.rate_hz == pytest.approx(10.0, rel=0.01)
     assert r.tx_utilization == pytest.approx(60 * 10 / 9600 * 10, rel=0.01)
+
+
+def test_the_driver_refuses_an_out_of_limit_setpoint_before_the_wire(tmp_path: Path) -> None:
+    """The executor has no limit check of its own: the driver's stops a plan that leaves them."""
+    link, record = tmp_path / "lv5250", tmp_path / "record.jsonl"
+    cfg = load_config(journal=str(tmp_path / "j.jsonl"))
+    arm = cfg.arm
+    events: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue()
+
+    def wait(kind: str, timeout: float = 5.0) -> dict[str, Any]:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                k, d = events.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if k == kind:
+                return d
+        raise AssertionError(f"no {kind} event")
+
+    with FakeRobotServer(link, baud=0, settings=FAST_CONTROLLER, record=record) as server:
+        ex = Executor(cfg, str(link), lambda k, d: events.put((k, d)), lambda s: None)
+        ex.start()
+        try:
+            wait("connected")
+            ex.home()
+            wait("homed")
+            a = ex.position
+            assert a is not None
+            b = JointPosition(a.base, 150.0, a.elbow, a.wrist_pitch)  # shoulder limit: 120
+            ex.run_motion(MotionStream("m", Line(a.as_array(), b.as_array(), 4.0), a, b))
+            fault = wait("fault", 8.0)
+            assert fault["kind"] == "joint_limit" and "shoulder" in fault["message"]
+            time.sleep(0.2)
+        finally:
+            ex.close()
+        assert server.state()["counts"][4] <= arm.to_counts(JointPosition(0, 120.0, 0, 0))[4]
+    sent = [r["rx"] for r in map(json.loads, record.read_text().splitlines()) if "rx" in r]
+    run_counts = [[int(v) for v in line.split()[3:9]] for line in sent if line.startswith("RUN")]
+    assert len(run_counts) >= 3  # it streamed up to the limit ...
+    for counts in run_counts:  # ... and nothing beyond it reached the wire
+        arm.check_limits(arm.from_counts(counts))
