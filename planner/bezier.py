@@ -122,7 +122,8 @@ def _speed_breaks(dctrl: FloatArray) -> FloatArray:
     da = to_power(derivative(dctrl))  # P''
     poly = np.zeros(a.shape[0] + da.shape[0] - 1)
     for d in range(a.shape[1]):
-        poly = poly + np.polynomial.polynomial.polymul(a[:, d], da[:, d])
+        term = np.polynomial.polynomial.polymul(a[:, d], da[:, d])  # trims trailing zeros
+        poly[: term.size] += term
     poly = np.trim_zeros(poly, "b")
     if poly.size < 2 or not np.any(np.abs(poly) > 1e-300):
         return np.zeros(0)

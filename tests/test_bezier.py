@@ -113,6 +113,14 @@ def test_arc_length_against_high_precision_quadrature(p: np.ndarray) -> None:
     assert bezier.arc_length(p) == pytest.approx(ref, abs=1e-6)
 
 
+def test_coordinates_of_different_degrees() -> None:
+    # x is linear in t, z constant: their derivative products have fewer terms than y's
+    p = np.array([[0.0, 0, 2], [1, 5, 2], [2, -3, 2], [3, 4, 2], [4, 0, 2]])
+    d = bezier.derivative(p)
+    ref, _ = quad(lambda t: float(np.linalg.norm(bezier.evaluate(d, [t])[0])), 0, 1, epsabs=1e-13)
+    assert bezier.arc_length(p) == pytest.approx(ref, abs=1e-8)
+
+
 def test_cusps_are_integrated_exactly() -> None:
     # a curve along y that stops and turns back twice: its length is the total variation of y
     p = np.array([[0, 14, 0], [0, 0, 0], [0, 14, 0], [0, 15.59375, 0], [0, 0, 0.0]])
