@@ -114,8 +114,8 @@ def test_arc_length_against_high_precision_quadrature(p: np.ndarray) -> None:
 
 
 def test_coordinates_of_different_degrees() -> None:
-    # x = 4 t^2 and z constant: their derivative products have fewer terms than y's
-    p = np.array([[0.0, 0, 2], [0, 5, 2], [2 / 3, -3, 2], [2, 4, 2], [4, 0, 2]])
+    # x = 12 t^2 and z constant: their derivative products have fewer terms than y's
+    p = np.array([[0.0, 0, 2], [0, 5, 2], [2, -3, 2], [6, 4, 2], [12, 0, 2]])
     d = bezier.derivative(p)
     ref, _ = quad(lambda t: float(np.linalg.norm(bezier.evaluate(d, [t])[0])), 0, 1, epsabs=1e-13)
     assert bezier.arc_length(p) == pytest.approx(ref, abs=1e-8)
