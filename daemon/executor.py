@@ -133,6 +133,7 @@ class Executor:
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._estop = threading.Event()  # cmd/estop: no RUN may leave while set
+        self._wake = threading.Event()  # a caller's command waits in the inbox
         self._ticks: list[Request[PositionReading]] = []
         self._missed = 0
         # a tick's reply may be late by this much before it counts as missed
@@ -166,22 +167,32 @@ class Executor:
         self._worker.close()
 
     def home(self) -> None:
-        self._inbox.put(("home", None))
+        self._command("home", None)
 
     def run_motion(self, stream: MotionStream) -> None:
-        self._inbox.put(("motion", stream))
+        self._command("motion", stream)
 
     def stop(self) -> None:
-        self._inbox.put(("stop", None))
+        self._command("stop", None)
 
     def estop(self) -> None:
         """Block RUNs now and send STOP at once, even while a session command is running."""
         self._estop.set()
         threading.Thread(target=self._quiet_stop, name="labvolt-estop", daemon=True).start()
-        self._inbox.put(("estop", None))
+        self._command("estop", None)
 
     def reset(self) -> None:
-        self._inbox.put(("reset", None))
+        self._command("reset", None)
+
+    def _command(self, what: str, arg: Any) -> None:
+        """Queue a caller's command and wake the loop: it acts now, not at the next tick.
+
+        Waking re-phases the tick schedule (the deadlines stay absolute from then on), so a
+        new motion's first RUN leaves within a millisecond or two of its acceptance instead of
+        up to a whole period later.
+        """
+        self._inbox.put((what, arg))
+        self._wake.set()
 
     # ------------------------------------------------------------ other threads' side
 
@@ -200,12 +211,10 @@ class Executor:
     def _loop(self) -> None:
         deadline = time.monotonic()
         while self._running.is_set():
-            now = time.monotonic()
-            if deadline > now:
-                time.sleep(max(deadline - now - 0.001, 0))
-                while time.monotonic() < deadline:
-                    pass  # the last millisecond: spin, for sub-ms jitter
+            woken = self._sleep_until(deadline)
             woke = time.monotonic()
+            if woken:
+                deadline = woke  # re-phase on a command: its tick is now
             sent = 0
             try:
                 sent = self._tick(woke)
@@ -214,7 +223,18 @@ class Executor:
             deadline, overran = next_deadline(deadline, time.monotonic(), self.period)
             self.stats.tick(deadline - self.period, woke, sent, overran)
 
+    def _sleep_until(self, deadline: float) -> bool:
+        """Sleep to the deadline (spinning its last millisecond); True if a command woke us."""
+        coarse = deadline - time.monotonic() - 0.001
+        if coarse > 0 and self._wake.wait(coarse):
+            return True
+        while time.monotonic() < deadline:
+            if self._wake.is_set():
+                return True  # the last millisecond: spin, for sub-ms jitter
+        return False
+
     def _tick(self, now: float) -> int:
+        self._wake.clear()  # what woke us is in the inbox, drained below
         self._collect_readings(now)
         self._drain_driver_events()
         self._drain_inbox(now)

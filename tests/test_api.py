@@ -33,6 +33,7 @@ def refuse(rig: Rig, client: Client, key: str, body: Any) -> str:
 
 def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> None:
     watch = Watch(client)
+    watch.wait_mode("unhomed", 15)  # before REMOTE is answered, the right answer is link_down
     assert refuse(rig, client, "cmd/move", XYZ) == "not_homed"
     home(client, watch)
     bad = [
@@ -86,6 +87,7 @@ def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> Non
     assert client.request("cmd/home")["error"]["code"] == "busy"
     assert client.request("cmd/estop")["ok"]
     watch.wait_mode("estop", 5)
+    time.sleep(0.2)  # a RUN sent just before the e-stop may still be on the 9600-baud wire
     assert refuse(rig, client, "cmd/move", XYZ) == "estop_active"
     assert refuse(rig, client, "cmd/jog", {"joint": "base", "delta_deg": 2}) == "estop_active"
     assert client.request("cmd/reset")["ok"]
