@@ -85,6 +85,16 @@ def test_ik_never_returns_a_pose_outside_the_limits(x: float, y: float, z: float
         np.testing.assert_allclose(ARM.fk(sol), [x, y, z], atol=1e-9)
 
 
+@pytest.mark.parametrize(
+    "pose",
+    [JointPosition(0.0, 120.0, 7.0, 0.0), JointPosition(-155.0, -30.0, -155.0, -215.0)],
+)
+def test_a_pose_exactly_at_its_limits_is_found_within_them(pose: JointPosition) -> None:
+    for sol in ARM.ik(ARM.fk(pose), pose.wrist_pitch):
+        ARM.check_limits(sol)
+        np.testing.assert_allclose(ARM.fk(sol), ARM.fk(pose), atol=1e-9)
+
+
 def test_out_of_reach_is_typed() -> None:
     with pytest.raises(Unreachable, match="out of the arm's reach"):
         ARM.ik([200.0, 0.0, 30.0], -90.0)

@@ -164,6 +164,9 @@ class JointLimitViolation(IKError):
         )
 
 
+# IK of a pose exactly at a limit comes back a few 1e-13 deg beyond it; that much is rounding.
+_LIMIT_ROUNDING_DEG = 1e-9
+
 # Names of the checked quantities, the columns of `_limit_values`.
 _LIMIT_NAMES = ("base", "shoulder", "elbow relative to shoulder", "wrist_pitch relative to elbow")
 
@@ -273,8 +276,9 @@ class ArmModel(_Settings):
         solutions: list[JointPosition] = []
         seen: list[FloatArray] = []
         for q in candidates:
-            if self.limit_excess_deg(q[None, :])[0] > 0:
+            if self.limit_excess_deg(q[None, :])[0] > _LIMIT_ROUNDING_DEG:
                 continue
+            q = self._clip_to_limits(q)  # a pose at a limit must not read 1e-13 beyond it
             if any(np.allclose(q, other, atol=1e-9) for other in seen):
                 continue
             seen.append(q)
@@ -295,6 +299,16 @@ class ArmModel(_Settings):
         low = np.array([r.low for r in ranges])
         high = np.array([r.high for r in ranges])
         return values, low, high
+
+    def _clip_to_limits(self, q: FloatArray) -> FloatArray:
+        lim = self.limits
+        out = np.array(q, dtype=float)
+        out[0] = np.clip(out[0], lim.base_deg.low, lim.base_deg.high)
+        out[1] = np.clip(out[1], lim.shoulder_deg.low, lim.shoulder_deg.high)
+        out[2] = out[1] + np.clip(out[2] - out[1], lim.elbow_rel_deg.low, lim.elbow_rel_deg.high)
+        rel = np.clip(out[3] - out[2], lim.wrist_pitch_rel_deg.low, lim.wrist_pitch_rel_deg.high)
+        out[3] = out[2] + rel
+        return out
 
     def limit_excess_deg(self, q: ArrayLike) -> FloatArray:
         """How far (degrees) each pose's worst limit is exceeded; 0 when all hold."""
