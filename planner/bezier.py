@@ -141,6 +141,8 @@ def arc_length(ctrl: ArrayLike, tol: float = 1e-9) -> float:
     two halves.
     """
     p = _points(ctrl)
+    if not np.all(np.isfinite(p)):
+        raise ValueError("control points must be finite")
     if p.shape[0] < 2:
         return 0.0
     d = derivative(p)
@@ -151,7 +153,8 @@ def arc_length(ctrl: ArrayLike, tol: float = 1e-9) -> float:
         a, b, whole, depth = stack.pop()
         m = 0.5 * (a + b)
         left, right = _speed_integral(d, a, m), _speed_integral(d, m, b)
-        if abs(left + right - whole) <= tol * (b - a) or depth >= 40:
+        # tol per unit of t, plus a floor at rounding level so that huge curves terminate
+        if abs(left + right - whole) <= tol * (b - a) + 1e-13 * abs(whole) or depth >= 30:
             total += left + right
         else:
             stack.append((a, m, left, depth + 1))

@@ -54,7 +54,7 @@ OPT_SAMPLES = 100  # samples of the curve seen by the optimisers' sampled checks
 FINAL_SAMPLES = 401  # samples of the timing grid and of the final whole-arm check
 PENALTY = 1e3  # cost per cm (or degree) of constraint violation in the swarm's cost
 SAFETY_CM = 1e-6  # constraints aim this far inside, so the verified clearance is >= margin
-LIMIT_BUFFER_DEG = 0.01  # sampled joint-limit constraints aim this far inside
+LIMIT_BUFFER_DEG = 0.5  # sampled joint-limit constraints aim this far inside (at most)
 SOFTMIN_PER_CM = 30.0
 ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (samples ~1 cm apart)
 
@@ -156,6 +156,13 @@ class _Problem:
         l1, l2 = g.upper_arm_cm, g.forearm_cm
         out: FloatArray = np.minimum(l1 + l2 - d, d - abs(l1 - l2))
         return out
+
+    def limit_buffer(self) -> float:
+        """Degrees the sampled limit constraints keep inside: LIMIT_BUFFER_DEG, less where an
+        endpoint itself is closer to a limit (it cannot move)."""
+        ends = np.array([self.start, self.goal])
+        q, _ = self.arm.ik_array(ends, np.array([self.pitch0, self.pitch1]), self.elbow_up)
+        return float(min(LIMIT_BUFFER_DEG, 0.5 * max(float(self.limit_slack(q).min()), 0.0)))
 
     def limit_slack(self, q: FloatArray) -> FloatArray:
         """Signed degrees to the nearest joint limit (absolute and relative), <0 outside.
@@ -310,6 +317,7 @@ def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
     basis = bezier.bernstein(n, t)
     lr_tool = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
+    buffer_deg = prob.limit_buffer()
 
     def cost(x: FloatArray) -> FloatArray:
         ctrl = _inner_to_ctrl(prob, x, n)
@@ -327,7 +335,7 @@ def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
         pts = basis @ ctrl
         reach, slack, arm_clr = prob.sampled(pts, t)
         total = total + PENALTY * np.maximum(-reach, 0.0).sum(axis=1)
-        total = total + PENALTY * 0.1 * np.maximum(LIMIT_BUFFER_DEG - slack, 0.0).sum(axis=1)
+        total = total + PENALTY * 0.1 * np.maximum(buffer_deg - slack, 0.0).sum(axis=1)
         if prob.whole_arm:
             total = total + PENALTY * np.maximum(prob.margin + ARM_BUFFER_CM - arm_clr, 0.0).sum(
                 axis=1
@@ -365,18 +373,38 @@ def _softmin(values: FloatArray, beta: float) -> FloatArray:
 
 
 def _slsqp(
-    objective: Any, x0: FloatArray, constraints: list[dict[str, Any]], maxiter: int
+    objective: Any,
+    x0: FloatArray,
+    constraints: list[dict[str, Any]],
+    maxiter: int,
+    bounds: list[tuple[float, float]],
 ) -> FloatArray:
+    """SLSQP inside the arm's workspace box (an infeasible subproblem can otherwise send the
+    control points kilometres away)."""
     res = sp_minimize(
         objective,
-        x0,
+        np.clip(x0, [b[0] for b in bounds], [b[1] for b in bounds]),
         jac=True,
         method="SLSQP",
         constraints=constraints,
+        bounds=bounds,
         options={"maxiter": maxiter, "ftol": 1e-9},
     )
     out: FloatArray = res.x
     return out
+
+
+def _workspace_bounds(prob: _Problem, n: int) -> list[tuple[float, float]]:
+    """Box for the inner control points: the arm's reach around its base, grown by half.
+
+    Control points need not be reachable (only the curve must be), hence the slack."""
+    g = prob.arm.geometry
+    reach = g.upper_arm_cm + g.forearm_cm + g.tool_cm + abs(g.radial_offset_cm)
+    lo = np.array([-1.5 * reach, -1.5 * reach, prob.table_z - 0.5 * reach])
+    hi = np.array([1.5 * reach, 1.5 * reach, g.shoulder_height_cm + 1.5 * reach])
+    return [
+        (float(a), float(b)) for a, b in zip(np.tile(lo, n - 1), np.tile(hi, n - 1), strict=True)
+    ]
 
 
 def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> FloatArray:
@@ -420,7 +448,8 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
                 "jac": lambda x: sphere_terms(x)[1],
             }
         )
-    x = _slsqp(objective, start_x, constraints, 200) if constraints else start_x
+    bounds = _workspace_bounds(prob, n)
+    x = _slsqp(objective, start_x, constraints, 200, bounds) if constraints else start_x
     ev = _evaluate(prob, full(x))
     arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
     if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
@@ -428,6 +457,7 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
     # Second stage: sampled reach, joint limits and whole-arm clearance as constraints.
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
     basis = bezier.bernstein(n, t)
+    buffer_deg = prob.limit_buffer()
 
     def sampled(x: FloatArray) -> FloatArray:
         # One constraint per quantity (the worst sample), not one per sample: SLSQP's QP
@@ -437,7 +467,7 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         reach = prob.reach_slack(pts, pitch)
         q, _ = prob.arm.ik_array(pts, pitch, prob.elbow_up)
         parts: list[FloatArray] = [
-            np.array([reach.min() - SAFETY_CM, prob.limit_slack(q).min() - LIMIT_BUFFER_DEG])
+            np.array([reach.min() - SAFETY_CM, prob.limit_slack(q).min() - buffer_deg])
         ]
         if prob.whole_arm:
             parts.append(
@@ -447,7 +477,7 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         return out
 
     constraints.append({"type": "ineq", "fun": sampled})
-    return full(_slsqp(objective, x, constraints, 300))
+    return full(_slsqp(objective, x, constraints, 300, bounds))
 
 
 # ---- public entry points ------------------------------------------------------------------

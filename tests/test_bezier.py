@@ -181,3 +181,16 @@ def test_table3_without_pso_true_lengths_and_why_the_paper_prints_less() -> None
 def test_bad_control_points_are_refused() -> None:
     with pytest.raises(ValueError, match="control points"):
         bezier.evaluate(np.zeros((0, 3)), [0.5])
+
+
+def test_huge_and_non_finite_curves() -> None:
+    # kilometre-sized control points (a diverged optimiser) must still terminate quickly
+    p = np.array([[0.0, 0, 0], [2e7, -1.7e7, 1.9e7], [-4.9e7, 2.3e7, 2.4e6], [30.0, 10, 0]])
+    d = bezier.derivative(p)
+    ref = sum(
+        quad(lambda t: float(np.linalg.norm(bezier.evaluate(d, [t])[0])), a, b, epsrel=1e-12)[0]
+        for a, b in pairwise(np.linspace(0, 1, 21))
+    )
+    assert bezier.arc_length(p) == pytest.approx(ref, rel=1e-9)
+    with pytest.raises(ValueError, match="finite"):
+        bezier.arc_length(np.array([[0.0, 0, 0], [np.nan, 0, 0], [1.0, 1, 1]]))

@@ -249,3 +249,17 @@ def test_joint_limit_refusal_names_the_limit() -> None:
     err = planning._defect(prob, replace(ev, joints=joints, max_excess=11.0))
     assert err is not None and err.code == "joint_limit"
     assert "base would be 170.00" in err.message and "155" in err.message
+
+
+def test_awkward_start_gets_an_answer_quickly() -> None:
+    # This request once sent SLSQP's control points 10^7 cm away (now boxed in) and the
+    # length integration of that curve then never finished.
+    start = JointPosition(-131.18462323, 91.44085481, -8.81827321, -13.17342869)
+    goal = (np.array([27.66952666, 13.39359247, 13.7143001]), None)
+    try:
+        plan = plan_motion(start, goal, CASE2.obstacles, ARM)
+    except PlanError as err:
+        assert err.code in {"unreachable", "joint_limit", "collision", "no_path"}
+    else:
+        assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 1.0
+        assert np.abs(plan.control_points_cm).max() < 200.0
