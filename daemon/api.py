@@ -96,11 +96,12 @@ class DaemonApi:
         self._event_pub.put(event.model_dump_json().encode())
 
     def close(self) -> None:
-        self._token.undeclare()
+        # zenoh's stubs leave undeclare()/drop() untyped
+        self._token.undeclare()  # type: ignore[no-untyped-call]
         for q in self._queryables:
-            q.undeclare()
-        self._state_pub.undeclare()
-        self._event_pub.undeclare()
+            q.undeclare()  # type: ignore[no-untyped-call]
+        self._state_pub.undeclare()  # type: ignore[no-untyped-call]
+        self._event_pub.undeclare()  # type: ignore[no-untyped-call]
 
     def _callback(self, key: str) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
@@ -131,7 +132,7 @@ def _reply(query: zenoh.Query, key: str, pfx: str, reply: Reply) -> None:
     try:
         query.reply(pfx + key, reply.to_json())
     finally:
-        query.drop()
+        query.drop()  # type: ignore[no-untyped-call]
 
 
 def _requester(query: zenoh.Query) -> str | None:

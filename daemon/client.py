@@ -84,7 +84,7 @@ class Client:
             s.undeclare()
         self._subs.clear()
         if not self.session.is_closed():
-            self.session.close()
+            self.session.close()  # type: ignore[no-untyped-call]
 
     def __enter__(self) -> Client:
         return self

@@ -117,7 +117,10 @@ class LoopStats:
             tx_util = sum(list(self._tx)[1:]) * self.byte_s / span if span > 0 else 0.0
         else:
             rate, tx_util = 0.0, 0.0
-        pct = (lambda p: float(np.percentile(late, p))) if late.size else (lambda p: 0.0)
+
+        def pct(p: float) -> float:
+            return float(np.percentile(late, p)) if late.size else 0.0
+
         return LoopReport(
             ticks=self.ticks,
             rate_hz=rate,
