@@ -36,11 +36,11 @@ import numpy as np
 
 from daemon.client import Client
 from daemon.journal import read_records
-from daemon.service import load_obstacles
-from daemon.supervise_fake import fake_control
+from daemon.supervise_fake import fake_control, stop_process
 from drivers.labvolt5250.model import ArmModel
 from planner.bezier import evaluate
 from planner.clearance import capsule_sphere_clearance
+from planner.scene import load_scene
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE = REPO / "scenes" / "paper_case1.toml"
@@ -174,12 +174,7 @@ def measure(seconds: float, rate: float) -> None:
         recs = records(record)
     finally:
         for p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_process(p, 10)
     loop = next(r["loop"] for r in read_records(journal) if r["kind"] == "daemon_stopped")
     report(seconds, rate, loop, moves, recs, offset, watch.latency, cpu1 - cpu0, t1 - t0, rss, arm)
 
@@ -202,9 +197,8 @@ def report(
         (r["t"] + offset, r["rx"]) for r in recs if r.get("rx", "").upper().startswith("RUN")
     ]
     counts = [(r["t"] + offset, r["counts"]) for r in recs if "counts" in r]
-    obstacles = load_obstacles(SCENE)
-    centers = np.array([o.center_cm for o in obstacles])
-    radii = np.array([o.diameter_cm / 2 for o in obstacles])
+    scene = load_scene(SCENE)
+    centers, radii = scene.centers, scene.radii
     radius = np.array([arm.radii.upper_arm_cm, arm.radii.forearm_cm, arm.radii.gripper_cm])
     first_setpoint, tracking, clear_tool, clear_arm = [], [], [], []
     for m in moves:

@@ -16,7 +16,7 @@ import math
 import os
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
@@ -29,6 +29,9 @@ from pydantic_settings import (
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
+
+if TYPE_CHECKING:
+    from planner.timing import TimingLimits
 
 BITS_PER_BYTE = 10  # 8N1: start bit + 8 data bits + stop bit
 LINK_BUDGET_FRACTION = 0.9  # DESIGN.md: refuse a rate whose traffic exceeds 90 % of the link
@@ -78,6 +81,8 @@ class ControllerSettings(_Section):
     run_fixed_fields: tuple[int, int, int] = (0, 0, 1)
     # assumed: the controller answers >ERR to a command before REMOTE.
     err_before_remote: bool = True
+    # assumed: a lost USB link does not lose the encoder counts, so the arm stays homed.
+    keep_home_after_link_loss: bool = True
     # assumed: the gripper's speed at 99 %.
     max_gripper_speed_mm_s: float = Field(20.0, gt=0)
     min_speed_pct: int = Field(1, ge=1, le=99)
@@ -109,7 +114,19 @@ class PlannerSettings(_Section):
     joint_speed_deg_s: float = Field(30.0, gt=0)
     joint_accel_deg_s2: float = Field(60.0, gt=0)
     tool_speed_cm_s: float = Field(7.5, gt=0)  # the paper's nominal tool speed
-    scene: Path | None = None  # obstacles the daemon starts with
+    # wall time one plan may take; a request that needs longer is refused `no_path`
+    time_budget_s: float = Field(2.0, gt=0)
+    scene: Path | None = None  # a scene file (planner/scene.py): its obstacles
+
+    def timing_limits(self) -> TimingLimits:
+        """The planner's time law under these limits (the same for every joint)."""
+        from planner.timing import TimingLimits
+
+        return TimingLimits(
+            joint_speed_deg_s=(self.joint_speed_deg_s,) * 4,
+            joint_accel_deg_s2=(self.joint_accel_deg_s2,) * 4,
+            tool_speed_cm_s=self.tool_speed_cm_s,
+        )
 
 
 class ControlSettings(_Section):
@@ -158,6 +175,17 @@ class DaemonConfig(BaseSettings):
         check_link_budget(self)
         return self
 
+    @model_validator(mode="after")
+    def _plans_the_controller_can_follow(self) -> DaemonConfig:
+        # a time law faster than the controller moves would lag into a following error
+        top = self.controller.max_joint_speed_deg_s
+        if self.planner.joint_speed_deg_s > top:
+            raise ValueError(
+                f"planner.joint_speed_deg_s={self.planner.joint_speed_deg_s:g} exceeds "
+                f"controller.max_joint_speed_deg_s={top:g}: the arm could not follow the plan"
+            )
+        return self
+
     @classmethod
     def settings_customise_sources(
         cls,
@@ -187,6 +215,7 @@ class DaemonConfig(BaseSettings):
                 hardhome_s=ser.hardhome_timeout_s,
             ),
             run_replaces_target=ctl.run_replaces_target,
+            keep_home_after_link_loss=ctl.keep_home_after_link_loss,
             max_joint_speed_deg_s=ctl.max_joint_speed_deg_s,
             max_gripper_speed_mm_s=ctl.max_gripper_speed_mm_s,
             following_error_deg=con.following_error_deg,

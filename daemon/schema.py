@@ -8,9 +8,13 @@ turns any bad payload into a RequestError with a one-line message naming the fie
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any, Literal, TypeVar
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+if TYPE_CHECKING:
+    from planner.scene import Sphere
 
 ErrorCode = Literal[
     "invalid_request",
@@ -124,9 +128,35 @@ class Obstacle(Strict):
 
 
 class SceneMessage(Strict):
-    """`cmd/scene` request and `scene` reply."""
+    """`cmd/scene` request and `scene` reply.
+
+    The daemon keeps its obstacles as the planner's Spheres (what scene files give);
+    these two methods are the one place the wire form and the planner's form meet.
+    """
 
     obstacles: tuple[Obstacle, ...]
+
+    @classmethod
+    def of(cls, spheres: Iterable[Sphere]) -> SceneMessage:
+        return cls(
+            obstacles=tuple(
+                Obstacle(
+                    center_cm=(float(s.center_cm[0]), float(s.center_cm[1]), float(s.center_cm[2])),
+                    diameter_cm=2.0 * float(s.radius_cm),
+                )
+                for s in spheres
+            )
+        )
+
+    def spheres(self) -> tuple[Sphere, ...]:
+        import numpy as np
+
+        from planner.scene import Sphere
+
+        return tuple(
+            Sphere(np.asarray(o.center_cm, dtype=float), o.diameter_cm / 2.0)
+            for o in self.obstacles
+        )
 
 
 # ---------------------------------------------------------------- replies

@@ -14,14 +14,13 @@ import dataclasses
 import importlib
 import json
 import time
-import tomllib
 import uuid
-from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import structlog
 import zenoh
+from pydantic import BaseModel
 
 from daemon.api import DaemonApi, make_zenoh_config
 from daemon.config import DaemonConfig
@@ -36,7 +35,6 @@ from daemon.schema import (
     LinkStats,
     MotionInfo,
     MoveRequest,
-    Obstacle,
     PlanSummary,
     Reply,
     RequestError,
@@ -47,46 +45,37 @@ from daemon.schema import (
 )
 from daemon.streaming import MotionStream
 from daemon.supervisor import Supervisor, Transition
-from drivers.labvolt5250.model import IKError, JointLimitViolation, JointPosition
+from drivers.labvolt5250.model import IKError, JointLimitViolation, JointPosition, Unreachable
+from planner.clearance import curve_sphere_clearance
+from planner.scene import Sphere
 
 log = structlog.get_logger("daemon")
+M = TypeVar("M", bound=BaseModel)
 
 
-class SceneFileError(ValueError):
-    pass
+def goal_collision(xyz: Any, obstacles: tuple[Sphere, ...], margin_cm: float) -> str | None:
+    """Which obstacle (with the margin) holds the goal's tool point, in words; None if none.
 
-
-def load_obstacles(path: Path) -> tuple[Obstacle, ...]:
-    """The `[[obstacles]]` of a scene file (start/goal, if any, are not the daemon's)."""
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise SceneFileError(f"cannot read scene {path}: {exc}") from None
-    try:
-        body = json.dumps({"obstacles": data.get("obstacles", [])})
-        return SceneMessage.model_validate_json(body).obstacles
-    except ValueError as exc:
-        raise SceneFileError(f"scene {path}: {exc}".splitlines()[0]) from None
-
-
-def goal_inside(xyz: Any, obstacles: tuple[Obstacle, ...], margin_cm: float) -> str | None:
-    """Which obstacle (with the margin) holds the goal's tool point, in words; None if none."""
-    p = np.asarray(xyz, dtype=float)
-    for i, o in enumerate(obstacles):
-        gap = float(np.linalg.norm(p - np.asarray(o.center_cm))) - o.diameter_cm / 2.0
-        if gap < margin_cm:
-            where = "inside" if gap < 0 else f"{gap:.2f} cm from (margin {margin_cm:g} cm)"
-            return (
-                f"the goal ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is {where} obstacle {i + 1} "
-                f"(centre {list(o.center_cm)}, diameter {o.diameter_cm:g} cm)"
-            )
-    return None
-
-
-def spheres(obstacles: tuple[Obstacle, ...]) -> list[Any]:
-    from planner.scene import Sphere
-
-    return [Sphere(np.asarray(o.center_cm, dtype=float), o.diameter_cm / 2.0) for o in obstacles]
+    A goal there is the request's own problem (`collision`), not the obstacles' blocking
+    every path (`no_path`), so it is told apart before planning. The clearance is the
+    planner's exact one (a point is a Bezier curve of degree 0).
+    """
+    if not obstacles:
+        return None
+    p = np.asarray(xyz, dtype=float).reshape(3)
+    centers = np.array([o.center_cm for o in obstacles])
+    radii = np.array([o.radius_cm for o in obstacles])
+    gaps = curve_sphere_clearance(p[None], centers, radii)[0]
+    i = int(np.argmin(gaps))
+    gap = float(gaps[i])
+    if gap >= margin_cm:
+        return None
+    where = "inside" if gap < 0 else f"{gap:.2f} cm from (margin {margin_cm:g} cm)"
+    c = obstacles[i].center_cm
+    return (
+        f"the goal ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is {where} obstacle {i + 1} "
+        f"(centre ({c[0]:g}, {c[1]:g}, {c[2]:g}) cm, diameter {2 * obstacles[i].radius_cm:g} cm)"
+    )
 
 
 class _Trajectory:
@@ -106,13 +95,13 @@ class Daemon:
         self,
         cfg: DaemonConfig,
         port: str,
-        obstacles: tuple[Obstacle, ...] = (),
+        obstacles: tuple[Sphere, ...] = (),
         session: zenoh.Session | None = None,
     ) -> None:
         self.cfg = cfg
         self.port = port
         self.obstacles = obstacles
-        self.sup = Supervisor()
+        self.sup = Supervisor(cfg.controller.keep_home_after_link_loss)
         self.journal = Journal(cfg.journal)
         self._jpool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="journal")
         self._session = session
@@ -297,6 +286,16 @@ class Daemon:
         text = payload.decode("utf-8", "replace") if payload else ""
         self._journal("request", key=key, requester=requester, payload=text[:2000])
 
+    def _accept(
+        self, key: str, model: type[M], payload: bytes | None, requester: str | None
+    ) -> M | Reply:
+        """Journal the request and parse it: the request, or the refusal to send back."""
+        self._request(key, payload, requester)
+        try:
+            return parse_request(model, payload)
+        except RequestError as exc:
+            return self._refused(key, Reply.refuse("invalid_request", str(exc)))
+
     def _refused(self, key: str, reply: Reply) -> Reply:
         if reply.error is not None:
             self._journal("refused", key=key, code=reply.error.code, message=reply.error.message)
@@ -312,11 +311,9 @@ class Daemon:
         self, key: str, payload: bytes | None, requester: str | None, *, execute: bool
     ) -> Reply:
         t_req = time.monotonic()
-        self._request(key, payload, requester)
-        try:
-            req = parse_request(MoveRequest, payload)
-        except RequestError as exc:
-            return self._refused(key, Reply.refuse("invalid_request", str(exc)))
+        req = self._accept(key, MoveRequest, payload, requester)
+        if isinstance(req, Reply):
+            return req
         replace = req.options.replace and self.sup.mode == "moving"
         if execute:
             refusal = self.sup.refuse_replace() if replace else self.sup.refuse_motion()
@@ -368,24 +365,20 @@ class Daemon:
     def _plan(self, start: JointPosition, goal: Any, req: MoveRequest) -> Any:
         """Plan, or raise _Refusal with DESIGN.md's code.
 
-        `collision` is for a goal that is itself inside an obstacle's margin; when the goal
-        is fine but no collision-free curve is found, and the same goal plans without the
-        obstacles, the obstacles block every path: `no_path`.
+        A goal's own problems are refused as such, naming the goal: out of reach or beyond a
+        joint limit (`unreachable`, `joint_limit`), inside an obstacle's margin (`collision`).
+        When the goal is fine but no collision-free curve is found, and the same goal plans
+        without the obstacles, the obstacles block every path: `no_path`.
         """
         from planner.plan import PlanError, plan_motion
-        from planner.timing import TimingLimits
 
         p = self.cfg.planner
-        limits = TimingLimits(
-            joint_speed_deg_s=(p.joint_speed_deg_s,) * 4,
-            joint_accel_deg_s2=(p.joint_accel_deg_s2,) * 4,
-            tool_speed_cm_s=p.tool_speed_cm_s,
-        )
+        limits = p.timing_limits()
 
-        def attempt(obstacles: tuple[Obstacle, ...]) -> Any:
+        def attempt(obstacles: tuple[Sphere, ...]) -> Any:
             try:
                 return plan_motion(
-                    start, goal, spheres(obstacles), self.cfg.arm,
+                    start, goal, obstacles, self.cfg.arm,
                     preset=req.options.preset or p.preset, margin_cm=p.margin_cm,
                     limits=limits, speed_scale=req.options.speed_scale,
                 )  # fmt: skip
@@ -396,26 +389,69 @@ class Daemon:
             except IKError as exc:
                 raise _Refusal("unreachable", str(exc)) from None
 
-        goal_xyz = self.cfg.arm.fk(goal) if isinstance(goal, JointPosition) else goal[0]
-        inside = goal_inside(goal_xyz, self.obstacles, p.margin_cm)
+        if isinstance(goal, JointPosition):
+            goal_xyz = self.cfg.arm.fk(goal)
+        else:
+            goal_xyz, pitch = goal
+            if pitch is not None:  # the arm model says at once whether the pose exists
+                problem = self._goal_pose_problem(goal_xyz, pitch)
+                if problem is not None:
+                    raise problem
+        inside = goal_collision(goal_xyz, self.obstacles, p.margin_cm)
         if inside is not None:
             raise _Refusal("collision", inside)
         try:
-            return attempt(self.obstacles)
-        except _Refusal as blocked:
-            if blocked.code == "no_path" or not self.obstacles:
+            try:
+                return attempt(self.obstacles)
+            except _Refusal as blocked:
+                if blocked.code == "no_path" or not self.obstacles:
+                    raise
+                attempt(())  # the goal's own problem (reach, limits) is refused as such
+                raise _Refusal(
+                    "no_path", f"no collision-free path to the goal: {blocked.message}"
+                ) from None
+        except _Refusal as refused:
+            if isinstance(goal, JointPosition) or refused.code not in (
+                "unreachable",
+                "joint_limit",
+            ):
                 raise
-            attempt(())  # the goal's own problem (reach, limits) is refused as such
-            raise _Refusal(
-                "no_path", f"no collision-free path to the goal: {blocked.message}"
-            ) from None
+            raise self._unreachable_goal(goal_xyz, refused) from None
+
+    def _goal_pose_problem(self, xyz: Any, pitch: float) -> _Refusal | None:
+        """Why the tool point cannot be at `xyz` at this pitch, naming the goal; None if it can."""
+        why = self._pose_problem(xyz, pitch)
+        if why is None:
+            return None
+        return _Refusal(why[0], f"the goal {_cm(xyz)} cm is out of reach: {why[1]}")
+
+    def _pose_problem(self, xyz: Any, pitch: float) -> tuple[str, str] | None:
+        try:
+            self.cfg.arm.ik(xyz, pitch)
+        except Unreachable:
+            return "unreachable", f"too far for the arm with the tool pitched at {pitch:g} deg"
+        except JointLimitViolation as exc:
+            return "joint_limit", f"with the tool pitched at {pitch:g} deg, {exc}"
+        return None
+
+    def _unreachable_goal(self, xyz: Any, refused: _Refusal) -> _Refusal:
+        """The planner found no path inside the reach or the limits: say what is wrong with
+        the goal itself, seen with the tool pointing down (the planner's preferred pitch)."""
+        from planner.plan import PREFERRED_PITCH_DEG
+
+        why = self._pose_problem(xyz, PREFERRED_PITCH_DEG)
+        if why is None:
+            return _Refusal(refused.code, f"no path to the goal {_cm(xyz)} cm: {refused.message}")
+        return _Refusal(
+            refused.code,
+            f"the goal {_cm(xyz)} cm is out of reach: {why[1]}; no path from the arm's pose "
+            f"reaches it with another pitch either ({refused.message})",
+        )
 
     async def on_home(self, payload: bytes | None, requester: str | None) -> Reply:
-        self._request("cmd/home", payload, requester)
-        try:
-            parse_request(EmptyRequest, payload)
-        except RequestError as exc:
-            return self._refused("cmd/home", Reply.refuse("invalid_request", str(exc)))
+        req = self._accept("cmd/home", EmptyRequest, payload, requester)
+        if isinstance(req, Reply):
+            return req
         refusal = self.sup.refuse_home()
         if refusal is not None:
             return self._refused("cmd/home", Reply.refuse(refusal.code, refusal.message))
@@ -425,11 +461,9 @@ class Daemon:
         return Reply(ok=True)
 
     async def on_stop(self, payload: bytes | None, requester: str | None) -> Reply:
-        self._request("cmd/stop", payload, requester)
-        try:
-            parse_request(EmptyRequest, payload)
-        except RequestError as exc:
-            return self._refused("cmd/stop", Reply.refuse("invalid_request", str(exc)))
+        req = self._accept("cmd/stop", EmptyRequest, payload, requester)
+        if isinstance(req, Reply):
+            return req
         if self.executor is not None:
             self._mode(self.sup.on_stop_requested())
             self.executor.stop()
@@ -446,11 +480,9 @@ class Daemon:
         return Reply(ok=True)
 
     async def on_reset(self, payload: bytes | None, requester: str | None) -> Reply:
-        self._request("cmd/reset", payload, requester)
-        try:
-            parse_request(EmptyRequest, payload)
-        except RequestError as exc:
-            return self._refused("cmd/reset", Reply.refuse("invalid_request", str(exc)))
+        req = self._accept("cmd/reset", EmptyRequest, payload, requester)
+        if isinstance(req, Reply):
+            return req
         refusal = self.sup.refuse_reset()
         if refusal is not None:
             return self._refused("cmd/reset", Reply.refuse(refusal.code, refusal.message))
@@ -464,21 +496,17 @@ class Daemon:
         return Reply(ok=True)
 
     async def on_gripper(self, payload: bytes | None, requester: str | None) -> Reply:
-        self._request("cmd/gripper", payload, requester)
-        try:
-            req = parse_request(GripperRequest, payload)
-        except RequestError as exc:
-            return self._refused("cmd/gripper", Reply.refuse("invalid_request", str(exc)))
+        req = self._accept("cmd/gripper", GripperRequest, payload, requester)
+        if isinstance(req, Reply):
+            return req
         lim = self.cfg.arm.limits.gripper_mm
         mm = req.mm if req.mm is not None else (lim.high if req.action == "open" else lim.low)
         return await self._straight("cmd/gripper", gripper_mm=mm)
 
     async def on_jog(self, payload: bytes | None, requester: str | None) -> Reply:
-        self._request("cmd/jog", payload, requester)
-        try:
-            req = parse_request(JogRequest, payload)
-        except RequestError as exc:
-            return self._refused("cmd/jog", Reply.refuse("invalid_request", str(exc)))
+        req = self._accept("cmd/jog", JogRequest, payload, requester)
+        if isinstance(req, Reply):
+            return req
         if abs(req.delta_deg) > self.cfg.control.jog_max_deg:
             return self._refused(
                 "cmd/jog",
@@ -532,19 +560,17 @@ class Daemon:
         return Reply(ok=True, motion_id=motion_id)
 
     async def on_scene_get(self, payload: bytes | None, requester: str | None) -> Reply:
-        return Reply(ok=True, scene=SceneMessage(obstacles=self.obstacles))
+        return Reply(ok=True, scene=SceneMessage.of(self.obstacles))
 
     async def on_scene_set(self, payload: bytes | None, requester: str | None) -> Reply:
-        self._request("cmd/scene", payload, requester)
-        try:
-            scene = parse_request(SceneMessage, payload)
-        except RequestError as exc:
-            return self._refused("cmd/scene", Reply.refuse("invalid_request", str(exc)))
+        scene = self._accept("cmd/scene", SceneMessage, payload, requester)
+        if isinstance(scene, Reply):
+            return scene
         if self.sup.mode in ("moving", "stopping"):
             return self._refused(
                 "cmd/scene", Reply.refuse("busy", "cannot change the scene while moving")
             )
-        self.obstacles = scene.obstacles
+        self.obstacles = scene.spheres()
         self._journal("scene", obstacles=[o.model_dump() for o in scene.obstacles])
         return Reply(ok=True, scene=scene)
 
@@ -553,6 +579,11 @@ class _Refusal(Exception):
     def __init__(self, code: str, message: str) -> None:
         super().__init__(message)
         self.code, self.message = code, message
+
+
+def _cm(xyz: Any) -> str:
+    x, y, z = (float(v) for v in np.asarray(xyz, dtype=float).reshape(3))
+    return f"({x:g}, {y:g}, {z:g})"
 
 
 def _joints(p: JointPosition | None) -> StateJoints | None:

@@ -11,11 +11,40 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from daemon.config import ControllerSettings
 
 
 class FakeStartError(RuntimeError):
     pass
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> None:
+    """SIGTERM, then SIGKILL if it is still there after `timeout`; always reaped."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def fake_settings(ctl: ControllerSettings) -> dict[str, Any]:
+    """The fake robot's settings that emulate the controller the daemon assumes it has.
+
+    `labvolt daemon --fake` gives these to its child, so the daemon's config stays the one
+    place those assumed behaviours are set (a `labvolt fake-robot` started by hand can
+    still be told otherwise, to try the daemon against a controller that differs).
+    """
+    return {
+        "max_joint_speed_deg_s": ctl.max_joint_speed_deg_s,
+        "max_gripper_speed_mm_s": ctl.max_gripper_speed_mm_s,
+        "run_during_move": "replace" if ctl.run_replaces_target else "queue",
+        "require_remote": ctl.err_before_remote,
+    }
 
 
 def fake_control(path: Path, request: dict[str, Any]) -> dict[str, Any]:
@@ -40,7 +69,12 @@ class FakeChild:
 
     @classmethod
     def start(
-        cls, scene: Path | None, record: Path | None, baud: int, timeout: float = 10.0
+        cls,
+        scene: Path | None,
+        record: Path | None,
+        baud: int,
+        settings: dict[str, Any] | None = None,
+        timeout: float = 10.0,
     ) -> FakeChild:
         tmp = Path(tempfile.mkdtemp(prefix="labvolt-fake-"))
         link = tmp / "lv5250"
@@ -50,6 +84,8 @@ class FakeChild:
             cmd += ["--scene", str(scene)]
         if record is not None:
             cmd += ["--record", str(record)]
+        for key, value in (settings or {}).items():
+            cmd += ["--set", f"{key}={json.dumps(value)}"]
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
         end = time.monotonic() + timeout
         while not link.exists():
@@ -67,13 +103,7 @@ class FakeChild:
         return self.tmpdir / "control.sock"
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc)
         for p in self.tmpdir.glob("*"):
             with contextlib.suppress(OSError):
                 p.unlink()

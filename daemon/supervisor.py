@@ -43,7 +43,10 @@ class Transition:
 
 
 class Supervisor:
-    def __init__(self) -> None:
+    def __init__(self, keep_home_after_link_loss: bool = True) -> None:
+        # the same assumed setting the driver is given (DaemonConfig.controller): whether a
+        # lost link leaves the controller's counts, and so the homing, intact
+        self.keep_home_after_link_loss = keep_home_after_link_loss
         self.mode: Mode = "disconnected"
         self.homed = False
         self.needs_home = False
@@ -115,6 +118,8 @@ class Supervisor:
     def on_link_down(self, message: str) -> Transition | None:
         self.link_up = False
         self.synced = False
+        if not self.keep_home_after_link_loss:
+            self.homed = False
         if self.mode == "disconnected":
             return None
         if self.mode == "estop":

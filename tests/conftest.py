@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 from daemon.client import Client
-from daemon.supervise_fake import fake_control
+from daemon.supervise_fake import fake_control, stop_process
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,16 +39,6 @@ def wait_for(predicate: Any, timeout: float, what: str, step: float = 0.02) -> A
         if time.monotonic() > end:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(step)
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @dataclass
@@ -101,8 +91,8 @@ def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
         yield Rig(tmp_path, endpoint, link, control, record, journal)
     finally:
         if daemon is not None:
-            _stop(daemon)
-        _stop(fake)
+            stop_process(daemon, 10)
+        stop_process(fake, 10)
 
 
 class Watch:

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from daemon.config import ConfigError, default_data_dir, load_config
     from daemon.logging import configure
-    from daemon.service import SceneFileError, load_obstacles
+    from planner.scene import SceneError, load_scene
 
     try:
         cfg = load_config(
@@ -46,12 +46,13 @@ def run(args: argparse.Namespace) -> int:
                 "planner.scene": args.scene,
             },
         )
-        obstacles = load_obstacles(cfg.planner.scene) if cfg.planner.scene else ()
-    except (ConfigError, SceneFileError) as exc:
+        # a scene file is one format with one parser; the daemon takes its obstacles
+        obstacles = load_scene(cfg.planner.scene).obstacles if cfg.planner.scene else ()
+    except (ConfigError, SceneError) as exc:
         print(f"labvolt daemon: {exc}", file=sys.stderr)
         return 2
     configure(cfg.log_file or default_data_dir() / "daemon.log", cfg.log_level)
-    from daemon.supervise_fake import FakeChild, FakeStartError
+    from daemon.supervise_fake import FakeChild, FakeStartError, fake_settings
 
     fake: FakeChild | None = None
     port = args.port
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
                 scene=args.fake_scene or cfg.planner.scene,
                 record=args.fake_record,
                 baud=cfg.serial.baud if args.fake_baud is None else args.fake_baud,
+                settings=fake_settings(cfg.controller),
             )
         except FakeStartError as exc:
             print(f"labvolt daemon: {exc}", file=sys.stderr)
