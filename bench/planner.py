@@ -30,10 +30,9 @@ import numpy as np
 
 from bench.lower_bound import ShortestPath, polyline_clearance, shortest_path
 from drivers.labvolt5250.model import ArmModel
-from planner import plan as planning
 from planner.bezier import arc_length
 from planner.clearance import curve_sphere_clearance
-from planner.plan import Plan, PlanError, plan_path
+from planner.plan import Plan, PlanError, curve_arm_clearance, plan_path
 from planner.scene import Scene, load_scene
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -293,16 +292,9 @@ def bench_case(name: str, scene: Scene, arm: ArmModel, cfg: Config, margin: floa
 
 
 def _arm_clearance_of(scene: Scene, arm: ArmModel, ctrl: np.ndarray, margin: float) -> float:
-    """Whole-arm clearance of a given curve, checked exactly as the planner checks its own.
-
-    Reaches into planner.plan's private problem builder: the benchmark must judge a
-    tool-point-only curve by the same rule (pitch law, elbow branch, capsules) as a plan.
-    """
-    where = (scene.start_cm, scene.goal_cm, scene.obstacles, scene.table_z_cm)
-    pitches = (scene.start_pitch_deg, scene.goal_pitch_deg)
-    prob = planning._build(arm, *where, margin, *pitches, True, True)  # elbow up, whole arm
-    value = planning._evaluate(prob, ctrl).arm_clearance
-    return float("nan") if value is None else float(value)
+    """Whole-arm clearance of a given curve, judged by the planner's own rule (pitch law,
+    elbow branch, capsules, refinement): a tool-point-only curve gets the same test as a plan."""
+    return float(curve_arm_clearance(scene, arm, ctrl, margin))
 
 
 def _safe(arm_clearance: float) -> str:

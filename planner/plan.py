@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize as sp_minimize
 
 from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
-from planner import bezier, clearance, pso
+from planner import arm_path, bezier, clearance, pso
 from planner.scene import Scene, Sphere
 from planner.timing import TimingLimits, Trajectory, paper_time_s, time_parametrize
 
@@ -137,6 +137,15 @@ class _Problem:
     pitch1: float
     elbow_up: bool
     whole_arm: bool
+    # Curves already judged (the pipeline judges its answer, then reports it).
+    evaluations: dict[bytes, _Evaluation] = field(default_factory=dict, repr=False)
+    budget_s: float | None = None  # planning time allowed, from `deadline`'s start
+    deadline: float | None = None  # time.perf_counter() value when the budget runs out
+
+    def check_time(self) -> None:
+        """Called by every optimiser iteration: a caller must never wait past its budget."""
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise PlanError("no_path", f"no collision-free plan found within {self.budget_s:g} s")
 
     def link_radii(self) -> FloatArray:
         r = self.arm.radii
@@ -261,6 +270,13 @@ class _Evaluation:
 
 
 def _evaluate(prob: _Problem, ctrl: FloatArray) -> _Evaluation:
+    key = np.ascontiguousarray(ctrl, dtype=float).tobytes()
+    if key not in prob.evaluations:
+        prob.evaluations[key] = _judge(prob, ctrl)
+    return prob.evaluations[key]
+
+
+def _judge(prob: _Problem, ctrl: FloatArray) -> _Evaluation:
     length = bezier.arc_length(ctrl)
     if prob.centers.shape[0]:
         clr, _ = clearance.curve_sphere_clearance(ctrl, prob.centers, prob.radii)
@@ -289,15 +305,14 @@ def _refined_arm_clearance(prob: _Problem, ctrl: FloatArray, t: FloatArray, q: F
     step = np.linalg.norm(np.diff(lp, axis=0), axis=-1).max(axis=1)  # (N-1,)
     around = np.maximum(np.concatenate([[0.0], step]), np.concatenate([step, [0.0]]))
     suspect = np.flatnonzero(clr - around <= clr.min() + 1e-9)
-    best, fine_step = float(clr.min()), 0.0
-    for i in (int(k) for k in suspect):
-        lo, hi = t[max(i - 1, 0)], t[min(i + 1, t.size - 1)]
-        tf = np.linspace(lo, hi, 65)
-        pf = bezier.evaluate(ctrl, tf)
-        qf, _ = prob.arm.ik_array(pf, prob.pitches(tf), prob.elbow_up)
-        best = min(best, float(prob.arm_clearance(qf).min()))
-        lpf = prob.arm.link_points(qf)
-        fine_step = max(fine_step, float(np.linalg.norm(np.diff(lpf, axis=0), axis=-1).max()))
+    # Every suspect's window, 65 fine samples each, as one batch.
+    lo, hi = t[np.maximum(suspect - 1, 0)], t[np.minimum(suspect + 1, t.size - 1)]
+    tf = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 65)[None, :]  # (S, 65)
+    pf = bezier.evaluate(ctrl, tf.ravel())
+    qf, _ = prob.arm.ik_array(pf, prob.pitches(tf.ravel()), prob.elbow_up)
+    best = min(float(clr.min()), float(prob.arm_clearance(qf).min()))
+    lpf = prob.arm.link_points(qf).reshape(*tf.shape, 4, 3)
+    fine_step = float(np.linalg.norm(np.diff(lpf, axis=1), axis=-1).max())
     return best - 0.5 * fine_step
 
 
@@ -320,6 +335,7 @@ def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
     buffer_deg = prob.limit_buffer()
 
     def cost(x: FloatArray) -> FloatArray:
+        prob.check_time()
         ctrl = _inner_to_ctrl(prob, x, n)
         total = rule.lengths(ctrl)
         if prob.centers.shape[0]:
@@ -365,11 +381,15 @@ def _optimise_paper(
     return out
 
 
-def _softmin(values: FloatArray, beta: float) -> FloatArray:
-    """Smooth lower bound of the column minima: min - log(N)/beta <= softmin <= min."""
+def _softmin_weights(values: FloatArray, beta: float) -> tuple[FloatArray, FloatArray]:
+    """Smooth lower bound of the column minima (min - log(N)/beta <= softmin <= min) and its
+    derivative w.r.t. every entry (the softmax weights; each column sums to 1)."""
     m = values.min(axis=0)
-    out: FloatArray = m - np.log(np.exp(-beta * (values - m)).sum(axis=0)) / beta
-    return out
+    e = np.exp(-beta * (values - m))
+    total = e.sum(axis=0)
+    out: FloatArray = m - np.log(total) / beta
+    weights: FloatArray = e / total
+    return out, weights
 
 
 def _slsqp(
@@ -378,6 +398,7 @@ def _slsqp(
     constraints: list[dict[str, Any]],
     maxiter: int,
     bounds: list[tuple[float, float]],
+    ftol: float = 1e-9,
 ) -> FloatArray:
     """SLSQP inside the arm's workspace box (an infeasible subproblem can otherwise send the
     control points kilometres away)."""
@@ -388,7 +409,7 @@ def _slsqp(
         method="SLSQP",
         constraints=constraints,
         bounds=bounds,
-        options={"maxiter": maxiter, "ftol": 1e-9},
+        options={"maxiter": maxiter, "ftol": ftol},
     )
     out: FloatArray = res.x
     return out
@@ -421,6 +442,7 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         return p
 
     def objective(x: FloatArray) -> tuple[float, FloatArray]:
+        prob.check_time()
         length, grad = rule.gradient(full(x))
         return length, grad[1:-1].ravel()
 
@@ -454,29 +476,49 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
     arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
     if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
         return full(x)
-    # Second stage: sampled reach, joint limits and whole-arm clearance as constraints.
+    # Second stage: sampled reach, joint limits and whole-arm clearance as constraints, with
+    # exact gradients (planner.arm_path).
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
     basis = bezier.bernstein(n, t)
+    inner = basis[:, 1:-1]
+    pitch = prob.pitches(t)
     buffer_deg = prob.limit_buffer()
+    link_radii = prob.link_radii()
+    arm_cache: dict[bytes, tuple[FloatArray, FloatArray]] = {}
 
-    def sampled(x: FloatArray) -> FloatArray:
+    def sampled_terms(x: FloatArray) -> tuple[FloatArray, FloatArray]:
         # One constraint per quantity (the worst sample), not one per sample: SLSQP's QP
         # grows with the constraint count and the worst sample is what matters.
-        pts = basis @ full(x)
-        pitch = prob.pitches(t)
-        reach = prob.reach_slack(pts, pitch)
-        q, _ = prob.arm.ik_array(pts, pitch, prob.elbow_up)
-        parts: list[FloatArray] = [
-            np.array([reach.min() - SAFETY_CM, prob.limit_slack(q).min() - buffer_deg])
-        ]
+        key = x.tobytes()
+        if key in arm_cache:
+            return arm_cache[key]
+        s = arm_path.arm_samples(prob.arm, basis @ full(x), pitch, prob.elbow_up)
+        lim, dlim = arm_path.limit_slack(prob.arm, s)
+        kr, kl = int(np.argmin(s.reach)), int(np.argmin(lim))
+        values = [s.reach[kr] - SAFETY_CM, lim[kl] - buffer_deg]
+        grads = [np.outer(inner[kr], s.dreach[kr]).ravel(), np.outer(inner[kl], dlim[kl]).ravel()]
+        vals = np.array(values)
+        jac = np.array(grads)
         if prob.whole_arm:
-            parts.append(
-                _softmin(prob.arm_clearances(q), SOFTMIN_PER_CM) - prob.margin - ARM_BUFFER_CM
+            clr, dclr = arm_path.capsule_clearances(
+                s, link_radii, prob.centers, prob.radii, prob.table_z
             )
-        out: FloatArray = np.concatenate(parts)
-        return out
+            soft, weights = _softmin_weights(clr, SOFTMIN_PER_CM)
+            # d softmin / dx_i = sum_n w_n B_ni d clr_n / dP_n
+            djac = np.einsum("nc,ni,ncj->cij", weights, inner, dclr).reshape(clr.shape[1], -1)
+            vals = np.concatenate([vals, soft - prob.margin - ARM_BUFFER_CM])
+            jac = np.vstack([jac, djac])
+        arm_cache.clear()
+        arm_cache[key] = (vals, jac)
+        return vals, jac
 
-    constraints.append({"type": "ineq", "fun": sampled})
+    constraints.append(
+        {
+            "type": "ineq",
+            "fun": lambda x: sampled_terms(x)[0],
+            "jac": lambda x: sampled_terms(x)[1],
+        }
+    )
     return full(_slsqp(objective, x, constraints, 300, bounds))
 
 
@@ -510,6 +552,14 @@ def _build(
     p0 = _check_endpoint(arm, "start", start, pitch0, elbow_up)
     p1 = _check_endpoint(arm, "goal", goal, pitch1, elbow_up)
     return _Problem(arm, start, goal, centers, radii, table_z, margin, p0, p1, elbow_up, whole_arm)
+
+
+def _deadline(t0: float, budget_s: float | None) -> float | None:
+    if budget_s is None:
+        return None
+    if not (np.isfinite(budget_s) and budget_s > 0):
+        raise PlanError("no_path", f"time_budget_s must be a finite number > 0, got {budget_s}")
+    return t0 + float(budget_s)
 
 
 def _defect(prob: _Problem, ev: _Evaluation) -> PlanError | None:
@@ -614,9 +664,13 @@ def plan_path(
     margin_cm: float | None = None,
     seed: int | None = None,
     limits: TimingLimits = DEFAULT_LIMITS,
+    time_budget_s: float | None = None,
 ) -> Plan:
-    """Plan a scene (the `labvolt plan` command). Arguments override the scene's [planner]."""
+    """Plan a scene (the `labvolt plan` command). Arguments override the scene's [planner].
+
+    With `time_budget_s`, PlanError("no_path") once that much time has gone without a plan."""
     t0 = time.perf_counter()
+    deadline = _deadline(t0, time_budget_s)
     cfg = scene.planner
     preset = preset or cfg.preset
     whole = cfg.whole_arm if whole_arm is None else whole_arm
@@ -634,6 +688,7 @@ def plan_path(
         True,
         whole,
     )
+    prob.budget_s, prob.deadline = time_budget_s, deadline
     init = scene.initial_curve()
     init_length = bezier.arc_length(init)
     init_report = CurveReport(
@@ -675,12 +730,15 @@ def plan_motion(
     limits: TimingLimits = DEFAULT_LIMITS,
     speed_scale: float = 1.0,
     seed: int = 0,
+    time_budget_s: float | None = None,
 ) -> Plan:
     """Plan from a measured pose to a goal pose or (xyz_cm, pitch_deg | None): the daemon's call.
 
-    The whole arm is always checked. The start's elbow branch is kept along the path.
+    The whole arm is always checked. The start's elbow branch is kept along the path. With
+    `time_budget_s`, PlanError("no_path") once that much time has gone without a plan.
     """
     t0 = time.perf_counter()
+    deadline = _deadline(t0, time_budget_s)
     try:
         arm.check_limits(start)
     except JointLimitViolation as err:
@@ -718,5 +776,6 @@ def plan_motion(
         elbow_up,
         True,
     )
+    prob.budget_s, prob.deadline = time_budget_s, deadline
     ctrl = _optimise(prob, preset, seed, None, None, None, None)
     return _finish(prob, ctrl, preset, seed, t0, scaled, None)

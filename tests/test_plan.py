@@ -263,3 +263,63 @@ def test_awkward_start_gets_an_answer_quickly() -> None:
     else:
         assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 1.0
         assert np.abs(plan.control_points_cm).max() < 200.0
+
+
+def test_time_budget_ends_planning_with_no_path() -> None:
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(PlanError) as info:
+        plan_path(CASE2, ARM, "default", whole_arm=True, time_budget_s=1e-3)
+    elapsed = time.perf_counter() - t0
+    assert info.value.code == "no_path"
+    assert "within 0.001 s" in info.value.message
+    assert elapsed < 0.5  # one optimiser iteration past the budget, not a whole plan
+    with pytest.raises(PlanError) as info:
+        plan_motion(ARM.home(), (CASE2.goal_cm, None), CASE2.obstacles, ARM, time_budget_s=1e-3)
+    assert info.value.code == "no_path" and "within 0.001 s" in info.value.message
+
+
+def test_ample_time_budget_changes_nothing() -> None:
+    free = plan_path(CASE1, ARM, "default", whole_arm=True)
+    timed = plan_path(CASE1, ARM, "default", whole_arm=True, time_budget_s=60.0)
+    assert np.array_equal(free.control_points_cm, timed.control_points_cm)
+
+
+@pytest.mark.parametrize("budget", [0.0, -1.0, math.nan, math.inf])
+def test_bad_time_budget_is_named(budget: float) -> None:
+    with pytest.raises(PlanError, match="time_budget_s"):
+        plan_motion(ARM.home(), (CASE2.goal_cm, None), (), ARM, time_budget_s=budget)
+
+
+@pytest.mark.parametrize("elbow_up", [True, False])
+def test_whole_arm_gradients_match_central_differences(elbow_up: bool) -> None:
+    from planner import arm_path
+
+    rng = np.random.default_rng(3)
+    pts = np.array([30.0, 10.0, 20.0]) + rng.normal(0.0, 8.0, (60, 3))
+    pitch = rng.uniform(-120.0, -30.0, 60)
+    keep = arm_path.arm_samples(ARM, pts, pitch, elbow_up).reach > 0.5  # away from singular
+    pts, pitch = pts[keep], pitch[keep]
+    assert pts.shape[0] > 30
+    radii = np.array([ARM.radii.upper_arm_cm, ARM.radii.forearm_cm, ARM.radii.gripper_cm])
+
+    def values(p: np.ndarray) -> list[np.ndarray]:
+        s = arm_path.arm_samples(ARM, p, pitch, elbow_up)
+        clr, _ = arm_path.capsule_clearances(s, radii, CASE2.centers, CASE2.radii, 0.0)
+        return [s.points, s.q, s.reach, clr, arm_path.limit_slack(ARM, s)[0]]
+
+    s = arm_path.arm_samples(ARM, pts, pitch, elbow_up)
+    _, dclr = arm_path.capsule_clearances(s, radii, CASE2.centers, CASE2.radii, 0.0)
+    grads = [s.dpoints, s.dq, s.dreach, dclr, arm_path.limit_slack(ARM, s)[1]]
+    h = 1e-6
+    for j in range(3):
+        step = np.zeros(3)
+        step[j] = h
+        plus, minus = values(pts + step), values(pts - step)
+        names = ("points", "q", "reach", "clr", "limit")
+        for name, g, a, b in zip(names, grads, plus, minus, strict=True):
+            assert np.allclose((a - b) / (2 * h), g[..., j], atol=1e-5), name
+    # the values themselves are the planner's own whole-arm check's
+    prob_q, _ = ARM.ik_array(pts, pitch, elbow_up)
+    assert np.allclose(s.q, prob_q) and np.allclose(s.points, ARM.link_points(prob_q))
