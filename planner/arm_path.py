@@ -107,15 +107,16 @@ def capsule_clearances(
     dist = np.linalg.norm(diff, axis=-1)
     unit = diff / np.maximum(dist, _EPS)[..., None]
     clr = dist - link_radii[None, :, None] - radii[None, None, :]
-    # d dist / dP = (1 - lam) unit . dA + lam unit . dB
-    grad = np.einsum("nlki,nlij->nlkj", (1.0 - lam)[..., None] * unit, dlp[:, :-1]) + np.einsum(
-        "nlki,nlij->nlkj", lam[..., None] * unit, dlp[:, 1:]
-    )
     best = np.argmin(clr, axis=1)  # (N, K): the nearest link per sphere
     rows = np.arange(n)[:, None]
     cols = np.arange(centers.shape[0])[None, :]
     sphere_clr = clr[rows, best, cols]
-    sphere_grad = grad[rows, best, cols]
+    # d dist / dP = (1 - lam) unit . dA + lam unit . dB, for the nearest link only
+    lam_b, unit_b = lam[rows, best, cols], unit[rows, best, cols]  # (N, K), (N, K, 3)
+    jac = (1.0 - lam_b)[..., None, None] * dlp[rows, best] + lam_b[..., None, None] * dlp[
+        rows, best + 1
+    ]  # (N, K, 3, 3)
+    sphere_grad = (unit_b[..., None, :] @ jac)[..., 0, :]
     # Table: the lowest link end, less that link's radius.
     heights = np.minimum(lp[:, :-1, 2], lp[:, 1:, 2]) - link_radii[None, :] - table_z  # (N, 3)
     lower_end = np.where(lp[:, :-1, 2] <= lp[:, 1:, 2], 0, 1)  # (N, 3)
