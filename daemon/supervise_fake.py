@@ -86,17 +86,23 @@ class FakeChild:
             cmd += ["--record", str(record)]
         for key, value in (settings or {}).items():
             cmd += ["--set", f"{key}={json.dumps(value)}"]
-        proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
+        # stderr to a file, not a pipe nobody reads once started (a full pipe would block it)
+        with open(tmp / "stderr.log", "wb") as err_file:
+            proc = subprocess.Popen(cmd, stderr=err_file)
+        child = cls(proc, link, tmp)
         end = time.monotonic() + timeout
-        while not link.exists():
-            if proc.poll() is not None:
-                err = proc.stderr.read().decode(errors="replace").strip() if proc.stderr else ""
-                raise FakeStartError(f"the fake robot exited: {err.splitlines()[-1:] or '?'}")
-            if time.monotonic() > end:
-                proc.kill()
-                raise FakeStartError("the fake robot did not create its link in time")
-            time.sleep(0.02)
-        return cls(proc, link, tmp)
+        try:
+            while not link.exists():
+                if proc.poll() is not None:
+                    lines = (tmp / "stderr.log").read_text(errors="replace").strip().splitlines()
+                    raise FakeStartError(f"the fake robot exited: {lines[-1] if lines else '?'}")
+                if time.monotonic() > end:
+                    raise FakeStartError("the fake robot did not create its link in time")
+                time.sleep(0.02)
+        except BaseException:  # a failed start or a Ctrl-C while waiting leaves nothing behind
+            child.stop()
+            raise
+        return child
 
     @property
     def control(self) -> Path:

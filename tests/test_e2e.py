@@ -3,15 +3,22 @@ a real pty at 9600 baud. What the fake robot records is the ground truth."""
 
 from __future__ import annotations
 
+import json
+import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from daemon.client import Client
 from daemon.journal import read_records
+from daemon.supervise_fake import stop_process
 from drivers.labvolt5250.model import ArmModel
-from tests.conftest import Rig, Watch, home, runs, wait_for
+from tests.conftest import REPO, Rig, Watch, free_port, home, runs, wait_for
 
 ARM = ArmModel()
 CASE1_GOAL = [54.521, 20.685, 15.028]
@@ -80,3 +87,65 @@ def test_estop_during_a_move_stops_the_stream(rig: Rig, client: Client) -> None:
     st = watch.wait_mode("idle", 5)
     assert st["setpoint_deg"] == st["joints_deg"]  # re-synced: no jump after the reset
     assert "motion_aborted" in watch.kinds() and "reset" in watch.kinds()
+
+
+def _children(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in path.read_text().split()] if path.exists() else []
+
+
+def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> None:
+    """`labvolt daemon --fake` as a user starts it: its child fake robot on a pty, a move to a
+    paper goal seen in the child's record, and after SIGINT neither the child nor its pty's
+    symlink is left."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    record = tmp_path / "record.jsonl"
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--listen", endpoint,
+         "--journal", str(tmp_path / "journal.jsonl"), "--log-file", str(tmp_path / "log"),
+         "--scene", str(REPO / "scenes" / "paper_case2.toml"), "--fake-record", str(record)],
+    )  # fmt: skip
+    client = None
+    try:
+        fake_pid = wait_for(lambda: _children(daemon.pid), 10, "the fake robot child")[0]
+        cmdline = Path(f"/proc/{fake_pid}/cmdline").read_bytes().split(b"\0")
+        link = Path(cmdline[cmdline.index(b"--link") + 1].decode())
+        wait_for(link.exists, 10, "the fake robot's pty link")
+        client = Client(connect=[endpoint])
+        assert client.wait_alive(15), "the daemon's liveliness token never appeared"
+        watch = Watch(client)
+        watch.wait_mode("unhomed", 15)
+        assert client.request("cmd/home")["ok"]
+        watch.wait_mode("idle", 20)  # the fake's HARDHOME takes its default 3 s
+        reply = client.request("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})
+        assert reply["ok"], reply
+        wait_for(lambda: "motion_done" in watch.kinds(), 40, "motion_done")
+
+        def at_goal() -> bool:
+            counts = [r["counts"] for r in _records(record) if "counts" in r]
+            tcp = ARM.fk(ARM.from_counts(counts[-1])) if counts else np.full(3, np.inf)
+            return bool(np.linalg.norm(tcp - CASE2_GOAL) < 0.05)
+
+        wait_for(at_goal, 5, "the child fake robot's record at the goal")
+        assert not [r for r in _records(record) if "collision" in r]
+    finally:
+        if client is not None:
+            client.close()
+        daemon.send_signal(signal.SIGINT)
+        try:
+            code = daemon.wait(15)
+        finally:
+            stop_process(daemon)
+    assert code == 0
+    assert not Path(f"/proc/{fake_pid}").exists(), "the fake robot outlived the daemon"
+    assert not link.exists() and not link.parent.exists(), "the fake robot's pty link is left"
+
+
+def _records(path: Path) -> list[dict[str, Any]]:
+    out = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -28,6 +29,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # until the event loop takes over SIGINT/SIGTERM, both unwind through the `finally`
+    # below (which stops a --fake child) instead of killing the process on the spot
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+def _run(args: argparse.Namespace) -> int:
     from daemon.config import ConfigError, default_data_dir, load_config
     from daemon.logging import configure
     from planner.scene import SceneError, load_scene
@@ -80,7 +91,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _serve(cfg: object, port: str, obstacles: tuple[object, ...]) -> int:
     import asyncio
-    import signal
 
     from daemon.service import Daemon
 
