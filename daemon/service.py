@@ -374,13 +374,19 @@ class Daemon:
 
         p = self.cfg.planner
         limits = p.timing_limits()
+        deadline = time.monotonic() + p.time_budget_s  # one budget for the whole request
 
         def attempt(obstacles: tuple[Sphere, ...]) -> Any:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise _Refusal(
+                    "no_path", f"no plan found within planner.time_budget_s={p.time_budget_s:g} s"
+                )
             try:
                 return plan_motion(
                     start, goal, obstacles, self.cfg.arm,
                     preset=req.options.preset or p.preset, margin_cm=p.margin_cm,
-                    limits=limits, speed_scale=req.options.speed_scale,
+                    limits=limits, speed_scale=req.options.speed_scale, time_budget_s=left,
                 )  # fmt: skip
             except PlanError as exc:
                 raise _Refusal(exc.code, exc.message) from None
@@ -411,10 +417,12 @@ class Daemon:
                     "no_path", f"no collision-free path to the goal: {blocked.message}"
                 ) from None
         except _Refusal as refused:
-            if isinstance(goal, JointPosition) or refused.code not in (
-                "unreachable",
-                "joint_limit",
-            ):
+            # out of reach or limits along every path, or no answer within the budget: the
+            # goal itself may be the problem, and a person should hear so
+            about_goal = refused.code in ("unreachable", "joint_limit") or (
+                refused.code == "no_path" and time.monotonic() >= deadline
+            )
+            if isinstance(goal, JointPosition) or not about_goal:
                 raise
             raise self._unreachable_goal(goal_xyz, refused) from None
 
@@ -441,7 +449,7 @@ class Daemon:
 
         why = self._pose_problem(xyz, PREFERRED_PITCH_DEG)
         if why is None:
-            return _Refusal(refused.code, f"no path to the goal {_cm(xyz)} cm: {refused.message}")
+            return _Refusal(refused.code, f"no plan to the goal {_cm(xyz)} cm: {refused.message}")
         return _Refusal(
             refused.code,
             f"the goal {_cm(xyz)} cm is out of reach: {why[1]}; no path from the arm's pose "

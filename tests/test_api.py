@@ -20,7 +20,7 @@ CASE1_GOAL = [54.521, 20.685, 15.028]
 XYZ = {"target": {"xyz_cm": CASE1_GOAL}}
 
 
-def refuse(rig: Rig, client: Client, key: str, body: Any) -> str:
+def refusal(rig: Rig, client: Client, key: str, body: Any) -> dict[str, str]:
     """Send a request that must be refused; prove it was answered and sent no RUN."""
     before = len(runs(rig))
     reply = client.request(key, body)
@@ -28,7 +28,11 @@ def refuse(rig: Rig, client: Client, key: str, body: Any) -> str:
     assert reply["error"]["message"], reply
     time.sleep(0.15)  # a RUN it caused would be on the wire (and in the record) by now
     assert len(runs(rig)) == before, f"{key} {body!r} was refused but moved the arm"
-    return str(reply["error"]["code"])
+    return dict(reply["error"])
+
+
+def refuse(rig: Rig, client: Client, key: str, body: Any) -> str:
+    return refusal(rig, client, key, body)["code"]
 
 
 def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> None:
@@ -49,6 +53,16 @@ def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> Non
     assert refuse(rig, client, "cmd/jog", {"joint": "knee", "delta_deg": 1}) == "invalid_request"
     assert refuse(rig, client, "cmd/gripper", {"action": "wave"}) == "invalid_request"
     assert refuse(rig, client, "cmd/move", {"target": {"xyz_cm": [200, 0, 0]}}) == "unreachable"
+    # refusals name the goal and what is wrong with it, for a person
+    far = refusal(rig, client, "cmd/move", {"target": {"xyz_cm": [200, 0, 0], "pitch_deg": -90}})
+    assert far["code"] == "unreachable" and "(200, 0, 0) cm is out of reach" in far["message"]
+    folded = refusal(rig, client, "cmd/plan", {"target": {"xyz_cm": [1, 2, 3], "pitch_deg": -90}})
+    assert folded["code"] == "joint_limit", folded
+    assert (
+        "(1, 2, 3) cm is out of reach" in folded["message"] and "wrist_pitch" in folded["message"]
+    )
+    near = refusal(rig, client, "cmd/plan", {"target": {"xyz_cm": [1, 2, 3]}})
+    assert "the goal (1, 2, 3) cm is out of reach" in near["message"], near
     over = {"target": {"joints_deg": {"base": 0, "shoulder": 150, "elbow": 0, "wrist_pitch": 0}}}
     assert refuse(rig, client, "cmd/move", over) == "joint_limit"
     assert refuse(rig, client, "cmd/plan", over) == "joint_limit"

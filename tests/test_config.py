@@ -60,6 +60,8 @@ def test_env_beats_toml_and_overrides_beat_env(
         ("[serial]\nline_ending = 'LF'\n", "serial.line_ending"),
         ("[planner]\nmargin_cm = nan\n", "planner.margin_cm"),
         ("[arm.calibration]\nbase = { counts_per_unit = 0 }\n", "arm.calibration.base"),
+        ("[planner]\ntime_budget_s = 0\n", "planner.time_budget_s"),
+        ("[planner]\njoint_speed_deg_s = 90\n", "controller.max_joint_speed_deg_s"),
     ],
 )
 def test_bad_setting_is_one_line_naming_the_field(tmp_path: Path, text: str, field: str) -> None:
@@ -111,3 +113,15 @@ def test_refusal_rate_matches_the_arithmetic() -> None:
     load_config(**{"control.rate_hz": limit_hz * 0.99})
     with pytest.raises(ConfigError):
         load_config(**{"control.rate_hz": limit_hz * 1.01})
+
+
+def test_driver_gets_the_daemons_assumed_controller_values(tmp_path: Path) -> None:
+    text = (
+        "[controller]\nmax_joint_speed_deg_s = 45\nrun_replaces_target = false\n"
+        "keep_home_after_link_loss = false\nrun_fixed_fields = [1, 2, 3]\n"
+    )
+    cfg = load_config(write(tmp_path, text))
+    d = cfg.driver_settings()
+    assert d.max_joint_speed_deg_s == 45 and d.run_replaces_target is False
+    assert d.keep_home_after_link_loss is False and d.run_reserved == (1, 2, 3)
+    assert d.following_error_deg == cfg.control.following_error_deg

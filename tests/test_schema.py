@@ -94,6 +94,15 @@ def test_gripper_jog_scene() -> None:
         parse_request(SceneMessage, '{"obstacles": [{"center_cm": [1, 2, 3], "diameter_cm": 0}]}')
 
 
+def test_scene_message_and_planner_spheres_round_trip() -> None:
+    text = '{"obstacles": [{"center_cm": [1.5, -2, 3], "diameter_cm": 4}]}'
+    spheres = parse_request(SceneMessage, text).spheres()
+    assert spheres[0].radius_cm == 2.0 and spheres[0].center_cm.tolist() == [1.5, -2.0, 3.0]
+    back = SceneMessage.of(spheres)
+    assert back == parse_request(SceneMessage, text)
+    assert SceneMessage.of(()).obstacles == ()
+
+
 def test_refusal_reply_shape() -> None:
     body = json.loads(Reply.refuse("busy", "the arm is moving").to_json())
     assert body == {"ok": False, "error": {"code": "busy", "message": "the arm is moving"}}

@@ -96,6 +96,20 @@ def test_link_loss_resyncs_before_motion_and_keeps_home() -> None:
     assert s.refuse_motion() is None
 
 
+def test_link_loss_needs_home_when_the_counts_are_assumed_lost() -> None:
+    s = Supervisor(keep_home_after_link_loss=False)
+    s.on_connected()
+    s.on_home_started()
+    s.on_home_done()
+    s.on_synced()
+    assert s.refuse_motion() is None
+    s.on_link_down("device vanished")
+    s.on_connected()
+    s.on_synced()
+    assert s.mode == "unhomed"
+    assert s.refuse_motion().code == "not_homed"  # type: ignore[union-attr]
+
+
 @pytest.mark.parametrize("kind", ["limit", "following_error"])
 def test_limit_and_following_error_need_home_again(kind: str) -> None:
     s = idle()
