@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[test,plot,bench]'
 	$(BIN)/python bench/planner.py
 	$(BIN)/python bench/link.py
+	$(BIN)/python bench/stream.py --seconds 60
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -15,21 +15,27 @@ prints one table against the targets of issue 4. Sources, so nothing is taken on
 * tracking and clearance: the fake robot's counts (50 Hz) -> FK, against the planned curve and
   the scene's spheres (tool point and whole-arm capsules).
 
-    .venv/bin/python -m bench.stream [--seconds 60] [--rate 10]   (from the repository root)
+    .venv/bin/python bench/stream.py [--seconds 60] [--rate 10]
 """
 
 from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    # `python bench/stream.py` puts bench/ first on sys.path, where bench/planner.py would
+    # shadow the `planner` package: put the project root there instead (as bench/planner.py does).
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import argparse
 import json
 import os
 import socket
 import subprocess
-import sys
 import tempfile
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
