@@ -23,24 +23,39 @@ from tests.conftest import REPO, Rig, Watch, free_port, home, runs, wait_for
 ARM = ArmModel()
 CASE1_GOAL = [54.521, 20.685, 15.028]
 CASE2_GOAL = [21.62, -27.067, 20.614]
+CASE1_START = [22.26, -32.88, 25.56]
+CASE2_START = [45.087, 16.498, 25.399]
+
+
+def _move_and_arrive(client: Client, watch: Watch, xyz: list[float]) -> str:
+    done = watch.kinds().count("motion_done")
+    reply = client.request("cmd/move", {"target": {"xyz_cm": xyz}})
+    assert reply["ok"], reply
+    assert reply["plan"]["arm_clearance_cm"] >= 0
+    wait_for(lambda: watch.kinds().count("motion_done") > done, 40, "motion_done")
+    final = watch.wait_mode("idle", 5)
+    assert np.linalg.norm(np.array(final["tcp_cm"]) - xyz) < 0.05  # 0.5 mm
+    return str(reply["motion_id"])
 
 
 @pytest.mark.parametrize(
-    ("rig", "goal"),
-    [("paper_case1.toml", CASE1_GOAL), ("paper_case2.toml", CASE2_GOAL)],
+    ("rig", "start", "goal"),
+    [
+        ("paper_case1.toml", CASE1_START, CASE1_GOAL),
+        ("paper_case2.toml", CASE2_START, CASE2_GOAL),
+    ],
     indirect=["rig"],
     ids=["case1", "case2"],
 )
-def test_paper_goal_is_reached_safely(rig: Rig, client: Client, goal: list[float]) -> None:
+def test_paper_goal_is_reached_safely(
+    rig: Rig, client: Client, start: list[float], goal: list[float]
+) -> None:
+    """From the home pose to the paper's start, then the paper's problem: start to goal
+    through its obstacles (which the daemon plans with the whole arm)."""
     watch = Watch(client)
     home(client, watch)
-    reply = client.request("cmd/move", {"target": {"xyz_cm": goal}})
-    assert reply["ok"], reply
-    mid = reply["motion_id"]
-    assert reply["plan"]["arm_clearance_cm"] >= 0
-    wait_for(lambda: "motion_done" in watch.kinds(), 40, "motion_done")
-    final = watch.wait_mode("idle", 5)
-    assert np.linalg.norm(np.array(final["tcp_cm"]) - goal) < 0.05  # 0.5 mm
+    _move_and_arrive(client, watch, start)
+    mid = _move_and_arrive(client, watch, goal)
 
     # ground truth: the fake robot's own counts, collisions and every RUN on the wire
     def fake_tcp_error() -> float:
