@@ -11,8 +11,10 @@ Two presets optimise the inner control points of one Bézier curve (first = star
   each sphere as a constraint (its gradient by the envelope theorem at the nearest point).
   With the whole arm, the tool point must clear every sphere by margin + gripper radius (a
   necessary condition, exact); if the sampled whole-arm check or the joint path then fails, a
-  second SLSQP adds those sampled constraints (finite-difference Jacobian; the worst sample
-  of each sphere, the table, the limits and the reach, as a smooth lower bound). If the result
+  second SLSQP adds those sampled constraints (exact Jacobian, planner.arm_path; the worst
+  sample of each sphere, the table, the limits and the reach, as a smooth lower bound). With
+  the whole arm, both stages run in variables scaled by the length's Hessian, and the first is
+  cut short as a warm start unless the arm already clears everything. If the result
   still cannot be executed, a short converging swarm seeded with it looks for another way
   round and SLSQP polishes the swarm's best.
 
@@ -57,6 +59,11 @@ SAFETY_CM = 1e-6  # constraints aim this far inside, so the verified clearance i
 LIMIT_BUFFER_DEG = 0.5  # sampled joint-limit constraints aim this far inside (at most)
 SOFTMIN_PER_CM = 30.0
 ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (samples ~1 cm apart)
+# Whole-arm SLSQP runs in variables scaled by the length's Hessian, its eigenvalues floored at
+# this fraction of the largest (sliding control points along the curve is nearly free).
+CURVATURE_FLOOR = 0.05
+ARM_FTOL_CM = 1e-6  # the whole-arm stage stops when an iteration gains less length than this
+WARM_START_ITERATIONS = 30  # whole arm: tool-point-only iterations before the sampled stage
 
 
 class PlanError(Exception):
@@ -415,6 +422,74 @@ def _slsqp(
     return out
 
 
+def _length_hessian(rule: bezier.LengthRule, ctrl: FloatArray) -> FloatArray:
+    """Hessian of the curve length w.r.t. the inner control points (flattened): the speed's
+    second derivative is (I - u u^T) / speed, u the unit tangent."""
+    v = rule.dbasis @ ctrl
+    speed = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
+    unit = v / speed[:, None]
+    proj = np.eye(3)[None] - unit[:, :, None] * unit[:, None, :]
+    d = rule.dbasis[:, 1:-1]
+    h = np.einsum("ki,kab,kj->iajb", d * (rule.weights / speed)[:, None], proj, d)
+    m = 3 * d.shape[1]
+    out: FloatArray = h.reshape(m, m)
+    return out
+
+
+def _scaled_slsqp(
+    objective: Any,
+    x0: FloatArray,
+    terms: list[Any],
+    maxiter: int,
+    bounds: list[tuple[float, float]],
+    hessian: FloatArray,
+    ftol: float = 1e-9,
+) -> FloatArray:
+    """SLSQP in z, x = x0 + S z with S^T H S ~ I: its quasi-Newton model starts at the
+    identity, so it starts near the length's true curvature instead of learning it over
+    dozens of iterations (what makes the whole-arm stages slow). `terms` map x to
+    (values, Jacobian); the workspace box becomes linear constraints on z."""
+    evals, evecs = np.linalg.eigh(hessian)
+    evals = np.maximum(evals, CURVATURE_FLOOR * max(float(evals.max()), 1e-12))
+    scale = evecs / np.sqrt(evals)[None, :]
+    lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+    ref = np.clip(x0, lo, hi)
+
+    def at(z: FloatArray) -> FloatArray:
+        out: FloatArray = ref + scale @ z
+        return out
+
+    def obj(z: FloatArray) -> tuple[float, FloatArray]:
+        value, grad = objective(at(z))
+        return value, grad @ scale
+
+    box_jac = np.vstack([scale, -scale])
+    constraints: list[dict[str, Any]] = [
+        {
+            "type": "ineq",
+            "fun": lambda z: np.concatenate([at(z) - lo, hi - at(z)]),
+            "jac": lambda z: box_jac,
+        }
+    ]
+    for f in terms:
+        constraints.append(
+            {
+                "type": "ineq",
+                "fun": lambda z, f=f: f(at(z))[0],
+                "jac": lambda z, f=f: f(at(z))[1] @ scale,
+            }
+        )
+    res = sp_minimize(
+        obj,
+        np.zeros(ref.size),
+        jac=True,
+        method="SLSQP",
+        constraints=constraints,
+        options={"maxiter": maxiter, "ftol": ftol},
+    )
+    return at(res.x)
+
+
 def _workspace_bounds(prob: _Problem, n: int) -> list[tuple[float, float]]:
     """Box for the inner control points: the arm's reach around its base, grown by half.
 
@@ -471,9 +546,21 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
             }
         )
     bounds = _workspace_bounds(prob, n)
-    x = _slsqp(objective, start_x, constraints, 200, bounds) if constraints else start_x
+    if not constraints:
+        x = start_x
+    elif prob.whole_arm:
+        # Only a warm start for the whole-arm stage: a few scaled iterations, converged below
+        # only if the arm already clears everything.
+        hess = _length_hessian(rule, full(start_x))
+        x = _scaled_slsqp(objective, start_x, [sphere_terms], WARM_START_ITERATIONS, bounds, hess)
+    else:
+        x = _slsqp(objective, start_x, constraints, 200, bounds)
     ev = _evaluate(prob, full(x))
     arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
+    if prob.whole_arm and constraints and not arm_bad:
+        x = _scaled_slsqp(objective, x, [sphere_terms], 200, bounds, _length_hessian(rule, full(x)))
+        ev = _evaluate(prob, full(x))
+        arm_bad = ev.arm_clearance is None or ev.arm_clearance < prob.margin
     if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
         return full(x)
     # Second stage: sampled reach, joint limits and whole-arm clearance as constraints, with
@@ -512,6 +599,10 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         arm_cache[key] = (vals, jac)
         return vals, jac
 
+    terms = ([sphere_terms] if prob.centers.shape[0] else []) + [sampled_terms]
+    if prob.whole_arm:
+        hess = _length_hessian(rule, full(x))
+        return full(_scaled_slsqp(objective, x, terms, 300, bounds, hess, ARM_FTOL_CM))
     constraints.append(
         {
             "type": "ineq",

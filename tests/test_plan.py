@@ -323,3 +323,21 @@ def test_whole_arm_gradients_match_central_differences(elbow_up: bool) -> None:
     # the values themselves are the planner's own whole-arm check's
     prob_q, _ = ARM.ik_array(pts, pitch, elbow_up)
     assert np.allclose(s.q, prob_q) and np.allclose(s.points, ARM.link_points(prob_q))
+
+
+def test_length_hessian_matches_differences_of_the_gradient() -> None:
+    from planner.plan import _length_hessian
+
+    rule = bezier.LengthRule(4)
+    ctrl = np.random.default_rng(5).normal(0.0, 10.0, (5, 3))
+    hess = _length_hessian(rule, ctrl)
+    h = 1e-6
+    for i in range(9):
+        step = np.zeros(9)
+        step[i] = h
+        plus, minus = ctrl.copy(), ctrl.copy()
+        plus[1:-1] += step.reshape(3, 3)
+        minus[1:-1] -= step.reshape(3, 3)
+        diff = (rule.gradient(plus)[1][1:-1] - rule.gradient(minus)[1][1:-1]).ravel() / (2 * h)
+        assert np.allclose(diff, hess[:, i], atol=1e-5)
+    assert np.allclose(hess, hess.T)
