@@ -63,7 +63,7 @@ ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (sample
 # this fraction of the largest (sliding control points along the curve is nearly free).
 CURVATURE_FLOOR = 0.05
 ARM_FTOL_CM = 1e-6  # the whole-arm stage stops when an iteration gains less length than this
-WARM_START_ITERATIONS = 30  # whole arm: tool-point-only iterations before the sampled stage
+WARM_START_ITERATIONS = 5  # whole arm: tool-point-only iterations before the sampled stage
 
 
 class PlanError(Exception):
@@ -549,22 +549,13 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
     if not constraints:
         x = start_x
     elif prob.whole_arm:
-        # Only a warm start for the whole-arm stage: a few scaled iterations, converged below
-        # only if the arm already clears everything.
+        # Only a warm start for the whole-arm stage: a few scaled iterations.
         hess = _length_hessian(rule, full(start_x))
         x = _scaled_slsqp(objective, start_x, [sphere_terms], WARM_START_ITERATIONS, bounds, hess)
     else:
         x = _slsqp(objective, start_x, constraints, 200, bounds)
-    ev = _evaluate(prob, full(x))
-    arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
-    if prob.whole_arm and constraints and not arm_bad:
-        x = _scaled_slsqp(objective, x, [sphere_terms], 200, bounds, _length_hessian(rule, full(x)))
-        ev = _evaluate(prob, full(x))
-        arm_bad = ev.arm_clearance is None or ev.arm_clearance < prob.margin
-    if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
-        return full(x)
-    # Second stage: sampled reach, joint limits and whole-arm clearance as constraints, with
-    # exact gradients (planner.arm_path).
+    # The second stage's sampled reach, joint limits and whole-arm clearance, as constraints
+    # with exact gradients (planner.arm_path).
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
     basis = bezier.bernstein(n, t)
     inner = basis[:, 1:-1]
@@ -599,6 +590,16 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         arm_cache[key] = (vals, jac)
         return vals, jac
 
+    # The whole-arm warm start is converged without the arm only if its sampled checks pass
+    # (else the second stage runs at once; its result gets the full check in any case).
+    warm = prob.whole_arm and bool(constraints)
+    if warm and bool(np.all(sampled_terms(x)[0] >= 0)):
+        x = _scaled_slsqp(objective, x, [sphere_terms], 200, bounds, _length_hessian(rule, full(x)))
+    if not warm or bool(np.all(sampled_terms(x)[0] >= 0)):
+        ev = _evaluate(prob, full(x))
+        arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
+        if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
+            return full(x)
     terms = ([sphere_terms] if prob.centers.shape[0] else []) + [sampled_terms]
     if prob.whole_arm:
         hess = _length_hessian(rule, full(x))
