@@ -125,7 +125,11 @@ class Listener:
 
 
 def measure(seconds: float, rate: float) -> None:
-    tmp = Path(tempfile.mkdtemp(prefix="labvolt-bench-"))
+    with tempfile.TemporaryDirectory(prefix="labvolt-bench-") as tmp:
+        _measure(Path(tmp), seconds, rate)
+
+
+def _measure(tmp: Path, seconds: float, rate: float) -> None:
     link, control, record = tmp / "lv5250", tmp / "ctl.sock", tmp / "record.jsonl"
     journal = tmp / "journal.jsonl"
     procs: list[subprocess.Popen[bytes]] = []
