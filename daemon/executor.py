@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from daemon.config import DaemonConfig
-from daemon.streaming import LoopReport, LoopStats, MotionStream, choose_speed, next_deadline
+from daemon.streaming import LoopReport, LoopStats, MotionStream, next_deadline
 from drivers.labvolt5250.driver import (
     BadLine,
     Busy,
@@ -284,7 +284,11 @@ class Executor:
         start = m.last_sent or self.setpoint or self.position
         if start is None:
             return None, 0
-        return target, choose_speed(start, target, self.period, self.cfg.controller)
+        ctl = self.cfg.controller
+        speed = self.driver.speed_law.speed_for(
+            start, target, self.period, ctl.min_speed_pct, ctl.max_speed_pct
+        )
+        return target, speed
 
     def _collect_readings(self, now: float) -> None:
         pending: list[Request[PositionReading]] = []

@@ -1,6 +1,7 @@
-"""Pure pieces of the streaming loop: setpoints along a timed plan, RUN speed and the loop's
+"""Pure pieces of the streaming loop: setpoints along a timed plan and the loop's
 own statistics. No clock, thread or port: times are passed in. (The following-error check
-belongs to the driver, which knows which setpoint each reading answers.)
+belongs to the driver, which knows which setpoint each reading answers; the RUN speed to
+drivers/labvolt5250/speed.py, the one statement of the controller's speed law.)
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from typing import Protocol
 
 import numpy as np
 
-from daemon.config import ControllerSettings
 from drivers.labvolt5250.model import JointPosition
 
 JOINT_FIELDS = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
@@ -51,24 +51,6 @@ class MotionStream:
     def progress(self, t: float) -> float:
         d = self.duration_s
         return 1.0 if d <= 0 else min(max(t / d, 0.0), 1.0)
-
-
-def choose_speed(
-    a: JointPosition, b: JointPosition, within_s: float, ctl: ControllerSettings
-) -> int:
-    """The smallest RUN speed % that moves every axis from a to b within `within_s`.
-
-    Assumes (a setting) that speed % maps linearly to joint speed, `max_joint_speed_deg_s`
-    at 99 %, and that all axes arrive together, paced by the one with the farthest to go.
-    """
-    deltas = np.abs(b.as_array() - a.as_array())
-    joint_time = max(float(deltas.max()), abs(b.wrist_roll - a.wrist_roll))
-    need = max(
-        joint_time / ctl.max_joint_speed_deg_s,
-        abs(b.gripper_mm - a.gripper_mm) / ctl.max_gripper_speed_mm_s,
-    )
-    pct = math.ceil(99.0 * need / within_s - 1e-9) if within_s > 0 else ctl.max_speed_pct
-    return int(min(max(pct, ctl.min_speed_pct), ctl.max_speed_pct))
 
 
 @dataclass(frozen=True)

@@ -12,19 +12,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from daemon.config import ControllerSettings, load_config
+from daemon.config import load_config
 from daemon.executor import Executor
 from daemon.streaming import (
     LoopStats,
     MotionStream,
-    choose_speed,
     next_deadline,
 )
 from drivers.labvolt5250.model import JointPosition
 from fake_robot.server import FakeRobotServer
 from tests.fixtures_fake_robot import FAST_CONTROLLER
-
-CTL = ControllerSettings()  # 60 deg/s and 20 mm/s at 99 %
 
 
 class Line:
@@ -35,20 +32,6 @@ class Line:
 
     def joints_at(self, t: float) -> np.ndarray:
         return self.a + (self.b - self.a) * (t / self.duration_s)
-
-
-def test_speed_moves_the_farthest_axis_within_the_tick() -> None:
-    a = JointPosition(0, 90, 0, -90)
-    for delta in (0.05, 0.5, 3.0, 5.9):
-        b = JointPosition(0, 90 + delta, 0, -90)
-        pct = choose_speed(a, b, 0.1, CTL)
-        assert delta / (pct / 99 * 60.0) <= 0.1 + 1e-12  # arrives in time
-        if pct > 1:
-            assert delta / ((pct - 1) / 99 * 60.0) > 0.1  # and is the slowest that does
-    assert choose_speed(a, JointPosition(0, 150, 0, -90), 0.1, CTL) == 99  # capped
-    assert choose_speed(a, a, 0.1, CTL) == 1
-    g = choose_speed(a, JointPosition(0, 90, 0, -90, gripper_mm=1.0), 0.1, CTL)
-    assert g == 50  # 1 mm in 0.1 s = 10 mm/s = half of 20 mm/s
 
 
 def test_motion_stream_ends_exactly_at_the_goal() -> None:

@@ -74,6 +74,7 @@ from drivers.labvolt5250.protocol import (
     Stop,
     Torque,
 )
+from drivers.labvolt5250.speed import SpeedLaw
 
 GRIPPER_AXIS = AXES.index("gripper")
 
@@ -351,6 +352,9 @@ class Driver:
         self._prev_setpoint: JointPosition | None = None
         self._last_reading: PositionReading | None = None
         self._ranges = self.arm.count_ranges()
+        self.speed_law = SpeedLaw(
+            self.settings.max_joint_speed_deg_s, self.settings.max_gripper_speed_mm_s
+        )
         self.homed = False
         self.estop_latched = False
         self.remote_ok = False
@@ -629,18 +633,8 @@ class Driver:
     def _expected_run_s(self, counts: Counts, speed: int) -> float:
         if self._last_reading is None:
             return self.settings.timeouts.hardhome_s
-        cal = self.arm.calibration
-        seconds = 0.0
-        for i, name in enumerate(AXES):
-            per_unit = abs(cal.axis(name).counts_per_unit)
-            unit_speed = (
-                self.settings.max_gripper_speed_mm_s
-                if i == GRIPPER_AXIS
-                else self.settings.max_joint_speed_deg_s
-            )
-            rate = per_unit * unit_speed * speed / SPEED_MAX
-            seconds = max(seconds, abs(counts[i] - self._last_reading.counts[i]) / rate)
-        return seconds
+        target = self.arm.from_counts(counts)
+        return self.speed_law.run_time_s(self._last_reading.joints, target, speed)
 
     def _ack(self, cmd: Command, label: str, *, motion: bool = False) -> None:
         req: Request[None] = self._request(
