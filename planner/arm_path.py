@@ -24,6 +24,9 @@ from drivers.labvolt5250.model import ArmModel
 
 FloatArray = NDArray[np.float64]
 _EPS = 1e-9
+# The limited quantities as combinations of [base, shoulder, elbow, wrist_pitch]: base,
+# shoulder, elbow - shoulder, wrist_pitch - elbow.
+_LIMITED = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, -1.0, 1.0, 0], [0, 0, -1.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -48,10 +51,7 @@ def arm_samples(
     n = pts.shape[0]
     x, y = pts[:, 0], pts[:, 1]
     r = np.maximum(np.hypot(x, y), _EPS)
-    u = np.stack([x / r, y / r, np.zeros(n)], axis=1)  # radial unit
-    v = np.stack([-y / r, x / r, np.zeros(n)], axis=1)  # tangential unit
-    ez = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3))
-    db = v / r[:, None]
+    ur, vr = x / r, y / r  # radial unit (ur, vr, 0); tangential (-vr, ur, 0)
     s, w = np.radians(q[:, 1]), np.radians(pitch_deg)
     l1, l2, h = g.upper_arm_cm, g.forearm_cm, g.shoulder_height_cm
     w_r = r - g.radial_offset_cm - g.tool_cm * np.cos(w)
@@ -60,26 +60,48 @@ def arm_samples(
     c_r, c_z = w_r - a_r, w_z - h - a_z
     cross = a_r * c_z - a_z * c_r
     cross = np.where(np.abs(cross) < _EPS, np.where(cross < 0, -_EPS, _EPS), cross)
-    ds = (c_r[:, None] * u + c_z[:, None] * ez) / cross[:, None]  # rad per cm
+    # Rows: d(base, shoulder, elbow, wrist pitch)/dP in rad per cm, written component-wise
+    # (the unit vectors have known zeros: fewer temporaries than outer products).
+    dang = np.zeros((n, 4, 3))
+    dang[:, 0, 0], dang[:, 0, 1] = -vr / r, ur / r
+    k = c_r / cross
+    dang[:, 1, 0], dang[:, 1, 1], dang[:, 1, 2] = k * ur, k * vr, c_z / cross
+    ds = dang[:, 1]
     de_r, de_z = -a_z[:, None] * ds, a_r[:, None] * ds
-    dc_r, dc_z = u - de_r, ez - de_z
-    de = (c_r[:, None] * dc_z - c_z[:, None] * dc_r) / (c_r * c_r + c_z * c_z)[:, None]
-    dq = np.degrees(np.stack([db, ds, de, np.zeros((n, 3))], axis=1))
-
-    def outer(a: FloatArray, b: FloatArray) -> FloatArray:
-        out: FloatArray = a[:, :, None] * b[:, None, :]
-        return out
-
+    inv = 1.0 / (c_r * c_r + c_z * c_z)
+    dc_r = -de_r
+    dc_r[:, 0] += ur
+    dc_r[:, 1] += vr
+    dc_z = -de_z
+    dc_z[:, 2] += 1.0
+    dang[:, 2] = (c_r[:, None] * dc_z - c_z[:, None] * dc_r) * inv[:, None]
+    dq = np.degrees(dang)
+    db = dang[:, 0]
     dpts = np.zeros((n, 4, 3, 3))
-    dpts[:, 1] = outer(u, de_r) + outer(v, a_r[:, None] * db) + outer(ez, de_z)
-    dpts[:, 2] = outer(u, u) + outer(v, w_r[:, None] * db) + outer(ez, ez)
-    dpts[:, 3] = np.eye(3)
-    d = np.maximum(np.hypot(w_r, w_z - h), _EPS)
-    dd = (w_r[:, None] * u + (w_z - h)[:, None] * ez) / d[:, None]
+    # elbow: u de_r + v a_r db + ez de_z; wrist-pitch joint: u u^T + v w_r db + ez ez^T
+    adb = a_r[:, None] * db
+    dpts[:, 1, 0] = ur[:, None] * de_r - vr[:, None] * adb
+    dpts[:, 1, 1] = vr[:, None] * de_r + ur[:, None] * adb
+    dpts[:, 1, 2] = de_z
+    wdb = w_r[:, None] * db
+    dpts[:, 2, 0] = -vr[:, None] * wdb
+    dpts[:, 2, 1] = ur[:, None] * wdb
+    dpts[:, 2, 0, 0] += ur * ur
+    dpts[:, 2, 0, 1] += ur * vr
+    dpts[:, 2, 1, 0] += vr * ur
+    dpts[:, 2, 1, 1] += vr * vr
+    dpts[:, 2, 2, 2] = 1.0
+    dpts[:, 3, 0, 0] = dpts[:, 3, 1, 1] = dpts[:, 3, 2, 2] = 1.0
+    wz = w_z - h
+    d = np.maximum(np.hypot(w_r, wz), _EPS)
     outer_slack, inner_slack = l1 + l2 - d, d - abs(l1 - l2)
     use_outer = outer_slack <= inner_slack
     reach = np.where(use_outer, outer_slack, inner_slack)
-    dreach = np.where(use_outer[:, None], -dd, dd)
+    sign = np.where(use_outer, -1.0, 1.0) / d
+    dreach = np.empty((n, 3))
+    dreach[:, 0] = sign * w_r * ur
+    dreach[:, 1] = sign * w_r * vr
+    dreach[:, 2] = sign * wz
     return ArmSamples(q, lp, dpts, dq, reach, dreach)
 
 
@@ -97,35 +119,41 @@ def capsule_clearances(
     segment parameter is optimal (or at an end), so only the link ends' motion counts.
     """
     lp, dlp = samples.points, samples.dpoints
-    n = lp.shape[0]
-    a, b = lp[:, :-1, None, :], lp[:, 1:, None, :]  # (N, 3, 1, 3)
-    ab = b - a
-    pa = centers[None, None] - a  # (N, 3, K, 3)
-    denom = np.maximum(np.sum(ab * ab, axis=-1), _EPS)
-    lam = np.clip(np.sum(pa * ab, axis=-1) / denom, 0.0, 1.0)  # (N, 3, K)
-    diff = a + lam[..., None] * ab - centers[None, None]
-    dist = np.linalg.norm(diff, axis=-1)
-    unit = diff / np.maximum(dist, _EPS)[..., None]
-    clr = dist - link_radii[None, :, None] - radii[None, None, :]
+    n, k = lp.shape[0], centers.shape[0]
+    a = lp[:, :-1]  # (N, 3, 3)
+    ab = lp[:, 1:] - a
+    pa = centers[None, None] - a[:, :, None]  # (N, 3, K, 3)
+    denom = np.maximum(np.einsum("nlj,nlj->nl", ab, ab), _EPS)
+    lam = np.einsum("nlkj,nlj->nlk", pa, ab)
+    lam /= denom[..., None]
+    np.clip(lam, 0.0, 1.0, out=lam)
+    diff = lam[..., None] * ab[:, :, None] - pa
+    dist = np.sqrt(np.einsum("nlkj,nlkj->nlk", diff, diff))
+    clr = dist - (link_radii[None, :, None] + radii[None, None, :])
     best = np.argmin(clr, axis=1)  # (N, K): the nearest link per sphere
     rows = np.arange(n)[:, None]
-    cols = np.arange(centers.shape[0])[None, :]
-    sphere_clr = clr[rows, best, cols]
-    # d dist / dP = (1 - lam) unit . dA + lam unit . dB, for the nearest link only
-    lam_b, unit_b = lam[rows, best, cols], unit[rows, best, cols]  # (N, K), (N, K, 3)
-    jac = (1.0 - lam_b)[..., None, None] * dlp[rows, best] + lam_b[..., None, None] * dlp[
-        rows, best + 1
-    ]  # (N, K, 3, 3)
-    sphere_grad = (unit_b[..., None, :] @ jac)[..., 0, :]
+    flat = (rows * 3 + best) * k + np.arange(k)
+    sphere_clr = clr.reshape(-1)[flat]
+    lam_b = lam.reshape(-1)[flat][..., None]
+    unit_b = diff.reshape(-1, 3)[flat] / np.maximum(dist.reshape(-1)[flat], _EPS)[..., None]
+    # d dist / dP = (1 - lam) unit . dA + lam unit . dB (nearest link's ends A, B): unit . d
+    # of all four link points in one batched matmul, then the two ends picked out.
+    g = (unit_b @ dlp.transpose(0, 2, 1, 3).reshape(n, 3, 12)).reshape(-1, 3)
+    at_a = (rows * k + np.arange(k)) * 4 + best
+    ga = g[at_a]
+    sphere_grad = ga + lam_b * (g[at_a + 1] - ga)
     # Table: the lowest link end, less that link's radius.
-    heights = np.minimum(lp[:, :-1, 2], lp[:, 1:, 2]) - link_radii[None, :] - table_z  # (N, 3)
-    lower_end = np.where(lp[:, :-1, 2] <= lp[:, 1:, 2], 0, 1)  # (N, 3)
-    link = np.argmin(heights, axis=1)
-    end = link + lower_end[np.arange(n), link]
-    table_clr = heights[np.arange(n), link]
-    table_grad = dlp[np.arange(n), end, 2, :]
-    out_clr: FloatArray = np.concatenate([sphere_clr, table_clr[:, None]], axis=1)
-    out_grad: FloatArray = np.concatenate([sphere_grad, table_grad[:, None, :]], axis=1)
+    z = lp[:, :, 2]
+    heights = np.minimum(z[:, :-1], z[:, 1:]) - link_radii[None, :] - table_z
+    r1 = np.arange(n)
+    tl = np.argmin(heights, axis=1)
+    end = tl + (z[r1, tl] > z[r1, tl + 1])
+    out_clr = np.empty((n, k + 1))
+    out_clr[:, :-1] = sphere_clr
+    out_clr[:, -1] = heights[r1, tl]
+    out_grad = np.empty((n, k + 1, 3))
+    out_grad[:, :-1] = sphere_grad
+    out_grad[:, -1] = dlp[r1, end, 2, :]
     return out_clr, out_grad
 
 
@@ -134,15 +162,13 @@ def limit_slack(arm: ArmModel, samples: ArmSamples) -> tuple[FloatArray, FloatAr
     outside, and its gradient w.r.t. the tool point, (N, 3)."""
     lim = arm.limits
     q, dq = samples.q, samples.dq
-    values = np.stack([q[:, 0], q[:, 1], q[:, 2] - q[:, 1], q[:, 3] - q[:, 2]], axis=1)
-    dvalues = np.stack([dq[:, 0], dq[:, 1], dq[:, 2] - dq[:, 1], dq[:, 3] - dq[:, 2]], axis=1)
+    slack = np.concatenate([q @ _LIMITED.T, -(q @ _LIMITED.T)], axis=1)  # (N, 8)
     ranges = (lim.base_deg, lim.shoulder_deg, lim.elbow_rel_deg, lim.wrist_pitch_rel_deg)
-    low = np.array([rg.low for rg in ranges])
-    high = np.array([rg.high for rg in ranges])
-    slack = np.concatenate([values - low, high - values], axis=1)  # (N, 8)
-    dslack = np.concatenate([dvalues, -dvalues], axis=1)
+    slack[:, :4] -= np.array([rg.low for rg in ranges])
+    slack[:, 4:] += np.array([rg.high for rg in ranges])
     k = np.argmin(slack, axis=1)
     rows = np.arange(q.shape[0])
     out: FloatArray = slack[rows, k]
-    dout: FloatArray = dslack[rows, k]
+    sign = np.where(k < 4, 1.0, -1.0)[:, None]
+    dout: FloatArray = sign * (_LIMITED[k % 4][:, None, :] @ dq)[:, 0, :]
     return out, dout

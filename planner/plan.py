@@ -528,10 +528,9 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
         if key not in cache:
             p = full(x)
             d, t = clearance.curve_center_distances(p, prob.centers)
-            pts = bezier.evaluate(p, t)
-            unit = (pts - prob.centers) / np.maximum(d, 1e-12)[:, None]
-            b = bezier.bernstein(n, t)[:, 1:-1]
-            jac = (b[:, :, None] * unit[:, None, :]).reshape(len(d), -1)
+            b = bezier.bernstein(n, t)
+            unit = (b @ p - prob.centers) / np.maximum(d, 1e-12)[:, None]
+            jac = (b[:, 1:-1, None] * unit[:, None, :]).reshape(len(d), -1)
             cache.clear()
             cache[key] = (d - need, jac)
         return cache[key]
@@ -583,7 +582,10 @@ def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> F
             )
             soft, weights = _softmin_weights(clr, SOFTMIN_PER_CM)
             # d softmin / dx_i = sum_n w_n B_ni d clr_n / dP_n
-            djac = np.einsum("nc,ni,ncj->cij", weights, inner, dclr).reshape(clr.shape[1], -1)
+            # (one matmul over the samples; einsum's three-operand loop was slower)
+            wd = (weights[:, :, None] * dclr).reshape(len(t), -1)
+            per_point = (inner.T @ wd).reshape(inner.shape[1], -1, 3)
+            djac = per_point.transpose(1, 0, 2).reshape(clr.shape[1], -1)
             vals = np.concatenate([vals, soft - prob.margin - ARM_BUFFER_CM])
             jac = np.vstack([jac, djac])
         arm_cache.clear()
