@@ -76,7 +76,9 @@ class ControllerSettings(_Section):
     # assumed: a RUN received during a move replaces the target at once (newest target wins).
     run_replaces_target: bool = True
     # assumed: no command watchdog; an arm given an absolute target just finishes that move.
-    watchdog_s: float | None = None
+    # Set it if your controller has one: the daemon then refuses a control period that would
+    # not feed it (a command at least twice per watchdog interval; every tick sends one).
+    watchdog_s: float | None = Field(None, gt=0)
     # assumed: fields 2, 9 and 10 of RUN have unknown meaning and are sent as "0", "0", "1".
     run_fixed_fields: tuple[int, int, int] = (0, 0, 1)
     # assumed: the controller answers >ERR to a command before REMOTE.
@@ -183,6 +185,17 @@ class DaemonConfig(BaseSettings):
             raise ValueError(
                 f"planner.joint_speed_deg_s={self.planner.joint_speed_deg_s:g} exceeds "
                 f"controller.max_joint_speed_deg_s={top:g}: the arm could not follow the plan"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _feeds_the_watchdog(self) -> DaemonConfig:
+        dog = self.controller.watchdog_s
+        if dog is not None and self.period_s > dog / 2:
+            raise ValueError(
+                f"control.rate_hz={self.control.rate_hz:g} (a command every "
+                f"{self.period_s * 1e3:.0f} ms) does not feed controller.watchdog_s={dog:g}: "
+                f"use at least {2 / dog:g} Hz"
             )
         return self
 

@@ -125,3 +125,9 @@ def test_driver_gets_the_daemons_assumed_controller_values(tmp_path: Path) -> No
     assert d.max_joint_speed_deg_s == 45 and d.run_replaces_target is False
     assert d.keep_home_after_link_loss is False and d.run_reserved == (1, 2, 3)
     assert d.following_error_deg == cfg.control.following_error_deg
+
+
+def test_a_configured_watchdog_must_be_fed_by_the_tick_rate() -> None:
+    assert load_config(None, **{"controller.watchdog_s": 0.5}).controller.watchdog_s == 0.5
+    with pytest.raises(ConfigError, match=r"does not feed controller.watchdog_s=0.15"):
+        load_config(None, **{"controller.watchdog_s": 0.15})
