@@ -1,25 +1,42 @@
-"""The daemon's Zenoh face: every key of DESIGN.md's table under `labvolt/<robot>/`.
+"""The daemon's Zenoh face: every key of the API (docs/api.md) under `labvolt/<robot>/`.
 
-Zenoh has no asyncio API and calls back on its own threads, so each query is handed to
-the daemon's event loop with `call_soon_threadsafe` and answered from there; the loop
-never blocks on Zenoh. Every query gets exactly one reply, whatever happens in the
-handler: an unexpected exception becomes a `fault` refusal rather than silence.
+Zenoh has no asyncio API and calls back on its own threads. What can be decided there
+without the daemon's state is decided there, at once and at no cost to the event loop:
+
+- a command answers only its exact key: a query whose key expression is a wildcard or names
+  several keys (`labvolt/arm1/cmd/*`, `labvolt/*/cmd/estop`) is refused with an error reply
+  by every command it reaches, so one query can never run several commands or reach several
+  robots; the read-only `scene` answers any key expression that reaches it;
+- a payload larger than `api.max_payload_bytes` is refused before it is decoded or parsed;
+- `scene` gets are answered from the cached reply of the current scene version;
+- `cmd/estop` latches the e-stop in the executor on this very thread (it needs no queue),
+  then goes to the loop to be recorded and answered;
+- at most `api.max_in_flight` requests are served at once; beyond that `busy`, at once.
+
+Everything else goes to the daemon's event loop (`call_soon_threadsafe`) with a
+RequestContext: who asked, and the deadline after which its answer no longer matters (the
+client's `timeout_s` from its attachment, else `api.default_timeout_s`). Every query gets
+exactly one reply, whatever happens in the handler: an exception becomes a `fault` refusal.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import threading
+import time
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import structlog
 import zenoh
 
+from daemon.config import ApiSettings
 from daemon.schema import Event, Reply, State
 
-QUERY_KEYS = (
+COMMAND_KEYS = (
     "cmd/move",
     "cmd/plan",
     "cmd/home",
@@ -29,11 +46,22 @@ QUERY_KEYS = (
     "cmd/gripper",
     "cmd/jog",
     "cmd/scene",
-    "scene",
 )
+QUERY_KEYS = (*COMMAND_KEYS, "scene")
 
-Handler = Callable[[bytes | None, str | None], Awaitable[Reply]]
-"""(payload, requester zenoh id or None) -> reply."""
+
+@dataclass(frozen=True)
+class RequestContext:
+    key: str
+    requester: str | None
+    received: float  # time.monotonic()
+    deadline: float  # time.monotonic() after which the requester no longer waits
+
+    def left_s(self) -> float:
+        return self.deadline - time.monotonic()
+
+
+Handler = Callable[[bytes | None, RequestContext], Awaitable[Reply]]
 
 log = structlog.get_logger("daemon.api")
 
@@ -63,6 +91,11 @@ def prefix(robot: str) -> str:
     return f"labvolt/{robot}/"
 
 
+def request_attachment(timeout_s: float) -> bytes:
+    """What a client attaches to a request: its deadline, relative (clocks differ)."""
+    return json.dumps({"timeout_s": timeout_s}).encode()
+
+
 class DaemonApi:
     """Declares the queryables, publishers and liveliness token; `close()` undeclares them."""
 
@@ -72,17 +105,31 @@ class DaemonApi:
         robot: str,
         handlers: dict[str, Handler],
         loop: asyncio.AbstractEventLoop,
+        settings: ApiSettings,
+        *,
+        estop_now: Callable[[], None],
+        scene_reply: Callable[[], bytes],
     ) -> None:
-        missing = set(QUERY_KEYS) - set(handlers)
+        missing = set(QUERY_KEYS) - set(handlers) - {"scene"}
         if missing:
             raise ValueError(f"no handler for {sorted(missing)}")
         self.session = session
         self.prefix = prefix(robot)
+        self.settings = settings
         self._loop = loop
         self._handlers = handlers
+        self._estop_now = estop_now
+        self._scene_reply = scene_reply
         self._tasks: set[asyncio.Task[None]] = set()
-        self._state_pub = session.declare_publisher(self.prefix + "state")
-        self._event_pub = session.declare_publisher(self.prefix + "events")
+        self._lock = threading.Lock()
+        self.in_flight = 0
+        self.refused_busy = 0  # answered `busy` for load, without reaching the loop
+        self._state_pub = session.declare_publisher(
+            self.prefix + "state", priority=zenoh.Priority.INTERACTIVE_HIGH
+        )
+        self._event_pub = session.declare_publisher(
+            self.prefix + "events", priority=zenoh.Priority.DATA_HIGH
+        )
         self._queryables = [
             session.declare_queryable(self.prefix + key, self._callback(key)) for key in QUERY_KEYS
         ]
@@ -103,46 +150,131 @@ class DaemonApi:
         self._state_pub.undeclare()  # type: ignore[no-untyped-call]
         self._event_pub.undeclare()  # type: ignore[no-untyped-call]
 
+    # ------------------------------------------------------------ on Zenoh's threads
+
     def _callback(self, key: str) -> Callable[[zenoh.Query], None]:
+        full = self.prefix + key
+
         def on_query(query: zenoh.Query) -> None:
             try:
-                self._loop.call_soon_threadsafe(self._start, key, query)
-            except RuntimeError:  # loop closed during shutdown: still answer
-                _reply(query, key, self.prefix, Reply.refuse("fault", "the daemon is stopping"))
+                self._on_query(key, full, query)
+            except Exception as exc:  # never silence, whatever happened
+                log.exception("query_failed", key=key)
+                _answer(query, full, Reply.refuse("fault", f"internal error on {key}: {exc}"))
 
         return on_query
 
-    def _start(self, key: str, query: zenoh.Query) -> None:
-        task = self._loop.create_task(self._serve(key, query))
+    def _on_query(self, key: str, full: str, query: zenoh.Query) -> None:
+        asked = str(query.key_expr)
+        if key == "scene":
+            _answer(query, full, self._scene_reply())
+            return
+        if asked != full:
+            refusal = Reply.refuse(
+                "invalid_request",
+                f"{key} answers only a query for exactly {full}, not {asked}: one query runs "
+                "at most one command on one robot",
+            )
+            query.reply_err(refusal.to_json())
+            query.drop()  # type: ignore[no-untyped-call]
+            return
+        size = len(query.payload) if query.payload is not None else 0
+        limit = self.settings.max_payload_bytes
+        if size > limit:
+            _answer(
+                query,
+                full,
+                Reply.refuse(
+                    "invalid_request",
+                    f"the payload is {_size(size)}; {key} takes at most {_size(limit)} "
+                    "(api.max_payload_bytes)",
+                ),
+            )
+            return
+        ctx = self._context(key, query)
+        if key == "cmd/estop":
+            self._estop_now()  # before anything else, on this thread
+        else:
+            with self._lock:
+                full_up = self.in_flight >= self.settings.max_in_flight
+                if not full_up:
+                    self.in_flight += 1
+                else:
+                    self.refused_busy += 1
+            if full_up:
+                _answer(
+                    query,
+                    full,
+                    Reply.refuse(
+                        "busy",
+                        f"the daemon is serving {self.settings.max_in_flight} requests "
+                        "(api.max_in_flight); try again",
+                    ),
+                )
+                return
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        try:
+            self._loop.call_soon_threadsafe(self._start, key, query, payload, ctx)
+        except RuntimeError:  # loop closed during shutdown: still answer
+            self._done(key)
+            _answer(query, full, Reply.refuse("fault", "the daemon is stopping"))
+
+    def _context(self, key: str, query: zenoh.Query) -> RequestContext:
+        now = time.monotonic()
+        s = self.settings
+        timeout, requester = s.default_timeout_s, None
+        info = query.source_info
+        if info is not None:
+            requester = str(info.source_id.zid)
+        if query.attachment is not None:
+            try:
+                meta = json.loads(query.attachment.to_bytes())
+                value = meta.get("timeout_s") if isinstance(meta, dict) else None
+                if isinstance(value, int | float) and value > 0:
+                    timeout = float(value)
+                zid = meta.get("zid") if isinstance(meta, dict) else None
+                if requester is None and isinstance(zid, str):
+                    requester = zid[:64]
+            except (ValueError, UnicodeDecodeError):
+                pass
+        return RequestContext(key, requester, now, now + min(timeout, s.max_timeout_s))
+
+    def _done(self, key: str) -> None:
+        if key != "cmd/estop":
+            with self._lock:
+                self.in_flight -= 1
+
+    # ------------------------------------------------------------ on the event loop
+
+    def _start(
+        self, key: str, query: zenoh.Query, payload: bytes | None, ctx: RequestContext
+    ) -> None:
+        task = self._loop.create_task(self._serve(key, query, payload, ctx))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    async def _serve(self, key: str, query: zenoh.Query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else None
-        requester = _requester(query)
+    async def _serve(
+        self, key: str, query: zenoh.Query, payload: bytes | None, ctx: RequestContext
+    ) -> None:
         try:
-            reply = await self._handlers[key](payload, requester)
+            reply = await self._handlers[key](payload, ctx)
         except Exception as exc:  # a bug must still be answered, never silence
             log.exception("handler_failed", key=key)
             reply = Reply.refuse("fault", f"internal error while serving {key}: {exc}")
-        _reply(query, key, self.prefix, reply)
+        finally:
+            self._done(key)
+        _answer(query, self.prefix + key, reply)
 
 
-def _reply(query: zenoh.Query, key: str, pfx: str, reply: Reply) -> None:
+def _answer(query: zenoh.Query, key: str, reply: Reply | bytes) -> None:
     try:
-        query.reply(pfx + key, reply.to_json())
+        query.reply(key, reply if isinstance(reply, bytes) else reply.to_json())
     finally:
         query.drop()  # type: ignore[no-untyped-call]
 
 
-def _requester(query: zenoh.Query) -> str | None:
-    """The querier's Zenoh id: from source info when present, else the client's attachment."""
-    info = query.source_info
-    if info is not None:
-        return str(info.source_id.zid)
-    if query.attachment is not None:
-        try:
-            return query.attachment.to_string()[:64]
-        except ValueError:
-            return None
-    return None
+def _size(n: int) -> str:
+    for unit, scale in (("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} bytes"

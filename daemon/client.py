@@ -1,8 +1,9 @@
 """A small Zenoh client of the daemon, for the client subcommands, the TUI and tests.
 
 It waits for the daemon's `alive` token before the first request (a peer that has just
-connected may not have learnt the daemon's queryables yet), sends its own Zenoh id as the
-request's attachment (journalled as the requester) and turns silence into an error.
+connected may not have learnt the daemon's queryables yet), attaches its timeout (the
+daemon drops work it could not answer in time) and its Zenoh id (journalled as the
+requester) to each request, and turns silence into an error.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ class Client:
         replies = self.session.get(
             self.prefix + key,
             payload=payload,
-            attachment=self.zid.encode(),
+            attachment=json.dumps({"timeout_s": timeout, "zid": self.zid}).encode(),
             timeout=timeout,
         )
         for r in replies:

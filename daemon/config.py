@@ -83,8 +83,15 @@ class ControllerSettings(_Section):
     run_fixed_fields: tuple[int, int, int] = (0, 0, 1)
     # assumed: the controller answers >ERR to a command before REMOTE.
     err_before_remote: bool = True
-    # assumed: a lost USB link does not lose the encoder counts, so the arm stays homed.
-    keep_home_after_link_loss: bool = True
+    # assumed: nobody knows whether the controller keeps its homing over a USB unplug or a
+    # power dip. "if_counts_match": kept only if the controller kept its REMOTE session (see
+    # err_before_remote) and its counts after the outage lie within homing_counts_tolerance of
+    # where the arm was and was last sent; "lost": always home again after an outage.
+    homing_after_link_loss: Literal["if_counts_match", "lost"] = "if_counts_match"
+    homing_counts_tolerance: int = Field(50, ge=0)
+    # assumed: HARDHOME sends one >STEP per axis (the emulator does); only the progress
+    # display uses it (None: unknown, progress shows steps without a total).
+    hardhome_steps: int | None = Field(6, ge=1)
     # assumed: the gripper's speed at 99 %.
     max_gripper_speed_mm_s: float = Field(20.0, gt=0)
     min_speed_pct: int = Field(1, ge=1, le=99)
@@ -118,7 +125,16 @@ class PlannerSettings(_Section):
     tool_speed_cm_s: float = Field(7.5, gt=0)  # the paper's nominal tool speed
     # wall time one plan may take; a request that needs longer is refused `no_path`
     time_budget_s: float = Field(2.0, gt=0)
+    # the `paper` preset's swarm takes seconds: its own budget (a request's deadline caps both)
+    paper_time_budget_s: float = Field(30.0, gt=0)
+    # plans run in a worker process; one that overruns its budget by this much is killed
+    kill_grace_s: float = Field(0.5, gt=0)
+    queue_size: int = Field(2, ge=0)  # cmd/plan requests waiting; beyond: `busy` at once
+    worker_nice: int = Field(10, ge=0, le=19)  # the worker yields the CPU to the control loop
     scene: Path | None = None  # a scene file (planner/scene.py): its obstacles
+
+    def budget_s(self, preset: str) -> float:
+        return self.paper_time_budget_s if preset == "paper" else self.time_budget_s
 
     def timing_limits(self) -> TimingLimits:
         """The planner's time law under these limits (the same for every joint)."""
@@ -143,6 +159,31 @@ class ControlSettings(_Section):
     settle_timeout_s: float = Field(3.0, gt=0)  # after the last setpoint / a STOP
     max_missed_replies: int = Field(2, ge=1)  # consecutive silent ticks before link_down
     jog_max_deg: float = Field(10.0, gt=0)
+    # a tick this many periods late while streaming is a controlled stop (`overrun` fault):
+    # the arm has stood at its last setpoint that long, and the loop cannot be trusted
+    max_late_periods: float = Field(1.0, gt=0)
+    # a motion starts only if the arm is this close to the pose it was planned from ...
+    start_tolerance_deg: float = Field(0.5, gt=0)
+    # ... and its first RUN leaves within this long of the plan's acceptance
+    start_timeout_s: float = Field(0.5, gt=0)
+    # longest motion accepted (a tiny speed_scale could otherwise hold the arm for days)
+    max_motion_s: float = Field(600.0, gt=0)
+
+
+class ApiSettings(_Section):
+    """Bounds on what clients can ask of the daemon: every queue and payload is bounded."""
+
+    # the largest payload any key accepts (cmd/scene's obstacles included); larger ones are
+    # refused before they are parsed
+    max_payload_bytes: int = Field(65536, ge=1024)
+    max_obstacles: int = Field(100, ge=1)
+    # requests being served at once (planning ones included); beyond: `busy` at once
+    max_in_flight: int = Field(32, ge=1)
+    # a request's deadline: the client's timeout from its attachment, else this; capped
+    default_timeout_s: float = Field(10.0, gt=0)
+    max_timeout_s: float = Field(60.0, gt=0)
+    # journal records waiting to be written before requests are refused `busy`
+    journal_backlog: int = Field(2000, ge=10)
 
 
 class DaemonConfig(BaseSettings):
@@ -165,6 +206,7 @@ class DaemonConfig(BaseSettings):
     control: ControlSettings = Field(default_factory=ControlSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    api: ApiSettings = Field(default_factory=ApiSettings)
     arm: ArmModel = Field(default_factory=ArmModel)
 
     @field_validator("journal", "log_file", mode="before")
@@ -228,7 +270,7 @@ class DaemonConfig(BaseSettings):
                 hardhome_s=ser.hardhome_timeout_s,
             ),
             run_replaces_target=ctl.run_replaces_target,
-            keep_home_after_link_loss=ctl.keep_home_after_link_loss,
+            keep_home_after_link_loss=ctl.homing_after_link_loss != "lost",
             max_joint_speed_deg_s=ctl.max_joint_speed_deg_s,
             max_gripper_speed_mm_s=ctl.max_gripper_speed_mm_s,
             following_error_deg=con.following_error_deg,

@@ -2,43 +2,77 @@
 
 The Driver (drivers/labvolt5250/driver.py) owns the wire: reply matching, limit checks on
 every setpoint and the following-error check. This loop only decides *what* to send and
-*when*. Each tick, on absolute deadlines (no drift): collect the position readings that
-have arrived, apply driver events and daemon commands, then `driver.stream()` the next
-setpoint of the timed trajectory (RUN at the speed that completes the step within the
-tick, plus GET POS, in one write that never blocks) and publish a snapshot. At 9600 baud a
-`P` reply arrives during the next tick, so the loop never waits for it.
+*when*. Each tick, on absolute deadlines that nothing re-phases (a command waits for the
+next tick, so no caller can add ticks to the link's budget): collect the position readings
+that have arrived, apply driver events and the daemon's commands, then `driver.stream()` the
+next setpoint (RUN at the speed that completes the step within the tick, plus GET POS, in one
+write that never blocks) and publish a snapshot. At 9600 baud a `P` reply arrives during the
+next tick, so the loop never waits for it.
 
-Blocking session commands (REMOTE, HARDHOME, STOP, SET ESTOP 0) run on a small worker
-thread; their outcomes come back through the inbox, so all of this object's state changes
-on the loop thread alone. While HARDHOME runs nothing is streamed.
+Safety rules kept here:
+- A motion starts only at a tick where the measured pose is still the one it was planned
+  from, its scene is still the daemon's, and its acceptance is recent (StartMotion).
+- The trajectory clock advances one period per tick, never by the wall clock: a late tick
+  continues where the last setpoint left off, and a tick later than
+  `control.max_late_periods` stops the motion with an `overrun` fault. The arm never skips
+  ahead along (or off) its path.
+- Every STOP, and an e-stop from any thread, goes out at once (driver.send_stop /
+  latch_estop), never queued behind a blocking command; a STOP also ends a HARDHOME.
 
-The thread reports to the daemon through `on_event(kind, details)`; the daemon bridges it
-into its event loop. `on_tick(snapshot)` is called every tick from this thread.
+Blocking session commands (the reconnection probe and REMOTE, HARDHOME, SET ESTOP 0) run on
+one worker thread; their outcomes come back through the inbox, so this object's state
+changes on the loop thread alone. While HARDHOME runs nothing is streamed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 from daemon.config import DaemonConfig
-from daemon.streaming import LoopReport, LoopStats, MotionStream, next_deadline
+from daemon.loop_events import (
+    AbortOutcome,
+    Connected,
+    EstopSeen,
+    Fault,
+    Home,
+    Homed,
+    HomingEnded,
+    HomingProgress,
+    LinkDown,
+    LoopCommand,
+    LoopEvent,
+    MotionAborted,
+    MotionDone,
+    MotionRefused,
+    MotionStarted,
+    Reset,
+    ResetDone,
+    ResetFailed,
+    StartMotion,
+    StopMotion,
+    Stopped,
+    Synced,
+)
+from daemon.schema import FaultKind
+from daemon.streaming import JOINT_FIELDS, LoopReport, LoopStats, MotionStream, next_deadline
 from drivers.labvolt5250.driver import (
     BadLine,
     Busy,
+    ControllerError,
     Driver,
     DriverError,
     DriverEvent,
     EstopActive,
     EstopPressed,
     FollowingError,
+    HomingAborted,
     LimitHit,
     LimitTripped,
-    LinkDown,
     NotHomed,
     PositionReading,
     Refused,
@@ -46,14 +80,27 @@ from drivers.labvolt5250.driver import (
     SetpointRejected,
     Timeout,
 )
+from drivers.labvolt5250.driver import LinkDown as DriverLinkDown
 from drivers.labvolt5250.link import LinkLost, LinkUp
 from drivers.labvolt5250.model import JointPosition
 
-EventSink = Callable[[str, dict[str, Any]], None]
-JOINT_NAMES = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
+INBOX_SIZE = 64
 
 
-@dataclass
+class InboxFull(RuntimeError):
+    """The loop has not taken its last INBOX_SIZE commands: it is stalled."""
+
+
+@dataclass(frozen=True)
+class Measured:
+    """The latest position reading, as one value (read by other threads without a lock)."""
+
+    counts: tuple[int, ...]
+    position: JointPosition
+    t: float  # monotonic time the P line arrived
+
+
+@dataclass(frozen=True)
 class Snapshot:
     """What one tick knows, for `state`."""
 
@@ -70,29 +117,58 @@ class Snapshot:
 @dataclass
 class _Motion:
     stream: MotionStream
-    t0: float  # monotonic time of the first setpoint's tick
-    last_sent: JointPosition | None = None
+    t_s: float = 0.0  # trajectory time of the last setpoint sent (one period per tick)
     finished_streaming: bool = False
     settle_deadline: float = 0.0
+
+
+@dataclass(frozen=True)
+class _EstopNow:
+    """cmd/estop, already latched in the driver: the loop drops its motion."""
+
+
+@dataclass(frozen=True)
+class _JobDone:
+    what: str
+    value: object
+    error: DriverError | None
+
+
+@dataclass(frozen=True)
+class _Probe:
+    """What the reconnection job learnt: did the controller keep its REMOTE session (None:
+    not asked), and the first position after REMOTE."""
+
+    session_kept: bool | None
+    reading: PositionReading
+
+
+_Inbox = LoopCommand | _EstopNow | _JobDone
 
 
 class _Worker:
     """One thread running blocking driver calls in order; each outcome goes to `done`."""
 
-    def __init__(self, done: Callable[[str, DriverError | None], None]) -> None:
-        self._jobs: queue.Queue[tuple[str, Callable[[], None]] | None] = queue.Queue()
+    def __init__(self, done: Callable[[_JobDone], None]) -> None:
+        self._jobs: queue.Queue[tuple[str, Callable[[], object]] | None] = queue.Queue(8)
         self._done = done
         self.busy: str | None = None
+        self.queued: set[str] = set()
         self._thread = threading.Thread(target=self._run, name="labvolt-session", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
 
-    def submit(self, what: str, job: Callable[[], None]) -> None:
+    def submit(self, what: str, job: Callable[[], object]) -> bool:
+        """Queue `job` unless one of its kind is already waiting or running (False)."""
+        if what in self.queued or self.busy == what:
+            return False
+        self.queued.add(what)
         self._jobs.put((what, job))
+        return True
 
     def idle(self) -> bool:
-        return self.busy is None and self._jobs.empty()
+        return self.busy is None and not self.queued
 
     def close(self) -> None:
         self._jobs.put(None)
@@ -102,14 +178,16 @@ class _Worker:
         while (item := self._jobs.get()) is not None:
             what, job = item
             self.busy = what
+            self.queued.discard(what)
+            value: object = None
             error: DriverError | None = None
             try:
-                job()
+                value = job()
             except DriverError as exc:
                 error = exc
             finally:
                 self.busy = None
-            self._done(what, error)
+            self._done(_JobDone(what, value, error))
 
 
 class Executor:
@@ -117,38 +195,47 @@ class Executor:
         self,
         cfg: DaemonConfig,
         port: str,
-        on_event: EventSink,
+        on_event: Callable[[LoopEvent], None],
         on_tick: Callable[[Snapshot], None],
+        scene_version: Callable[[], int] = lambda: 0,
     ) -> None:
         self.cfg = cfg
         self.arm = cfg.arm
         self.period = cfg.period_s
         self._on_event = on_event
         self._on_tick = on_tick
-        self._inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._scene_version = scene_version
+        self._inbox: queue.Queue[_Inbox] = queue.Queue(INBOX_SIZE)
         self._driver_events: queue.Queue[DriverEvent] = queue.Queue()
         self.driver = Driver(cfg.serial.link(port), cfg.arm, cfg.driver_settings(), self._heard)
-        self._worker = _Worker(lambda what, err: self._inbox.put(("done", (what, err))))
+        self._worker = _Worker(self._job_done)
         self.stats = LoopStats(self.period, cfg.serial.baud)
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
-        self._estop = threading.Event()  # cmd/estop: no RUN may leave while set
-        self._wake = threading.Event()  # a caller's command waits in the inbox
+        self._estop = threading.Event()  # cmd/estop: no motion may start while set
         self._ticks: list[Request[PositionReading]] = []
         self._missed = 0
         # a tick's reply may be late by this much before it counts as missed
         self._reply_budget = self.period * (cfg.control.max_missed_replies + 1)
+        self._max_late_s = self.period * cfg.control.max_late_periods
         self._motion: _Motion | None = None
+        self._pending: StartMotion | None = None  # starts at this tick's RUN, if still valid
+        self._stop_req: Request[None] | None = None  # the STOP whose >OK we wait for
         self._stop_acked_at: float | None = None  # readings sent after this are at rest
         self._stopping = False
-        self.counts: tuple[int, ...] | None = None
-        self.position: JointPosition | None = None
+        self.measured: Measured | None = None
         self.setpoint: JointPosition | None = None
+        self._outage_ref: tuple[tuple[int, ...], tuple[int, ...]] | None = None
         self._sync_wanted = False
-        self._after_sync: list[str] = []
+        self._after_sync: list[LoopEvent] = []
         self._connected = False
         self._next_remote = 0.0
-        self.first_run_at: float | None = None  # monotonic time of the latest motion's 1st RUN
+        self._home_steps = 0
+
+    @property
+    def position(self) -> JointPosition | None:
+        m = self.measured
+        return None if m is None else m.position
 
     # ------------------------------------------------------------ control from other threads
 
@@ -166,33 +253,23 @@ class Executor:
         self.driver.close()
         self._worker.close()
 
-    def home(self) -> None:
-        self._command("home", None)
-
-    def run_motion(self, stream: MotionStream) -> None:
-        self._command("motion", stream)
-
-    def stop(self) -> None:
-        self._command("stop", None)
+    def submit(self, command: LoopCommand) -> None:
+        """Hand a command to the loop; it acts at its next tick. InboxFull if it is stalled."""
+        self._put(command)
 
     def estop(self) -> None:
-        """Block RUNs now and send STOP at once, even while a session command is running."""
+        """Latch now, from any thread: no RUN, MOVE or HARDHOME leaves after this returns,
+        STOP is on its way, and the loop drops its motion at its next tick."""
         self._estop.set()
-        threading.Thread(target=self._quiet_stop, name="labvolt-estop", daemon=True).start()
-        self._command("estop", None)
+        self.driver.latch_estop()
+        with contextlib.suppress(InboxFull):  # the latch above already holds the arm
+            self._put(_EstopNow())
 
-    def reset(self) -> None:
-        self._command("reset", None)
-
-    def _command(self, what: str, arg: Any) -> None:
-        """Queue a caller's command and wake the loop: it acts now, not at the next tick.
-
-        Waking re-phases the tick schedule (the deadlines stay absolute from then on), so a
-        new motion's first RUN leaves within a millisecond or two of its acceptance instead of
-        up to a whole period later.
-        """
-        self._inbox.put((what, arg))
-        self._wake.set()
+    def _put(self, item: _Inbox) -> None:
+        try:
+            self._inbox.put_nowait(item)
+        except queue.Full:
+            raise InboxFull("the control loop is not taking commands") from None
 
     # ------------------------------------------------------------ other threads' side
 
@@ -200,55 +277,47 @@ class Executor:
         """Driver events arrive on the serial reader thread; the loop applies them."""
         self._driver_events.put(event)
 
-    def _quiet_stop(self) -> None:
-        try:
-            self.driver.stop()
-        except DriverError as exc:
-            self._emit("stop_failed", message=str(exc))
+    def _job_done(self, done: _JobDone) -> None:
+        self._inbox.put(done)  # blocking put: a job's outcome is never dropped
 
     # ------------------------------------------------------------ the loop
 
     def _loop(self) -> None:
         deadline = time.monotonic()
         while self._running.is_set():
-            woken = self._sleep_until(deadline)
+            _sleep_until(deadline)
             woke = time.monotonic()
-            if woken:
-                deadline = woke  # re-phase on a command: its tick is now
             sent = 0
             try:
-                sent = self._tick(woke)
+                sent = self._tick(woke, woke - deadline)
             except Exception as exc:  # a bug must stop motion, not kill the thread silently
                 self._fault("protocol", f"executor error: {exc!r}")
             deadline, overran = next_deadline(deadline, time.monotonic(), self.period)
             self.stats.tick(deadline - self.period, woke, sent, overran)
 
-    def _sleep_until(self, deadline: float) -> bool:
-        """Sleep to the deadline (spinning its last millisecond); True if a command woke us."""
-        coarse = deadline - time.monotonic() - 0.001
-        if coarse > 0 and self._wake.wait(coarse):
-            return True
-        while time.monotonic() < deadline:
-            if self._wake.is_set():
-                return True  # the last millisecond: spin, for sub-ms jitter
-        return False
-
-    def _tick(self, now: float) -> int:
-        self._wake.clear()  # what woke us is in the inbox, drained below
+    def _tick(self, now: float, late_s: float) -> int:
         self._collect_readings(now)
         self._drain_driver_events()
         self._drain_inbox(now)
+        self._check_stop(now)
         if self.driver.connected and not self._connected:
-            self._try_remote(now)
+            self._try_reconnect(now)
         sent = 0
         if self.driver.connected and self._connected and self._worker.busy != "home":
+            if late_s > self._max_late_s and self._motion is not None:
+                self._fault(
+                    "overrun",
+                    f"the control loop woke {late_s * 1e3:.0f} ms late (limit "
+                    f"{self._max_late_s * 1e3:.0f} ms, control.max_late_periods): stopped",
+                )
             sent = self._stream(now)
-        self._on_tick(self._snapshot(now))
+        self._on_tick(self._snapshot())
         return sent
 
     # ------------------------------------------------------------ streaming
 
     def _stream(self, now: float) -> int:
+        first = self._begin_pending(now)
         target, speed = self._next_setpoint(now)
         try:
             req = self.driver.stream(target, speed, timeout=self._reply_budget)
@@ -258,18 +327,56 @@ class Executor:
         except (EstopActive, NotHomed) as exc:
             self._fault("protocol", f"setpoint not sent: {exc}")
             return 0
-        except (Busy, LinkDown):  # resynchronising, or the link event is on its way
+        except (Busy, DriverLinkDown):  # resynchronising, or the link event is on its way
+            if first is not None:
+                self._motion = None
+                self._emit(MotionRefused(first, "the serial line is resynchronising; try again"))
             return 0
         self._ticks.append(req)
         m = self._motion
         if target is not None and m is not None:
-            m.last_sent = self.setpoint = target
-            if self.first_run_at is None:
-                self.first_run_at = time.monotonic()
-            if now - m.t0 + self.period >= m.stream.duration_s:
+            self.setpoint = target
+            if first is not None:
+                self._emit(MotionStarted(first))
+            if m.t_s >= m.stream.duration_s:
                 m.finished_streaming = True
                 m.settle_deadline = now + self.cfg.control.settle_timeout_s
         return req.sent_bytes
+
+    def _begin_pending(self, now: float) -> str | None:
+        """Start the pending motion if it still holds (its id), else refuse it (None)."""
+        cmd, self._pending = self._pending, None
+        if cmd is None:
+            return None
+        why = self._start_problem(cmd, now)
+        if why is not None:
+            self._emit(MotionRefused(cmd.stream.motion_id, why))
+            return None
+        self._motion = _Motion(cmd.stream)
+        return cmd.stream.motion_id
+
+    def _start_problem(self, cmd: StartMotion, now: float) -> str | None:
+        """Why `cmd` may not start at this tick (None: it may)."""
+        if self._estop.is_set():
+            return "the emergency stop is latched"
+        if now > cmd.not_after:
+            late = (now - cmd.not_after) * 1e3
+            return f"the control loop reached it {late:.0f} ms after its start deadline"
+        if cmd.scene_version != self._scene_version():
+            return "the scene changed after the motion was planned"
+        if self._motion is not None or self._stopping or self._sync_wanted:
+            return "the arm is not at rest with a re-synced setpoint"
+        m = self.measured
+        if m is None or now - m.t > 3 * self.period + self._reply_budget:
+            return "no fresh position reading of the arm"
+        name, off = _largest_offset(m.position, cmd.stream.start)
+        if off > cmd.start_tolerance_deg:
+            unit = "mm" if name == "gripper_mm" else "deg"
+            return (
+                f"the arm is {off:.2f} {unit} ({name}) from the pose the motion was planned "
+                f"from (tolerance {cmd.start_tolerance_deg:g}); plan again"
+            )
+        return None
 
     def _next_setpoint(self, now: float) -> tuple[JointPosition | None, int]:
         """The setpoint for the end of this tick, or None (GET POS only)."""
@@ -280,13 +387,12 @@ class Executor:
             if now > m.settle_deadline:
                 self._fault("following_error", "the arm did not settle at the goal")
             return None, 0
-        target = m.stream.setpoint_at(now - m.t0 + self.period)
-        start = m.last_sent or self.setpoint or self.position
-        if start is None:
-            return None, 0
+        start = self.setpoint if m.t_s > 0 else m.stream.start
+        m.t_s = min(m.t_s + self.period, m.stream.duration_s)
+        target = m.stream.setpoint_at(m.t_s)
         ctl = self.cfg.controller
         speed = self.driver.speed_law.speed_for(
-            start, target, self.period, ctl.min_speed_pct, ctl.max_speed_pct
+            start or target, target, self.period, ctl.min_speed_pct, ctl.max_speed_pct
         )
         return target, speed
 
@@ -317,38 +423,35 @@ class Executor:
         self._missed += 1
         if self._missed > self.cfg.control.max_missed_replies:
             self._missed = 0
-            self._connected = False  # REMOTE again once the line answers
             self._next_remote = time.monotonic() + self.cfg.serial.reply_timeout_s
-            self._abort_motion("fault", "the controller stopped answering GET POS")
-            self._emit("link_down", message="the controller stopped answering GET POS")
+            self._lost("the controller stopped answering GET POS")
 
     def _on_reading(self, reading: PositionReading, sent_at: float) -> None:
-        self.counts = tuple(reading.counts)
-        self.position = reading.joints
-        counts = list(reading.counts)
+        counts = tuple(reading.counts)
+        self.measured = Measured(counts, reading.joints, reading.t)
         if self._sync_wanted:
             self._sync_wanted = False
-            self.setpoint = self.position  # re-sync: never a jump to a stale setpoint
-            for kind in self._after_sync:  # homed / reset_done count only once re-synced
-                self._emit(kind)
+            self.setpoint = reading.joints  # re-sync: never a jump to a stale setpoint
+            for event in self._after_sync:  # homed / reset count only once re-synced
+                self._emit(event)
             self._after_sync.clear()
-            self._emit("synced", counts=counts)
+            self._emit(Synced(counts))
         m = self._motion
         if m is not None and m.finished_streaming and self._arrived(m.stream.goal):
             self._motion = None
-            self._emit("motion_done", motion_id=m.stream.motion_id, counts=counts)
+            self._emit(MotionDone(m.stream.motion_id, counts))
         acked = self._stop_acked_at
         if self._stopping and acked is not None and sent_at > acked:
             self._stopping, self._stop_acked_at = False, None
-            self.setpoint = self.position
-            self._emit("stopped", counts=counts)
+            self.setpoint = reading.joints
+            self._emit(Stopped(counts))
 
     def _arrived(self, goal: JointPosition) -> bool:
         pos = self.position
         if pos is None:
             return False
         tol = self.cfg.control.position_tolerance_deg
-        return all(abs(getattr(pos, n) - getattr(goal, n)) <= tol for n in JOINT_NAMES) and abs(
+        return all(abs(getattr(pos, n) - getattr(goal, n)) <= tol for n in JOINT_FIELDS) and abs(
             pos.gripper_mm - goal.gripper_mm
         ) <= max(tol, 0.01)
 
@@ -360,125 +463,238 @@ class Executor:
                 event = self._driver_events.get_nowait()
             except queue.Empty:
                 return
-            if isinstance(event, LinkUp):
-                self._connected = False
-                self._next_remote = 0.0
-            elif isinstance(event, LinkLost):
-                self._link_lost(event.reason)
-            elif isinstance(event, EstopPressed):
-                self._abort_motion("estop", "emergency stop on the controller")
-                self._emit("estop", source="controller")
-            elif isinstance(event, LimitHit):
-                self._fault("limit", f"a limit switch tripped (>LIMIT {event.text})".strip())
-            elif isinstance(event, Refused):
-                self._fault("controller", f"the controller refused a command (>ERR {event.text})")
-            elif isinstance(event, BadLine):
-                self.stats.error()
-                if self._motion is not None:
-                    self._fault("protocol", f"protocol error: {event.error.reason}")
-            # MoveDone, HomingStep and Stray need nothing: arrival is judged from positions
+            match event:
+                case LinkUp():
+                    self._connected = False
+                    self._next_remote = 0.0
+                case LinkLost(reason=reason):
+                    self._lost(f"link lost: {reason}")
+                case EstopPressed():
+                    self._estop.set()
+                    self._drop_motion("estop", "emergency stop on the controller")
+                    self._emit(EstopSeen("controller"))
+                case LimitHit(text=text):
+                    self._fault("limit", f"a limit switch tripped (>LIMIT {text})".strip())
+                case Refused(text=text):
+                    self._fault("controller", f"the controller refused a command (>ERR {text})")
+                case BadLine(error=error):
+                    self.stats.error()
+                    if self._motion is not None:
+                        self._fault("protocol", f"protocol error: {error.reason}")
+                case _:
+                    pass  # MoveDone, HomingStep, Stray: arrival is judged from positions
 
-    def _link_lost(self, reason: str) -> None:
+    def _lost(self, message: str) -> None:
+        """The controller is unreachable: stop streaming, remember where the arm was."""
+        if self._connected and self.measured is not None:
+            here = self.measured.counts
+            sent = self.setpoint
+            self._outage_ref = (here, tuple(self.arm.to_counts(sent)) if sent else here)
         self._connected = False
         self._ticks.clear()
-        self._abort_motion("fault", f"link lost: {reason}")
-        self._emit("link_down", message=reason)
+        self._drop_motion("fault", message)
+        self._emit(LinkDown(message))
 
-    def _try_remote(self, now: float) -> None:
+    def _try_reconnect(self, now: float) -> None:
         if now < self._next_remote or not self._worker.idle():
             return
         self._next_remote = now + max(self.cfg.serial.reply_timeout_s, 1.0)
-        self._worker.submit("remote", self.driver.remote)
+        self._worker.submit("connect", self._reconnect)
+
+    def _reconnect(self) -> _Probe:
+        """Worker job: did the controller keep its session, then REMOTE and read the counts.
+
+        A controller that lost power answers commands before REMOTE with `>ERR` (assumed:
+        controller.err_before_remote), so a GET POS before REMOTE tells a power cycle from
+        an unplugged cable; the counts after REMOTE tell whether the axes moved meanwhile.
+        """
+        kept: bool | None = None
+        if self.cfg.controller.err_before_remote:
+            try:
+                self.driver.read_position()
+                kept = True
+            except ControllerError:
+                kept = False
+        self.driver.remote()
+        return _Probe(kept, self.driver.read_position())
+
+    def _homing_kept(self, probe: _Probe) -> tuple[bool, str]:
+        """Whether the homing survived the outage: only if the counts prove it."""
+        ctl = self.cfg.controller
+        ref = self._outage_ref
+        if ref is None:
+            return False, "no homing to keep"
+        if ctl.homing_after_link_loss == "lost":
+            return False, "controller.homing_after_link_loss = 'lost'"
+        if probe.session_kept is False:
+            return False, "the controller lost its session (power cycle or reset): home again"
+        tol = ctl.homing_counts_tolerance
+        for axis, c, a, b in zip(
+            ("gripper", "wrist_roll", "wrist_pitch", "elbow", "shoulder", "base"),
+            probe.reading.counts,
+            *ref,
+            strict=True,
+        ):
+            if not min(a, b) - tol <= c <= max(a, b) + tol:
+                return False, (
+                    f"the {axis} counts jumped to {c} (were {a}, last sent {b}): the controller "
+                    "lost its position; home again"
+                )
+        return True, "the counts match the last position: homing kept"
 
     # ------------------------------------------------------------ commands
 
     def _drain_inbox(self, now: float) -> None:
         while True:
             try:
-                what, arg = self._inbox.get_nowait()
+                item = self._inbox.get_nowait()
             except queue.Empty:
                 return
-            if what == "done":
-                self._session_done(*arg)
-            elif what == "home":
-                self._worker.submit("home", self._home)
-            elif what == "motion":
-                if self._motion is not None:  # replace: the new plan starts from here
-                    mid = self._motion.stream.motion_id
-                    self._emit("motion_aborted", motion_id=mid, reason="replaced")
-                self._motion = _Motion(arg, t0=now)
-                self.first_run_at = None
+            match item:
+                case _JobDone():
+                    self._session_done(item)
+                case StartMotion():
+                    if self._pending is not None:
+                        self._emit(MotionRefused(item.stream.motion_id, "another motion waits"))
+                    else:
+                        self._pending = item
+                case StopMotion():
+                    self._stop()
+                case Home():
+                    self._home_steps = 0
+                    self._worker.submit("home", self._home)
+                case Reset():
+                    self._worker.submit("reset", self.driver.clear_estop)
+                case _EstopNow():
+                    self._drop_motion("estop", "emergency stop requested")
+
+    def _stop(self) -> None:
+        """Controlled stop: drop the motion, STOP now (a HARDHOME in progress ends with it)."""
+        self._drop_motion("stopped", "stop requested")
+        if self._worker.busy == "home":
+            with contextlib.suppress(DriverError):
+                self.driver.send_stop()  # the HARDHOME job ends with HomingAborted
+            return
+        self._stopping, self._stop_acked_at = True, None
+        try:
+            self._stop_req = self.driver.send_stop()
+        except DriverLinkDown:
+            self._stopping, self._stop_req = False, None
+            return
+        if self._stop_req is None:  # sent raw while resynchronising: at rest from now on
+            self._stop_acked_at = time.monotonic()
+
+    def _check_stop(self, now: float) -> None:
+        req = self._stop_req
+        if req is None or not (req.done() or now >= req.deadline):
+            return
+        self._stop_req = None
+        try:
+            req.result(0)
+        except DriverError as exc:
+            if self._stopping:
                 self._stopping = False
-            elif what == "stop":
-                if self._motion is not None:
-                    self._abort_motion("stopped", "stop requested")
-                self._stopping, self._stop_acked_at = True, None
-                self._worker.submit("stop", self.driver.stop)
-            elif what == "estop":
-                self._abort_motion("estop", "emergency stop requested")
-            elif what == "reset":
-                self._worker.submit("reset", self.driver.clear_estop)
+                self._fault("controller", f"STOP was not acknowledged: {exc}")
+            return
+        self._stop_acked_at = req.sent_at
 
     def _home(self) -> None:
         if self.driver.moving:
             self.driver.stop()  # HARDHOME is refused while a RUN is still moving
-        self.driver.hardhome(lambda text: self._emit("home_progress", step=text))
+        self.driver.hardhome(self._home_step)
 
-    def _session_done(self, what: str, error: DriverError | None) -> None:
-        if what == "remote":
-            if error is None:
-                self._connected = True
-                self._sync_wanted = True
-                self._emit("connected")
-        elif what == "home":
-            if error is None:
-                self._sync_wanted = True
-                self._after_sync.append("homed")
-            else:
-                self._emit("fault", kind="home_failed", message=f"homing failed: {error}")
-        elif what == "reset":
-            if error is None:
-                self._estop.clear()
-                self._sync_wanted = True
-                self._after_sync.append("reset_done")
-            else:
-                self._emit("reset_failed", message=str(error))
-        elif what == "stop":
-            if error is None:
-                self._stop_acked_at = time.monotonic()
-            elif self._stopping:
-                self._stopping = False
-                self._emit("fault", kind="controller", message=f"STOP failed: {error}")
+    def _home_step(self, text: str) -> None:
+        """On the serial reader thread: one `>STEP` line."""
+        self._home_steps += 1
+        self._emit(HomingProgress(text, self._home_steps, self.cfg.controller.hardhome_steps))
+
+    def _session_done(self, done: _JobDone) -> None:
+        error = done.error
+        match done.what:
+            case "connect":
+                if error is None and isinstance(done.value, _Probe):
+                    kept, why = self._homing_kept(done.value)
+                    self.driver.homed = kept
+                    self._outage_ref = None
+                    self._connected = True
+                    self._sync_wanted = True
+                    self._emit(Connected(kept, why))
+            case "home":
+                if error is None:
+                    self.setpoint = None
+                    self._sync_wanted = True
+                    self._after_sync.append(Homed())
+                else:
+                    stopped = isinstance(error, HomingAborted | EstopActive)
+                    self._emit(HomingEnded(f"homing ended unhomed: {error}", stopped))
+            case "reset":
+                if error is None:
+                    self._estop.clear()
+                    self._sync_wanted = True
+                    self._after_sync.append(ResetDone())
+                elif isinstance(error, ControllerError):
+                    self._emit(
+                        ResetFailed(
+                            "the controller refused SET ESTOP 0 (>ERR): is its emergency-stop "
+                            "button still pressed? Release it, then reset again",
+                            refused=True,
+                        )
+                    )
+                else:
+                    self._emit(ResetFailed(f"SET ESTOP 0 failed: {error}", refused=False))
 
     # ------------------------------------------------------------ faults and motion
 
-    def _fault(self, kind: str, message: str) -> None:
+    def _fault(self, kind: FaultKind, message: str) -> None:
         """Stop at once: no RUN from this tick on, STOP on the wire, a typed fault reported."""
-        self._abort_motion("fault", message)
-        self._worker.submit("fault_stop", self._quiet_stop)
-        self._emit("fault", kind=kind, message=message)
+        self._drop_motion("fault", message)
+        with contextlib.suppress(DriverError):
+            self.driver.send_stop()
+        self._emit(Fault(kind, message))
 
-    def _abort_motion(self, outcome: str, reason: str) -> None:
-        m = self._motion
-        if m is None:
-            return
-        self._motion = None
-        self._emit("motion_aborted", motion_id=m.stream.motion_id, reason=reason, outcome=outcome)
+    def _drop_motion(self, outcome: AbortOutcome, reason: str) -> None:
+        """End the motion (or the one about to start) without another setpoint."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            self._emit(MotionRefused(pending.stream.motion_id, f"{outcome}: {reason}"))
+        m, self._motion = self._motion, None
+        if m is not None:
+            self._emit(MotionAborted(m.stream.motion_id, reason, outcome))
 
     # ------------------------------------------------------------ output
 
-    def _snapshot(self, now: float) -> Snapshot:
+    def _snapshot(self) -> Snapshot:
         m = self._motion
+        meas = self.measured
         return Snapshot(
             stamp=time.time(),
-            counts=self.counts,
-            position=self.position,
+            counts=meas.counts if meas else None,
+            position=meas.position if meas else None,
             setpoint=self.setpoint,
             motion_id=m.stream.motion_id if m else None,
-            progress=m.stream.progress(now - m.t0) if m else None,
+            progress=m.stream.progress(m.t_s) if m else None,
             report=self.stats.report(),
             link_up=self.driver.connected,
         )
 
-    def _emit(self, event: str, /, **details: Any) -> None:
-        self._on_event(event, details)
+    def _emit(self, event: LoopEvent) -> None:
+        self._on_event(event)
+
+
+def _largest_offset(a: JointPosition, b: JointPosition) -> tuple[str, float]:
+    """The joint (or gripper) where two poses differ most, and by how much (deg / mm)."""
+    worst = ("", 0.0)
+    for name in (*JOINT_FIELDS, "gripper_mm"):
+        off = abs(float(getattr(a, name)) - float(getattr(b, name)))
+        if off > worst[1]:
+            worst = (name, off)
+    return worst
+
+
+def _sleep_until(deadline: float) -> None:
+    """Sleep to the deadline, spinning its last millisecond for sub-ms jitter."""
+    coarse = deadline - time.monotonic() - 0.001
+    if coarse > 0:
+        time.sleep(coarse)
+    while time.monotonic() < deadline:
+        pass

@@ -7,7 +7,6 @@ turns any bad payload into a RequestError with a one-line message naming the fie
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
@@ -34,7 +33,9 @@ Mode = Literal["disconnected", "unhomed", "homing", "idle", "moving", "stopping"
 EventKind = Literal[
     "connected",
     "disconnected",
+    "homing_progress",
     "homed",
+    "homing_stopped",
     "motion_started",
     "motion_done",
     "motion_aborted",
@@ -42,6 +43,19 @@ EventKind = Literal[
     "estop",
     "reset",
 ]
+FaultKind = Literal[
+    "link_down",
+    "protocol",
+    "controller",
+    "limit",
+    "following_error",
+    "joint_limit",
+    "overrun",
+    "home_failed",
+]
+"""Why streaming stopped (`state.fault.code`). `limit` and `following_error` mean the arm may
+have lost its position (home again); the others need `cmd/reset`."""
+
 JointName = Literal["base", "shoulder", "elbow", "wrist_pitch", "wrist_roll"]
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -75,7 +89,7 @@ class Target(Strict):
     """Either a tool point (`xyz_cm`, optional `pitch_deg`) or joint angles, never both."""
 
     xyz_cm: Vec3 | None = None
-    pitch_deg: Finite | None = None
+    pitch_deg: Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)] | None = None
     joints_deg: JointsDeg | None = None
 
     @model_validator(mode="after")
@@ -89,7 +103,8 @@ class Target(Strict):
 
 class MoveOptions(Strict):
     preset: Literal["default", "paper"] | None = None
-    speed_scale: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1.0
+    # at least 1 % of the planned speed: slower than that is not a motion but a stall
+    speed_scale: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 1.0
     replace: bool = False
 
 
@@ -167,6 +182,13 @@ class ErrorInfo(Message):
     message: str
 
 
+class FaultInfo(Message):
+    """Why the daemon is in `fault`: `code` names the kind (link_down, following_error, ...)."""
+
+    code: FaultKind
+    message: str
+
+
 class PlanSummary(Message):
     control_points_cm: list[tuple[float, float, float]]
     length_cm: float
@@ -184,6 +206,7 @@ class Reply(Message):
     motion_id: str | None = None
     plan: PlanSummary | None = None
     scene: SceneMessage | None = None
+    scene_version: int | None = None  # with `scene`: changes every time the scene is set
 
     @classmethod
     def refuse(cls, code: ErrorCode, message: str) -> Reply:
@@ -226,7 +249,7 @@ class State(Message):
     tcp_cm: tuple[float, float, float] | None
     setpoint_deg: StateJoints | None
     motion: MotionInfo | None
-    fault: ErrorInfo | None
+    fault: FaultInfo | None
     link: LinkStats
 
 
@@ -249,18 +272,17 @@ class RequestError(ValueError):
 
 
 def parse_request(model: type[M], payload: bytes | str | None) -> M:
-    """Validate one JSON object; an empty payload means `{}`."""
-    text = payload.decode("utf-8", "replace") if isinstance(payload, bytes) else payload
-    if text is None or not text.strip():
-        text = "{}"
+    """Validate one JSON object; an empty payload means `{}`.
+
+    pydantic's own JSON parser does all of it (no second parse): it refuses NaN and
+    infinities, and nesting deeper than its recursion limit, with a ValidationError rather
+    than a RecursionError, so any payload ends as the request or a RequestError.
+    """
+    data = payload.encode() if isinstance(payload, str) else payload
+    if data is None or not data.strip():
+        data = b"{}"
     try:
-        raw = json.loads(text, parse_constant=_refuse_constant)
-    except ValueError as exc:
-        raise RequestError(f"payload is not valid JSON: {exc}") from None
-    if not isinstance(raw, dict):
-        raise RequestError(f"payload must be a JSON object, not {type(raw).__name__}")
-    try:
-        return model.model_validate_json(text)
+        return model.model_validate_json(data)
     except ValidationError as exc:
         raise RequestError(describe(exc)) from None
 
@@ -270,10 +292,11 @@ def describe(err: ValidationError) -> str:
     first = err.errors()[0]
     loc = ".".join(str(p) for p in first["loc"])
     msg = first["msg"].removeprefix("Value error, ")
-    if first["type"] == "extra_forbidden":
-        msg = "unknown field"
+    match first["type"]:
+        case "extra_forbidden":
+            msg = "unknown field"
+        case "model_type" if not loc:
+            msg = "the payload must be a JSON object"
+        case "json_invalid":
+            msg = "the payload is not valid JSON: " + msg.removeprefix("Invalid JSON: ")
     return f"{loc}: {msg}" if loc else msg
-
-
-def _refuse_constant(name: str) -> float:
-    raise ValueError(f"{name} is not a finite number")

@@ -2,38 +2,71 @@
 
 Everything that decides runs on one asyncio loop (the supervisor is only touched there);
 the executor thread and Zenoh's threads hand their events in with call_soon_threadsafe.
-Planning runs in a worker thread (asyncio.to_thread) and journal writes in a single
-writer thread, so the loop never blocks on planning, fsync, Zenoh or the serial line.
+Plans run in a worker process (daemon/planning.py) and journal records are written by one
+writer thread (daemon/journal.py), so the loop never blocks on planning, fsync, Zenoh or the
+serial line.
+
+A motion is accepted atomically. Its request takes the one motion reservation first (so
+nothing else can move the arm or change the scene meanwhile); the planner reads the measured
+pose and the scene when it starts the job, not when the request arrived; the plan goes to the
+executor with its start pose, scene version and a start deadline, and the executor checks all
+three at the tick its first RUN would leave. The request is answered `ok` only once that
+first RUN has left, and refused (nothing moved) otherwise. A request whose client has stopped
+waiting (its deadline) is dropped, not run late.
 """
 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import dataclasses
-import importlib
-import json
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any, TypeVar
 
-import numpy as np
 import structlog
 import zenoh
 from pydantic import BaseModel
 
-from daemon.api import DaemonApi, make_zenoh_config
+from daemon.api import DaemonApi, RequestContext, make_zenoh_config
 from daemon.config import DaemonConfig
-from daemon.executor import Executor, Snapshot
-from daemon.journal import Journal
+from daemon.executor import Executor, InboxFull, Snapshot
+from daemon.journal import Journal, JournalWriter
+from daemon.loop_events import (
+    Connected,
+    EstopSeen,
+    Fault,
+    Home,
+    Homed,
+    HomingEnded,
+    HomingProgress,
+    LinkDown,
+    LoopCommand,
+    LoopEvent,
+    MotionAborted,
+    MotionDone,
+    MotionRefused,
+    MotionStarted,
+    Reset,
+    ResetDone,
+    ResetFailed,
+    StartMotion,
+    StopMotion,
+    Stopped,
+    Synced,
+)
+from daemon.planning import Goal, PlanJob, Planner, Refused
 from daemon.schema import (
     EmptyRequest,
-    ErrorInfo,
+    ErrorCode,
     Event,
+    EventKind,
+    FaultInfo,
     GripperRequest,
     JogRequest,
     LinkStats,
     MotionInfo,
+    MoveOptions,
     MoveRequest,
     PlanSummary,
     Reply,
@@ -45,49 +78,38 @@ from daemon.schema import (
 )
 from daemon.streaming import MotionStream
 from daemon.supervisor import Supervisor, Transition
-from drivers.labvolt5250.model import IKError, JointLimitViolation, JointPosition, Unreachable
-from planner.clearance import curve_sphere_clearance
+from drivers.labvolt5250.model import JointLimitViolation, JointPosition
+from planner.plan import Plan
 from planner.scene import Sphere
 
 log = structlog.get_logger("daemon")
 M = TypeVar("M", bound=BaseModel)
 
 
-def goal_collision(xyz: Any, obstacles: tuple[Sphere, ...], margin_cm: float) -> str | None:
-    """Which obstacle (with the margin) holds the goal's tool point, in words; None if none.
-
-    A goal there is the request's own problem (`collision`), not the obstacles' blocking
-    every path (`no_path`), so it is told apart before planning. The clearance is the
-    planner's exact one (a point is a Bezier curve of degree 0).
-    """
-    if not obstacles:
-        return None
-    p = np.asarray(xyz, dtype=float).reshape(3)
-    centers = np.array([o.center_cm for o in obstacles])
-    radii = np.array([o.radius_cm for o in obstacles])
-    gaps = curve_sphere_clearance(p[None], centers, radii)[0]
-    i = int(np.argmin(gaps))
-    gap = float(gaps[i])
-    if gap >= margin_cm:
-        return None
-    where = "inside" if gap < 0 else f"{gap:.2f} cm from (margin {margin_cm:g} cm)"
-    c = obstacles[i].center_cm
-    return (
-        f"the goal ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is {where} obstacle {i + 1} "
-        f"(centre ({c[0]:g}, {c[1]:g}, {c[2]:g}) cm, diameter {2 * obstacles[i].radius_cm:g} cm)"
-    )
-
-
-class _Trajectory:
+class _Line:
     """A straight joint-space line (roll/gripper-only moves, which the planner rejects)."""
 
     def __init__(self, a: JointPosition, b: JointPosition, duration: float) -> None:
         self.a, self.b = a.as_array(), b.as_array()
         self.duration_s = duration
 
-    def joints_at(self, t: float) -> np.ndarray:
+    def joints_at(self, t: float) -> Any:
         f = min(max(t / self.duration_s, 0.0), 1.0) if self.duration_s > 0 else 1.0
         return self.a + (self.b - self.a) * f
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneState:
+    """The obstacles the daemon plans in, one immutable version at a time."""
+
+    version: int
+    obstacles: tuple[Sphere, ...]
+    reply: bytes  # the `scene` query's answer, serialised once per version
+
+    @classmethod
+    def of(cls, version: int, obstacles: tuple[Sphere, ...]) -> SceneState:
+        msg = SceneMessage.of(obstacles)
+        return cls(version, obstacles, Reply(ok=True, scene=msg, scene_version=version).to_json())
 
 
 class Daemon:
@@ -100,10 +122,13 @@ class Daemon:
     ) -> None:
         self.cfg = cfg
         self.port = port
-        self.obstacles = obstacles
-        self.sup = Supervisor(cfg.controller.keep_home_after_link_loss)
-        self.journal = Journal(cfg.journal)
-        self._jpool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="journal")
+        self.scene = SceneState.of(1, obstacles)
+        self.sup = Supervisor()
+        journal = Journal(cfg.journal)
+        self.recovered = journal.recovered
+        self.journal = JournalWriter(journal, cfg.api.journal_backlog, self._journal_failed)
+        p = cfg.planner
+        self.planner = Planner(p.queue_size, p.kill_grace_s, p.worker_nice)
         self._session = session
         self._own_session = session is None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -111,104 +136,145 @@ class Daemon:
         self.executor: Executor | None = None
         self._state_seq = 0
         self._event_seq = 0
-        self._waiters: dict[str, list[asyncio.Future[dict[str, Any]]]] = {}
-        self._motion_id: str | None = None
-        self.request_times: dict[str, float] = {}  # motion id -> monotonic time accepted
+        self._starting: dict[str, asyncio.Future[str | None]] = {}  # motion id -> refusal
+        self._motion_id: str | None = None  # the motion streaming now
+        self._cancelled = False  # a stop or e-stop came while a motion was being planned
+        self._stopped: list[asyncio.Future[None]] = []
+        self._reset: asyncio.Future[ResetDone | ResetFailed] | None = None
 
     # ------------------------------------------------------------ life cycle
 
     async def run(self, stop: asyncio.Event) -> None:
         self._loop = asyncio.get_running_loop()
         z = self.cfg.zenoh
-        if self._session is None:
-            conf = make_zenoh_config(
-                z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting
-            )
-            self._session = await asyncio.to_thread(zenoh.open, conf)
-        # import the planner (numpy/scipy) now, not inside the first cmd/move's time budget
-        await asyncio.to_thread(importlib.import_module, "planner.plan")
-        for mid in self.journal.recovered:
-            log.warning("motion_interrupted", motion_id=mid)
-        self.api = DaemonApi(self._session, self.cfg.robot, self._handlers(), self._loop)
-        self.executor = Executor(self.cfg, self.port, self._from_executor, self._publish_state)
-        self.executor.start()
-        self._journal("daemon_started", port=self.port, robot=self.cfg.robot)
-        log.info("daemon_started", port=self.port, robot=self.cfg.robot)
+        await self.planner.start()
         try:
+            if self._session is None:
+                conf = make_zenoh_config(
+                    z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting
+                )
+                self._session = await asyncio.to_thread(zenoh.open, conf)
+            for mid in self.recovered:
+                log.warning("motion_interrupted", motion_id=mid)
+            self.executor = Executor(
+                self.cfg, self.port, self._from_executor, self._publish_state,
+                scene_version=lambda: self.scene.version,
+            )  # fmt: skip
+            self.executor.start()
+            self.api = DaemonApi(
+                self._session, self.cfg.robot, self._handlers(), self._loop, self.cfg.api,
+                estop_now=self.executor.estop, scene_reply=lambda: self.scene.reply,
+            )  # fmt: skip
+            self.journal.safety("daemon_started", port=self.port, robot=self.cfg.robot)
+            log.info("daemon_started", port=self.port, robot=self.cfg.robot)
             await stop.wait()
         finally:
             await self.close()
 
     async def close(self) -> None:
         loop_report: dict[str, Any] | None = None
+        if self.api is not None:
+            self.api.close()
         if self.executor is not None:
             ex, self.executor = self.executor, None
             await asyncio.to_thread(ex.close)
             loop_report = dataclasses.asdict(ex.stats.report())  # the loop's own measurement
-        if self.api is not None:
-            self.api.close()
-            self.api = None
+        await self.planner.close()
         if self._own_session and self._session is not None:
             await asyncio.to_thread(self._session.close)
-        self._journal("daemon_stopped", loop=loop_report)
-        self._jpool.shutdown(wait=True)
+        api, self.api = self.api, None
+        self.journal.safety(
+            "daemon_stopped",
+            loop=loop_report,
+            journal=dataclasses.asdict(self.journal.stats()),
+            refused_busy=api.refused_busy if api else 0,
+            planner={"plans": self.planner.plans, "killed": self.planner.kills},
+        )
         self.journal.close()
+        self.journal.journal.close()
+
+    def _journal_failed(self, kind: str, exc: Exception) -> None:
+        log.error("journal_failed", kind=kind, error=str(exc))
 
     # ------------------------------------------------------------ executor -> loop
 
-    def _from_executor(self, kind: str, details: dict[str, Any]) -> None:
+    def _from_executor(self, event: LoopEvent) -> None:
         loop = self._loop
         if loop is not None and not loop.is_closed():
-            loop.call_soon_threadsafe(self._on_exec_event, kind, details)
+            loop.call_soon_threadsafe(self._on_loop_event, event)
 
-    def _on_exec_event(self, kind: str, d: dict[str, Any]) -> None:
-        sup = self.sup
-        if kind == "connected":
-            self._mode(sup.on_connected())
-            self._event("connected", port=self.port)
-        elif kind == "synced":
-            sup.on_synced()
-        elif kind == "link_down":
-            self._mode(sup.on_link_down(d.get("message", "")))
-            self._event("disconnected", message=d.get("message", ""))
-        elif kind == "homed":
-            self._mode(sup.on_home_done())
-            self._event("homed")
-        elif kind == "motion_done":
+    def _on_loop_event(self, ev: LoopEvent) -> None:
+        sup, safety = self.sup, self.journal.safety
+        match ev:
+            case Connected(homing_kept=kept, why=why):
+                self._mode(sup.on_connected(kept))
+                self._event("connected", port=self.port, homing_kept=kept, why=why)
+            case Synced():
+                sup.on_synced()
+            case LinkDown(message=msg):
+                self._mode(sup.on_link_down(msg))
+                self._event("disconnected", message=msg)
+            case HomingProgress(step=step, index=i, total=total):
+                sup.on_home_progress(i, total)
+                self._event("homing_progress", step=step, index=i, total=total)
+            case Homed():
+                self._mode(sup.on_home_done())
+                self._event("homed")
+            case HomingEnded(message=msg, stopped=stopped):
+                self._mode(sup.on_home_ended(msg))
+                safety("homing_stopped", message=msg)
+                self._event("homing_stopped", message=msg, stopped=stopped)
+                if not stopped:
+                    self._mode(sup.on_fault("home_failed", msg))
+            case MotionStarted(motion_id=mid):
+                self._motion_id = mid
+                self._mode(sup.on_motion_started())
+                safety("motion_started", motion_id=mid)
+                self._resolve_start(mid, None)
+            case MotionRefused(motion_id=mid, message=msg):
+                self._resolve_start(mid, msg)
+            case MotionDone(motion_id=mid, counts=counts):
+                self._end_motion(mid)
+                self._mode(sup.on_motion_finished())
+                safety("motion_done", motion_id=mid, counts=list(counts))
+                self._event("motion_done", motion_id=mid, counts=list(counts))
+            case MotionAborted(motion_id=mid, reason=reason, outcome=outcome):
+                self._end_motion(mid)
+                safety("motion_aborted", motion_id=mid, reason=reason, outcome=outcome)
+                self._event("motion_aborted", motion_id=mid, reason=reason, outcome=outcome)
+            case Stopped(counts=counts):
+                self._mode(sup.on_motion_finished())
+                for fut in self._stopped:
+                    if not fut.done():
+                        fut.set_result(None)
+                self._stopped.clear()
+            case EstopSeen(source=source):
+                self._mode(sup.on_estop(source))
+                safety("estop", source=source)
+                self._event("estop", source=source)
+            case Fault(kind=kind, message=msg):
+                self._mode(sup.on_fault(kind, msg))
+                safety("fault", fault=kind, message=msg)
+                self._event("fault", code=kind, message=msg)
+            case ResetDone() | ResetFailed():
+                if isinstance(ev, ResetDone):
+                    self._mode(sup.on_reset())
+                    self._event("reset")
+                waiter, self._reset = self._reset, None
+                if waiter is not None and not waiter.done():
+                    waiter.set_result(ev)
+
+    def _resolve_start(self, motion_id: str, refusal: str | None) -> None:
+        fut = self._starting.pop(motion_id, None)
+        if fut is not None and not fut.done():
+            fut.set_result(refusal)
+        if refusal is not None and self._motion_id is None:
+            self.sup.release_motion()
+
+    def _end_motion(self, motion_id: str) -> None:
+        if motion_id == self._motion_id:
             self._motion_id = None
-            self._mode(sup.on_motion_finished())
-            self._journal("motion_done", motion_id=d["motion_id"], counts=d.get("counts"))
-            self._event("motion_done", **d)
-        elif kind == "motion_aborted":
-            if d.get("motion_id") == self._motion_id:
-                self._motion_id = None
-            self._journal("motion_aborted", **d)
-            self._event("motion_aborted", **d)
-        elif kind == "stopped":
-            self._mode(sup.on_motion_finished())
-        elif kind == "estop":
-            self._mode(sup.on_estop(d.get("source", "controller")))
-            self._journal("estop", **d)
-            self._event("estop", **d)
-        elif kind == "fault":
-            self._mode(sup.on_fault(d["kind"], d["message"]))
-            self._journal("fault", fault=d["kind"], message=d["message"])
-            self._event("fault", **d)
-        elif kind == "reset_done":
-            self._mode(sup.on_reset())
-            self._event("reset")
-        for fut in self._waiters.pop(kind, []):
-            if not fut.done():
-                fut.set_result(d)
-
-    async def _wait_for(self, kind: str, timeout: float) -> dict[str, Any] | None:
-        assert self._loop is not None
-        fut: asyncio.Future[dict[str, Any]] = self._loop.create_future()
-        self._waiters.setdefault(kind, []).append(fut)
-        try:
-            return await asyncio.wait_for(fut, timeout)
-        except TimeoutError:
-            return None
+            self.sup.release_motion()
 
     # ------------------------------------------------------------ state and events
 
@@ -233,9 +299,7 @@ class Daemon:
             motion=MotionInfo(id=snap.motion_id, progress=snap.progress or 0.0)
             if snap.motion_id
             else None,
-            fault=ErrorInfo(code="fault", message=f"{fault.kind}: {fault.message}")
-            if fault
-            else None,
+            fault=FaultInfo(code=fault.kind, message=fault.message) if fault else None,
             link=LinkStats(
                 rate_hz=r.rate_hz,
                 period_jitter_p99_ms=r.jitter_p99_ms,
@@ -245,7 +309,7 @@ class Daemon:
         )
         api.publish_state(state)
 
-    def _event(self, kind: str, /, **details: Any) -> None:
+    def _event(self, kind: EventKind, /, **details: Any) -> None:
         self._event_seq += 1
         ev = Event(seq=self._event_seq, stamp=time.time(), kind=kind, details=details)
         if self.api is not None:
@@ -254,17 +318,19 @@ class Daemon:
 
     def _mode(self, t: Transition | None) -> None:
         if t is not None:
-            self._journal("mode", old=t.old, new=t.new, reason=t.reason)
+            self.journal.safety("mode", old=t.old, new=t.new, reason=t.reason)
             log.info("mode", old=t.old, new=t.new, reason=t.reason)
 
-    def _journal(self, kind: str, /, **fields: Any) -> None:
-        self._jpool.submit(self._journal_write, kind, fields)
-
-    def _journal_write(self, kind: str, fields: dict[str, Any]) -> None:
+    def _submit(self, command: LoopCommand) -> str | None:
+        """Hand a command to the control loop; the reason if it cannot take it."""
+        ex = self.executor
+        if ex is None:
+            return "the control loop is not running"
         try:
-            self.journal.append(kind, **fields)
-        except (OSError, ValueError, TypeError) as exc:
-            log.error("journal_failed", kind=kind, error=str(exc))
+            ex.submit(command)
+        except InboxFull as exc:
+            return str(exc)
+        return None
 
     # ------------------------------------------------------------ handlers
 
@@ -279,319 +345,353 @@ class Daemon:
             "cmd/gripper": self.on_gripper,
             "cmd/jog": self.on_jog,
             "cmd/scene": self.on_scene_set,
-            "scene": self.on_scene_get,
         }
 
-    def _request(self, key: str, payload: bytes | None, requester: str | None) -> None:
-        text = payload.decode("utf-8", "replace") if payload else ""
-        self._journal("request", key=key, requester=requester, payload=text[:2000])
+    def _accept(self, ctx: RequestContext, model: type[M], payload: bytes | None) -> M | Reply:
+        """Journal the request and parse it: the request, or the refusal to send back.
 
-    def _accept(
-        self, key: str, model: type[M], payload: bytes | None, requester: str | None
-    ) -> M | Reply:
-        """Journal the request and parse it: the request, or the refusal to send back."""
-        self._request(key, payload, requester)
+        No request is accepted that the journal cannot record: when its writer falls behind,
+        requests are refused `busy` (back-pressure) instead of queueing records without end.
+        """
+        if not self.journal.accepting():
+            return Reply.refuse("busy", "the journal is behind; try again")
+        text = payload.decode("utf-8", "replace")[:2000] if payload else ""
+        self.journal.routine("request", key=ctx.key, requester=ctx.requester, payload=text)
         try:
             return parse_request(model, payload)
         except RequestError as exc:
-            return self._refused(key, Reply.refuse("invalid_request", str(exc)))
+            return self._refused(ctx, "invalid_request", str(exc))
 
-    def _refused(self, key: str, reply: Reply) -> Reply:
-        if reply.error is not None:
-            self._journal("refused", key=key, code=reply.error.code, message=reply.error.message)
-        return reply
+    def _refused(self, ctx: RequestContext, code: ErrorCode, message: str) -> Reply:
+        self.journal.routine("refused", key=ctx.key, code=code, message=message)
+        return Reply.refuse(code, message)
 
-    async def on_move(self, payload: bytes | None, requester: str | None) -> Reply:
-        return await self._move("cmd/move", payload, requester, execute=True)
-
-    async def on_plan(self, payload: bytes | None, requester: str | None) -> Reply:
-        return await self._move("cmd/plan", payload, requester, execute=False)
-
-    async def _move(
-        self, key: str, payload: bytes | None, requester: str | None, *, execute: bool
-    ) -> Reply:
-        t_req = time.monotonic()
-        req = self._accept(key, MoveRequest, payload, requester)
+    async def on_move(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        req = self._accept(ctx, MoveRequest, payload)
         if isinstance(req, Reply):
             return req
-        replace = req.options.replace and self.sup.mode == "moving"
-        if execute:
-            refusal = self.sup.refuse_replace() if replace else self.sup.refuse_motion()
-            if refusal is not None:
-                return self._refused(key, Reply.refuse(refusal.code, refusal.message))
-        ex = self.executor
-        if ex is None or ex.position is None:
-            return self._refused(key, Reply.refuse("link_down", "no measured position yet"))
-        if execute and replace:
-            self.sup.on_stop_requested()
-            ex.stop()
-            await self._wait_for("stopped", self.cfg.control.settle_timeout_s)
-        start = ex.position
-        goal: Any
-        if req.target.joints_deg is not None:
-            j = req.target.joints_deg
-            goal = JointPosition(
+        return await self._motion(ctx, req.options, self._target(req), replace=req.options.replace)
+
+    async def on_plan(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        req = self._accept(ctx, MoveRequest, payload)
+        if isinstance(req, Reply):
+            return req
+        target = self._target(req)
+        try:
+            plan = await self.planner.plan(
+                lambda: self._job(req.options, target, self.scene)[0],
+                urgent=False,
+                deadline=ctx.deadline,
+            )
+        except Refused as r:
+            return self._refused(ctx, r.code, r.message)
+        summary = _summary(plan)
+        self.journal.routine("plan", key=ctx.key, **summary.model_dump())
+        return Reply(ok=True, plan=summary)
+
+    def _target(self, req: MoveRequest) -> Callable[[JointPosition], Goal]:
+        """The request's goal, given the pose the plan starts from."""
+        t = req.target
+        if t.joints_deg is not None:
+            j = t.joints_deg
+            return lambda start: JointPosition(
                 j.base, j.shoulder, j.elbow, j.wrist_pitch, j.wrist_roll, start.gripper_mm
             )
-        else:
-            goal = (np.asarray(req.target.xyz_cm, dtype=float), req.target.pitch_deg)
-        try:
-            plan = await asyncio.to_thread(self._plan, start, goal, req)
-        except _Refusal as r:
-            return self._refused(key, Reply.refuse(r.code, r.message))  # type: ignore[arg-type]
-        summary = _summary(plan)
-        if not execute:
-            return Reply(ok=True, plan=summary)
-        refusal = self.sup.refuse_motion()  # things may have changed while planning
-        if refusal is not None:
-            return self._refused(key, Reply.refuse(refusal.code, refusal.message))
-        motion_id = uuid.uuid4().hex[:12]
-        end = plan.trajectory.joints_at(plan.trajectory.duration_s)
-        roll = goal.wrist_roll if isinstance(goal, JointPosition) else start.wrist_roll
-        goal_pose = JointPosition.from_array(end, roll, start.gripper_mm)
-        stream = MotionStream(motion_id, plan.trajectory, start, goal_pose)
-        self._journal(
-            "plan", motion_id=motion_id, requester=requester, **summary.model_dump(),
-            goal_counts=list(self.cfg.arm.to_counts(goal_pose)),
-        )  # fmt: skip
-        self._mode(self.sup.on_motion_started())
-        self._motion_id = motion_id
-        self.request_times[motion_id] = t_req
-        ex.run_motion(stream)
-        self._journal("motion_started", motion_id=motion_id)
-        self._event("motion_started", motion_id=motion_id, duration_s=plan.duration_s)
-        return Reply(ok=True, motion_id=motion_id, plan=summary)
+        xyz = t.xyz_cm
+        assert xyz is not None
+        return lambda start: (xyz, t.pitch_deg)
 
-    def _plan(self, start: JointPosition, goal: Any, req: MoveRequest) -> Any:
-        """Plan, or raise _Refusal with DESIGN.md's code.
-
-        A goal's own problems are refused as such, naming the goal: out of reach or beyond a
-        joint limit (`unreachable`, `joint_limit`), inside an obstacle's margin (`collision`).
-        When the goal is fine but no collision-free curve is found, and the same goal plans
-        without the obstacles, the obstacles block every path: `no_path`.
-        """
-        from planner.plan import PlanError, plan_motion
-
+    def _job(
+        self, options: MoveOptions, target: Callable[[JointPosition], Goal], scene: SceneState
+    ) -> tuple[PlanJob | Refused, JointPosition | None]:
+        """The plan job from the pose measured now (called when the planner takes it)."""
+        ex = self.executor
+        measured = ex.measured if ex is not None else None
+        if measured is None:
+            return Refused("link_down", "no measured position of the arm yet"), None
         p = self.cfg.planner
-        limits = p.timing_limits()
-        deadline = time.monotonic() + p.time_budget_s  # one budget for the whole request
+        preset = options.preset or p.preset
+        start = measured.position
+        job = PlanJob(
+            start=start,
+            goal=target(start),
+            obstacles=scene.obstacles,
+            arm=self.cfg.arm,
+            preset=preset,
+            margin_cm=p.margin_cm,
+            limits=p.timing_limits(),
+            speed_scale=options.speed_scale,
+            time_budget_s=p.budget_s(preset),
+        )
+        return job, start
 
-        def attempt(obstacles: tuple[Sphere, ...]) -> Any:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise _Refusal(
-                    "no_path", f"no plan found within planner.time_budget_s={p.time_budget_s:g} s"
-                )
-            try:
-                return plan_motion(
-                    start, goal, obstacles, self.cfg.arm,
-                    preset=req.options.preset or p.preset, margin_cm=p.margin_cm,
-                    limits=limits, speed_scale=req.options.speed_scale, time_budget_s=left,
-                )  # fmt: skip
-            except PlanError as exc:
-                raise _Refusal(exc.code, exc.message) from None
-            except JointLimitViolation as exc:
-                raise _Refusal("joint_limit", str(exc)) from None
-            except IKError as exc:
-                raise _Refusal("unreachable", str(exc)) from None
+    async def _motion(
+        self,
+        ctx: RequestContext,
+        options: MoveOptions,
+        target: Callable[[JointPosition], Goal],
+        *,
+        replace: bool = False,
+    ) -> Reply:
+        """Reserve, plan from the pose measured when planning starts, start (see module doc)."""
+        replace = replace and self.sup.mode == "moving"
+        refusal = self.sup.reserve_motion(replace=replace)
+        if refusal is not None:
+            return self._refused(ctx, refusal.code, refusal.message)
+        self._cancelled = False
+        started = False
+        try:
+            if replace:
+                stopped = await self._stop_for_replace()
+                if stopped is not None:
+                    return self._refused(ctx, "fault", stopped)
+            scene = self.scene
+            start_pose: list[JointPosition] = []
 
-        if isinstance(goal, JointPosition):
-            goal_xyz = self.cfg.arm.fk(goal)
-        else:
-            goal_xyz, pitch = goal
-            if pitch is not None:  # the arm model says at once whether the pose exists
-                problem = self._goal_pose_problem(goal_xyz, pitch)
+            def build() -> PlanJob | Refused:
+                problem = self.sup.refuse_motion(holder=True)
                 if problem is not None:
-                    raise problem
-        inside = goal_collision(goal_xyz, self.obstacles, p.margin_cm)
-        if inside is not None:
-            raise _Refusal("collision", inside)
-        try:
+                    return Refused(problem.code, problem.message)
+                job, start = self._job(options, target, scene)
+                if start is not None:
+                    start_pose.append(start)
+                return job
+
             try:
-                return attempt(self.obstacles)
-            except _Refusal as blocked:
-                if blocked.code == "no_path" or not self.obstacles:
-                    raise
-                attempt(())  # the goal's own problem (reach, limits) is refused as such
-                raise _Refusal(
-                    "no_path", f"no collision-free path to the goal: {blocked.message}"
-                ) from None
-        except _Refusal as refused:
-            # out of reach or limits along every path, or no answer within the budget: the
-            # goal itself may be the problem, and a person should hear so
-            about_goal = refused.code in ("unreachable", "joint_limit") or (
-                refused.code == "no_path" and time.monotonic() >= deadline
-            )
-            if isinstance(goal, JointPosition) or not about_goal:
-                raise
-            raise self._unreachable_goal(goal_xyz, refused) from None
+                plan = await self.planner.plan(build, urgent=True, deadline=ctx.deadline)
+            except Refused as r:
+                return self._refused(ctx, r.code, r.message)
+            start = start_pose[0]
+            end = plan.trajectory.joints_at(plan.trajectory.duration_s)
+            goal = target(start)
+            roll = goal.wrist_roll if isinstance(goal, JointPosition) else start.wrist_roll
+            goal_pose = JointPosition.from_array(end, roll, start.gripper_mm)
+            summary = _summary(plan)
+            stream = MotionStream(uuid.uuid4().hex[:12], plan.trajectory, start, goal_pose)
+            self.journal.safety(
+                "plan", motion_id=stream.motion_id, requester=ctx.requester,
+                scene_version=scene.version, **summary.model_dump(),
+                goal_counts=list(self.cfg.arm.to_counts(goal_pose)),
+            )  # fmt: skip
+            reply = await self._start(ctx, stream, scene.version, summary)
+            started = reply.ok
+            return reply
+        finally:
+            if not started and self._motion_id is None:
+                self.sup.release_motion()
 
-    def _goal_pose_problem(self, xyz: Any, pitch: float) -> _Refusal | None:
-        """Why the tool point cannot be at `xyz` at this pitch, naming the goal; None if it can."""
-        why = self._pose_problem(xyz, pitch)
-        if why is None:
-            return None
-        return _Refusal(why[0], f"the goal {_cm(xyz)} cm is out of reach: {why[1]}")
-
-    def _pose_problem(self, xyz: Any, pitch: float) -> tuple[str, str] | None:
+    async def _stop_for_replace(self) -> str | None:
+        """Stop the running motion and wait until the arm is at rest (None) or say why not."""
+        self._mode(self.sup.on_stop_requested())
+        assert self._loop is not None
+        fut: asyncio.Future[None] = self._loop.create_future()
+        self._stopped.append(fut)
+        why = self._submit(StopMotion())
+        if why is not None:
+            return why
         try:
-            self.cfg.arm.ik(xyz, pitch)
-        except Unreachable:
-            return "unreachable", f"too far for the arm with the tool pitched at {pitch:g} deg"
-        except JointLimitViolation as exc:
-            return "joint_limit", f"with the tool pitched at {pitch:g} deg, {exc}"
+            await asyncio.wait_for(fut, self.cfg.control.settle_timeout_s)
+        except TimeoutError:
+            return "the running motion did not come to rest to be replaced"
         return None
 
-    def _unreachable_goal(self, xyz: Any, refused: _Refusal) -> _Refusal:
-        """The planner found no path inside the reach or the limits: say what is wrong with
-        the goal itself, seen with the tool pointing down (the planner's preferred pitch)."""
-        from planner.plan import PREFERRED_PITCH_DEG
-
-        why = self._pose_problem(xyz, PREFERRED_PITCH_DEG)
-        if why is None:
-            return _Refusal(refused.code, f"no plan to the goal {_cm(xyz)} cm: {refused.message}")
-        return _Refusal(
-            refused.code,
-            f"the goal {_cm(xyz)} cm is out of reach: {why[1]}; no path from the arm's pose "
-            f"reaches it with another pitch either ({refused.message})",
+    async def _start(
+        self,
+        ctx: RequestContext,
+        stream: MotionStream,
+        scene_version: int,
+        summary: PlanSummary | None,
+    ) -> Reply:
+        """Hand a planned motion to the executor and answer once its first RUN has left."""
+        motion_id = stream.motion_id
+        if self._cancelled:
+            return self._refused(ctx, "busy", "a stop came while the motion was planned: not run")
+        if ctx.left_s() <= 0:
+            return self._refused(
+                ctx, "busy", "the request's deadline passed before the motion could start"
+            )
+        refusal = self.sup.refuse_motion(holder=True)
+        if refusal is not None:
+            return self._refused(ctx, refusal.code, refusal.message)
+        if scene_version != self.scene.version:
+            return self._refused(ctx, "busy", "the scene changed while the motion was planned")
+        if stream.duration_s > self.cfg.control.max_motion_s:
+            return self._refused(
+                ctx,
+                "invalid_request",
+                f"the motion would take {stream.duration_s:.0f} s, longer than "
+                f"control.max_motion_s = {self.cfg.control.max_motion_s:g} s; raise speed_scale",
+            )
+        assert self._loop is not None
+        fut: asyncio.Future[str | None] = self._loop.create_future()
+        self._starting[motion_id] = fut
+        c = self.cfg.control
+        why = self._submit(
+            StartMotion(stream, scene_version, time.monotonic() + c.start_timeout_s,
+                        c.start_tolerance_deg)
+        )  # fmt: skip
+        if why is not None:
+            self._starting.pop(motion_id, None)
+            return self._refused(ctx, "fault", why)
+        try:
+            refused = await asyncio.wait_for(fut, c.start_timeout_s + 1.0)
+        except TimeoutError:
+            self._starting.pop(motion_id, None)
+            return self._refused(ctx, "fault", "the control loop did not take the motion")
+        if refused is not None:
+            return self._refused(ctx, "busy", f"not started: {refused}")
+        self._event(
+            "motion_started", motion_id=motion_id, duration_s=stream.duration_s, key=ctx.key
         )
+        return Reply(ok=True, motion_id=motion_id, plan=summary)
 
-    async def on_home(self, payload: bytes | None, requester: str | None) -> Reply:
-        req = self._accept("cmd/home", EmptyRequest, payload, requester)
+    async def on_home(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        req = self._accept(ctx, EmptyRequest, payload)
         if isinstance(req, Reply):
             return req
         refusal = self.sup.refuse_home()
         if refusal is not None:
-            return self._refused("cmd/home", Reply.refuse(refusal.code, refusal.message))
+            return self._refused(ctx, refusal.code, refusal.message)
+        why = self._submit(Home())
+        if why is not None:
+            return self._refused(ctx, "fault", why)
         self._mode(self.sup.on_home_started())
-        assert self.executor is not None
-        self.executor.home()
         return Reply(ok=True)
 
-    async def on_stop(self, payload: bytes | None, requester: str | None) -> Reply:
-        req = self._accept("cmd/stop", EmptyRequest, payload, requester)
+    async def on_stop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        req = self._accept(ctx, EmptyRequest, payload)
         if isinstance(req, Reply):
             return req
-        if self.executor is not None:
-            self._mode(self.sup.on_stop_requested())
-            self.executor.stop()
+        self._cancelled = self.sup.motion_reserved  # a motion being planned is not run
+        self._mode(self.sup.on_stop_requested())
+        why = self._submit(StopMotion())
+        if why is not None:
+            return self._refused(ctx, "fault", why)
         return Reply(ok=True)
 
-    async def on_estop(self, payload: bytes | None, requester: str | None) -> Reply:
-        self._request("cmd/estop", payload, requester)
-        # an e-stop is never refused for its payload: stop first, complain never
-        if self.executor is not None:
-            self.executor.estop()
-        self._mode(self.sup.on_estop("cmd/estop"))
-        self._journal("estop", source="cmd/estop", requester=requester)
-        self._event("estop", source="cmd/estop")
+    async def on_estop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        # the api already latched the e-stop in the executor, on Zenoh's thread; an e-stop
+        # is never refused for its payload: stop first, complain never
+        text = payload.decode("utf-8", "replace")[:200] if payload else ""
+        self.journal.safety("request", key=ctx.key, requester=ctx.requester, payload=text)
+        self._cancelled = self.sup.motion_reserved
+        self._on_loop_event(EstopSeen("cmd/estop"))
         return Reply(ok=True)
 
-    async def on_reset(self, payload: bytes | None, requester: str | None) -> Reply:
-        req = self._accept("cmd/reset", EmptyRequest, payload, requester)
+    async def on_reset(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        req = self._accept(ctx, EmptyRequest, payload)
         if isinstance(req, Reply):
             return req
         refusal = self.sup.refuse_reset()
         if refusal is not None:
-            return self._refused("cmd/reset", Reply.refuse(refusal.code, refusal.message))
-        assert self.executor is not None
-        self.executor.reset()
-        done = await self._wait_for("reset_done", self.cfg.serial.reply_timeout_s * 2)
-        if done is None:
-            return self._refused(
-                "cmd/reset", Reply.refuse("link_down", "the controller did not answer SET ESTOP 0")
-            )
+            return self._refused(ctx, refusal.code, refusal.message)
+        if not self.sup.needs_reset():
+            return Reply(ok=True)  # nothing latched: no command for the controller
+        assert self._loop is not None
+        fut = self._reset
+        if fut is None:  # resets coalesce: one SET ESTOP 0 answers them all
+            fut = self._reset = self._loop.create_future()
+            why = self._submit(Reset())
+            if why is not None:
+                self._reset = None
+                return self._refused(ctx, "fault", why)
+        timeout = self.cfg.serial.reply_timeout_s * 2 + self.cfg.period_s * 4
+        try:
+            done = await asyncio.wait_for(asyncio.shield(fut), timeout)
+        except TimeoutError:
+            return self._refused(ctx, "link_down", "the controller did not answer SET ESTOP 0")
+        if isinstance(done, ResetFailed):
+            code: ErrorCode = "estop_active" if done.refused else "link_down"
+            return self._refused(ctx, code, done.message)
         return Reply(ok=True)
 
-    async def on_gripper(self, payload: bytes | None, requester: str | None) -> Reply:
-        req = self._accept("cmd/gripper", GripperRequest, payload, requester)
+    async def on_gripper(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        req = self._accept(ctx, GripperRequest, payload)
         if isinstance(req, Reply):
             return req
         lim = self.cfg.arm.limits.gripper_mm
         mm = req.mm if req.mm is not None else (lim.high if req.action == "open" else lim.low)
-        return await self._straight("cmd/gripper", gripper_mm=mm)
+        return await self._straight(ctx, gripper_mm=mm)
 
-    async def on_jog(self, payload: bytes | None, requester: str | None) -> Reply:
-        req = self._accept("cmd/jog", JogRequest, payload, requester)
+    async def on_jog(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        req = self._accept(ctx, JogRequest, payload)
         if isinstance(req, Reply):
             return req
-        if abs(req.delta_deg) > self.cfg.control.jog_max_deg:
+        limit = self.cfg.control.jog_max_deg
+        if abs(req.delta_deg) > limit:
             return self._refused(
-                "cmd/jog",
-                Reply.refuse(
-                    "invalid_request",
-                    f"delta_deg {req.delta_deg:g} exceeds jog_max_deg "
-                    f"{self.cfg.control.jog_max_deg:g}",
-                ),
+                ctx,
+                "invalid_request",
+                f"delta_deg {req.delta_deg:g} deg exceeds control.jog_max_deg = {limit:g} deg",
             )
-        if req.joint != "wrist_roll":
-            ex = self.executor
-            if ex is None or ex.position is None:
-                return Reply.refuse("link_down", "no measured position yet")
-            j = ex.position.as_dict()
-            j[req.joint] += req.delta_deg
-            body = {"target": {"joints_deg": j}}
-            return await self._move("cmd/jog", json.dumps(body).encode(), None, execute=True)
-        return await self._straight("cmd/jog", roll_delta=req.delta_deg)
+        if req.joint == "wrist_roll":
+            return await self._straight(ctx, roll_delta=req.delta_deg)
+        joint, delta = req.joint, req.delta_deg
+
+        def target(start: JointPosition) -> Goal:
+            return dataclasses.replace(start, **{joint: getattr(start, joint) + delta})
+
+        return await self._motion(ctx, MoveOptions(), target)
 
     async def _straight(
-        self, key: str, gripper_mm: float | None = None, roll_delta: float = 0
+        self, ctx: RequestContext, gripper_mm: float | None = None, roll_delta: float = 0
     ) -> Reply:
         """Roll or gripper only: the tool point stays, so no new collision is possible."""
-        refusal = self.sup.refuse_motion()
+        refusal = self.sup.reserve_motion()
         if refusal is not None:
-            return self._refused(key, Reply.refuse(refusal.code, refusal.message))
-        ex = self.executor
-        assert ex is not None and ex.position is not None
-        a = ex.position
-        b = JointPosition(
-            a.base, a.shoulder, a.elbow, a.wrist_pitch, a.wrist_roll + roll_delta,
-            a.gripper_mm if gripper_mm is None else gripper_mm,
-        )  # fmt: skip
+            return self._refused(ctx, refusal.code, refusal.message)
+        self._cancelled = False
+        started = False
         try:
-            self.cfg.arm.check_limits(b)
-        except JointLimitViolation as exc:
-            return self._refused(key, Reply.refuse("joint_limit", str(exc)))
-        ctl = self.cfg.controller
-        dur = max(
-            abs(roll_delta) / self.cfg.planner.joint_speed_deg_s,
-            abs(b.gripper_mm - a.gripper_mm) / (ctl.max_gripper_speed_mm_s / 2),
-            self.cfg.period_s,
-        )
-        motion_id = uuid.uuid4().hex[:12]
-        stream = MotionStream(motion_id, _Trajectory(a, b, dur), a, b)
-        self._mode(self.sup.on_motion_started())
-        self._motion_id = motion_id
-        ex.run_motion(stream)
-        self._journal("motion_started", motion_id=motion_id, key=key)
-        self._event("motion_started", motion_id=motion_id, duration_s=dur)
-        return Reply(ok=True, motion_id=motion_id)
+            ex = self.executor
+            measured = ex.measured if ex is not None else None
+            if measured is None:
+                return self._refused(ctx, "link_down", "no measured position of the arm yet")
+            a = measured.position
+            b = dataclasses.replace(
+                a,
+                wrist_roll=a.wrist_roll + roll_delta,
+                gripper_mm=a.gripper_mm if gripper_mm is None else gripper_mm,
+            )
+            try:
+                self.cfg.arm.check_limits(b)
+            except JointLimitViolation as exc:
+                return self._refused(ctx, "joint_limit", str(exc))
+            ctl = self.cfg.controller
+            dur = max(
+                abs(roll_delta) / self.cfg.planner.joint_speed_deg_s,
+                abs(b.gripper_mm - a.gripper_mm) / (ctl.max_gripper_speed_mm_s / 2),
+                self.cfg.period_s,
+            )
+            stream = MotionStream(uuid.uuid4().hex[:12], _Line(a, b, dur), a, b)
+            reply = await self._start(ctx, stream, self.scene.version, None)
+            started = reply.ok
+            return reply
+        finally:
+            if not started and self._motion_id is None:
+                self.sup.release_motion()
 
-    async def on_scene_get(self, payload: bytes | None, requester: str | None) -> Reply:
-        return Reply(ok=True, scene=SceneMessage.of(self.obstacles))
-
-    async def on_scene_set(self, payload: bytes | None, requester: str | None) -> Reply:
-        scene = self._accept("cmd/scene", SceneMessage, payload, requester)
+    async def on_scene_set(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        scene = self._accept(ctx, SceneMessage, payload)
         if isinstance(scene, Reply):
             return scene
-        if self.sup.mode in ("moving", "stopping"):
+        limit = self.cfg.api.max_obstacles
+        if len(scene.obstacles) > limit:
             return self._refused(
-                "cmd/scene", Reply.refuse("busy", "cannot change the scene while moving")
+                ctx,
+                "invalid_request",
+                f"the scene has {len(scene.obstacles)} obstacles; at most {limit} "
+                "(api.max_obstacles)",
             )
-        self.obstacles = scene.spheres()
-        self._journal("scene", obstacles=[o.model_dump() for o in scene.obstacles])
-        return Reply(ok=True, scene=scene)
-
-
-class _Refusal(Exception):
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code, self.message = code, message
-
-
-def _cm(xyz: Any) -> str:
-    x, y, z = (float(v) for v in np.asarray(xyz, dtype=float).reshape(3))
-    return f"({x:g}, {y:g}, {z:g})"
+        refusal = self.sup.refuse_scene_change()
+        if refusal is not None:
+            return self._refused(ctx, refusal.code, refusal.message)
+        self.scene = SceneState.of(self.scene.version + 1, scene.spheres())
+        self.journal.safety(
+            "scene", requester=ctx.requester, version=self.scene.version,
+            obstacles=[o.model_dump() for o in scene.obstacles],
+        )  # fmt: skip
+        return Reply(ok=True, scene=scene, scene_version=self.scene.version)
 
 
 def _joints(p: JointPosition | None) -> StateJoints | None:
@@ -603,7 +703,7 @@ def _joints(p: JointPosition | None) -> StateJoints | None:
     )  # fmt: skip
 
 
-def _summary(plan: Any) -> PlanSummary:
+def _summary(plan: Plan) -> PlanSummary:
     return PlanSummary(
         control_points_cm=[tuple(map(float, p)) for p in plan.control_points_cm],
         length_cm=float(plan.length_cm),

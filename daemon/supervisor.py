@@ -1,15 +1,20 @@
-"""The mode machine of DESIGN.md and its safety rules, pure (no clock, no I/O).
+"""The mode machine of the modes contract (docs/api.md) and its safety rules, pure (no clock,
+no I/O).
 
     disconnected -> (link up, REMOTE answered) -> unhomed -> home -> homing -> idle
     idle <-> moving (-> stopping -> idle); estop from any mode; fault on link loss,
-    protocol errors, following error or a tripped limit.
+    protocol errors, following error, a tripped limit or a late control loop.
 
 Rules kept here so that the service cannot forget one:
 - motion only from `idle`, and only once the setpoint has been re-synced to the measured
   counts after (re)connecting — never a jump to a stale setpoint;
+- one motion at a time, reserved from its acceptance (before planning) to its end: while a
+  motion is reserved nothing else may move the arm or change the scene it was planned in;
 - e-stop latches until `reset`; a tripped limit or a collision-suspect following error
-  also requires homing again (the arm may have lost its position);
-- every refusal carries an error code of DESIGN.md and a message for a person.
+  also requires homing again (the arm may have lost its position); so does an outage after
+  which the controller's counts do not prove that it kept its homing;
+- starting HARDHOME ends the old homing: a homing that is stopped leaves the arm unhomed;
+- every refusal carries an error code of the API and a message for a person.
 
 Each event method returns the Transition it caused (or None) for events and the journal.
 """
@@ -18,9 +23,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from daemon.schema import ErrorCode, Mode
+from daemon.schema import ErrorCode, FaultKind, Mode
 
-FAULT_NEEDS_HOME = frozenset({"limit", "following_error"})
+FAULT_NEEDS_HOME: frozenset[FaultKind] = frozenset({"limit", "following_error"})
 
 
 @dataclass(frozen=True)
@@ -31,7 +36,7 @@ class Refusal:
 
 @dataclass(frozen=True)
 class Fault:
-    kind: str  # link_down, protocol, controller, limit, following_error, home_failed, ...
+    kind: FaultKind
     message: str
 
 
@@ -43,10 +48,7 @@ class Transition:
 
 
 class Supervisor:
-    def __init__(self, keep_home_after_link_loss: bool = True) -> None:
-        # the same assumed setting the driver is given (DaemonConfig.controller): whether a
-        # lost link leaves the controller's counts, and so the homing, intact
-        self.keep_home_after_link_loss = keep_home_after_link_loss
+    def __init__(self) -> None:
         self.mode: Mode = "disconnected"
         self.homed = False
         self.needs_home = False
@@ -54,22 +56,32 @@ class Supervisor:
         self.link_up = False
         self.estop_latched = False
         self.fault: Fault | None = None
+        self.motion_reserved = False  # a motion is being planned, started or run
+        self._replacing = False  # ... and it replaces the one running
+        self.homing_step: tuple[int, int | None] = (0, None)  # (done, total) while homing
 
     # ------------------------------------------------------------ queries
 
-    def refuse_motion(self) -> Refusal | None:
-        """Why a move/jog/gripper request may not start now (None: it may)."""
+    def refuse_motion(self, *, holder: bool = False) -> Refusal | None:
+        """Why a move/jog/gripper request may not start now (None: it may). `holder`: the
+        caller holds the motion reservation (it asks again before the first RUN)."""
         if self.estop_latched:
             return Refusal("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
             return Refusal("link_down", "the controller's serial link is down")
         if self.mode == "fault" and self.fault is not None:
             return Refusal("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
+        if self.mode == "homing":
+            done, total = self.homing_step
+            of = f" of {total}" if total else ""
+            return Refusal("busy", f"homing in progress ({done}{of} steps done)")
         if self.needs_home or not self.homed:
             why = "the arm may have lost its position" if self.needs_home else "not homed yet"
             return Refusal("not_homed", f"{why}; send home first")
-        if self.mode in ("moving", "stopping", "homing"):
+        if self.mode in ("moving", "stopping"):
             return Refusal("busy", f"the arm is {self.mode}")
+        if self.motion_reserved and not holder:
+            return Refusal("busy", "another motion is being planned or started")
         if not self.synced:
             return Refusal("busy", "re-reading the arm's position after reconnecting")
         if self.mode != "idle":
@@ -77,8 +89,10 @@ class Supervisor:
         return None
 
     def refuse_replace(self) -> Refusal | None:
-        """A move with `replace: true` may also start while moving."""
+        """A move with `replace: true` may also be accepted while moving."""
         if self.mode == "moving" and not self.estop_latched and self.link_up:
+            if self.motion_reserved and self._replacing:
+                return Refusal("busy", "another replacement is being planned")
             return None
         return self.refuse_motion()
 
@@ -87,8 +101,8 @@ class Supervisor:
             return Refusal("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
             return Refusal("link_down", "the controller's serial link is down")
-        if self.mode in ("moving", "stopping", "homing"):
-            return Refusal("busy", f"the arm is {self.mode}")
+        if self.mode in ("moving", "stopping", "homing") or self.motion_reserved:
+            return Refusal("busy", f"the arm is {self._busy_word()}")
         if self.mode == "fault" and self.fault is not None and not self._fault_cleared_by_home():
             return Refusal("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
         return None
@@ -96,16 +110,46 @@ class Supervisor:
     def refuse_reset(self) -> Refusal | None:
         if not self.link_up:
             return Refusal("link_down", "the controller's serial link is down")
+        if self.mode in ("moving", "stopping"):
+            return Refusal("busy", f"the arm is {self.mode}: nothing to reset")
         return None
+
+    def needs_reset(self) -> bool:
+        """Whether a reset has anything to clear (else it is answered without a command)."""
+        return self.estop_latched or self.mode in ("estop", "fault")
+
+    def refuse_scene_change(self) -> Refusal | None:
+        """The scene changes only while no motion is reserved, planned or running."""
+        if self.mode in ("moving", "stopping") or self.motion_reserved:
+            return Refusal(
+                "busy", f"the arm is {self._busy_word()}: the scene changes only while idle"
+            )
+        return None
+
+    # ------------------------------------------------------------ the motion reservation
+
+    def reserve_motion(self, *, replace: bool = False) -> Refusal | None:
+        """Take the one motion slot (None) or say why not."""
+        refusal = self.refuse_replace() if replace else self.refuse_motion()
+        if refusal is None:
+            self.motion_reserved = True
+            self._replacing = replace and self.mode == "moving"
+        return refusal
+
+    def release_motion(self) -> None:
+        self.motion_reserved = False
+        self._replacing = False
 
     # ------------------------------------------------------------ link
 
-    def on_connected(self) -> Transition | None:
+    def on_connected(self, homing_kept: bool) -> Transition | None:
         """Link up and REMOTE answered; motion waits for on_synced()."""
         self.link_up = True
         self.synced = False
+        if not homing_kept:
+            self.homed = False
         if self.mode == "disconnected":
-            return self._go("unhomed", "controller answered REMOTE")
+            return self._go(self._rest_mode(), "controller answered REMOTE")
         if self.mode == "fault" and self.fault is not None and self.fault.kind == "link_down":
             self.fault = None
             return self._go(self._rest_mode(), "link restored")
@@ -118,12 +162,10 @@ class Supervisor:
     def on_link_down(self, message: str) -> Transition | None:
         self.link_up = False
         self.synced = False
-        if not self.keep_home_after_link_loss:
+        if self.mode in ("disconnected", "estop"):
+            return None
+        if self.mode == "homing":
             self.homed = False
-        if self.mode == "disconnected":
-            return None
-        if self.mode == "estop":
-            return None
         return self._fault(Fault("link_down", message))
 
     # ------------------------------------------------------------ homing
@@ -131,7 +173,12 @@ class Supervisor:
     def on_home_started(self) -> Transition:
         assert self.refuse_home() is None, "home started against the rules"
         self.fault = None
+        self.homed = False  # HARDHOME re-zeroes the axes: the old homing is gone from here on
+        self.homing_step = (0, None)
         return self._go("homing", "home requested")
+
+    def on_home_progress(self, done: int, total: int | None) -> None:
+        self.homing_step = (done, total)
 
     def on_home_done(self) -> Transition | None:
         if self.mode != "homing":
@@ -141,11 +188,18 @@ class Supervisor:
         self.synced = False  # counts were zeroed: re-read before any motion
         return self._go("idle", "homed")
 
+    def on_home_ended(self, message: str) -> Transition | None:
+        """HARDHOME ended without homing (stopped or failed): unhomed, or the e-stop stays."""
+        self.homed = False
+        if self.mode != "homing":
+            return None
+        return self._go("unhomed", message)
+
     # ------------------------------------------------------------ motion
 
-    def on_motion_started(self, *, replace: bool = False) -> Transition | None:
-        refusal = self.refuse_replace() if replace else self.refuse_motion()
-        assert refusal is None, f"motion started against the rules: {refusal}"
+    def on_motion_started(self) -> Transition | None:
+        """The first RUN of a reserved motion has left."""
+        assert self.motion_reserved, "motion started without a reservation"
         if self.mode == "moving":
             return None
         return self._go("moving", "motion started")
@@ -165,11 +219,13 @@ class Supervisor:
 
     def on_estop(self, source: str) -> Transition | None:
         self.estop_latched = True
+        if self.mode == "homing":
+            self.homed = False
         if self.mode == "estop":
             return None
         return self._go("estop", f"emergency stop ({source})")
 
-    def on_fault(self, kind: str, message: str) -> Transition | None:
+    def on_fault(self, kind: FaultKind, message: str) -> Transition | None:
         return self._fault(Fault(kind, message))
 
     def on_reset(self) -> Transition | None:
@@ -197,6 +253,9 @@ class Supervisor:
 
     def _fault_cleared_by_home(self) -> bool:
         return self.fault is not None and self.fault.kind in FAULT_NEEDS_HOME | {"home_failed"}
+
+    def _busy_word(self) -> str:
+        return self.mode if self.mode in ("moving", "stopping", "homing") else "about to move"
 
     def _rest_mode(self) -> Mode:
         if not self.link_up:

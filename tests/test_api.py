@@ -122,7 +122,7 @@ def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> 
     wait_for(lambda: len(runs(rig)) >= 3, 10, "streaming")
     rig.inject("stuck:base:2s")
     st = watch.wait_mode("fault", 5)
-    assert st["fault"]["code"] == "fault" and "base" in st["fault"]["message"], st["fault"]
+    assert st["fault"]["code"] == "following_error" and "base" in st["fault"]["message"]
     assert "following" in st["fault"]["message"]
     assert fault_seen
     wait_for(lambda: any("STOP" in r.get("rx", "").upper() for r in rig.records()), 3, "STOP")

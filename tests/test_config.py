@@ -118,7 +118,7 @@ def test_refusal_rate_matches_the_arithmetic() -> None:
 def test_driver_gets_the_daemons_assumed_controller_values(tmp_path: Path) -> None:
     text = (
         "[controller]\nmax_joint_speed_deg_s = 45\nrun_replaces_target = false\n"
-        "keep_home_after_link_loss = false\nrun_fixed_fields = [1, 2, 3]\n"
+        'homing_after_link_loss = "lost"\nrun_fixed_fields = [1, 2, 3]\n'
     )
     cfg = load_config(write(tmp_path, text))
     d = cfg.driver_settings()

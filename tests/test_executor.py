@@ -7,13 +7,22 @@ import json
 import queue
 import time
 from pathlib import Path
-from typing import Any
+from typing import TypeVar
 
 import numpy as np
 import pytest
 
 from daemon.config import load_config
 from daemon.executor import Executor
+from daemon.loop_events import (
+    Connected,
+    Fault,
+    Home,
+    Homed,
+    LoopEvent,
+    MotionStarted,
+    StartMotion,
+)
 from daemon.streaming import (
     LoopStats,
     MotionStream,
@@ -22,6 +31,8 @@ from daemon.streaming import (
 from drivers.labvolt5250.model import JointPosition
 from fake_robot.server import FakeRobotServer
 from tests.fixtures_fake_robot import FAST_CONTROLLER
+
+E = TypeVar("E")
 
 
 class Line:
@@ -73,32 +84,34 @@ def test_the_driver_refuses_an_out_of_limit_setpoint_before_the_wire(tmp_path: P
     link, record = tmp_path / "lv5250", tmp_path / "record.jsonl"
     cfg = load_config(journal=str(tmp_path / "j.jsonl"))
     arm = cfg.arm
-    events: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue()
+    events: queue.Queue[LoopEvent] = queue.Queue()
 
-    def wait(kind: str, timeout: float = 5.0) -> dict[str, Any]:
+    def wait(kind: type[E], timeout: float = 5.0) -> E:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             try:
-                k, d = events.get(timeout=0.05)
+                ev = events.get(timeout=0.05)
             except queue.Empty:
                 continue
-            if k == kind:
-                return d
-        raise AssertionError(f"no {kind} event")
+            if isinstance(ev, kind):
+                return ev
+        raise AssertionError(f"no {kind.__name__} event")
 
     with FakeRobotServer(link, baud=0, settings=FAST_CONTROLLER, record=record) as server:
-        ex = Executor(cfg, str(link), lambda k, d: events.put((k, d)), lambda s: None)
+        ex = Executor(cfg, str(link), events.put, lambda s: None)
         ex.start()
         try:
-            wait("connected")
-            ex.home()
-            wait("homed")
+            wait(Connected)
+            ex.submit(Home())
+            wait(Homed)
             a = ex.position
             assert a is not None
             b = JointPosition(a.base, 150.0, a.elbow, a.wrist_pitch)  # shoulder limit: 120
-            ex.run_motion(MotionStream("m", Line(a.as_array(), b.as_array(), 4.0), a, b))
-            fault = wait("fault", 8.0)
-            assert fault["kind"] == "joint_limit" and "shoulder" in fault["message"]
+            stream = MotionStream("m", Line(a.as_array(), b.as_array(), 4.0), a, b)
+            ex.submit(StartMotion(stream, 0, time.monotonic() + 1.0, 0.5))
+            wait(MotionStarted)
+            fault = wait(Fault, 8.0)
+            assert fault.kind == "joint_limit" and "shoulder" in fault.message
             time.sleep(0.2)
         finally:
             ex.close()

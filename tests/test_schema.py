@@ -41,8 +41,13 @@ def test_design_examples_parse() -> None:
 @pytest.mark.parametrize(
     ("payload", "needle"),
     [
-        ('{"target": {"xyz_cm": [1, 2, NaN]}}', "NaN"),
-        ('{"target": {"xyz_cm": [1, 2, Infinity]}}', "Infinity"),
+        ('{"target": {"xyz_cm": [1, 2, NaN]}}', "target.xyz_cm.2: Input should be a finite"),
+        ('{"target": {"xyz_cm": [1, 2, Infinity]}}', "target.xyz_cm.2: Input should be a finite"),
+        ('{"target": {"xyz_cm": [1, 2, 3]}, "options": {"speed_scale": 1e-6}}', "speed_scale"),
+        ('{"target": {"xyz_cm": [1, 2, 3], "pitch_deg": -450}}', "target.pitch_deg"),
+        ('{"target": {"xyz_cm": [1, 2, 3], "pitch_deg": 180.5}}', "less than or equal to 180"),
+        ("[" * 100_000, "not valid JSON"),
+        ('{"target": ' + "[" * 3000 + "]" * 3000 + "}", "recursion limit"),
         ('{"target": {"xyz_cm": [1, 2, 1e999]}}', "target.xyz_cm.2"),
         ('{"target": {"xyz_cm": [1, 2, "3"]}}', "target.xyz_cm.2"),
         ('{"target": {"xyz_cm": [1, 2]}}', "target.xyz_cm"),
@@ -120,7 +125,7 @@ def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
 
 @given(
     st.tuples(*[st.floats(allow_nan=False, allow_infinity=False)] * 3),
-    st.floats(min_value=0, max_value=1, exclude_min=True),
+    st.floats(min_value=0.01, max_value=1),
 )
 def test_valid_moves_round_trip(xyz: tuple[float, float, float], scale: float) -> None:
     payload = json.dumps({"target": {"xyz_cm": list(xyz)}, "options": {"speed_scale": scale}})

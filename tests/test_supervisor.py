@@ -1,15 +1,16 @@
-"""The mode machine: the paths of DESIGN.md and the safety rules."""
+"""The mode machine: the paths of the modes contract and the safety rules."""
 
 from __future__ import annotations
 
 import pytest
 
+from daemon.schema import FaultKind
 from daemon.supervisor import Supervisor
 
 
 def idle() -> Supervisor:
     s = Supervisor()
-    s.on_connected()
+    s.on_connected(homing_kept=False)
     s.on_synced()
     s.on_home_started()
     s.on_home_done()
@@ -18,53 +19,99 @@ def idle() -> Supervisor:
     return s
 
 
+def moving() -> Supervisor:
+    s = idle()
+    assert s.reserve_motion() is None
+    s.on_motion_started()
+    assert s.mode == "moving"
+    return s
+
+
+def code(refusal: object) -> str:
+    assert refusal is not None
+    return str(refusal.code)  # type: ignore[attr-defined]
+
+
 def test_start_up_path() -> None:
     s = Supervisor()
     assert s.mode == "disconnected"
-    assert s.refuse_motion().code == "link_down"  # type: ignore[union-attr]
-    assert s.refuse_home().code == "link_down"  # type: ignore[union-attr]
-    t = s.on_connected()
+    assert code(s.refuse_motion()) == "link_down"
+    assert code(s.refuse_home()) == "link_down"
+    t = s.on_connected(homing_kept=False)
     assert t is not None and (t.old, t.new) == ("disconnected", "unhomed")
     s.on_synced()
-    assert s.refuse_motion().code == "not_homed"  # type: ignore[union-attr]
+    assert code(s.refuse_motion()) == "not_homed"
     assert s.refuse_home() is None
     s.on_home_started()
     assert s.mode == "homing"
-    assert s.refuse_home().code == "busy"  # type: ignore[union-attr]
+    assert code(s.refuse_home()) == "busy"
     s.on_home_done()
     assert s.mode == "idle"
-    assert s.refuse_motion().code == "busy"  # counts zeroed: re-read before moving
+    assert code(s.refuse_motion()) == "busy"  # counts zeroed: re-read before moving
     s.on_synced()
     assert s.refuse_motion() is None
 
 
-def test_motion_cycle_busy_and_replace() -> None:
+def test_homing_refuses_motion_as_busy_with_its_progress() -> None:
+    s = Supervisor()
+    s.on_connected(homing_kept=False)
+    s.on_synced()
+    s.on_home_started()
+    s.on_home_progress(2, 6)
+    r = s.refuse_motion()
+    assert r is not None and r.code == "busy" and "homing in progress (2 of 6" in r.message
+
+
+def test_one_motion_at_a_time_from_acceptance_to_its_end() -> None:
     s = idle()
+    assert s.reserve_motion() is None
+    assert s.mode == "idle"  # being planned: still idle, but taken
+    assert code(s.reserve_motion()) == "busy"
+    assert code(s.refuse_home()) == "busy"
+    assert code(s.refuse_scene_change()) == "busy"
+    assert s.refuse_motion(holder=True) is None  # the holder may still start it
     s.on_motion_started()
     assert s.mode == "moving"
-    assert s.refuse_motion().code == "busy"  # type: ignore[union-attr]
-    assert s.refuse_replace() is None
-    assert s.on_motion_started(replace=True) is None  # stays moving
+    assert code(s.refuse_motion()) == "busy"
+    assert code(s.refuse_scene_change()) == "busy"
+    s.on_motion_finished()
+    s.release_motion()
+    assert s.mode == "idle" and s.refuse_motion() is None and s.refuse_scene_change() is None
+
+
+def test_replace_is_accepted_once_while_moving() -> None:
+    s = moving()
+    s.release_motion()  # (the service releases when a motion ends; here: a new one)
+    assert s.reserve_motion(replace=True) is None
+    assert code(s.reserve_motion(replace=True)) == "busy"  # one replacement at a time
     s.on_stop_requested()
     assert s.mode == "stopping"
-    assert s.refuse_replace().code == "busy"  # type: ignore[union-attr]
+    assert code(s.refuse_replace()) == "busy"
     s.on_motion_finished()
-    assert s.mode == "idle" and s.refuse_motion() is None
+    assert s.mode == "idle" and s.refuse_motion(holder=True) is None
 
 
 def test_motion_against_the_rules_is_an_error() -> None:
-    s = Supervisor()
+    s = idle()
     with pytest.raises(AssertionError):
-        s.on_motion_started()
+        s.on_motion_started()  # not reserved
+
+
+def test_reset_is_refused_while_moving_and_needs_something_to_clear() -> None:
+    s = moving()
+    assert code(s.refuse_reset()) == "busy"
+    assert not s.needs_reset()
+    s.on_estop("cmd/estop")
+    assert s.refuse_reset() is None and s.needs_reset()
 
 
 @pytest.mark.parametrize("mode_setup", ["unhomed", "idle", "moving", "homing", "fault"])
 def test_estop_from_anywhere_latches_until_reset(mode_setup: str) -> None:
-    s = idle() if mode_setup != "unhomed" else Supervisor()
+    s = idle() if mode_setup not in ("unhomed", "moving") else Supervisor()
     if mode_setup == "unhomed":
-        s.on_connected()
+        s.on_connected(homing_kept=False)
     elif mode_setup == "moving":
-        s.on_motion_started()
+        s = moving()
     elif mode_setup == "homing":
         s.on_home_started()
     elif mode_setup == "fault":
@@ -72,65 +119,70 @@ def test_estop_from_anywhere_latches_until_reset(mode_setup: str) -> None:
     s.on_estop("cmd/estop")
     assert s.mode == "estop"
     for refusal in (s.refuse_motion(), s.refuse_home(), s.refuse_replace()):
-        assert refusal is not None and refusal.code == "estop_active"
+        assert code(refusal) == "estop_active"
     s.on_fault("limit", "tripped")  # a fault during e-stop does not unlatch it
     assert s.mode == "estop"
     s.on_reset()
     assert s.mode in ("idle", "unhomed")
     assert s.refuse_motion() is not None  # position must be re-read after a reset
     s.on_synced()
-    if mode_setup in ("unhomed", "homing"):
-        assert s.mode == "unhomed" or s.refuse_motion().code == "not_homed"  # type: ignore[union-attr]
+    if mode_setup in ("unhomed", "homing"):  # an interrupted homing leaves the arm unhomed
+        assert s.mode == "unhomed" and code(s.refuse_motion()) == "not_homed"
 
 
-def test_link_loss_resyncs_before_motion_and_keeps_home() -> None:
+def test_stopping_a_homing_leaves_the_arm_unhomed_even_if_it_was_homed() -> None:
     s = idle()
-    s.on_motion_started()
+    s.on_home_started()  # homing again: the old homing ends here
+    t = s.on_home_ended("homing ended unhomed: stopped")
+    assert t is not None and t.new == "unhomed"
+    s.on_synced()
+    assert code(s.refuse_motion()) == "not_homed"
+
+
+def test_link_loss_resyncs_before_motion_and_keeps_home_only_when_proven() -> None:
+    s = moving()
     s.on_link_down("device vanished")
     assert s.mode == "fault" and s.fault is not None and s.fault.kind == "link_down"
-    assert s.refuse_motion().code == "link_down"  # type: ignore[union-attr]
-    s.on_connected()
+    assert code(s.refuse_motion()) == "link_down"
+    s.release_motion()
+    s.on_connected(homing_kept=True)
     assert s.mode == "idle"
-    assert s.refuse_motion().code == "busy"  # type: ignore[union-attr]
+    assert code(s.refuse_motion()) == "busy"
     s.on_synced()
     assert s.refuse_motion() is None
 
 
-def test_link_loss_needs_home_when_the_counts_are_assumed_lost() -> None:
-    s = Supervisor(keep_home_after_link_loss=False)
-    s.on_connected()
-    s.on_home_started()
-    s.on_home_done()
-    s.on_synced()
-    assert s.refuse_motion() is None
+def test_link_loss_needs_home_when_the_counts_do_not_prove_it() -> None:
+    s = idle()
     s.on_link_down("device vanished")
-    s.on_connected()
+    s.on_connected(homing_kept=False)
     s.on_synced()
     assert s.mode == "unhomed"
-    assert s.refuse_motion().code == "not_homed"  # type: ignore[union-attr]
+    assert code(s.refuse_motion()) == "not_homed"
 
 
 @pytest.mark.parametrize("kind", ["limit", "following_error"])
-def test_limit_and_following_error_need_home_again(kind: str) -> None:
-    s = idle()
-    s.on_motion_started()
+def test_limit_and_following_error_need_home_again(kind: FaultKind) -> None:
+    s = moving()
     s.on_fault(kind, "axis blocked")
+    s.release_motion()
     assert s.mode == "fault"
-    assert s.refuse_motion().code == "fault"  # type: ignore[union-attr]
+    assert code(s.refuse_motion()) == "fault"
     s.on_reset()
     s.on_synced()
     assert s.mode == "unhomed"
-    assert s.refuse_motion().code == "not_homed"  # type: ignore[union-attr]
+    assert code(s.refuse_motion()) == "not_homed"
     s.on_home_started()
     s.on_home_done()
     s.on_synced()
     assert s.refuse_motion() is None
 
 
-def test_protocol_fault_needs_reset_not_home() -> None:
+@pytest.mark.parametrize("kind", ["protocol", "overrun", "controller"])
+def test_other_faults_need_reset_not_home(kind: FaultKind) -> None:
     s = idle()
-    s.on_fault("protocol", "bad P line")
-    assert s.refuse_home().code == "fault"  # type: ignore[union-attr]
+    s.on_fault(kind, "bad P line")
+    assert code(s.refuse_home()) == "fault"
     s.on_reset()
     s.on_synced()
     assert s.mode == "idle" and s.refuse_motion() is None

@@ -77,6 +77,8 @@ from drivers.labvolt5250.protocol import (
 from drivers.labvolt5250.speed import SpeedLaw
 
 GRIPPER_AXIS = AXES.index("gripper")
+MOTION_COMMANDS = (Run, Move, HardHome)
+"""What an e-stop latch holds back (STOP, GET POS and SET ESTOP 0 still go out)."""
 
 # --------------------------------------------------------------------------- errors
 
@@ -131,6 +133,10 @@ class NotHomed(Rejected):
 
 class Busy(DriverError):
     """The request conflicts with something in progress (a RUN still moving, resynchronising)."""
+
+
+class HomingAborted(DriverError):
+    """STOP (a stop or an e-stop) ended HARDHOME before its `>END`: the arm is not homed."""
 
 
 # --------------------------------------------------------------------------- events
@@ -413,13 +419,38 @@ class Driver:
         self.remote_ok = False
 
     def stop(self) -> None:
-        """STOP, sent at once even while resynchronising (stopping must never wait)."""
-        if self._desync_since is not None:
+        """STOP, and wait for its `>OK` (see send_stop)."""
+        req = self.send_stop()
+        if req is not None:
+            req.result()
+        self._forget_motion()
+
+    def send_stop(self) -> Request[None] | None:
+        """STOP now, from any thread, without waiting: its pending `>OK` (None while the line
+        resynchronises: then STOP goes out raw, since no reply can be matched).
+
+        A HARDHOME in progress ends here, unhomed: its caller gets HomingAborted now rather
+        than waiting out the homing timeout (up to a minute) for an `>END` that never comes.
+        """
+        self._fail_all(HomingAborted("HARDHOME stopped before it ended: not homed"), [_Kind.HOME])
+        self._forget_motion()
+        try:
+            return self._request(
+                [Stop()], "STOP", _Kind.ACK, self.settings.timeouts.ack_s, blocking=False
+            )
+        except Busy:
             with contextlib.suppress(LinkDownError), self._send_lock:
                 self.link.send([Stop()])
-        self._forget_motion()
-        self._ack(Stop(), "STOP")
-        self._forget_motion()
+            return None
+
+    def latch_estop(self) -> Request[None] | None:
+        """An e-stop from software: no RUN, MOVE or HARDHOME leaves from now on, whoever sends
+        it, until clear_estop(); then STOP (send_stop). Non-blocking, from any thread."""
+        with self._send_lock:
+            self.estop_latched = True
+        with contextlib.suppress(LinkDown):
+            return self.send_stop()
+        return None
 
     def hardhome(
         self, progress: Callable[[str], None] | None = None, timeout: float | None = None
@@ -428,6 +459,10 @@ class Driver:
         self._refuse_if_estop()
         if self._runs_pending:
             raise Busy("a RUN is still moving; stop() before HARDHOME")
+        # the old homing ends here, whatever happens next: the controller re-zeroes the axes, so
+        # nothing measured or commanded before (the following-error reference) still holds
+        self.homed = False
+        self._forget_motion()
         req: Request[None] = self._request(
             [HardHome()],
             "HARDHOME",
@@ -661,6 +696,10 @@ class Driver:
         with self._send_lock:
             if not self.link.is_up:
                 raise LinkDown(f"serial link {self.link.settings.port} is down")
+            # checked under the send lock, so an e-stop latched by another thread a moment ago
+            # always wins against a motion command already on its way here
+            if self.estop_latched and any(isinstance(c, MOTION_COMMANDS) for c in commands):
+                raise EstopActive("the emergency stop is latched; clear_estop() first")
             now = time.monotonic()
             req: Request[T] = Request(
                 label,
