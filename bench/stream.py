@@ -29,10 +29,6 @@ if __package__ in (None, ""):
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import argparse
-import json
-import os
-import socket
-import subprocess
 import tempfile
 import threading
 import time
@@ -40,9 +36,10 @@ from typing import Any
 
 import numpy as np
 
+from bench.harness import BAUD, connect, cpu_s, home, records, rss_mb, running, wait_for
 from daemon.client import Client
 from daemon.journal import read_records
-from daemon.supervise_fake import fake_control, stop_process
+from daemon.supervise_fake import fake_control
 from drivers.labvolt5250.model import ArmModel
 from planner.bezier import evaluate
 from planner.clearance import capsule_sphere_clearance
@@ -51,45 +48,6 @@ from planner.scene import load_scene
 REPO = Path(__file__).resolve().parents[1]
 SCENE = REPO / "scenes" / "paper_case1.toml"
 GOALS = ([54.521, 20.685, 15.028], [21.62, -27.067, 20.614])
-BAUD = 9600
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_for(pred: Any, timeout: float, what: str) -> Any:
-    end = time.monotonic() + timeout
-    while not (v := pred()):
-        if time.monotonic() > end:
-            raise SystemExit(f"bench: timed out waiting for {what}")
-        time.sleep(0.02)
-    return v
-
-
-def records(path: Path) -> list[dict[str, Any]]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            continue
-    return out
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK  # utime + stime
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def clock_offset(control: Path) -> float:
@@ -130,33 +88,14 @@ def measure(seconds: float, rate: float) -> None:
 
 
 def _measure(tmp: Path, seconds: float, rate: float) -> None:
-    link, control, record = tmp / "lv5250", tmp / "ctl.sock", tmp / "record.jsonl"
-    journal = tmp / "journal.jsonl"
-    procs: list[subprocess.Popen[bytes]] = []
     arm = ArmModel()
-    try:
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(link),
-             "--baud", str(BAUD), "--scene", str(SCENE), "--record", str(record),
-             "--control", str(control), "--set", "hardhome_duration_s=0.5"]
-        ))  # fmt: skip
-        wait_for(lambda: link.exists() and control.exists(), 10, "the fake robot")
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(link),
-             "--listen", endpoint, "--journal", str(journal), "--rate", str(rate),
-             "--log-file", str(tmp / "daemon.log"), "--scene", str(SCENE)]
-        )  # fmt: skip
-        procs.append(daemon)
-        client = Client(connect=[endpoint])
+    with running(tmp, SCENE, rate) as run:
+        daemon = run.daemon
+        client = connect(run.endpoint)
         try:
-            if not client.wait_alive(15):
-                raise SystemExit("bench: the daemon never came up")
             watch = Listener(client)
-            wait_for(lambda: watch.mode == "unhomed", 15, "unhomed")
-            assert client.request("cmd/home")["ok"]
-            wait_for(lambda: watch.mode == "idle", 15, "homed")
-            offset = clock_offset(control)
+            home(client, lambda: watch.mode)
+            offset = clock_offset(run.control)
             with watch.lock:
                 watch.latency.clear()
             cpu0, t0 = cpu_s(daemon.pid), time.monotonic()
@@ -181,11 +120,8 @@ def _measure(tmp: Path, seconds: float, rate: float) -> None:
         daemon.terminate()
         daemon.wait(15)
         time.sleep(0.2)
-        recs = records(record)
-    finally:
-        for p in reversed(procs):
-            stop_process(p, 10)
-    loop = next(r["loop"] for r in read_records(journal) if r["kind"] == "daemon_stopped")
+        recs = records(run.record)
+    loop = next(r["loop"] for r in read_records(run.journal) if r["kind"] == "daemon_stopped")
     report(seconds, rate, loop, moves, recs, offset, watch.latency, cpu1 - cpu0, t1 - t0, rss, arm)
 
 
@@ -249,12 +185,16 @@ def report(
     row("overruns (whole run)", f"{loop['overruns']} of {loop['ticks']} ticks", "-", True)
     row("link utilisation (out)", f"{loop['tx_utilization']:.1%}", "<= 90 %",
         loop["tx_utilization"] <= 0.9)  # fmt: skip
+    # a new motion's first RUN leaves at the next tick (ticks are fixed: a command never adds
+    # one), so this is up to a period; before issue 7 a command re-phased the ticks (~3 ms)
+    period_ms = 1000.0 / rate
     row("request -> 1st RUN byte - plan time p50/max",
-        f"{np.median(fs):.1f} / {fs.max():.1f} ms", "<= 20 ms", fs.max() <= 20)  # fmt: skip
+        f"{np.median(fs):.1f} / {fs.max():.1f} ms", "<= 1 period + 20 ms",
+        fs.max() <= period_ms + 20)  # fmt: skip
     row("state latency p50 / p99 / max",
         f"{np.median(lat):.2f} / {np.percentile(lat, 99):.2f} / {lat.max():.2f} ms",
         "<= 5 ms", np.percentile(lat, 99) <= 5)  # fmt: skip
-    row("daemon CPU (one core)", f"{cpu / wall:.1%}", "<= 10 %", cpu / wall <= 0.10)
+    row("daemon CPU incl. planner (one core)", f"{cpu / wall:.1%}", "<= 10 %", cpu / wall <= 0.10)
     row("daemon RSS", f"{rss:.0f} MB", "-", True)
     row("tracking error, max over moves", f"{max(tracking) * 10:.2f} mm", "-", True)
     row("tool clearance: planned - executed, worst", f"{tool_loss:.2f} mm", "<= 2 mm",

@@ -47,7 +47,8 @@ if TYPE_CHECKING:
 Goal = JointPosition | tuple[tuple[float, float, float], float | None]
 """A pose, or a tool point with an optional pitch (deg)."""
 
-MIN_PLAN_S = 0.05  # a job with less time than this left before its deadline is not started
+MIN_PLAN_S = 0.1  # a job with less time than this to plan before its deadline is not started
+REPLY_MARGIN_S = 0.15  # a plan ends this long before its deadline, so its answer arrives in time
 
 
 @dataclass(frozen=True)
@@ -291,12 +292,15 @@ class Planner:
             except Refused as exc:
                 if not item.future.done():
                     item.future.set_exception(exc)
-                continue
-            if not item.future.done():
-                item.future.set_result(plan)
+            else:
+                if not item.future.done():
+                    item.future.set_result(plan)
+            if self._conn is None:  # killed or died: a new worker before the next job
+                await asyncio.sleep(0)  # let the refusal go out first
+                await asyncio.to_thread(self._spawn)
 
     async def _run(self, item: _Queued) -> Plan:
-        left = item.deadline - time.monotonic()
+        left = item.deadline - time.monotonic() - REPLY_MARGIN_S
         if left < MIN_PLAN_S:
             raise Refused("busy", "the request's deadline passed while it waited for the planner")
         job = item.build()
@@ -327,7 +331,7 @@ class Planner:
             self._stop_worker()
             return Refused("fault", f"the planner process died ({exc!r}); it was restarted")
         self.kills += 1
-        self._stop_worker()
+        self._stop_worker()  # _serve spawns the next one once this refusal is out
         return Refused(
             "no_path",
             f"no plan within its time budget {job.time_budget_s:.2f} s: the planner was "

@@ -134,6 +134,8 @@ class FakeRobotServer:
         self._open_pty()
         if self._record_path is not None:
             self._record = self._record_path.open("w", encoding="utf-8")
+            # the wall clock of t = 0, so a reader can place the record among its own events
+            self._log(0.0, started_unix_s=round(time.time() - (time.monotonic() - self._t0), 6))
         if self._control_path is not None:
             self._open_control()
         self._wake_r, self._wake_w = os.pipe()

@@ -645,6 +645,19 @@ def _build(
                 )
     p0 = _check_endpoint(arm, "start", start, pitch0, elbow_up)
     p1 = _check_endpoint(arm, "goal", goal, pitch1, elbow_up)
+    # the goal's own problem with the table, named before any search (after its reach): its
+    # tool point must clear the table by the margin (and, for the whole arm, the gripper)
+    need = margin + (arm.radii.gripper_cm if whole_arm else 0.0)
+    gap = float(goal[2]) - table_z
+    if gap < need:
+        where = "below" if gap < 0 else f"only {gap:.2f} cm above"
+        grip = f" + the gripper's radius {arm.radii.gripper_cm:g} cm" if whole_arm else ""
+        raise PlanError(
+            "collision",
+            f"the goal's tool point is at z = {goal[2]:.2f} cm, {where} the table plane "
+            f"z = {table_z:g} cm; it must be at least {need:g} cm above it "
+            f"(margin {margin:g} cm{grip})",
+        )
     return _Problem(arm, start, goal, centers, radii, table_z, margin, p0, p1, elbow_up, whole_arm)
 
 

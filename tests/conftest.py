@@ -5,7 +5,9 @@ Every process a test needs is started here and stopped (and waited for) here.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -19,6 +21,7 @@ from typing import Any
 import pytest
 
 from daemon.client import Client
+from daemon.journal import read_records
 from daemon.supervise_fake import fake_control, stop_process
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,6 +54,10 @@ class Rig:
     control: Path
     record: Path
     journal: Path
+    scene: Path
+    fake: subprocess.Popen[bytes] | None = None
+    daemon: subprocess.Popen[bytes] | None = None
+    fake_settings: tuple[str, ...] = ()
 
     def inject(self, spec: str) -> dict[str, Any]:
         return fake_control(self.control, {"inject": spec})
@@ -68,31 +75,69 @@ class Rig:
                 continue
         return out
 
+    def journal_records(self) -> list[dict[str, Any]]:
+        return list(read_records(self.journal)) if self.journal.exists() else []
+
+    def start_fake(self, record: Path | None = None) -> None:
+        """Start (or, after kill_fake, power up again) the fake robot at the same link."""
+        if record is not None:
+            self.record = record
+        sets = [a for kv in ("hardhome_duration_s=0.5", *self.fake_settings) for a in ("--set", kv)]
+        self.fake = subprocess.Popen(
+            [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(self.link),
+             "--baud", "9600", "--scene", str(self.scene), "--record", str(self.record),
+             "--control", str(self.control), *sets],
+        )  # fmt: skip
+        wait_for(lambda: self.link.exists() and self.control.exists(), 10, "the fake robot's pty")
+
+    def kill_fake(self) -> None:
+        """Cut the controller's power: SIGKILL, its pty and socket vanish with it."""
+        assert self.fake is not None
+        self.fake.kill()
+        self.fake.wait()
+        for p in (self.link, self.control):
+            p.unlink(missing_ok=True)
+
+    def start_daemon(self, env: dict[str, str] | None = None) -> None:
+        self.daemon = subprocess.Popen(
+            [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(self.link),
+             "--listen", self.endpoint, "--journal", str(self.journal),
+             "--log-file", str(self.tmp / "daemon.log"), "--scene", str(self.scene)],
+            env={**os.environ, **(env or {})},
+        )  # fmt: skip
+
+    def stop(self) -> None:
+        if self.daemon is not None:
+            stop_process(self.daemon, 10)
+        if self.fake is not None:
+            stop_process(self.fake, 10)
+
+
+@contextlib.contextmanager
+def make_rig(
+    tmp_path: Path,
+    scene: str = "paper_case1.toml",
+    env: dict[str, str] | None = None,
+    fake_settings: tuple[str, ...] = (),
+) -> Iterator[Rig]:
+    """A fake robot (extra `--set KEY=VALUE` settings) and a daemon (extra LABVOLT_* env)."""
+    r = Rig(
+        tmp_path, f"tcp/127.0.0.1:{free_port()}", tmp_path / "lv5250", tmp_path / "ctl.sock",
+        tmp_path / "record.jsonl", tmp_path / "journal.jsonl", REPO / "scenes" / scene,
+        fake_settings=fake_settings,
+    )  # fmt: skip
+    try:
+        r.start_fake()
+        r.start_daemon(env)
+        yield r
+    finally:
+        r.stop()
+
 
 @pytest.fixture
 def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
-    scene = REPO / "scenes" / getattr(request, "param", "paper_case1.toml")
-    link, control = tmp_path / "lv5250", tmp_path / "ctl.sock"
-    record, journal = tmp_path / "record.jsonl", tmp_path / "journal.jsonl"
-    fake = subprocess.Popen(
-        [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(link), "--baud", "9600",
-         "--scene", str(scene), "--record", str(record), "--control", str(control),
-         "--set", "hardhome_duration_s=0.5"],
-    )  # fmt: skip
-    daemon = None
-    try:
-        wait_for(lambda: link.exists() and control.exists(), 10, "the fake robot's pty")
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(link),
-             "--listen", endpoint, "--journal", str(journal),
-             "--log-file", str(tmp_path / "daemon.log"), "--scene", str(scene)],
-        )  # fmt: skip
-        yield Rig(tmp_path, endpoint, link, control, record, journal)
-    finally:
-        if daemon is not None:
-            stop_process(daemon, 10)
-        stop_process(fake, 10)
+    with make_rig(tmp_path, getattr(request, "param", "paper_case1.toml")) as r:
+        yield r
 
 
 class Watch:
@@ -124,6 +169,26 @@ class Watch:
     def kinds(self) -> list[str]:
         with self.lock:
             return [e["kind"] for e in self.events]
+
+    def wait_event(self, kind: str, timeout: float = 30, **details: Any) -> dict[str, Any]:
+        """The first event of `kind` whose details include `details`."""
+
+        def found() -> dict[str, Any] | None:
+            with self.lock:
+                for e in self.events:
+                    d = e.get("details", {})
+                    if e["kind"] == kind and all(d.get(k) == v for k, v in details.items()):
+                        return e
+            return None
+
+        event: dict[str, Any] = wait_for(found, timeout, f"event {kind} {details or ''}")
+        return event
+
+    def wait_done(self, reply: dict[str, Any], timeout: float = 40) -> None:
+        """Wait for the end of the motion a `cmd/move` reply started, then for `idle`."""
+        assert reply["ok"], reply
+        self.wait_event("motion_done", timeout, motion_id=reply["motion_id"])
+        self.wait_mode("idle", 5)
 
 
 @pytest.fixture

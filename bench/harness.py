@@ -1,0 +1,146 @@
+"""What the daemon benchmarks share: the fake robot and the daemon as child processes (as a
+user starts them), and the /proc readings they report.
+
+    with running(tmp, scene, rate=10) as run:   # run.endpoint, run.daemon, run.record, ...
+        ...
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from daemon.client import Client
+from daemon.supervise_fake import stop_process
+
+REPO = Path(__file__).resolve().parents[1]
+BAUD = 9600
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for(pred: Any, timeout: float, what: str) -> Any:
+    end = time.monotonic() + timeout
+    while not (v := pred()):
+        if time.monotonic() > end:
+            raise SystemExit(f"bench: timed out waiting for {what}")
+        time.sleep(0.02)
+    return v
+
+
+def records(path: Path) -> list[dict[str, Any]]:
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
+
+
+def family(pid: int) -> list[int]:
+    """The process and its descendants (the daemon and its planner worker)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        with contextlib.suppress(OSError):
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of the process and its descendants alive now."""
+    total = 0.0
+    for p in family(pid):
+        with contextlib.suppress(OSError):
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / TICK
+    return total
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def open_fds(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def threads(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/task"))
+
+
+def connect(endpoint: str) -> Client:
+    client = Client(connect=[endpoint])
+    if not client.wait_alive(15):
+        client.close()
+        raise SystemExit("bench: the daemon never came up")
+    return client
+
+
+def home(client: Client, mode: Callable[[], str | None]) -> None:
+    """Home the arm once the daemon has connected to the controller; back when idle."""
+    wait_for(lambda: mode() == "unhomed", 15, "unhomed")
+    if not client.request("cmd/home")["ok"]:
+        raise SystemExit("bench: cmd/home refused")
+    wait_for(lambda: mode() == "idle", 15, "homed")
+
+
+@dataclass
+class Running:
+    endpoint: str
+    daemon: subprocess.Popen[bytes]
+    fake: subprocess.Popen[bytes]
+    link: Path
+    control: Path
+    record: Path
+    journal: Path
+
+
+@contextlib.contextmanager
+def running(
+    tmp: Path, scene: Path, rate: float = 10.0, env: dict[str, str] | None = None
+) -> Iterator[Running]:
+    """The fake robot at 9600 baud and a daemon on it, stopped (and waited for) on exit."""
+    link, control, record = tmp / "lv5250", tmp / "ctl.sock", tmp / "record.jsonl"
+    journal = tmp / "journal.jsonl"
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        fake = subprocess.Popen(
+            [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(link),
+             "--baud", str(BAUD), "--scene", str(scene), "--record", str(record),
+             "--control", str(control), "--set", "hardhome_duration_s=0.5"]
+        )  # fmt: skip
+        procs.append(fake)
+        wait_for(lambda: link.exists() and control.exists(), 10, "the fake robot")
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(link),
+             "--listen", endpoint, "--journal", str(journal), "--rate", str(rate),
+             "--log-file", str(tmp / "daemon.log"), "--scene", str(scene)],
+            env={**os.environ, **(env or {})},
+        )  # fmt: skip
+        procs.append(daemon)
+        yield Running(endpoint, daemon, fake, link, control, record, journal)
+    finally:
+        for p in reversed(procs):
+            stop_process(p, 15)

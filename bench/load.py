@@ -1,0 +1,353 @@
+"""The daemon under load while the arm streams: does every request get an answer in time, and
+does the control loop notice nothing?
+
+Starts the fake robot (9600 baud) and the daemon as child processes, homes, then keeps the
+arm moving between two goals through case 1's obstacles. Meanwhile `--clients` processes
+(each its own Zenoh session) send `--rate` requests a second each for `--seconds`: one in ten
+a `cmd/plan` (to goals spread over the workspace), the rest `scene` gets; every request has a
+2 s timeout, sent without waiting for the previous one (Zenoh callbacks). A separate, unloaded
+subscriber measures the `state` stream (arrival jitter, sequence gaps). Reported in one table
+against issue 7's targets; RSS, file descriptors and threads of the daemon and its planner
+before, at the end of and after the load.
+
+    .venv/bin/python bench/load.py [--clients 20] [--rate 50] [--seconds 30]
+    .venv/bin/python bench/load.py --soak 600      # moves and queries for 10 min: leaks?
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)  # as bench/stream.py
+
+import argparse
+import json
+import multiprocessing
+import tempfile
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from bench.harness import (
+    connect,
+    cpu_s,
+    family,
+    home,
+    open_fds,
+    rss_mb,
+    running,
+    threads,
+    wait_for,
+)
+from daemon.api import make_zenoh_config, request_attachment
+from daemon.client import Client
+from daemon.journal import read_records
+
+REPO = Path(__file__).resolve().parents[1]
+SCENE = REPO / "scenes" / "paper_case1.toml"
+GOALS = ([54.521, 20.685, 15.028], [21.62, -27.067, 20.614])
+TIMEOUT_S = 2.0
+
+
+# ---------------------------------------------------------------- a load client (own process)
+
+
+def load_client(endpoint: str, rate: float, seconds: float, seed: int, out: Any) -> None:
+    """Send `rate` requests a second for `seconds`, each with a 2 s timeout; report latencies."""
+    conf = make_zenoh_config("peer", connect=[endpoint])
+    session = zenoh.open(conf)
+    rng = np.random.default_rng(seed)
+    lock = threading.Lock()
+    done: dict[int, tuple[str, float]] = {}  # request -> (outcome, latency)
+    sent: dict[int, tuple[str, float]] = {}
+    try:
+        t0 = time.monotonic()
+        k = 0
+        while (now := time.monotonic()) - t0 < seconds:
+            key = "cmd/plan" if k % 10 == 0 else "scene"
+            body = "{}"
+            if key == "cmd/plan":
+                goal = [float(rng.uniform(25, 45)), float(rng.uniform(-25, 25)), 30.0]
+                body = json.dumps({"target": {"xyz_cm": goal}})
+            sent[k] = (key, now)
+            _send(session, key, body, k, now, lock, done)
+            k += 1
+            time.sleep(max(0.0, t0 + k / rate - time.monotonic()))
+        time.sleep(TIMEOUT_S + 0.5)  # the last ones' answers (or their timeouts)
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+    with lock:
+        rows = [(sent[i][0], *done.get(i, ("unanswered", float("nan")))) for i in sent]
+    out.send(rows)
+
+
+def _send(
+    session: zenoh.Session,
+    key: str,
+    body: str,
+    k: int,
+    t_sent: float,
+    lock: threading.Lock,
+    done: dict[int, tuple[str, float]],
+) -> None:
+    def on_reply(reply: zenoh.Reply) -> None:
+        dt = time.monotonic() - t_sent
+        if reply.ok is None:
+            outcome = "error"
+        else:
+            data = json.loads(reply.ok.payload.to_bytes())
+            outcome = "ok" if data.get("ok") else data["error"]["code"]
+        with lock:
+            done.setdefault(k, (outcome, dt))
+
+    session.get(
+        f"labvolt/arm1/{key}",
+        zenoh.handlers.Callback(on_reply),
+        payload=body,
+        attachment=request_attachment(TIMEOUT_S),
+        timeout=TIMEOUT_S,
+    )
+
+
+# ---------------------------------------------------------------- the unloaded observer
+
+
+class Observer:
+    def __init__(self, client: Client) -> None:
+        self.lock = threading.Lock()
+        self.arrivals: list[tuple[float, int]] = []
+        self.mode: str | None = None
+        self.last: dict[str, Any] = {}
+        self.events: list[dict[str, Any]] = []
+        client.subscribe("state", self._state)
+        client.subscribe("events", self._event)
+
+    def _state(self, s: dict[str, Any]) -> None:
+        t = time.monotonic()
+        with self.lock:
+            self.arrivals.append((t, int(s["seq"])))
+            self.mode, self.last = s["mode"], s
+
+    def _event(self, e: dict[str, Any]) -> None:
+        with self.lock:
+            self.events.append(e)
+
+    def window(self, t0: float, t1: float) -> list[tuple[float, int]]:
+        with self.lock:
+            return [a for a in self.arrivals if t0 <= a[0] <= t1]
+
+
+def mover(client: Client, obs: Observer, stop: threading.Event, log: list[dict[str, Any]]) -> None:
+    """Keep the arm moving between the goals until `stop`; log every move's outcome."""
+    k = 0
+    while not stop.is_set():
+        goal = GOALS[k % 2]
+        reply = client.request("cmd/move", {"target": {"xyz_cm": goal}}, timeout=20)
+        entry: dict[str, Any] = {"goal": goal, "reply": reply}
+        log.append(entry)
+        if not reply.get("ok"):
+            time.sleep(0.5)
+            continue
+        mid = reply["motion_id"]
+
+        def ended(mid: str = mid) -> dict[str, Any] | None:
+            with obs.lock:
+                for e in obs.events:
+                    ends = e["kind"] in ("motion_done", "motion_aborted")
+                    if ends and e["details"].get("motion_id") == mid:
+                        return e
+            return None
+
+        end = wait_for(ended, 60, "motion end")
+        if end["kind"] == "motion_done":
+            wait_for(lambda: obs.mode == "idle", 5, "idle")
+        entry["end"] = end["kind"]
+        entry["tcp"] = obs.last.get("tcp_cm")
+        k += 1
+
+
+def footprint(pid: int) -> dict[str, float]:
+    fam = family(pid)
+    return {
+        "rss_mb": sum(rss_mb(p) for p in fam),
+        "daemon_rss_mb": rss_mb(pid),
+        "fds": open_fds(pid),
+        "threads": threads(pid),
+    }
+
+
+def measure(clients: int, rate: float, seconds: float, soak: float | None) -> None:
+    with tempfile.TemporaryDirectory(prefix="labvolt-load-") as tmp:
+        with running(Path(tmp), SCENE) as run:
+            client = connect(run.endpoint)
+            try:
+                obs = Observer(client)
+                home(client, lambda: obs.mode)
+                if soak is not None:
+                    _soak(run.daemon.pid, run.endpoint, client, obs, soak)
+                else:
+                    _load(run.daemon.pid, run.endpoint, client, obs, clients, rate, seconds)
+            finally:
+                client.close()
+            run.daemon.terminate()
+            run.daemon.wait(15)
+        stopped = next(r for r in read_records(run.journal) if r["kind"] == "daemon_stopped")
+        j = stopped["journal"]
+        print(f"journal: {j['written']} records written, {j['dropped']} dropped, lag "
+              f"p99 {j['lag_p99_s'] * 1e3:.1f} ms, max {j['lag_max_s'] * 1e3:.1f} ms; busy "
+              f"at the door: {stopped['refused_busy']}; planner: {stopped['planner']}")  # fmt: skip
+
+
+def _load(
+    pid: int, endpoint: str, client: Client, obs: Observer, n: int, rate: float, seconds: float
+) -> None:
+    stop = threading.Event()
+    moves: list[dict[str, Any]] = []
+    th = threading.Thread(target=mover, args=(client, obs, stop, moves), daemon=True)
+    th.start()
+    time.sleep(3.0)  # the arm is streaming; the daemon warm
+    before = footprint(pid)
+    cpu0 = cpu_s(pid)
+    ctx = multiprocessing.get_context("spawn")
+    pipes, procs = [], []
+    for i in range(n):
+        parent, child = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=load_client, args=(endpoint, rate, seconds, i, child))
+        p.start()
+        pipes.append(parent)
+        procs.append(p)
+    t0 = time.monotonic()
+    rows: list[tuple[str, str, float]] = []
+    for parent in pipes:
+        rows += parent.recv()
+    t1 = t0 + seconds
+    for p in procs:
+        p.join(10)
+    during = footprint(pid)
+    cpu1 = cpu_s(pid)
+    stop.set()
+    th.join(90)
+    time.sleep(5.0)
+    after = footprint(pid)
+    arrivals = obs.window(t0 + 1.0, t1)
+    _report(n, rate, seconds, rows, arrivals, moves, obs, before, during, after,
+            (cpu1 - cpu0) / (time.monotonic() - t0))  # fmt: skip
+
+
+def _report(
+    n: int,
+    rate: float,
+    seconds: float,
+    rows: list[tuple[str, str, float]],
+    arrivals: list[tuple[float, int]],
+    moves: list[dict[str, Any]],
+    obs: Observer,
+    before: dict[str, float],
+    during: dict[str, float],
+    after: dict[str, float],
+    cpu: float,
+) -> None:
+    lat = np.array([dt for _, _, dt in rows])
+    answered = np.isfinite(lat)
+    in_time = int(np.sum(answered & (lat <= TIMEOUT_S)))
+    outcomes: dict[str, dict[str, int]] = {}
+    for key, outcome, _ in rows:
+        outcomes.setdefault(key, {}).setdefault(outcome, 0)
+        outcomes[key][outcome] += 1
+    t = np.array([a[0] for a in arrivals])
+    seq = np.array([a[1] for a in arrivals])
+    gaps = int(np.sum(np.diff(seq) != 1)) if seq.size > 1 else 0
+    jitter = np.abs(np.diff(t) - 0.1) * 1e3 if t.size > 1 else np.zeros(1)
+    faults = [e for e in obs.events if e["kind"] == "fault"]
+    done = [m for m in moves if m.get("end") == "motion_done"]
+    at_goal = [
+        m for m in done if m["tcp"] and np.linalg.norm(np.subtract(m["tcp"], m["goal"])) < 0.05
+    ]
+    growth = after["rss_mb"] / before["rss_mb"] - 1
+
+    def row(name: str, value: str, target: str, ok: bool | None) -> None:
+        met = "-" if ok is None else ("yes" if ok else "NO")
+        print(f"| {name:<44} | {value:>26} | {target:<20} | {met:<4} |")
+
+    print(f"\nbench/load.py: {n} client processes x {rate:g} requests/s for {seconds:g} s "
+          f"(cmd/plan 1 in 10, the rest scene gets; {TIMEOUT_S:g} s timeouts) while the arm "
+          f"streams moves between the paper goals\n")  # fmt: skip
+    print(f"| {'measure':<44} | {'value':>26} | {'target':<20} | {'met':<4} |")
+    print(f"|{'-' * 46}|{'-' * 28}|{'-' * 22}|{'-' * 6}|")
+    row("requests answered within 2 s", f"{in_time} of {len(rows)}", "all",
+        in_time == len(rows))  # fmt: skip
+    for key in sorted(outcomes):
+        parts = ", ".join(f"{k} {v}" for k, v in sorted(outcomes[key].items()))
+        row(f"  {key} outcomes", parts, "-", None)
+    if answered.any():
+        row("  answer latency p50 / p99 / max",
+            f"{np.median(lat[answered]) * 1e3:.1f} / {np.percentile(lat[answered], 99) * 1e3:.0f}"
+            f" / {lat[answered].max() * 1e3:.0f} ms", "-", None)  # fmt: skip
+    row("state: sequence gaps (unloaded subscriber)", f"{gaps} in {seq.size} messages", "0",
+        gaps == 0)  # fmt: skip
+    row("state arrival jitter p50 / p99 / max",
+        f"{np.median(jitter):.2f} / {np.percentile(jitter, 99):.2f} / {jitter.max():.1f} ms",
+        "p99 <= 5 ms", float(np.percentile(jitter, 99)) <= 5.0)  # fmt: skip
+    row("faults", str(len(faults)), "0", not faults)
+    row("moves done at their goal (0.5 mm)", f"{len(at_goal)} of {len(moves)}", "all",
+        len(at_goal) == len(moves) and bool(moves))  # fmt: skip
+    row("RSS daemon + planner: before / end / after",
+        f"{before['rss_mb']:.0f} / {during['rss_mb']:.0f} / {after['rss_mb']:.0f} MB",
+        "after within 10 %", abs(growth) <= 0.10)  # fmt: skip
+    row("daemon fds / threads: before / after",
+        f"{before['fds']:.0f}/{before['threads']:.0f} -> {after['fds']:.0f}/{after['threads']:.0f}",
+        "-", None)  # fmt: skip
+    row("daemon + planner CPU (one core)", f"{cpu:.0%}", "-", None)
+    if faults:
+        print("faults:", faults)
+
+
+def _soak(pid: int, endpoint: str, client: Client, obs: Observer, seconds: float) -> None:
+    """Moves back and forth, and a plan, a scene get and a jog between them, for `seconds`;
+    RSS, fds and threads sampled each minute."""
+    stop = threading.Event()
+    moves: list[dict[str, Any]] = []
+    th = threading.Thread(target=mover, args=(client, obs, stop, moves), daemon=True)
+    th.start()
+    t0 = time.monotonic()
+    samples = [(0.0, footprint(pid))]
+    queries = 0
+    while (elapsed := time.monotonic() - t0) < seconds:
+        client.request("cmd/plan", {"target": {"xyz_cm": GOALS[queries % 2]}}, timeout=5)
+        client.request("scene", timeout=5)
+        queries += 2
+        if elapsed - samples[-1][0] >= 60:
+            samples.append((elapsed, footprint(pid)))
+        time.sleep(0.2)
+    stop.set()
+    th.join(90)
+    time.sleep(3.0)
+    samples.append((time.monotonic() - t0, footprint(pid)))
+    faults = [e for e in obs.events if e["kind"] == "fault"]
+    done = sum(m.get("end") == "motion_done" for m in moves)
+    print(f"\nbench/load.py --soak {seconds:g}: {done} moves done of {len(moves)}, {queries} "
+          f"queries, {len(faults)} faults\n")  # fmt: skip
+    print("| minute | RSS daemon + planner (MB) | daemon RSS (MB) | fds | threads |")
+    print("|---:|---:|---:|---:|---:|")
+    for t, f in samples:
+        print(f"| {t / 60:.1f} | {f['rss_mb']:.1f} | {f['daemon_rss_mb']:.1f} | {f['fds']:.0f} | "
+              f"{f['threads']:.0f} |")  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    p.add_argument("--clients", type=int, default=20, help="load processes (default 20)")
+    p.add_argument("--rate", type=float, default=50.0, help="requests/s per client (default 50)")
+    p.add_argument("--seconds", type=float, default=30.0, help="load duration (default 30)")
+    p.add_argument("--soak", type=float, default=None, help="soak for this many seconds instead")
+    args = p.parse_args()
+    measure(args.clients, args.rate, args.seconds, args.soak)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""The planner's worker process and its queue: bounded, ordered, deadlines kept, and a plan
+that overruns its budget ended by killing the worker, whatever the scene's size."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator
+
+import numpy as np
+import pytest
+
+from daemon.config import load_config
+from daemon.planning import PlanJob, Planner, Refused
+from planner.scene import Sphere
+
+CFG = load_config()
+ARM = CFG.arm
+HOME = ARM.home()
+GOAL = ((35.0, 20.0, 35.0), None)
+
+
+def job(
+    obstacles: tuple[Sphere, ...] = (), budget: float = 2.0, preset: str = "default"
+) -> PlanJob:
+    return PlanJob(
+        start=HOME, goal=GOAL, obstacles=obstacles, arm=ARM, preset=preset,
+        margin_cm=1.0, limits=CFG.planner.timing_limits(), speed_scale=1.0, time_budget_s=budget,
+    )  # fmt: skip
+
+
+@pytest.fixture
+async def planner() -> AsyncIterator[Planner]:
+    p = Planner(queue_size=2, kill_grace_s=0.3, nice=0)
+    await p.start()
+    try:
+        yield p
+    finally:
+        await p.close()
+
+
+async def test_a_plan_comes_back_from_the_worker(planner: Planner) -> None:
+    plan = await planner.plan(lambda: job(), urgent=True, deadline=time.monotonic() + 10)
+    assert plan.length_cm > 0 and plan.trajectory.duration_s > 0
+    assert np.allclose(plan.control_points_cm[-1], GOAL[0])
+
+
+async def test_the_budget_holds_for_any_scene_size(planner: Planner) -> None:
+    """10^4 spheres far away: the planner's own checks are not enough, the kill is."""
+    far = tuple(Sphere(np.array([500.0 + i, 0.0, 0.0]), 0.5) for i in range(10_000))
+    t0 = time.monotonic()
+    with pytest.raises(Refused) as err:
+        await planner.plan(lambda: job(far, 0.3), urgent=True, deadline=time.monotonic() + 10)
+    took = time.monotonic() - t0
+    assert err.value.code == "no_path" and "time budget" in err.value.message
+    assert took < 0.3 + 0.3 + 1.0, took  # budget + grace + the pipe and the kill (unloaded: +0.1)
+    # and the worker is back for the next job
+    plan = await planner.plan(lambda: job(), urgent=True, deadline=time.monotonic() + 10)
+    assert plan.length_cm > 0
+
+
+async def test_a_full_queue_is_busy_at_once_and_moves_go_first(planner: Planner) -> None:
+    order: list[str] = []
+
+    def build(name: str, j: PlanJob) -> PlanJob:
+        order.append(name)
+        return j
+
+    deadline = time.monotonic() + 20
+    slow = job(budget=1.0, preset="paper")
+    hold = asyncio.ensure_future(planner.plan(lambda: build("hold", slow), urgent=False,
+                                              deadline=deadline))  # fmt: skip
+    await asyncio.sleep(0.2)  # the worker has it
+    waiting = [
+        asyncio.ensure_future(
+            planner.plan(lambda i=i: build(f"plan{i}", job()), urgent=False, deadline=deadline)
+        )
+        for i in range(2)
+    ]
+    await asyncio.sleep(0)
+    t0 = time.monotonic()
+    with pytest.raises(Refused) as err:
+        await planner.plan(lambda: job(), urgent=False, deadline=deadline)
+    assert err.value.code == "busy" and time.monotonic() - t0 < 0.05
+    move = asyncio.ensure_future(planner.plan(lambda: build("move", job()), urgent=True,
+                                              deadline=deadline))  # fmt: skip
+    await asyncio.gather(hold, *waiting, move, return_exceptions=True)
+    assert order == ["hold", "move", "plan0", "plan1"]
+
+
+async def test_work_past_its_deadline_is_dropped_not_run(planner: Planner) -> None:
+    built: list[int] = []
+    slow = job(budget=1.0, preset="paper")
+    hold = asyncio.ensure_future(
+        planner.plan(lambda: slow, urgent=False, deadline=time.monotonic() + 20)
+    )
+    await asyncio.sleep(0.2)
+    with pytest.raises(Refused) as err:
+        await planner.plan(
+            lambda: (built.append(1), job())[1], urgent=False, deadline=time.monotonic() + 0.3
+        )
+    assert err.value.code == "busy" and "deadline passed" in err.value.message
+    assert built == []  # its inputs were never even read
+    await asyncio.gather(hold, return_exceptions=True)
