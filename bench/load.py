@@ -118,9 +118,10 @@ def _send(
 
 
 class Observer:
+    """The mover's view: mode, last state and events (in this, the loaded, process)."""
+
     def __init__(self, client: Client) -> None:
         self.lock = threading.Lock()
-        self.arrivals: list[tuple[float, int]] = []
         self.mode: str | None = None
         self.last: dict[str, Any] = {}
         self.events: list[dict[str, Any]] = []
@@ -128,18 +129,23 @@ class Observer:
         client.subscribe("events", self._event)
 
     def _state(self, s: dict[str, Any]) -> None:
-        t = time.monotonic()
         with self.lock:
-            self.arrivals.append((t, int(s["seq"])))
             self.mode, self.last = s["mode"], s
 
     def _event(self, e: dict[str, Any]) -> None:
         with self.lock:
             self.events.append(e)
 
-    def window(self, t0: float, t1: float) -> list[tuple[float, int]]:
-        with self.lock:
-            return [a for a in self.arrivals if t0 <= a[0] <= t1]
+
+def unloaded_subscriber(endpoint: str, seconds: float, out: Any) -> None:
+    """Its own process, doing nothing else: when each `state` arrives, and its seq."""
+    client = Client(connect=[endpoint])
+    arrivals: list[tuple[float, int]] = []
+    client.subscribe("state", lambda s: arrivals.append((time.monotonic(), int(s["seq"]))))
+    out.send("ready")
+    time.sleep(seconds)
+    client.close()
+    out.send(list(arrivals))
 
 
 def mover(client: Client, obs: Observer, stop: threading.Event, log: list[dict[str, Any]]) -> None:
@@ -214,6 +220,10 @@ def _load(
     before = footprint(pid)
     cpu0 = cpu_s(pid)
     ctx = multiprocessing.get_context("spawn")
+    watch_pipe, watch_child = ctx.Pipe(duplex=False)
+    watcher = ctx.Process(target=unloaded_subscriber, args=(endpoint, seconds + 2.0, watch_child))
+    watcher.start()
+    watch_pipe.recv()  # subscribed
     pipes, procs = [], []
     for i in range(n):
         parent, child = ctx.Pipe(duplex=False)
@@ -230,11 +240,12 @@ def _load(
         p.join(10)
     during = footprint(pid)
     cpu1 = cpu_s(pid)
+    arrivals = [a for a in watch_pipe.recv() if t0 + 1.0 <= a[0] <= t1]
+    watcher.join(10)
     stop.set()
     th.join(90)
     time.sleep(5.0)
     after = footprint(pid)
-    arrivals = obs.window(t0 + 1.0, t1)
     _report(n, rate, seconds, rows, arrivals, moves, obs, before, during, after,
             (cpu1 - cpu0) / (time.monotonic() - t0))  # fmt: skip
 
@@ -264,6 +275,7 @@ def _report(
     gaps = int(np.sum(np.diff(seq) != 1)) if seq.size > 1 else 0
     jitter = np.abs(np.diff(t) - 0.1) * 1e3 if t.size > 1 else np.zeros(1)
     faults = [e for e in obs.events if e["kind"] == "fault"]
+    refused = [m["reply"]["error"] for m in moves if not m["reply"].get("ok")]
     done = [m for m in moves if m.get("end") == "motion_done"]
     at_goal = [
         m for m in done if m["tcp"] and np.linalg.norm(np.subtract(m["tcp"], m["goal"])) < 0.05
@@ -305,6 +317,8 @@ def _report(
     row("daemon + planner CPU (one core)", f"{cpu:.0%}", "-", None)
     if faults:
         print("faults:", faults)
+    if refused:
+        print("moves refused:", refused)
 
 
 def _soak(pid: int, endpoint: str, client: Client, obs: Observer, seconds: float) -> None:

@@ -130,7 +130,9 @@ class PlannerSettings(_Section):
     # plans run in a worker process; one that overruns its budget by this much is killed
     kill_grace_s: float = Field(0.5, gt=0)
     queue_size: int = Field(2, ge=0)  # cmd/plan requests waiting; beyond: `busy` at once
-    worker_nice: int = Field(10, ge=0, le=19)  # the worker yields the CPU to the control loop
+    # the worker's niceness: 0, since the loop runs real-time where it may (daemon/realtime.py);
+    # raise it where it may not and planning starves the loop of CPU
+    worker_nice: int = Field(0, ge=0, le=19)
     scene: Path | None = None  # a scene file (planner/scene.py): its obstacles
 
     def budget_s(self, preset: str) -> float:
@@ -168,6 +170,11 @@ class ControlSettings(_Section):
     start_timeout_s: float = Field(0.5, gt=0)
     # longest motion accepted (a tiny speed_scale could otherwise hold the arm for days)
     max_motion_s: float = Field(600.0, gt=0)
+    # SCHED_FIFO priority of the control loop and the serial reader (needs CAP_SYS_NICE;
+    # without it they run at normal priority); None: never ask
+    realtime_priority: int | None = Field(20, ge=1, le=99)
+    # longest a woken control loop waits for Python's GIL while another thread runs
+    gil_switch_interval_s: float = Field(0.001, gt=0, le=0.1)
 
 
 class ApiSettings(_Section):

@@ -58,6 +58,7 @@ from daemon.loop_events import (
     Stopped,
     Synced,
 )
+from daemon.realtime import promote_current_thread
 from daemon.schema import FaultKind
 from daemon.streaming import JOINT_FIELDS, LoopReport, LoopStats, MotionStream, next_deadline
 from drivers.labvolt5250.driver import (
@@ -207,7 +208,10 @@ class Executor:
         self._scene_version = scene_version
         self._inbox: queue.Queue[_Inbox] = queue.Queue(INBOX_SIZE)
         self._driver_events: queue.Queue[DriverEvent] = queue.Queue()
-        self.driver = Driver(cfg.serial.link(port), cfg.arm, cfg.driver_settings(), self._heard)
+        self.driver = Driver(
+            cfg.serial.link(port), cfg.arm, cfg.driver_settings(), self._heard,
+            thread_setup=self._promote,
+        )  # fmt: skip
         self._worker = _Worker(self._job_done)
         self.stats = LoopStats(self.period, cfg.serial.baud)
         self._thread: threading.Thread | None = None
@@ -223,6 +227,7 @@ class Executor:
         self._stop_req: Request[None] | None = None  # the STOP whose >OK we wait for
         self._stop_acked_at: float | None = None  # readings sent after this are at rest
         self._stopping = False
+        self._last_stop_at = -1e9
         self.measured: Measured | None = None
         self.setpoint: JointPosition | None = None
         self._outage_ref: tuple[tuple[int, ...], tuple[int, ...]] | None = None
@@ -231,6 +236,12 @@ class Executor:
         self._connected = False
         self._next_remote = 0.0
         self._home_steps = 0
+        self.realtime: dict[str, str | None] = {}  # thread -> why not real-time (None: it is)
+
+    def _promote(self) -> None:
+        """On the thread that calls it: SCHED_FIFO if allowed (daemon/realtime.py)."""
+        why = promote_current_thread(self.cfg.control.realtime_priority)
+        self.realtime[threading.current_thread().name] = why
 
     @property
     def position(self) -> JointPosition | None:
@@ -283,9 +294,11 @@ class Executor:
     # ------------------------------------------------------------ the loop
 
     def _loop(self) -> None:
+        self._promote()
+        spin = self.realtime.get(threading.current_thread().name) is not None
         deadline = time.monotonic()
         while self._running.is_set():
-            _sleep_until(deadline)
+            _sleep_until(deadline, spin)
             woke = time.monotonic()
             sent = 0
             try:
@@ -318,7 +331,7 @@ class Executor:
 
     def _stream(self, now: float) -> int:
         first = self._begin_pending(now)
-        target, speed = self._next_setpoint(now)
+        target, speed, t_next = self._next_setpoint(now)
         try:
             req = self.driver.stream(target, speed, timeout=self._reply_budget)
         except SetpointRejected as exc:  # the driver's limit check: nothing was sent
@@ -335,6 +348,7 @@ class Executor:
         self._ticks.append(req)
         m = self._motion
         if target is not None and m is not None:
+            m.t_s = t_next  # only a setpoint that left moves the trajectory clock on
             self.setpoint = target
             if first is not None:
                 self._emit(MotionStarted(first))
@@ -378,23 +392,24 @@ class Executor:
             )
         return None
 
-    def _next_setpoint(self, now: float) -> tuple[JointPosition | None, int]:
-        """The setpoint for the end of this tick, or None (GET POS only)."""
+    def _next_setpoint(self, now: float) -> tuple[JointPosition | None, int, float]:
+        """The setpoint for the end of this tick (None: GET POS only), its RUN speed, and
+        the trajectory time it belongs to: one period after the last one sent."""
         m = self._motion
         if m is None or self._estop.is_set():
-            return None, 0
+            return None, 0, 0.0
         if m.finished_streaming:
             if now > m.settle_deadline:
                 self._fault("following_error", "the arm did not settle at the goal")
-            return None, 0
+            return None, 0, m.t_s
         start = self.setpoint if m.t_s > 0 else m.stream.start
-        m.t_s = min(m.t_s + self.period, m.stream.duration_s)
-        target = m.stream.setpoint_at(m.t_s)
+        t_next = min(m.t_s + self.period, m.stream.duration_s)
+        target = m.stream.setpoint_at(t_next)
         ctl = self.cfg.controller
         speed = self.driver.speed_law.speed_for(
             start or target, target, self.period, ctl.min_speed_pct, ctl.max_speed_pct
         )
-        return target, speed
+        return target, speed, t_next
 
     def _collect_readings(self, now: float) -> None:
         pending: list[Request[PositionReading]] = []
@@ -569,12 +584,20 @@ class Executor:
                     self._drop_motion("estop", "emergency stop requested")
 
     def _stop(self) -> None:
-        """Controlled stop: drop the motion, STOP now (a HARDHOME in progress ends with it)."""
+        """Controlled stop: drop the motion, STOP now (a HARDHOME in progress ends with it).
+
+        With nothing known to move, one STOP a second is enough: a flood of stop requests
+        must not fill the link (the ticks' bytes come first)."""
+        moving = self._motion is not None or self._pending is not None or self.driver.moving
         self._drop_motion("stopped", "stop requested")
         if self._worker.busy == "home":
             with contextlib.suppress(DriverError):
                 self.driver.send_stop()  # the HARDHOME job ends with HomingAborted
             return
+        now = time.monotonic()
+        if not moving and now - self._last_stop_at < 1.0:
+            return
+        self._last_stop_at = now
         self._stopping, self._stop_acked_at = True, None
         try:
             self._stop_req = self.driver.send_stop()
@@ -691,10 +714,11 @@ def _largest_offset(a: JointPosition, b: JointPosition) -> tuple[str, float]:
     return worst
 
 
-def _sleep_until(deadline: float) -> None:
-    """Sleep to the deadline, spinning its last millisecond for sub-ms jitter."""
-    coarse = deadline - time.monotonic() - 0.001
+def _sleep_until(deadline: float, spin: bool) -> None:
+    """Sleep to the deadline; at normal priority spin its last millisecond for sub-ms
+    jitter (a real-time thread wakes on time, and must not hold a CPU spinning)."""
+    coarse = deadline - time.monotonic() - (0.001 if spin else 0.0)
     if coarse > 0:
         time.sleep(coarse)
-    while time.monotonic() < deadline:
+    while spin and time.monotonic() < deadline:
         pass

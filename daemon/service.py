@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import sys
 import time
 import uuid
 from collections.abc import Callable
@@ -146,6 +147,7 @@ class Daemon:
 
     async def run(self, stop: asyncio.Event) -> None:
         self._loop = asyncio.get_running_loop()
+        sys.setswitchinterval(self.cfg.control.gil_switch_interval_s)
         z = self.cfg.zenoh
         await self.planner.start()
         try:
@@ -173,8 +175,9 @@ class Daemon:
 
     async def close(self) -> None:
         loop_report: dict[str, Any] | None = None
-        if self.api is not None:
-            self.api.close()
+        api, self.api = self.api, None  # no more state from the loop from here on
+        if api is not None:
+            api.close()
         if self.executor is not None:
             ex, self.executor = self.executor, None
             await asyncio.to_thread(ex.close)
@@ -182,7 +185,6 @@ class Daemon:
         await self.planner.close()
         if self._own_session and self._session is not None:
             await asyncio.to_thread(self._session.close)
-        api, self.api = self.api, None
         self.journal.safety(
             "daemon_stopped",
             loop=loop_report,
@@ -207,6 +209,8 @@ class Daemon:
         sup, safety = self.sup, self.journal.safety
         match ev:
             case Connected(homing_kept=kept, why=why):
+                if self.executor is not None and self._event_seq == 0:  # once: how it runs
+                    log.info("realtime", threads=self.executor.realtime)
                 self._mode(sup.on_connected(kept))
                 self._event("connected", port=self.port, homing_kept=kept, why=why)
             case Synced():
@@ -221,12 +225,17 @@ class Daemon:
                 self._mode(sup.on_home_done())
                 self._event("homed")
             case HomingEnded(message=msg, stopped=stopped):
-                self._mode(sup.on_home_ended(msg))
+                ended = sup.on_home_ended(msg)  # None: a fault or e-stop already said why
+                self._mode(ended)
                 safety("homing_stopped", message=msg)
                 self._event("homing_stopped", message=msg, stopped=stopped)
-                if not stopped:
+                if ended is not None and not stopped:
                     self._mode(sup.on_fault("home_failed", msg))
             case MotionStarted(motion_id=mid):
+                if mid not in self._starting:  # nobody waits for it (cannot happen: the
+                    self._submit(StopMotion())  # executor keeps the start deadline): stop
+                    log.error("motion_started_unclaimed", motion_id=mid)
+                    return
                 self._motion_id = mid
                 self._mode(sup.on_motion_started())
                 safety("motion_started", motion_id=mid)
@@ -265,11 +274,11 @@ class Daemon:
                     waiter.set_result(ev)
 
     def _resolve_start(self, motion_id: str, refusal: str | None) -> None:
+        """Tell the request waiting for its motion how the start went (it releases the
+        reservation if refused: only it knows the reservation is still its own)."""
         fut = self._starting.pop(motion_id, None)
         if fut is not None and not fut.done():
             fut.set_result(refusal)
-        if refusal is not None and self._motion_id is None:
-            self.sup.release_motion()
 
     def _end_motion(self, motion_id: str) -> None:
         if motion_id == self._motion_id:

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from drivers.labvolt5250.model import (
@@ -21,15 +21,16 @@ ARM = ArmModel()
 angles = st.floats(min_value=-179.0, max_value=179.0, allow_nan=False)
 
 
+def build_pose(b: float, s: float, er: float, wr: float) -> JointPosition:
+    """A pose from its base, shoulder and the relative elbow and wrist angles."""
+    e = s + er
+    return JointPosition(b, s, e, e + wr)
+
+
 def _poses_within_limits() -> st.SearchStrategy[JointPosition]:
     lim = ARM.limits
-
-    def build(b: float, s: float, er: float, wr: float) -> JointPosition:
-        e = s + er
-        return JointPosition(b, s, e, e + wr)
-
     return st.builds(
-        build,
+        build_pose,
         st.floats(lim.base_deg.low, lim.base_deg.high),
         st.floats(lim.shoulder_deg.low, lim.shoulder_deg.high),
         st.floats(lim.elbow_rel_deg.low, lim.elbow_rel_deg.high),
@@ -57,6 +58,7 @@ def test_home_is_zero_counts_and_within_limits() -> None:
 
 @settings(max_examples=300, deadline=None)
 @given(_poses_within_limits())
+@example(build_pose(0.0, 0.0, 0.0005, -60.0))  # near full stretch, at the wrist's limit
 def test_ik_of_fk_reaches_the_point_and_keeps_limits(pose: JointPosition) -> None:
     p = ARM.fk(pose)
     solutions = ARM.ik(p, pose.wrist_pitch)

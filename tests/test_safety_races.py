@@ -334,6 +334,18 @@ def test_6_commands_never_add_ticks(rig_client: tuple[Rig, Client]) -> None:
         r for r in sent_since(rig, t0 + 0.2, "GET POS") if _record_wall_start(rig) + r["t"] <= t1
     ]
     assert len(polls) <= (t1 - t0 - 0.2) * CFG.control.rate_hz + 2, len(polls)
+    # floods of stops and e-stops: the first goes out at once, repeats do not fill the link
+    t0 = time.time()
+    for _ in range(25):
+        client.request("cmd/stop")
+        time.sleep(0.02)
+    for _ in range(50):
+        assert client.request("cmd/estop")["ok"]
+        time.sleep(0.02)
+    time.sleep(0.3)
+    stops = sent_since(rig, t0, "STOP")
+    assert 2 <= len(stops) <= 2 + (time.time() - t0) * 5, len(stops)
+    assert client.request("cmd/reset")["ok"]
 
 
 # ---------------------------------------------------------------- 7. a power cycle

@@ -242,6 +242,8 @@ class DriverSettings(BaseModel):
     # assumed (LABVOLT5250.md): RUN's fields 2, 9 and 10 have unknown meaning; sent as these
     run_reserved: tuple[int, int, int] = RUN_RESERVED_DEFAULT
     event_queue_size: int = Field(1024, ge=1)
+    # a software e-stop repeated while latched sends STOP again at most this often
+    stop_repeat_s: float = Field(0.2, ge=0)
 
 
 # --------------------------------------------------------------------------- results
@@ -342,6 +344,7 @@ class Driver:
         arm: ArmModel | None = None,
         settings: DriverSettings | None = None,
         on_event: EventCallback | None = None,
+        thread_setup: Callable[[], object] | None = None,
     ) -> None:
         self.arm = arm or ArmModel()
         self.settings = settings or DriverSettings()
@@ -349,7 +352,7 @@ class Driver:
         self.events: queue.Queue[tuple[DriverEvent, float]] = queue.Queue(
             self.settings.event_queue_size
         )
-        self.link = SerialLink(link, self._on_link_event)
+        self.link = SerialLink(link, self._on_link_event, thread_setup=thread_setup)
         self._lock = threading.RLock()
         self._send_lock = threading.Lock()
         self._outstanding: list[Request[object]] = []
@@ -363,6 +366,7 @@ class Driver:
         )
         self.homed = False
         self.estop_latched = False
+        self._estop_stop_at = -1e9
         self.remote_ok = False
 
     # ---- lifecycle -----------------------------------------------------------------
@@ -445,9 +449,17 @@ class Driver:
 
     def latch_estop(self) -> Request[None] | None:
         """An e-stop from software: no RUN, MOVE or HARDHOME leaves from now on, whoever sends
-        it, until clear_estop(); then STOP (send_stop). Non-blocking, from any thread."""
+        it, until clear_estop(); then STOP (send_stop). Non-blocking, from any thread.
+
+        Repeated while latched, the STOP is sent again at most every `stop_repeat_s` (a
+        flood of e-stops must not fill the line)."""
         with self._send_lock:
+            again = self.estop_latched
             self.estop_latched = True
+        now = time.monotonic()
+        if again and now - self._estop_stop_at < self.settings.stop_repeat_s:
+            return None
+        self._estop_stop_at = now
         with contextlib.suppress(LinkDown):
             return self.send_stop()
         return None

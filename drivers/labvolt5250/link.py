@@ -106,10 +106,12 @@ class SerialLink:
         on_event: EventCallback,
         *,
         serial_factory: Callable[..., serial.Serial] = serial.Serial,
+        thread_setup: Callable[[], object] | None = None,
     ) -> None:
         self.settings = settings
         self._on_event = on_event
         self._factory = serial_factory
+        self._thread_setup = thread_setup  # run first on the reader thread (e.g. its priority)
         self._ending = _ENDINGS[settings.line_ending]
         self._port: serial.Serial | None = None
         self._write_lock = threading.Lock()
@@ -217,6 +219,8 @@ class SerialLink:
                 port.close()
 
     def _run(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup()
         backoff = self.settings.reconnect_initial_s
         reported_down = False
         while not self._stopping.is_set():

@@ -164,8 +164,10 @@ class JointLimitViolation(IKError):
         )
 
 
-# IK of a pose exactly at a limit comes back a few 1e-13 deg beyond it; that much is rounding.
-_LIMIT_ROUNDING_DEG = 1e-9
+# IK of a pose exactly at a limit comes back slightly beyond it: 1e-13 deg usually, up to a
+# few 1e-9 deg near full stretch (arccos near 1 keeps half the digits: hypothesis found
+# 3.1e-9 deg at an elbow bent 0.0005 deg). That much is rounding (1e-6 deg: 0.0007 counts).
+_LIMIT_ROUNDING_DEG = 1e-6
 
 # Names of the checked quantities, the columns of `_limit_values`.
 _LIMIT_NAMES = ("base", "shoulder", "elbow relative to shoulder", "wrist_pitch relative to elbow")
