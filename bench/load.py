@@ -25,6 +25,7 @@ if __package__ in (None, ""):
 import argparse
 import json
 import multiprocessing
+import os
 import tempfile
 import threading
 import time
@@ -83,7 +84,8 @@ def load_client(endpoint: str, rate: float, seconds: float, seed: int, out: Any)
         session.close()  # type: ignore[no-untyped-call]
     with lock:
         rows = [(sent[i][0], *done.get(i, ("unanswered", float("nan")))) for i in sent]
-    out.send(rows)
+    t = os.times()
+    out.send((rows, t.user + t.system))
 
 
 def _send(
@@ -140,8 +142,10 @@ class Observer:
 def unloaded_subscriber(endpoint: str, seconds: float, out: Any) -> None:
     """Its own process, doing nothing else: when each `state` arrives, and its seq."""
     client = Client(connect=[endpoint])
-    arrivals: list[tuple[float, int]] = []
-    client.subscribe("state", lambda s: arrivals.append((time.monotonic(), int(s["seq"]))))
+    arrivals: list[tuple[float, int, float]] = []
+    client.subscribe(
+        "state", lambda s: arrivals.append((time.monotonic(), int(s["seq"]), float(s["stamp"])))
+    )
     out.send("ready")
     time.sleep(seconds)
     client.close()
@@ -233,8 +237,11 @@ def _load(
         procs.append(p)
     t0 = time.monotonic()
     rows: list[tuple[str, str, float]] = []
+    client_cpu = 0.0
     for parent in pipes:
-        rows += parent.recv()
+        got, cpu = parent.recv()
+        rows += got
+        client_cpu += cpu
     t1 = t0 + seconds
     for p in procs:
         p.join(10)
@@ -247,7 +254,7 @@ def _load(
     time.sleep(5.0)
     after = footprint(pid)
     _report(n, rate, seconds, rows, arrivals, moves, obs, before, during, after,
-            (cpu1 - cpu0) / (time.monotonic() - t0))  # fmt: skip
+            (cpu1 - cpu0) / (time.monotonic() - t0), client_cpu / seconds)  # fmt: skip
 
 
 def _report(
@@ -255,13 +262,14 @@ def _report(
     rate: float,
     seconds: float,
     rows: list[tuple[str, str, float]],
-    arrivals: list[tuple[float, int]],
+    arrivals: list[tuple[float, int, float]],
     moves: list[dict[str, Any]],
     obs: Observer,
     before: dict[str, float],
     during: dict[str, float],
     after: dict[str, float],
     cpu: float,
+    client_cpu: float,
 ) -> None:
     lat = np.array([dt for _, _, dt in rows])
     answered = np.isfinite(lat)
@@ -274,6 +282,10 @@ def _report(
     seq = np.array([a[1] for a in arrivals])
     gaps = int(np.sum(np.diff(seq) != 1)) if seq.size > 1 else 0
     jitter = np.abs(np.diff(t) - 0.1) * 1e3 if t.size > 1 else np.zeros(1)
+    stamps = np.array([a[2] for a in arrivals])
+    tick_jitter = np.abs(np.diff(stamps) - 0.1) * 1e3 if stamps.size > 1 else np.zeros(1)
+    latency = (t - t[0]) - (stamps - stamps[0])  # arrival minus stamp, up to a constant
+    latency = (latency - latency.min()) * 1e3 if latency.size else np.zeros(1)
     faults = [e for e in obs.events if e["kind"] == "fault"]
     refused = [m["reply"]["error"] for m in moves if not m["reply"].get("ok")]
     done = [m for m in moves if m.get("end") == "motion_done"]
@@ -305,6 +317,12 @@ def _report(
     row("state arrival jitter p50 / p99 / max",
         f"{np.median(jitter):.2f} / {np.percentile(jitter, 99):.2f} / {jitter.max():.1f} ms",
         "p99 <= 5 ms", float(np.percentile(jitter, 99)) <= 5.0)  # fmt: skip
+    row("  of it: the daemon's ticks (state stamps)",
+        f"{np.median(tick_jitter):.2f} / {np.percentile(tick_jitter, 99):.2f} / "
+        f"{tick_jitter.max():.1f} ms", "-", None)  # fmt: skip
+    row("  state delivery (arrival - stamp, above min)",
+        f"{np.median(latency):.2f} / {np.percentile(latency, 99):.2f} / {latency.max():.1f} ms",
+        "-", None)  # fmt: skip
     row("faults", str(len(faults)), "0", not faults)
     row("moves done at their goal (0.5 mm)", f"{len(at_goal)} of {len(moves)}", "all",
         len(at_goal) == len(moves) and bool(moves))  # fmt: skip
@@ -314,7 +332,8 @@ def _report(
     row("daemon fds / threads: before / after",
         f"{before['fds']:.0f}/{before['threads']:.0f} -> {after['fds']:.0f}/{after['threads']:.0f}",
         "-", None)  # fmt: skip
-    row("daemon + planner CPU (one core)", f"{cpu:.0%}", "-", None)
+    row("CPU (of one core): daemon + planner / clients", f"{cpu:.0%} / {client_cpu:.0%}", "-",
+        None)  # fmt: skip
     if faults:
         print("faults:", faults)
     if refused:

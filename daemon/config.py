@@ -130,9 +130,9 @@ class PlannerSettings(_Section):
     # plans run in a worker process; one that overruns its budget by this much is killed
     kill_grace_s: float = Field(0.5, gt=0)
     queue_size: int = Field(2, ge=0)  # cmd/plan requests waiting; beyond: `busy` at once
-    # the worker's niceness: 0, since the loop runs real-time where it may (daemon/realtime.py);
-    # raise it where it may not and planning starves the loop of CPU
-    worker_nice: int = Field(0, ge=0, le=19)
+    # niceness of what-if plans (cmd/plan); a move's plan runs at control.process_nice, so on a
+    # loaded machine the operator's move wins the CPU from queries
+    worker_nice: int = Field(5, ge=-20, le=19)
     scene: Path | None = None  # a scene file (planner/scene.py): its obstacles
 
     def budget_s(self, preset: str) -> float:
@@ -175,6 +175,9 @@ class ControlSettings(_Section):
     realtime_priority: int | None = Field(20, ge=1, le=99)
     # longest a woken control loop waits for Python's GIL while another thread runs
     gil_switch_interval_s: float = Field(0.001, gt=0, le=0.1)
+    # niceness of the daemon's other threads (Zenoh's, the event loop's): below 0 they win the
+    # CPU from other programs (needs CAP_SYS_NICE); None: leave it
+    process_nice: int | None = Field(-5, ge=-20, le=19)
 
 
 class ApiSettings(_Section):

@@ -105,6 +105,7 @@ class Measured:
 class Snapshot:
     """What one tick knows, for `state`."""
 
+    tick: int  # the tick's number: `state.seq`
     stamp: float
     counts: tuple[int, ...] | None
     position: JointPosition | None
@@ -690,6 +691,7 @@ class Executor:
         m = self._motion
         meas = self.measured
         return Snapshot(
+            tick=self.stats.ticks + 1,
             stamp=time.time(),
             counts=meas.counts if meas else None,
             position=meas.position if meas else None,

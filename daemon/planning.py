@@ -1,10 +1,11 @@
 """Planning outside the daemon's process: one worker process behind a bounded queue.
 
 Why a process and not a thread: a plan is seconds of numpy/scipy under the GIL in the worst
-case, and the control loop shares that GIL; in a process of its own (niced) the planner
-cannot delay a tick, its memory is its own, and a plan that overruns its time budget by
-`kill_grace_s` is ended by killing the process, whatever the scene's size. The worker is
-spawned again at once.
+case, and the control loop shares that GIL; in a process of its own the planner cannot delay
+a tick, its memory is its own, and a plan that overruns its time budget by `kill_grace_s` is
+ended by killing the process, whatever the scene's size. The worker is spawned again at once.
+On a loaded machine a move's plan runs at the daemon's own niceness, a what-if plan at the
+worker's (`planner.worker_nice`), so an operator's move wins the CPU from queries.
 
 Admission is bounded and ordered: moves go before what-if plans (`cmd/plan`), at most
 `queue_size` plans wait, and a job whose requester's deadline has passed (or leaves no time
@@ -191,10 +192,8 @@ def _cm(xyz: Any) -> str:
     return f"({x:g}, {y:g}, {z:g})"
 
 
-def _worker_main(conn: Connection, nice: int) -> None:
+def _worker_main(conn: Connection) -> None:
     """The worker process: jobs in, Plans or Refused out, until the pipe closes."""
-    with contextlib.suppress(OSError):
-        os.nice(nice)
     conn.send("ready")
     while True:
         try:
@@ -226,10 +225,13 @@ class _Queued:
 class Planner:
     """The worker process and its queue; `plan()` is the only way in."""
 
-    def __init__(self, queue_size: int, kill_grace_s: float, nice: int) -> None:
+    def __init__(
+        self, queue_size: int, kill_grace_s: float, nice: int, move_nice: int | None = None
+    ) -> None:
         self.queue_size = queue_size
         self.kill_grace_s = kill_grace_s
         self.nice = nice
+        self.move_nice = move_nice  # None: moves at `nice` too
         self._ctx = multiprocessing.get_context("spawn")  # never fork a threaded process
         self._proc: Any = None
         self._conn: Connection | None = None
@@ -300,7 +302,8 @@ class Planner:
                 await asyncio.to_thread(self._spawn)
 
     async def _run(self, item: _Queued) -> Plan:
-        left = item.deadline - time.monotonic() - REPLY_MARGIN_S
+        # the answer must reach the requester before its deadline, even from a killed plan
+        left = item.deadline - time.monotonic() - REPLY_MARGIN_S - self.kill_grace_s
         if left < MIN_PLAN_S:
             raise Refused("busy", "the request's deadline passed while it waited for the planner")
         job = item.build()
@@ -308,7 +311,9 @@ class Planner:
             raise job
         budget = min(job.time_budget_s, left)
         job = dataclasses.replace(job, time_budget_s=budget)
-        result = await asyncio.to_thread(self._call, job, budget + self.kill_grace_s)
+        urgent = item.urgent_last == 0
+        nice = self.move_nice if urgent and self.move_nice is not None else self.nice
+        result = await asyncio.to_thread(self._call, job, budget + self.kill_grace_s, nice)
         if isinstance(result, Refused):
             raise result
         self.plans += 1
@@ -316,12 +321,14 @@ class Planner:
 
     # ---- worker process (called in a thread) ----------------------------------------------
 
-    def _call(self, job: PlanJob, timeout_s: float) -> Plan | Refused:
+    def _call(self, job: PlanJob, timeout_s: float, nice: int) -> Plan | Refused:
         conn = self._conn
         if conn is None:
             self._spawn()
             conn = self._conn
         assert conn is not None
+        with contextlib.suppress(OSError):  # below the daemon's own needs CAP_SYS_NICE
+            os.setpriority(os.PRIO_PROCESS, self._proc.pid, nice)
         try:
             conn.send(job)
             if conn.poll(timeout_s):
@@ -341,8 +348,11 @@ class Planner:
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
-            target=_worker_main, args=(child, self.nice), name="labvolt-planner", daemon=True
+            target=_worker_main, args=(child,), name="labvolt-planner", daemon=True
         )
+        # small matrices: one BLAS thread each (more only contend for the same two cores)
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
         proc.start()
         child.close()
         if not parent.poll(60.0) or parent.recv() != "ready":

@@ -18,8 +18,11 @@ waiting (its deadline) is dropped, not run late.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
+import queue
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -57,6 +60,7 @@ from daemon.loop_events import (
     Synced,
 )
 from daemon.planning import Goal, PlanJob, Planner, Refused
+from daemon.realtime import renice_this_thread
 from daemon.schema import (
     EmptyRequest,
     ErrorCode,
@@ -129,14 +133,23 @@ class Daemon:
         self.recovered = journal.recovered
         self.journal = JournalWriter(journal, cfg.api.journal_backlog, self._journal_failed)
         p = cfg.planner
-        self.planner = Planner(p.queue_size, p.kill_grace_s, p.worker_nice)
+        self.planner = Planner(
+            p.queue_size, p.kill_grace_s, p.worker_nice, move_nice=cfg.control.process_nice
+        )
         self._session = session
         self._own_session = session is None
         self._loop: asyncio.AbstractEventLoop | None = None
         self.api: DaemonApi | None = None
         self.executor: Executor | None = None
-        self._state_seq = 0
+        # the loop hands each tick's snapshot over here and never waits for Zenoh; one
+        # publisher thread turns them into `state` messages (a full box drops the oldest,
+        # which shows as a gap in `seq`)
+        self._snapshots: queue.Queue[Snapshot | None] = queue.Queue(16)
+        self._publisher = threading.Thread(
+            target=self._publish_states, name="labvolt-state", daemon=True
+        )
         self._event_seq = 0
+        self.niceness: str | None = None  # why the process_nice was not applied, if not
         self._starting: dict[str, asyncio.Future[str | None]] = {}  # motion id -> refusal
         self._motion_id: str | None = None  # the motion streaming now
         self._cancelled = False  # a stop or e-stop came while a motion was being planned
@@ -147,6 +160,8 @@ class Daemon:
 
     async def run(self, stop: asyncio.Event) -> None:
         self._loop = asyncio.get_running_loop()
+        # before any other thread exists: every thread started from here on inherits it
+        self.niceness = renice_this_thread(self.cfg.control.process_nice)
         sys.setswitchinterval(self.cfg.control.gil_switch_interval_s)
         z = self.cfg.zenoh
         await self.planner.start()
@@ -159,9 +174,10 @@ class Daemon:
             for mid in self.recovered:
                 log.warning("motion_interrupted", motion_id=mid)
             self.executor = Executor(
-                self.cfg, self.port, self._from_executor, self._publish_state,
+                self.cfg, self.port, self._from_executor, self._offer_state,
                 scene_version=lambda: self.scene.version,
             )  # fmt: skip
+            self._publisher.start()
             self.executor.start()
             self.api = DaemonApi(
                 self._session, self.cfg.robot, self._handlers(), self._loop, self.cfg.api,
@@ -182,6 +198,9 @@ class Daemon:
             ex, self.executor = self.executor, None
             await asyncio.to_thread(ex.close)
             loop_report = dataclasses.asdict(ex.stats.report())  # the loop's own measurement
+        if self._publisher.is_alive():
+            self._offer_state(None)
+            await asyncio.to_thread(self._publisher.join, 5.0)
         await self.planner.close()
         if self._own_session and self._session is not None:
             await asyncio.to_thread(self._session.close)
@@ -210,7 +229,7 @@ class Daemon:
         match ev:
             case Connected(homing_kept=kept, why=why):
                 if self.executor is not None and self._event_seq == 0:  # once: how it runs
-                    log.info("realtime", threads=self.executor.realtime)
+                    log.info("realtime", threads=self.executor.realtime, nice=self.niceness)
                 self._mode(sup.on_connected(kept))
                 self._event("connected", port=self.port, homing_kept=kept, why=why)
             case Synced():
@@ -287,17 +306,32 @@ class Daemon:
 
     # ------------------------------------------------------------ state and events
 
+    def _offer_state(self, snap: Snapshot | None) -> None:
+        """On the executor thread, every tick: never blocks (a full box drops the oldest)."""
+        while True:
+            try:
+                self._snapshots.put_nowait(snap)
+                return
+            except queue.Full:
+                with contextlib.suppress(queue.Empty):
+                    self._snapshots.get_nowait()
+
+    def _publish_states(self) -> None:
+        while (snap := self._snapshots.get()) is not None:
+            try:
+                self._publish_state(snap)
+            except Exception:  # a bad snapshot must not end the state stream
+                log.exception("state_publish_failed")
+
     def _publish_state(self, snap: Snapshot) -> None:
-        """Called by the executor thread every tick."""
         api = self.api
         if api is None:
             return
-        self._state_seq += 1
         fault = self.sup.fault
         pos = snap.position
         r = snap.report
         state = State(
-            seq=self._state_seq,
+            seq=snap.tick,
             stamp=snap.stamp,
             mode=self.sup.mode,
             joints_deg=_joints(pos),

@@ -26,6 +26,7 @@ import socket
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -83,9 +84,11 @@ class FakeRobotServer:
         control_path: str | Path | None = None,
         arm: ArmModel | None = None,
         seed: int = 0,
+        thread_setup: Callable[[], object] | None = None,
     ) -> None:
         if baud < 0:
             raise ValueError(f"baud must be >= 0 (0 = no pacing), got {baud}")
+        self._thread_setup = thread_setup  # run first on the server's thread (its priority)
         self.link_path = Path(link_path)
         self.baud = baud
         self.byte_time = BITS_PER_BYTE / baud if baud else 0.0
@@ -323,6 +326,8 @@ class FakeRobotServer:
                 os.write(self._wake_w, b"x")
 
     def _run(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup()
         try:
             while self._running:
                 self._step()

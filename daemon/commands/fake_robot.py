@@ -35,6 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--control", help="UNIX socket for run-time faults and state (one JSON object a line)"
     )
     parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=30,
+        help="SCHED_FIFO priority of the emulator's thread, if allowed (default 30)",
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -66,6 +72,7 @@ def _settings(pairs: list[str]) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from daemon.realtime import promote_current_thread
     from fake_robot.faults import FaultSpecError, parse_faults
     from fake_robot.server import FakeRobotServer
 
@@ -85,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
             faults=faults,
             record=args.record,
             control_path=args.control,
+            # the emulated controller has a CPU of its own: on a loaded machine its pacing
+            # thread asks for SCHED_FIFO (above the daemon's loop), as the hardware would run
+            thread_setup=lambda: promote_current_thread(args.realtime_priority),
         )
         server.start()
     except (ValueError, FaultSpecError, OSError) as exc:

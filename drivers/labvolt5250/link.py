@@ -169,6 +169,12 @@ class SerialLink:
     def send(self, commands: Sequence[Command]) -> int:
         """Write the commands in one write; returns the bytes written.
 
+        The bytes go to the kernel's buffer (a few KB), which sends them at the line's
+        rate, in one non-blocking write: never tcdrain (`flush()`), which holds the caller
+        for the wire time (62 ms for a tick at 9600 baud), nor pyserial's `write()`, which
+        after writing waits in select() until the device side is ready again (on a pty:
+        until the other end has read; a starved emulator then stalls the control loop).
+        A full kernel buffer (seconds of traffic the device has not taken) is a dead link.
         Raises LinkDownError when the port is not open or the write fails (the
         reader thread then reports LinkLost and reconnects).
         """
@@ -178,8 +184,10 @@ class SerialLink:
             if port is None or not self._up.is_set():
                 raise LinkDownError(f"serial link {self.settings.port} is down")
             try:
-                written = port.write(data)
-                port.flush()
+                written = _write_now(port, data)
+            except BlockingIOError:
+                self._broken = "the serial line does not drain (the kernel's buffer is full)"
+                raise LinkDownError(self._broken) from None
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 # TypeError/AttributeError: pyserial's fd vanished under a concurrent close
                 self._broken = f"write failed: {exc}"
@@ -278,3 +286,12 @@ class SerialLink:
                 self.protocol_errors += 1
             self._emit(event)
         return None
+
+
+def _write_now(port: serial.Serial, data: bytes) -> int:
+    """One write of `data` to the port's descriptor (opened non-blocking by pyserial)."""
+    try:
+        fd = port.fileno()
+    except (AttributeError, ValueError, OSError, NotImplementedError):
+        return int(port.write(data) or 0)  # a port without a descriptor (tests' fakes)
+    return os.write(fd, data)
