@@ -62,12 +62,19 @@ def load_client(endpoint: str, rate: float, seconds: float, seed: int, out: Any)
     """Send `rate` requests a second for `seconds`, each with a 2 s timeout; report latencies."""
     conf = make_zenoh_config("peer", connect=[endpoint])
     session = zenoh.open(conf)
+    # one querier per key (as a program that asks often would): no per-request routing
+    queriers = {
+        key: session.declare_querier(f"labvolt/arm1/{key}", timeout=TIMEOUT_S)
+        for key in ("scene", "cmd/plan")
+    }
     rng = np.random.default_rng(seed)
     lock = threading.Lock()
     done: dict[int, tuple[str, float]] = {}  # request -> (outcome, latency)
     sent: dict[int, tuple[str, float]] = {}
     try:
-        t0 = time.monotonic()
+        # independent clients: each its own phase, not 20 requests at the same instant
+        t0 = time.monotonic() + float(rng.uniform(0.0, 1.0 / rate))
+        time.sleep(max(0.0, t0 - time.monotonic()))
         k = 0
         while (now := time.monotonic()) - t0 < seconds:
             key = "cmd/plan" if k % 10 == 0 else "scene"
@@ -76,7 +83,7 @@ def load_client(endpoint: str, rate: float, seconds: float, seed: int, out: Any)
                 goal = [float(rng.uniform(25, 45)), float(rng.uniform(-25, 25)), 30.0]
                 body = json.dumps({"target": {"xyz_cm": goal}})
             sent[k] = (key, now)
-            _send(session, key, body, k, now, lock, done)
+            _send(queriers[key], body, k, now, lock, done)
             k += 1
             time.sleep(max(0.0, t0 + k / rate - time.monotonic()))
         time.sleep(TIMEOUT_S + 0.5)  # the last ones' answers (or their timeouts)
@@ -89,8 +96,7 @@ def load_client(endpoint: str, rate: float, seconds: float, seed: int, out: Any)
 
 
 def _send(
-    session: zenoh.Session,
-    key: str,
+    querier: zenoh.Querier,
     body: str,
     k: int,
     t_sent: float,
@@ -107,12 +113,10 @@ def _send(
         with lock:
             done.setdefault(k, (outcome, dt))
 
-    session.get(
-        f"labvolt/arm1/{key}",
+    querier.get(
         zenoh.handlers.Callback(on_reply),
         payload=body,
         attachment=request_attachment(TIMEOUT_S),
-        timeout=TIMEOUT_S,
     )
 
 
@@ -139,17 +143,24 @@ class Observer:
             self.events.append(e)
 
 
-def unloaded_subscriber(endpoint: str, seconds: float, out: Any) -> None:
+def unloaded_subscriber(endpoint: str, seconds: float, nice: int, out: Any) -> None:
     """Its own process, doing nothing else: when each `state` arrives, and its seq."""
+    os.setpriority(os.PRIO_PROCESS, 0, nice)  # before Zenoh's threads exist: they inherit it
     client = Client(connect=[endpoint])
     arrivals: list[tuple[float, int, float]] = []
     client.subscribe(
         "state", lambda s: arrivals.append((time.monotonic(), int(s["seq"]), float(s["stamp"])))
     )
     out.send("ready")
-    time.sleep(seconds)
+    # a control: how late this process's own 10 ms timer wakes (its scheduling, not the
+    # daemon's), measured on the same machine at the same time
+    wakes: list[float] = []
+    end = time.monotonic() + seconds
+    while (t := time.monotonic()) < end:
+        time.sleep(0.01)
+        wakes.append(time.monotonic() - t - 0.01)
     client.close()
-    out.send(list(arrivals))
+    out.send((list(arrivals), wakes))
 
 
 def mover(client: Client, obs: Observer, stop: threading.Event, log: list[dict[str, Any]]) -> None:
@@ -191,7 +202,9 @@ def footprint(pid: int) -> dict[str, float]:
     }
 
 
-def measure(clients: int, rate: float, seconds: float, soak: float | None) -> None:
+def measure(
+    clients: int, rate: float, seconds: float, soak: float | None, subscriber_nice: int = 0
+) -> None:
     with tempfile.TemporaryDirectory(prefix="labvolt-load-") as tmp:
         with running(Path(tmp), SCENE) as run:
             client = connect(run.endpoint)
@@ -201,12 +214,19 @@ def measure(clients: int, rate: float, seconds: float, soak: float | None) -> No
                 if soak is not None:
                     _soak(run.daemon.pid, run.endpoint, client, obs, soak)
                 else:
-                    _load(run.daemon.pid, run.endpoint, client, obs, clients, rate, seconds)
+                    _load(run.daemon.pid, run.endpoint, client, obs, clients, rate, seconds,
+                          subscriber_nice)  # fmt: skip
             finally:
                 client.close()
             run.daemon.terminate()
             run.daemon.wait(15)
         stopped = next(r for r in read_records(run.journal) if r["kind"] == "daemon_stopped")
+        loop = stopped["loop"]
+        late = " / ".join(f"{loop[k]:.2f}" for k in ("jitter_p50_ms", "jitter_p99_ms",
+                                                       "jitter_max_ms"))  # fmt: skip
+        over = f"overruns {loop['overruns']} of {loop['ticks']}"
+        print(f"control loop (its own stats, last 600 ticks): rate {loop['rate_hz']:.3f} Hz, "
+              f"lateness p50/p99/max {late} ms, {over}")  # fmt: skip
         j = stopped["journal"]
         print(f"journal: {j['written']} records written, {j['dropped']} dropped, lag "
               f"p99 {j['lag_p99_s'] * 1e3:.1f} ms, max {j['lag_max_s'] * 1e3:.1f} ms; busy "
@@ -214,18 +234,28 @@ def measure(clients: int, rate: float, seconds: float, soak: float | None) -> No
 
 
 def _load(
-    pid: int, endpoint: str, client: Client, obs: Observer, n: int, rate: float, seconds: float
+    pid: int,
+    endpoint: str,
+    client: Client,
+    obs: Observer,
+    n: int,
+    rate: float,
+    seconds: float,
+    subscriber_nice: int,
 ) -> None:
     stop = threading.Event()
     moves: list[dict[str, Any]] = []
     th = threading.Thread(target=mover, args=(client, obs, stop, moves), daemon=True)
     th.start()
     time.sleep(3.0)  # the arm is streaming; the daemon warm
+    print(f"load average before the load: {Path('/proc/loadavg').read_text().split()[:3]}")
     before = footprint(pid)
     cpu0 = cpu_s(pid)
     ctx = multiprocessing.get_context("spawn")
     watch_pipe, watch_child = ctx.Pipe(duplex=False)
-    watcher = ctx.Process(target=unloaded_subscriber, args=(endpoint, seconds + 2.0, watch_child))
+    watcher = ctx.Process(
+        target=unloaded_subscriber, args=(endpoint, seconds + 2.0, subscriber_nice, watch_child)
+    )
     watcher.start()
     watch_pipe.recv()  # subscribed
     pipes, procs = [], []
@@ -247,14 +277,15 @@ def _load(
         p.join(10)
     during = footprint(pid)
     cpu1 = cpu_s(pid)
-    arrivals = [a for a in watch_pipe.recv() if t0 + 1.0 <= a[0] <= t1]
+    got, wakes = watch_pipe.recv()
+    arrivals = [a for a in got if t0 + 1.0 <= a[0] <= t1]
     watcher.join(10)
     stop.set()
     th.join(90)
     time.sleep(5.0)
     after = footprint(pid)
     _report(n, rate, seconds, rows, arrivals, moves, obs, before, during, after,
-            (cpu1 - cpu0) / (time.monotonic() - t0), client_cpu / seconds)  # fmt: skip
+            (cpu1 - cpu0) / (time.monotonic() - t0), client_cpu / seconds, wakes)  # fmt: skip
 
 
 def _report(
@@ -270,6 +301,7 @@ def _report(
     after: dict[str, float],
     cpu: float,
     client_cpu: float,
+    wakes: list[float],
 ) -> None:
     lat = np.array([dt for _, _, dt in rows])
     answered = np.isfinite(lat)
@@ -323,6 +355,10 @@ def _report(
     row("  state delivery (arrival - stamp, above min)",
         f"{np.median(latency):.2f} / {np.percentile(latency, 99):.2f} / {latency.max():.1f} ms",
         "-", None)  # fmt: skip
+    w = np.array(wakes) * 1e3
+    row("  the subscriber's own 10 ms timer: lateness",
+        f"{np.median(w):.2f} / {np.percentile(w, 99):.2f} / {w.max():.1f} ms", "-",
+        None)  # fmt: skip
     row("faults", str(len(faults)), "0", not faults)
     row("moves done at their goal (0.5 mm)", f"{len(at_goal)} of {len(moves)}", "all",
         len(at_goal) == len(moves) and bool(moves))  # fmt: skip
@@ -336,8 +372,8 @@ def _report(
         None)  # fmt: skip
     if faults:
         print("faults:", faults)
-    if refused:
-        print("moves refused:", refused)
+    for r in refused:
+        print(f"move refused: {r['code']}: {r['message']}")
 
 
 def _soak(pid: int, endpoint: str, client: Client, obs: Observer, seconds: float) -> None:
@@ -378,8 +414,12 @@ def main() -> None:
     p.add_argument("--rate", type=float, default=50.0, help="requests/s per client (default 50)")
     p.add_argument("--seconds", type=float, default=30.0, help="load duration (default 30)")
     p.add_argument("--soak", type=float, default=None, help="soak for this many seconds instead")
+    p.add_argument(
+        "--subscriber-nice", type=int, default=0,
+        help="niceness of the unloaded subscriber (default 0; below 0 needs CAP_SYS_NICE)",
+    )  # fmt: skip
     args = p.parse_args()
-    measure(args.clients, args.rate, args.seconds, args.soak)
+    measure(args.clients, args.rate, args.seconds, args.soak, args.subscriber_nice)
 
 
 if __name__ == "__main__":

@@ -124,6 +124,9 @@ class DaemonApi:
         self._lock = threading.Lock()
         self.in_flight = 0
         self.refused_busy = 0  # answered `busy` for load, without reaching the loop
+        # state: ahead of the replies in every link's queue; never blocking its publisher
+        # (congestion control DROP: a peer that cannot keep up misses messages, seen as gaps
+        # in `seq`); not express, which drops silently under DROP (docs/api.md)
         self._state_pub = session.declare_publisher(
             self.prefix + "state", priority=zenoh.Priority.INTERACTIVE_HIGH
         )

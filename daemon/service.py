@@ -60,7 +60,7 @@ from daemon.loop_events import (
     Synced,
 )
 from daemon.planning import Goal, PlanJob, Planner, Refused
-from daemon.realtime import renice_this_thread
+from daemon.realtime import promote_current_thread, renice_this_thread
 from daemon.schema import (
     EmptyRequest,
     ErrorCode,
@@ -317,6 +317,10 @@ class Daemon:
                     self._snapshots.get_nowait()
 
     def _publish_states(self) -> None:
+        # real-time too, just below the loop: on a busy machine a normal thread waits tens of
+        # ms for a CPU, and each state would arrive that late (daemon/realtime.py)
+        prio = self.cfg.control.realtime_priority
+        promote_current_thread(None if prio is None else max(1, prio - 5))
         while (snap := self._snapshots.get()) is not None:
             try:
                 self._publish_state(snap)
