@@ -297,13 +297,16 @@ class Executor:
     def _loop(self) -> None:
         self._promote()
         spin = self.realtime.get(threading.current_thread().name) is not None
-        deadline = time.monotonic()
+        deadline = previous = time.monotonic()
         while self._running.is_set():
             _sleep_until(deadline, spin)
             woke = time.monotonic()
+            # late = the gap since the previous tick beyond a period, whether this one woke
+            # late or the previous one ran long: the arm has waited that long for a setpoint
+            late, previous = woke - previous - self.period, woke
             sent = 0
             try:
-                sent = self._tick(woke, woke - deadline)
+                sent = self._tick(woke, late)
             except Exception as exc:  # a bug must stop motion, not kill the thread silently
                 self._fault("protocol", f"executor error: {exc!r}")
             deadline, overran = next_deadline(deadline, time.monotonic(), self.period)
@@ -321,7 +324,7 @@ class Executor:
             if late_s > self._max_late_s and self._motion is not None:
                 self._fault(
                     "overrun",
-                    f"the control loop woke {late_s * 1e3:.0f} ms late (limit "
+                    f"the control loop ran {late_s * 1e3:.0f} ms late (limit "
                     f"{self._max_late_s * 1e3:.0f} ms, control.max_late_periods): stopped",
                 )
             sent = self._stream(now)
