@@ -357,7 +357,7 @@ def format_validation_error(err: ValidationError) -> str:
     return f"invalid setting {loc}: {msg}{more}" if loc else f"invalid setting {msg}{more}"
 
 
-def load_config(path: Path | str | None = None, **overrides: Any) -> DaemonConfig:
+def load_config(path: Path | str | None = None, /, **overrides: Any) -> DaemonConfig:
     """Read settings; any problem raises ConfigError with a one-line message."""
     toml: Path | None = None
     if path is not None:

@@ -84,6 +84,7 @@ from drivers.labvolt5250.driver import (
 from drivers.labvolt5250.driver import LinkDown as DriverLinkDown
 from drivers.labvolt5250.link import LinkLost, LinkUp
 from drivers.labvolt5250.model import JointPosition
+from drivers.labvolt5250.protocol import Counts
 
 INBOX_SIZE = 64
 
@@ -96,7 +97,7 @@ class InboxFull(RuntimeError):
 class Measured:
     """The latest position reading, as one value (read by other threads without a lock)."""
 
-    counts: tuple[int, ...]
+    counts: Counts
     position: JointPosition
     t: float  # monotonic time the P line arrived
 
@@ -107,7 +108,7 @@ class Snapshot:
 
     tick: int  # the tick's number: `state.seq`
     stamp: float
-    counts: tuple[int, ...] | None
+    counts: Counts | None
     position: JointPosition | None
     setpoint: JointPosition | None
     motion_id: str | None
@@ -231,7 +232,7 @@ class Executor:
         self._last_stop_at = -1e9
         self.measured: Measured | None = None
         self.setpoint: JointPosition | None = None
-        self._outage_ref: tuple[tuple[int, ...], tuple[int, ...]] | None = None
+        self._outage_ref: tuple[Counts, Counts] | None = None
         self._sync_wanted = False
         self._after_sync: list[LoopEvent] = []
         self._connected = False
@@ -446,7 +447,7 @@ class Executor:
             self._lost("the controller stopped answering GET POS")
 
     def _on_reading(self, reading: PositionReading, sent_at: float) -> None:
-        counts = tuple(reading.counts)
+        counts = reading.counts
         self.measured = Measured(counts, reading.joints, reading.t)
         if self._sync_wanted:
             self._sync_wanted = False
@@ -508,7 +509,7 @@ class Executor:
         if self._connected and self.measured is not None:
             here = self.measured.counts
             sent = self.setpoint
-            self._outage_ref = (here, tuple(self.arm.to_counts(sent)) if sent else here)
+            self._outage_ref = (here, self.arm.to_counts(sent) if sent else here)
         self._connected = False
         self._ticks.clear()
         self._drop_motion("fault", message)

@@ -13,6 +13,7 @@ from typing import Literal
 
 from daemon.schema import FaultKind
 from daemon.streaming import MotionStream
+from drivers.labvolt5250.protocol import Counts
 
 # ---------------------------------------------------------------- daemon -> loop
 
@@ -63,7 +64,7 @@ class Connected:
 class Synced:
     """The setpoint now equals the measured counts: motion may start from here."""
 
-    counts: tuple[int, ...]
+    counts: Counts
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,7 @@ class MotionRefused:
 @dataclass(frozen=True)
 class MotionDone:
     motion_id: str
-    counts: tuple[int, ...]
+    counts: Counts
 
 
 AbortOutcome = Literal["stopped", "estop", "fault"]
@@ -128,7 +129,7 @@ class MotionAborted:
 class Stopped:
     """A requested STOP came to rest; the setpoint is the measured position again."""
 
-    counts: tuple[int, ...]
+    counts: Counts
 
 
 @dataclass(frozen=True)

@@ -340,8 +340,8 @@ class Daemon:
             mode=self.sup.mode,
             joints_deg=_joints(pos),
             gripper_mm=pos.gripper_mm if pos else None,
-            counts=tuple(snap.counts) if snap.counts else None,
-            tcp_cm=tuple(float(v) for v in self.cfg.arm.fk(pos)) if pos else None,
+            counts=snap.counts,
+            tcp_cm=_xyz(self.cfg.arm.fk(pos)) if pos else None,
             setpoint_deg=_joints(snap.setpoint),
             motion=MotionInfo(id=snap.motion_id, progress=snap.progress or 0.0)
             if snap.motion_id
@@ -750,9 +750,14 @@ def _joints(p: JointPosition | None) -> StateJoints | None:
     )  # fmt: skip
 
 
+def _xyz(v: Any) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)
+    return x, y, z
+
+
 def _summary(plan: Plan) -> PlanSummary:
     return PlanSummary(
-        control_points_cm=[tuple(map(float, p)) for p in plan.control_points_cm],
+        control_points_cm=[_xyz(p) for p in plan.control_points_cm],
         length_cm=float(plan.length_cm),
         duration_s=float(plan.duration_s),
         min_clearance_cm=float(plan.min_clearance_cm) if plan.min_clearance_cm is not None else 1e9,

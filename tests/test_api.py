@@ -117,7 +117,9 @@ def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> 
     watch = Watch(client)
     home(client, watch)
     fault_seen: list[float] = []
-    client.subscribe("events", lambda e: e["kind"] == "fault" and fault_seen.append(time.time()))
+    client.subscribe(
+        "events", lambda e: fault_seen.append(time.time()) if e["kind"] == "fault" else None
+    )
     assert client.request("cmd/move", XYZ)["ok"]
     wait_for(lambda: len(runs(rig)) >= 3, 10, "streaming")
     rig.inject("stuck:base:2s")

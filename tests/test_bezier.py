@@ -80,9 +80,10 @@ def _quadratic_length(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> float:
 
     def antiderivative(t: float) -> float:
         q = math.sqrt(a * t * t + b * t + c)
-        return (2 * a * t + b) * q / (4 * a) + (4 * a * c - b * b) / (8 * a**1.5) * math.log(
-            2 * a * t + b + 2 * math.sqrt(a) * q
-        )
+        value: float = (2 * a * t + b) * q / (4 * a) + (4 * a * c - b * b) / (
+            8 * a**1.5
+        ) * math.log(2 * a * t + b + 2 * math.sqrt(a) * q)
+        return value
 
     return antiderivative(1.0) - antiderivative(0.0)
 

@@ -16,7 +16,8 @@ SCENES = [load_scene(f"scenes/paper_case{i}.toml") for i in (1, 2)]
 
 def _dense_clearance(ctrl: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
     pts = bezier.evaluate(ctrl, np.linspace(0, 1, 1_000_001))
-    return np.array([np.linalg.norm(pts - c, axis=1).min() for c in centers]) - radii
+    out: np.ndarray = np.array([np.linalg.norm(pts - c, axis=1).min() for c in centers]) - radii
+    return out
 
 
 @pytest.mark.parametrize("scene", SCENES, ids=["case1", "case2"])

@@ -58,7 +58,7 @@ def lv5250_send(
         if ignore and line.startswith(ignore):
             continue
         if resp is None or line.startswith(resp):
-            return line
+            return str(line)
 
 
 def run_str(speed: int, counts: tuple[int, ...]) -> str:
@@ -105,7 +105,8 @@ def matlab_read_all(port: serial.Serial, settle: float = 0.15) -> str:
     while port.in_waiting == 0 and time.monotonic() < deadline:
         time.sleep(0.01)
     time.sleep(settle)
-    return port.read(port.in_waiting).decode("ascii")
+    data: bytes = port.read(port.in_waiting)
+    return data.decode("ascii")
 
 
 def matlab_sprintf_run(g: int, wr: int, wp: int, el: int, sh: int, ba: int) -> str:

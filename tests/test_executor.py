@@ -42,7 +42,8 @@ class Line:
         self.a, self.b, self.duration_s = a, b, duration
 
     def joints_at(self, t: float) -> np.ndarray:
-        return self.a + (self.b - self.a) * (t / self.duration_s)
+        out: np.ndarray = self.a + (self.b - self.a) * (t / self.duration_s)
+        return out
 
 
 def test_motion_stream_ends_exactly_at_the_goal() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from drivers.labvolt5250.protocol import (
     Position,
     ProtocolError,
     Remote,
+    Reply,
     Run,
     Shutdown,
     Status,
@@ -182,7 +184,11 @@ def test_stop_halts_without_end() -> None:
 
 
 def test_estop_latch() -> None:
-    for refusal, expected in (("estop", EstopReply()), ("err", Err())):
+    refusals: tuple[tuple[Literal["estop", "err"], Reply], ...] = (
+        ("estop", EstopReply()),
+        ("err", Err()),
+    )
+    for refusal, expected in refusals:
         c = homed(ControllerSettings(hardhome_duration_s=1.0, estop_refusal=refusal))
         c.handle(Run(10, (0, 0, 0, 0, 0, 30000)), 5.0)
         assert c.press_estop(6.0) == [EstopReply()]

@@ -10,7 +10,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -55,10 +55,10 @@ def ask(port: serial.Serial, line: bytes, until: bytes | None = None) -> list[by
 
 @pytest.mark.parametrize("ending,case", [(b"\r", str.lower), (b"\r\n", str.upper)])
 def test_whole_session_both_endings_and_cases(
-    server: FakeRobotServer, link: Path, ending: bytes, case: object
+    server: FakeRobotServer, link: Path, ending: bytes, case: Callable[[str], str]
 ) -> None:
     def cmd(text: str) -> bytes:
-        return case(text).encode() + ending  # type: ignore[operator]
+        return case(text).encode() + ending
 
     with open_port(link) as port:
         assert ask(port, cmd("get pos")) == [b">ERR"]  # before REMOTE

@@ -36,7 +36,7 @@ def _shortest(scene: Scene, margin: float) -> float:
     da, db = np.linalg.norm(a - c), np.linalg.norm(b - c)
     theta = math.acos(float(np.dot(a - c, b - c)) / (da * db))
     arc = theta - math.acos(r / da) - math.acos(r / db)
-    return math.sqrt(da * da - r * r) + math.sqrt(db * db - r * r) + r * arc
+    return float(math.sqrt(da * da - r * r) + math.sqrt(db * db - r * r) + r * arc)
 
 
 def _dense_arm_clearance(scene: Scene, plan) -> float:  # type: ignore[no-untyped-def]
@@ -68,7 +68,7 @@ def paper_plans() -> dict[str, object]:
 def test_paper_preset_reproduces_table3(paper_plans, case: str) -> None:  # type: ignore[no-untyped-def]
     plan = paper_plans[case]
     assert plan.length_cm <= PAPER_WITH_PSO[case]
-    assert plan.min_clearance_cm >= 0.0
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 0.0
     assert plan.joint_path_ok
     assert plan.arm_clearance_cm is None  # whole_arm = false in the paper's scenes
     assert plan.control_points_cm.shape[0] == (5 if case == "case1" else 7)  # paper's degrees
@@ -85,7 +85,7 @@ def test_default_preset_is_nearly_the_true_shortest_path(
     assert (plan.length_cm - shortest) / shortest <= tolerance
     if margin == 0.0:  # the paper's own setting
         assert plan.length_cm <= PAPER_WITH_PSO[case]
-    assert plan.min_clearance_cm >= margin
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= margin
     assert plan.joint_path_ok
     # reported numbers are the curve's own
     assert plan.length_cm == pytest.approx(bezier.arc_length(plan.control_points_cm), abs=1e-9)
@@ -169,7 +169,7 @@ def test_plan_motion_from_home_keeps_the_whole_arm_clear() -> None:
     assert np.allclose(traj.joints_at(0), home.as_array(), atol=1e-9)  # no jump at the start
     assert np.allclose(traj.tcp_at(traj.duration_s), CASE2.goal_cm, atol=1e-9)
     assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 1.0
-    assert plan.min_clearance_cm >= 1.0
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 1.0
     slow = plan_motion(home, (CASE2.goal_cm, None), CASE2.obstacles, ARM, speed_scale=0.5)
     assert slow.duration_s > 1.9 * plan.duration_s
 
@@ -230,7 +230,7 @@ def test_default_falls_back_to_a_swarm_when_its_local_optimum_fails(monkeypatch)
     monkeypatch.setattr(planning, "_optimise_default", first_one_fails)
     plan = plan_path(CASE2, ARM, "default")
     assert len(calls) == 2
-    assert plan.min_clearance_cm >= 0.0
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 0.0
     assert (plan.length_cm - _shortest(CASE2, 0.0)) / _shortest(CASE2, 0.0) <= 1e-4
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import AsyncIterator
+from functools import partial
 
 import numpy as np
 import pytest
@@ -73,7 +74,7 @@ async def test_a_full_queue_is_busy_at_once_and_moves_go_first(planner: Planner)
     await asyncio.sleep(0.2)  # the worker has it
     waiting = [
         asyncio.ensure_future(
-            planner.plan(lambda i=i: build(f"plan{i}", job()), urgent=False, deadline=deadline)
+            planner.plan(partial(build, f"plan{i}", job()), urgent=False, deadline=deadline)
         )
         for i in range(2)
     ]
@@ -96,9 +97,12 @@ async def test_work_past_its_deadline_is_dropped_not_run(planner: Planner) -> No
     )
     await asyncio.sleep(0.2)
     with pytest.raises(Refused) as err:
-        await planner.plan(
-            lambda: (built.append(1), job())[1], urgent=False, deadline=time.monotonic() + 0.3
-        )
+
+        def build() -> PlanJob:
+            built.append(1)
+            return job()
+
+        await planner.plan(build, urgent=False, deadline=time.monotonic() + 0.3)
     assert err.value.code == "busy" and "deadline passed" in err.value.message
     assert built == []  # its inputs were never even read
     await asyncio.gather(hold, return_exceptions=True)

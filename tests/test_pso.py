@@ -9,7 +9,8 @@ from planner import pso
 
 
 def _sphere(x: np.ndarray) -> np.ndarray:
-    return np.sum((x - 1.5) ** 2, axis=1)
+    out: np.ndarray = np.sum((x - 1.5) ** 2, axis=1)
+    return out
 
 
 def test_finds_the_minimum_of_a_bowl() -> None:
@@ -45,7 +46,8 @@ def test_stays_in_the_box_and_obeys_the_velocity_bound() -> None:
 
     def cost(x: np.ndarray) -> np.ndarray:
         calls.append(x.copy())
-        return -np.sum(x, axis=1)  # pulls everything into the upper corner
+        out: np.ndarray = -np.sum(x, axis=1)  # pulls everything into the upper corner
+        return out
 
     s = pso.PSOSettings(swarm=30, iterations=40, vmax_start=0.1, vmax_end=0.01)
     lo, hi = np.zeros(3), np.array([1.0, 2.0, 4.0])

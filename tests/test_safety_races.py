@@ -229,6 +229,7 @@ def test_4_a_wildcard_query_runs_no_command(rig_client: tuple[Rig, Client]) -> N
                 oks += json.loads(r.ok.payload.to_bytes()).get("ok") is True
             else:
                 errs += 1
+                assert r.err is not None
                 assert "answers only a query for exactly" in r.err.payload.to_string()
         assert errs >= 1 and oks <= (1 if key == "labvolt/**" else 0), (key, oks, errs)
     time.sleep(0.3)

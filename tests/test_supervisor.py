@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from daemon.schema import FaultKind
+from daemon.schema import FaultKind, Mode
 from daemon.supervisor import Supervisor
 
 
@@ -15,7 +15,7 @@ def idle() -> Supervisor:
     s.on_home_started()
     s.on_home_done()
     s.on_synced()
-    assert s.mode == "idle"
+    assert mode(s) == "idle"
     return s
 
 
@@ -23,8 +23,13 @@ def moving() -> Supervisor:
     s = idle()
     assert s.reserve_motion() is None
     s.on_motion_started()
-    assert s.mode == "moving"
+    assert mode(s) == "moving"
     return s
+
+
+def mode(s: Supervisor) -> Mode:
+    """The mode now (a call, so mypy does not keep a narrowed `s.mode` across events)."""
+    return s.mode
 
 
 def code(refusal: object) -> str:
@@ -34,7 +39,7 @@ def code(refusal: object) -> str:
 
 def test_start_up_path() -> None:
     s = Supervisor()
-    assert s.mode == "disconnected"
+    assert mode(s) == "disconnected"
     assert code(s.refuse_motion()) == "link_down"
     assert code(s.refuse_home()) == "link_down"
     t = s.on_connected(homing_kept=False)
@@ -43,10 +48,10 @@ def test_start_up_path() -> None:
     assert code(s.refuse_motion()) == "not_homed"
     assert s.refuse_home() is None
     s.on_home_started()
-    assert s.mode == "homing"
+    assert mode(s) == "homing"
     assert code(s.refuse_home()) == "busy"
     s.on_home_done()
-    assert s.mode == "idle"
+    assert mode(s) == "idle"
     assert code(s.refuse_motion()) == "busy"  # counts zeroed: re-read before moving
     s.on_synced()
     assert s.refuse_motion() is None
@@ -65,18 +70,18 @@ def test_homing_refuses_motion_as_busy_with_its_progress() -> None:
 def test_one_motion_at_a_time_from_acceptance_to_its_end() -> None:
     s = idle()
     assert s.reserve_motion() is None
-    assert s.mode == "idle"  # being planned: still idle, but taken
+    assert mode(s) == "idle"  # being planned: still idle, but taken
     assert code(s.reserve_motion()) == "busy"
     assert code(s.refuse_home()) == "busy"
     assert code(s.refuse_scene_change()) == "busy"
     assert s.refuse_motion(holder=True) is None  # the holder may still start it
     s.on_motion_started()
-    assert s.mode == "moving"
+    assert mode(s) == "moving"
     assert code(s.refuse_motion()) == "busy"
     assert code(s.refuse_scene_change()) == "busy"
     s.on_motion_finished()
     s.release_motion()
-    assert s.mode == "idle" and s.refuse_motion() is None and s.refuse_scene_change() is None
+    assert mode(s) == "idle" and s.refuse_motion() is None and s.refuse_scene_change() is None
 
 
 def test_replace_is_accepted_once_while_moving() -> None:
@@ -85,10 +90,10 @@ def test_replace_is_accepted_once_while_moving() -> None:
     assert s.reserve_motion(replace=True) is None
     assert code(s.reserve_motion(replace=True)) == "busy"  # one replacement at a time
     s.on_stop_requested()
-    assert s.mode == "stopping"
+    assert mode(s) == "stopping"
     assert code(s.refuse_replace()) == "busy"
     s.on_motion_finished()
-    assert s.mode == "idle" and s.refuse_motion(holder=True) is None
+    assert mode(s) == "idle" and s.refuse_motion(holder=True) is None
 
 
 def test_motion_against_the_rules_is_an_error() -> None:
@@ -117,17 +122,17 @@ def test_estop_from_anywhere_latches_until_reset(mode_setup: str) -> None:
     elif mode_setup == "fault":
         s.on_fault("protocol", "garbage")
     s.on_estop("cmd/estop")
-    assert s.mode == "estop"
+    assert mode(s) == "estop"
     for refusal in (s.refuse_motion(), s.refuse_home(), s.refuse_replace()):
         assert code(refusal) == "estop_active"
     s.on_fault("limit", "tripped")  # a fault during e-stop does not unlatch it
-    assert s.mode == "estop"
+    assert mode(s) == "estop"
     s.on_reset()
-    assert s.mode in ("idle", "unhomed")
+    assert mode(s) in ("idle", "unhomed")
     assert s.refuse_motion() is not None  # position must be re-read after a reset
     s.on_synced()
     if mode_setup in ("unhomed", "homing"):  # an interrupted homing leaves the arm unhomed
-        assert s.mode == "unhomed" and code(s.refuse_motion()) == "not_homed"
+        assert mode(s) == "unhomed" and code(s.refuse_motion()) == "not_homed"
 
 
 def test_stopping_a_homing_leaves_the_arm_unhomed_even_if_it_was_homed() -> None:
@@ -142,11 +147,11 @@ def test_stopping_a_homing_leaves_the_arm_unhomed_even_if_it_was_homed() -> None
 def test_link_loss_resyncs_before_motion_and_keeps_home_only_when_proven() -> None:
     s = moving()
     s.on_link_down("device vanished")
-    assert s.mode == "fault" and s.fault is not None and s.fault.kind == "link_down"
+    assert mode(s) == "fault" and s.fault is not None and s.fault.kind == "link_down"
     assert code(s.refuse_motion()) == "link_down"
     s.release_motion()
     s.on_connected(homing_kept=True)
-    assert s.mode == "idle"
+    assert mode(s) == "idle"
     assert code(s.refuse_motion()) == "busy"
     s.on_synced()
     assert s.refuse_motion() is None
@@ -157,7 +162,7 @@ def test_link_loss_needs_home_when_the_counts_do_not_prove_it() -> None:
     s.on_link_down("device vanished")
     s.on_connected(homing_kept=False)
     s.on_synced()
-    assert s.mode == "unhomed"
+    assert mode(s) == "unhomed"
     assert code(s.refuse_motion()) == "not_homed"
 
 
@@ -166,11 +171,11 @@ def test_limit_and_following_error_need_home_again(kind: FaultKind) -> None:
     s = moving()
     s.on_fault(kind, "axis blocked")
     s.release_motion()
-    assert s.mode == "fault"
+    assert mode(s) == "fault"
     assert code(s.refuse_motion()) == "fault"
     s.on_reset()
     s.on_synced()
-    assert s.mode == "unhomed"
+    assert mode(s) == "unhomed"
     assert code(s.refuse_motion()) == "not_homed"
     s.on_home_started()
     s.on_home_done()
@@ -185,7 +190,7 @@ def test_other_faults_need_reset_not_home(kind: FaultKind) -> None:
     assert code(s.refuse_home()) == "fault"
     s.on_reset()
     s.on_synced()
-    assert s.mode == "idle" and s.refuse_motion() is None
+    assert mode(s) == "idle" and s.refuse_motion() is None
 
 
 def test_limit_fault_can_be_cleared_by_homing() -> None:
@@ -195,4 +200,4 @@ def test_limit_fault_can_be_cleared_by_homing() -> None:
     s.on_home_started()
     s.on_home_done()
     s.on_synced()
-    assert s.mode == "idle" and s.fault is None and s.refuse_motion() is None
+    assert mode(s) == "idle" and s.fault is None and s.refuse_motion() is None
