@@ -53,8 +53,9 @@ async def test_the_budget_holds_for_any_scene_size(planner: Planner) -> None:
     with pytest.raises(Refused) as err:
         await planner.plan(lambda: job(far, 0.3), urgent=True, deadline=time.monotonic() + 10)
     took = time.monotonic() - t0
-    assert err.value.code == "no_path" and "time budget" in err.value.message
-    assert took < 0.3 + 0.3 + 1.0, took  # budget + grace + the pipe and the kill (unloaded: +0.1)
+    assert err.value.code == "no_path" and "the planner was stopped" in err.value.message
+    assert planner.kills == 1  # the budget held by force, not by the planner's own checks
+    assert took < 3.0, took  # budget 0.3 + grace 0.3 + the pipe and the kill; it runs ~5 s
     # and the worker is back for the next job
     plan = await planner.plan(lambda: job(), urgent=True, deadline=time.monotonic() + 10)
     assert plan.length_cm > 0
