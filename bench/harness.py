@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from daemon.client import Client
 from daemon.supervise_fake import stop_process
+from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
 BAUD = 9600
@@ -100,7 +100,7 @@ def connect(endpoint: str) -> Client:
 def home(client: Client, mode: Callable[[], str | None]) -> None:
     """Home the arm once the daemon has connected to the controller; back when idle."""
     wait_for(lambda: mode() == "unhomed", 15, "unhomed")
-    if not client.request("cmd/home")["ok"]:
+    if not client.request_json("cmd/home")["ok"]:
         raise SystemExit("bench: cmd/home refused")
     wait_for(lambda: mode() == "idle", 15, "homed")
 

@@ -45,9 +45,9 @@ from bench.harness import (
     threads,
     wait_for,
 )
-from daemon.api import make_zenoh_config, request_attachment
-from daemon.client import Client
 from daemon.journal import read_records
+from daemon.wire.client import Client
+from daemon.wire.keys import make_zenoh_config, request_attachment
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE = REPO / "scenes" / "paper_case1.toml"
@@ -131,8 +131,8 @@ class Observer:
         self.mode: str | None = None
         self.last: dict[str, Any] = {}
         self.events: list[dict[str, Any]] = []
-        client.subscribe("state", self._state)
-        client.subscribe("events", self._event)
+        client.subscribe_json("state", self._state)
+        client.subscribe_json("events", self._event)
 
     def _state(self, s: dict[str, Any]) -> None:
         with self.lock:
@@ -148,7 +148,7 @@ def unloaded_subscriber(endpoint: str, seconds: float, nice: int, out: Any) -> N
     os.setpriority(os.PRIO_PROCESS, 0, nice)  # before Zenoh's threads exist: they inherit it
     client = Client(connect=[endpoint])
     arrivals: list[tuple[float, int, float]] = []
-    client.subscribe(
+    client.subscribe_json(
         "state", lambda s: arrivals.append((time.monotonic(), int(s["seq"]), float(s["stamp"])))
     )
     out.send("ready")
@@ -168,7 +168,7 @@ def mover(client: Client, obs: Observer, stop: threading.Event, log: list[dict[s
     k = 0
     while not stop.is_set():
         goal = GOALS[k % 2]
-        reply = client.request("cmd/move", {"target": {"xyz_cm": goal}}, timeout=20)
+        reply = client.request_json("cmd/move", {"target": {"xyz_cm": goal}}, timeout=20)
         entry: dict[str, Any] = {"goal": goal, "reply": reply}
         log.append(entry)
         if not reply.get("ok"):
@@ -387,8 +387,8 @@ def _soak(pid: int, endpoint: str, client: Client, obs: Observer, seconds: float
     samples = [(0.0, footprint(pid))]
     queries = 0
     while (elapsed := time.monotonic() - t0) < seconds:
-        client.request("cmd/plan", {"target": {"xyz_cm": GOALS[queries % 2]}}, timeout=5)
-        client.request("scene", timeout=5)
+        client.request_json("cmd/plan", {"target": {"xyz_cm": GOALS[queries % 2]}}, timeout=5)
+        client.request_json("scene", timeout=5)
         queries += 2
         if elapsed - samples[-1][0] >= 60:
             samples.append((elapsed, footprint(pid)))

@@ -37,9 +37,9 @@ from typing import Any
 import numpy as np
 
 from bench.harness import BAUD, connect, cpu_s, home, records, rss_mb, running, wait_for
-from daemon.client import Client
 from daemon.journal import read_records
 from daemon.supervise_fake import fake_control
+from daemon.wire.client import Client
 from drivers.labvolt5250.model import ArmModel
 from planner.bezier import evaluate
 from planner.clearance import capsule_sphere_clearance
@@ -67,8 +67,8 @@ class Listener:
         self.latency: list[float] = []
         self.mode: str | None = None
         self.done: list[str] = []
-        client.subscribe("state", self._state)
-        client.subscribe("events", self._event)
+        client.subscribe_json("state", self._state)
+        client.subscribe_json("events", self._event)
 
     def _state(self, s: dict[str, Any]) -> None:
         now = time.time()
@@ -104,7 +104,7 @@ def _measure(tmp: Path, seconds: float, rate: float) -> None:
             while time.monotonic() - t0 < seconds:
                 goal = GOALS[k % 2]
                 t_req = time.monotonic()
-                reply = client.request("cmd/move", {"target": {"xyz_cm": goal}}, timeout=30)
+                reply = client.request_json("cmd/move", {"target": {"xyz_cm": goal}}, timeout=30)
                 if not reply.get("ok"):
                     raise SystemExit(f"bench: move refused: {reply}")
                 mid = reply["motion_id"]

@@ -27,27 +27,13 @@ import threading
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import structlog
 import zenoh
 
 from daemon.config import ApiSettings
-from daemon.schema import Event, Reply, State
-
-COMMAND_KEYS = (
-    "cmd/move",
-    "cmd/plan",
-    "cmd/home",
-    "cmd/stop",
-    "cmd/estop",
-    "cmd/reset",
-    "cmd/gripper",
-    "cmd/jog",
-    "cmd/scene",
-)
-QUERY_KEYS = (*COMMAND_KEYS, "scene")
+from daemon.wire.keys import QUERY_KEYS, prefix
+from daemon.wire.schema import Event, Reply, State
 
 
 @dataclass(frozen=True)
@@ -64,36 +50,6 @@ class RequestContext:
 Handler = Callable[[bytes | None, RequestContext], Awaitable[Reply]]
 
 log = structlog.get_logger("daemon.api")
-
-
-def make_zenoh_config(
-    mode: str = "peer",
-    listen: list[str] | None = None,
-    connect: list[str] | None = None,
-    config_file: Path | None = None,
-    multicast: bool = False,
-) -> zenoh.Config:
-    """A config file wins over everything; else loopback-friendly peer defaults."""
-    if config_file is not None:
-        return zenoh.Config.from_file(str(config_file))
-    conf: dict[str, Any] = {
-        "mode": mode,
-        "scouting": {"multicast": {"enabled": multicast}, "gossip": {"enabled": False}},
-    }
-    if listen:
-        conf["listen"] = {"endpoints": list(listen)}
-    if connect:
-        conf["connect"] = {"endpoints": list(connect)}
-    return zenoh.Config.from_json5(json.dumps(conf))
-
-
-def prefix(robot: str) -> str:
-    return f"labvolt/{robot}/"
-
-
-def request_attachment(timeout_s: float) -> bytes:
-    """What a client attaches to a request: its deadline, relative (clocks differ)."""
-    return json.dumps({"timeout_s": timeout_s}).encode()
 
 
 class DaemonApi:

@@ -59,8 +59,8 @@ from daemon.loop_events import (
     Synced,
 )
 from daemon.realtime import promote_current_thread
-from daemon.schema import FaultKind
-from daemon.streaming import JOINT_FIELDS, LoopReport, LoopStats, MotionStream, next_deadline
+from daemon.streaming import LoopReport, LoopStats, MotionStream, next_deadline
+from daemon.wire.schema import FaultKind
 from drivers.labvolt5250.driver import (
     BadLine,
     Busy,
@@ -83,7 +83,7 @@ from drivers.labvolt5250.driver import (
 )
 from drivers.labvolt5250.driver import LinkDown as DriverLinkDown
 from drivers.labvolt5250.link import LinkLost, LinkUp
-from drivers.labvolt5250.model import JointPosition
+from drivers.labvolt5250.model import JOINTS, JointPosition
 from drivers.labvolt5250.protocol import Counts
 
 INBOX_SIZE = 64
@@ -471,7 +471,7 @@ class Executor:
         if pos is None:
             return False
         tol = self.cfg.control.position_tolerance_deg
-        return all(abs(getattr(pos, n) - getattr(goal, n)) <= tol for n in JOINT_FIELDS) and abs(
+        return all(abs(getattr(pos, n) - getattr(goal, n)) <= tol for n in JOINTS) and abs(
             pos.gripper_mm - goal.gripper_mm
         ) <= max(tol, 0.01)
 
@@ -713,7 +713,7 @@ class Executor:
 def _largest_offset(a: JointPosition, b: JointPosition) -> tuple[str, float]:
     """The joint (or gripper) where two poses differ most, and by how much (deg / mm)."""
     worst = ("", 0.0)
-    for name in (*JOINT_FIELDS, "gripper_mm"):
+    for name in (*JOINTS, "gripper_mm"):
         off = abs(float(getattr(a, name)) - float(getattr(b, name)))
         if off > worst[1]:
             worst = (name, off)

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from daemon.schema import FaultKind
 from daemon.streaming import MotionStream
+from daemon.wire.schema import FaultKind
 from drivers.labvolt5250.protocol import Counts
 
 # ---------------------------------------------------------------- daemon -> loop

@@ -43,7 +43,7 @@ from planner.scene import Sphere
 from planner.timing import TimingLimits
 
 if TYPE_CHECKING:
-    from daemon.schema import ErrorCode
+    from daemon.wire.schema import ErrorCode
 
 Goal = JointPosition | tuple[tuple[float, float, float], float | None]
 """A pose, or a tool point with an optional pitch (deg)."""

@@ -28,11 +28,12 @@ import uuid
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+import numpy as np
 import structlog
 import zenoh
 from pydantic import BaseModel
 
-from daemon.api import DaemonApi, RequestContext, make_zenoh_config
+from daemon.api import DaemonApi, RequestContext
 from daemon.config import DaemonConfig
 from daemon.executor import Executor, InboxFull, Snapshot
 from daemon.journal import Journal, JournalWriter
@@ -61,7 +62,10 @@ from daemon.loop_events import (
 )
 from daemon.planning import Goal, PlanJob, Planner, Refused
 from daemon.realtime import promote_current_thread, renice_this_thread
-from daemon.schema import (
+from daemon.streaming import MotionStream
+from daemon.supervisor import Supervisor, Transition
+from daemon.wire.keys import make_zenoh_config
+from daemon.wire.schema import (
     EmptyRequest,
     ErrorCode,
     Event,
@@ -73,6 +77,7 @@ from daemon.schema import (
     MotionInfo,
     MoveOptions,
     MoveRequest,
+    Obstacle,
     PlanSummary,
     Reply,
     RequestError,
@@ -81,8 +86,6 @@ from daemon.schema import (
     StateJoints,
     parse_request,
 )
-from daemon.streaming import MotionStream
-from daemon.supervisor import Supervisor, Transition
 from drivers.labvolt5250.model import JointLimitViolation, JointPosition
 from planner.plan import Plan
 from planner.scene import Sphere
@@ -112,8 +115,19 @@ class SceneState:
     reply: bytes  # the `scene` query's answer, serialised once per version
 
     @classmethod
+    def of_message(cls, version: int, msg: SceneMessage) -> SceneState:
+        """The wire's obstacles as the planner's spheres (the one place the two forms meet)."""
+        spheres = tuple(Sphere(np.asarray(o.center_cm), o.diameter_cm / 2.0) for o in msg.obstacles)
+        return cls.of(version, spheres)
+
+    @classmethod
     def of(cls, version: int, obstacles: tuple[Sphere, ...]) -> SceneState:
-        msg = SceneMessage.of(obstacles)
+        msg = SceneMessage(
+            obstacles=tuple(
+                Obstacle(center_cm=_xyz(s.center_cm), diameter_cm=2.0 * float(s.radius_cm))
+                for s in obstacles
+            )
+        )
         return cls(version, obstacles, Reply(ok=True, scene=msg, scene_version=version).to_json())
 
 
@@ -733,7 +747,7 @@ class Daemon:
         refusal = self.sup.refuse_scene_change()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
-        self.scene = SceneState.of(self.scene.version + 1, scene.spheres())
+        self.scene = SceneState.of_message(self.scene.version + 1, scene)
         self.journal.safety(
             "scene", requester=ctx.requester, version=self.scene.version,
             obstacles=[o.model_dump() for o in scene.obstacles],

@@ -15,8 +15,6 @@ import numpy as np
 
 from drivers.labvolt5250.model import JointPosition
 
-JOINT_FIELDS = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
-
 
 class Trajectory(Protocol):
     @property

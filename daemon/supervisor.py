@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from daemon.schema import ErrorCode, FaultKind, Mode
+from daemon.wire.schema import ErrorCode, FaultKind, Mode
 
 FAULT_NEEDS_HOME: frozenset[FaultKind] = frozenset({"limit", "following_error"})
 

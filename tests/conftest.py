@@ -20,9 +20,9 @@ from typing import Any
 
 import pytest
 
-from daemon.client import Client
 from daemon.journal import read_records
 from daemon.supervise_fake import fake_control, stop_process
+from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -147,8 +147,8 @@ class Watch:
         self.lock = threading.Lock()
         self.states: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
-        client.subscribe("state", self._state)
-        client.subscribe("events", self._event)
+        client.subscribe_json("state", self._state)
+        client.subscribe_json("events", self._event)
 
     def _state(self, s: dict[str, Any]) -> None:
         with self.lock:
@@ -203,7 +203,7 @@ def client(rig: Rig) -> Iterator[Client]:
 
 def home(client: Client, watch: Watch) -> None:
     watch.wait_mode("unhomed", 15)
-    assert client.request("cmd/home")["ok"]
+    assert client.request_json("cmd/home")["ok"]
     watch.wait_mode("idle", 15)
 
 

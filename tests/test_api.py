@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from daemon.client import Client
+from daemon.wire.client import Client
 from drivers.labvolt5250.model import ArmModel
 from tests.conftest import Rig, Watch, home, runs, wait_for
 
@@ -23,7 +23,7 @@ XYZ = {"target": {"xyz_cm": CASE1_GOAL}}
 def refusal(rig: Rig, client: Client, key: str, body: Any) -> dict[str, str]:
     """Send a request that must be refused; prove it was answered and sent no RUN."""
     before = len(runs(rig))
-    reply = client.request(key, body)
+    reply = client.request_json(key, body)
     assert reply["ok"] is False, reply
     assert reply["error"]["message"], reply
     time.sleep(0.15)  # a RUN it caused would be on the wire (and in the record) by now
@@ -76,35 +76,35 @@ def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> Non
         for e in np.eye(3)
         for s in (1.0, -1.0)
     ]
-    assert client.request("cmd/scene", {"obstacles": cage})["ok"]
-    assert client.request("scene")["scene"]["obstacles"][0]["diameter_cm"] == 10.8
-    reply = client.request("cmd/move", {"target": {"xyz_cm": list(goal)}})
+    assert client.request_json("cmd/scene", {"obstacles": cage})["ok"]
+    assert client.request_json("scene")["scene"]["obstacles"][0]["diameter_cm"] == 10.8
+    reply = client.request_json("cmd/move", {"target": {"xyz_cm": list(goal)}})
     assert reply["error"]["code"] == "no_path", reply
     assert refuse(rig, client, "cmd/scene", {"obstacles": [{"center_cm": [1, 2]}]}) == (
         "invalid_request"
     )
-    assert client.request("cmd/scene", {"obstacles": []})["ok"]
-    assert client.request("scene")["scene"]["obstacles"] == []
+    assert client.request_json("cmd/scene", {"obstacles": []})["ok"]
+    assert client.request_json("scene")["scene"]["obstacles"] == []
 
     # cmd/plan plans only: a plan comes back, nothing moves, the mode stays idle
     n = len(runs(rig))
-    plan = client.request("cmd/plan", {"target": {"xyz_cm": list(goal)}})
+    plan = client.request_json("cmd/plan", {"target": {"xyz_cm": list(goal)}})
     assert plan["ok"] and plan["plan"]["control_points_cm"][-1] == list(goal), plan
     assert plan["plan"]["length_cm"] > 0 and plan["plan"]["duration_s"] > 0
     time.sleep(0.2)
     assert len(runs(rig)) == n and watch.mode() == "idle"
 
     # busy, then estop_active, then link_down
-    assert client.request("cmd/move", {"target": {"xyz_cm": list(goal)}})["ok"]
+    assert client.request_json("cmd/move", {"target": {"xyz_cm": list(goal)}})["ok"]
     watch.wait_mode("moving", 5)
-    assert client.request("cmd/move", XYZ)["error"]["code"] == "busy"
-    assert client.request("cmd/home")["error"]["code"] == "busy"
-    assert client.request("cmd/estop")["ok"]
+    assert client.request_json("cmd/move", XYZ)["error"]["code"] == "busy"
+    assert client.request_json("cmd/home")["error"]["code"] == "busy"
+    assert client.request_json("cmd/estop")["ok"]
     watch.wait_mode("estop", 5)
     time.sleep(0.2)  # a RUN sent just before the e-stop may still be on the 9600-baud wire
     assert refuse(rig, client, "cmd/move", XYZ) == "estop_active"
     assert refuse(rig, client, "cmd/jog", {"joint": "base", "delta_deg": 2}) == "estop_active"
-    assert client.request("cmd/reset")["ok"]
+    assert client.request_json("cmd/reset")["ok"]
     watch.wait_mode("idle", 5)
     rig.inject("drop:3")
     wait_for(lambda: watch.mode() == "fault", 5, "link-loss fault")
@@ -117,10 +117,10 @@ def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> 
     watch = Watch(client)
     home(client, watch)
     fault_seen: list[float] = []
-    client.subscribe(
+    client.subscribe_json(
         "events", lambda e: fault_seen.append(time.time()) if e["kind"] == "fault" else None
     )
-    assert client.request("cmd/move", XYZ)["ok"]
+    assert client.request_json("cmd/move", XYZ)["ok"]
     wait_for(lambda: len(runs(rig)) >= 3, 10, "streaming")
     rig.inject("stuck:base:2s")
     st = watch.wait_mode("fault", 5)
@@ -136,29 +136,29 @@ def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> 
     assert "motion_aborted" in watch.kinds()
     assert refuse(rig, client, "cmd/move", XYZ) == "fault"
     time.sleep(2.0)  # the base follows again
-    assert client.request("cmd/home")["ok"]
+    assert client.request_json("cmd/home")["ok"]
     watch.wait_mode("idle", 15)
     assert st["fault"] is not None and watch.states[-1]["fault"] is None
 
     # jog: one joint by a small angle, through the same checked stream
     before = watch.states[-1]["joints_deg"]
-    assert client.request("cmd/jog", {"joint": "base", "delta_deg": 5})["ok"]
+    assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 5})["ok"]
     wait_for(lambda: watch.kinds().count("motion_done") >= 1, 20, "jog done")
     after = watch.wait_mode("idle", 5)["joints_deg"]
     assert abs(after["base"] - before["base"] - 5) < 0.1
     assert abs(after["shoulder"] - before["shoulder"]) < 0.1
-    assert client.request("cmd/jog", {"joint": "wrist_roll", "delta_deg": -8})["ok"]
+    assert client.request_json("cmd/jog", {"joint": "wrist_roll", "delta_deg": -8})["ok"]
     wait_for(lambda: watch.kinds().count("motion_done") >= 2, 20, "roll done")
     roll = watch.wait_mode("idle", 5)["joints_deg"]["wrist_roll"]
     assert abs(roll - (after["wrist_roll"] - 8)) < 0.1
-    assert client.request("cmd/jog", {"joint": "base", "delta_deg": 50})["ok"] is False
+    assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 50})["ok"] is False
 
     # gripper: to a width, then open; the fake robot's own counts agree
     lim = ARM.limits.gripper_mm
-    assert client.request("cmd/gripper", {"mm": 20.0})["ok"]
+    assert client.request_json("cmd/gripper", {"mm": 20.0})["ok"]
     wait_for(lambda: watch.kinds().count("motion_done") >= 3, 20, "gripper done")
     assert abs(watch.wait_mode("idle", 5)["gripper_mm"] - 20.0) < 0.1
-    assert client.request("cmd/gripper", {"action": "open"})["ok"]
+    assert client.request_json("cmd/gripper", {"action": "open"})["ok"]
     wait_for(lambda: watch.kinds().count("motion_done") >= 4, 20, "gripper open")
     assert abs(watch.wait_mode("idle", 5)["gripper_mm"] - lim.high) < 0.1
     wait_for(

@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from daemon.client import Client
 from daemon.journal import read_records
 from daemon.supervise_fake import stop_process
+from daemon.wire.client import Client
+from daemon.wire.schema import MoveRequest, Target
 from drivers.labvolt5250.model import ArmModel
 from tests.conftest import REPO, Rig, Watch, free_port, home, runs, wait_for
 
@@ -28,14 +29,16 @@ CASE2_START = [45.087, 16.498, 25.399]
 
 
 def _move_and_arrive(client: Client, watch: Watch, xyz: list[float]) -> str:
+    """Through the typed client: a MoveRequest in, a Reply out."""
     done = watch.kinds().count("motion_done")
-    reply = client.request("cmd/move", {"target": {"xyz_cm": xyz}})
-    assert reply["ok"], reply
-    assert reply["plan"]["arm_clearance_cm"] >= 0
+    x, y, z = xyz
+    reply = client.move(MoveRequest(target=Target(xyz_cm=(x, y, z))))
+    assert reply.ok and reply.motion_id is not None and reply.plan is not None, reply
+    assert reply.plan.arm_clearance_cm is not None and reply.plan.arm_clearance_cm >= 0
     wait_for(lambda: watch.kinds().count("motion_done") > done, 40, "motion_done")
     final = watch.wait_mode("idle", 5)
     assert np.linalg.norm(np.array(final["tcp_cm"]) - xyz) < 0.05  # 0.5 mm
-    return str(reply["motion_id"])
+    return reply.motion_id
 
 
 @pytest.mark.parametrize(
@@ -81,10 +84,10 @@ def test_paper_goal_is_reached_safely(
 def test_estop_during_a_move_stops_the_stream(rig: Rig, client: Client) -> None:
     watch = Watch(client)
     home(client, watch)
-    assert client.request("cmd/move", {"target": {"xyz_cm": CASE1_GOAL}})["ok"]
+    assert client.request_json("cmd/move", {"target": {"xyz_cm": CASE1_GOAL}})["ok"]
     wait_for(lambda: len(runs(rig)) >= 10, 10, "streaming")
     t_estop = rig.records()[-1]["t"]
-    assert client.request("cmd/estop")["ok"]
+    assert client.request_json("cmd/estop")["ok"]
     watch.wait_mode("estop", 2)
     period = 0.1
 
@@ -96,9 +99,9 @@ def test_estop_during_a_move_stops_the_stream(rig: Rig, client: Client) -> None:
     wait_for(lambda: rig.records()[-1]["t"] > t_estop + 1.0, 5, "the record to catch up")
     late = [t for t, _ in runs(rig) if t > t_estop + 2 * period + 0.07]
     assert late == [], f"RUN lines after the e-stop: {late}"
-    reply = client.request("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})
+    reply = client.request_json("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})
     assert reply["error"]["code"] == "estop_active"
-    assert client.request("cmd/reset")["ok"]
+    assert client.request_json("cmd/reset")["ok"]
     st = watch.wait_mode("idle", 5)
     assert st["setpoint_deg"] == st["joints_deg"]  # re-synced: no jump after the reset
     assert "motion_aborted" in watch.kinds() and "reset" in watch.kinds()
@@ -130,9 +133,9 @@ def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> No
         assert client.wait_alive(15), "the daemon's liveliness token never appeared"
         watch = Watch(client)
         watch.wait_mode("unhomed", 15)
-        assert client.request("cmd/home")["ok"]
+        assert client.request_json("cmd/home")["ok"]
         watch.wait_mode("idle", 20)  # the fake's HARDHOME takes its default 3 s
-        reply = client.request("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})
+        reply = client.request_json("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})
         assert reply["ok"], reply
         wait_for(lambda: "motion_done" in watch.kinds(), 40, "motion_done")
 

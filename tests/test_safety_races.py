@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from daemon.client import Client, NoDaemon
 from daemon.config import load_config
-from drivers.labvolt5250.model import ArmModel
+from daemon.wire.client import Client, NoDaemon
+from drivers.labvolt5250.model import JOINTS, ArmModel
 from tests.conftest import Rig, Watch, home, make_rig, runs, wait_for
 
 ARM = ArmModel()
@@ -77,7 +77,7 @@ def jumps(rig: Rig) -> list[str]:
         if i < 0:
             continue
         here, want = ARM.from_counts(cs[i]), ARM.from_counts(target)
-        for name in ("base", "shoulder", "elbow", "wrist_pitch"):
+        for name in JOINTS[:4]:  # the ones that move the tool point
             d = abs(getattr(want, name) - getattr(here, name))
             if d > MAX_STEP_DEG:
                 out.append(f"t={t:.2f} s: RUN asks {name} for {d:.1f} deg")
@@ -131,7 +131,7 @@ def test_1_a_move_queued_behind_slow_plans_starts_from_where_the_arm_is(
 
     def fire(name: str, key: str, body: Any) -> Callable[[], None]:
         def call() -> None:
-            r = _safe(lambda: client.request(key, body, timeout=20))
+            r = _safe(lambda: client.request_json(key, body, timeout=20))
             with lock:
                 replies[name] = r
 
@@ -170,7 +170,7 @@ def test_2_a_stalled_control_loop_stops_and_never_skips_ahead(
     rig, client = rig_client
     watch = Watch(client)
     home(client, watch)
-    assert client.request("cmd/move", move(CASE1_GOAL))["ok"]
+    assert client.request_json("cmd/move", move(CASE1_GOAL))["ok"]
     wait_for(lambda: len(runs(rig)) >= 10, 10, "streaming")
     assert rig.daemon is not None
     os.kill(rig.daemon.pid, signal.SIGSTOP)  # the whole daemon stalls for 1.5 s
@@ -182,7 +182,7 @@ def test_2_a_stalled_control_loop_stops_and_never_skips_ahead(
     sent = [c for _, c in runs(rig)]
     steps = [
         max(abs(getattr(ARM.from_counts(b), n) - getattr(ARM.from_counts(a), n))
-            for n in ("base", "shoulder", "elbow", "wrist_pitch"))
+            for n in JOINTS[:4])
         for a, b in itertools.pairwise(sent)
     ]  # fmt: skip
     assert max(steps) <= MAX_STEP_DEG, f"a RUN skipped ahead by {max(steps):.1f} deg"
@@ -201,10 +201,12 @@ def test_3_the_scene_cannot_change_under_a_move_being_planned(
     home(client, watch)
     blocker = {"obstacles": [{"center_cm": CASE1_GOAL, "diameter_cm": 12.0}]}
     out: dict[str, Any] = {}
-    t = threading.Thread(target=lambda: out.update(m=client.request("cmd/move", move(CASE1_GOAL))))
+    t = threading.Thread(
+        target=lambda: out.update(m=client.request_json("cmd/move", move(CASE1_GOAL)))
+    )
     t.start()
     time.sleep(0.008)
-    scene = client.request("cmd/scene", blocker)
+    scene = client.request_json("cmd/scene", blocker)
     t.join(20)
     assert not (out["m"]["ok"] and scene["ok"]), (out["m"], scene)
     if not scene["ok"]:
@@ -254,7 +256,9 @@ def test_5_a_flood_of_plans_is_answered_at_once_and_an_operator_still_moves(
     def plan(i: int) -> Callable[[], tuple[float, dict[str, Any]]]:
         def call() -> tuple[float, dict[str, Any]]:
             t = time.monotonic()
-            r = _safe(lambda: client.request("cmd/plan", move(CASE1_GOAL, preset="paper"), 3.0))
+            r = _safe(
+                lambda: client.request_json("cmd/plan", move(CASE1_GOAL, preset="paper"), 3.0)
+            )
             return time.monotonic() - t, r
 
         return call
@@ -263,7 +267,7 @@ def test_5_a_flood_of_plans_is_answered_at_once_and_an_operator_still_moves(
 
     def operator_move() -> None:
         time.sleep(0.5)
-        operator["r"] = client.request("cmd/move", move(A), timeout=10)
+        operator["r"] = client.request_json("cmd/move", move(A), timeout=10)
 
     th = threading.Thread(target=operator_move)
     th.start()
@@ -277,19 +281,19 @@ def test_5_a_flood_of_plans_is_answered_at_once_and_an_operator_still_moves(
     watch.wait_done(operator["r"])
     # the journal keeps up: an e-stop is on disk within a second
     t_sent.append(time.time())
-    assert client.request("cmd/estop")["ok"]
+    assert client.request_json("cmd/estop")["ok"]
     rec = wait_for(
         lambda: [r for r in rig.journal_records() if r["kind"] == "estop"], 1.0, "estop record"
     )
     assert rec[0]["t"] - t_sent[0] < 1.0
     # requests whose client gave up are dropped, not planned late
-    assert client.request("cmd/reset")["ok"]
+    assert client.request_json("cmd/reset")["ok"]
     watch.wait_mode("idle", 10)
-    slow = threading.Thread(target=lambda: client.request("cmd/plan", move(A, preset="paper")))
+    slow = threading.Thread(target=lambda: client.request_json("cmd/plan", move(A, preset="paper")))
     slow.start()  # holds the planner for its 1 s budget
     time.sleep(0.1)
     late = concurrently(
-        [lambda: _safe(lambda: client.request("cmd/plan", move(B, preset="paper"), 0.3))] * 3
+        [lambda: _safe(lambda: client.request_json("cmd/plan", move(B, preset="paper"), 0.3))] * 3
     )
     slow.join(10)
     assert all(code(r) in ("silence", "busy") for r in late), late
@@ -310,12 +314,12 @@ def test_6_commands_never_add_ticks(rig_client: tuple[Rig, Client]) -> None:
     rig, client = rig_client
     watch = Watch(client)
     home(client, watch)
-    moving = client.request("cmd/move", move(CASE1_GOAL))
+    moving = client.request_json("cmd/move", move(CASE1_GOAL))
     assert moving["ok"]
     t0 = time.time()
     refused = set()
     for _ in range(60):  # ~50 resets a second while moving
-        refused.add(code(client.request("cmd/reset")))
+        refused.add(code(client.request_json("cmd/reset")))
         time.sleep(0.02)
     t1 = time.time()
     assert refused == {"busy"}
@@ -328,7 +332,7 @@ def test_6_commands_never_add_ticks(rig_client: tuple[Rig, Client]) -> None:
     here = watch.states[-1]["tcp_cm"]
     t0 = time.time()
     for _ in range(40):
-        client.request("cmd/move", move(here))
+        client.request_json("cmd/move", move(here))
         time.sleep(0.025)
     t1 = time.time()
     polls = [
@@ -338,15 +342,15 @@ def test_6_commands_never_add_ticks(rig_client: tuple[Rig, Client]) -> None:
     # floods of stops and e-stops: the first goes out at once, repeats do not fill the link
     t0 = time.time()
     for _ in range(25):
-        client.request("cmd/stop")
+        client.request_json("cmd/stop")
         time.sleep(0.02)
     for _ in range(50):
-        assert client.request("cmd/estop")["ok"]
+        assert client.request_json("cmd/estop")["ok"]
         time.sleep(0.02)
     time.sleep(0.3)
     stops = sent_since(rig, t0, "STOP")
     assert 2 <= len(stops) <= 2 + (time.time() - t0) * 5, len(stops)
-    assert client.request("cmd/reset")["ok"]
+    assert client.request_json("cmd/reset")["ok"]
 
 
 # ---------------------------------------------------------------- 7. a power cycle
@@ -358,14 +362,14 @@ def test_7_a_controller_power_cycle_forces_unhomed(
     rig, client = rig_client
     watch = Watch(client)
     home(client, watch)
-    assert client.request("cmd/move", move(CASE1_GOAL))["ok"]
+    assert client.request_json("cmd/move", move(CASE1_GOAL))["ok"]
     wait_for(lambda: len(runs(rig)) >= 5, 10, "streaming")
     rig.kill_fake()
     st = watch.wait_mode("fault", 5)
     assert st["fault"]["code"] == "link_down"
     rig.start_fake(record=tmp_path / "record2.jsonl")
     watch.wait_mode("unhomed", 20)
-    reply = client.request("cmd/move", move(A))
+    reply = client.request_json("cmd/move", move(A))
     assert code(reply) == "not_homed", reply
     assert runs(rig) == []  # nothing was sent to the power-cycled controller
     connected = [e for e in watch.events if e["kind"] == "connected"]
@@ -383,7 +387,7 @@ def test_7b_an_unplugged_cable_keeps_the_homing_the_counts_prove(
     watch.wait_mode("idle", 20)
     connected = [e for e in watch.events if e["kind"] == "connected"]
     assert connected[-1]["details"]["homing_kept"] is True, connected[-1]
-    assert wait_for(lambda: code(client.request("cmd/move", move(A))) == "ok", 5, "a move")
+    assert wait_for(lambda: code(client.request_json("cmd/move", move(A))) == "ok", 5, "a move")
 
 
 # ---------------------------------------------------------------- 8. a second home
@@ -393,12 +397,12 @@ def test_8_moves_after_a_second_home_run(rig_client: tuple[Rig, Client]) -> None
     rig, client = rig_client
     watch = Watch(client)
     home(client, watch)
-    watch.wait_done(client.request("cmd/move", move(A)))
-    again = client.request("cmd/home")  # homed already: home again
+    watch.wait_done(client.request_json("cmd/move", move(A)))
+    again = client.request_json("cmd/home")  # homed already: home again
     assert again["ok"], again
     watch.wait_mode("homing", 5)
     watch.wait_mode("idle", 15)
-    watch.wait_done(client.request("cmd/move", move(B)))
+    watch.wait_done(client.request_json("cmd/move", move(B)))
     assert "fault" not in watch.kinds(), [e for e in watch.events if e["kind"] == "fault"]
     assert watch.kinds().count("motion_done") == 2
     assert jumps(rig) == []
@@ -412,28 +416,28 @@ def test_9_stop_and_estop_interrupt_homing_at_once(rig_client: tuple[Rig, Client
     rig, client = rig_client
     watch = Watch(client)
     watch.wait_mode("unhomed", 15)
-    assert client.request("cmd/home")["ok"]
+    assert client.request_json("cmd/home")["ok"]
     watch.wait_mode("homing", 5)
     time.sleep(1.0)
     t0 = time.time()
-    assert client.request("cmd/stop")["ok"]
+    assert client.request_json("cmd/stop")["ok"]
     wait_for(lambda: sent_since(rig, t0, "STOP"), 0.5, "STOP on the wire")
     watch.wait_mode("unhomed", 1.0)
     assert "homing_stopped" in watch.kinds()
     # homed once, then an e-stop during the next homing
     home_events = [e for e in watch.events if e["kind"] == "homing_progress"]
     assert home_events and home_events[0]["details"]["total"] == 6
-    assert client.request("cmd/home")["ok"]
+    assert client.request_json("cmd/home")["ok"]
     watch.wait_mode("homing", 5)
     time.sleep(1.0)
-    assert client.request("cmd/estop")["ok"]
+    assert client.request_json("cmd/estop")["ok"]
     watch.wait_mode("estop", 1.0)
     t0 = time.monotonic()
-    reply = client.request("cmd/reset")
+    reply = client.request_json("cmd/reset")
     assert reply["ok"], reply
     assert time.monotonic() - t0 < 1.5
     watch.wait_mode("unhomed", 2.0)
-    assert code(client.request("cmd/move", move(A))) == "not_homed"
+    assert code(client.request_json("cmd/move", move(A))) == "not_homed"
 
 
 # ---------------------------------------------------------------- 10. bad input
@@ -449,7 +453,7 @@ def test_10_bad_input_is_answered_at_once_with_the_right_code(
 
     def timed(key: str, body: Any) -> tuple[str, str, float]:
         t = time.monotonic()
-        r = client.request(key, body, timeout=5)
+        r = client.request_json(key, body, timeout=5)
         return code(r), r.get("error", {}).get("message", ""), time.monotonic() - t
 
     for key in ("cmd/move", "cmd/plan", "cmd/home", "cmd/stop", "cmd/reset", "cmd/gripper",
@@ -477,7 +481,7 @@ def test_10_bad_input_is_answered_at_once_with_the_right_code(
     assert c == "unreachable" and dt < 1.0, msg
     assert jumps(rig) == [] and runs(rig) == []
     # the paper preset plans in the daemon (its own, larger budget)
-    r = client.request("cmd/plan", move(CASE1_GOAL, preset="paper"), timeout=40)
+    r = client.request_json("cmd/plan", move(CASE1_GOAL, preset="paper"), timeout=40)
     assert r["ok"], r
     assert r["plan"]["arm_clearance_cm"] >= CFG.planner.margin_cm - 1e-6
     assert np.isfinite(r["plan"]["length_cm"])

@@ -4,22 +4,28 @@ from __future__ import annotations
 
 import contextlib
 import json
+from typing import get_args
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from daemon.schema import (
+from daemon.service import SceneState
+from daemon.wire.schema import (
     ERROR_CODES,
     EmptyRequest,
     GripperRequest,
     JogRequest,
+    JointName,
+    JointsDeg,
     MoveRequest,
     Reply,
     RequestError,
     SceneMessage,
+    StateJoints,
     parse_request,
 )
+from drivers.labvolt5250.model import JOINTS as JOINT_NAMES
 
 XYZ = {"target": {"xyz_cm": [21.62, -27.067, 20.614], "pitch_deg": -90}}
 JOINTS = {
@@ -101,11 +107,13 @@ def test_gripper_jog_scene() -> None:
 
 def test_scene_message_and_planner_spheres_round_trip() -> None:
     text = '{"obstacles": [{"center_cm": [1.5, -2, 3], "diameter_cm": 4}]}'
-    spheres = parse_request(SceneMessage, text).spheres()
+    state = SceneState.of_message(7, parse_request(SceneMessage, text))
+    spheres = state.obstacles
     assert spheres[0].radius_cm == 2.0 and spheres[0].center_cm.tolist() == [1.5, -2.0, 3.0]
-    back = SceneMessage.of(spheres)
-    assert back == parse_request(SceneMessage, text)
-    assert SceneMessage.of(()).obstacles == ()
+    back = Reply.model_validate_json(state.reply)
+    assert back.scene == parse_request(SceneMessage, text) and back.scene_version == 7
+    empty = Reply.model_validate_json(SceneState.of(1, ()).reply)
+    assert empty.scene is not None and empty.scene.obstacles == ()
 
 
 def test_refusal_reply_shape() -> None:
@@ -131,3 +139,10 @@ def test_valid_moves_round_trip(xyz: tuple[float, float, float], scale: float) -
     payload = json.dumps({"target": {"xyz_cm": list(xyz)}, "options": {"speed_scale": scale}})
     m = parse_request(MoveRequest, payload)
     assert m.target.xyz_cm == xyz and m.options.speed_scale == scale
+
+
+def test_one_joint_vocabulary() -> None:
+    """The wire's joint names are the arm model's, in its order."""
+    assert get_args(JointName) == JOINT_NAMES
+    assert tuple(JointsDeg.model_fields) == JOINT_NAMES
+    assert tuple(StateJoints.model_fields) == JOINT_NAMES

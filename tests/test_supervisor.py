@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from daemon.schema import FaultKind, Mode
 from daemon.supervisor import Supervisor
+from daemon.wire.schema import FaultKind, Mode
 
 
 def idle() -> Supervisor:

@@ -58,8 +58,9 @@ def move_body(args: argparse.Namespace) -> dict[str, Any]:
     else:
         if not 4 <= len(args.joints) <= 5:
             raise ValueError("--joints takes 4 or 5 angles: base shoulder elbow wrist_pitch [roll]")
-        names = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
-        target = {"joints_deg": dict(zip(names, args.joints, strict=False))}
+        from drivers.labvolt5250.model import JOINTS
+
+        target = {"joints_deg": dict(zip(JOINTS, args.joints, strict=False))}
     options: dict[str, Any] = {}
     if args.speed_scale is not None:
         options["speed_scale"] = args.speed_scale
@@ -71,7 +72,7 @@ def move_body(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from daemon.client import Client, NoDaemon
+    from daemon.wire.client import Client, NoDaemon
 
     name = args.command
     try:
@@ -86,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         if name == "state":
             return _state(client, args)
         try:
-            reply = client.request(f"cmd/{name}", body, timeout=args.timeout)
+            reply = client.request_json(f"cmd/{name}", body, timeout=args.timeout)
         except NoDaemon as exc:
             print(f"labvolt {name}: {exc}", file=sys.stderr)
             return 2
@@ -108,7 +109,7 @@ def _state(client: Any, args: argparse.Namespace) -> int:
     import queue
 
     q: queue.Queue[dict[str, Any]] = queue.Queue()
-    client.subscribe("state", q.put)
+    client.subscribe_json("state", q.put)
     end = time.monotonic() + args.timeout
     try:
         while True:

@@ -1,19 +1,20 @@
-"""The wire contract: pydantic models of every Zenoh message of DESIGN.md.
+"""The wire contract: pydantic models of every message of the Zenoh API (docs/api.md).
 
 Requests are strict: unknown fields are refused (a misspelt option must never be silently
 ignored), numbers must be finite, a move has exactly one kind of target. `parse_request`
 turns any bad payload into a RequestError with a one-line message naming the field.
+What the daemon publishes and replies is read leniently (unknown fields ignored), so a
+client keeps working against a newer daemon that says more.
+
+No import beyond pydantic: any Python program can use these models (with
+daemon/wire/client.py) without the daemon's own dependencies.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-
-if TYPE_CHECKING:
-    from planner.scene import Sphere
 
 ErrorCode = Literal[
     "invalid_request",
@@ -69,9 +70,9 @@ class Strict(BaseModel):
 
 
 class Message(BaseModel):
-    """Base of what the daemon publishes (it builds them itself, so no strict parsing)."""
+    """Base of what the daemon publishes and replies (built by it, read by clients)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
 
 # ---------------------------------------------------------------- requests
@@ -143,35 +144,9 @@ class Obstacle(Strict):
 
 
 class SceneMessage(Strict):
-    """`cmd/scene` request and `scene` reply.
-
-    The daemon keeps its obstacles as the planner's Spheres (what scene files give);
-    these two methods are the one place the wire form and the planner's form meet.
-    """
+    """`cmd/scene` request and `scene` reply: the obstacles, as in scene files."""
 
     obstacles: tuple[Obstacle, ...]
-
-    @classmethod
-    def of(cls, spheres: Iterable[Sphere]) -> SceneMessage:
-        return cls(
-            obstacles=tuple(
-                Obstacle(
-                    center_cm=(float(s.center_cm[0]), float(s.center_cm[1]), float(s.center_cm[2])),
-                    diameter_cm=2.0 * float(s.radius_cm),
-                )
-                for s in spheres
-            )
-        )
-
-    def spheres(self) -> tuple[Sphere, ...]:
-        import numpy as np
-
-        from planner.scene import Sphere
-
-        return tuple(
-            Sphere(np.asarray(o.center_cm, dtype=float), o.diameter_cm / 2.0)
-            for o in self.obstacles
-        )
 
 
 # ---------------------------------------------------------------- replies
