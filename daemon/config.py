@@ -3,7 +3,7 @@
 Precedence: explicit overrides (command-line flags) > environment > TOML file > defaults.
 Nested values use `__` in the environment (`LABVOLT_SERIAL__BAUD=19200`).
 
-Every hardware value that nobody has confirmed on a real controller (LABVOLT5250.md marks
+Every hardware value that nobody has confirmed on a real controller (docs/protocol.md marks
 them *assumed*) is a setting here with a comment saying so, never a constant in code. The
 arm's calibration, geometry and joint limits are the arm model's own pydantic model, embedded
 as `arm` rather than repeated field by field.
@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from planner.timing import TimingLimits
 
 BITS_PER_BYTE = 10  # 8N1: start bit + 8 data bits + stop bit
-LINK_BUDGET_FRACTION = 0.9  # DESIGN.md: refuse a rate whose traffic exceeds 90 % of the link
+LINK_BUDGET_FRACTION = 0.9  # refuse a rate whose traffic exceeds 90 % of the link (docs/api.md)
 
 
 class ConfigError(ValueError):
@@ -48,7 +48,7 @@ class _Section(BaseModel):
 class SerialSettings(LinkSettings):
     """The controller's serial line: the driver's own LinkSettings, plus reply timeouts.
 
-    8N1 at 9600 baud without flow control is *sure* in LABVOLT5250.md; the line ending
+    8N1 at 9600 baud without flow control is *sure* (docs/protocol.md); the line ending
     (CR or CR LF, both accepted by the controller) is assumed to be free to choose.
     """
 
@@ -69,7 +69,7 @@ class SerialSettings(LinkSettings):
 
 
 class ControllerSettings(_Section):
-    """Controller behaviours LABVOLT5250.md lists as unknown: all *assumed*, all settings."""
+    """Controller behaviours docs/protocol.md lists as unknown: all *assumed*, all settings."""
 
     # assumed: speed % maps linearly to joint speed, this fast at 99 %.
     max_joint_speed_deg_s: float = Field(60.0, gt=0)
@@ -105,7 +105,7 @@ class ControllerSettings(_Section):
 
 
 class ZenohSettings(_Section):
-    """Where the daemon is reached (DESIGN.md: peer mode on loopback, scouting off)."""
+    """Where the daemon is reached (docs/api.md: peer mode on loopback, scouting off)."""
 
     mode: Literal["peer", "client", "router"] = "peer"
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])

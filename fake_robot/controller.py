@@ -10,7 +10,7 @@ The arm is modelled physically: `true` counts are where the axes really are in t
 HARDHOME drives to the true zero and clears the offset. So before homing the reported counts are
 relative to the power-on pose, exactly why the limits "hold only after HARDHOME".
 
-Behaviours nobody has confirmed on a real controller (LABVOLT5250.md "assumed") are settings in
+Behaviours nobody has confirmed on a real controller (docs/protocol.md "assumed") are settings in
 `ControllerSettings`, with the choice made here documented next to each.
 """
 
@@ -70,7 +70,7 @@ class ControllerSettings(BaseModel):
     max_joint_speed_deg_s: float = Field(default=60.0, gt=0)
     # Assumed: the gripper's speed at 99 %.
     max_gripper_speed_mm_s: float = Field(default=20.0, gt=0)
-    # Assumed (LABVOLT5250.md): a RUN during a move replaces the target and only the last RUN
+    # Assumed (docs/protocol.md): a RUN during a move replaces the target and only the last RUN
     # ends with >END. "queue" finishes each RUN in turn (one >END each); "refuse" answers >ERR.
     run_during_move: Literal["replace", "queue", "refuse"] = "replace"
     # Assumed: RUN before HARDHOME moves in counts relative to the power-on pose (the real

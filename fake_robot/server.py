@@ -7,7 +7,7 @@ bytes and time. One thread runs one `select` loop that
   (a command really takes ~1.04 ms a byte to arrive), on absolute deadlines;
 * advances the controller's simulated time from the wall clock (t = seconds since start);
 * writes replies one byte-time apart, on absolute deadlines (sleeping a fixed time per byte
-  loses ~9 % of the rate here, deadlines lose ~0.1 %: shared/PITFALLS.md);
+  loses ~9 % of the rate here, deadlines lose ~0.1 %: measured on this project's machine);
 * fires the scheduled and injected faults, writes the record and serves the control socket.
 
 `baud=0` turns pacing off (fast tests).
@@ -226,7 +226,7 @@ class FakeRobotServer:
 
     def _open_pty(self) -> None:
         master, slave = os.openpty()
-        tty.setraw(slave)  # at once: otherwise early bytes come back echoed (PITFALLS.md)
+        tty.setraw(slave)  # at once: otherwise bytes written before the client opens come back echoed
         os.set_blocking(master, False)
         self._master, self._slave = master, slave
         target = os.ttyname(slave)

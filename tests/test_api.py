@@ -1,4 +1,4 @@
-"""The Zenoh API, request by request: every error code of DESIGN.md produced by a real
+"""The Zenoh API, request by request: every error code of docs/api.md produced by a real
 request over a real Zenoh session (the daemon and the fake robot as processes, 9600 baud),
 each answered, none moving the arm (the fake robot's record shows no RUN it caused); and
 the requests that do move it: home from `fault`, jog, gripper; `scene` get/set, `plan`."""

@@ -39,7 +39,7 @@ def _poses_within_limits() -> st.SearchStrategy[JointPosition]:
 
 
 def test_documented_forward_kinematics() -> None:
-    # r = 360.4 cos s + 228.5 cos e + 165.4 cos w + 3 ; z = 384 + ... (mm, LABVOLT5250.md)
+    # r = 360.4 cos s + 228.5 cos e + 165.4 cos w + 3 ; z = 384 + ... (mm, docs/protocol.md in cm)
     s, e, w, b = 40.0, -30.0, -90.0, 25.0
     rs, es, ws, bs = (math.radians(v) for v in (s, e, w, b))
     r = 360.4 * math.cos(rs) + 228.5 * math.cos(es) + 165.4 * math.cos(ws) + 3

@@ -10,7 +10,7 @@ HELP = "plan a collision-free Bezier path for a scene file (no arm, no daemon ne
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scene", metavar="SCENE.toml", help="scene file (format in DESIGN.md)")
+    parser.add_argument("scene", metavar="SCENE.toml", help="scene file (format: docs/scenes.md)")
     parser.add_argument(
         "--preset",
         choices=("paper", "default"),
@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="paper = the paper's particle swarm; default = fast exact optimiser "
         "(default: the scene's [planner] preset, else default)",
     )
-    parser.add_argument("--json", action="store_true", help="print one JSON object (DESIGN.md)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object (docs/scenes.md)")
     parser.add_argument("--plot", metavar="FILE.png", help="draw the paper's Figures 2-3 view")
 
 

@@ -47,7 +47,7 @@ _PARITY = {
 class LinkSettings(BaseModel):
     """Serial line settings; field names match the daemon's `[serial]` section.
 
-    9600 8N1 without flow control is *sure* (LABVOLT5250.md); the line ending is
+    9600 8N1 without flow control is *sure* (docs/protocol.md); the line ending is
     the client's choice (the controller accepts CR and CR LF).
     """
 

@@ -1,7 +1,7 @@
 """The Lab-Volt 5250 arm: geometry, kinematics, joint limits and encoder calibration.
 
 Pure: no I/O, no clock. Every number is a setting whose default is the calibrated arm of
-shared/LABVOLT5250.md (elemprod/lv5250); other arms differ by a few per cent, so owners
+docs/protocol.md (elemprod/lv5250); other arms differ by a few per cent, so owners
 override them in the daemon's config. Units are centimetres and degrees throughout, because
 the paper's scenes are in centimetres; the controller's own unit, the encoder count, appears
 only in the calibration (`to_counts` / `from_counts`).
@@ -55,7 +55,7 @@ class Range(_Settings):
 
 
 class Geometry(_Settings):
-    """Link lengths of one measured arm (LABVOLT5250.md gives them in mm). Likely, not sure."""
+    """Link lengths of one measured arm (docs/protocol.md). Likely, not sure."""
 
     shoulder_height_cm: Positive = 38.4
     upper_arm_cm: Positive = 36.04

@@ -6,7 +6,7 @@ encode_reply) and in property tests. The parsers never raise on input bytes:
 anything that is not a valid line becomes a `ProtocolError` event, so noise on
 the wire can never turn into a silently wrong position.
 
-Facts come from shared/LABVOLT5250.md; the meaning of the fixed RUN fields and
+Facts are those of docs/protocol.md; the meaning of the fixed RUN fields and
 of the two trailing integers of a `P` line are unknown there, so they are kept
 verbatim rather than interpreted.
 """

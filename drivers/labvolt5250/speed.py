@@ -1,6 +1,6 @@
 """RUN's speed %, as axis speed: the one place the controller's speed law is written.
 
-Assumed (LABVOLT5250.md: nobody has measured it): speed % maps linearly to axis speed,
+Assumed (docs/protocol.md: nobody has measured it): speed % maps linearly to axis speed,
 `max_joint_speed_deg_s` (the gripper: `max_gripper_speed_mm_s`) at speed 99, and the axes of
 a RUN arrive together, paced by the one with the farthest to go. The driver uses it one way
 (how long a RUN takes, for its timeout), the daemon's streaming loop the other (the slowest
