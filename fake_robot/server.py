@@ -226,7 +226,7 @@ class FakeRobotServer:
 
     def _open_pty(self) -> None:
         master, slave = os.openpty()
-        tty.setraw(slave)  # at once: otherwise bytes written before the client opens come back echoed
+        tty.setraw(slave)  # at once: else bytes written before the client opens come back echoed
         os.set_blocking(master, False)
         self._master, self._slave = master, slave
         target = os.ttyname(slave)

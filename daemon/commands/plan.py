@@ -18,7 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="paper = the paper's particle swarm; default = fast exact optimiser "
         "(default: the scene's [planner] preset, else default)",
     )
-    parser.add_argument("--json", action="store_true", help="print one JSON object (docs/scenes.md)")
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object (docs/scenes.md)"
+    )
     parser.add_argument("--plot", metavar="FILE.png", help="draw the paper's Figures 2-3 view")
 
 
