@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import structlog
 import zenoh
 
-from daemon.config import ApiSettings
+from daemon.config import ApiSection
 from daemon.wire.keys import QUERY_KEYS, prefix
 from daemon.wire.schema import Event, Reply, State
 
@@ -61,7 +61,7 @@ class DaemonApi:
         robot: str,
         handlers: dict[str, Handler],
         loop: asyncio.AbstractEventLoop,
-        settings: ApiSettings,
+        settings: ApiSection,
         *,
         estop_now: Callable[[], None],
         scene_reply: Callable[[], bytes],

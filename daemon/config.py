@@ -42,10 +42,13 @@ class ConfigError(ValueError):
 
 
 class _Section(BaseModel):
+    """One `[section]` of the daemon's settings (the names say so: the driver, the planner and
+    the emulator have Settings of their own)."""
+
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
 
 
-class SerialSettings(LinkSettings):
+class SerialSection(LinkSettings):
     """The controller's serial line: the driver's own LinkSettings, plus reply timeouts.
 
     8N1 at 9600 baud without flow control is *sure* (docs/protocol.md); the line ending
@@ -68,7 +71,7 @@ class SerialSettings(LinkSettings):
         return LinkSettings(**{**fields, "port": device})
 
 
-class ControllerSettings(_Section):
+class ControllerSection(_Section):
     """Controller behaviours docs/protocol.md lists as unknown: all *assumed*, all settings."""
 
     # assumed: speed % maps linearly to joint speed, this fast at 99 %.
@@ -98,13 +101,13 @@ class ControllerSettings(_Section):
     max_speed_pct: int = Field(99, ge=1, le=99)
 
     @model_validator(mode="after")
-    def _speed_order(self) -> ControllerSettings:
+    def _speed_order(self) -> ControllerSection:
         if self.min_speed_pct > self.max_speed_pct:
             raise ValueError("min_speed_pct must not exceed max_speed_pct")
         return self
 
 
-class ZenohSettings(_Section):
+class ZenohSection(_Section):
     """Where the daemon is reached (docs/api.md: peer mode on loopback, scouting off)."""
 
     mode: Literal["peer", "client", "router"] = "peer"
@@ -114,7 +117,7 @@ class ZenohSettings(_Section):
     multicast_scouting: bool = False
 
 
-class PlannerSettings(_Section):
+class PlannerSection(_Section):
     """Planning defaults for `cmd/move`; the daemon always plans the whole arm."""
 
     preset: Literal["default", "paper"] = "default"
@@ -149,7 +152,7 @@ class PlannerSettings(_Section):
         )
 
 
-class ControlSettings(_Section):
+class ControlSection(_Section):
     """The fixed-rate streaming loop and its safety tolerances."""
 
     rate_hz: float = Field(10.0, gt=0, le=1000)
@@ -180,7 +183,7 @@ class ControlSettings(_Section):
     process_nice: int | None = Field(-5, ge=-20, le=19)
 
 
-class ApiSettings(_Section):
+class ApiSection(_Section):
     """Bounds on what clients can ask of the daemon: every queue and payload is bounded."""
 
     # the largest payload any key accepts (cmd/scene's obstacles included); larger ones are
@@ -211,12 +214,12 @@ class DaemonConfig(BaseSettings):
     journal: Path = Field(default_factory=lambda: default_data_dir() / "journal.jsonl")
     log_file: Path | None = None  # JSON lines; None: the data directory's daemon.log
     log_level: Literal["debug", "info", "warning", "error"] = "info"
-    serial: SerialSettings = Field(default_factory=SerialSettings)
-    controller: ControllerSettings = Field(default_factory=ControllerSettings)
-    control: ControlSettings = Field(default_factory=ControlSettings)
-    planner: PlannerSettings = Field(default_factory=PlannerSettings)
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
-    api: ApiSettings = Field(default_factory=ApiSettings)
+    serial: SerialSection = Field(default_factory=SerialSection)
+    controller: ControllerSection = Field(default_factory=ControllerSection)
+    control: ControlSection = Field(default_factory=ControlSection)
+    planner: PlannerSection = Field(default_factory=PlannerSection)
+    zenoh: ZenohSection = Field(default_factory=ZenohSection)
+    api: ApiSection = Field(default_factory=ApiSection)
     arm: ArmModel = Field(default_factory=ArmModel)
 
     @field_validator("journal", "log_file", mode="before")

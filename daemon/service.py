@@ -73,6 +73,7 @@ from daemon.wire.schema import (
     FaultInfo,
     GripperRequest,
     JogRequest,
+    JointsDeg,
     LinkStats,
     MotionInfo,
     MoveOptions,
@@ -83,7 +84,6 @@ from daemon.wire.schema import (
     RequestError,
     SceneMessage,
     State,
-    StateJoints,
     parse_request,
 )
 from drivers.labvolt5250.model import JointLimitViolation, JointPosition
@@ -92,18 +92,6 @@ from planner.scene import Sphere
 
 log = structlog.get_logger("daemon")
 M = TypeVar("M", bound=BaseModel)
-
-
-class _Line:
-    """A straight joint-space line (roll/gripper-only moves, which the planner rejects)."""
-
-    def __init__(self, a: JointPosition, b: JointPosition, duration: float) -> None:
-        self.a, self.b = a.as_array(), b.as_array()
-        self.duration_s = duration
-
-    def joints_at(self, t: float) -> Any:
-        f = min(max(t / self.duration_s, 0.0), 1.0) if self.duration_s > 0 else 1.0
-        return self.a + (self.b - self.a) * f
 
 
 @dataclasses.dataclass(frozen=True)
@@ -724,7 +712,7 @@ class Daemon:
                 abs(b.gripper_mm - a.gripper_mm) / (ctl.max_gripper_speed_mm_s / 2),
                 self.cfg.period_s,
             )
-            stream = MotionStream(uuid.uuid4().hex[:12], _Line(a, b, dur), a, b)
+            stream = MotionStream.straight(uuid.uuid4().hex[:12], a, b, dur)
             reply = await self._start(ctx, stream, self.scene.version, None)
             started = reply.ok
             return reply
@@ -755,10 +743,10 @@ class Daemon:
         return Reply(ok=True, scene=scene, scene_version=self.scene.version)
 
 
-def _joints(p: JointPosition | None) -> StateJoints | None:
+def _joints(p: JointPosition | None) -> JointsDeg | None:
     if p is None:
         return None
-    return StateJoints(
+    return JointsDeg(
         base=p.base, shoulder=p.shoulder, elbow=p.elbow, wrist_pitch=p.wrist_pitch,
         wrist_roll=p.wrist_roll,
     )  # fmt: skip

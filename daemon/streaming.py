@@ -6,25 +6,29 @@ drivers/labvolt5250/speed.py, the one statement of the controller's speed law.)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
 from drivers.labvolt5250.model import JointPosition
-
-
-class Trajectory(Protocol):
-    @property
-    def duration_s(self) -> float: ...
-    def joints_at(self, t: float) -> np.ndarray: ...
+from planner.timing import Trajectory
 
 
 @dataclass(frozen=True)
 class MotionStream:
     """A motion as setpoints: the plan's four joints, roll and gripper blended linearly."""
+
+    @classmethod
+    def straight(
+        cls, motion_id: str, start: JointPosition, goal: JointPosition, duration_s: float
+    ) -> MotionStream:
+        """A motion that keeps the four tool-moving joints still (roll or gripper only)."""
+        q = start.as_array()
+        hold = Trajectory(np.array([0.0, duration_s]), np.vstack([q, q]), np.zeros((2, 3)))
+        return cls(motion_id, hold, start, dataclasses.replace(goal, **_joints4(start)))
 
     motion_id: str
     trajectory: Trajectory
@@ -120,3 +124,7 @@ def next_deadline(deadline: float, now: float, period: float) -> tuple[float, bo
         return nxt, False
     missed = math.floor((now - deadline) / period)
     return deadline + (missed + 1) * period, True
+
+
+def _joints4(p: JointPosition) -> dict[str, float]:
+    return {"base": p.base, "shoulder": p.shoulder, "elbow": p.elbow, "wrist_pitch": p.wrist_pitch}

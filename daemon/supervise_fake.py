@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from daemon.config import ControllerSettings
+    from daemon.config import ControllerSection
 
 
 class FakeStartError(RuntimeError):
@@ -32,7 +32,7 @@ def stop_process(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> None:
             proc.wait()
 
 
-def fake_settings(ctl: ControllerSettings) -> dict[str, Any]:
+def fake_settings(ctl: ControllerSection) -> dict[str, Any]:
     """The fake robot's settings that emulate the controller the daemon assumes it has.
 
     `labvolt daemon --fake` gives these to its child, so the daemon's config stays the one

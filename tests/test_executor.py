@@ -30,26 +30,21 @@ from daemon.streaming import (
 )
 from drivers.labvolt5250.model import JointPosition
 from fake_robot.server import FakeRobotServer
+from planner.timing import Trajectory
 from tests.fixtures_fake_robot import FAST_CONTROLLER
 
 E = TypeVar("E")
 
 
-class Line:
+def line(a: np.ndarray, b: np.ndarray, duration_s: float) -> Trajectory:
     """A straight joint-space trajectory (stands in for a plan's)."""
-
-    def __init__(self, a: np.ndarray, b: np.ndarray, duration: float) -> None:
-        self.a, self.b, self.duration_s = a, b, duration
-
-    def joints_at(self, t: float) -> np.ndarray:
-        out: np.ndarray = self.a + (self.b - self.a) * (t / self.duration_s)
-        return out
+    return Trajectory(np.array([0.0, duration_s]), np.vstack([a, b]), np.zeros((2, 3)))
 
 
 def test_motion_stream_ends_exactly_at_the_goal() -> None:
     a = JointPosition(0, 90, 0, -90, wrist_roll=0, gripper_mm=10)
     b = JointPosition(30, 60, -10, -90, wrist_roll=20, gripper_mm=0)
-    m = MotionStream("m", Line(a.as_array(), b.as_array() + 1e-7, 2.0), a, b)
+    m = MotionStream("m", line(a.as_array(), b.as_array() + 1e-7, 2.0), a, b)
     mid = m.setpoint_at(1.0)
     assert mid.wrist_roll == pytest.approx(10) and mid.gripper_mm == pytest.approx(5)
     assert m.setpoint_at(5.0) == b
@@ -108,7 +103,7 @@ def test_the_driver_refuses_an_out_of_limit_setpoint_before_the_wire(tmp_path: P
             a = ex.position
             assert a is not None
             b = JointPosition(a.base, 150.0, a.elbow, a.wrist_pitch)  # shoulder limit: 120
-            stream = MotionStream("m", Line(a.as_array(), b.as_array(), 4.0), a, b)
+            stream = MotionStream("m", line(a.as_array(), b.as_array(), 4.0), a, b)
             ex.submit(StartMotion(stream, 0, time.monotonic() + 1.0, 0.5))
             wait(MotionStarted)
             fault = wait(Fault, 8.0)

@@ -22,7 +22,6 @@ from daemon.wire.schema import (
     Reply,
     RequestError,
     SceneMessage,
-    StateJoints,
     parse_request,
 )
 from drivers.labvolt5250.model import JOINTS as JOINT_NAMES
@@ -145,4 +144,3 @@ def test_one_joint_vocabulary() -> None:
     """The wire's joint names are the arm model's, in its order."""
     assert get_args(JointName) == JOINT_NAMES
     assert tuple(JointsDeg.model_fields) == JOINT_NAMES
-    assert tuple(StateJoints.model_fields) == JOINT_NAMES

@@ -79,6 +79,8 @@ class Message(BaseModel):
 
 
 class JointsDeg(Strict):
+    """Joint angles in degrees: a move's target, and the pose and setpoint in `state`."""
+
     base: Finite
     shoulder: Finite
     elbow: Finite
@@ -206,23 +208,15 @@ class LinkStats(Message):
     errors: int
 
 
-class StateJoints(Message):
-    base: float
-    shoulder: float
-    elbow: float
-    wrist_pitch: float
-    wrist_roll: float
-
-
 class State(Message):
     seq: int
     stamp: float
     mode: Mode
-    joints_deg: StateJoints | None
+    joints_deg: JointsDeg | None
     gripper_mm: float | None
     counts: tuple[int, int, int, int, int, int] | None
     tcp_cm: tuple[float, float, float] | None
-    setpoint_deg: StateJoints | None
+    setpoint_deg: JointsDeg | None
     motion: MotionInfo | None
     fault: FaultInfo | None
     link: LinkStats
