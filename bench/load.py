@@ -23,6 +23,7 @@ if __package__ in (None, ""):
     sys.path[0] = str(Path(__file__).resolve().parent.parent)  # as bench/stream.py
 
 import argparse
+import contextlib
 import json
 import multiprocessing
 import os
@@ -203,9 +204,19 @@ def footprint(pid: int) -> dict[str, float]:
 
 
 def measure(
-    clients: int, rate: float, seconds: float, soak: float | None, subscriber_nice: int = 0
+    clients: int,
+    rate: float,
+    seconds: float,
+    soak: float | None,
+    subscriber_nice: int = 0,
+    keep: bool = False,
 ) -> None:
-    with tempfile.TemporaryDirectory(prefix="labvolt-load-") as tmp:
+    with contextlib.ExitStack() as stack:
+        if keep:
+            tmp = tempfile.mkdtemp(prefix="labvolt-load-")
+            print(f"the run's files (daemon log, journal, fake robot's record) stay in {tmp}")
+        else:
+            tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="labvolt-load-"))
         with running(Path(tmp), SCENE) as run:
             client = connect(run.endpoint)
             try:
@@ -418,8 +429,9 @@ def main() -> None:
         "--subscriber-nice", type=int, default=0,
         help="niceness of the unloaded subscriber (default 0; below 0 needs CAP_SYS_NICE)",
     )  # fmt: skip
+    p.add_argument("--keep", action="store_true", help="keep the run's logs, journal, record")
     args = p.parse_args()
-    measure(args.clients, args.rate, args.seconds, args.soak, args.subscriber_nice)
+    measure(args.clients, args.rate, args.seconds, args.soak, args.subscriber_nice, args.keep)
 
 
 if __name__ == "__main__":

@@ -7,9 +7,9 @@ died during it) is given an `interrupted` outcome.
 
 The daemon writes through a `JournalWriter`: one thread, two bounded queues. Safety records
 (e-stops, faults, motions, mode changes) are always taken first; routine ones (requests,
-refusals, plans) after them. Each batch is written and then fsync'd once (group commit), so
-at any load a record is on disk within one batch of being queued, and no caller ever blocks
-on the disk. When routine records pile up past their bound the daemon refuses new requests
+refusals, plans) after them. Each batch is written and then fsync'd once (group commit, at
+most one fsync per `sync_interval_s`), so at any load a record is on disk within one batch
+of being queued, and no caller ever blocks on the disk. When routine records pile up past their bound the daemon refuses new requests
 (`accepting()` is False) rather than accept work it cannot record.
 """
 
@@ -130,9 +130,13 @@ class JournalWriter:
         journal: Journal,
         capacity: int = 2000,
         on_error: Callable[[str, Exception], None] | None = None,
+        sync_interval_s: float = 0.01,
     ) -> None:
         self.journal = journal
         self.capacity = capacity
+        # at most one fsync per interval: under load a batch gathers what came meanwhile
+        # instead of one fsync per record (each stalls every writer on the filesystem)
+        self.sync_interval_s = sync_interval_s
         self._on_error = on_error
         self._cond = threading.Condition()
         self._safety: deque[tuple[float, str, dict[str, Any]]] = deque()
@@ -179,7 +183,11 @@ class JournalWriter:
         self._thread.join(timeout=30.0)
 
     def _run(self) -> None:
+        last_sync = 0.0
         while True:
+            wait = last_sync + self.sync_interval_s - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
             with self._cond:
                 while not (self._safety or self._routine or self._closing):
                     self._cond.wait()
@@ -191,6 +199,7 @@ class JournalWriter:
             if done:
                 return
             self._write(batch)
+            last_sync = time.monotonic()
 
     def _write(self, batch: list[tuple[float, str, dict[str, Any]]]) -> None:
         for t, kind, fields in batch:

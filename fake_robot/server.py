@@ -118,7 +118,7 @@ class FakeRobotServer:
         self._delay_by = 0.0
         self._drop_replies = 0
         self._link_up = False
-        self._record: IO[str] | None = None
+        self._record: _RecordWriter | None = None
         self._next_sample = 0.0
         self._collisions_logged = 0
         self._control: socket.socket | None = None
@@ -136,7 +136,7 @@ class FakeRobotServer:
         self._t0 = time.monotonic()
         self._open_pty()
         if self._record_path is not None:
-            self._record = self._record_path.open("w", encoding="utf-8")
+            self._record = _RecordWriter(self._record_path)
             # the wall clock of t = 0, so a reader can place the record among its own events
             self._log(0.0, started_unix_s=round(time.time() - (time.monotonic() - self._t0), 6))
         if self._control_path is not None:
@@ -334,9 +334,6 @@ class FakeRobotServer:
         except BaseException as exc:  # surfaced to tests via .error; the loop must not die silently
             self.error = exc
             raise
-        finally:
-            if self._record is not None:
-                self._record.flush()
 
     def _step(self) -> None:
         fds = [self._wake_r]
@@ -520,18 +517,51 @@ class FakeRobotServer:
 
     def _log(self, now: float, **entry: Any) -> None:
         if self._record is not None:
-            self._record.write(json.dumps({"t": round(now, 4), **entry}) + "\n")
+            self._record.put(json.dumps({"t": round(now, 4), **entry}))
 
     def _record_tick(self, now: float) -> None:
         if self._record is None:
             return
         coll = self.controller.collisions
         for e in coll[self._collisions_logged :]:
-            self._record.write(json.dumps({"t": round(e.t, 4), "collision": e.as_dict()}) + "\n")
+            self._record.put(json.dumps({"t": round(e.t, 4), "collision": e.as_dict()}))
         self._collisions_logged = len(coll)
         if now >= self._next_sample:
             self._log(now, counts=list(self.controller.counts))
-            self._record.flush()  # once per counts tick: live readers see the record
             self._next_sample += RECORD_PERIOD_S
             if self._next_sample <= now:  # fell behind (a stalled machine): skip, don't burst
                 self._next_sample = now + RECORD_PERIOD_S
+
+
+class _RecordWriter:
+    """The record's own thread: the pacing loop hands it lines and never waits for the disk
+    (a real controller does not stall while its host's disk is busy: on this machine a
+    write() to a file sometimes blocked for 100-300 ms while other processes fsync'd).
+    Each batch is flushed, so live readers see the record within milliseconds."""
+
+    def __init__(self, path: Path) -> None:
+        self._file: IO[str] = path.open("w", encoding="utf-8")
+        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="fake-robot-record", daemon=True)
+        self._thread.start()
+
+    def put(self, line: str) -> None:
+        self._lines.put(line)
+
+    def close(self) -> None:
+        """Write everything handed over, then close."""
+        self._lines.put(None)
+        self._thread.join(timeout=10)
+        self._file.close()
+
+    def _run(self) -> None:
+        while True:
+            batch = [self._lines.get()]
+            with contextlib.suppress(queue.Empty):
+                while len(batch) < 1000:
+                    batch.append(self._lines.get_nowait())
+            done = None in batch
+            self._file.write("".join(f"{line}\n" for line in batch if line is not None))
+            self._file.flush()
+            if done:
+                return
