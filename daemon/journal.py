@@ -9,8 +9,9 @@ The daemon writes through a `JournalWriter`: one thread, two bounded queues. Saf
 (e-stops, faults, motions, mode changes) are always taken first; routine ones (requests,
 refusals, plans) after them. Each batch is written and then fsync'd once (group commit, at
 most one fsync per `sync_interval_s`), so at any load a record is on disk within one batch
-of being queued, and no caller ever blocks on the disk. When routine records pile up past their bound the daemon refuses new requests
-(`accepting()` is False) rather than accept work it cannot record.
+of being queued, and no caller ever blocks on the disk. When routine records pile up past
+their bound the daemon refuses new requests (`accepting()` is False) rather than accept
+work it cannot record.
 """
 
 from __future__ import annotations
