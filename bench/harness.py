@@ -118,9 +118,15 @@ class Running:
 
 @contextlib.contextmanager
 def running(
-    tmp: Path, scene: Path, rate: float = 10.0, env: dict[str, str] | None = None
+    tmp: Path,
+    scene: Path,
+    rate: float = 10.0,
+    env: dict[str, str] | None = None,
+    fake_cpus: set[int] | None = None,
 ) -> Iterator[Running]:
-    """The fake robot at 9600 baud and a daemon on it, stopped (and waited for) on exit."""
+    """The fake robot at 9600 baud and a daemon on it, stopped (and waited for) on exit.
+
+    `fake_cpus`: the CPUs the fake robot may use (the real controller has its own)."""
     link, control, record = tmp / "lv5250", tmp / "ctl.sock", tmp / "record.jsonl"
     journal = tmp / "journal.jsonl"
     procs: list[subprocess.Popen[bytes]] = []
@@ -131,6 +137,8 @@ def running(
              "--control", str(control), "--set", "hardhome_duration_s=0.5"]
         )  # fmt: skip
         procs.append(fake)
+        if fake_cpus is not None:
+            os.sched_setaffinity(fake.pid, fake_cpus)
         wait_for(lambda: link.exists() and control.exists(), 10, "the fake robot")
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         daemon = subprocess.Popen(

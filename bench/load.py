@@ -2,11 +2,14 @@
 does the control loop notice nothing?
 
 Starts the fake robot (9600 baud) and the daemon as child processes, homes, then keeps the
-arm moving between two goals through case 1's obstacles. Meanwhile `--clients` processes
-(each its own Zenoh session) send `--rate` requests a second each for `--seconds`: one in ten
-a `cmd/plan` (to goals spread over the workspace), the rest `scene` gets; every request has a
-2 s timeout, sent without waiting for the previous one (Zenoh callbacks). A separate, unloaded
-subscriber measures the `state` stream (arrival jitter, sequence gaps). Reported in one table
+arm moving between two goals through case 1's obstacles. The fake robot stands in for a
+controller with a CPU of its own: it gets the last CPU and the load clients the others (the
+daemon and the subscriber may run anywhere); `--shared-cpus` lets everything share every CPU
+(then the emulator itself starves at times and the daemon sees it fall silent).
+Meanwhile `--clients` processes (each its own Zenoh session) send `--rate` requests a second
+each for `--seconds`: one in ten a `cmd/plan` (to goals spread over the workspace), the rest
+`scene` gets; every request has a 2 s timeout, sent without waiting for the previous one
+(Zenoh callbacks). A separate, unloaded subscriber measures the `state` stream (arrival jitter, sequence gaps). Reported in one table
 against issue 7's targets; RSS, file descriptors and threads of the daemon and its planner
 before, at the end of and after the load.
 
@@ -210,6 +213,7 @@ def measure(
     soak: float | None,
     subscriber_nice: int = 0,
     keep: bool = False,
+    shared_cpus: bool = False,
 ) -> None:
     with contextlib.ExitStack() as stack:
         if keep:
@@ -217,7 +221,9 @@ def measure(
             print(f"the run's files (daemon log, journal, fake robot's record) stay in {tmp}")
         else:
             tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="labvolt-load-"))
-        with running(Path(tmp), SCENE) as run:
+        cpus = sorted(os.sched_getaffinity(0))
+        controller_cpu = None if shared_cpus or len(cpus) < 2 else {cpus[-1]}
+        with running(Path(tmp), SCENE, fake_cpus=controller_cpu) as run:
             client = connect(run.endpoint)
             try:
                 obs = Observer(client)
@@ -225,8 +231,9 @@ def measure(
                 if soak is not None:
                     _soak(run.daemon.pid, run.endpoint, client, obs, soak)
                 else:
+                    load_cpus = None if controller_cpu is None else set(cpus[:-1])
                     _load(run.daemon.pid, run.endpoint, client, obs, clients, rate, seconds,
-                          subscriber_nice)  # fmt: skip
+                          subscriber_nice, load_cpus)  # fmt: skip
             finally:
                 client.close()
             run.daemon.terminate()
@@ -253,6 +260,7 @@ def _load(
     rate: float,
     seconds: float,
     subscriber_nice: int,
+    load_cpus: set[int] | None,
 ) -> None:
     stop = threading.Event()
     moves: list[dict[str, Any]] = []
@@ -274,6 +282,8 @@ def _load(
         parent, child = ctx.Pipe(duplex=False)
         p = ctx.Process(target=load_client, args=(endpoint, rate, seconds, i, child))
         p.start()
+        if load_cpus is not None and p.pid is not None:
+            os.sched_setaffinity(p.pid, load_cpus)
         pipes.append(parent)
         procs.append(p)
     t0 = time.monotonic()
@@ -430,8 +440,13 @@ def main() -> None:
         help="niceness of the unloaded subscriber (default 0; below 0 needs CAP_SYS_NICE)",
     )  # fmt: skip
     p.add_argument("--keep", action="store_true", help="keep the run's logs, journal, record")
+    p.add_argument(
+        "--shared-cpus", action="store_true",
+        help="do not give the fake robot a CPU of its own (see above)",
+    )  # fmt: skip
     args = p.parse_args()
-    measure(args.clients, args.rate, args.seconds, args.soak, args.subscriber_nice, args.keep)
+    measure(args.clients, args.rate, args.seconds, args.soak, args.subscriber_nice, args.keep,
+            args.shared_cpus)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -84,11 +84,15 @@ class FakeRobotServer:
         control_path: str | Path | None = None,
         arm: ArmModel | None = None,
         seed: int = 0,
-        thread_setup: Callable[[], object] | None = None,
+        thread_setup: Callable[[str], object] | None = None,
+        on_end: Callable[[], object] | None = None,
     ) -> None:
         if baud < 0:
             raise ValueError(f"baud must be >= 0 (0 = no pacing), got {baud}")
-        self._thread_setup = thread_setup  # run first on the server's thread (its priority)
+        # run first on each of the server's threads, with its role ("pacing" or "record"):
+        # e.g. its scheduling priority
+        self._thread_setup = thread_setup
+        self._on_end = on_end  # called when the pacing thread ends, for whatever reason
         self.link_path = Path(link_path)
         self.baud = baud
         self.byte_time = BITS_PER_BYTE / baud if baud else 0.0
@@ -136,7 +140,7 @@ class FakeRobotServer:
         self._t0 = time.monotonic()
         self._open_pty()
         if self._record_path is not None:
-            self._record = _RecordWriter(self._record_path)
+            self._record = _RecordWriter(self._record_path, self._thread_setup)
             # the wall clock of t = 0, so a reader can place the record among its own events
             self._log(0.0, started_unix_s=round(time.time() - (time.monotonic() - self._t0), 6))
         if self._control_path is not None:
@@ -327,13 +331,16 @@ class FakeRobotServer:
 
     def _run(self) -> None:
         if self._thread_setup is not None:
-            self._thread_setup()
+            self._thread_setup("pacing")
         try:
             while self._running:
                 self._step()
         except BaseException as exc:  # surfaced to tests via .error; the loop must not die silently
             self.error = exc
             raise
+        finally:
+            if self._on_end is not None:
+                self._on_end()
 
     def _step(self) -> None:
         fds = [self._wake_r]
@@ -539,8 +546,9 @@ class _RecordWriter:
     write() to a file sometimes blocked for 100-300 ms while other processes fsync'd).
     Each batch is flushed, so live readers see the record within milliseconds."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, thread_setup: Callable[[str], object] | None) -> None:
         self._file: IO[str] = path.open("w", encoding="utf-8")
+        self._thread_setup = thread_setup
         self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="fake-robot-record", daemon=True)
         self._thread.start()
@@ -555,6 +563,8 @@ class _RecordWriter:
         self._file.close()
 
     def _run(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup("record")
         while True:
             batch = [self._lines.get()]
             with contextlib.suppress(queue.Empty):

@@ -76,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
     from fake_robot.faults import FaultSpecError, parse_faults
     from fake_robot.server import FakeRobotServer
 
+    done = threading.Event()
+    prio = args.realtime_priority
     try:
         settings = _settings(args.set)
         faults = parse_faults(args.faults)
@@ -92,23 +94,28 @@ def run(args: argparse.Namespace) -> int:
             faults=faults,
             record=args.record,
             control_path=args.control,
-            # the emulated controller has a CPU of its own: on a loaded machine its pacing
-            # thread asks for SCHED_FIFO (above the daemon's loop), as the hardware would run
-            thread_setup=lambda: promote_current_thread(args.realtime_priority),
+            # the emulated controller has a CPU of its own: on a loaded machine its threads
+            # ask for SCHED_FIFO (above the daemon's loop), as the hardware would run. Every
+            # thread of this process is real-time, and the main thread sleeps until the end:
+            # a normal-priority thread waiting for the GIL makes a real-time holder hand it
+            # over and wait until that thread gets a CPU (seen: 100-200 ms stalls under load)
+            thread_setup=lambda role: promote_current_thread(
+                None if prio is None else prio - (role == "record")
+            ),
+            on_end=done.set,
         )
         server.start()
     except (ValueError, FaultSpecError, OSError) as exc:
         print(f"labvolt fake-robot: {exc}", file=sys.stderr)
         return 2
-    done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     print(f"fake-robot: {args.link} ready at {args.baud} baud", file=sys.stderr, flush=True)
     try:
-        while not done.wait(0.2):
-            if server.error is not None:
-                print(f"labvolt fake-robot: server failed: {server.error!r}", file=sys.stderr)
-                return 1
+        done.wait()  # a signal, or the server's thread ended
+        if server.error is not None:
+            print(f"labvolt fake-robot: server failed: {server.error!r}", file=sys.stderr)
+            return 1
     finally:
         server.stop()
     return 0
