@@ -9,9 +9,10 @@ daemon and the subscriber may run anywhere); `--shared-cpus` lets everything sha
 Meanwhile `--clients` processes (each its own Zenoh session) send `--rate` requests a second
 each for `--seconds`: one in ten a `cmd/plan` (to goals spread over the workspace), the rest
 `scene` gets; every request has a 2 s timeout, sent without waiting for the previous one
-(Zenoh callbacks). A separate, unloaded subscriber measures the `state` stream (arrival jitter, sequence gaps). Reported in one table
-against issue 7's targets; RSS, file descriptors and threads of the daemon and its planner
-before, at the end of and after the load.
+(Zenoh callbacks). A separate, unloaded subscriber measures the `state` stream (arrival
+jitter, sequence gaps). Reported in one table against issue 7's targets; RSS, file
+descriptors and threads of the daemon and its planner before, at the end of and after the
+load.
 
     .venv/bin/python bench/load.py [--clients 20] [--rate 50] [--seconds 30]
     .venv/bin/python bench/load.py --soak 600      # moves and queries for 10 min: leaks?
