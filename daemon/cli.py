@@ -25,6 +25,8 @@ COMMANDS: dict[str, str] = {
     "reset": "client",
     "state": "client",
     "move": "client",
+    "tui": "tui",
+    "demo": "demo",
 }
 
 

@@ -22,7 +22,14 @@ from typing import Any
 import zenoh
 from pydantic import BaseModel
 
-from daemon.wire.keys import DEFAULT_ENDPOINT, make_zenoh_config, prefix, request_attachment
+from daemon.wire.keys import (
+    ALIVE_PATTERN,
+    DEFAULT_ENDPOINT,
+    make_zenoh_config,
+    prefix,
+    request_attachment,
+    robot_of_alive_key,
+)
 from daemon.wire.schema import (
     Event,
     GripperRequest,
@@ -112,6 +119,31 @@ class Client:
     def on_events(self, callback: Callable[[Event], None]) -> None:
         """Call `callback` (on a Zenoh thread) with every event."""
         self._subscribe("events", lambda data: callback(Event.model_validate_json(data)))
+
+    # ---- which daemons are there -------------------------------------------------
+
+    def robots(self, timeout: float = 1.0) -> list[str]:
+        """The robot ids whose daemon's `alive` token is visible now, sorted."""
+        found = {
+            robot_of_alive_key(str(r.ok.key_expr))
+            for r in self.session.liveliness().get(ALIVE_PATTERN, timeout=timeout)
+            if r.ok is not None
+        }
+        return sorted(r for r in found if r is not None)
+
+    def on_alive(self, callback: Callable[[str, bool], None]) -> None:
+        """Call `callback(robot, alive)` (on a Zenoh thread) for every daemon's `alive` token
+        that appears or vanishes on the network, and at once for those already there: how a
+        client that starts first, or outlives a daemon, learns when one (re)appears."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            robot = robot_of_alive_key(str(sample.key_expr))
+            if robot is not None:
+                callback(robot, sample.kind == zenoh.SampleKind.PUT)
+
+        self._subs.append(
+            self.session.liveliness().declare_subscriber(ALIVE_PATTERN, on_sample, history=True)
+        )
 
     # ---- raw JSON -----------------------------------------------------------------
 

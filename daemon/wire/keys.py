@@ -22,10 +22,20 @@ COMMAND_KEYS = (
     "cmd/scene",
 )
 QUERY_KEYS = (*COMMAND_KEYS, "scene")
+ALIVE_PATTERN = "labvolt/*/alive"
+"""Every daemon's liveliness token: one per robot id."""
 
 
 def prefix(robot: str) -> str:
     return f"labvolt/{robot}/"
+
+
+def robot_of_alive_key(key: str) -> str | None:
+    """`labvolt/<robot>/alive` -> robot; None for any other key."""
+    parts = key.split("/")
+    if len(parts) == 3 and parts[0] == "labvolt" and parts[2] == "alive" and parts[1]:
+        return parts[1]
+    return None
 
 
 def request_attachment(timeout_s: float, zid: str | None = None) -> bytes:

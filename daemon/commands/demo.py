@@ -1,0 +1,104 @@
+"""`labvolt demo`: the main job in one command. Starts the fake robot and the daemon (one
+child, `labvolt daemon --fake`, in a process group of its own), then the TUI with the paper's
+case 2 loaded: `h` homes, `enter` runs it. Quitting the TUI stops everything it started."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HELP = "run the fake robot, the daemon and the TUI with the paper's case 2: h homes, enter runs"
+REPO = Path(__file__).resolve().parents[2]
+CASE2 = REPO / "scenes" / "paper_case2.toml"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--endpoint",
+        default="tcp/127.0.0.1:7447",
+        help="Zenoh endpoint the daemon listens on (default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--robot", default="arm1", help="robot id (default arm1)")
+    p.add_argument("--scene", type=Path, default=CASE2, help="scene (default the paper's case 2)")
+    p.add_argument(
+        "--keep", action="store_true", help="keep the daemon's journal and logs (path printed)"
+    )
+
+
+def _die_with_parent() -> None:
+    """In the child: SIGTERM when the demo dies, however it dies (Linux)."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def start_daemon(endpoint: str, robot: str, scene: Path, tmp: Path) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--listen", endpoint,
+           "--robot", robot, "--scene", str(scene), "--journal", str(tmp / "journal.jsonl"),
+           "--log-file", str(tmp / "daemon.log")]  # fmt: skip
+    with open(tmp / "daemon.out", "wb") as out:
+        return subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,  # terminal signals reach the TUI only; we stop it ourselves
+            preexec_fn=_die_with_parent,
+        )
+
+
+def stop_daemon(proc: subprocess.Popen[bytes], timeout: float = 15.0) -> None:
+    """SIGINT (it stops its fake robot and removes its pty), then the whole group killed."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)  # anything of its group still there
+
+
+def run(args: argparse.Namespace) -> int:
+    from planner.scene import SceneError
+    from tui.app import LabvoltApp
+    from tui.feed import ZenohFeed
+    from tui.model import Task
+
+    try:
+        task = Task.load(args.scene)
+    except SceneError as exc:
+        print(f"labvolt demo: {exc}", file=sys.stderr)
+        return 2
+    tmp = Path(tempfile.mkdtemp(prefix="labvolt-demo-"))
+    daemon = start_daemon(args.endpoint, args.robot, args.scene, tmp)
+    code = 0
+    try:
+        feed = ZenohFeed(args.robot, [args.endpoint])
+        app = LabvoltApp(feed, task, scene_dirs=[args.scene.parent, REPO / "scenes"])
+        app.run()
+        if daemon.poll() is not None and daemon.returncode not in (0, -signal.SIGINT):
+            code = 1
+    finally:
+        stop_daemon(daemon)
+        if code or args.keep:
+            print(
+                f"labvolt demo: the daemon's output, log and journal are in {tmp}", file=sys.stderr
+            )
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+    if code:
+        tail = (tmp / "daemon.out").read_text(errors="replace").strip().splitlines()[-5:]
+        print("labvolt demo: the daemon exited early:\n  " + "\n  ".join(tail), file=sys.stderr)
+    return code

@@ -1,0 +1,56 @@
+"""`labvolt tui`: the operator's terminal UI (tui/), a Zenoh client of a running daemon."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = "the operator's terminal UI: live state, scene and path views, plan, run, jog, e-stop"
+REPO_SCENES = Path(__file__).resolve().parents[2] / "scenes"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="arm1", help="robot id to follow (default arm1)")
+    p.add_argument(
+        "--connect", action="append", help="daemon endpoint (default tcp/127.0.0.1:7447)"
+    )
+    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
+    p.add_argument("--zenoh-config", type=Path, help="a standard Zenoh JSON5 config file")
+    p.add_argument("--scene", type=Path, help="scene file to load (docs/scenes.md)")
+    p.add_argument("--record", type=Path, help="append every message received to FILE (JSON lines)")
+    p.add_argument(
+        "--replay", type=Path, help="play a --record file instead of connecting (no daemon)"
+    )
+
+
+def scene_dirs(scene: Path | None) -> list[Path]:
+    """Where the scene dialog lists files: the loaded one's folder, ./scenes, the repo's."""
+    dirs = [scene.parent] if scene is not None else []
+    return [*dirs, Path("scenes"), REPO_SCENES]
+
+
+def run(args: argparse.Namespace) -> int:
+    from planner.scene import SceneError
+    from tui.app import LabvoltApp
+    from tui.feed import Feed, RecordedFeed, ZenohFeed
+    from tui.model import Task
+
+    task = None
+    if args.scene is not None:
+        try:
+            task = Task.load(args.scene)
+        except SceneError as exc:
+            print(f"labvolt tui: {exc}", file=sys.stderr)
+            return 2
+    feed: Feed
+    if args.replay is not None:
+        try:
+            feed = RecordedFeed.from_file(args.replay, args.robot)
+        except (OSError, ValueError) as exc:
+            print(f"labvolt tui: cannot replay {args.replay}: {exc}", file=sys.stderr)
+            return 2
+    else:
+        feed = ZenohFeed(args.robot, args.connect, args.listen, args.zenoh_config, args.record)
+    LabvoltApp(feed, task, live=args.replay is None, scene_dirs=scene_dirs(args.scene)).run()
+    return 0

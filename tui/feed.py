@@ -1,0 +1,266 @@
+"""Where the TUI's messages come from: a live daemon over Zenoh, or a recorded/fixed list.
+
+Zenoh calls block and its callbacks run on Zenoh's threads, so nothing here runs on the
+app's event loop: callbacks hand each message to the loop with `call_soon_threadsafe`
+(never waiting for it), requests run in worker threads (`run_in_executor`), and the e-stop
+has a thread of its own so a slow plan can never queue ahead of it.
+
+A feed delivers to a `Sink` (the app): `feed_state`, `feed_event`, `feed_alive`,
+`feed_reply`, all called on the app's loop. A `RecordedFeed` replays a JSON-lines file (as
+`ZenohFeed(record=...)` writes it) or a fixed list: the same messages in the same order,
+hence the same screen (snapshot tests, demos without a daemon).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import threading
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any, Protocol
+
+from pydantic import BaseModel
+
+from daemon.wire.client import Client, NoDaemon
+from daemon.wire.keys import DEFAULT_ENDPOINT
+from daemon.wire.schema import Event, Reply, State
+
+
+class Sink(Protocol):
+    def feed_state(self, state: State) -> None: ...
+    def feed_event(self, event: Event) -> None: ...
+    def feed_alive(self, robot: str, alive: bool, stamp: float) -> None: ...
+    def feed_reply(self, what: str, reply: Reply, stamp: float) -> None: ...
+
+
+class Feed(Protocol):
+    robot: str
+    where: str
+
+    async def start(self, sink: Sink) -> None: ...
+    async def request(
+        self, key: str, body: BaseModel | None = None, timeout: float = 10.0
+    ) -> Reply: ...
+    async def estop(self) -> Reply: ...
+    async def switch(self, robot: str) -> None: ...
+    def close(self) -> None: ...
+
+
+# ---------------------------------------------------------------- live
+
+
+class ZenohFeed:
+    """The daemon of `robot`, through daemon.wire's typed client."""
+
+    def __init__(
+        self,
+        robot: str = "arm1",
+        connect: list[str] | None = None,
+        listen: list[str] | None = None,
+        config_file: Path | None = None,
+        record: Path | None = None,
+    ) -> None:
+        self.robot = robot
+        self._connect, self._listen, self._config = connect, listen, config_file
+        self.where = ", ".join(connect or listen or [str(config_file or DEFAULT_ENDPOINT)])
+        self._client: Client | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._sink: Sink | None = None
+        self._pool = ThreadPoolExecutor(4, thread_name_prefix="labvolt-tui-req")
+        self._estop_pool = ThreadPoolExecutor(1, thread_name_prefix="labvolt-tui-estop")
+        self._record: IO[str] | None = record.open("a", encoding="utf-8") if record else None
+        self._record_lock = threading.Lock()
+        self._t0 = time.monotonic()
+        self._closed = False
+
+    def _client_for(self, robot: str) -> Client:
+        return Client(robot, self._connect, self._listen, self._config)
+
+    async def start(self, sink: Sink) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._sink = sink
+        # zenoh.open takes a while (and blocks): off the loop
+        self._client = await self._loop.run_in_executor(self._pool, self._open, self.robot)
+
+    def _open(self, robot: str) -> Client:
+        client = self._client_for(robot)
+        client.on_state(self._on_state)
+        client.on_events(self._on_event)
+        client.on_alive(self._on_alive)
+        return client
+
+    async def switch(self, robot: str) -> None:
+        """Follow another daemon: a new session for it (rare, and simplest to get right)."""
+        assert self._loop is not None
+        old, self._client = self._client, None
+        self.robot = robot
+        if old is not None:
+            await self._loop.run_in_executor(self._pool, old.close)
+        self._client = await self._loop.run_in_executor(self._pool, self._open, robot)
+
+    # ---- Zenoh threads -> the loop ------------------------------------------------
+
+    def _post(self, fn: Callable[..., None], *args: Any) -> None:
+        loop = self._loop
+        if loop is None or self._closed:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop has closed: the app is gone
+            loop.call_soon_threadsafe(fn, *args)
+
+    def _write(self, item: dict[str, Any]) -> None:
+        if self._record is not None:
+            with self._record_lock:
+                if not self._record.closed:
+                    t = round(time.monotonic() - self._t0, 4)
+                    self._record.write(json.dumps({"t": t, **item}) + "\n")
+
+    def _on_state(self, st: State) -> None:
+        if self._sink is not None and st is not None:
+            self._write({"state": st.model_dump(mode="json")})
+            self._post(self._sink.feed_state, st)
+
+    def _on_event(self, ev: Event) -> None:
+        if self._sink is not None:
+            self._write({"event": ev.model_dump(mode="json")})
+            self._post(self._sink.feed_event, ev)
+
+    def _on_alive(self, robot: str, alive: bool) -> None:
+        if self._sink is not None:
+            now = time.time()
+            self._write({"alive": {"robot": robot, "alive": alive, "stamp": now}})
+            self._post(self._sink.feed_alive, robot, alive, now)
+
+    # ---- requests -------------------------------------------------------------------
+
+    def _request(self, key: str, body: BaseModel | None, timeout: float) -> Reply:
+        client = self._client
+        if client is None:
+            raise NoDaemon("not connected to Zenoh yet")
+        reply = client.request(key, body, timeout)
+        stamp = time.time()
+        self._write({"reply": {"key": key, "stamp": stamp, "reply": reply.model_dump(mode="json")}})
+        return reply
+
+    async def request(
+        self, key: str, body: BaseModel | None = None, timeout: float = 10.0
+    ) -> Reply:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._pool, self._request, key, body, timeout)
+
+    async def estop(self) -> Reply:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._estop_pool, self._request, "cmd/estop", None, 2.0)
+
+    def close(self) -> None:
+        self._closed = True
+        if self._client is not None:
+            self._client.close()
+        self._client = None
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._estop_pool.shutdown(wait=False, cancel_futures=True)
+        if self._record is not None:
+            with self._record_lock:
+                self._record.close()
+
+
+# ---------------------------------------------------------------- recorded
+
+
+@dataclass(frozen=True)
+class Item:
+    """One recorded message: `t` seconds after the recording began."""
+
+    t: float
+    kind: str  # state, event, alive, reply
+    data: dict[str, Any]
+
+
+def read_items(path: Path) -> list[Item]:
+    """A recording written by `ZenohFeed(record=...)` (`labvolt tui --record FILE`)."""
+    items: list[Item] = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if not line.strip():
+            continue
+        raw = json.loads(line)
+        t = float(raw.pop("t", 0.0))
+        ((kind, data),) = raw.items()
+        items.append(Item(t, kind, data))
+    return items
+
+
+def deliver(sink: Sink, item: Item) -> None:
+    """Hand one recorded message to the sink, as the live feed would."""
+    d = item.data
+    match item.kind:
+        case "state":
+            sink.feed_state(State.model_validate(d))
+        case "event":
+            sink.feed_event(Event.model_validate(d))
+        case "alive":
+            sink.feed_alive(str(d["robot"]), bool(d["alive"]), float(d["stamp"]))
+        case "reply":
+            reply = Reply.model_validate(d["reply"])
+            sink.feed_reply(_WHAT.get(str(d["key"]), str(d["key"])), reply, item_stamp(d))
+        case _:
+            raise ValueError(f"unknown recorded item {item.kind!r}")
+
+
+_WHAT = {"cmd/move": "move", "cmd/plan": "plan"}
+
+
+def item_stamp(d: dict[str, Any]) -> float:
+    return float(d.get("stamp", 0.0))
+
+
+class RecordedFeed:
+    """Messages from a recording, at once (`paced=False`: a fixed screen) or at their pace.
+
+    Requests are refused `link_down` with a message saying so: there is no daemon to ask."""
+
+    def __init__(self, items: Iterable[Item], robot: str = "arm1", paced: bool = False) -> None:
+        self.items = list(items)
+        self.robot = robot
+        self.where = "a recording"
+        self.paced = paced
+        self._task: asyncio.Task[None] | None = None
+        self.requests: list[str] = []
+
+    @classmethod
+    def from_file(cls, path: Path, robot: str = "arm1", paced: bool = True) -> RecordedFeed:
+        return cls(read_items(path), robot, paced)
+
+    async def start(self, sink: Sink) -> None:
+        if not self.paced:
+            for item in self.items:
+                deliver(sink, item)
+            return
+        self._task = asyncio.get_running_loop().create_task(self._play(sink))
+
+    async def _play(self, sink: Sink) -> None:
+        t0 = time.monotonic()
+        for item in self.items:
+            delay = item.t - (time.monotonic() - t0)
+            if delay > 0:
+                await asyncio.sleep(delay)
+            deliver(sink, item)
+
+    async def request(
+        self, key: str, body: BaseModel | None = None, timeout: float = 10.0
+    ) -> Reply:
+        self.requests.append(key)
+        return Reply.refuse("link_down", "a recording is playing: there is no daemon to ask")
+
+    async def estop(self) -> Reply:
+        return await self.request("cmd/estop")
+
+    async def switch(self, robot: str) -> None:
+        self.robot = robot
+
+    def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()

@@ -1,0 +1,394 @@
+"""What the operator sees, as data: the task (a scene: start, goal, obstacles), and everything
+the daemon said (state, events, replies) folded into one model the widgets draw from.
+
+Pure: no Textual, no Zenoh, no clock (times come from the messages). The same messages give
+the same model, which is how snapshot tests and recorded feeds get identical screens.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from rich.text import Text
+
+from daemon.wire.schema import Event, Mode, Obstacle, PlanSummary, Reply, State
+from drivers.labvolt5250.model import ArmModel
+from planner import bezier
+from planner.scene import Scene, load_scene, parse_scene
+
+Vec3 = tuple[float, float, float]
+JOINT_NAMES: tuple[str, ...] = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
+MOVING_MODES: frozenset[str] = frozenset({"moving", "stopping"})
+AT_START_CM = 0.5  # the arm within this of the task's start: the main leg can run from there
+# the first control point of a plan this close to the task's start: a plan of the task itself
+SAME_START_CM = 1.0
+MAX_PATH_POINTS = 5000
+
+MODE_STYLE: dict[str, str] = {
+    "disconnected": "bold white on grey37",
+    "unhomed": "bold black on yellow",
+    "homing": "bold black on cyan",
+    "idle": "bold black on green",
+    "moving": "bold black on dodger_blue1",
+    "stopping": "bold black on magenta",
+    "estop": "bold white on red",
+    "fault": "bold white on dark_red",
+    "no daemon": "bold white on grey23",
+}
+
+
+def vec3(v: Sequence[float] | NDArray[np.float64]) -> Vec3:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def fmt_xyz(v: Sequence[float] | None) -> str:
+    return "–" if v is None else f"({v[0]:.2f}, {v[1]:.2f}, {v[2]:.2f})"
+
+
+# ---------------------------------------------------------------- the task
+
+
+@dataclass(frozen=True)
+class Task:
+    """A scene as the operator edits it: the main job is `start` -> `goal` among `obstacles`."""
+
+    name: str
+    start_cm: Vec3 | None = None
+    goal_cm: Vec3 | None = None
+    start_pitch_deg: float | None = None
+    goal_pitch_deg: float | None = None
+    obstacles: tuple[Obstacle, ...] = ()
+    table_z_cm: float = 0.0
+    preset: str = "default"
+    initial_cm: tuple[Vec3, ...] | None = None  # the unoptimised curve (the paper's Table 3)
+
+    @classmethod
+    def from_scene(cls, scene: Scene, name: str) -> Task:
+        initial = scene.initial_curve()
+        return cls(
+            name=name,
+            start_cm=vec3(scene.start_cm),
+            goal_cm=vec3(scene.goal_cm),
+            start_pitch_deg=scene.start_pitch_deg,
+            goal_pitch_deg=scene.goal_pitch_deg,
+            obstacles=tuple(
+                Obstacle(center_cm=vec3(o.center_cm), diameter_cm=2.0 * o.radius_cm)
+                for o in scene.obstacles
+            ),
+            table_z_cm=scene.table_z_cm,
+            preset=scene.planner.preset,
+            initial_cm=tuple(vec3(p) for p in initial),
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> Task:
+        """A scene file (docs/scenes.md); SceneError with a one-line reason."""
+        return cls.from_scene(load_scene(path), path.stem)
+
+    def scene_dict(self) -> dict[str, Any]:
+        """The task as a scene file's table, for planner.scene's validation."""
+        out: dict[str, Any] = {
+            "obstacles": [
+                {"center_cm": list(o.center_cm), "diameter_cm": o.diameter_cm}
+                for o in self.obstacles
+            ],
+            "table": {"z_cm": self.table_z_cm},
+        }
+        for key, p, pitch in (
+            ("start", self.start_cm, self.start_pitch_deg),
+            ("goal", self.goal_cm, self.goal_pitch_deg),
+        ):
+            if p is not None:
+                out[key] = {"xyz_cm": list(p)} | ({} if pitch is None else {"pitch_deg": pitch})
+        if self.initial_cm is not None:
+            out["initial"] = {"control_points_cm": [list(p) for p in self.initial_cm]}
+        return out
+
+    def validate(self) -> None:
+        """SceneError (one line) if the scene file rules refuse this task."""
+        parse_scene(self.scene_dict())
+
+    def unoptimised_length_cm(self) -> float | None:
+        """True arc length of the unoptimised curve: the 'without PSO' column of Table 3."""
+        if self.initial_cm is None:
+            return None
+        return float(bezier.arc_length(np.array(self.initial_cm)))
+
+    def legs(self, tcp_cm: Sequence[float] | None) -> list[tuple[str, Vec3, float | None]]:
+        """The moves that run the task from where the tool is: to the start if it is not there,
+        then start -> goal (the daemon plans each from the measured pose)."""
+        if self.goal_cm is None:
+            return []
+        legs: list[tuple[str, Vec3, float | None]] = []
+        if self.start_cm is not None and (
+            tcp_cm is None or _dist(tcp_cm, self.start_cm) > AT_START_CM
+        ):
+            legs.append(("to start", self.start_cm, self.start_pitch_deg))
+        legs.append(("start → goal", self.goal_cm, self.goal_pitch_deg))
+        return legs
+
+
+def _dist(a: Sequence[float], b: Sequence[float]) -> float:
+    return math.dist(a, b)
+
+
+# ---------------------------------------------------------------- bars and numbers
+
+
+@dataclass(frozen=True)
+class JointRange:
+    low: float
+    high: float
+    relative_to: str | None = None  # elbow and wrist pitch are limited relative to their parent
+
+
+def joint_ranges(arm: ArmModel) -> dict[str, JointRange]:
+    lim = arm.limits
+    return {
+        "base": JointRange(lim.base_deg.low, lim.base_deg.high),
+        "shoulder": JointRange(lim.shoulder_deg.low, lim.shoulder_deg.high),
+        "elbow": JointRange(lim.elbow_rel_deg.low, lim.elbow_rel_deg.high, "shoulder"),
+        "wrist_pitch": JointRange(
+            lim.wrist_pitch_rel_deg.low, lim.wrist_pitch_rel_deg.high, "elbow"
+        ),
+        "wrist_roll": JointRange(lim.wrist_roll_deg.low, lim.wrist_roll_deg.high),
+        "gripper": JointRange(lim.gripper_mm.low, lim.gripper_mm.high),
+    }
+
+
+def bar(value: float, low: float, high: float, width: int) -> Text:
+    """Where `value` sits between `low` and `high`: a track and a marker, red within 5 % of a
+    limit, yellow within 10 %."""
+    width = max(width, 3)
+    frac = (value - low) / (high - low) if high > low else 0.5
+    pos = round(min(max(frac, 0.0), 1.0) * (width - 1))
+    edge = min(frac, 1.0 - frac)
+    marker = "bold red" if edge < 0.05 else "bold yellow" if edge < 0.10 else "bold white"
+    out = Text("━" * pos, style="grey50")
+    out.append("●", style=marker)
+    out.append("━" * (width - 1 - pos), style="grey50")
+    return out
+
+
+def clock(stamp: float) -> str:
+    return time.strftime("%H:%M:%S", time.localtime(stamp))
+
+
+# ---------------------------------------------------------------- the model
+
+
+@dataclass
+class Homing:
+    index: int
+    total: int | None
+    step: str
+
+
+@dataclass
+class Run:
+    """The task being run by this TUI: its legs, the current one and its motion."""
+
+    legs: list[tuple[str, Vec3, float | None]]
+    index: int = 0
+    motion_id: str | None = None
+
+
+@dataclass
+class PlanShown:
+    plan: PlanSummary
+    what: str  # "plan" or the leg it ran
+    of_task: bool  # starts at the task's start: comparable with the unoptimised curve
+
+
+@dataclass
+class Model:
+    robot: str
+    where: str
+    task: Task | None = None
+    alive: bool = False
+    robots: set[str] = field(default_factory=set)
+    state: State | None = None
+    homing: Homing | None = None
+    plan: PlanShown | None = None
+    executed: list[Vec3] = field(default_factory=list)
+    run: Run | None = None
+    refusal: str | None = None
+    log: deque[Text] = field(default_factory=lambda: deque(maxlen=500))
+
+    @property
+    def mode(self) -> Mode | str:
+        if not self.alive:
+            return "no daemon"
+        return self.state.mode if self.state is not None else "disconnected"
+
+    # ---- inputs -----------------------------------------------------------------
+
+    def set_alive(self, robot: str, alive: bool, stamp: float) -> Text | None:
+        (self.robots.add if alive else self.robots.discard)(robot)
+        if robot != self.robot or alive == self.alive:
+            return None
+        self.alive = alive
+        if not alive:
+            self.state = None
+            self.homing = None
+            if self.run is not None:
+                self.run = None
+            return self._line(stamp, f"daemon labvolt/{robot}/alive vanished: waiting", "bold red")
+        return self._line(stamp, f"daemon labvolt/{robot} is alive", "green")
+
+    def apply_state(self, st: State) -> None:
+        if self.state is not None and st.seq < self.state.seq and st.stamp <= self.state.stamp:
+            return  # late duplicate (never seen; a restarted daemon starts a new seq and stamp)
+        self.state = st
+        if st.mode != "homing":
+            self.homing = None
+        if st.mode in MOVING_MODES and st.tcp_cm is not None:
+            p = vec3(st.tcp_cm)
+            if not self.executed or self.executed[-1] != p:
+                self.executed.append(p)
+                del self.executed[:-MAX_PATH_POINTS]
+
+    def apply_event(self, ev: Event) -> Text:
+        d = ev.details
+        match ev.kind:
+            case "homing_progress":
+                total = d.get("total")
+                self.homing = Homing(int(d.get("index", 0)), total, str(d.get("step", "")))
+                return self._line(ev.stamp, self._homing_text())
+            case "homed":
+                return self._line(ev.stamp, "homed", "green")
+            case "homing_stopped":
+                why = "stopped" if d.get("stopped") else "FAILED"
+                style = "yellow" if d.get("stopped") else "bold red"
+                return self._line(ev.stamp, f"homing {why}: {d.get('message', '')}", style)
+            case "motion_started":
+                dur = d.get("duration_s")
+                dur_s = f"{dur:.1f} s" if isinstance(dur, int | float) else "?"
+                return self._line(
+                    ev.stamp, f"motion {d.get('motion_id')} started ({dur_s}, {d.get('key', '')})"
+                )
+            case "motion_done":
+                return self._line(ev.stamp, f"motion {d.get('motion_id')} done", "green")
+            case "motion_aborted":
+                if self.run is not None and d.get("motion_id") == self.run.motion_id:
+                    self.run = None
+                return self._line(
+                    ev.stamp,
+                    f"motion {d.get('motion_id')} aborted ({d.get('outcome')}): {d.get('reason')}",
+                    "bold yellow",
+                )
+            case "fault":
+                self.run = None
+                return self._line(
+                    ev.stamp, f"FAULT {d.get('code')}: {d.get('message', '')}", "bold red"
+                )
+            case "estop":
+                self.run = None
+                return self._line(ev.stamp, f"E-STOP ({d.get('source', '?')})", "bold red")
+            case "reset":
+                return self._line(ev.stamp, "reset", "green")
+            case "connected":
+                kept = "kept" if d.get("homing_kept") else "not kept"
+                return self._line(
+                    ev.stamp, f"controller connected on {d.get('port')} (homing {kept})", "green"
+                )
+            case "disconnected":
+                return self._line(
+                    ev.stamp, f"controller link lost: {d.get('message', '')}", "bold red"
+                )
+        return self._line(ev.stamp, f"{ev.kind} {d}")  # pragma: no cover - kinds are closed
+
+    def apply_reply(self, what: str, reply: Reply, stamp: float) -> Text:
+        """A reply to one of this TUI's requests: a refusal is shown with its message."""
+        if not reply.ok:
+            err = reply.error
+            code, msg = (err.code, err.message) if err is not None else ("?", "refused")
+            self.refusal = f"{what} refused ({code}): {msg}"
+            return self._line(stamp, self.refusal, "bold red")
+        self.refusal = None
+        if reply.plan is not None:
+            start = reply.plan.control_points_cm[0]
+            task = self.task
+            of_task = (
+                task is not None
+                and task.start_cm is not None
+                and task.goal_cm is not None
+                and _dist(start, task.start_cm) <= SAME_START_CM
+                and _dist(reply.plan.control_points_cm[-1], task.goal_cm) <= SAME_START_CM
+            )
+            self.plan = PlanShown(reply.plan, what, of_task)
+            p = reply.plan
+            return self._line(
+                stamp,
+                f"{what}: ok{' motion ' + reply.motion_id if reply.motion_id else ''}, "
+                f"{p.length_cm:.2f} cm, {p.duration_s:.2f} s, planned in "
+                f"{p.plan_time_s * 1e3:.0f} ms",
+                "green",
+            )
+        return self._line(stamp, f"{what}: ok", "green")
+
+    def _homing_text(self) -> str:
+        h = self.homing
+        if h is None:
+            return "homing"
+        of = f"/{h.total}" if h.total else ""
+        step = "" if h.step.strip() in ("", str(h.index)) else f": {h.step.strip()}"
+        return f"homing step {h.index}{of}{step}"
+
+    def note(self, stamp: float, text: str, style: str = "") -> Text:
+        return self._line(stamp, text, style)
+
+    def _line(self, stamp: float, text: str, style: str = "") -> Text:
+        line = Text(clock(stamp) + " ", style="grey62")
+        line.append(text, style=style)
+        self.log.append(line)
+        return line
+
+    # ---- what to show -----------------------------------------------------------
+
+    def progress(self) -> tuple[str, float | None]:
+        """The progress bar's label and fraction (None: nothing in progress)."""
+        st = self.state
+        if self.homing is not None and st is not None and st.mode == "homing":
+            h = self.homing
+            frac = None if not h.total else min(h.index / h.total, 1.0)
+            return self._homing_text(), frac
+        if st is not None and st.mode == "homing":
+            return "homing…", 0.0
+        if st is not None and st.motion is not None:
+            leg = ""
+            if self.run is not None and self.run.motion_id == st.motion.id:
+                name = self.run.legs[self.run.index][0]
+                leg = f" leg {self.run.index + 1}/{len(self.run.legs)} {name}"
+            return f"motion {st.motion.id}{leg}", st.motion.progress
+        return "", None
+
+    def banner(self) -> tuple[str, str] | None:
+        """The one thing that must not be missed, and its style; None when all is well."""
+        if not self.alive:
+            return (
+                f"waiting for labvolt/{self.robot}/alive on {self.where}: "
+                "no daemon yet (it connects when one appears)",
+                "bold black on yellow",
+            )
+        st = self.state
+        if st is None:
+            return None
+        if st.mode == "estop":
+            return ("E-STOP LATCHED: nothing moves. r resets", "bold white on red")
+        if st.mode == "fault":
+            f = st.fault
+            what = f"{f.code}: {f.message}" if f is not None else "?"
+            hint = "h homes" if f is not None and f.code in ("limit", "following_error") else ""
+            return (f"FAULT {what}. r resets{', ' + hint if hint else ''}", "bold white on red")
+        if st.mode == "disconnected":
+            return ("controller link down: the daemon is reconnecting", "bold black on yellow")
+        return None
