@@ -64,7 +64,8 @@ class LabvoltApp(App[None]):
     CSS = """
     Screen { layout: vertical; }
     #topbar { height: 1; background: $panel; }
-    #banner { height: auto; display: none; text-style: bold; padding: 0 1; }
+    #banner { height: 3; display: none; text-style: bold; content-align: center middle; }
+    .-short #banner { height: 1; }
     #banner.-shown { display: block; }
     #body { height: 1fr; }
     #left { width: 44; padding: 0 1 0 0; }
@@ -77,9 +78,10 @@ class LabvoltApp(App[None]):
     #progress Bar { width: 1fr; }
     #plan { height: auto; margin-top: 1; }
     #refusal { height: auto; color: $error; text-style: bold; }
-    #log { height: 7; border-top: solid $panel-lighten-2; scrollbar-size-vertical: 1; }
+    #log { height: 5; border-top: solid $panel-lighten-2; scrollbar-size-vertical: 1; }
     .-tall #log { height: 12; }
-    .-narrow #left { width: 40; }
+    .-narrow #left { width: 41; padding: 0; }
+    .-short #progress-label, .-short #plan { margin-top: 0; }
     """
     HORIZONTAL_BREAKPOINTS = [(0, "-narrow"), (100, "-wide")]  # noqa: RUF012 (Textual's)
     VERTICAL_BREAKPOINTS = [(0, "-short"), (36, "-tall")]  # noqa: RUF012
@@ -165,7 +167,7 @@ class LabvoltApp(App[None]):
         await self.feed.start(self)
 
     async def on_unmount(self) -> None:
-        self.feed.close()
+        await asyncio.to_thread(self.feed.close)  # closing a Zenoh session blocks a moment
 
     # ---- keys: e-stop first, always ---------------------------------------------
 
@@ -289,8 +291,9 @@ class LabvoltApp(App[None]):
         banner = self.query_one("#banner", Static)
         banner.set_class(b is not None, "-shown")
         if b is not None:
-            self._set("banner", Text(b[0], style=b[1], justify="center"))
-            banner.styles.background = None
+            self._set("banner", Text(b[0], justify="center"))
+            banner.styles.background = b[1].split(" on ")[-1]
+            banner.styles.color = b[1].split(" on ")[0].split()[-1]
 
     def _refresh_joints(self) -> None:
         st = self.model.state
@@ -325,14 +328,14 @@ class LabvoltApp(App[None]):
         tcp = st.tcp_cm if st is not None else None
         tool.append("–" if tcp is None else f"{tcp[0]:.2f} {tcp[1]:.2f} {tcp[2]:.2f} cm")
         if j is not None:
-            tool.append(f"  pitch {j.wrist_pitch:.1f}°")
+            tool.append(f" pitch {j.wrist_pitch:.1f}°")
         self._set("tool", tool)
         link = Text("  link ", style="grey70")
         if st is not None:
             ls = st.link
             link.append(
-                f"{ls.rate_hz:.1f} Hz  p99 {ls.period_jitter_p99_ms:.2f} ms  "
-                f"tx {100 * ls.tx_utilization:.0f}%  "
+                f"{ls.rate_hz:.1f} Hz p99 {ls.period_jitter_p99_ms:.2f} ms "
+                f"tx {100 * ls.tx_utilization:.0f}% "
             )
             link.append(f"err {ls.errors}", style="bold red" if ls.errors else "")
         else:
@@ -407,7 +410,7 @@ class LabvoltApp(App[None]):
     ) -> Reply | None:
         """One request off the loop; its reply (or no daemon) into the log and the screen."""
         try:
-            reply = await self.feed.request(key, body, timeout)  # type: ignore[arg-type]
+            reply = await self.feed.request(key, body, timeout, what)  # type: ignore[arg-type]
         except NoDaemon as exc:
             self._write_log(
                 self.model.note(time.time(), f"{what}: no daemon answered ({exc})", "bold red")

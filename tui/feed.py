@@ -44,7 +44,7 @@ class Feed(Protocol):
 
     async def start(self, sink: Sink) -> None: ...
     async def request(
-        self, key: str, body: BaseModel | None = None, timeout: float = 10.0
+        self, key: str, body: BaseModel | None = None, timeout: float = 10.0, what: str = ""
     ) -> Reply: ...
     async def estop(self) -> Reply: ...
     async def switch(self, robot: str) -> None: ...
@@ -137,24 +137,27 @@ class ZenohFeed:
 
     # ---- requests -------------------------------------------------------------------
 
-    def _request(self, key: str, body: BaseModel | None, timeout: float) -> Reply:
+    def _request(self, key: str, body: BaseModel | None, timeout: float, what: str) -> Reply:
         client = self._client
         if client is None:
             raise NoDaemon("not connected to Zenoh yet")
         reply = client.request(key, body, timeout)
-        stamp = time.time()
-        self._write({"reply": {"key": key, "stamp": stamp, "reply": reply.model_dump(mode="json")}})
+        if what:  # what the operator sees (a reply shown on the screen): replayable
+            rec = {"key": key, "what": what, "stamp": time.time()}
+            self._write({"reply": {**rec, "reply": reply.model_dump(mode="json")}})
         return reply
 
     async def request(
-        self, key: str, body: BaseModel | None = None, timeout: float = 10.0
+        self, key: str, body: BaseModel | None = None, timeout: float = 10.0, what: str = ""
     ) -> Reply:
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._pool, self._request, key, body, timeout)
+        return await loop.run_in_executor(self._pool, self._request, key, body, timeout, what)
 
     async def estop(self) -> Reply:
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._estop_pool, self._request, "cmd/estop", None, 2.0)
+        return await loop.run_in_executor(
+            self._estop_pool, self._request, "cmd/estop", None, 2.0, "e-stop"
+        )
 
     def close(self) -> None:
         self._closed = True
@@ -205,16 +208,9 @@ def deliver(sink: Sink, item: Item) -> None:
             sink.feed_alive(str(d["robot"]), bool(d["alive"]), float(d["stamp"]))
         case "reply":
             reply = Reply.model_validate(d["reply"])
-            sink.feed_reply(_WHAT.get(str(d["key"]), str(d["key"])), reply, item_stamp(d))
+            sink.feed_reply(str(d.get("what") or d["key"]), reply, float(d.get("stamp", 0.0)))
         case _:
             raise ValueError(f"unknown recorded item {item.kind!r}")
-
-
-_WHAT = {"cmd/move": "move", "cmd/plan": "plan"}
-
-
-def item_stamp(d: dict[str, Any]) -> float:
-    return float(d.get("stamp", 0.0))
 
 
 class RecordedFeed:
@@ -250,7 +246,7 @@ class RecordedFeed:
             deliver(sink, item)
 
     async def request(
-        self, key: str, body: BaseModel | None = None, timeout: float = 10.0
+        self, key: str, body: BaseModel | None = None, timeout: float = 10.0, what: str = ""
     ) -> Reply:
         self.requests.append(key)
         return Reply.refuse("link_down", "a recording is playing: there is no daemon to ask")

@@ -37,11 +37,13 @@ START = Style(color="gold1", bold=True)
 GOAL = Style(color="green", bold=True)
 TITLE = Style(color="grey62")
 MARGIN_CM = 3.0
+ZOOM_IN = 1.5  # a view zooms in when its box is this much larger than what it must show
 
 
 @dataclass(frozen=True)
 class Picture:
-    """Everything a view draws, in cm, base frame."""
+    """Everything a view draws, in cm, base frame. The box it shows is the task, the base and
+    the arm as it is now (not where it has been)."""
 
     task: Task | None
     planned: FloatArray | None  # (N, 3) points of the planned curve
@@ -142,6 +144,13 @@ def bounds(
     return allp.min(axis=0) - MARGIN_CM, allp.max(axis=0) + MARGIN_CM
 
 
+def _keep(old_lo: FloatArray, old_hi: FloatArray, lo: FloatArray, hi: FloatArray) -> bool:
+    """Keep the old box while it holds the new one and is not much too large: the view keeps
+    its scale while the arm moves about the scene, and zooms in once after homing."""
+    holds = bool(np.all(old_lo <= lo) and np.all(old_hi >= hi))
+    return holds and float(np.max(old_hi - old_lo)) <= ZOOM_IN * float(np.max(hi - lo))
+
+
 class SceneView(Widget):
     """One view, drawn in braille; the first line is its title and scale."""
 
@@ -181,8 +190,8 @@ class SceneView(Widget):
             else None
         )
         lo, hi = bounds(self.kind, pic, side)
-        if self._lo is not None and self._hi is not None:
-            lo, hi = np.minimum(lo, self._lo), np.maximum(hi, self._hi)
+        if self._lo is not None and self._hi is not None and _keep(self._lo, self._hi, lo, hi):
+            lo, hi = self._lo, self._hi
         self._lo, self._hi = lo, hi
         frame = Frame.fit(cols, rows, lo, hi)
         cv = draw(self.kind, pic, frame, self._base_deg)
