@@ -1,0 +1,127 @@
+"""`labvolt demo` in a real terminal, as an operator runs it: tmux at 120x40, keys sent with
+send-keys, the screen read with capture-pane. h homes, enter runs the paper's case 2, q quits;
+then nothing it started is left (no process, no pty link, no temporary folder).
+
+`LABVOLT_DEMO_CAPTURE=FILE` also writes the final screen there (the README's screenshot)."""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO, free_port
+
+TMUX = shutil.which("tmux")
+pytestmark = pytest.mark.skipif(TMUX is None, reason="needs tmux (a real terminal)")
+
+
+class Tmux:
+    """One tmux server of our own (its own socket), killed at the end whatever happens."""
+
+    def __init__(self, name: str) -> None:
+        self.base = [str(TMUX), "-L", name]
+
+    def run(self, *args: str, check: bool = True) -> str:
+        out = subprocess.run([*self.base, *args], capture_output=True, text=True, timeout=20)
+        if check and out.returncode != 0:
+            raise AssertionError(f"tmux {args}: {out.stderr}")
+        return out.stdout
+
+    def screen(self) -> str:
+        return self.run("capture-pane", "-p", "-t", "demo", check=False)
+
+    def alive(self) -> bool:
+        done = subprocess.run([*self.base, "has-session", "-t", "demo"], capture_output=True)
+        return done.returncode == 0
+
+    def wait(self, part: str, timeout: float) -> str:
+        end = time.monotonic() + timeout
+        while True:
+            s = self.screen()
+            if part in s:
+                return s
+            if time.monotonic() > end:
+                raise AssertionError(f"never saw {part!r} on the screen:\n{s}")
+            time.sleep(0.2)
+
+
+@pytest.fixture
+def tmux() -> Iterator[Tmux]:
+    t = Tmux(f"labvolt-test-{os.getpid()}-{free_port()}")
+    try:
+        yield t
+    finally:
+        t.run("kill-server", check=False)
+
+
+def _ours(marker: str) -> list[int]:
+    """Processes whose command line holds `marker` (the demo's own endpoint)."""
+    pids = []
+    for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
+        try:
+            if marker in Path(cmdline).read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                pids.append(int(cmdline.split("/")[2]))
+        except OSError:
+            continue
+    return [p for p in pids if p != os.getpid()]
+
+
+def _args(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return []
+
+
+def _tree(pids: list[int]) -> list[int]:
+    """The daemon processes (the demo itself excluded) and their children."""
+    daemons = [p for p in pids if "daemon" in _args(p) and "demo" not in _args(p)]
+    out = list(daemons)
+    for p in daemons:
+        kids = Path(f"/proc/{p}/task/{p}/children")
+        out += [int(c) for c in kids.read_text().split()] if kids.exists() else []
+    return out
+
+
+def test_labvolt_demo_in_a_real_terminal(tmux: Tmux) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # COLUMNS/LINES (pytest's own) would win over the terminal's real size
+    cmd = f"cd {REPO} && exec env -u COLUMNS -u LINES {sys.executable} -m daemon.cli demo "
+    cmd += f"--endpoint {endpoint}"
+    tmux.run("new-session", "-d", "-x", "120", "-y", "40", "-s", "demo", cmd)
+    tmux.wait("UNHOMED", 60)
+    assert tmux.run("display", "-p", "-t", "demo", "#{window_width}x#{window_height}") == "120x40\n"
+    started = _tree(_ours(endpoint))
+    # the daemon's folder (journal, logs) and its fake robot's (pty link, socket)
+    folders = {Path(a).parent for p in started for a in _args(p) if a.startswith("/tmp/labvolt-")}
+    assert len(started) == 2 and len(folders) == 2, (started, folders)
+    screen = tmux.wait("scene paper_case2", 5)
+    assert "h Home" in screen and "⏎ Run" in screen and "space/e E-STOP" in screen
+    tmux.run("send-keys", "-t", "demo", "h")
+    tmux.wait("homed", 60)
+    tmux.wait(" IDLE ", 30)
+    tmux.run("send-keys", "-t", "demo", "Enter")
+    tmux.wait("leg 1/2", 60)
+    screen = tmux.wait("paper_case2: done", 120)
+    assert "Table 3 unopt. 53.259" in screen and "refused" not in screen, screen
+    if os.environ.get("LABVOLT_DEMO_CAPTURE"):
+        Path(os.environ["LABVOLT_DEMO_CAPTURE"]).write_text(tmux.screen(), encoding="utf-8")
+    tmux.run("send-keys", "-t", "demo", "q")
+    end = time.monotonic() + 40
+    while tmux.alive():
+        assert time.monotonic() < end, "the demo did not end after q:\n" + tmux.screen()
+        time.sleep(0.2)
+    deadline = time.monotonic() + 10
+    while _ours(endpoint) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _ours(endpoint) == [], "a process the demo started is still running"
+    assert [p for p in started if Path(f"/proc/{p}").exists()] == [], "the fake robot is left"
+    assert [f for f in folders if f.exists()] == [], "a pty link or temporary folder is left"
