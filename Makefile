@@ -1,11 +1,12 @@
-# The two set-up commands of the README: `make test` and `make plan` (later `make demo`).
+# The README's set-up commands: `make demo` (the main job: fake robot, daemon and TUI with the
+# paper's case 2) and `make test`; `make plan` draws case 2's plan.
 # Everything is installed into .venv from the project's own files; nothing by hand.
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint typecheck unit plan bench clean
+.PHONY: test lint typecheck unit plan demo bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -27,11 +28,16 @@ plan: $(STAMP)
 	$(BIN)/labvolt plan scenes/paper_case2.toml --plot paper_case2.png
 	@echo "wrote paper_case2.png"
 
+# quitting the TUI (q) stops the daemon and the fake robot it started
+demo: $(STAMP)
+	$(BIN)/labvolt demo
+
 bench: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[test,plot,bench]'
 	$(BIN)/python bench/planner.py
 	$(BIN)/python bench/link.py
 	$(BIN)/python bench/stream.py --seconds 60
+	$(BIN)/python bench/tui.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -17,7 +17,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import ClassVar
 
-import numpy as np
 from rich.text import Text
 from textual import events
 from textual.app import App, ComposeResult, SystemCommand
@@ -39,7 +38,6 @@ from daemon.wire.schema import (
     Target,
 )
 from drivers.labvolt5250.model import ArmModel
-from planner import bezier
 from tui.feed import Feed
 from tui.model import (
     JOINT_NAMES,
@@ -48,7 +46,9 @@ from tui.model import (
     Run,
     Task,
     bar,
+    curve_points,
     joint_ranges,
+    vec3,
 )
 from tui.views import Picture, SceneView, arm_points, executed_array
 
@@ -71,13 +71,13 @@ class LabvoltApp(App[None]):
     #left { width: 44; padding: 0 1 0 0; }
     #right { width: 1fr; }
     #left Static { text-wrap: nowrap; text-overflow: ellipsis; }
-    #joints { height: auto; }
-    #tool, #link { height: auto; }
+    #joints { height: 6; }
+    #tool, #link { height: 1; }
     #progress-label { height: 1; margin-top: 1; }
     #progress { height: 1; }
     #progress Bar { width: 1fr; }
-    #plan { height: auto; margin-top: 1; }
-    #refusal { height: auto; color: $error; text-style: bold; }
+    #plan { height: 4; margin-top: 1; }
+    #refusal { height: 1; color: $error; text-style: bold; }
     #log { height: 5; border-top: solid $panel-lighten-2; scrollbar-size-vertical: 1; }
     .-tall #log { height: 12; }
     .-narrow #left { width: 41; padding: 0; }
@@ -254,7 +254,8 @@ class LabvoltApp(App[None]):
         key = repr(content) if isinstance(content, Text) else content
         if self._shown.get(wid) != key:
             self._shown[wid] = key
-            self.query_one(f"#{wid}", Static).update(content)  # type: ignore[arg-type]
+            # fixed heights (CSS): no layout pass, which costs far more than the text itself
+            self.query_one(f"#{wid}", Static).update(content, layout=False)  # type: ignore[arg-type]
 
     def _refresh_all(self) -> None:
         self._refresh_live()
@@ -383,8 +384,7 @@ class LabvoltApp(App[None]):
         )
         planned = None
         if m.plan is not None:
-            ctrl = np.array(m.plan.plan.control_points_cm, dtype=float)
-            planned = np.asarray(bezier.evaluate(ctrl, np.linspace(0, 1, 200)), dtype=float)
+            planned = curve_points(tuple(vec3(p) for p in m.plan.plan.control_points_cm))
         key = (
             id(m.task),
             id(m.plan),

@@ -6,6 +6,7 @@ same characters (snapshot tests), and a redraw is a few numpy operations (10 Hz 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,37 +109,33 @@ class Canvas:
                 self.labels[(col + i, row)] = (ch, style)
 
     def lines(self, background: Style | None = None) -> list[list[Segment]]:
-        """One list of segments per row: runs of one style, braille or spaces."""
+        """One list of segments per row: runs of one style, braille or spaces (vectorised:
+        this runs for every view at every state)."""
         rows, cols = self.frame.rows, self.frame.cols
         top = np.full((rows, cols), -1, dtype=np.int64)
-        bits = np.zeros((rows, cols), dtype=np.uint8)
+        bits = np.zeros((rows, cols), dtype=np.int64)
         for i, lay in enumerate(self.layers):
             on = lay.bits != 0
             top[on] = i
             bits[on] = lay.bits[on]
-        blank = background or Style()
         styles = [lay.style for lay in self.layers]
+        styles.append(background or Style())  # index -1: the blank cells
+        codes = np.where(top >= 0, 0x2800 + bits, 0x20)
+        label_rows: dict[int, list[tuple[int, str, Style]]] = {}
+        for (c, r), (ch, st) in self.labels.items():
+            label_rows.setdefault(r, []).append((c, ch, st))
         out: list[list[Segment]] = []
         for r in range(rows):
-            segs: list[Segment] = []
-            run: list[str] = []
-            run_style: Style | None = None
-            for c in range(cols):
-                lab = self.labels.get((c, r))
-                if lab is not None:
-                    ch, st = lab
-                elif top[r, c] >= 0:
-                    ch, st = chr(0x2800 + int(bits[r, c])), styles[int(top[r, c])]
-                else:
-                    ch, st = " ", blank
-                if st is not run_style and run:
-                    segs.append(Segment("".join(run), run_style))
-                    run = []
-                run_style = st
-                run.append(ch)
-            if run:
-                segs.append(Segment("".join(run), run_style))
-            out.append(segs)
+            chars = list(map(chr, codes[r].tolist()))
+            sid = top[r].tolist()
+            for c, ch, st in label_rows.get(r, ()):
+                chars[c] = ch
+                sid[c] = len(styles)
+                styles.append(st)
+            cuts = [0, *(np.flatnonzero(np.diff(np.array(sid))) + 1).tolist(), cols]
+            out.append(
+                [Segment("".join(chars[a:b]), styles[sid[a]]) for a, b in itertools.pairwise(cuts)]
+            )
         return out
 
     def text(self) -> str:

@@ -7,6 +7,7 @@ the same model, which is how snapshot tests and recorded feeds get identical scr
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import deque
@@ -118,9 +119,7 @@ class Task:
 
     def unoptimised_length_cm(self) -> float | None:
         """True arc length of the unoptimised curve: the 'without PSO' column of Table 3."""
-        if self.initial_cm is None:
-            return None
-        return float(bezier.arc_length(np.array(self.initial_cm)))
+        return None if self.initial_cm is None else _arc_length(self.initial_cm)
 
     def legs(self, tcp_cm: Sequence[float] | None) -> list[tuple[str, Vec3, float | None]]:
         """The moves that run the task from where the tool is: to the start if it is not there,
@@ -134,6 +133,19 @@ class Task:
             legs.append(("to start", self.start_cm, self.start_pitch_deg))
         legs.append(("start → goal", self.goal_cm, self.goal_pitch_deg))
         return legs
+
+
+@functools.lru_cache(maxsize=16)
+def _arc_length(ctrl: tuple[Vec3, ...]) -> float:
+    return float(bezier.arc_length(np.array(ctrl)))  # adaptive quadrature: ms, once per curve
+
+
+@functools.lru_cache(maxsize=16)
+def curve_points(ctrl: tuple[Vec3, ...], n: int = 200) -> NDArray[np.float64]:
+    """Points along a Bézier curve, for drawing (cached: a curve is drawn at every tick)."""
+    pts = np.asarray(bezier.evaluate(np.array(ctrl), np.linspace(0.0, 1.0, n)), dtype=float)
+    pts.flags.writeable = False
+    return pts
 
 
 def _dist(a: Sequence[float], b: Sequence[float]) -> float:

@@ -21,7 +21,7 @@ from textual.widget import Widget
 
 from drivers.labvolt5250.model import ArmModel
 from tui.braille import Canvas, Frame
-from tui.model import Task, Vec3
+from tui.model import Task, Vec3, curve_points
 
 FloatArray = NDArray[np.float64]
 Kind = Literal["top", "side"]
@@ -87,7 +87,7 @@ def draw(kind: Kind, pic: Picture, frame: Frame, base_deg: float | None) -> Canv
             (c,) = project(kind, np.array(o.center_cm))
             cv.circle(obs, c, 0.5 * o.diameter_cm)
         if task.initial_cm is not None:
-            cv.polyline(cv.layer(INITIAL), project(kind, _curve(np.array(task.initial_cm))))
+            cv.polyline(cv.layer(INITIAL), project(kind, curve_points(task.initial_cm)))
     if pic.planned is not None:
         cv.polyline(cv.layer(PLANNED), project(kind, pic.planned))
     if len(pic.executed):
@@ -108,12 +108,6 @@ def draw(kind: Kind, pic: Picture, frame: Frame, base_deg: float | None) -> Canv
     return cv
 
 
-def _curve(ctrl: FloatArray, n: int = 200) -> FloatArray:
-    from planner import bezier
-
-    return np.asarray(bezier.evaluate(ctrl, np.linspace(0.0, 1.0, n)), dtype=float)
-
-
 def bounds(
     kind: Kind, pic: Picture, side_links: FloatArray | None
 ) -> tuple[FloatArray, FloatArray]:
@@ -129,7 +123,7 @@ def bounds(
             if p is not None:
                 pts.append(project(kind, np.array(p)))
         if task.initial_cm is not None:
-            pts.append(project(kind, _curve(np.array(task.initial_cm), 50)))
+            pts.append(project(kind, curve_points(task.initial_cm)))
     if pic.planned is not None:
         pts.append(project(kind, pic.planned))
     if len(pic.executed):

@@ -1,0 +1,186 @@
+"""The TUI's pure parts: braille drawing to scale, the task and its legs, the model folded from
+messages (bars, banners, refusals, progress), the recorded feed, and daemon.wire's liveliness
+helpers. No terminal, no daemon: the Pilot and snapshot tests cover those."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rich.style import Style
+
+from daemon.wire.keys import robot_of_alive_key
+from daemon.wire.schema import ErrorInfo, Event, LinkStats, MotionInfo, Reply, State
+from planner.scene import SceneError
+from tests.conftest import REPO
+from tui.braille import Canvas, Frame
+from tui.feed import Item, RecordedFeed, deliver, read_items
+from tui.model import Model, Task, bar
+
+CASE2 = REPO / "scenes" / "paper_case2.toml"
+LINK = LinkStats(rate_hz=10.0, period_jitter_p99_ms=0.1, tx_utilization=0.2, errors=0)
+
+
+def state(mode: str = "idle", seq: int = 1, **kw: object) -> State:
+    fields: dict[str, object] = {"joints_deg": None, "gripper_mm": None, "counts": None,
+                                 "tcp_cm": None, "setpoint_deg": None, "motion": None,
+                                 "fault": None} | kw  # fmt: skip
+    return State.model_validate(
+        {"seq": seq, "stamp": 1000.0 + seq, "mode": mode, "link": LINK, **fields}
+    )
+
+
+def event(kind: str, **details: object) -> Event:
+    return Event(seq=1, stamp=1000.0, kind=kind, details=details)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- braille
+
+
+def test_a_circle_is_round_and_to_scale() -> None:
+    """Same cm per dot on both axes: a 10 cm circle spans the same number of dots each way."""
+    frame = Frame.fit(40, 10, [-6.0, -6.0], [6.0, 6.0])
+    cv = Canvas(frame)
+    lay = cv.layer(Style())
+    cv.circle(lay, [0.0, 0.0], 5.0)
+    rows, cols = np.nonzero(lay.bits)
+    assert len(rows)
+    dots = []
+    for r, c in zip(rows, cols, strict=True):
+        for dy in range(4):
+            for dx in range(2):
+                if (
+                    lay.bits[r, c]
+                    & [[0x01, 0x08], [0x02, 0x10], [0x04, 0x20], [0x40, 0x80]][dy][dx]
+                ):
+                    dots.append((2 * c + dx, 4 * r + dy))
+    d = np.array(dots)
+    width, height = np.ptp(d[:, 0]) * frame.cm_per_dot, np.ptp(d[:, 1]) * frame.cm_per_dot
+    assert abs(width - 10.0) <= 2 * frame.cm_per_dot and abs(height - 10.0) <= 2 * frame.cm_per_dot
+
+
+def test_a_polyline_has_no_gaps_and_labels_win() -> None:
+    frame = Frame.fit(20, 5, [0.0, 0.0], [10.0, 10.0])
+    cv = Canvas(frame)
+    cv.polyline(cv.layer(Style()), [[0.0, 5.0], [10.0, 5.0]])
+    cv.label(5.0, 5.0, "S", Style())
+    row = next(line for line in cv.text().splitlines() if "S" in line).strip()
+    assert "S" in row and " " not in row  # a continuous line through the label's cell
+
+
+# ---------------------------------------------------------------- the task
+
+
+def test_case2_task_and_its_legs() -> None:
+    task = Task.load(CASE2)
+    # the paper's unoptimised curve of case 2: its true length (README, Table 3)
+    assert task.unoptimised_length_cm() == pytest.approx(53.2589, abs=1e-4)
+    assert [name for name, _, _ in task.legs((28.55, 0.0, 72.68))] == ["to start", "start → goal"]
+    at_start = task.start_cm
+    assert at_start is not None
+    assert [name for name, _, _ in task.legs(at_start)] == ["start → goal"]
+    task.validate()
+
+
+def test_a_task_is_judged_by_the_scene_rules() -> None:
+    task = Task.load(CASE2)
+    inside = Task(**{**task.__dict__, "start_cm": task.obstacles[0].center_cm, "initial_cm": None})
+    with pytest.raises(SceneError, match=r"start .* is inside obstacle 1"):
+        inside.validate()
+
+
+# ---------------------------------------------------------------- the model
+
+
+def test_bar_marks_where_a_value_sits_and_warns_near_a_limit() -> None:
+    assert bar(0.0, -10.0, 10.0, 11).plain == "━━━━━●━━━━━"
+    assert bar(-9.8, -10.0, 10.0, 11).plain.startswith("●")
+    near = bar(9.9, -10.0, 10.0, 11)
+    assert any("red" in str(span.style) for span in near.spans)
+
+
+def test_banner_says_what_must_not_be_missed() -> None:
+    m = Model(robot="arm1", where="tcp/127.0.0.1:7447")
+    banner = m.banner()
+    assert banner is not None and "waiting for labvolt/arm1/alive" in banner[0]
+    m.set_alive("arm1", True, 1000.0)
+    m.apply_state(state("idle"))
+    assert m.banner() is None
+    m.apply_state(state("estop", 2))
+    banner = m.banner()
+    assert banner is not None and "E-STOP" in banner[0]
+    m.apply_state(state("fault", 3, fault={"code": "following_error", "message": "axis 3"}))
+    banner = m.banner()
+    assert banner is not None and "following_error: axis 3" in banner[0] and "h homes" in banner[0]
+    m.set_alive("arm1", False, 1001.0)
+    assert m.mode == "no daemon" and m.state is None
+
+
+def test_refusal_keeps_its_message_and_progress_follows_homing_then_motion() -> None:
+    m = Model(robot="arm1", where="x", alive=True)
+    line = m.apply_reply(
+        "move to start",
+        Reply(ok=False, error=ErrorInfo(code="busy", message="homing in progress (2 of 6 steps)")),
+        1000.0,
+    )
+    assert m.refusal == "move to start refused (busy): homing in progress (2 of 6 steps)"
+    assert line.plain.endswith(m.refusal)
+    m.apply_state(state("homing"))
+    m.apply_event(event("homing_progress", step="3", index=3, total=6))
+    assert m.progress() == ("homing step 3/6", 0.5)
+    m.apply_state(state("moving", 2, motion=MotionInfo(id="m1", progress=0.25), tcp_cm=(1, 2, 3)))
+    assert m.progress() == ("motion m1", 0.25) and m.homing is None
+    assert m.executed == [(1.0, 2.0, 3.0)]
+    m.apply_reply("move", Reply(ok=True), 1001.0)
+    assert m.refusal is None
+
+
+def test_other_robots_are_listed_but_only_ours_is_followed() -> None:
+    m = Model(robot="arm1", where="x")
+    assert m.set_alive("arm2", True, 1.0) is None
+    assert m.robots == {"arm2"} and not m.alive
+    m.set_alive("arm1", True, 2.0)
+    assert m.alive and m.robots == {"arm1", "arm2"}
+
+
+# ---------------------------------------------------------------- feed and wire
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.got: list[str] = []
+
+    def feed_state(self, state: State) -> None:
+        self.got.append(f"state {state.mode}")
+
+    def feed_event(self, event: Event) -> None:
+        self.got.append(f"event {event.kind}")
+
+    def feed_alive(self, robot: str, alive: bool, stamp: float) -> None:
+        self.got.append(f"alive {robot} {alive}")
+
+    def feed_reply(self, what: str, reply: Reply, stamp: float) -> None:
+        self.got.append(f"reply {what} {reply.ok}")
+
+
+def test_the_recording_replays_in_order() -> None:
+    items = read_items(REPO / "tests" / "data" / "tui_case2.jsonl")
+    sink = _Sink()
+    for item in items:
+        deliver(sink, item)
+    assert "alive arm1 True" in sink.got[:3]
+    assert "reply plan start → goal True" in sink.got and sink.got[-1] == "state estop"
+    with pytest.raises(ValueError, match="unknown recorded item"):
+        deliver(sink, Item(0.0, "nonsense", {}))
+
+
+async def test_a_recorded_feed_refuses_requests_with_a_reason() -> None:
+    feed = RecordedFeed([])
+    reply = await feed.estop()
+    assert not reply.ok and reply.error is not None and "recording" in reply.error.message
+
+
+def test_robot_of_alive_key() -> None:
+    assert robot_of_alive_key("labvolt/arm2/alive") == "arm2"
+    assert robot_of_alive_key("labvolt/arm2/state") is None
+    assert robot_of_alive_key("labvolt//alive") is None
+    assert robot_of_alive_key("other/arm2/alive") is None
