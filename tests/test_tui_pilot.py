@@ -4,6 +4,7 @@ robot records is the ground truth for "the arm stopped"."""
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -150,10 +151,13 @@ async def test_a_refused_request_shows_its_message(tmp_path: Path) -> None:
         app = make_app(rig, Task.load(CASE2))
         client = Client(connect=[rig.endpoint])
         try:
+            assert client.wait_alive(15)
             async with app.run_test(size=(80, 24)) as pilot:
                 await until(pilot, lambda: app.model.mode == "unhomed", 30, "unhomed")
                 # what the daemon itself says to the same request
-                expected = client.move(app._move(tuple(Task.load(CASE2).start_cm or ()), None))  # type: ignore[arg-type]
+                start = Task.load(CASE2).start_cm
+                assert start is not None
+                expected = await asyncio.to_thread(client.move, app._move(start, None))
                 assert not expected.ok and expected.error is not None
                 await pilot.press("enter")
                 await until(pilot, lambda: app.model.refusal is not None, 15, "the refusal")
@@ -195,7 +199,18 @@ async def test_no_daemon_then_killed_and_restarted(tmp_path: Path) -> None:
             if app.model.mode == "unhomed":
                 await pilot.press("h")
             await until(pilot, lambda: app.model.mode == "idle", 30, "idle again")
-            await pilot.press("g")  # a command goes through to the new daemon
+
+            def joint(name: str) -> float:
+                st = app.model.state
+                assert st is not None and st.joints_deg is not None
+                return float(getattr(st.joints_deg, name))
+
+            # commands reach the new daemon: `down` selects the shoulder, `]` jogs it up a step
+            shoulder = joint("shoulder")
+            await pilot.press("down", "right_square_bracket")
+            await until(pilot, lambda: logged(app, "jog shoulder +2°: ok"), 15, "jog reply ")
+            await until(pilot, lambda: abs(joint("shoulder") - shoulder - 2.0) < 0.05, 15, "jog")
+            await pilot.press("g")
             await until(pilot, lambda: logged(app, "gripper open: ok"), 15, "gripper reply")
     finally:
         rig.stop()

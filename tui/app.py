@@ -232,6 +232,10 @@ class LabvoltApp(App[None]):
         if line is not None:
             self._write_log(line)
             self._last_state_at = time.monotonic()
+        if not self.model.alive:  # a run waiting for its motion's end: the daemon is gone
+            for fut in self._motion_end.values():
+                if not fut.done():
+                    fut.set_result("gone")
         self._refresh_all()
 
     def feed_reply(self, what: str, reply: Reply, stamp: float) -> None:

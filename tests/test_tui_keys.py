@@ -1,0 +1,125 @@
+"""Keys and dialogs of `labvolt tui`, without a daemon (a recorded feed that refuses every
+request, and counts them): e-stop from every screen and dialog and from focused inputs, every
+key in the footer and the command palette, the scene form's validation on its fields."""
+
+from __future__ import annotations
+
+from textual.command import CommandPalette
+from textual.widgets import Input, OptionList, Static
+
+from tests.conftest import REPO
+from tui.app import LabvoltApp
+from tui.feed import RecordedFeed
+from tui.model import Task
+from tui.screens import DaemonsScreen, SceneScreen
+
+CASE2 = REPO / "scenes" / "paper_case2.toml"
+
+
+def make() -> tuple[LabvoltApp, RecordedFeed]:
+    feed = RecordedFeed([], paced=False)
+    return LabvoltApp(feed, Task.load(CASE2), live=False, scene_dirs=[REPO / "scenes"]), feed
+
+
+def row_error(app: LabvoltApp, row: str) -> str:
+    return str(app.screen.query_one(f"#{row} .err", Static).render())
+
+
+async def test_estop_keys_work_on_every_screen_and_in_every_input() -> None:
+    app, feed = make()
+    async with app.run_test(size=(120, 40)) as pilot:
+
+        async def estops(where: str) -> None:
+            before = feed.requests.count("cmd/estop")
+            await pilot.press("e")
+            await pilot.press("space")
+            await pilot.pause()
+            assert feed.requests.count("cmd/estop") == before + 2, where
+
+        await estops("main screen")
+        await pilot.press("o")
+        assert isinstance(app.screen, SceneScreen)
+        await estops("scene dialog")
+        field = app.screen.query_one("#goal-y", Input)
+        field.focus()
+        value = field.value
+        await estops("a focused number field")
+        assert field.value == value
+        await pilot.press("escape", "d")
+        assert isinstance(app.screen, DaemonsScreen)
+        await estops("daemons dialog")
+        await pilot.press("escape", "ctrl+p")
+        assert isinstance(app.screen, CommandPalette)
+        assert isinstance(app.focused, Input)  # the palette's search field
+        await estops("command palette")
+        # the refusal of an e-stop is shown like any other (here: there is no daemon)
+        assert any("e-stop refused (link_down)" in line.plain for line in app.model.log)
+
+
+async def test_every_key_is_in_the_footer_and_the_palette() -> None:
+    app, _ = make()
+    async with app.run_test(size=(120, 40)):
+        keys = set(app.screen.active_bindings)
+        wanted = {"h", "p", "enter", "s", "space", "e", "r", "g", "up", "down", "left", "right",
+                  "left_square_bracket", "right_square_bracket", "o", "d", "q"}  # fmt: skip
+        assert wanted <= keys, wanted - keys
+        titles = {c.title for c in app.get_system_commands(app.screen)}
+        assert {"E-stop", "Home", "Plan", "Run", "Stop", "Reset", "Gripper", "Jog +", "Jog -",
+                "Next joint", "Previous joint", "Scene", "Daemons", "Quit"} <= titles  # fmt: skip
+
+
+async def test_scene_form_shows_each_error_on_its_field_then_applies() -> None:
+    app, _ = make()
+    async with app.run_test(size=(120, 40)) as pilot:
+        await pilot.press("o")
+        screen = app.screen
+        assert isinstance(screen, SceneScreen)
+        # typed: a lone minus sign is no number
+        x = screen.query_one("#start-x", Input)
+        x.focus()
+        x.value = ""
+        await pilot.press("minus")
+        assert x.value == "-"
+        await pilot.press("ctrl+s")
+        assert isinstance(app.screen, SceneScreen)
+        assert "x: a number, in cm" in row_error(app, "start")
+        # the scene rules: a start inside obstacle 1, named on the start row
+        x.value, screen.query_one("#start-y", Input).value = "38.955", "6.63"
+        screen.query_one("#start-z", Input).value = "22.956"
+        await pilot.press("ctrl+s")
+        assert "inside obstacle 1" in row_error(app, "start") and row_error(app, "goal") == ""
+        # a bad diameter on the obstacle's own row; a pitch out of range on the goal's
+        x.value = "45.087"
+        screen.query_one("#start-y", Input).value = "16.498"
+        screen.query_one("#start-z", Input).value = "25.399"
+        obstacle = screen.query_one("#obs2-d", Input)
+        obstacle.value = "0"
+        screen.query_one("#goal-pitch", Input).value = "-200"
+        await pilot.press("ctrl+s")
+        assert "diameter: a number > 0 cm" in row_error(app, "obs2")
+        assert "pitch: empty, or degrees in [-180, 180]" in row_error(app, "goal")
+        obstacle.value = "5.5"
+        screen.query_one("#goal-pitch", Input).value = "-90"
+        screen.query_one("#goal-z", Input).value = "22"
+        await pilot.press("ctrl+s")
+        assert not isinstance(app.screen, SceneScreen)
+        task = app.model.task
+        assert task is not None and task.name == "paper_case2 (edited)"
+        assert task.goal_cm == (21.62, -27.067, 22.0) and task.goal_pitch_deg == -90.0
+        # edited: the unoptimised curve is the paper's rule again (start, centres, goal)
+        assert task.initial_cm is not None and len(task.initial_cm) == 2 + len(task.obstacles)
+        assert any("scene paper_case2 (edited) loaded" in line.plain for line in app.model.log)
+
+
+async def test_a_scene_file_is_chosen_from_the_list() -> None:
+    app, _ = make()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("o")
+        files = app.screen.query_one("#files", OptionList)
+        names = [str(files.get_option_at_index(i).prompt) for i in range(files.option_count)]
+        assert "paper_case1.toml" in names
+        files.focus()
+        files.highlighted = names.index("paper_case1.toml")
+        await pilot.press("enter")
+        assert app.model.task is not None and app.model.task.name == "paper_case1"
+        assert "scene paper_case1" in str(app.query_one("#topbar", Static).render())
