@@ -7,8 +7,8 @@ latency to the `estop` mode, against the real daemon and fake robot (child proce
 2. E-stop, `--trials` times in the middle of a move:
    - real terminal: `tmux send-keys space` -> the first `state` in mode estop (and the `estop`
      event) seen by an independent Zenoh subscriber in this script;
-   - in process (Textual's Pilot, the same app class): the key handled -> the app's own first
-     `estop` state (LabvoltApp.estop_latencies_s).
+   - in process (Textual's Pilot, the same app class): the key handled -> ESTOP on the screen
+     (the daemon's `estop` event or its `ok`), and -> the app's first `estop` state.
 
     .venv/bin/python bench/tui.py [--seconds 30] [--trials 20]
 """
@@ -136,19 +136,21 @@ def pilot_part(endpoint: str, client: Client, seen: Seen, trials: int) -> None:
     from tui.feed import ZenohFeed
     from tui.model import Task
 
-    async def main() -> list[float]:
+    async def main() -> tuple[list[float], list[float]]:
         app = LabvoltApp(ZenohFeed(connect=[endpoint]), Task.load(CASE2))
         async with app.run_test(size=(120, 40)) as pilot:
             for k in range(trials):
                 await asyncio.to_thread(start_move, client, seen, k)
                 await pilot.press("space")
                 end = time.monotonic() + 5
-                while len(app.estop_latencies_s) <= k and time.monotonic() < end:
+                while len(app.estop_state_latencies_s) <= k and time.monotonic() < end:
                     await pilot.pause(0.01)
                 await asyncio.to_thread(reset, client, seen)
-            return list(app.estop_latencies_s)
+            return list(app.estop_latencies_s), list(app.estop_state_latencies_s)
 
-    print(summary("in-app key -> the app's first estop state", asyncio.run(main())))
+    shown, state = asyncio.run(main())
+    print(summary("in-app key -> ESTOP on the screen (the daemon's event or reply)", shown))
+    print(summary("in-app key -> the app's first estop state", state))
 
 
 def main() -> None:

@@ -184,3 +184,21 @@ def test_robot_of_alive_key() -> None:
     assert robot_of_alive_key("labvolt/arm2/state") is None
     assert robot_of_alive_key("labvolt//alive") is None
     assert robot_of_alive_key("other/arm2/alive") is None
+
+
+def test_estop_shows_at_once_and_only_until_the_reset() -> None:
+    """The daemon's `estop` event (or its ok) shows ESTOP before the next tick's state; a state
+    published before the latch does not hide it; the reset (or a later state) does."""
+    m = Model(robot="arm1", where="x", alive=True)
+    m.apply_state(state("moving", 1))  # stamp 1001
+    m.apply_event(Event(seq=2, stamp=1001.05, kind="estop", details={"source": "cmd/estop"}))
+    assert m.mode == "estop" and m.banner() is not None
+    m.apply_state(state("moving", 1))  # sent just before the latch, arriving after it
+    assert m.mode == "estop"
+    m.apply_event(Event(seq=3, stamp=1003.0, kind="reset"))
+    m.apply_state(state("idle", 3))
+    assert m.mode == "idle" and m.banner() is None
+    m.apply_reply("e-stop", Reply(ok=True), 1004.0)
+    assert m.mode == "estop"
+    m.apply_state(state("idle", 5))  # 1005: a reset we never heard of
+    assert m.mode == "idle"

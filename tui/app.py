@@ -129,9 +129,12 @@ class LabvoltApp(App[None]):
         self._reset_bounds = True
         self._motion_end: dict[str, asyncio.Future[str]] = {}
         self._ended: dict[str, str] = {}
-        # e-stop timing, for the bench: key time, then the first `estop` state after it
+        # e-stop timing, for the bench: from the key to ESTOP on the screen (the daemon's
+        # event or reply), and to the first `state` in mode estop
         self.estop_pressed_at: float | None = None
+        self.estop_shown_from: float | None = None
         self.estop_latencies_s: list[float] = []
+        self.estop_state_latencies_s: list[float] = []
 
     # ---- layout -------------------------------------------------------------------
 
@@ -208,9 +211,15 @@ class LabvoltApp(App[None]):
         self.model.apply_state(state)
         self._last_state_at = time.monotonic()
         if state.mode == "estop" and self.estop_pressed_at is not None:
-            self.estop_latencies_s.append(time.monotonic() - self.estop_pressed_at)
+            self.estop_state_latencies_s.append(time.monotonic() - self.estop_pressed_at)
             self.estop_pressed_at = None
         self._refresh_live()
+        self._note_estop_shown()
+
+    def _note_estop_shown(self) -> None:
+        if self.model.mode == "estop" and self.estop_shown_from is not None:
+            self.estop_latencies_s.append(time.monotonic() - self.estop_shown_from)
+            self.estop_shown_from = None
 
     def feed_event(self, event: WireEvent) -> None:
         self._write_log(self.model.apply_event(event))
@@ -226,6 +235,7 @@ class LabvoltApp(App[None]):
                 if not fut.done():
                     fut.set_result(event.kind)
         self._refresh_live()
+        self._note_estop_shown()
 
     def feed_alive(self, robot: str, alive: bool, stamp: float) -> None:
         line = self.model.set_alive(robot, alive, stamp)
@@ -243,6 +253,7 @@ class LabvoltApp(App[None]):
         if not reply.ok and reply.error is not None:
             self.notify(reply.error.message, title=f"{what}: {reply.error.code}", severity="error")
         self._refresh_all()
+        self._note_estop_shown()
 
     def _write_log(self, line: Text) -> None:
         with contextlib.suppress(Exception):  # before compose, the model keeps it
@@ -425,7 +436,7 @@ class LabvoltApp(App[None]):
         return reply
 
     def action_estop(self) -> None:
-        self.estop_pressed_at = time.monotonic()
+        self.estop_pressed_at = self.estop_shown_from = time.monotonic()
         self.run_worker(self._estop(), group="estop")
 
     async def _estop(self) -> None:

@@ -32,6 +32,8 @@ AT_START_CM = 0.5  # the arm within this of the task's start: the main leg can r
 # the first control point of a plan this close to the task's start: a plan of the task itself
 SAME_START_CM = 1.0
 MAX_PATH_POINTS = 5000
+# a state this long after the e-stop still not in mode estop: it was reset meanwhile
+LATCH_S = 0.5
 
 MODE_STYLE: dict[str, str] = {
     "disconnected": "bold white on grey37",
@@ -233,12 +235,18 @@ class Model:
     executed: list[Vec3] = field(default_factory=list)
     run: Run | None = None
     refusal: str | None = None
+    # the daemon said the e-stop is latched (its `estop` event, or `ok` to cmd/estop): shown at
+    # once, without waiting for the next tick's `state`; cleared by its `reset` event
+    estop_latched: bool = False
+    estop_stamp: float = 0.0  # when (daemon's clock, if its event said so)
     log: deque[Text] = field(default_factory=lambda: deque(maxlen=500))
 
     @property
     def mode(self) -> Mode | str:
         if not self.alive:
             return "no daemon"
+        if self.estop_latched:
+            return "estop"
         return self.state.mode if self.state is not None else "disconnected"
 
     # ---- inputs -----------------------------------------------------------------
@@ -248,6 +256,7 @@ class Model:
         if robot != self.robot or alive == self.alive:
             return None
         self.alive = alive
+        self.estop_latched = False
         if not alive:
             self.state = None
             self.homing = None
@@ -260,6 +269,8 @@ class Model:
         if self.state is not None and st.seq < self.state.seq and st.stamp <= self.state.stamp:
             return  # late duplicate (never seen; a restarted daemon starts a new seq and stamp)
         self.state = st
+        if self.estop_latched and st.mode != "estop" and st.stamp > self.estop_stamp + LATCH_S:
+            self.estop_latched = False  # a reset whose event was not seen: the state says so
         if st.mode != "homing":
             self.homing = None
         if st.mode in MOVING_MODES and st.tcp_cm is not None:
@@ -304,8 +315,10 @@ class Model:
                 )
             case "estop":
                 self.run = None
+                self.estop_latched, self.estop_stamp = True, ev.stamp
                 return self._line(ev.stamp, f"E-STOP ({d.get('source', '?')})", "bold red")
             case "reset":
+                self.estop_latched = False
                 return self._line(ev.stamp, "reset", "green")
             case "connected":
                 kept = "kept" if d.get("homing_kept") else "not kept"
@@ -326,6 +339,8 @@ class Model:
             self.refusal = f"{what} refused ({code}): {msg}"
             return self._line(stamp, self.refusal, "bold red")
         self.refusal = None
+        if what == "e-stop" and not self.estop_latched:
+            self.estop_latched, self.estop_stamp = True, stamp  # `ok` means latched (docs/api.md)
         if reply.plan is not None:
             start = reply.plan.control_points_cm[0]
             task = self.task
@@ -392,6 +407,8 @@ class Model:
                 "bold black on yellow",
             )
         st = self.state
+        if self.estop_latched or (st is not None and st.mode == "estop"):
+            return ("E-STOP LATCHED: nothing moves. r resets", "bold white on red")
         if st is None:
             return None
         if st.mode == "estop":
