@@ -202,3 +202,21 @@ def test_estop_shows_at_once_and_only_until_the_reset() -> None:
     assert m.mode == "estop"
     m.apply_state(state("idle", 5))  # 1005: a reset we never heard of
     assert m.mode == "idle"
+
+
+def test_tui_and_demo_are_subcommands(capsys: pytest.CaptureFixture[str]) -> None:
+    import socket
+
+    from daemon.cli import build_parser, main
+    from daemon.commands.demo import port_in_use
+
+    args = build_parser().parse_args(["tui", "--robot", "arm2", "--replay", "x.jsonl"])
+    assert args.robot == "arm2" and str(args.replay) == "x.jsonl"
+    assert build_parser().parse_args(["demo"]).endpoint == "tcp/127.0.0.1:7447"
+    with socket.socket() as s:  # a port something listens on: the demo refuses to start
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        assert port_in_use(endpoint)
+        assert main(["demo", "--endpoint", endpoint]) == 2
+    assert "is in use" in capsys.readouterr().err

@@ -70,6 +70,24 @@ def stop_daemon(proc: subprocess.Popen[bytes], timeout: float = 15.0) -> None:
         os.killpg(proc.pid, signal.SIGKILL)  # anything of its group still there
 
 
+def port_in_use(endpoint: str) -> bool:
+    """A `tcp/HOST:PORT` endpoint something already listens on (another daemon, maybe of a
+    real arm: the demo must not drive that one)."""
+    import socket
+
+    proto, _, where = endpoint.partition("/")
+    host, _, port = where.rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return False
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host.strip("[]"), int(port)))
+        except OSError:
+            return True
+    return False
+
+
 def run(args: argparse.Namespace) -> int:
     from planner.scene import SceneError
     from tui.app import LabvoltApp
@@ -80,6 +98,13 @@ def run(args: argparse.Namespace) -> int:
         task = Task.load(args.scene)
     except SceneError as exc:
         print(f"labvolt demo: {exc}", file=sys.stderr)
+        return 2
+    if port_in_use(args.endpoint):
+        print(
+            f"labvolt demo: {args.endpoint} is in use (another daemon?); "
+            "choose another with --endpoint tcp/127.0.0.1:PORT",
+            file=sys.stderr,
+        )
         return 2
     tmp = Path(tempfile.mkdtemp(prefix="labvolt-demo-"))
     daemon = start_daemon(args.endpoint, args.robot, args.scene, tmp)
