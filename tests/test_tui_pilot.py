@@ -229,6 +229,11 @@ async def test_several_daemons_are_listed_and_switchable(tmp_path: Path) -> None
             watch1 = Watch(watch_client)
             async with app.run_test(size=(120, 40)) as pilot:
                 await until(pilot, lambda: app.model.robots == {"arm1", "arm2"}, 30, "both")
+                both = Client(connect=[one.endpoint, two.endpoint])
+                try:  # the same through daemon.wire's one-shot listing
+                    assert await asyncio.to_thread(both.robots, 2.0) == ["arm1", "arm2"]
+                finally:
+                    both.close()
                 await until(pilot, lambda: app.model.mode == "unhomed", 30, "arm1 unhomed")
                 assert "daemons: arm2" in text(app, "topbar")
                 await pilot.press("d")
