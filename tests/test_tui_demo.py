@@ -91,7 +91,9 @@ def _tree(pids: list[int]) -> list[int]:
     return out
 
 
-def test_labvolt_demo_in_a_real_terminal(tmux: Tmux) -> None:
+def start_demo(tmux: Tmux) -> tuple[str, list[int], set[Path]]:
+    """The demo in a 120x40 tmux window, up and following its daemon: its endpoint, the
+    daemon and fake robot processes, and their folders (journal and logs; pty link)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # COLUMNS/LINES (pytest's own) would win over the terminal's real size
     cmd = f"cd {REPO} && exec env -u COLUMNS -u LINES {sys.executable} -m daemon.cli demo "
@@ -100,9 +102,22 @@ def test_labvolt_demo_in_a_real_terminal(tmux: Tmux) -> None:
     tmux.wait("UNHOMED", 60)
     assert tmux.run("display", "-p", "-t", "demo", "#{window_width}x#{window_height}") == "120x40\n"
     started = _tree(_ours(endpoint))
-    # the daemon's folder (journal, logs) and its fake robot's (pty link, socket)
     folders = {Path(a).parent for p in started for a in _args(p) if a.startswith("/tmp/labvolt-")}
     assert len(started) == 2 and len(folders) == 2, (started, folders)
+    return endpoint, started, folders
+
+
+def nothing_left(endpoint: str, started: list[int], folders: set[Path]) -> None:
+    deadline = time.monotonic() + 30
+    while _ours(endpoint) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _ours(endpoint) == [], "a process the demo started is still running"
+    assert [p for p in started if Path(f"/proc/{p}").exists()] == [], "the fake robot is left"
+    assert [f for f in folders if f.exists()] == [], "a pty link or temporary folder is left"
+
+
+def test_labvolt_demo_in_a_real_terminal(tmux: Tmux) -> None:
+    endpoint, started, folders = start_demo(tmux)
     screen = tmux.wait("scene paper_case2", 5)
     assert "h Home" in screen and "⏎ Run" in screen and "space/e E-STOP" in screen
     tmux.run("send-keys", "-t", "demo", "h")
@@ -119,9 +134,11 @@ def test_labvolt_demo_in_a_real_terminal(tmux: Tmux) -> None:
     while tmux.alive():
         assert time.monotonic() < end, "the demo did not end after q:\n" + tmux.screen()
         time.sleep(0.2)
-    deadline = time.monotonic() + 10
-    while _ours(endpoint) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert _ours(endpoint) == [], "a process the demo started is still running"
-    assert [p for p in started if Path(f"/proc/{p}").exists()] == [], "the fake robot is left"
-    assert [f for f in folders if f.exists()] == [], "a pty link or temporary folder is left"
+    nothing_left(endpoint, started, folders)
+
+
+def test_a_closed_terminal_stops_the_demo_too(tmux: Tmux) -> None:
+    """The window closed under it (tmux killed: SIGHUP, the pty gone): the same clean end."""
+    endpoint, started, folders = start_demo(tmux)
+    tmux.run("kill-server")
+    nothing_left(endpoint, started, folders)

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import signal
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 from pathlib import Path
 from typing import ClassVar
@@ -122,6 +123,7 @@ class LabvoltApp(App[None]):
         self.live = live
         self.scene_dirs = list(scene_dirs)
         self.selected = 0  # the joint the arrows and [ ] jog
+        self.on_hang_up: Callable[[], None] | None = None  # `labvolt demo` stops its daemon
         self._last_state_at: float | None = None
         self._shown: dict[str, object] = {}
         self._panel_ready = False
@@ -161,13 +163,24 @@ class LabvoltApp(App[None]):
     async def on_mount(self) -> None:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop = asyncio.get_running_loop()
-            for sig in (signal.SIGTERM, signal.SIGHUP):
-                loop.add_signal_handler(sig, self.exit)
+            loop.add_signal_handler(signal.SIGTERM, self.exit)
+            loop.add_signal_handler(signal.SIGHUP, self._hang_up)
         self._panel_ready = True
         self._refresh_all()
         if self.live:
             self.set_interval(0.5, self._check_stale)
         await self.feed.start(self)
+
+    def _hang_up(self) -> None:
+        """The terminal is gone (tmux killed, ssh dropped). There is no screen to restore,
+        and Textual's orderly exit can block for ever writing to it (seen: its writer queue
+        full after the pty closed), so: close the feed, run the owner's clean-up, leave."""
+        with contextlib.suppress(Exception):
+            self.feed.close()
+        if self.on_hang_up is not None:
+            with contextlib.suppress(Exception):
+                self.on_hang_up()
+        os._exit(128 + signal.SIGHUP)
 
     async def on_unmount(self) -> None:
         await asyncio.to_thread(self.feed.close)  # closing a Zenoh session blocks a moment

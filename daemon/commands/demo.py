@@ -112,6 +112,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         feed = ZenohFeed(args.robot, [args.endpoint])
         app = LabvoltApp(feed, task, scene_dirs=[args.scene.parent, REPO / "scenes"])
+
+        def hang_up() -> None:  # the terminal closed: the app leaves at once, after this
+            stop_daemon(daemon)
+            if not args.keep:
+                shutil.rmtree(tmp, ignore_errors=True)
+
+        app.on_hang_up = hang_up
         app.run()
         if daemon.poll() is not None and daemon.returncode not in (0, -signal.SIGINT):
             code = 1
