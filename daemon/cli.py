@@ -12,35 +12,56 @@ import argparse
 import importlib
 import os
 import sys
+import textwrap
 from collections.abc import Sequence
 
 # subcommand name -> module in daemon.commands (the one place to register one)
 COMMANDS: dict[str, str] = {
+    "daemon": "daemon",
+    "home": "motion",
+    "move": "motion",
+    "gripper": "motion",
+    "jog": "motion",
+    "stop": "simple",
+    "estop": "simple",
+    "reset": "simple",
+    "state": "watch",
+    "events": "watch",
+    "scene": "scene",
     "plan": "plan",
     "fake-robot": "fake_robot",
-    "daemon": "daemon",
-    "home": "client",
-    "stop": "client",
-    "estop": "client",
-    "reset": "client",
-    "state": "client",
-    "move": "client",
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from daemon.commands.common import EXIT_STATUSES, Formatter
+
     parser = argparse.ArgumentParser(
         prog="labvolt",
         description="Hardware-in-the-loop controller for the Lab-Volt 5250 robot arm.",
+        epilog=f"`labvolt COMMAND --help` says more, with examples.\n{EXIT_STATUSES}",
+        formatter_class=Formatter,
     )
+    parser.add_argument("--version", action="version", version=f"labvolt {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(f"daemon.commands.{module_name}")
         text = getattr(module, "HELP_FOR", {}).get(name, module.HELP)
-        p = sub.add_parser(name, help=text, description=text)
+        p = sub.add_parser(
+            name, help=text, description=textwrap.fill(text, 80), formatter_class=Formatter
+        )
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("labvolt")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "(not installed)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -50,6 +71,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # `labvolt state --follow | head`: the reader left, not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except KeyboardInterrupt:  # a Ctrl-C that no command turned into its own outcome
+        print(f"labvolt {args.command}: interrupted", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

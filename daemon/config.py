@@ -26,6 +26,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from daemon.wire.keys import default_endpoint
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
@@ -111,7 +112,7 @@ class ZenohSection(_Section):
     """Where the daemon is reached (docs/api.md: peer mode on loopback, scouting off)."""
 
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=lambda: [default_endpoint()])  # $LABVOLT_ENDPOINT
     connect: list[str] = Field(default_factory=list)
     config_file: Path | None = None  # a standard Zenoh JSON5 file; its values win
     multicast_scouting: bool = False
@@ -211,8 +212,10 @@ class DaemonConfig(BaseSettings):
     )
 
     robot: str = Field("arm1", pattern=r"^[A-Za-z0-9_\-]+$")
-    journal: Path = Field(default_factory=lambda: default_data_dir() / "journal.jsonl")
-    log_file: Path | None = None  # JSON lines; None: the data directory's daemon.log
+    # None: this robot's own folder, <XDG_STATE_HOME or ~/.local/state>/labvolt/<robot>/
+    # (never a file two daemons share)
+    journal: Path | None = None
+    log_file: Path | None = None  # JSON lines
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     serial: SerialSection = Field(default_factory=SerialSection)
     controller: ControllerSection = Field(default_factory=ControllerSection)
@@ -273,6 +276,14 @@ class DaemonConfig(BaseSettings):
     def period_s(self) -> float:
         return 1.0 / self.control.rate_hz
 
+    @property
+    def journal_path(self) -> Path:
+        return self.journal or state_dir(self.robot) / "journal.jsonl"
+
+    @property
+    def log_path(self) -> Path:
+        return self.log_file or state_dir(self.robot) / "daemon.log"
+
     def driver_settings(self) -> DriverSettings:
         """The driver's session settings, from the one place each value is configured."""
         ctl, ser, con = self.controller, self.serial, self.control
@@ -295,9 +306,10 @@ class DaemonConfig(BaseSettings):
 _TOML_FILE: contextvars.ContextVar[Path | None] = contextvars.ContextVar("toml", default=None)
 
 
-def default_data_dir() -> Path:
-    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return Path(base) / "labvolt"
+def state_dir(robot: str) -> Path:
+    """Where one robot's daemon keeps its journal and log (the XDG state directory)."""
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "labvolt" / robot
 
 
 def run_line_max_bytes(cfg: DaemonConfig) -> int:

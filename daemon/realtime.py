@@ -45,3 +45,15 @@ def renice_this_thread(nice: int | None) -> str | None:
     except OSError as exc:
         return f"niceness {nice} unavailable ({exc})"
     return None
+
+
+def realtime_problem(priority: int | None) -> str | None:
+    """Why threads of this process could not run SCHED_FIFO at `priority` (None: they can),
+    found out on a short-lived thread of its own."""
+    import threading
+
+    result: list[str | None] = []
+    probe = threading.Thread(target=lambda: result.append(promote_current_thread(priority)))
+    probe.start()
+    probe.join()
+    return result[0]

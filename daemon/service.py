@@ -21,7 +21,6 @@ import asyncio
 import contextlib
 import dataclasses
 import queue
-import sys
 import threading
 import time
 import uuid
@@ -61,7 +60,7 @@ from daemon.loop_events import (
     Synced,
 )
 from daemon.planning import Goal, PlanJob, Planner, Refused
-from daemon.realtime import promote_current_thread, renice_this_thread
+from daemon.realtime import promote_current_thread
 from daemon.streaming import MotionStream
 from daemon.supervisor import Supervisor, Transition
 from daemon.wire.keys import make_zenoh_config
@@ -131,7 +130,7 @@ class Daemon:
         self.port = port
         self.scene = SceneState.of(1, obstacles)
         self.sup = Supervisor()
-        journal = Journal(cfg.journal)
+        journal = Journal(cfg.journal_path)
         self.recovered = journal.recovered
         self.journal = JournalWriter(journal, cfg.api.journal_backlog, self._journal_failed)
         p = cfg.planner
@@ -151,7 +150,6 @@ class Daemon:
             target=self._publish_states, name="labvolt-state", daemon=True
         )
         self._event_seq = 0
-        self.niceness: str | None = None  # why the process_nice was not applied, if not
         self._starting: dict[str, asyncio.Future[str | None]] = {}  # motion id -> refusal
         self._motion_id: str | None = None  # the motion streaming now
         self._cancelled = False  # a stop or e-stop came while a motion was being planned
@@ -162,9 +160,6 @@ class Daemon:
 
     async def run(self, stop: asyncio.Event) -> None:
         self._loop = asyncio.get_running_loop()
-        # before any other thread exists: every thread started from here on inherits it
-        self.niceness = renice_this_thread(self.cfg.control.process_nice)
-        sys.setswitchinterval(self.cfg.control.gil_switch_interval_s)
         z = self.cfg.zenoh
         await self.planner.start()
         try:
@@ -231,7 +226,7 @@ class Daemon:
         match ev:
             case Connected(homing_kept=kept, why=why):
                 if self.executor is not None and self._event_seq == 0:  # once: how it runs
-                    log.info("realtime", threads=self.executor.realtime, nice=self.niceness)
+                    log.info("realtime", threads=self.executor.realtime)
                 self._mode(sup.on_connected(kept))
                 self._event("connected", port=self.port, homing_kept=kept, why=why)
             case Synced():

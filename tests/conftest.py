@@ -103,7 +103,7 @@ class Rig:
             [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(self.link),
              "--listen", self.endpoint, "--journal", str(self.journal),
              "--log-file", str(self.tmp / "daemon.log"), "--scene", str(self.scene)],
-            env={**os.environ, **(env or {})},
+            env={**os.environ, "XDG_STATE_HOME": str(self.tmp / "state"), **(env or {})},
         )  # fmt: skip
 
     def stop(self) -> None:

@@ -4,6 +4,7 @@ a real pty at 9600 baud. What the fake robot records is the ground truth."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -122,6 +123,7 @@ def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> No
         [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--listen", endpoint,
          "--journal", str(tmp_path / "journal.jsonl"), "--log-file", str(tmp_path / "log"),
          "--scene", str(REPO / "scenes" / "paper_case2.toml"), "--fake-record", str(record)],
+        env={**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")},
     )  # fmt: skip
     client = None
     try:

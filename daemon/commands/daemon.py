@@ -1,4 +1,10 @@
-"""`labvolt daemon (--port DEVICE | --fake)`: run the controller daemon until SIGINT/SIGTERM."""
+"""`labvolt daemon (--port DEVICE | --fake)`: run the controller daemon until SIGINT/SIGTERM.
+
+Before it touches the arm it makes sure it is the only daemon for its robot: its Zenoh
+endpoint must be free and nothing may answer on `labvolt/<robot>/alive` (a second daemon on
+the same arm would fight the first over the serial line). Then it says, on stderr, in one
+short block, where everything is.
+"""
 
 from __future__ import annotations
 
@@ -6,22 +12,43 @@ import argparse
 import signal
 import sys
 from pathlib import Path
+from typing import IO, TYPE_CHECKING
+
+from daemon.commands.common import EXIT_NO_DAEMON, EXIT_USAGE, Formatter, epilog
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from daemon.config import DaemonConfig
+    from planner.scene import Sphere
 
 HELP = "run the daemon that owns the arm's serial link and serves it over Zenoh"
+EXIT_ALREADY_RUNNING = EXIT_NO_DAEMON  # "not connected": this one does not get the arm
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = Formatter
+    p.epilog = epilog(
+        "labvolt daemon --fake --scene scenes/paper_case1.toml   # an emulated arm",
+        "labvolt daemon --port /dev/ttyUSB0 --config labvolt.toml",
+    )
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--port", help="serial device of the controller, e.g. /dev/ttyUSB0")
     where.add_argument("--fake", action="store_true", help="start the fake robot (child process)")
     p.add_argument("--config", type=Path, help="TOML settings file (see labvolt.toml)")
-    p.add_argument("--robot", help="robot id: Zenoh prefix labvolt/<robot>/")
+    p.add_argument("--robot", help="robot id: Zenoh prefix labvolt/<robot>/ (default arm1)")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--zenoh-config", type=Path, help="a standard Zenoh JSON5 config file")
-    p.add_argument("--journal", type=Path, help="journal file (JSON lines)")
-    p.add_argument("--log-file", type=Path, help="log file (JSON lines)")
-    p.add_argument("--rate", type=float, help="control rate in Hz")
+    p.add_argument(
+        "--journal", type=Path, help="journal file (default: ~/.local/state/labvolt/<robot>/)"
+    )
+    p.add_argument("--log-file", type=Path, help="log file (default: next to the journal)")
+    p.add_argument(
+        "--log-level", choices=("debug", "info", "warning", "error"), help="(default info)"
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="--log-level debug")
+    p.add_argument("--rate", type=float, help="control rate in Hz (default 10)")
     p.add_argument("--scene", type=Path, help="scene TOML whose obstacles the daemon starts with")
     p.add_argument("--fake-scene", type=Path, help="scene for the fake robot (default: --scene)")
     p.add_argument("--fake-record", type=Path, help="the fake robot's JSON-lines record")
@@ -39,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from daemon.config import ConfigError, default_data_dir, load_config
+    from daemon.config import ConfigError, load_config
     from daemon.logging import configure
+    from daemon.realtime import renice_this_thread
     from planner.scene import SceneError, load_scene
 
     try:
@@ -49,6 +77,7 @@ def _run(args: argparse.Namespace) -> int:
             robot=args.robot,
             journal=args.journal,
             log_file=args.log_file,
+            log_level="debug" if args.verbose else args.log_level,
             **{
                 "control.rate_hz": args.rate,
                 "zenoh.listen": args.listen,
@@ -61,8 +90,91 @@ def _run(args: argparse.Namespace) -> int:
         obstacles = load_scene(cfg.planner.scene).obstacles if cfg.planner.scene else ()
     except (ConfigError, SceneError) as exc:
         print(f"labvolt daemon: {exc}", file=sys.stderr)
-        return 2
-    configure(cfg.log_file or default_data_dir() / "daemon.log", cfg.log_level)
+        return EXIT_USAGE
+    if not args.fake and not Path(args.port).exists():
+        print(f"labvolt daemon: serial port {args.port} does not exist", file=sys.stderr)
+        return EXIT_USAGE
+    lock = _robot_lock(cfg)
+    if isinstance(lock, int):
+        return lock
+    # the process's own set-up, before any other thread exists (they inherit the niceness)
+    nice = renice_this_thread(cfg.control.process_nice)
+    sys.setswitchinterval(cfg.control.gil_switch_interval_s)
+    session = _open_alone(cfg)
+    if isinstance(session, int):
+        return session
+    try:
+        configure(cfg.log_path, cfg.log_level)
+        return _with_controller(args, cfg, obstacles, session, nice)
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+
+
+def _robot_lock(cfg: DaemonConfig) -> IO[bytes] | int:
+    """This robot's lock file, held (flock) until the process ends; or the exit status.
+
+    Two daemons for one robot on one machine would share its journal and fight over its
+    serial line, whether or not their Zenoh sessions can see each other."""
+    import fcntl
+
+    from daemon.config import state_dir
+
+    path = state_dir(cfg.robot) / "daemon.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f = path.open("ab")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        print(
+            f"labvolt daemon: a daemon for robot {cfg.robot!r} is already running on this "
+            f"machine ({path} is locked): stop it first, or give this one another --robot",
+            file=sys.stderr,
+        )
+        return EXIT_ALREADY_RUNNING
+    return f
+
+
+def _open_alone(cfg: DaemonConfig) -> zenoh.Session | int:
+    """The daemon's Zenoh session, or the exit status and a line saying why not."""
+    import zenoh
+
+    from daemon.wire.keys import make_zenoh_config, prefix
+
+    z = cfg.zenoh
+    conf = make_zenoh_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "in use" in text or "AddrInUse" in text:
+            print(
+                f"labvolt daemon: cannot listen on {', '.join(z.listen)}: the address is in use "
+                "(another daemon? give it another --listen endpoint)",
+                file=sys.stderr,
+            )
+        else:
+            print(f"labvolt daemon: Zenoh would not start: {text.splitlines()[0]}", file=sys.stderr)
+        return EXIT_USAGE
+    key = prefix(cfg.robot) + "alive"
+    if any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
+        session.close()  # type: ignore[no-untyped-call]
+        print(
+            f"labvolt daemon: a daemon for robot {cfg.robot!r} is already running ({key} "
+            "answers): stop it first, or give this one another --robot",
+            file=sys.stderr,
+        )
+        return EXIT_ALREADY_RUNNING
+    return session
+
+
+def _with_controller(
+    args: argparse.Namespace,
+    cfg: DaemonConfig,
+    obstacles: tuple[Sphere, ...],
+    session: zenoh.Session,
+    nice: str | None,
+) -> int:
     from daemon.supervise_fake import FakeChild, FakeStartError, fake_settings
 
     fake: FakeChild | None = None
@@ -77,19 +189,49 @@ def _run(args: argparse.Namespace) -> int:
             )
         except FakeStartError as exc:
             print(f"labvolt daemon: {exc}", file=sys.stderr)
-            return 2
+            return EXIT_USAGE
         port = str(fake.link)
-    elif not Path(port).exists():
-        print(f"labvolt daemon: serial port {port} does not exist", file=sys.stderr)
-        return 2
     try:
-        return _serve(cfg, port, obstacles)
+        block = startup_block(cfg, port, fake is not None, len(obstacles), nice)
+        print(block, file=sys.stderr, flush=True)
+        return _serve(cfg, port, obstacles, session)
     finally:
         if fake is not None:
             fake.stop()
 
 
-def _serve(cfg: object, port: str, obstacles: tuple[object, ...]) -> int:
+def startup_block(
+    cfg: DaemonConfig, port: str, fake: bool, n_obstacles: int, nice: str | None
+) -> str:
+    """Where everything is, in a few lines a person reads once."""
+    from daemon.config import link_utilization, tick_rx_bytes, tick_tx_bytes
+    from daemon.realtime import realtime_problem
+
+    z = cfg.zenoh
+    listen = f"listening on {', '.join(z.listen)}" if z.listen else "not listening"
+    connect = f", connecting to {', '.join(z.connect)}" if z.connect else ""
+    zconf = f" (config {z.config_file})" if z.config_file else ""
+    out, inn = link_utilization(cfg)
+    rt = realtime_problem(cfg.control.realtime_priority)
+    controller = f"the fake robot on a pty at {port}" if fake else port
+    scene = f", {n_obstacles} obstacles" if n_obstacles else ""
+    lines = [
+        f"labvolt daemon: robot {cfg.robot!r} (keys labvolt/{cfg.robot}/...)",
+        f"  zenoh      {z.mode}, {listen}{connect}{zconf}",
+        f"  controller {controller}, {cfg.serial.baud} baud{scene}",
+        f"  control    {cfg.control.rate_hz:g} Hz: up to {tick_tx_bytes(cfg)} bytes out and "
+        f"{tick_rx_bytes(cfg)} in a tick, {max(out, inn):.0%} of the link",
+        f"  realtime   {'SCHED_FIFO' if rt is None else rt}; other threads: "
+        f"{f'niceness {cfg.control.process_nice}' if nice is None else nice}",
+        f"  journal    {cfg.journal_path}",
+        f"  log        {cfg.log_path} ({cfg.log_level})",
+    ]
+    return "\n".join(lines)
+
+
+def _serve(
+    cfg: DaemonConfig, port: str, obstacles: tuple[Sphere, ...], session: zenoh.Session
+) -> int:
     import asyncio
 
     from daemon.service import Daemon
@@ -99,7 +241,7 @@ def _serve(cfg: object, port: str, obstacles: tuple[object, ...]) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await Daemon(cfg, port, obstacles).run(stop)  # type: ignore[arg-type]
+        await Daemon(cfg, port, obstacles, session=session).run(stop)
 
     asyncio.run(main())
     return 0

@@ -22,7 +22,7 @@ from typing import Any
 import zenoh
 from pydantic import BaseModel
 
-from daemon.wire.keys import DEFAULT_ENDPOINT, make_zenoh_config, prefix, request_attachment
+from daemon.wire.keys import default_endpoint, make_zenoh_config, prefix, request_attachment
 from daemon.wire.schema import (
     Event,
     GripperRequest,
@@ -47,7 +47,7 @@ class Client:
         config_file: Path | None = None,
         mode: str = "peer",
     ) -> None:
-        endpoints = connect if connect or listen or config_file else [DEFAULT_ENDPOINT]
+        endpoints = connect if connect or listen or config_file else [default_endpoint()]
         conf = make_zenoh_config(mode, listen=listen, connect=endpoints, config_file=config_file)
         self.session = zenoh.open(conf)
         self.robot = robot

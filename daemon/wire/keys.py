@@ -4,12 +4,21 @@ loopback-friendly session config (shared by the daemon, its clients and the test
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ENDPOINT_ENV = "LABVOLT_ENDPOINT"
+
+
+def default_endpoint() -> str:
+    """Where the daemon listens and clients connect unless told: `$LABVOLT_ENDPOINT`, else
+    tcp/127.0.0.1:7447 (loopback: nothing on the lab's network finds it by surprise)."""
+    return os.environ.get(ENDPOINT_ENV) or "tcp/127.0.0.1:7447"
+
+
 COMMAND_KEYS = (
     "cmd/move",
     "cmd/plan",

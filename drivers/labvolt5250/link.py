@@ -216,6 +216,7 @@ class SerialLink:
             dsrdtr=s.dsrdtr,
             timeout=s.poll_s,
             write_timeout=s.write_timeout_s,
+            exclusive=True,  # one program on the controller's line: a second open fails
         )
 
     def _close_port(self) -> None:

@@ -1,0 +1,144 @@
+"""What every client subcommand shares: its Zenoh options, the exit statuses, finding the
+daemon (or saying in 2 s that there is none), flag-worded number checks, and examples in
+`--help`."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import queue
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
+
+if TYPE_CHECKING:
+    from daemon.wire.client import Client
+
+EXIT_OK = 0  # done
+EXIT_FAILED = 1  # refused by the daemon, or the motion/homing failed or was aborted
+EXIT_USAGE = 2  # bad arguments (argparse's own status)
+EXIT_NO_DAEMON = 3  # no daemon answered / not connected
+EXIT_STATUSES = "exit status: 0 done, 1 refused or failed, 2 usage error, 3 no daemon"
+
+FIND_DAEMON_S = 0.8  # a client says "no daemon" within this long (plus its start-up)
+
+
+class Formatter(argparse.RawDescriptionHelpFormatter):
+    """Defaults shown in every --help (the ones that say something), examples kept as
+    written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        quiet = action.default in (None, False, argparse.SUPPRESS) or "default" in text
+        if quiet or not action.option_strings:
+            return text
+        return f"{text} (default: {action.default})"
+
+
+def epilog(*examples: str) -> str:
+    lines = ["examples:", *(f"  {e}" for e in examples), "", EXIT_STATUSES]
+    return "\n".join(lines)
+
+
+def add_connection(p: argparse.ArgumentParser) -> None:
+    """--robot, --connect, --listen, --zenoh-config, --timeout, --json."""
+    p.add_argument("--robot", default="arm1", help="robot id: the keys labvolt/<robot>/...")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="daemon or router endpoint, repeatable (default $LABVOLT_ENDPOINT, else "
+        "tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="also listen here")
+    p.add_argument(
+        "--zenoh-config", type=Path, metavar="FILE", help="a standard Zenoh JSON5 config file"
+    )
+    p.add_argument(
+        "--timeout", type=float, default=10.0, help="seconds to wait for the daemon's answer"
+    )
+    p.add_argument(
+        "--wait-daemon",
+        type=float,
+        default=FIND_DAEMON_S,
+        metavar="S",
+        help="seconds to wait for a daemon to appear before giving up (a script that has "
+        "just started one)",
+    )
+    p.add_argument("--json", action="store_true", help="print the daemon's messages as JSON")
+
+
+def where(args: argparse.Namespace) -> str:
+    """The endpoint(s) a client looks for the daemon at, for messages."""
+    if args.zenoh_config is not None:
+        return f"the endpoints of {args.zenoh_config}"
+    from daemon.wire.keys import default_endpoint
+
+    return ", ".join(args.connect or [default_endpoint()])
+
+
+def open_client(args: argparse.Namespace) -> Client:
+    from daemon.wire.client import Client
+
+    return Client(args.robot, args.connect, args.listen, args.zenoh_config)
+
+
+def connect(args: argparse.Namespace, name: str, *, controller: bool = False) -> Client:
+    """A client whose daemon answers; else exit 3 within --wait-daemon, saying why.
+
+    `controller`: also wait (within --wait-daemon) until the daemon has reached its
+    controller, for a command that moves the arm right after a daemon was started."""
+    client = open_client(args)
+    end = time.monotonic() + args.wait_daemon
+    if not client.wait_alive(args.wait_daemon):
+        client.close()
+        no_daemon(args, name)
+    if controller:
+        modes: queue.Queue[str] = queue.Queue()
+        client.on_state(lambda s: modes.put(s.mode))
+        while (left := end - time.monotonic()) > 0:
+            try:
+                if modes.get(timeout=left) != "disconnected":
+                    break
+            except queue.Empty:
+                break
+    return client
+
+
+def no_daemon(args: argparse.Namespace, name: str) -> NoReturn:
+    print(
+        f"labvolt {name}: no daemon for robot {args.robot!r} at {where(args)} (nothing answers "
+        f"on labvolt/{args.robot}/alive). Start one with `labvolt daemon --fake` (an emulated "
+        "arm) or `labvolt daemon --port DEVICE`, or give --connect / --robot",
+        file=sys.stderr,
+    )
+    sys.exit(EXIT_NO_DAEMON)
+
+
+def finite(text: str) -> float:
+    """argparse type: a finite number, refused in the flag's own words."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+    return value
+
+
+def fail(name: str, message: str, status: int = EXIT_FAILED) -> int:
+    print(f"labvolt {name}: {message}", file=sys.stderr)
+    return status
+
+
+def refused(name: str, error: object) -> int:
+    """A refusal from the daemon, in one line: its code and its message."""
+    code = getattr(error, "code", "?")
+    message = getattr(error, "message", str(error))
+    return fail(name, f"refused ({code}): {message}")
+
+
+def pairs(values: Sequence[float], names: Sequence[str], unit: str) -> str:
+    return "  ".join(f"{n} {v:.2f}{unit}" for n, v in zip(names, values, strict=True))

@@ -1,0 +1,249 @@
+"""`labvolt home | move | gripper | jog`: start something on the arm and, unless --no-wait,
+wait for its end with progress; the exit status says how it ended (daemon/commands/waiting.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from daemon.commands.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    Formatter,
+    add_connection,
+    connect,
+    epilog,
+    fail,
+    finite,
+    refused,
+)
+
+if TYPE_CHECKING:
+    from pydantic import BaseModel
+
+    from daemon.commands.waiting import Bar, Outcome
+    from daemon.wire.schema import Event, State
+
+    Judge = Callable[[Event], Outcome | None]
+    Shows = Callable[[Bar, Event | None, State | None], None]
+
+HELP = "start a motion on the arm and wait for its end"
+HELP_FOR = {
+    "home": "home the arm (HARDHOME) and wait until it is homed, showing the controller's steps",
+    "move": "plan a collision-free motion to a tool point (--xyz) or joint angles (--joints), "
+    "run it and wait for its end, showing progress",
+    "gripper": "open or close the gripper, or set its width (--mm), and wait",
+    "jog": "move one joint by a small angle (degrees) and wait",
+}
+EXAMPLES = {
+    "home": ("labvolt home", "labvolt home --no-wait"),
+    "move": (
+        "labvolt move --xyz 54.521 20.685 15.028",
+        "labvolt move --xyz 22.26 -32.88 25.56 --pitch -90 --speed-scale 0.5",
+        "labvolt move --joints 0 90 0 -90",
+    ),
+    "gripper": ("labvolt gripper open", "labvolt gripper --mm 20"),
+    "jog": ("labvolt jog base 5", "labvolt jog wrist_roll -- -10"),
+}
+JOINT_ORDER = "base shoulder elbow wrist_pitch [wrist_roll]"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    name = p.prog.split()[-1]
+    p.formatter_class = Formatter
+    p.epilog = epilog(*EXAMPLES[name])
+    if name == "move":
+        t = p.add_mutually_exclusive_group(required=True)
+        t.add_argument(
+            "--xyz", nargs=3, type=finite, metavar=("X", "Y", "Z"), help="tool point, cm"
+        )
+        t.add_argument("--joints", nargs="+", type=finite, metavar="DEG", help=JOINT_ORDER)
+        p.add_argument("--pitch", type=finite, help="tool pitch with --xyz, deg from horizontal")
+        p.add_argument(
+            "--speed-scale", type=finite, default=1.0, help="fraction of the planned speed"
+        )
+        p.add_argument(
+            "--preset",
+            choices=("default", "paper"),
+            default=None,
+            help="planner: default (fast, exact) or paper (the paper's swarm; seconds); "
+            "unset: the daemon's [planner] preset",
+        )
+        p.add_argument("--replace", action="store_true", help="replace a motion in progress")
+    elif name == "gripper":
+        p.add_argument("action", nargs="?", choices=("open", "close"), help="open or close")
+        p.add_argument("--mm", type=finite, help="opening width instead, mm")
+    elif name == "jog":
+        from drivers.labvolt5250.model import JOINTS
+
+        p.add_argument("joint", choices=JOINTS, help="the joint to move")
+        p.add_argument("delta_deg", type=finite, metavar="DELTA_DEG", help="degrees (signed)")
+    p.add_argument("--no-wait", action="store_true", help="return once accepted, without waiting")
+    p.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=180.0,
+        help="longest wait for the end, s (a motion: its duration + this)",
+    )
+    add_connection(p)
+
+
+def _request(args: argparse.Namespace) -> tuple[str, BaseModel | None] | str:
+    """The key and request for this command, or why the arguments are wrong (usage)."""
+    from pydantic import ValidationError
+
+    from daemon.wire.schema import GripperRequest, JogRequest, MoveRequest
+
+    try:
+        match args.command:
+            case "home":
+                return "cmd/home", None
+            case "move":
+                target: dict[str, object]
+                if args.xyz is not None:
+                    target = {"xyz_cm": tuple(args.xyz)}
+                    if args.pitch is not None:
+                        target["pitch_deg"] = args.pitch
+                else:
+                    if args.pitch is not None:
+                        return "--pitch goes with --xyz, not --joints"
+                    if not 4 <= len(args.joints) <= 5:
+                        return f"--joints takes 4 or 5 angles: {JOINT_ORDER}"
+                    from drivers.labvolt5250.model import JOINTS
+
+                    target = {"joints_deg": dict(zip(JOINTS, args.joints, strict=False))}
+                options: dict[str, object] = {"speed_scale": args.speed_scale}
+                if args.preset:
+                    options["preset"] = args.preset
+                if args.replace:
+                    options["replace"] = True
+                return "cmd/move", MoveRequest.model_validate(
+                    {"target": target, "options": options}
+                )
+            case "gripper":
+                if (args.action is None) == (args.mm is None):
+                    return "give open, close or --mm W (one of them)"
+                body = {"action": args.action} if args.action else {"mm": args.mm}
+                return "cmd/gripper", GripperRequest.model_validate(body)
+            case _:
+                return "cmd/jog", JogRequest(joint=args.joint, delta_deg=args.delta_deg)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        flag = _FLAGS.get(str(first["loc"][-1]), str(first["loc"][-1]))
+        return f"{flag}: {first['msg'].removeprefix('Value error, ')}"
+
+
+_FLAGS = {"speed_scale": "--speed-scale", "pitch_deg": "--pitch", "mm": "--mm"}
+
+
+def run(args: argparse.Namespace) -> int:
+    from daemon.commands.waiting import Bar, Watcher, outcome_line
+
+    name = args.command
+    req = _request(args)
+    if isinstance(req, str):
+        return fail(name, req, EXIT_USAGE)
+    key, body = req
+    with connect(args, name, controller=True) as client:
+        watcher = Watcher(client)  # before the request: no outcome can slip past
+        try:
+            reply = client.request(key, body, timeout=args.timeout)
+        except KeyboardInterrupt:  # it may have started: stop whatever it started
+            client.stop(timeout=5.0)
+            return fail(name, "interrupted while the daemon planned it: sent cmd/stop")
+        if args.json:
+            print(reply.model_dump_json(exclude_none=True), flush=True)
+        if not reply.ok:
+            return refused(name, reply.error)
+        if args.no_wait:
+            if not args.json:
+                mid = f" (motion {reply.motion_id})" if reply.motion_id else ""
+                print(f"accepted{mid}", flush=True)
+            return EXIT_OK
+        if name == "home":
+            judge, progress, timeout = _homing(args)
+        else:
+            assert reply.motion_id is not None
+            duration = reply.plan.duration_s if reply.plan is not None else 0.0
+            judge, progress = _motion(args, reply.motion_id, duration)
+            timeout = duration + args.wait_timeout
+        with Bar(name, plain=True if args.json else None) as bar:
+            outcome = watcher.wait(judge, lambda e, s: progress(bar, e, s), timeout, name)
+    if args.json:
+        return outcome.status
+    return outcome_line(name, outcome)
+
+
+def _ending(e: Event) -> Outcome | None:
+    """Events that end any wait with a failure."""
+    from daemon.commands.waiting import Outcome
+
+    if e.kind == "fault":
+        return Outcome(EXIT_FAILED, f"fault ({e.details.get('code')}): {e.details.get('message')}")
+    if e.kind == "estop":
+        return Outcome(EXIT_FAILED, f"emergency stop ({e.details.get('source')})")
+    if e.kind == "disconnected":
+        return Outcome(EXIT_FAILED, f"the controller's link went down: {e.details.get('message')}")
+    return None
+
+
+def _homing(args: argparse.Namespace) -> tuple[Judge, Shows, float]:
+    from daemon.commands.waiting import Outcome
+
+    def judge(e: Event) -> Outcome | None:
+        if args.json:
+            print(e.model_dump_json(), flush=True)
+        if e.kind == "homed":
+            return Outcome(EXIT_OK, "homed")
+        if e.kind == "homing_stopped":
+            return Outcome(EXIT_FAILED, str(e.details.get("message", "homing stopped")))
+        return _ending(e)
+
+    def progress(bar: Bar, e: Event | None, s: State | None) -> None:
+        if e is not None and e.kind == "homing_progress":
+            i, total = e.details.get("index", 0), e.details.get("total")
+            of = f" of {total}" if total else ""
+            step = str(e.details.get("step", ""))
+            said = "" if step == str(i) else f" ({step})"  # the controller's own words
+            bar.update(i / total if total else None, f"step {i}{of}{said}")
+
+    return judge, progress, args.wait_timeout
+
+
+def _motion(args: argparse.Namespace, motion_id: str, duration_s: float) -> tuple[Judge, Shows]:
+    from daemon.commands.waiting import Outcome
+
+    t0 = time.monotonic()
+
+    def judge(e: Event) -> Outcome | None:
+        if e.details.get("motion_id") not in (None, motion_id):
+            return None
+        if args.json and e.kind.startswith("motion"):
+            print(e.model_dump_json(), flush=True)
+        if e.kind == "motion_done":
+            return Outcome(EXIT_OK, f"done in {time.monotonic() - t0:.1f} s")
+        if e.kind == "motion_aborted":
+            return Outcome(EXIT_FAILED, f"aborted: {e.details.get('reason')}")
+        return _ending(e)
+
+    def progress(bar: Bar, e: Event | None, s: State | None) -> None:
+        if s is None or s.motion is None or s.motion.id != motion_id:
+            return
+        f = s.motion.progress
+        left = _distance_left(args, s)
+        eta = max(duration_s * (1.0 - f), 0.0)
+        bar.update(f, f"{left} to go, {eta:.1f} s left" if left else f"{eta:.1f} s left")
+
+    return judge, progress
+
+
+def _distance_left(args: argparse.Namespace, s: State) -> str:
+    if getattr(args, "xyz", None) is not None and s.tcp_cm is not None:
+        d = math.dist(s.tcp_cm, args.xyz)
+        return f"{d:.1f} cm"
+    return ""

@@ -1,0 +1,35 @@
+"""`labvolt stop | estop | reset`: one request, its answer; nothing to wait for."""
+
+from __future__ import annotations
+
+import argparse
+
+from daemon.commands.common import EXIT_OK, Formatter, add_connection, connect, epilog, refused
+
+HELP = "send one command to the daemon"
+HELP_FOR = {
+    "stop": "stop the current motion (or homing) in a controlled way; the arm stays where it stops",
+    "estop": "emergency stop: no further setpoint is sent; motion is refused until reset",
+    "reset": "clear a latched emergency stop or a fault (the setpoint re-syncs to the arm first)",
+}
+SAID = {"stop": "stopped", "estop": "emergency stop latched", "reset": "reset"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    name = p.prog.split()[-1]
+    p.formatter_class = Formatter
+    p.epilog = epilog(f"labvolt {name}", f"labvolt {name} --robot arm2 --connect tcp/10.0.0.5:7447")
+    add_connection(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    name = args.command
+    with connect(args, name) as client:
+        reply = client.request(f"cmd/{name}", None, timeout=args.timeout)
+    if args.json:
+        print(reply.model_dump_json(exclude_none=True))
+    if not reply.ok:
+        return refused(name, reply.error)
+    if not args.json:
+        print(SAID[name])
+    return EXIT_OK

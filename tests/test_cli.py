@@ -1,0 +1,153 @@
+"""The command line as an operator uses it: the README's tour pasted into a shell, every exit
+status, the answer when there is no daemon, a second daemon refused, Ctrl-C during a waited
+move, and the progress lines when the output is piped. Every command runs as a process
+against a real daemon and fake robot."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO, Rig, free_port, runs, wait_for
+
+LABVOLT = [sys.executable, "-m", "daemon.cli"]
+CASE1_GOAL = ["54.521", "20.685", "15.028"]
+
+
+def labvolt(
+    *args: str, env: dict[str, str] | None = None, timeout: float = 60
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*LABVOLT, *args], capture_output=True, text=True, timeout=timeout,
+        env={**os.environ, **(env or {})}, cwd=REPO,
+    )  # fmt: skip
+
+
+@pytest.mark.timeout(300)
+def test_the_readme_tour_runs_to_the_end(tmp_path: Path) -> None:
+    """Exactly the README's block, in bash with `set -e`: every line must succeed."""
+    text = (REPO / "README.md").read_text()
+    block = re.search(r"## A tour.*?```sh\n(.*?)```", text, re.S)
+    assert block is not None, "the README has no tour block"
+    script = tmp_path / "tour.sh"
+    script.write_text("set -euo pipefail\n" + block.group(1))
+    env = {
+        **os.environ,
+        "LABVOLT_ENDPOINT": f"tcp/127.0.0.1:{free_port()}",  # not the default 7447: CI's own
+        "XDG_STATE_HOME": str(tmp_path / "state"),
+    }
+    proc = subprocess.Popen(
+        ["bash", str(script)], cwd=REPO, env=env, start_new_session=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, out[-3000:]
+    assert "homed" in out and out.count("done in") >= 4  # two moves, the gripper, the jog
+    assert "emergency stop latched" in out and "reset" in out
+    # and the `kill $DAEMON` at its end left nothing behind
+    time.sleep(1.0)
+    assert not list((tmp_path / "state").glob("**/*.sock"))
+    left = subprocess.run(["pgrep", "-f", env["LABVOLT_ENDPOINT"]], capture_output=True)
+    assert left.returncode == 1, "a process of the tour is still running"
+
+
+def test_no_daemon_is_said_within_2_s_with_exit_3() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    for cmd in (["home"], ["move", "--xyz", *CASE1_GOAL], ["state"], ["scene", "show"]):
+        t0 = time.monotonic()
+        r = labvolt(*cmd, "--connect", endpoint)
+        took = time.monotonic() - t0
+        assert r.returncode == 3, (cmd, r.stderr)
+        assert endpoint in r.stderr and "'arm1'" in r.stderr and "labvolt daemon --fake" in r.stderr
+        assert "Traceback" not in r.stderr
+        assert took < 2.5, (cmd, took)  # the promise is 2 s; headroom for a loaded CI machine
+
+
+def test_usage_errors_exit_2_in_the_flags_words() -> None:
+    r = labvolt("move", "--xyz", "nan", "1", "2")
+    assert r.returncode == 2 and "--xyz: nan is not a finite number" in r.stderr
+    r = labvolt("move", "--xyz", "1", "2")
+    assert r.returncode == 2 and "--xyz" in r.stderr
+    r = labvolt("jog", "knee", "5")
+    assert r.returncode == 2 and "knee" in r.stderr
+    r = labvolt("scene", "set")
+    assert r.returncode == 2 and "FILE" in r.stderr
+    r = labvolt("move", "--joints", "1", "2", "3", "4", "--pitch", "-90")
+    assert r.returncode == 2 and "--pitch goes with --xyz" in r.stderr
+    r = labvolt("--version")
+    assert r.returncode == 0 and r.stdout.startswith("labvolt ")
+
+
+def test_exit_statuses_and_piped_progress(rig: Rig) -> None:
+    c = ["--connect", rig.endpoint, "--wait-daemon", "15"]
+    r = labvolt("move", "--xyz", *CASE1_GOAL, *c)
+    assert r.returncode == 1 and "refused (not_homed)" in r.stderr  # before homing
+    r = labvolt("home", *c)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"home: .*step 1 of 6", r.stdout) and r.stdout.rstrip().endswith("homed")
+    r = labvolt("move", "--xyz", *CASE1_GOAL, *c)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    progress = [line for line in lines if line.startswith("move:")]
+    assert len(progress) >= 5, lines  # piped: plain lines, about one a tenth of the way
+    assert re.search(r"move: +\d+% [\d.]+ cm to go, [\d.]+ s left", progress[0])
+    assert lines[-1].startswith("done in")
+    r = labvolt("move", "--xyz", "200", "0", "30", "--pitch", "-90", *c)
+    assert r.returncode == 1 and "refused (unreachable)" in r.stderr
+    r = labvolt("state", *c)
+    assert r.returncode == 0 and " cm, pitch " in r.stdout and "Hz" in r.stdout
+    r = labvolt("move", "--xyz", *CASE1_GOAL, "--no-wait", *c)  # already there: refused
+    assert r.returncode in (0, 1)
+
+
+def test_ctrl_c_during_a_waited_move_stops_the_arm(rig: Rig) -> None:
+    c = ["--connect", rig.endpoint, "--wait-daemon", "15"]
+    assert labvolt("home", *c).returncode == 0
+    proc = subprocess.Popen(
+        [*LABVOLT, "move", "--xyz", *CASE1_GOAL, *c], cwd=REPO,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    first = proc.stdout.readline()
+    assert first.startswith("move:"), first
+    time.sleep(1.0)
+    t_sigint = time.time()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1, (out, err)
+    assert "Ctrl-C: sending cmd/stop" in err and "aborted" in err
+    start = float(rig.records()[0]["started_unix_s"])
+    stops = [r for r in rig.records() if r.get("rx", "").startswith("STOP")]
+    assert any(start + r["t"] >= t_sigint for r in stops), "no STOP on the wire after Ctrl-C"
+    last_run = max(t for t, _ in runs(rig))
+    assert start + last_run < t_sigint + 0.5  # nothing streamed after the stop
+
+
+def test_a_second_daemon_is_refused_in_one_line(rig: Rig) -> None:
+    c = ["--connect", rig.endpoint, "--wait-daemon", "15"]
+    assert labvolt("state", *c).returncode == 0  # the rig's daemon is up
+    env = {"XDG_STATE_HOME": str(rig.tmp / "state")}
+    other = f"tcp/127.0.0.1:{free_port()}"
+    r = labvolt("daemon", "--fake", "--listen", other, env=env, timeout=30)
+    assert r.returncode == 3, r.stderr
+    assert "already running" in r.stderr and "'arm1'" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    r = labvolt(
+        "daemon", "--fake", "--robot", "arm2", "--listen", rig.endpoint, env=env, timeout=30
+    )
+    assert r.returncode == 2, r.stderr
+    assert "address is in use" in r.stderr and rig.endpoint in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    wait_for(lambda: labvolt("state", *c).returncode == 0, 5, "the first daemon still serving")
