@@ -26,10 +26,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from daemon.supervisor import Refused
 from drivers.labvolt5250.model import (
     ArmModel,
     IKError,
@@ -41,9 +42,6 @@ from planner.clearance import curve_sphere_clearance
 from planner.plan import PREFERRED_PITCH_DEG, Plan, PlanError, plan_motion
 from planner.scene import Sphere
 from planner.timing import TimingLimits
-
-if TYPE_CHECKING:
-    from daemon.wire.schema import ErrorCode
 
 Goal = JointPosition | tuple[tuple[float, float, float], float | None]
 """A pose, or a tool point with an optional pitch (deg)."""
@@ -65,15 +63,6 @@ class PlanJob:
     limits: TimingLimits
     speed_scale: float
     time_budget_s: float
-
-
-class Refused(Exception):
-    """Why a job was not planned: one of the API's error codes, and words for a person."""
-
-    def __init__(self, code: ErrorCode, message: str) -> None:
-        super().__init__(code, message)
-        self.code: ErrorCode = code
-        self.message = message
 
 
 # ---------------------------------------------------------------- the judgement (worker side)

@@ -59,10 +59,10 @@ from daemon.loop_events import (
     Stopped,
     Synced,
 )
-from daemon.planning import Goal, PlanJob, Planner, Refused
+from daemon.planning import Goal, PlanJob, Planner
 from daemon.realtime import promote_current_thread
 from daemon.streaming import MotionStream
-from daemon.supervisor import Supervisor, Transition
+from daemon.supervisor import Refused, Supervisor, Transition
 from daemon.wire.keys import make_zenoh_config
 from daemon.wire.schema import (
     EmptyRequest,

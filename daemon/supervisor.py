@@ -23,21 +23,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from daemon.loop_events import Fault
 from daemon.wire.schema import ErrorCode, FaultKind, Mode
 
 FAULT_NEEDS_HOME: frozenset[FaultKind] = frozenset({"limit", "following_error"})
 
 
-@dataclass(frozen=True)
-class Refusal:
-    code: ErrorCode
-    message: str
+class Refused(Exception):
+    """Why a request is not done: one of the API's error codes and words for a person. The
+    supervisor returns it (None: allowed); the planner's worker raises it."""
 
-
-@dataclass(frozen=True)
-class Fault:
-    kind: FaultKind
-    message: str
+    def __init__(self, code: ErrorCode, message: str) -> None:
+        super().__init__(code, message)
+        self.code: ErrorCode = code
+        self.message = message
 
 
 @dataclass(frozen=True)
@@ -62,73 +61,73 @@ class Supervisor:
 
     # ------------------------------------------------------------ queries
 
-    def refuse_motion(self, *, holder: bool = False) -> Refusal | None:
+    def refuse_motion(self, *, holder: bool = False) -> Refused | None:
         """Why a move/jog/gripper request may not start now (None: it may). `holder`: the
         caller holds the motion reservation (it asks again before the first RUN)."""
         if self.estop_latched:
-            return Refusal("estop_active", "emergency stop is latched; send reset first")
+            return Refused("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
-            return Refusal("link_down", "the controller's serial link is down")
+            return Refused("link_down", "the controller's serial link is down")
         if self.mode == "fault" and self.fault is not None:
-            return Refusal("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
+            return Refused("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
         if self.mode == "homing":
             done, total = self.homing_step
             of = f" of {total}" if total else ""
-            return Refusal("busy", f"homing in progress ({done}{of} steps done)")
+            return Refused("busy", f"homing in progress ({done}{of} steps done)")
         if self.needs_home or not self.homed:
             why = "the arm may have lost its position" if self.needs_home else "not homed yet"
-            return Refusal("not_homed", f"{why}; send home first")
+            return Refused("not_homed", f"{why}; send home first")
         if self.mode in ("moving", "stopping"):
-            return Refusal("busy", f"the arm is {self.mode}")
+            return Refused("busy", f"the arm is {self.mode}")
         if self.motion_reserved and not holder:
-            return Refusal("busy", "another motion is being planned or started")
+            return Refused("busy", "another motion is being planned or started")
         if not self.synced:
-            return Refusal("busy", "re-reading the arm's position after reconnecting")
+            return Refused("busy", "re-reading the arm's position after reconnecting")
         if self.mode != "idle":
-            return Refusal("busy", f"motion is not allowed in mode {self.mode}")
+            return Refused("busy", f"motion is not allowed in mode {self.mode}")
         return None
 
-    def refuse_replace(self) -> Refusal | None:
+    def refuse_replace(self) -> Refused | None:
         """A move with `replace: true` may also be accepted while moving."""
         if self.mode == "moving" and not self.estop_latched and self.link_up:
             if self.motion_reserved and self._replacing:
-                return Refusal("busy", "another replacement is being planned")
+                return Refused("busy", "another replacement is being planned")
             return None
         return self.refuse_motion()
 
-    def refuse_home(self) -> Refusal | None:
+    def refuse_home(self) -> Refused | None:
         if self.estop_latched:
-            return Refusal("estop_active", "emergency stop is latched; send reset first")
+            return Refused("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
-            return Refusal("link_down", "the controller's serial link is down")
+            return Refused("link_down", "the controller's serial link is down")
         if self.mode in ("moving", "stopping", "homing") or self.motion_reserved:
-            return Refusal("busy", f"the arm is {self._busy_word()}")
+            return Refused("busy", f"the arm is {self._busy_word()}")
         if self.mode == "fault" and self.fault is not None and not self._fault_cleared_by_home():
-            return Refusal("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
+            return Refused("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
         return None
 
-    def refuse_reset(self) -> Refusal | None:
+    def refuse_reset(self) -> Refused | None:
         if not self.link_up:
-            return Refusal("link_down", "the controller's serial link is down")
+            return Refused("link_down", "the controller's serial link is down")
         if self.mode in ("moving", "stopping"):
-            return Refusal("busy", f"the arm is {self.mode}: nothing to reset")
+            return Refused("busy", f"the arm is {self.mode}: nothing to reset")
         return None
 
     def needs_reset(self) -> bool:
         """Whether a reset has anything to clear (else it is answered without a command)."""
         return self.estop_latched or self.mode in ("estop", "fault")
 
-    def refuse_scene_change(self) -> Refusal | None:
+    def refuse_scene_change(self) -> Refused | None:
         """The scene changes only while no motion is reserved, planned or running."""
         if self.mode in ("moving", "stopping") or self.motion_reserved:
-            return Refusal(
+            return Refused(
                 "busy", f"the arm is {self._busy_word()}: the scene changes only while idle"
             )
         return None
 
     # ------------------------------------------------------------ the motion reservation
 
-    def reserve_motion(self, *, replace: bool = False) -> Refusal | None:
+    def reserve_motion(self, *, replace: bool = False) -> Refused | None:
         """Take the one motion slot (None) or say why not."""
         refusal = self.refuse_replace() if replace else self.refuse_motion()
         if refusal is None:

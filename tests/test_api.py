@@ -171,14 +171,19 @@ def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> 
 
 
 def test_each_client_subcommand_says_what_it_does(capsys: pytest.CaptureFixture[str]) -> None:
-    from daemon.cli import main
-    from daemon.commands.client import HELP
+    """Its own description, its defaults, examples and the exit statuses, in --help."""
+    from daemon.cli import COMMANDS, main
+    from daemon.commands.common import EXIT_STATUSES
 
     seen = set()
-    for name in ("home", "stop", "estop", "reset", "state", "move"):
+    for name in COMMANDS:
         with pytest.raises(SystemExit):
             main([name, "--help"])
-        description = capsys.readouterr().out.split("\n\n")[1]
-        assert HELP not in description
+        text = capsys.readouterr().out
+        description = text.split("\n\n")[1]
         seen.add(description)
-    assert len(seen) == 6
+        assert "examples:" in text and f"labvolt {name}" in text.split("examples:")[1], name
+        assert EXIT_STATUSES in text, name
+        if name not in ("plan", "scene"):
+            assert "(default:" in text, name
+    assert len(seen) == len(COMMANDS)

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from daemon.config import load_config
-from daemon.planning import PlanJob, Planner, Refused
+from daemon.planning import PlanJob, Planner
+from daemon.supervisor import Refused
 from planner.scene import Sphere
 
 CFG = load_config()

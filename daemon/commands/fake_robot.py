@@ -13,6 +13,14 @@ HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from daemon.commands.common import Formatter, epilog
+
+    parser.formatter_class = Formatter
+    parser.epilog = epilog(
+        "labvolt fake-robot --link /tmp/lv5250",
+        "labvolt fake-robot --link /tmp/lv5250 --scene scenes/paper_case1.toml "
+        '--record /tmp/record.jsonl --faults "garbage@2s:20,drop@5s:2s"',
+    )
     parser.add_argument(
         "--link", required=True, help="symlink to create for the device, e.g. /tmp/lv5250"
     )

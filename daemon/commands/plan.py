@@ -10,6 +10,14 @@ HELP = "plan a collision-free Bezier path for a scene file (no arm, no daemon ne
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from daemon.commands.common import Formatter, epilog
+
+    parser.formatter_class = Formatter
+    parser.epilog = epilog(
+        "labvolt plan scenes/paper_case2.toml",
+        "labvolt plan scenes/paper_case1.toml --preset paper --json",
+        "labvolt plan scenes/paper_case2.toml --plot case2.png",
+    )
     parser.add_argument("scene", metavar="SCENE.toml", help="scene file (format: docs/scenes.md)")
     parser.add_argument(
         "--preset",
