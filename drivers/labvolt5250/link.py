@@ -19,20 +19,21 @@ import os
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Literal
 
 import serial
 from pydantic import BaseModel, ConfigDict, Field
 
+from drivers.labvolt5250.events import LinkEvent, LinkLost, LinkUp
 from drivers.labvolt5250.protocol import (
     DEFAULT_MAX_LINE,
     Command,
     ProtocolError,
-    Reply,
     ReplyParser,
     encode_command,
 )
+
+__all__ = ["LinkDownError", "LinkEvent", "LinkLost", "LinkSettings", "LinkUp", "SerialLink"]
 
 _ENDINGS = {"CR": b"\r", "CRLF": b"\r\n"}
 _PARITY = {
@@ -74,21 +75,6 @@ class LinkSettings(BaseModel):
     reconnect_factor: float = Field(2.0, ge=1.0)
 
 
-@dataclass(frozen=True)
-class LinkUp:
-    """The port is open (again); any reply pending from before is gone."""
-
-    port: str
-
-
-@dataclass(frozen=True)
-class LinkLost:
-    """The port failed or vanished; the link keeps trying to reopen it."""
-
-    reason: str
-
-
-LinkEvent = Reply | ProtocolError | LinkUp | LinkLost
 EventCallback = Callable[[LinkEvent, float], None]
 """Called from the reader thread with each event and its time.monotonic() stamp; keep it short."""
 

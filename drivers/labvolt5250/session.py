@@ -1,0 +1,801 @@
+"""The controller session as pure code: requests and a time in, commands out; the link's
+events and a time in, outcomes and events out.
+
+Modelled on h11: no clock, thread, lock, queue or port here (the driver, driver.py, is the
+threaded shell around it), so every rule below runs the same under a test's simulated time
+as on the wire. A request method (`request`, `hardhome`, `run`, `stream`, ...) checks, then
+registers what it expects and returns the `Write` to put on the wire now, or raises a
+DriverError and changes nothing. `receive` (a link event) and `expire` (time passed) decide
+requests; what they decide is collected by `take_outputs`: `Completed`, `Failed`,
+`Progress`, the `DriverEvent`s to publish, and `Write`s the session sends on its own.
+
+The protocol has no sequence numbers, so replies are matched to requests by order and kind:
+the controller answers strictly in order, so each reply goes to the oldest outstanding request
+that expects that kind of reply. Three rules keep that sound when things go wrong:
+
+* A request whose prompt reply (`>OK`, `P`, `?`) does not come in time, or a line of garbage,
+  leaves the session *desynchronised*: every other outstanding prompt request fails too, late
+  replies are discarded, and nothing new is sent until the line has been quiet for
+  `resync_quiet_s`. A late reply can therefore never be taken as the answer to a later
+  command (a silently stale position).
+* `>END` is only a completion: it ends HARDHOME (only after at least one `>STEP`, so the
+  `>END` of a streamed RUN is never mistaken for it), a waited RUN, or else is reported as
+  `MoveDone`. Streamed RUNs expect no reply at all.
+* `>ESTOP` and `>LIMIT` fail pending motion at once and are always published as events,
+  whether they answer a command or arrive on their own.
+
+No setpoint outside the calibrated limits reaches the wire: every RUN passes
+`ArmModel.check_limits` (absolute and relative limits) and the per-axis count ranges, and
+no RUN, MOVE or HARDHOME leaves while the e-stop is latched, whoever calls.
+
+A reply is late from its request's deadline on: one arriving at the deadline itself counts
+as lost.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+from typing import NewType, assert_never
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.labvolt5250.errors import (
+    Busy,
+    ControllerError,
+    DriverError,
+    EstopActive,
+    FollowingError,
+    HomingAborted,
+    LimitTripped,
+    LinkDown,
+    NotHomed,
+    ProtocolViolation,
+    Rejected,
+    Resyncing,
+    SetpointRejected,
+    Timeout,
+)
+from drivers.labvolt5250.events import (
+    BadLine,
+    DriverEvent,
+    EstopPressed,
+    GripResult,
+    HomingStep,
+    LimitHit,
+    LinkEvent,
+    LinkLost,
+    LinkUp,
+    MoveDone,
+    PositionReading,
+    Refused,
+    Stray,
+)
+from drivers.labvolt5250.model import AXES, ArmModel, JointLimitViolation, JointPosition
+from drivers.labvolt5250.protocol import (
+    RUN_RESERVED_DEFAULT,
+    SPEED_MAX,
+    SPEED_MIN,
+    ClearEstop,
+    Command,
+    Counts,
+    End,
+    Err,
+    EstopReply,
+    Free,
+    GetPos,
+    GripClosed,
+    GripObject,
+    HardHome,
+    LimitReply,
+    Move,
+    Ok,
+    Position,
+    ProtocolError,
+    Remote,
+    Reply,
+    Run,
+    Shutdown,
+    Status,
+    StatusReport,
+    Step,
+    Stop,
+    Torque,
+    command_text,
+    reply_text,
+)
+from drivers.labvolt5250.speed import SpeedLaw
+
+GRIPPER_AXIS = AXES.index("gripper")
+MOTION_COMMANDS = (Run, Move, HardHome)
+"""What an e-stop latch holds back (STOP, GET POS and SET ESTOP 0 still go out)."""
+
+# --------------------------------------------------------------------------- settings
+
+
+class ReplyTimeouts(BaseModel):
+    """How long each kind of command may take to answer, in seconds."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    ack_s: float = Field(1.0, gt=0)  # REMOTE, SET ESTOP 0, STOP, FREE, TORQUE, MOVE, SHUTDOWN
+    position_s: float = Field(0.5, gt=0)  # GET POS and ?
+    # assumed: HARDHOME "takes up to ~30 s"; nobody measured the slowest arm
+    hardhome_s: float = Field(60.0, gt=0)
+    gripper_close_s: float = Field(15.0, gt=0)
+    # a waited RUN may take its expected duration x slack + margin before it is late
+    run_slack: float = Field(2.0, ge=1.0)
+    run_margin_s: float = Field(1.0, gt=0)
+
+
+class DriverSettings(BaseModel):
+    """Session behaviour; the assumed controller behaviours are named as such."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    timeouts: ReplyTimeouts = ReplyTimeouts()
+    # the line must be quiet this long after a lost/mangled reply before anything new is sent
+    resync_quiet_s: float = Field(0.15, gt=0)
+    resync_max_wait_s: float = Field(2.0, gt=0)
+    # absolute moves only after HARDHOME in this session (the limits hold only after homing)
+    require_home: bool = True
+    # assumed: a USB unplug does not lose the encoder counts, so homing survives a link loss
+    keep_home_after_link_loss: bool = True
+    # assumed (LABVOLT5250.md): a RUN during a move replaces the target and only the last one
+    # ends with >END; False: every RUN sends its own >END
+    run_replaces_target: bool = True
+    # sure: HARDHOME sends >STEP lines before its >END; this tells its >END from a RUN's
+    hardhome_end_needs_step: bool = True
+    # assumed: speed % maps linearly to joint speed, this fast at 99 % (to time a waited RUN)
+    max_joint_speed_deg_s: float = Field(60.0, gt=0)
+    max_gripper_speed_mm_s: float = Field(20.0, gt=0)
+    # an axis further than this from its commanded position is a following error
+    # (streaming: from the previous tick's setpoint; None disables the check)
+    following_error_deg: float | None = Field(4.0, gt=0)
+    following_error_mm: float | None = Field(5.0, gt=0)
+    # gripper_open() drives here with RUN (MOVE +1 has no switch: the worm drive can jam)
+    gripper_open_mm: float | None = None  # None: the arm's gripper limit
+    gripper_speed: int = Field(50, ge=SPEED_MIN, le=SPEED_MAX)
+    # assumed (LABVOLT5250.md): RUN's fields 2, 9 and 10 have unknown meaning; sent as these
+    run_reserved: tuple[int, int, int] = RUN_RESERVED_DEFAULT
+    event_queue_size: int = Field(1024, ge=1)
+    # a software e-stop repeated while latched sends STOP again at most this often
+    stop_repeat_s: float = Field(0.2, ge=0)
+
+
+# --------------------------------------------------------------------------- outputs
+
+RequestId = NewType("RequestId", int)
+"""Names one request from its Write to its outcome."""
+
+Result = PositionReading | StatusReport | GripResult | None
+"""What a request completes with: a reading, a status, a grip, or nothing (an `>OK`, an `>END`)."""
+
+PlainCommand = Remote | ClearEstop | Free | Torque | Shutdown | GetPos | Status
+"""Commands answered at once by one line, with no motion and nothing to check first."""
+
+
+@dataclass(frozen=True)
+class Write:
+    """Commands to put on the wire now, in one write, in this order.
+
+    `request` is the request they open (None: no reply is awaited); `deadline` is when that
+    request is late (infinite without one)."""
+
+    commands: tuple[Command, ...]
+    request: RequestId | None
+    label: str
+    deadline: float
+
+
+@dataclass(frozen=True)
+class Completed:
+    request: RequestId
+    value: Result
+
+
+@dataclass(frozen=True)
+class Failed:
+    request: RequestId
+    error: DriverError
+
+
+@dataclass(frozen=True)
+class Progress:
+    """A `>STEP` of the HARDHOME `request`."""
+
+    request: RequestId
+    text: str
+
+
+Output = Write | Completed | Failed | Progress | DriverEvent
+
+
+class _Kind(Enum):
+    ACK = "ack"  # answered >OK
+    POSITION = "position"  # answered P
+    STATUS = "status"  # answered ?
+    HOME = "home"  # >STEP... >END
+    RUN_END = "run_end"  # >END of the latest RUN
+    GRIP = "grip"  # >OK then >GRIP_CLOSED
+
+
+_LATE = "no reply within its timeout"
+
+PROMPT_KINDS = (_Kind.ACK, _Kind.POSITION, _Kind.STATUS)
+"""Kinds answered at once: losing one of their replies desynchronises the line."""
+
+
+@dataclass(eq=False)
+class _Pending:
+    """One outstanding request, as the session tracks it."""
+
+    id: RequestId
+    label: str
+    kind: _Kind
+    command: Command  # the command whose reply this awaits (GET POS for a tick)
+    deadline: float
+    sent_at: float
+    motion: bool = False  # fails at once on >ESTOP / >LIMIT
+    streamed: bool = False  # a tick: RUN + GET POS; >ESTOP / >LIMIT fail it after its P
+    expect: JointPosition | None = None  # where the arm should be (tick: previous setpoint)
+    overdue_run: bool = False  # the GET POS that judges a waited RUN past its deadline
+    acked: bool = False
+    on_object: bool = False
+    clears_latch: bool = True  # SET ESTOP 0: False once a software e-stop came after it
+    async_error: DriverError | None = None
+
+
+# --------------------------------------------------------------------------- the session
+
+
+class Session:
+    """One session with a Lab-Volt 5250 controller, without I/O. Not thread-safe: the
+    driver calls it under one lock."""
+
+    def __init__(self, arm: ArmModel | None = None, settings: DriverSettings | None = None):
+        self.arm = arm or ArmModel()
+        self.settings = settings or DriverSettings()
+        self.speed_law = SpeedLaw(
+            self.settings.max_joint_speed_deg_s, self.settings.max_gripper_speed_mm_s
+        )
+        self.homed = False
+        self.estop_latched = False
+        self.remote_ok = False
+        self.last_reading: PositionReading | None = None
+        self._ranges = self.arm.count_ranges()
+        self._outstanding: list[_Pending] = []
+        self._outputs: list[Output] = []
+        self._next_id = 1
+        self._desync_since: float | None = None
+        self._last_rx = -math.inf
+        self._runs_pending = 0
+        self._prev_setpoint: JointPosition | None = None
+        self._estop_stop_at = -math.inf
+
+    # ---- state ---------------------------------------------------------------------
+
+    @property
+    def moving(self) -> bool:
+        """A RUN has been sent whose >END has not arrived."""
+        return self._runs_pending > 0
+
+    @property
+    def resyncing(self) -> bool:
+        """Replies are being discarded until the line has been quiet (see `heard`)."""
+        return self._desync_since is not None
+
+    def next_deadline(self) -> float:
+        """When the earliest outstanding request is late (infinite: none): call `expire` then."""
+        return min((r.deadline for r in self._outstanding), default=math.inf)
+
+    def take_outputs(self) -> list[Output]:
+        """What the session decided since the last call, in order (and forgets it)."""
+        out, self._outputs = self._outputs, []
+        return out
+
+    # ---- checks (pure: nothing changes) ----------------------------------------------
+
+    def check_setpoint(self, setpoint: JointPosition) -> Counts:
+        """The setpoint's counts, or SetpointRejected naming the limit it breaks."""
+        try:
+            self.arm.check_limits(setpoint)
+        except JointLimitViolation as exc:
+            raise SetpointRejected(f"setpoint refused: {exc}") from exc
+        counts = self.arm.to_counts(setpoint)
+        self._check_ranges(counts)
+        return counts
+
+    def check_counts(self, counts: Sequence[int]) -> Counts:
+        """Raw counts (controller order) checked like a setpoint, relative limits included."""
+        if len(counts) != len(AXES) or not all(
+            isinstance(c, int) and not isinstance(c, bool) for c in counts
+        ):
+            raise SetpointRejected(f"expected {len(AXES)} integer counts, got {counts!r}")
+        g, wr, wp, el, sh, ba = counts
+        checked = (g, wr, wp, el, sh, ba)
+        self._check_ranges(checked)
+        try:
+            self.arm.check_limits(self.arm.from_counts(checked))
+        except JointLimitViolation as exc:
+            raise SetpointRejected(f"counts refused: {exc}") from exc
+        return checked
+
+    def check_run(self, speed: int) -> None:
+        """Whether a RUN at `speed` may go now (speed, e-stop latch, homing), or why not."""
+        self._speed(speed)
+        self._refuse_motion()
+
+    def following_error(
+        self, reading: PositionReading, target: JointPosition, why: str
+    ) -> FollowingError | None:
+        """A FollowingError naming the worst axis beyond its tolerance, if any."""
+        s = self.settings
+        worst: tuple[float, str, float] | None = None
+        for name in ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll", "gripper_mm"):
+            tol = s.following_error_mm if name == "gripper_mm" else s.following_error_deg
+            if tol is None:
+                continue
+            err = abs(float(getattr(reading.joints, name)) - float(getattr(target, name)))
+            if err > tol and (worst is None or err / tol > worst[0]):
+                worst = (err / tol, name, err)
+        if worst is None or not math.isfinite(worst[2]):
+            return None
+        _, name, err = worst
+        unit = "mm" if name == "gripper_mm" else "deg"
+        return FollowingError(f"{why}: {name} is {err:.2f} {unit} off", name, err, reading)
+
+    # ---- requests ------------------------------------------------------------------
+
+    def request(self, cmd: PlainCommand, now: float) -> Write:
+        """REMOTE, SET ESTOP 0, FREE, TORQUE, SHUTDOWN (answered `>OK`), GET POS (`P`), `?`."""
+        t = self.settings.timeouts
+        match cmd:
+            case GetPos():
+                kind, timeout = _Kind.POSITION, t.position_s
+            case Status():
+                kind, timeout = _Kind.STATUS, t.position_s
+            case _:
+                kind, timeout = _Kind.ACK, t.ack_s
+        self._check_quiet(now)
+        return self._open([cmd], command_text(cmd), kind, timeout, now)
+
+    def stop(self, now: float) -> Write:
+        """STOP now, whatever is pending: its `>OK` is awaited (while the line resynchronises
+        it goes out raw, since no reply can be matched).
+
+        A HARDHOME in progress ends here, unhomed: HomingAborted now rather than the homing
+        timeout (up to a minute) for an `>END` that never comes."""
+        aborted = HomingAborted("HARDHOME stopped before it ended: not homed")
+        for req in self._of_kind(_Kind.HOME):
+            self._fail(req, aborted)
+        self._forget_motion()
+        kind = _Kind.ACK if self._quiet(now) else None
+        return self._open([Stop()], "STOP", kind, self.settings.timeouts.ack_s, now)
+
+    def latch_estop(self, now: float) -> bool:
+        """An e-stop from software: no RUN, MOVE or HARDHOME leaves from now on until a SET
+        ESTOP 0 sent after this is answered. True: send STOP now (a repeat while latched
+        sends it at most every `stop_repeat_s`, so a flood of e-stops cannot fill the line)."""
+        again = self.estop_latched
+        self.estop_latched = True
+        for req in self._outstanding:
+            if isinstance(req.command, ClearEstop):
+                req.clears_latch = False
+        if again and now - self._estop_stop_at < self.settings.stop_repeat_s:
+            return False
+        self._estop_stop_at = now
+        return True
+
+    def hardhome(self, now: float, *, timeout_s: float | None = None) -> Write:
+        """HARDHOME: homing ends here, whatever happens next (the controller re-zeroes the
+        axes, so nothing measured or commanded before, the following-error reference
+        included, still holds); each `>STEP` is a Progress, the `>END` homes."""
+        self._refuse_if_estop()
+        if self._runs_pending:
+            raise Busy("a RUN is still moving; stop() before HARDHOME")
+        self._check_quiet(now)
+        self.homed = False
+        self._forget_motion()
+        timeout = timeout_s or self.settings.timeouts.hardhome_s
+        return self._open([HardHome()], "HARDHOME", _Kind.HOME, timeout, now, motion=True)
+
+    def jog(self, axis: int, direction: int, speed: int, now: float) -> Write:
+        """MOVE: jog one axis until a switch or STOP; done at its >OK (>LIMIT: an event)."""
+        cmd = self._move(speed, axis, direction)
+        if axis == GRIPPER_AXIS and direction > 0:
+            raise Rejected(
+                "opening the gripper by jogging can jam its worm drive; use gripper_open"
+            )
+        self._refuse_if_estop()
+        self._check_quiet(now)
+        return self._open([cmd], "MOVE", _Kind.ACK, self.settings.timeouts.ack_s, now, motion=True)
+
+    def gripper_close(
+        self, speed: int | None, now: float, *, timeout_s: float | None = None
+    ) -> Write:
+        """MOVE s 0 -1: close until the fingers meet (`>OK`, then `>GRIP_CLOSED`)."""
+        s = self.settings
+        cmd = self._move(s.gripper_speed if speed is None else speed, GRIPPER_AXIS, -1)
+        self._refuse_if_estop()
+        self._check_quiet(now)
+        timeout = timeout_s or s.timeouts.gripper_close_s
+        return self._open([cmd], "gripper close", _Kind.GRIP, timeout, now, motion=True)
+
+    def run(
+        self,
+        counts: Counts,
+        target: JointPosition,
+        speed: int,
+        now: float,
+        *,
+        wait: bool = True,
+        timeout_s: float | None = None,
+    ) -> Write:
+        """RUN to checked counts (`target` in joint units); with `wait`, until its >END.
+
+        A waited RUN still moving at its deadline is judged by a GET POS the session sends
+        itself: FollowingError naming the axis that did not follow, or else Timeout."""
+        cmd = Run(self._speed(speed), counts, self.settings.run_reserved)
+        self._refuse_motion()
+        self._check_quiet(now)
+        self._prev_setpoint = None
+        kind, timeout = None, math.inf
+        if wait:
+            t = self.settings.timeouts
+            kind = _Kind.RUN_END
+            expected_s = self._expected_run_s(counts, speed)
+            timeout = expected_s * t.run_slack + t.run_margin_s if timeout_s is None else timeout_s
+        write = self._open([cmd], "RUN", kind, timeout, now, motion=True, expect=target)
+        self._count_run()
+        return write
+
+    def stream(
+        self, setpoint: JointPosition | None, speed: int, now: float, *, timeout_s: float | None
+    ) -> Write:
+        """One tick of a fixed-rate loop: RUN (if a setpoint) + GET POS in one write.
+
+        Never waits: Resyncing (a Busy) while the line resynchronises. The RUN expects no
+        reply (its `>END` is a MoveDone event); the reading is checked against the previous
+        tick's setpoint (FollowingError) and fails with EstopActive / LimitTripped if such a
+        line arrived before it."""
+        commands: list[Command] = []
+        if setpoint is not None:
+            counts = self.check_setpoint(setpoint)
+            self._refuse_motion()
+            commands.append(Run(self._speed(speed), counts, self.settings.run_reserved))
+        self._check_quiet(now)
+        write = self._open(
+            [*commands, GetPos()],
+            "RUN + GET POS" if commands else "GET POS",
+            _Kind.POSITION,
+            timeout_s or self.settings.timeouts.position_s,
+            now,
+            streamed=True,
+            expect=self._prev_setpoint,
+        )
+        if setpoint is not None:
+            self._count_run()
+            self._prev_setpoint = setpoint
+        return write
+
+    def write_failed(self, write: Write) -> None:
+        """The shell could not write `write` (the link is down): its request never left."""
+        self._outstanding = [r for r in self._outstanding if r.id != write.request]
+
+    def abandon(self, request: RequestId, now: float) -> None:
+        """The caller gives up on `request` (its own time limit): Timeout (see `expire`)."""
+        for req in [r for r in self._outstanding if r.id == request]:
+            self._late(req, now)
+
+    def fail_all(self, error: DriverError) -> None:
+        """Every outstanding request fails with `error` (the driver closes)."""
+        for req in list(self._outstanding):
+            self._fail(req, error)
+
+    # ---- what arrives ----------------------------------------------------------------
+
+    def heard(self, t: float) -> None:
+        """Bytes arrived at `t` (a partial line too): the line is not quiet."""
+        self._last_rx = max(self._last_rx, t)
+
+    def expire(self, now: float) -> None:
+        """Time passed: every request whose deadline is not after `now` is late.
+
+        A late prompt request fails with Timeout and desynchronises the line; a late waited
+        RUN is judged by a GET POS (see `run`); the others fail with Timeout."""
+        for req in [r for r in self._outstanding if r.deadline <= now]:
+            if req in self._outstanding:
+                if req.kind is _Kind.RUN_END and req.expect is not None:
+                    self._judge_late_run(req, now)
+                else:
+                    self._late(req, now)
+
+    def receive(self, event: LinkEvent, now: float) -> None:
+        """One event from the link at `now` (replies already late are expired first)."""
+        self.expire(now)
+        match event:
+            case LinkUp():
+                self._desync_since = None
+                self._outputs.append(event)
+            case LinkLost(reason=reason):
+                self.fail_all(LinkDown(f"link lost: {reason}"))
+                self._forget_motion()
+                self._desync_since = None
+                self.remote_ok = False
+                if not self.settings.keep_home_after_link_loss:
+                    self.homed = False
+                self._outputs.append(event)
+            case ProtocolError(reason=reason):
+                self.heard(now)
+                self._desync(now, ProtocolViolation(f"bad line from the controller: {reason}"))
+                self._outputs.append(BadLine(event))
+            case _:
+                self.heard(now)
+                self._reply(event, now)
+
+    def _reply(self, reply: Reply, now: float) -> None:
+        match reply:
+            case EstopReply():
+                self.estop_latched = True
+                self._async_fault(EstopActive("emergency stop (>ESTOP)"))
+                self._outputs.append(EstopPressed())
+            case LimitReply(text=text):
+                self._async_fault(LimitTripped(f"limit switch tripped ({reply_text(reply)})"))
+                self._outputs.append(LimitHit(text))
+            case Err(text=text):
+                self._refused(text, now)
+            case Ok() | Position() | StatusReport() if self._desync_since is not None:
+                self._outputs.append(Stray(reply))
+            case Ok():
+                self._ok(reply)
+            case Position(counts=counts, extra=extra):
+                reading = PositionReading(counts, extra, self.arm.from_counts(counts), now)
+                self.last_reading = reading
+                req = self._oldest([_Kind.POSITION])
+                if req is None:
+                    self._outputs.append(Stray(reply))
+                else:
+                    self._position(req, reading)
+            case StatusReport():
+                req = self._oldest([_Kind.STATUS])
+                if req is None:
+                    self._outputs.append(Stray(reply))
+                else:
+                    self._complete(req, reply)
+            case Step(text=text):
+                req = self._oldest([_Kind.HOME], unacked=False)
+                if req is not None:
+                    req.acked = True
+                    self._outputs.append(Progress(req.id, text))
+                self._outputs.append(HomingStep(text))
+            case End():
+                self._end(reply)
+            case GripObject():
+                req = self._oldest([_Kind.GRIP], unacked=False)
+                if req is not None:
+                    req.on_object = True
+            case GripClosed():
+                req = self._oldest([_Kind.GRIP], unacked=False)
+                if req is None:
+                    self._outputs.append(Stray(reply))
+                else:
+                    self._complete(req, GripResult(req.on_object))
+            case _:
+                assert_never(reply)
+
+    def _refused(self, text: str, now: float) -> None:
+        """`>ERR`: the oldest request still waiting for its first line, or a RUN sent less
+        than `ack_s` before it (a refused RUN answers at once); else a Refused event."""
+        req = self._oldest([*PROMPT_KINDS, _Kind.HOME, _Kind.GRIP])
+        run = self._oldest([_Kind.RUN_END])
+        if run is not None and now - run.sent_at < self.settings.timeouts.ack_s:
+            req = run if req is None or run.sent_at < req.sent_at else req
+        if req is None:
+            self._outputs.append(Refused(text))
+            return
+        self._fail(req, ControllerError(f"{req.label} refused by the controller (>ERR)"))
+        if req.streamed:  # the >ERR may have been the RUN's: the P may still come
+            self._desync(now, ControllerError(f"{req.label}: >ERR, resynchronising"))
+
+    def _ok(self, reply: Ok) -> None:
+        req = self._oldest([_Kind.ACK, _Kind.GRIP])
+        if req is None:
+            self._outputs.append(Stray(reply))
+            return
+        if req.kind is _Kind.GRIP:
+            req.acked = True
+            return
+        match req.command:
+            case Remote():
+                self.remote_ok = True
+            case ClearEstop() if req.clears_latch:
+                self.estop_latched = False
+            case Shutdown():
+                self.remote_ok = False
+        self._complete(req, None)
+
+    def _end(self, reply: End) -> None:
+        home = self._oldest([_Kind.HOME], unacked=False)
+        if home is not None and (home.acked or not self.settings.hardhome_end_needs_step):
+            self._complete(home, None)
+            self.homed = True
+            return
+        if self._runs_pending == 0:
+            self._outputs.append(Stray(reply))
+            return
+        self._runs_pending -= 1
+        if self._runs_pending:
+            return
+        for req in self._of_kind(_Kind.RUN_END):
+            self._complete(req, None)
+        self._outputs.append(MoveDone())
+
+    def _position(self, req: _Pending, reading: PositionReading) -> None:
+        if req.async_error is not None:
+            self._fail(req, req.async_error)
+            return
+        if req.expect is not None:
+            why = "RUN did not end in time" if req.overdue_run else "following error"
+            error = self.following_error(reading, req.expect, why)
+            if error is not None:
+                self._fail(req, error)
+                return
+        if req.overdue_run:
+            self._fail(req, Timeout(f"RUN: {_LATE}"))
+            return
+        self._complete(req, reading)
+
+    def _async_fault(self, error: DriverError) -> None:
+        """>ESTOP / >LIMIT: motion fails now; a tick fails once its P has arrived."""
+        self._forget_motion()
+        for req in list(self._outstanding):
+            if req.motion:
+                self._fail(req, error)
+            elif req.streamed:
+                req.async_error = error
+
+    # ---- internals -------------------------------------------------------------------
+
+    def _open(
+        self,
+        commands: list[Command],
+        label: str,
+        kind: _Kind | None,
+        timeout_s: float,
+        now: float,
+        *,
+        motion: bool = False,
+        streamed: bool = False,
+        expect: JointPosition | None = None,
+    ) -> Write:
+        """The Write for `commands`, registering the request that awaits `kind` of reply
+        (None: no reply awaited). Every command goes through here, in the call that the shell
+        writes it from: an e-stop latched a moment ago always wins against a motion command."""
+        if self.estop_latched and any(isinstance(c, MOTION_COMMANDS) for c in commands):
+            raise EstopActive("the emergency stop is latched; clear_estop() first")
+        if kind is None:
+            return Write(tuple(commands), None, label, math.inf)
+        req = _Pending(
+            RequestId(self._next_id),
+            label,
+            kind,
+            commands[-1],
+            now + timeout_s,
+            now,
+            motion=motion,
+            streamed=streamed,
+            expect=expect,
+        )
+        self._next_id += 1
+        self._outstanding.append(req)
+        return Write(tuple(commands), req.id, label, req.deadline)
+
+    def _count_run(self) -> None:
+        s = self.settings
+        self._runs_pending = 1 if s.run_replaces_target else self._runs_pending + 1
+
+    def _quiet(self, now: float) -> bool:
+        """Whether the line may carry a new request: not resyncing, or quiet long enough."""
+        since = self._desync_since
+        if since is None:
+            return True
+        if now - max(since, self._last_rx) >= self.settings.resync_quiet_s:
+            self._desync_since = None
+            return True
+        return False
+
+    def _check_quiet(self, now: float) -> None:
+        if not self._quiet(now):
+            raise Resyncing("resynchronising the serial line after a lost or mangled reply")
+
+    def _judge_late_run(self, req: _Pending, now: float) -> None:
+        """A waited RUN past its deadline: ask where the arm is (unless nothing can be matched
+        now); the answer fails it with FollowingError or Timeout (see _position)."""
+        self._outstanding.remove(req)
+        if not self._quiet(now):
+            self._outputs.append(Failed(req.id, Timeout(f"{req.label}: {_LATE}")))
+            return
+        position_s = self.settings.timeouts.position_s
+        judge = _Pending(
+            req.id,
+            "GET POS after a late RUN",
+            _Kind.POSITION,
+            GetPos(),
+            now + position_s,
+            now,
+            expect=req.expect,
+            overdue_run=True,
+        )
+        self._outstanding.append(judge)
+        self._outputs.append(Write((GetPos(),), None, judge.label, judge.deadline))
+
+    def _late(self, req: _Pending, now: float) -> None:
+        self._fail(req, Timeout(f"{req.label}: {_LATE}"))
+        if req.kind in PROMPT_KINDS:
+            self._desync(now, Timeout(f"{req.label}: abandoned, resynchronising"))
+
+    def _desync(self, now: float, error: DriverError) -> None:
+        """Fail every prompt request; discard replies until the line is quiet."""
+        self._desync_since = now
+        for req in list(self._outstanding):
+            if req.kind in PROMPT_KINDS:
+                self._fail(req, error)
+
+    def _forget_motion(self) -> None:
+        self._runs_pending = 0
+        self._prev_setpoint = None
+
+    def _of_kind(self, kind: _Kind) -> list[_Pending]:
+        return [r for r in self._outstanding if r.kind is kind]
+
+    def _oldest(self, kinds: Sequence[_Kind], *, unacked: bool = True) -> _Pending | None:
+        for req in self._outstanding:
+            if req.kind in kinds and not (unacked and req.acked):
+                return req
+        return None
+
+    def _complete(self, req: _Pending, value: Result) -> None:
+        self._outstanding.remove(req)
+        self._outputs.append(Completed(req.id, value))
+
+    def _fail(self, req: _Pending, error: DriverError) -> None:
+        self._outstanding.remove(req)
+        self._outputs.append(Failed(req.id, error))
+
+    def _expected_run_s(self, counts: Counts, speed: int) -> float:
+        if self.last_reading is None:
+            return self.settings.timeouts.hardhome_s
+        target = self.arm.from_counts(counts)
+        return self.speed_law.run_time_s(self.last_reading.joints, target, speed)
+
+    def _speed(self, speed: int) -> int:
+        if isinstance(speed, bool) or not isinstance(speed, int):
+            raise Rejected(f"speed must be an integer percent, got {speed!r}")
+        if not SPEED_MIN <= speed <= SPEED_MAX:
+            raise Rejected(f"speed must be in {SPEED_MIN}..{SPEED_MAX} %, got {speed}")
+        return speed
+
+    def _move(self, speed: int, axis: int, direction: int) -> Move:
+        try:
+            return Move(self._speed(speed), axis, direction)
+        except ValueError as exc:
+            raise Rejected(str(exc)) from exc
+
+    def _check_ranges(self, counts: Counts) -> None:
+        for name, c, (lo, hi) in zip(AXES, counts, self._ranges, strict=True):
+            if not lo <= c <= hi:
+                raise SetpointRejected(
+                    f"setpoint refused: {name} at {c} counts is outside [{lo}, {hi}]"
+                )
+
+    def _refuse_if_estop(self) -> None:
+        if self.estop_latched:
+            raise EstopActive("the emergency stop is latched; clear_estop() first")
+
+    def _refuse_motion(self) -> None:
+        self._refuse_if_estop()
+        if self.settings.require_home and not self.homed:
+            raise NotHomed("absolute moves need HARDHOME first (the limits hold only after it)")
