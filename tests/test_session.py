@@ -336,11 +336,13 @@ def test_late_reply_is_never_taken_for_a_later_one() -> None:
     sim.run_for(0.001)
     with pytest.raises(Timeout):
         sim.read_position()  # 0.3 s timeout: its P (at POSE) comes 0.2 s after
+    before = sim.session.last_reading
     target = JointPosition(0.0, 100.0, -10.0, -60.0, 5.0)
     sim.run(target, 99)  # waits for quiet first, so the late P is discarded
-    assert close_to(sim.read_position().joints, target)
     (late,) = [e.reply for e in sim.seen(Stray) if isinstance(e.reply, Position)]
     assert late.counts == sim.session.arm.to_counts(POSE)
+    assert sim.session.last_reading is before  # a stray P is not even the last reading
+    assert close_to(sim.read_position().joints, target)
 
 
 def test_dropped_reply_is_timeout_then_recovers() -> None:
@@ -410,6 +412,15 @@ def test_resync_gives_up_when_the_line_never_goes_quiet() -> None:
     with pytest.raises(ProtocolViolation, match="quiet"):
         sim.do(GetPos())
     assert not sim.received  # nothing was sent into the noise
+
+
+def test_a_line_received_counts_as_noise_for_the_quiet_window() -> None:
+    s = Session(settings=FAST_DRIVER)  # no line: the session alone, fed by hand
+    s.receive(ProtocolError("noise", b"\xff"), 0.0)
+    s.receive(Ok(), 0.05)  # discarded, and the line was not quiet then
+    with pytest.raises(Busy):
+        s.request(GetPos(), 0.05 + 0.9 * FAST_DRIVER.resync_quiet_s)
+    assert s.request(GetPos(), 0.05 + FAST_DRIVER.resync_quiet_s).request is not None
 
 
 def test_stop_goes_out_raw_while_resyncing() -> None:
@@ -766,6 +777,17 @@ def test_mangled_position_line_is_never_a_position() -> None:
     with pytest.raises(ProtocolViolation):
         sim.wait(request, 1.0)
     assert sim.session.last_reading is None
+
+
+def test_an_ok_while_resyncing_never_acks_a_gripper_close() -> None:
+    sim = scripted()
+    grip = sim.open(lambda now: sim.session.gripper_close(None, now))
+    sim.reply(b"\xff\r\n>OK\r\n")  # noise, then an >OK that may be anybody's
+    sim.run_for(0.02)
+    assert any(isinstance(e.reply, Ok) for e in sim.seen(Stray))
+    sim.reply(b">ERR\r\n")  # so the close was refused after all: it must fail
+    with pytest.raises(ControllerError, match="gripper close"):
+        sim.wait(grip, 1.0)
 
 
 def test_grip_waits_past_its_ok_for_grip_closed() -> None:

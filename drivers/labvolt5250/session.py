@@ -223,9 +223,12 @@ class _Kind(Enum):
 
 
 _LATE = "no reply within its timeout"
+_LATCHED = "the emergency stop is latched; clear_estop() first"
 
 PROMPT_KINDS = (_Kind.ACK, _Kind.POSITION, _Kind.STATUS)
 """Kinds answered at once: losing one of their replies desynchronises the line."""
+_FIRST_LINE_KINDS = (*PROMPT_KINDS, _Kind.HOME, _Kind.GRIP)
+"""Kinds whose first line may be an `>ERR` (until a `>STEP` / `>OK` has come)."""
 
 
 @dataclass(eq=False)
@@ -324,9 +327,11 @@ class Session:
         return checked
 
     def check_run(self, speed: int) -> None:
-        """Whether a RUN at `speed` may go now (speed, e-stop latch, homing), or why not."""
+        """Whether a RUN at `speed` may go now (speed, homing, e-stop latch), or why not."""
         self._speed(speed)
-        self._refuse_motion()
+        self._refuse_unhomed()
+        if self.estop_latched:
+            raise EstopActive(_LATCHED)
 
     def following_error(
         self, reading: PositionReading, target: JointPosition, why: str
@@ -359,7 +364,6 @@ class Session:
                 kind, timeout = _Kind.STATUS, t.position_s
             case _:
                 kind, timeout = _Kind.ACK, t.ack_s
-        self._check_quiet(now)
         return self._open([cmd], command_text(cmd), kind, timeout, now)
 
     def stop(self, now: float) -> Write:
@@ -372,8 +376,8 @@ class Session:
         for req in self._of_kind(_Kind.HOME):
             self._fail(req, aborted)
         self._forget_motion()
-        kind = _Kind.ACK if self._quiet(now) else None
-        return self._open([Stop()], "STOP", kind, self.settings.timeouts.ack_s, now)
+        timeout = self.settings.timeouts.ack_s
+        return self._open([Stop()], "STOP", _Kind.ACK, timeout, now, raw_if_resyncing=True)
 
     def latch_estop(self, now: float) -> bool:
         """An e-stop from software: no RUN, MOVE or HARDHOME leaves from now on until a SET
@@ -393,14 +397,13 @@ class Session:
         """HARDHOME: homing ends here, whatever happens next (the controller re-zeroes the
         axes, so nothing measured or commanded before, the following-error reference
         included, still holds); each `>STEP` is a Progress, the `>END` homes."""
-        self._refuse_if_estop()
         if self._runs_pending:
             raise Busy("a RUN is still moving; stop() before HARDHOME")
-        self._check_quiet(now)
+        timeout = timeout_s or self.settings.timeouts.hardhome_s
+        write = self._open([HardHome()], "HARDHOME", _Kind.HOME, timeout, now, motion=True)
         self.homed = False
         self._forget_motion()
-        timeout = timeout_s or self.settings.timeouts.hardhome_s
-        return self._open([HardHome()], "HARDHOME", _Kind.HOME, timeout, now, motion=True)
+        return write
 
     def jog(self, axis: int, direction: int, speed: int, now: float) -> Write:
         """MOVE: jog one axis until a switch or STOP; done at its >OK (>LIMIT: an event)."""
@@ -409,8 +412,6 @@ class Session:
             raise Rejected(
                 "opening the gripper by jogging can jam its worm drive; use gripper_open"
             )
-        self._refuse_if_estop()
-        self._check_quiet(now)
         return self._open([cmd], "MOVE", _Kind.ACK, self.settings.timeouts.ack_s, now, motion=True)
 
     def gripper_close(
@@ -419,8 +420,6 @@ class Session:
         """MOVE s 0 -1: close until the fingers meet (`>OK`, then `>GRIP_CLOSED`)."""
         s = self.settings
         cmd = self._move(s.gripper_speed if speed is None else speed, GRIPPER_AXIS, -1)
-        self._refuse_if_estop()
-        self._check_quiet(now)
         timeout = timeout_s or s.timeouts.gripper_close_s
         return self._open([cmd], "gripper close", _Kind.GRIP, timeout, now, motion=True)
 
@@ -439,9 +438,7 @@ class Session:
         A waited RUN still moving at its deadline is judged by a GET POS the session sends
         itself: FollowingError naming the axis that did not follow, or else Timeout."""
         cmd = Run(self._speed(speed), counts, self.settings.run_reserved)
-        self._refuse_motion()
-        self._check_quiet(now)
-        self._prev_setpoint = None
+        self._refuse_unhomed()
         kind, timeout = None, math.inf
         if wait:
             t = self.settings.timeouts
@@ -449,6 +446,7 @@ class Session:
             expected_s = self._expected_run_s(counts, speed)
             timeout = expected_s * t.run_slack + t.run_margin_s if timeout_s is None else timeout_s
         write = self._open([cmd], "RUN", kind, timeout, now, motion=True, expect=target)
+        self._prev_setpoint = None
         self._count_run()
         return write
 
@@ -464,9 +462,8 @@ class Session:
         commands: list[Command] = []
         if setpoint is not None:
             counts = self.check_setpoint(setpoint)
-            self._refuse_motion()
+            self._refuse_unhomed()
             commands.append(Run(self._speed(speed), counts, self.settings.run_reserved))
-        self._check_quiet(now)
         write = self._open(
             [*commands, GetPos()],
             "RUN + GET POS" if commands else "GET POS",
@@ -548,16 +545,19 @@ class Session:
             case Err(text=text):
                 self._refused(text, now)
             case Ok() | Position() | StatusReport() if self._desync_since is not None:
+                # every prompt request failed with the desync and none is sent until the line
+                # is quiet: only a gripper close's >OK may still be due, and a late one must
+                # not stand in for it
                 self._outputs.append(Stray(reply))
             case Ok():
                 self._ok(reply)
             case Position(counts=counts, extra=extra):
-                reading = PositionReading(counts, extra, self.arm.from_counts(counts), now)
-                self.last_reading = reading
                 req = self._oldest([_Kind.POSITION])
-                if req is None:
+                if req is None:  # of unknown age: not even the last reading
                     self._outputs.append(Stray(reply))
                 else:
+                    reading = PositionReading(counts, extra, self.arm.from_counts(counts), now)
+                    self.last_reading = reading
                     self._position(req, reading)
             case StatusReport():
                 req = self._oldest([_Kind.STATUS])
@@ -587,12 +587,18 @@ class Session:
                 assert_never(reply)
 
     def _refused(self, text: str, now: float) -> None:
-        """`>ERR`: the oldest request still waiting for its first line, or a RUN sent less
-        than `ack_s` before it (a refused RUN answers at once); else a Refused event."""
-        req = self._oldest([*PROMPT_KINDS, _Kind.HOME, _Kind.GRIP])
-        run = self._oldest([_Kind.RUN_END])
-        if run is not None and now - run.sent_at < self.settings.timeouts.ack_s:
-            req = run if req is None or run.sent_at < req.sent_at else req
+        """`>ERR`: the oldest request still waiting for its first line, a waited RUN
+        counting as one for `ack_s` (a refused RUN answers at once); else a Refused event."""
+        ack_s = self.settings.timeouts.ack_s
+        req = next(
+            (
+                r
+                for r in self._outstanding
+                if (r.kind in _FIRST_LINE_KINDS and not r.acked)
+                or (r.kind is _Kind.RUN_END and now - r.sent_at < ack_s)
+            ),
+            None,
+        )
         if req is None:
             self._outputs.append(Refused(text))
             return
@@ -670,12 +676,20 @@ class Session:
         motion: bool = False,
         streamed: bool = False,
         expect: JointPosition | None = None,
+        raw_if_resyncing: bool = False,
     ) -> Write:
-        """The Write for `commands`, registering the request that awaits `kind` of reply
-        (None: no reply awaited). Every command goes through here, in the call that the shell
-        writes it from: an e-stop latched a moment ago always wins against a motion command."""
+        """The one gate to the wire: the Write for `commands`, registering the request that
+        awaits `kind` of reply (None: no reply awaited), after the checks every command
+        passes. Each goes through here in the call the shell writes it from, so an e-stop
+        latched a moment ago always wins against a motion command. While the line
+        resynchronises: Resyncing, or (`raw_if_resyncing`) the commands with no reply awaited.
+        """
         if self.estop_latched and any(isinstance(c, MOTION_COMMANDS) for c in commands):
-            raise EstopActive("the emergency stop is latched; clear_estop() first")
+            raise EstopActive(_LATCHED)
+        if not self._quiet(now):
+            if not raw_if_resyncing:
+                raise Resyncing("resynchronising the serial line after a lost or mangled reply")
+            kind = None
         if kind is None:
             return Write(tuple(commands), None, label, math.inf)
         req = _Pending(
@@ -706,10 +720,6 @@ class Session:
             self._desync_since = None
             return True
         return False
-
-    def _check_quiet(self, now: float) -> None:
-        if not self._quiet(now):
-            raise Resyncing("resynchronising the serial line after a lost or mangled reply")
 
     def _judge_late_run(self, req: _Pending, now: float) -> None:
         """A waited RUN past its deadline: ask where the arm is (unless nothing can be matched
@@ -791,11 +801,6 @@ class Session:
                     f"setpoint refused: {name} at {c} counts is outside [{lo}, {hi}]"
                 )
 
-    def _refuse_if_estop(self) -> None:
-        if self.estop_latched:
-            raise EstopActive("the emergency stop is latched; clear_estop() first")
-
-    def _refuse_motion(self) -> None:
-        self._refuse_if_estop()
+    def _refuse_unhomed(self) -> None:
         if self.settings.require_home and not self.homed:
             raise NotHomed("absolute moves need HARDHOME first (the limits hold only after it)")
