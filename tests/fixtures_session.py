@@ -11,6 +11,7 @@ robot's, in its grammar (fake_robot/faults.py), times counted from now.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import math
@@ -172,11 +173,15 @@ class SimLine:
         """open + wait: one blocking driver call."""
         return self.wait(self.open(build), timeout)
 
+    def ask_for(self, build: Callable[[float], Write]) -> RequestId:
+        """open, for a request that awaits a reply: its id."""
+        request = self.open(build)
+        assert request is not None, "no reply awaited"
+        return request
+
     def ask(self, cmd: PlainCommand) -> RequestId:
         """Send a plain command without waiting for it (blocking on a resync, as the driver)."""
-        request = self.open(lambda now: self.session.request(cmd, now))
-        assert request is not None
-        return request
+        return self.ask_for(lambda now: self.session.request(cmd, now))
 
     def do(self, cmd: PlainCommand) -> Result:
         return self.wait(self.ask(cmd))
@@ -337,7 +342,7 @@ class SimLine:
     def inject(self, spec: str) -> None:
         """The fake robot's faults (fake_robot/faults.py grammar), times from now."""
         for fault in parse_faults(spec):
-            self.at(fault.at, lambda f=fault: self._start(f))  # type: ignore[misc]
+            self.at(fault.at, functools.partial(self._start, fault))
 
     def _start(self, f: Fault) -> None:
         now = self.now

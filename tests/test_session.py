@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Callable
 from dataclasses import replace
 
 import pytest
@@ -75,6 +76,7 @@ from drivers.labvolt5250.session import (
     Failed,
     RequestId,
     Session,
+    Write,
 )
 from fake_robot.controller import ControllerSettings
 from tests.fixtures_fake_robot import FAST_CONTROLLER, FAST_DRIVER
@@ -85,8 +87,10 @@ FAR = JointPosition(-150.0, 100.0, -10.0, -60.0)  # a long move from home
 WIDE = JointPosition(-150.0, 115.0, -5.0, -60.0, -300.0, 100.0)  # 6-digit counts: a long line
 
 
-def homed_line(**kw: object) -> SimLine:
-    sim = SimLine(**kw)  # type: ignore[arg-type]
+def homed_line(
+    controller: ControllerSettings = FAST_CONTROLLER, settings: DriverSettings = FAST_DRIVER
+) -> SimLine:
+    sim = SimLine(controller=controller, settings=settings)
     sim.home()
     return sim
 
@@ -656,12 +660,12 @@ def test_stop_ends_hardhome_at_once_unhomed() -> None:
     sim = slow_homing(30.0)
     s = sim.session
     sim.do(Remote())
-    home = sim.open(lambda now: s.hardhome(now))
+    home = sim.ask_for(lambda now: s.hardhome(now))
     sim.run_for(6.0)
     assert sim.progress and home not in sim.outcomes
     sim.call(s.stop)
     with pytest.raises(HomingAborted):
-        sim.result(home)  # type: ignore[arg-type]
+        sim.result(home)
     assert sim.now < 6.1 and not s.homed
     sim.run_for(40.0)  # the controller never ends it either
     assert not [e for e in sim.seen(Stray) if isinstance(e.reply, End)]
@@ -671,12 +675,12 @@ def test_software_estop_ends_hardhome_at_once() -> None:
     sim = slow_homing(30.0)
     s = sim.session
     sim.do(Remote())
-    home = sim.open(lambda now: s.hardhome(now))
+    home = sim.ask_for(lambda now: s.hardhome(now))
     sim.run_for(2.0)
     assert s.latch_estop(sim.now)
     sim.call(s.stop)
     with pytest.raises(HomingAborted):
-        sim.result(home)  # type: ignore[arg-type]
+        sim.result(home)
 
 
 # ---------------------------------------------------------------- gripper
@@ -694,7 +698,7 @@ def test_gripper_close_on_an_object() -> None:
 
 def test_end_of_a_streamed_run_is_not_taken_for_hardhome() -> None:
     sim = scripted()
-    home = sim.open(lambda now: sim.session.hardhome(now))
+    home = sim.ask_for(lambda now: sim.session.hardhome(now))
     sim.run_for(0.02)
     assert isinstance(sim.received[-1][1], HardHome)
     sim.reply(b">END\r\n")  # a late >END of an earlier RUN: no >STEP yet, so not homing's
@@ -720,7 +724,7 @@ def test_every_run_ends_when_runs_do_not_replace() -> None:
 
 def test_end_of_the_last_run_ends_a_waited_one_when_runs_replace() -> None:
     sim = scripted()
-    waited = sim.open(
+    waited = sim.ask_for(
         lambda now: sim.session.run(sim.session.arm.to_counts(POSE), POSE, 50, now, timeout_s=5)
     )
     sim.run(POSE, 60, wait=False)  # replaces the target: only its >END comes
@@ -757,7 +761,7 @@ def test_err_answering_nothing_is_a_refused_event() -> None:
 
 def test_err_goes_to_a_just_sent_run_before_a_later_prompt_request() -> None:
     sim = scripted()
-    run = sim.open(
+    run = sim.ask_for(
         lambda now: sim.session.run(sim.session.arm.to_counts(POSE), POSE, 50, now, timeout_s=5)
     )
     pos = sim.ask(GetPos())  # on the wire right after
@@ -781,7 +785,7 @@ def test_mangled_position_line_is_never_a_position() -> None:
 
 def test_an_ok_while_resyncing_never_acks_a_gripper_close() -> None:
     sim = scripted()
-    grip = sim.open(lambda now: sim.session.gripper_close(None, now))
+    grip = sim.ask_for(lambda now: sim.session.gripper_close(None, now))
     sim.reply(b"\xff\r\n>OK\r\n")  # noise, then an >OK that may be anybody's
     sim.run_for(0.02)
     assert any(isinstance(e.reply, Ok) for e in sim.seen(Stray))
@@ -792,7 +796,7 @@ def test_an_ok_while_resyncing_never_acks_a_gripper_close() -> None:
 
 def test_grip_waits_past_its_ok_for_grip_closed() -> None:
     sim = scripted()
-    grip = sim.open(lambda now: sim.session.gripper_close(None, now))
+    grip = sim.ask_for(lambda now: sim.session.gripper_close(None, now))
     ack = sim.ask(Torque())
     sim.reply(b">OK\r\n>OK\r\n")
     sim.run_for(0.05)
@@ -838,13 +842,14 @@ def test_replies_split_at_every_byte_boundary() -> None:
     feed(whole, ReplyParser(), STREAM, 0.01)
     expected = outcomes(whole)
     assert [type(v) for _, v in expected] == [type(None), PositionReading, StatusReport]
-    for cut in range(1, len(STREAM)):
-        for cut2 in (cut, len(STREAM)):
-            s, _ = fresh()
-            parser = ReplyParser()
-            for piece in (STREAM[:cut], STREAM[cut:cut2], STREAM[cut2:]):
-                feed(s, parser, piece, 0.01)
-            assert outcomes(s) == expected, cut
+    splits = [[STREAM[:cut], STREAM[cut:]] for cut in range(1, len(STREAM))]
+    splits.append([bytes([b]) for b in STREAM])  # at every boundary at once
+    for pieces in splits:
+        s, _ = fresh()
+        parser = ReplyParser()
+        for piece in pieces:
+            feed(s, parser, piece, 0.01)
+        assert outcomes(s) == expected, pieces
 
 
 REPLY_LINES = st.sampled_from(
@@ -864,14 +869,14 @@ REPLY_LINES = st.sampled_from(
     ]
 )
 NOISE = st.one_of(REPLY_LINES, st.binary(max_size=12))
-REQUESTS: list[Command] = [Torque(), GetPos(), Status(), HardHome(), Move(50, 0, -1)]
-KIND_OF_VALUE = {
-    Torque: type(None),
-    GetPos: PositionReading,
-    Status: StatusReport,
-    HardHome: type(None),
-    Move: GripResult,
-}
+REQUESTS: list[tuple[Callable[[Session, float], Write], type]] = [
+    (lambda s, now: s.request(Torque(), now), type(None)),
+    (lambda s, now: s.request(GetPos(), now), PositionReading),
+    (lambda s, now: s.request(Status(), now), StatusReport),
+    (lambda s, now: s.hardhome(now), type(None)),
+    (lambda s, now: s.gripper_close(None, now), GripResult),
+]
+"""A request of each kind of reply, and the kind of value it may complete with."""
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -889,16 +894,10 @@ def test_arbitrary_bytes_never_complete_the_wrong_request(
     kinds: dict[RequestId, type] = {}
     now = 0.0
     for i in order:
-        cmd = REQUESTS[i]
-        match cmd:
-            case HardHome():
-                write = s.hardhome(now)
-            case Move():
-                write = s.gripper_close(None, now)
-            case _:
-                write = s.request(cmd, now)  # type: ignore[arg-type]
+        build, kind = REQUESTS[i]
+        write = build(s, now)
         assert write.request is not None
-        kinds[write.request] = KIND_OF_VALUE[type(cmd)]
+        kinds[write.request] = kind
     parser = ReplyParser()
     decided: dict[RequestId, object] = {}
     for chunk, gap in zip(chunks, gaps, strict=False):

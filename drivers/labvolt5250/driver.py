@@ -141,7 +141,8 @@ class Request(Generic[T]):
 
         Giving up (either limit) abandons the request with Timeout, so a tick never waits
         longer than the budget its caller passes. While waiting, the session's deadlines
-        are fired from here (nothing on the wire may ever wake the reader thread)."""
+        are fired from here: when nothing arrives, nothing else would (a stuck axis says
+        nothing, yet its waited RUN must be judged at its deadline)."""
         limit = math.inf if timeout is None else time.monotonic() + timeout
         while not self._done.is_set():
             wake = min(limit, self._driver._next_deadline())

@@ -17,7 +17,9 @@ that expects that kind of reply. Three rules keep that sound when things go wron
   leaves the session *desynchronised*: every other outstanding prompt request fails too, late
   replies are discarded, and nothing new is sent until the line has been quiet for
   `resync_quiet_s`. A late reply can therefore never be taken as the answer to a later
-  command (a silently stale position).
+  command (a silently stale position), provided the controller, once late, does not pause
+  `resync_quiet_s` in the middle of what it still owes: without sequence numbers a reply
+  later than that cannot be told from a fresh one.
 * `>END` is only a completion: it ends HARDHOME (only after at least one `>STEP`, so the
   `>END` of a streamed RUN is never mistaken for it), a waited RUN, or else is reported as
   `MoveDone`. Streamed RUNs expect no reply at all.
@@ -192,12 +194,16 @@ class Write:
 
 @dataclass(frozen=True)
 class Completed:
+    """The `request` succeeded with `value`."""
+
     request: RequestId
     value: Result
 
 
 @dataclass(frozen=True)
 class Failed:
+    """The `request` failed: `error` is what its caller gets raised."""
+
     request: RequestId
     error: DriverError
 
@@ -211,6 +217,7 @@ class Progress:
 
 
 Output = Write | Completed | Failed | Progress | DriverEvent
+"""What `take_outputs` hands the shell: write, decide a request, report progress, publish."""
 
 
 class _Kind(Enum):
