@@ -9,10 +9,14 @@ homing) in microseconds, and the racy ones (a line at the very deadline) on the 
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import math
+import subprocess
+import sys
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -978,3 +982,30 @@ def test_a_late_reply_is_never_a_later_requests_answer(
         if isinstance(outcome, Completed):
             assert isinstance(outcome.value, PositionReading)
             assert outcome.value.counts == (sent[rid],) * 6
+
+
+@pytest.mark.parametrize("module", ["session", "events", "errors"])
+def test_the_session_is_pure_code(module: str) -> None:
+    """No clock, thread, lock, queue, port or print: time is a parameter (h11's rule)."""
+    path = Path(__file__).resolve().parents[1] / "drivers" / "labvolt5250" / f"{module}.py"
+    tree = ast.parse(path.read_text())
+    imported = {
+        alias.name.split(".")[0]
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Import)
+        for alias in node.names
+    } | {
+        node.module.split(".")[0]
+        for node in ast.walk(tree)
+        if isinstance(node, ast.ImportFrom) and node.module
+    }
+    assert not imported & {"time", "threading", "queue", "serial", "select", "socket", "os"}
+    assert not imported & {"asyncio", "concurrent", "multiprocessing", "subprocess", "io"}
+    calls = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and hasattr(n.func, "id")}
+    assert "print" not in calls and "open" not in calls
+    probe = f"import sys, drivers.labvolt5250.{module}; print('serial' in sys.modules)"
+    root = path.parents[2]
+    linked = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=root
+    )
+    assert linked.stdout.strip() == "False"  # not even pyserial behind an import
