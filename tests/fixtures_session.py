@@ -342,7 +342,10 @@ class SimLine:
     def inject(self, spec: str) -> None:
         """The fake robot's faults (fake_robot/faults.py grammar), times from now."""
         for fault in parse_faults(spec):
-            self.at(fault.at, functools.partial(self._start, fault))
+            if fault.at == 0:
+                self._start(fault)  # at once, as the fake robot's control channel does
+            else:
+                self.at(fault.at, functools.partial(self._start, fault))
 
     def _start(self, f: Fault) -> None:
         now = self.now

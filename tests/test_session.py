@@ -92,10 +92,14 @@ WIDE = JointPosition(-150.0, 115.0, -5.0, -60.0, -300.0, 100.0)  # 6-digit count
 
 
 def homed_line(
-    controller: ControllerSettings = FAST_CONTROLLER, settings: DriverSettings = FAST_DRIVER
+    controller: ControllerSettings = FAST_CONTROLLER,
+    settings: DriverSettings = FAST_DRIVER,
+    faults: str = "",
 ) -> SimLine:
+    """A line to a homed controller, with the fake robot's `faults` injected from then on."""
     sim = SimLine(controller=controller, settings=settings)
     sim.home()
+    sim.inject(faults)
     return sim
 
 
@@ -256,8 +260,7 @@ def test_absolute_moves_need_homing() -> None:
 
 
 def test_link_drop_is_link_down_and_the_session_recovers() -> None:
-    sim = homed_line()
-    sim.inject("drop:0.5s")
+    sim = homed_line(faults="drop:0.5s")
     sim.run_for(0.01)
     assert sim.seen(LinkLost) and not sim.session.remote_ok
     t0 = sim.now
@@ -272,9 +275,7 @@ def test_link_drop_is_link_down_and_the_session_recovers() -> None:
 
 
 def test_link_drop_fails_the_pending_request_at_once() -> None:
-    sim = homed_line()
-    sim.inject("silence:2s")
-    sim.run_for(0.001)
+    sim = homed_line(faults="silence:2s")
     t0 = sim.now
     request = sim.stream(None, 50, timeout=1.5)
     sim.inject("drop@0.2s:0.3s")
@@ -301,9 +302,7 @@ def test_a_write_to_a_dead_link_registers_nothing() -> None:
 
 
 def test_garbage_is_protocol_violation_then_recovers() -> None:
-    sim = homed_line()
-    sim.inject("silence:0.4s")
-    sim.run_for(0.001)
+    sim = homed_line(faults="silence:0.4s")
     request = sim.stream(None, 50, timeout=1.0)  # lost in the silence
     sim.inject("garbage:20")
     with pytest.raises(ProtocolViolation):
@@ -316,9 +315,7 @@ def test_garbage_is_protocol_violation_then_recovers() -> None:
 
 
 def test_silence_is_timeout_within_the_budget_then_recovers() -> None:
-    sim = homed_line()
-    sim.inject("silence:0.6s")
-    sim.run_for(0.001)
+    sim = homed_line(faults="silence:0.6s")
     t0 = sim.now
     with pytest.raises(Timeout):
         sim.wait(sim.stream(None, 50), 0.1)  # a tick's budget
@@ -328,9 +325,7 @@ def test_silence_is_timeout_within_the_budget_then_recovers() -> None:
 
 
 def test_slightly_delayed_reply_still_arrives() -> None:
-    sim = homed_line()
-    sim.inject("delay:0.15s:1s")
-    sim.run_for(0.001)
+    sim = homed_line(faults="delay:0.15s:1s")
     t0 = sim.now
     assert sim.read_position().counts == sim.controller.counts
     assert sim.now - t0 >= 0.15
@@ -341,7 +336,6 @@ def test_late_reply_is_never_taken_for_a_later_one() -> None:
     sim.read_position()
     sim.run(POSE, 99)
     sim.inject("delay:0.5s:0.45s")  # replies sent in the next 0.45 s arrive 0.5 s late
-    sim.run_for(0.001)
     with pytest.raises(Timeout):
         sim.read_position()  # 0.3 s timeout: its P (at POSE) comes 0.2 s after
     before = sim.session.last_reading
@@ -354,9 +348,7 @@ def test_late_reply_is_never_taken_for_a_later_one() -> None:
 
 
 def test_dropped_reply_is_timeout_then_recovers() -> None:
-    sim = homed_line()
-    sim.inject("dropreply")
-    sim.run_for(0.001)
+    sim = homed_line(faults="dropreply")
     with pytest.raises(Timeout):
         sim.read_position()
     for _ in range(3):
@@ -364,9 +356,7 @@ def test_dropped_reply_is_timeout_then_recovers() -> None:
 
 
 def test_a_lost_reply_shifts_answers_forward_never_back() -> None:
-    sim = homed_line()
-    sim.inject("dropreply")
-    sim.run_for(0.001)
+    sim = homed_line(faults="dropreply")
     first = sim.ask(GetPos())
     sim.run_for(0.001)
     t_second = sim.now
@@ -448,7 +438,6 @@ def test_stuck_axis_is_following_error_in_a_waited_run() -> None:
     sim = homed_line()
     sim.read_position()
     sim.inject("stuck:base")
-    sim.run_for(0.001)
     t0 = sim.now
     with pytest.raises(FollowingError) as info:
         sim.run(POSE, 99)
@@ -480,9 +469,7 @@ def test_a_run_still_moving_at_its_deadline_is_following_error() -> None:
 
 
 def test_stuck_axis_is_following_error_while_streaming() -> None:
-    sim = homed_line()
-    sim.inject("stuck:shoulder")
-    sim.run_for(0.001)
+    sim = homed_line(faults="stuck:shoulder")
     err: FollowingError | None = None
     for k in range(20):
         target = JointPosition(0.0, 108.0 - 2.0 * k, 0.0, 0.0)
@@ -538,8 +525,7 @@ def test_estop_during_move_fails_it_and_latches() -> None:
 
 
 def test_estop_while_idle_is_an_event_and_fails_the_next_tick() -> None:
-    sim = homed_line()
-    sim.inject("estop")
+    sim = homed_line(faults="estop")
     sim.run_for(0.02)
     assert sim.seen(EstopPressed) and sim.session.estop_latched
     with pytest.raises(EstopActive):
