@@ -23,12 +23,13 @@ from drivers.labvolt5250.driver import (
     Driver,
     EstopActive,
     FollowingError,
+    HomingAborted,
     LinkDown,
     MoveDone,
     PositionReading,
     Timeout,
 )
-from drivers.labvolt5250.link import LinkLost, LinkSettings, LinkUp
+from drivers.labvolt5250.link import LinkDownError, LinkLost, LinkSettings, LinkUp
 from drivers.labvolt5250.model import JointPosition
 from fake_robot.server import FakeRobotServer
 from tests.fixtures_fake_robot import (
@@ -239,3 +240,21 @@ def test_an_estop_from_another_thread_wins_against_runs_on_their_way(
     stop = lines.index(b"STOP")
     assert all(line.startswith(b"RUN ") for line in lines[:stop])
     assert lines[stop + 1 :] == [b""]  # after the STOP: nothing, and no RUN ever again
+
+
+def test_a_stop_that_cannot_leave_still_ends_the_homing_at_once(
+    scripted: tuple[PtyPeer, Driver], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    peer, drv = scripted
+    homing = in_thread(drv.hardhome)
+    assert peer.read(9) == b"HARDHOME\r"
+
+    def dead(commands: object) -> int:
+        raise LinkDownError("the adapter is gone")
+
+    monkeypatch.setattr(drv.link, "send", dead)  # unplugged, its LinkLost not yet read
+    with pytest.raises(LinkDown):
+        drv.send_stop()
+    with pytest.raises(HomingAborted):
+        homing.result(0.5)  # now, not at the homing's timeout
+    assert not drv.homed

@@ -430,6 +430,7 @@ class Driver:
         A blocking caller waits (up to `resync_max_wait_s`) for the line to resynchronise;
         a non-blocking one gets Resyncing (a Busy) at once."""
         give_up = time.monotonic() + self.settings.resync_max_wait_s
+        unsent: LinkDown | None = None
         while True:
             with self._lock:
                 now = time.monotonic()
@@ -445,15 +446,21 @@ class Driver:
                         ) from None
                 else:
                     req: Request[T] = Request(write, now, self)
-                    req.sent_bytes = self._write(write)
-                    if write.request is not None:
-                        self._requests[write.request] = cast(Request[object], req)
-                        if progress is not None:
-                            self._progress[write.request] = progress
-                    later = self._settle()
+                    try:
+                        req.sent_bytes = self._write(write)
+                    except LinkDown as exc:
+                        unsent = exc
+                    else:
+                        if write.request is not None:
+                            self._requests[write.request] = cast(Request[object], req)
+                            if progress is not None:
+                                self._progress[write.request] = progress
+                    later = self._settle()  # what the request decided (a STOP: the homing)
                     break
             time.sleep(min(0.01, self.settings.resync_quiet_s))
         self._run_later(later, now)
+        if unsent is not None:
+            raise unsent
         if write.request is None:
             req._finish()
         return req
