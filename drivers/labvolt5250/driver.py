@@ -525,7 +525,9 @@ class Driver:
             if req._id is not None:
                 self._session.abandon(req._id, now)
             later = self._settle()
-        if not req.done():  # the session had already let it go
+            if req._id is not None:
+                self._requests.pop(req._id, None)  # if the session had already let it go
+        if not req.done():
             req._finish(error=Timeout(f"{req.label}: no reply within its timeout"))
         self._run_later(later, now)
 
