@@ -230,7 +230,8 @@ def test_an_estop_from_another_thread_wins_against_runs_on_their_way(
     assert go.wait(1.0)
     time.sleep(0.05)
     drv.latch_estop()
-    assert isinstance(fut.result(1.0), int) and fut.result() > 0
+    n_sent = fut.result(1.0)
+    assert isinstance(n_sent, int) and n_sent > 0
     with pytest.raises(EstopActive):
         drv.run(POSE, 50, wait=False)
     wire = b""

@@ -145,7 +145,7 @@ class DriverSettings(BaseModel):
     require_home: bool = True
     # assumed: a USB unplug does not lose the encoder counts, so homing survives a link loss
     keep_home_after_link_loss: bool = True
-    # assumed (LABVOLT5250.md): a RUN during a move replaces the target and only the last one
+    # assumed (docs/protocol.md): a RUN during a move replaces the target and only the last one
     # ends with >END; False: every RUN sends its own >END
     run_replaces_target: bool = True
     # sure: HARDHOME sends >STEP lines before its >END; this tells its >END from a RUN's
@@ -160,7 +160,7 @@ class DriverSettings(BaseModel):
     # gripper_open() drives here with RUN (MOVE +1 has no switch: the worm drive can jam)
     gripper_open_mm: float | None = None  # None: the arm's gripper limit
     gripper_speed: int = Field(50, ge=SPEED_MIN, le=SPEED_MAX)
-    # assumed (LABVOLT5250.md): RUN's fields 2, 9 and 10 have unknown meaning; sent as these
+    # assumed (docs/protocol.md): RUN's fields 2, 9 and 10 have unknown meaning; sent as these
     run_reserved: tuple[int, int, int] = RUN_RESERVED_DEFAULT
     event_queue_size: int = Field(1024, ge=1)
     # a software e-stop repeated while latched sends STOP again at most this often
