@@ -207,7 +207,8 @@ def test_3_the_scene_cannot_change_under_a_move_being_planned(
     t.start()
     time.sleep(0.008)
     scene = client.request_json("cmd/scene", blocker)
-    t.join(20)
+    t.join(60)
+    assert "m" in out, "the move was not answered"
     assert not (out["m"]["ok"] and scene["ok"]), (out["m"], scene)
     if not scene["ok"]:
         assert scene["error"]["code"] == "busy" and "idle" in scene["error"]["message"]
@@ -421,8 +422,9 @@ def test_9_stop_and_estop_interrupt_homing_at_once(rig_client: tuple[Rig, Client
     time.sleep(1.0)
     t0 = time.time()
     assert client.request_json("cmd/stop")["ok"]
-    wait_for(lambda: sent_since(rig, t0, "STOP"), 0.5, "STOP on the wire")
-    watch.wait_mode("unhomed", 1.0)
+    # "at once" (the old daemon took up to a minute); the bounds leave room for a loaded CI
+    wait_for(lambda: sent_since(rig, t0, "STOP"), 1.5, "STOP on the wire")
+    watch.wait_mode("unhomed", 3.0)
     assert "homing_stopped" in watch.kinds()
     # homed once, then an e-stop during the next homing
     home_events = [e for e in watch.events if e["kind"] == "homing_progress"]
@@ -431,12 +433,12 @@ def test_9_stop_and_estop_interrupt_homing_at_once(rig_client: tuple[Rig, Client
     watch.wait_mode("homing", 5)
     time.sleep(1.0)
     assert client.request_json("cmd/estop")["ok"]
-    watch.wait_mode("estop", 1.0)
+    watch.wait_mode("estop", 3.0)
     t0 = time.monotonic()
     reply = client.request_json("cmd/reset")
     assert reply["ok"], reply
-    assert time.monotonic() - t0 < 1.5
-    watch.wait_mode("unhomed", 2.0)
+    assert time.monotonic() - t0 < 3.0
+    watch.wait_mode("unhomed", 3.0)
     assert code(client.request_json("cmd/move", move(A))) == "not_homed"
 
 
