@@ -9,11 +9,12 @@ is checked by the planner.
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -141,16 +142,60 @@ class Scene:
 
 
 def _describe(err: ValidationError) -> str:
-    e = err.errors()[0]
-    where = ".".join(str(p) for p in e["loc"]) or "scene"
+    """One line naming the key a person wrote: obstacles counted from 1 (as every other
+    message counts them), an unknown key with the key it was probably meant to be."""
+    errors = err.errors()
+    # a misspelt key shows twice: unknown ('centre_cm') and missing ('center_cm'); say the first
+    unknown = [e for e in errors if e["type"] == "extra_forbidden"]
+    e = unknown[0] if unknown else errors[0]
+    loc = tuple(e["loc"])
+    where = _where(loc)
     kind = e["type"]
     if kind == "missing":
-        return f"missing key '{where}'"
+        return f"{where}missing key '{loc[-1]}'"
     if kind == "extra_forbidden":
-        return f"unknown key '{where}'"
+        known = _keys_at(loc[:-1])
+        guess = difflib.get_close_matches(str(loc[-1]), known, n=1, cutoff=0.6)
+        hint = f" (did you mean '{guess[0]}'?)" if guess else f" (known: {', '.join(known)})"
+        return f"{where}unknown key '{loc[-1]}'{hint}"
+    inner = loc[2:] if where.startswith("obstacle") else loc[1:] if where else loc
+    name = ".".join(str(p) for p in inner if not isinstance(p, int)) or "scene"
     if kind == "finite_number":
-        return f"'{where}' must be a finite number, got {e.get('input')!r}"
-    return f"'{where}': {e['msg']} (got {e.get('input')!r})"
+        return f"{where}'{name}' must be a finite number, got {e.get('input')!r}"
+    return f"{where}'{name}': {e['msg']} (got {e.get('input')!r})"
+
+
+def _where(loc: tuple[Any, ...]) -> str:
+    """'obstacle 2: ' for a key of the second [[obstacles]] table, '' at the top level."""
+    if len(loc) >= 2 and loc[0] == "obstacles" and isinstance(loc[1], int):
+        return f"obstacle {loc[1] + 1}: "
+    if len(loc) >= 2 and isinstance(loc[0], str) and not isinstance(loc[1], int):
+        return f"[{loc[0]}] "
+    return ""
+
+
+def _keys_at(loc: tuple[Any, ...]) -> list[str]:
+    """The keys a scene file may have where `loc` points (its table's fields)."""
+    model: type[BaseModel] = _SceneFile
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        field = model.model_fields.get(str(part))
+        inner = _model_of(field.annotation) if field is not None else None
+        if inner is None:
+            return []
+        model = inner
+    return list(model.model_fields)
+
+
+def _model_of(annotation: Any) -> type[BaseModel] | None:
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in get_args(annotation):
+        found = _model_of(arg)
+        if found is not None:
+            return found
+    return None
 
 
 def _inside(point: FloatArray, sphere: Sphere) -> bool:

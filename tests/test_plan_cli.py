@@ -51,10 +51,10 @@ BASE = "[start]\nxyz_cm = [45.087, 16.498, 25.399]\n[goal]\nxyz_cm = {goal}\n"
     ("text", "needle", "code"),
     [
         (BASE.format(goal="[21.62, -27.067, nan]"), "finite number", 2),
-        (BASE.format(goal="[21.62, -27.067]"), "goal.xyz_cm", 2),
+        (BASE.format(goal="[21.62, -27.067]"), "[goal] 'xyz_cm'", 2),
         (
             BASE.format(goal="[21.62, -27.067, 20.614]") + "[planner]\nspeed = 3\n",
-            "planner.speed",
+            "[planner] unknown key 'speed'",
             2,
         ),
         (BASE.format(goal="[150.0, 0.0, 20.0]"), "out of the arm's reach", 1),

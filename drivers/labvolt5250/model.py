@@ -159,8 +159,12 @@ class JointLimitViolation(IKError):
     def __init__(self, joint: str, value: float, low: float, high: float, detail: str = "") -> None:
         self.joint, self.value, self.low, self.high = joint, value, low, high
         where = f" ({detail})" if detail else ""
+        unit = " mm" if joint.startswith("gripper") else " deg"
+        beyond = value - high if value > high else low - value
+        by = f", {beyond:.2f}{unit} beyond" if math.isfinite(beyond) and beyond > 0 else ""
         super().__init__(
-            f"{joint} would be {value:.2f}, outside its limits [{low:g}, {high:g}]{where}"
+            f"{joint} would be {value:.2f}{unit}, outside its limits "
+            f"[{low:g}, {high:g}]{unit}{by}{where}"
         )
 
 
@@ -273,7 +277,7 @@ class ArmModel(_Settings):
         if not candidates:
             raise Unreachable(
                 f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is out of the arm's reach "
-                f"with the tool pitched at {pitch_deg:g} deg"
+                f"with the tool pitched at {pitch_deg:g} deg: {self._reach_gap(p, pitch_deg)}"
             )
         solutions: list[JointPosition] = []
         seen: list[FloatArray] = []
@@ -291,6 +295,23 @@ class ArmModel(_Settings):
         for sol in solutions:
             self.check_limits(sol)
         return solutions
+
+    def _reach_gap(self, p: FloatArray, pitch_deg: float) -> str:
+        """How far the wrist would be from where the upper arm and forearm can put it."""
+        g = self.geometry
+        w = math.radians(pitch_deg)
+        r = math.hypot(p[0], p[1]) - g.radial_offset_cm - g.tool_cm * math.cos(w)
+        d = math.hypot(r, p[2] - g.shoulder_height_cm - g.tool_cm * math.sin(w))
+        far, near = g.upper_arm_cm + g.forearm_cm, abs(g.upper_arm_cm - g.forearm_cm)
+        if d > far:
+            return (
+                f"its wrist would be {d:.1f} cm from the shoulder axis, {d - far:.1f} cm beyond "
+                f"the {far:.1f} cm the upper arm and forearm reach"
+            )
+        return (
+            f"its wrist would be {d:.1f} cm from the shoulder axis, {near - d:.1f} cm closer "
+            f"than the {near:.1f} cm the upper arm and forearm fold to"
+        )
 
     # ---- limits -----------------------------------------------------------------------
 
