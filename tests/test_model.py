@@ -59,6 +59,7 @@ def test_home_is_zero_counts_and_within_limits() -> None:
 @settings(max_examples=300, deadline=None)
 @given(_poses_within_limits())
 @example(build_pose(0.0, 0.0, 0.0005, -60.0))  # near full stretch, at the wrist's limit
+@example(build_pose(0.0, 81.0, 2.5, 85.0))  # at the wrist's limit, one ulp from beyond it
 def test_ik_of_fk_reaches_the_point_and_keeps_limits(pose: JointPosition) -> None:
     p = ARM.fk(pose)
     solutions = ARM.ik(p, pose.wrist_pitch)

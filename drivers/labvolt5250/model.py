@@ -161,7 +161,8 @@ class JointLimitViolation(IKError):
         where = f" ({detail})" if detail else ""
         unit = " mm" if joint.startswith("gripper") else " deg"
         beyond = value - high if value > high else low - value
-        by = f", {beyond:.2f}{unit} beyond" if math.isfinite(beyond) and beyond > 0 else ""
+        amount = f"{beyond:.2f}" if beyond >= 0.01 else f"{beyond:.1e}"
+        by = f", {amount}{unit} beyond" if math.isfinite(beyond) and beyond > 0 else ""
         super().__init__(
             f"{joint} would be {value:.2f}{unit}, outside its limits "
             f"[{low:g}, {high:g}]{unit}{by}{where}"
@@ -328,9 +329,8 @@ class ArmModel(_Settings):
         out = np.array(q, dtype=float)
         out[0] = np.clip(out[0], lim.base_deg.low, lim.base_deg.high)
         out[1] = np.clip(out[1], lim.shoulder_deg.low, lim.shoulder_deg.high)
-        out[2] = out[1] + np.clip(out[2] - out[1], lim.elbow_rel_deg.low, lim.elbow_rel_deg.high)
-        rel = np.clip(out[3] - out[2], lim.wrist_pitch_rel_deg.low, lim.wrist_pitch_rel_deg.high)
-        out[3] = out[2] + rel
+        out[2] = _relative_within(out[1], out[2], lim.elbow_rel_deg)
+        out[3] = _relative_within(out[2], out[3], lim.wrist_pitch_rel_deg)
         return out
 
     def limit_excess_deg(self, q: ArrayLike) -> FloatArray:
@@ -439,3 +439,14 @@ def _canonical(q: FloatArray) -> FloatArray:
     out[:, 2] = out[:, 1] + _wrap(q[:, 2] - out[:, 1])
     out[:, 3] = out[:, 2] + _wrap(q[:, 3] - out[:, 2])
     return out
+
+
+def _relative_within(base: float, value: float, limits: Range) -> float:
+    """`value` moved (if needed) so that `value - base` lies within the limits exactly: base +
+    a clipped difference can round one ulp beyond the limit (hypothesis found 85 + 1e-14)."""
+    v = float(base + np.clip(value - base, limits.low, limits.high))
+    while v - base > limits.high:
+        v = math.nextafter(v, -math.inf)
+    while v - base < limits.low:
+        v = math.nextafter(v, math.inf)
+    return v
