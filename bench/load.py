@@ -2,10 +2,9 @@
 does the control loop notice nothing?
 
 Starts the fake robot (9600 baud) and the daemon as child processes, homes, then keeps the
-arm moving between two goals through case 1's obstacles. The fake robot stands in for a
-controller with a CPU of its own: it gets the last CPU and the load clients the others (the
-daemon and the subscriber may run anywhere); `--shared-cpus` lets everything share every CPU
-(then the emulator itself starves at times and the daemon sees it fall silent).
+arm moving between two goals through case 1's obstacles. Everything shares the machine's
+CPUs; `--isolate-controller` gives the fake robot (which stands in for a controller with a CPU
+of its own) the last CPU and the load clients the others.
 Meanwhile `--clients` processes (each its own Zenoh session) send `--rate` requests a second
 each for `--seconds`: one in ten a `cmd/plan` (to goals spread over the workspace), the rest
 `scene` gets; every request has a 2 s timeout, sent without waiting for the previous one
@@ -214,7 +213,7 @@ def measure(
     soak: float | None,
     subscriber_nice: int = 0,
     keep: bool = False,
-    shared_cpus: bool = False,
+    isolate_controller: bool = False,
 ) -> None:
     with contextlib.ExitStack() as stack:
         if keep:
@@ -223,7 +222,7 @@ def measure(
         else:
             tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="labvolt-load-"))
         cpus = sorted(os.sched_getaffinity(0))
-        controller_cpu = None if shared_cpus or len(cpus) < 2 else {cpus[-1]}
+        controller_cpu = {cpus[-1]} if isolate_controller and len(cpus) >= 2 else None
         with running(Path(tmp), SCENE, fake_cpus=controller_cpu) as run:
             client = connect(run.endpoint)
             try:
@@ -442,12 +441,12 @@ def main() -> None:
     )  # fmt: skip
     p.add_argument("--keep", action="store_true", help="keep the run's logs, journal, record")
     p.add_argument(
-        "--shared-cpus", action="store_true",
-        help="do not give the fake robot a CPU of its own (see above)",
+        "--isolate-controller", action="store_true",
+        help="give the fake robot a CPU of its own (see above)",
     )  # fmt: skip
     args = p.parse_args()
     measure(args.clients, args.rate, args.seconds, args.soak, args.subscriber_nice, args.keep,
-            args.shared_cpus)  # fmt: skip
+            args.isolate_controller)  # fmt: skip
 
 
 if __name__ == "__main__":
