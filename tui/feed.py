@@ -27,7 +27,7 @@ from typing import IO, Any, Protocol
 from pydantic import BaseModel
 
 from daemon.wire.client import Client, NoDaemon
-from daemon.wire.keys import DEFAULT_ENDPOINT
+from daemon.wire.keys import default_endpoint
 from daemon.wire.schema import Event, Reply, State
 
 
@@ -67,7 +67,7 @@ class ZenohFeed:
     ) -> None:
         self.robot = robot
         self._connect, self._listen, self._config = connect, listen, config_file
-        self.where = ", ".join(connect or listen or [str(config_file or DEFAULT_ENDPOINT)])
+        self.where = ", ".join(connect or listen or [str(config_file or default_endpoint())])
         self._client: Client | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sink: Sink | None = None

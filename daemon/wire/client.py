@@ -24,7 +24,7 @@ from pydantic import BaseModel
 
 from daemon.wire.keys import (
     ALIVE_PATTERN,
-    DEFAULT_ENDPOINT,
+    default_endpoint,
     make_zenoh_config,
     prefix,
     request_attachment,
@@ -54,7 +54,7 @@ class Client:
         config_file: Path | None = None,
         mode: str = "peer",
     ) -> None:
-        endpoints = connect if connect or listen or config_file else [DEFAULT_ENDPOINT]
+        endpoints = connect if connect or listen or config_file else [default_endpoint()]
         conf = make_zenoh_config(mode, listen=listen, connect=endpoints, config_file=config_file)
         self.session = zenoh.open(conf)
         self.robot = robot
