@@ -1,11 +1,14 @@
 """`labvolt demo` in a real terminal, as an operator runs it: tmux at 120x40, keys sent with
 send-keys, the screen read with capture-pane. h homes, enter runs the paper's case 2, q quits;
-then nothing it started is left (no process, no pty link, no temporary folder).
+then nothing it started is left (no process, no pty link, no temporary folder). Each demo
+gets a state directory of its own (XDG_STATE_HOME): a daemon for arm1 that another test run
+on this machine holds must not stop ours (the daemon's one-per-robot lock lives there).
 
 `LABVOLT_DEMO_CAPTURE=FILE` also writes the final screen there (the README's screenshot)."""
 
 from __future__ import annotations
 
+import fcntl
 import glob
 import os
 import shutil
@@ -28,6 +31,7 @@ class Tmux:
 
     def __init__(self, name: str) -> None:
         self.base = [str(TMUX), "-L", name]
+        self.state = Path("/nonexistent")  # XDG_STATE_HOME of what runs in it
 
     def run(self, *args: str, check: bool = True) -> str:
         out = subprocess.run([*self.base, *args], capture_output=True, text=True, timeout=20)
@@ -54,8 +58,9 @@ class Tmux:
 
 
 @pytest.fixture
-def tmux() -> Iterator[Tmux]:
+def tmux(tmp_path: Path) -> Iterator[Tmux]:
     t = Tmux(f"labvolt-test-{os.getpid()}-{free_port()}")
+    t.state = tmp_path / "state"
     try:
         yield t
     finally:
@@ -91,13 +96,17 @@ def _tree(pids: list[int]) -> list[int]:
     return out
 
 
+def demo_command(tmux: Tmux, endpoint: str) -> str:
+    # COLUMNS/LINES (pytest's own) would win over the terminal's real size
+    env = f"env -u COLUMNS -u LINES XDG_STATE_HOME={tmux.state}"
+    return f"cd {REPO} && {env} {sys.executable} -m daemon.cli demo --endpoint {endpoint}"
+
+
 def start_demo(tmux: Tmux) -> tuple[str, list[int], set[Path]]:
     """The demo in a 120x40 tmux window, up and following its daemon: its endpoint, the
     daemon and fake robot processes, and their folders (journal and logs; pty link)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # COLUMNS/LINES (pytest's own) would win over the terminal's real size
-    cmd = f"cd {REPO} && exec env -u COLUMNS -u LINES {sys.executable} -m daemon.cli demo "
-    cmd += f"--endpoint {endpoint}"
+    cmd = demo_command(tmux, endpoint).replace(" && ", " && exec ")
     tmux.run("new-session", "-d", "-x", "120", "-y", "40", "-s", "demo", cmd)
     tmux.wait("UNHOMED", 60)
     assert tmux.run("display", "-p", "-t", "demo", "#{window_width}x#{window_height}") == "120x40\n"
@@ -142,3 +151,29 @@ def test_a_closed_terminal_stops_the_demo_too(tmux: Tmux) -> None:
     endpoint, started, folders = start_demo(tmux)
     tmux.run("kill-server")
     nothing_left(endpoint, started, folders)
+
+
+def test_a_daemon_that_will_not_start_ends_the_demo_with_its_reason(
+    tmux: Tmux, tmp_path: Path
+) -> None:
+    """Another daemon for arm1 on this machine holds the robot's lock: the demo's daemon
+    refuses to start, and the demo says why and ends (not a TUI waiting for ever)."""
+    lock = tmux.state / "labvolt" / "arm1" / "daemon.lock"
+    lock.parent.mkdir(parents=True)
+    out = tmp_path / "out"
+    with lock.open("ab") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        cmd = f"{demo_command(tmux, endpoint)} 2> {out}; echo $? >> {out}.rc"
+        tmux.run("new-session", "-d", "-x", "120", "-y", "40", "-s", "demo", cmd)
+        end = time.monotonic() + 40
+        while not (tmp_path / "out.rc").exists():
+            assert time.monotonic() < end, "the demo still runs:\n" + tmux.screen()
+            time.sleep(0.2)
+    assert (tmp_path / "out.rc").read_text().strip() == "1"
+    said = out.read_text()
+    assert "the daemon exited early" in said and "is already running" in said, said
+    folder = [w for w in said.split() if w.startswith("/tmp/labvolt-demo-")]
+    assert folder, said  # kept for the operator to read; this test's to remove
+    shutil.rmtree(folder[0], ignore_errors=True)
+    nothing_left(endpoint, [], set())

@@ -43,19 +43,8 @@ def epilog(*examples: str) -> str:
 
 
 def add_connection(p: argparse.ArgumentParser) -> None:
-    """--robot, --connect, --listen, --zenoh-config, --timeout, --json."""
-    p.add_argument("--robot", default="arm1", help="robot id: the keys labvolt/<robot>/...")
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="daemon or router endpoint, repeatable (default $LABVOLT_ENDPOINT, else "
-        "tcp/127.0.0.1:7447)",
-    )
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="also listen here")
-    p.add_argument(
-        "--zenoh-config", type=Path, metavar="FILE", help="a standard Zenoh JSON5 config file"
-    )
+    """--robot, --connect, --listen, --zenoh-config, --timeout, --wait-daemon, --json."""
+    add_endpoints(p)
     p.add_argument(
         "--timeout", type=float, default=10.0, help="seconds to wait for the daemon's answer"
     )
@@ -68,6 +57,22 @@ def add_connection(p: argparse.ArgumentParser) -> None:
         "just started one)",
     )
     p.add_argument("--json", action="store_true", help="print the daemon's messages as JSON")
+
+
+def add_endpoints(p: argparse.ArgumentParser) -> None:
+    """--robot, --connect, --listen, --zenoh-config: which daemon, where (the TUI's too)."""
+    p.add_argument("--robot", default="arm1", help="robot id: the keys labvolt/<robot>/...")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="daemon or router endpoint, repeatable (default $LABVOLT_ENDPOINT, else "
+        "tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="also listen here")
+    p.add_argument(
+        "--zenoh-config", type=Path, metavar="FILE", help="a standard Zenoh JSON5 config file"
+    )
 
 
 def where(args: argparse.Namespace) -> str:

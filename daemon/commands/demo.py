@@ -12,7 +12,13 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tui.app import LabvoltApp
 
 HELP = "run the fake robot, the daemon and the TUI with the paper's case 2: h homes, enter runs"
 REPO = Path(__file__).resolve().parents[2]
@@ -98,6 +104,21 @@ def port_in_use(endpoint: str) -> bool:
     return False
 
 
+def _leave_if_it_dies(
+    daemon: subprocess.Popen[bytes], app: LabvoltApp, quitting: threading.Event
+) -> None:
+    """The demo's daemon exited by itself (refused to start: another daemon for this robot
+    on this machine, say): the TUI would wait for it for ever, so it leaves, and the demo
+    prints the daemon's own reason."""
+    daemon.wait()
+    end = time.monotonic() + 30
+    while not app.is_running and not quitting.is_set() and time.monotonic() < end:
+        time.sleep(0.05)  # it died before the app had started
+    if not quitting.is_set():
+        with contextlib.suppress(Exception):  # the app ended meanwhile
+            app.call_from_thread(app.exit, None, 1)
+
+
 def run(args: argparse.Namespace) -> int:
     from planner.scene import SceneError
     from tui.app import LabvoltApp
@@ -119,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="labvolt-demo-"))
     daemon = start_daemon(args.endpoint, args.robot, args.scene, tmp)
     code = 0
+    quitting = threading.Event()
     try:
         feed = ZenohFeed(args.robot, [args.endpoint])
         app = LabvoltApp(feed, task, scene_dirs=[args.scene.parent, REPO / "scenes"])
@@ -129,10 +151,15 @@ def run(args: argparse.Namespace) -> int:
                 shutil.rmtree(tmp, ignore_errors=True)
 
         app.on_hang_up = hang_up
+        threading.Thread(
+            target=_leave_if_it_dies, args=(daemon, app, quitting), daemon=True
+        ).start()
         app.run()
+        quitting.set()
         if daemon.poll() is not None and daemon.returncode not in (0, -signal.SIGINT):
             code = 1
     finally:
+        quitting.set()
         stop_daemon(daemon)
         if code or args.keep:
             print(

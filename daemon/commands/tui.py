@@ -11,7 +11,7 @@ REPO_SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from daemon.commands.common import Formatter, epilog
+    from daemon.commands.common import Formatter, add_endpoints, epilog
 
     p.formatter_class = Formatter
     p.epilog = epilog(
@@ -20,22 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "labvolt tui --robot arm2 --connect tcp/10.0.0.5:7447",
         "labvolt tui --replay session.jsonl   (a --record file, no daemon)",
     )
-    p.add_argument(
-        "--robot",
-        default="arm1",
-        help="robot id to follow (the keys labvolt/<robot>/...; others found are switchable)",
-    )
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="daemon or router endpoint, repeatable (default $LABVOLT_ENDPOINT, else "
-        "tcp/127.0.0.1:7447)",
-    )
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="also listen here")
-    p.add_argument(
-        "--zenoh-config", type=Path, metavar="FILE", help="a standard Zenoh JSON5 config file"
-    )
+    add_endpoints(p)
     p.add_argument("--scene", type=Path, help="scene file to load (docs/scenes.md)")
     p.add_argument("--record", type=Path, help="append every message received to FILE (JSON lines)")
     p.add_argument(
