@@ -23,7 +23,6 @@ if __package__ in (None, ""):
 
 import argparse
 import asyncio
-import os
 import shutil
 import statistics
 import subprocess
@@ -83,8 +82,14 @@ def reset(client: Client, seen: Seen) -> None:
 
 
 def summary(name: str, xs: list[float]) -> str:
-    ms = [1e3 * x for x in xs]
-    return f"{name}: median {statistics.median(ms):.1f} ms, max {max(ms):.1f} ms (n={len(ms)})"
+    """Median, p99 (interpolated between the order statistics: with n=20 it lies between
+    the two largest) and max, in ms."""
+    ms = sorted(1e3 * x for x in xs)
+    p99 = statistics.quantiles(ms, n=100, method="inclusive")[98] if len(ms) > 1 else ms[0]
+    return (
+        f"{name}: median {statistics.median(ms):.1f} ms, p99 {p99:.1f} ms, "
+        f"max {ms[-1]:.1f} ms (n={len(ms)})"
+    )
 
 
 def tmux_part(endpoint: str, client: Client, seen: Seen, seconds: float, trials: int) -> None:
@@ -92,7 +97,8 @@ def tmux_part(endpoint: str, client: Client, seen: Seen, seconds: float, trials:
     if tmux is None:
         print("tmux: not installed, real-terminal part skipped")
         return
-    base = [tmux, "-L", f"labvolt-bench-{os.getpid()}"]
+    sock = Path(tempfile.mkdtemp(prefix="lv-tmux-"))  # not -L: its socket would stay
+    base = [tmux, "-S", str(sock / "sock")]
     cmd = (f"cd {REPO} && exec env -u COLUMNS -u LINES {sys.executable} -m daemon.cli tui "
            f"--connect {endpoint} --scene {CASE2}")  # fmt: skip
     subprocess.run(
@@ -129,6 +135,7 @@ def tmux_part(endpoint: str, client: Client, seen: Seen, seconds: float, trials:
             print(summary("tmux key -> first estop state", state_lat))
     finally:
         subprocess.run([*base, "kill-server"], check=False)
+        shutil.rmtree(sock, ignore_errors=True)
 
 
 def pilot_part(endpoint: str, client: Client, seen: Seen, trials: int) -> None:
@@ -160,7 +167,8 @@ def main() -> None:
     args = ap.parse_args()
     with (
         tempfile.TemporaryDirectory(prefix="labvolt-bench-") as tmp,
-        running(Path(tmp), CASE2) as r,
+        # a state directory of its own: the daemon's one-per-robot lock is not another's
+        running(Path(tmp), CASE2, env={"XDG_STATE_HOME": str(Path(tmp) / "state")}) as r,
     ):
         client = connect(r.endpoint)
         try:

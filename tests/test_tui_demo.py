@@ -1,6 +1,7 @@
 """`labvolt demo` in a real terminal, as an operator runs it: tmux at 120x40, keys sent with
-send-keys, the screen read with capture-pane. h homes, enter runs the paper's case 2, q quits;
-then nothing it started is left (no process, no pty link, no temporary folder). Each demo
+send-keys, the screen read with capture-pane. h homes, enter runs the paper's case 2, q quits
+while the arm moves through the spheres (the Pilot tests watch a run to its end); then
+nothing it started is left (no process, no pty link, no temporary folder). Each demo
 gets a state directory of its own (XDG_STATE_HOME): a daemon for arm1 that another test run
 on this machine holds must not stop ours (the daemon's one-per-robot lock lives there).
 
@@ -14,6 +15,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,8 +31,8 @@ pytestmark = pytest.mark.skipif(TMUX is None, reason="needs tmux (a real termina
 class Tmux:
     """One tmux server of our own (its own socket), killed at the end whatever happens."""
 
-    def __init__(self, name: str) -> None:
-        self.base = [str(TMUX), "-L", name]
+    def __init__(self, socket: Path) -> None:
+        self.base = [str(TMUX), "-S", str(socket)]  # not -L: its socket would stay in /tmp
         self.state = Path("/nonexistent")  # XDG_STATE_HOME of what runs in it
 
     def run(self, *args: str, check: bool = True) -> str:
@@ -59,12 +61,14 @@ class Tmux:
 
 @pytest.fixture
 def tmux(tmp_path: Path) -> Iterator[Tmux]:
-    t = Tmux(f"labvolt-test-{os.getpid()}-{free_port()}")
+    short = Path(tempfile.mkdtemp(prefix="lv-tmux-"))  # a socket's path is short (108 bytes)
+    t = Tmux(short / "sock")
     t.state = tmp_path / "state"
     try:
         yield t
     finally:
         t.run("kill-server", check=False)
+        shutil.rmtree(short, ignore_errors=True)
 
 
 def _ours(marker: str) -> list[int]:
@@ -134,11 +138,14 @@ def test_labvolt_demo_in_a_real_terminal(tmux: Tmux) -> None:
     tmux.wait(" IDLE ", 30)
     tmux.run("send-keys", "-t", "demo", "Enter")
     tmux.wait("leg 1/2", 60)
-    screen = tmux.wait("paper_case2: done", 120)
-    assert "Table 3 unopt. 53.259" in screen and "refused" not in screen, screen
-    if os.environ.get("LABVOLT_DEMO_CAPTURE"):
-        Path(os.environ["LABVOLT_DEMO_CAPTURE"]).write_text(tmux.screen(), encoding="utf-8")
-    tmux.run("send-keys", "-t", "demo", "q")
+    screen = tmux.wait("leg 2/2", 60)  # through the spheres now: its plan is Table 3's
+    screen = tmux.wait("Table 3 unopt. 53.259", 10)
+    capture = os.environ.get("LABVOLT_DEMO_CAPTURE")
+    if capture:  # the README's screenshot: the run to its end
+        screen = tmux.wait("paper_case2: done", 120)
+        Path(capture).write_text(tmux.screen(), encoding="utf-8")
+    assert "refused" not in screen, screen
+    tmux.run("send-keys", "-t", "demo", "q")  # mid-motion (unless capturing): all stops
     end = time.monotonic() + 40
     while tmux.alive():
         assert time.monotonic() < end, "the demo did not end after q:\n" + tmux.screen()

@@ -4,12 +4,15 @@ key in the footer and the command palette, the scene form's validation on its fi
 
 from __future__ import annotations
 
+import pytest
 from textual.command import CommandPalette
 from textual.widgets import Input, OptionList, Static
+from textual.widgets._footer import FooterKey
 
+from daemon.wire.schema import Event, State
 from tests.conftest import REPO
-from tui.app import LabvoltApp
-from tui.feed import RecordedFeed
+from tui.app import KeysFooter, LabvoltApp
+from tui.feed import RecordedFeed, read_items
 from tui.model import Task
 from tui.screens import DaemonsScreen, SceneScreen
 
@@ -56,13 +59,23 @@ async def test_estop_keys_work_on_every_screen_and_in_every_input() -> None:
         assert any("e-stop refused (link_down)" in line.plain for line in app.model.log)
 
 
-async def test_every_key_is_in_the_footer_and_the_palette() -> None:
+@pytest.mark.parametrize("size", [(80, 24), (120, 40)], ids=["80x24", "120x40"])
+async def test_every_key_is_in_the_footer_and_the_palette(size: tuple[int, int]) -> None:
+    """Bound, and on the screen: every key's label inside the footer (two rows at 80
+    columns), not scrolled out of sight."""
     app, _ = make()
-    async with app.run_test(size=(120, 40)):
+    async with app.run_test(size=size) as pilot:
+        await pilot.pause()
         keys = set(app.screen.active_bindings)
         wanted = {"h", "p", "enter", "s", "space", "e", "r", "g", "up", "down", "left", "right",
                   "left_square_bracket", "right_square_bracket", "o", "d", "q"}  # fmt: skip
         assert wanted <= keys, wanted - keys
+        footer = app.query_one(KeysFooter).region
+        shown = {k.key_display: k.region for k in app.query(FooterKey)}
+        assert set(shown) >= {"space/e", "h", "p", "⏎", "s", "r", "g", "↑↓", "←→[ ]", "o",
+                              "d", "q"}, shown  # fmt: skip
+        for label, region in shown.items():
+            assert footer.contains_region(region), (label, region, footer)
         titles = {c.title for c in app.get_system_commands(app.screen)}
         assert {"E-stop", "Home", "Plan", "Run", "Stop", "Reset", "Gripper", "Jog +", "Jog -",
                 "Next joint", "Previous joint", "Scene", "Daemons", "Quit"} <= titles  # fmt: skip
@@ -123,3 +136,18 @@ async def test_a_scene_file_is_chosen_from_the_list() -> None:
         await pilot.press("enter")
         assert app.model.task is not None and app.model.task.name == "paper_case1"
         assert "scene paper_case1" in str(app.query_one("#topbar", Static).render())
+
+
+async def test_messages_that_arrive_while_the_app_shuts_down_are_dropped() -> None:
+    """Textual removes the widgets before the app's Unmount, where the feed's session is
+    closed: states and events still arriving then must not crash the app (seen in the bench:
+    NoMatches '#banner' from a state delivered during the Pilot's shutdown)."""
+    items = read_items(REPO / "tests" / "data" / "tui_case2.jsonl")
+    state = next(State.model_validate(i.data) for i in items if i.kind == "state")
+    event = next(Event.model_validate(i.data) for i in items if i.kind == "event")
+    app, _ = make()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+    app.feed_state(state)
+    app.feed_event(event)
+    app._check_stale()

@@ -88,7 +88,13 @@ async def test_home_plan_and_run_paper_case2(tmp_path: Path) -> None:
     assert not [r for r in rig.records() if "collision" in r]
 
 
-async def test_estop_key_mid_move_stops_the_arm(tmp_path: Path) -> None:
+async def test_estop_key_mid_move_stops_the_arm_even_from_a_focused_input(
+    tmp_path: Path,
+) -> None:
+    """`space` mid-move: the fake robot records no `RUN` after the next tick. Then, moving
+    again with the cursor in a number field of the scene dialog: `e` and `space` still
+    e-stop, and neither reaches the field. (One rig for both: a rig and a homing cost
+    seconds.)"""
     with make_rig(tmp_path, "paper_case2.toml") as rig:
         app = make_app(rig, Task.load(CASE2))
         async with app.run_test(size=(120, 40)) as pilot:
@@ -114,16 +120,9 @@ async def test_estop_key_mid_move_stops_the_arm(tmp_path: Path) -> None:
             await pilot.press("r")
             await until(pilot, lambda: app.model.mode == "idle", 10, "idle after reset")
 
-
-async def test_estop_with_a_text_input_focused(tmp_path: Path) -> None:
-    """In the scene dialog, the cursor in a number field: `e` and `space` still e-stop, and
-    neither reaches the field."""
-    with make_rig(tmp_path, "paper_case2.toml") as rig:
-        app = make_app(rig, Task.load(CASE2))
-        async with app.run_test(size=(120, 40)) as pilot:
-            await home(pilot, app)
+            # moving again; the scene dialog open, the cursor in a number field
             await pilot.press("enter")
-            await until(pilot, lambda: app.model.mode == "moving", 30, "moving")
+            await until(pilot, lambda: app.model.mode == "moving", 30, "moving again")
             await pilot.press("o")
             await until(pilot, lambda: isinstance(app.screen, SceneScreen), 5, "the dialog")
             field = app.screen.query_one("#start-x", Input)

@@ -58,6 +58,39 @@ JOG_STEP_DEG = 2.0
 STALE_S = 1.5  # no state for this long while the daemon is alive: said on the banner
 
 
+class KeysFooter(Footer):
+    """Textual's footer (compact), on two rows when one would not show every key (80 cols):
+    a key the operator cannot see is no key. The palette's key (ctrl+p) where it fits."""
+
+    DEFAULT_CSS = """
+    KeysFooter.-two-rows { height: 2; layout: grid; grid-columns: auto; grid-gutter: 0 2; }
+    KeysFooter.-two-rows FooterKey { margin-right: 0; }
+    """
+    ONE_ROW_MIN = 101  # the compact footer's width with every key (measured by the tests)
+
+    PALETTE_W = 13  # "^p palette", docked right: where there is room for it
+
+    def _layout(self) -> tuple[bool, bool]:
+        """(two rows, the palette key shown) for the app's width now."""
+        w = self.app.size.width
+        two = w < self.ONE_ROW_MIN
+        return two, two or w >= self.ONE_ROW_MIN + self.PALETTE_W
+
+    def compose(self) -> ComposeResult:
+        two, palette = self._layout()
+        self.set_reactive(Footer.show_command_palette, palette)
+        widgets = list(super().compose())
+        self.set_class(two, "-two-rows")
+        if two:
+            keys = [w for w in widgets if not w.has_class("-command-palette")]
+            self.styles.grid_size_columns = (len(keys) + 1) // 2
+        yield from widgets
+
+    def on_resize(self) -> None:
+        if self._layout() != (self.has_class("-two-rows"), self.show_command_palette):
+            self.refresh(recompose=True)
+
+
 class LabvoltApp(App[None]):
     """The live panel, the two views, the event log; keys in the footer and the palette."""
 
@@ -95,11 +128,11 @@ class LabvoltApp(App[None]):
         Binding("s", "stop", "Stop"),
         Binding("r", "reset", "Reset"),
         Binding("g", "gripper", "Grip"),
-        Binding("up", "select_joint(-1)", "Joint", show=False),
+        Binding("up", "select_joint(-1)", "Joint", key_display="↑↓"),
         Binding("down", "select_joint(1)", "Joint", show=False),
-        Binding("left", "jog(-1)", "Jog-", show=False),
+        Binding("left", "jog(-1)", "Jog", key_display="←→[ ]"),
         Binding("right", "jog(1)", "Jog+", show=False),
-        Binding("left_square_bracket", "jog(-1)", "Jog", key_display="[ ]"),
+        Binding("left_square_bracket", "jog(-1)", "Jog", show=False),
         Binding("right_square_bracket", "jog(1)", "Jog+", show=False),
         Binding("o", "scene", "Scene"),
         Binding("d", "daemons", "Daemons"),
@@ -158,7 +191,7 @@ class LabvoltApp(App[None]):
         log = RichLog(id="log", max_lines=500, wrap=False, markup=False)
         log.can_focus = False  # the arrows jog; nothing on the main screen takes the keys
         yield log
-        yield Footer()
+        yield KeysFooter(compact=True)
 
     async def on_mount(self) -> None:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -273,7 +306,14 @@ class LabvoltApp(App[None]):
             self.query_one("#log", RichLog).write(line)
 
     def _check_stale(self) -> None:
-        self._refresh_banner()
+        if self._drawable():
+            self._refresh_banner()
+
+    def _drawable(self) -> bool:
+        """The panel is there to draw on: composed, and not shutting down (Textual removes
+        the widgets before the app's Unmount, and the feed delivers until its session is
+        closed in on_unmount)."""
+        return self._panel_ready and self.is_running
 
     # ---- drawing ------------------------------------------------------------------
 
@@ -289,7 +329,7 @@ class LabvoltApp(App[None]):
         self._refresh_live()
 
     def _refresh_live(self) -> None:
-        if not self._panel_ready:
+        if not self._drawable():
             return
         self._refresh_topbar()
         self._refresh_banner()
