@@ -5,6 +5,7 @@ against a real daemon and fake robot."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -56,6 +57,7 @@ def test_the_readme_tour_runs_to_the_end(tmp_path: Path) -> None:
     assert proc.returncode == 0, out[-3000:]
     assert "homed" in out and out.count("done in") >= 4  # two moves, the gripper, the jog
     assert "emergency stop latched" in out and "reset" in out
+    assert "planned by the daemon from the arm's pose" in out
     # and the `kill $DAEMON` at its end left nothing behind
     time.sleep(1.0)
     assert not list((tmp_path / "state").glob("**/*.sock"))
@@ -86,6 +88,12 @@ def test_usage_errors_exit_2_in_the_flags_words() -> None:
     assert r.returncode == 2 and "FILE" in r.stderr
     r = labvolt("move", "--joints", "1", "2", "3", "4", "--pitch", "-90")
     assert r.returncode == 2 and "--pitch goes with --xyz" in r.stderr
+    r = labvolt("plan")
+    assert r.returncode == 2 and "give a scene file, or a goal" in r.stderr
+    r = labvolt("plan", "scenes/paper_case1.toml", "--xyz", *CASE1_GOAL)
+    assert r.returncode == 2 and "give a scene file, or a goal" in r.stderr
+    r = labvolt("plan", "--xyz", *CASE1_GOAL, "--plot", "x.png")
+    assert r.returncode == 2 and "--plot" in r.stderr
     r = labvolt("--version")
     assert r.returncode == 0 and r.stdout.startswith("labvolt ")
 
@@ -97,6 +105,12 @@ def test_exit_statuses_and_piped_progress(rig: Rig) -> None:
     r = labvolt("home", *c)
     assert r.returncode == 0, r.stderr
     assert re.search(r"home: .*step 1 of 6", r.stdout) and r.stdout.rstrip().endswith("homed")
+    r = labvolt("plan", "--xyz", *CASE1_GOAL, "--json", *c)  # the daemon plans; nothing moves
+    assert r.returncode == 0, r.stderr
+    planned = json.loads(r.stdout)
+    assert planned["ok"] and planned["plan"]["length_cm"] > 0 and "motion_id" not in planned
+    r = labvolt("plan", "--xyz", "200", "0", "30", *c)
+    assert r.returncode == 1 and "refused (unreachable)" in r.stderr
     r = labvolt("move", "--xyz", *CASE1_GOAL, *c)
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()

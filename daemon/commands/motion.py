@@ -24,10 +24,10 @@ from daemon.commands.common import (
 )
 
 if TYPE_CHECKING:
-    from pydantic import BaseModel
+    from pydantic import BaseModel, ValidationError
 
     from daemon.commands.waiting import Bar, Outcome
-    from daemon.wire.schema import Event, State
+    from daemon.wire.schema import Event, MoveRequest, State
 
     Judge = Callable[[Event], Outcome | None]
     Shows = Callable[[Bar, Event | None, State | None], None]
@@ -58,22 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = Formatter
     p.epilog = epilog(*EXAMPLES[name])
     if name == "move":
-        t = p.add_mutually_exclusive_group(required=True)
-        t.add_argument(
-            "--xyz", nargs=3, type=finite, metavar=("X", "Y", "Z"), help="tool point, cm"
-        )
-        t.add_argument("--joints", nargs="+", type=finite, metavar="DEG", help=JOINT_ORDER)
-        p.add_argument("--pitch", type=finite, help="tool pitch with --xyz, deg from horizontal")
-        p.add_argument(
-            "--speed-scale", type=finite, default=1.0, help="fraction of the planned speed"
-        )
-        p.add_argument(
-            "--preset",
-            choices=("default", "paper"),
-            default=None,
-            help="planner: default (fast, exact) or paper (the paper's swarm; seconds); "
-            "unset: the daemon's [planner] preset",
-        )
+        add_target(p, required=True)
         p.add_argument("--replace", action="store_true", help="replace a motion in progress")
     elif name == "gripper":
         p.add_argument("action", nargs="?", choices=("open", "close"), help="open or close")
@@ -97,34 +82,15 @@ def _request(args: argparse.Namespace) -> tuple[str, BaseModel | None] | str:
     """The key and request for this command, or why the arguments are wrong (usage)."""
     from pydantic import ValidationError
 
-    from daemon.wire.schema import GripperRequest, JogRequest, MoveRequest
+    from daemon.wire.schema import GripperRequest, JogRequest
 
     try:
         match args.command:
             case "home":
                 return "cmd/home", None
             case "move":
-                target: dict[str, object]
-                if args.xyz is not None:
-                    target = {"xyz_cm": tuple(args.xyz)}
-                    if args.pitch is not None:
-                        target["pitch_deg"] = args.pitch
-                else:
-                    if args.pitch is not None:
-                        return "--pitch goes with --xyz, not --joints"
-                    if not 4 <= len(args.joints) <= 5:
-                        return f"--joints takes 4 or 5 angles: {JOINT_ORDER}"
-                    from drivers.labvolt5250.model import JOINTS
-
-                    target = {"joints_deg": dict(zip(JOINTS, args.joints, strict=False))}
-                options: dict[str, object] = {"speed_scale": args.speed_scale}
-                if args.preset:
-                    options["preset"] = args.preset
-                if args.replace:
-                    options["replace"] = True
-                return "cmd/move", MoveRequest.model_validate(
-                    {"target": target, "options": options}
-                )
+                move = move_request(args)
+                return move if isinstance(move, str) else ("cmd/move", move)
             case "gripper":
                 if (args.action is None) == (args.mm is None):
                     return "give open, close or --mm W (one of them)"
@@ -133,12 +99,63 @@ def _request(args: argparse.Namespace) -> tuple[str, BaseModel | None] | str:
             case _:
                 return "cmd/jog", JogRequest(joint=args.joint, delta_deg=args.delta_deg)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        flag = _FLAGS.get(str(first["loc"][-1]), str(first["loc"][-1]))
-        return f"{flag}: {first['msg'].removeprefix('Value error, ')}"
+        return _flag_error(exc)
 
 
 _FLAGS = {"speed_scale": "--speed-scale", "pitch_deg": "--pitch", "mm": "--mm"}
+
+
+def add_target(p: argparse.ArgumentParser, *, required: bool) -> None:
+    """The goal of `move` and of `plan` against the daemon: the same flags, one meaning."""
+    t = p.add_mutually_exclusive_group(required=required)
+    t.add_argument("--xyz", nargs=3, type=finite, metavar=("X", "Y", "Z"), help="tool point, cm")
+    t.add_argument("--joints", nargs="+", type=finite, metavar="DEG", help=JOINT_ORDER)
+    p.add_argument("--pitch", type=finite, help="tool pitch with --xyz, deg from horizontal")
+    p.add_argument("--speed-scale", type=finite, default=1.0, help="fraction of the planned speed")
+    p.add_argument(
+        "--preset",
+        choices=("default", "paper"),
+        default=None,
+        help="planner: default (fast, exact) or paper (the paper's swarm; seconds); "
+        "unset: the scene file's or the daemon's [planner] preset",
+    )
+
+
+def move_request(args: argparse.Namespace) -> MoveRequest | str:
+    """The `cmd/move` / `cmd/plan` request of the target flags, or why they are wrong."""
+    from pydantic import ValidationError
+
+    from daemon.wire.schema import MoveRequest
+
+    target: dict[str, object]
+    if args.xyz is not None:
+        target = {"xyz_cm": tuple(args.xyz)}
+        if args.pitch is not None:
+            target["pitch_deg"] = args.pitch
+    else:
+        if args.pitch is not None:
+            return "--pitch goes with --xyz, not --joints"
+        if not 4 <= len(args.joints) <= 5:
+            return f"--joints takes 4 or 5 angles: {JOINT_ORDER}"
+        from drivers.labvolt5250.model import JOINTS
+
+        target = {"joints_deg": dict(zip(JOINTS, args.joints, strict=False))}
+    options: dict[str, object] = {"speed_scale": args.speed_scale}
+    if args.preset:
+        options["preset"] = args.preset
+    if getattr(args, "replace", False):
+        options["replace"] = True
+    try:
+        return MoveRequest.model_validate({"target": target, "options": options})
+    except ValidationError as exc:
+        return _flag_error(exc)
+
+
+def _flag_error(exc: ValidationError) -> str:
+    """A pydantic error in the words of the flag the user typed."""
+    first = exc.errors()[0]
+    flag = _FLAGS.get(str(first["loc"][-1]), str(first["loc"][-1]))
+    return f"{flag}: {first['msg'].removeprefix('Value error, ')}"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,4 +1,6 @@
-"""`labvolt plan SCENE.toml`: plan a scene offline and print the plan (or why there is none)."""
+"""`labvolt plan SCENE.toml`: plan a scene file offline and print the plan (or why there is
+none); `labvolt plan --xyz X Y Z`: ask the daemon to plan from the arm's pose in its own scene
+(`cmd/plan`: nothing moves)."""
 
 from __future__ import annotations
 
@@ -6,30 +8,34 @@ import argparse
 import json
 import sys
 
-HELP = "plan a collision-free Bezier path for a scene file (no arm, no daemon needed)"
+HELP = (
+    "plan a collision-free Bezier path: for a scene file (no arm, no daemon needed), or by "
+    "the daemon from the arm's pose in its scene (--xyz / --joints; nothing moves)"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from daemon.commands.common import Formatter, epilog
 
     parser.formatter_class = Formatter
+    from daemon.commands.common import add_connection
+    from daemon.commands.motion import add_target
+
     parser.epilog = epilog(
         "labvolt plan scenes/paper_case2.toml",
         "labvolt plan scenes/paper_case1.toml --preset paper --json",
         "labvolt plan scenes/paper_case2.toml --plot case2.png",
-    )
-    parser.add_argument("scene", metavar="SCENE.toml", help="scene file (format: docs/scenes.md)")
-    parser.add_argument(
-        "--preset",
-        choices=("paper", "default"),
-        default=None,
-        help="paper = the paper's particle swarm; default = fast exact optimiser "
-        "(default: the scene's [planner] preset, else default)",
+        "labvolt plan --xyz 54.521 20.685 15.028     # by the daemon, from the arm's pose",
     )
     parser.add_argument(
-        "--json", action="store_true", help="print one JSON object (docs/scenes.md)"
+        "scene",
+        metavar="SCENE.toml",
+        nargs="?",
+        help="scene file (format: docs/scenes.md); without it, the daemon plans (--xyz/--joints)",
     )
+    add_target(parser, required=False)
     parser.add_argument("--plot", metavar="FILE.png", help="draw the paper's Figures 2-3 view")
+    add_connection(parser)
 
 
 def _summary(plan: object) -> str:
@@ -61,6 +67,47 @@ def _summary(plan: object) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from daemon.commands.common import EXIT_USAGE, fail
+
+    by_daemon = args.xyz is not None or args.joints is not None
+    if by_daemon == (args.scene is not None):
+        return fail(
+            "plan", "give a scene file, or a goal for the daemon (--xyz / --joints)", EXIT_USAGE
+        )
+    if by_daemon:
+        if args.plot:
+            return fail("plan", "--plot draws a scene file's plan; give SCENE.toml", EXIT_USAGE)
+        return _by_daemon(args)
+    return _offline(args)
+
+
+def _by_daemon(args: argparse.Namespace) -> int:
+    """`cmd/plan` with the flags of `move`: the daemon's scene, the arm's measured pose."""
+    from daemon.commands.common import EXIT_OK, EXIT_USAGE, connect, fail, refused
+    from daemon.commands.motion import move_request
+
+    req = move_request(args)
+    if isinstance(req, str):
+        return fail("plan", req, EXIT_USAGE)
+    with connect(args, "plan", controller=True) as client:
+        reply = client.plan(req, timeout=args.timeout)
+    if args.json:
+        print(reply.model_dump_json(exclude_none=True), flush=True)
+    if not reply.ok:
+        return refused("plan", reply.error)
+    if not args.json and reply.plan is not None:
+        p = reply.plan
+        arm = "not checked" if p.arm_clearance_cm is None else f"{p.arm_clearance_cm:.4f} cm"
+        print(
+            f"planned by the daemon from the arm's pose: length {p.length_cm:.4f} cm, duration "
+            f"{p.duration_s:.3f} s, {len(p.control_points_cm)} control points\n"
+            f"  tool clearance {p.min_clearance_cm:.4f} cm, whole-arm clearance {arm}\n"
+            f"  planned in {p.plan_time_s * 1e3:.1f} ms (nothing moved: `labvolt move` runs it)"
+        )
+    return EXIT_OK
+
+
+def _offline(args: argparse.Namespace) -> int:
     from drivers.labvolt5250.model import ArmModel
     from planner.plan import PlanError, plan_path
     from planner.scene import SceneError, load_scene
