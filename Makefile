@@ -24,8 +24,8 @@ unit: $(STAMP)
 test: lint unit
 
 plan: $(STAMP)
-	$(BIN)/labvolt plan scenes/paper_case2.toml --plot paper_case2.png
-	@echo "wrote paper_case2.png"
+	$(BIN)/labvolt plan scenes/paper_case2.toml --plot docs/paper_case2.png
+	@echo "wrote docs/paper_case2.png (the README's picture)"
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[test,plot,bench]'

@@ -1,32 +1,98 @@
-"""The paper's Figures 2-3 for a plan: spheres to scale, start/goal cubes, both curves.
+"""The paper's Figures 2-3 for a plan: spheres to scale, start and goal cubes, both curves, in
+3D and in the two views a reader needs to see where the path passes an obstacle (a top view
+alone shows it crossing a sphere that it passes above).
 
 matplotlib is an optional extra, imported here only, with the Agg backend (no display).
 """
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from planner import bezier
+from planner.bezier import FloatArray
 from planner.plan import Plan
 from planner.scene import Scene
 
 CUBE_CM = 2.0  # the paper's start and goal markers: 2 cm cubes
+SAMPLES = 400
+SEGMENTS_3D = 80  # the 3D curve in pieces, each depth-sorted against the spheres on its own
 
 
-def _cube_faces(center: np.ndarray[Any, Any], size: float) -> list[list[np.ndarray[Any, Any]]]:
+class _Curve(NamedTuple):
+    label: str
+    points_cm: FloatArray
+    colour: str
+    style: str
+
+
+class _View(NamedTuple):
+    """A projection: the two axes drawn and the one the viewer looks along (toward -sign)."""
+
+    title: str
+    axes: tuple[int, int]
+    depth: int
+    toward_viewer: float  # +1: larger coordinates are nearer the viewer
+
+
+TOP = _View("top view (from above)", (0, 1), 2, +1.0)
+SIDE = _View("side view (from -y)", (0, 2), 1, -1.0)
+AXIS = ("x (cm)", "y (cm)", "z (cm)")
+
+
+def _cube_faces(center: FloatArray, size: float) -> list[list[FloatArray]]:
     h = 0.5 * size
-    c = np.asarray(center, dtype=float)
-    corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)]) + c
+    corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)]) + center
     idx = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
     return [[corners[i] for i in face] for face in idx]
 
 
-def save_figure(scene: Scene, plan: Plan, path: str | Path) -> None:
-    """Write a PNG with a 3D view and a top (x-y) view."""
+def hidden(points_cm: FloatArray, scene: Scene, view: _View) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    """Which points a sphere hides in `view`: inside its outline and behind its centre (a
+    point of a collision-free path inside the outline is above or below the whole sphere)."""
+    if not scene.obstacles:
+        return np.zeros(len(points_cm), dtype=bool)
+    a, b = view.axes
+    d2 = (points_cm[:, None, a] - scene.centers[None, :, a]) ** 2 + (
+        points_cm[:, None, b] - scene.centers[None, :, b]
+    ) ** 2
+    inside = d2 < scene.radii[None, :] ** 2
+    behind = (
+        view.toward_viewer * (points_cm[:, None, view.depth] - scene.centers[None, :, view.depth])
+        < 0
+    )
+    return np.asarray(np.any(inside & behind, axis=1))
+
+
+def _curves(plan: Plan) -> list[_Curve]:
+    t = np.linspace(0.0, 1.0, SAMPLES)
+    out = []
+    if plan.initial is not None:
+        out.append(
+            _Curve(
+                f"without optimisation: {plan.initial.length_cm:.2f} cm",
+                bezier.evaluate(plan.initial.control_points_cm, t),
+                "tab:red",
+                "--",
+            )
+        )
+    out.append(
+        _Curve(
+            f"optimised ({plan.preset}): {plan.length_cm:.2f} cm",
+            plan.points_at(t),
+            "tab:blue",
+            "-",
+        )
+    )
+    return out
+
+
+def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> None:
+    """Write a PNG: 3D view, top view and side view, one legend, the lengths in the title."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -34,24 +100,12 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path) -> None:
     from matplotlib.patches import Circle, Rectangle
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    t = np.linspace(0.0, 1.0, 300)
-    curves = []
-    if plan.initial is not None:
-        curves.append(
-            (
-                "without optimisation",
-                bezier.evaluate(plan.initial.control_points_cm, t),
-                "tab:red",
-                "--",
-            )
-        )
-    curves.append(
-        (f"optimised ({plan.preset})", bezier.evaluate(plan.control_points_cm, t), "tab:blue", "-")
-    )
+    curves = _curves(plan)
+    fig = plt.figure(figsize=(15, 5.2), layout="constrained")
+    grid = fig.add_gridspec(1, 3, width_ratios=(1.5, 1, 1))
+    ax3 = fig.add_subplot(grid[0], projection="3d")
+    views = [(fig.add_subplot(grid[1]), TOP), (fig.add_subplot(grid[2]), SIDE)]
 
-    fig = plt.figure(figsize=(12, 5.5))
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax2 = fig.add_subplot(1, 2, 2)
     u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
     for i, o in enumerate(scene.obstacles):
         c, r = o.center_cm, o.radius_cm
@@ -63,51 +117,68 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path) -> None:
             alpha=0.35,
             linewidth=0,
         )
-        ax2.add_patch(Circle((c[0], c[1]), r, color="tab:gray", alpha=0.4))
-        ax2.annotate(str(i + 1), (c[0], c[1]), ha="center", va="center", fontsize=8)
-    for p, colour, name in (
+        for ax, view in views:
+            a, b = view.axes
+            ax.add_patch(Circle((c[a], c[b]), r, color="tab:gray", alpha=0.45, zorder=2))
+            ax.annotate(str(i + 1), (c[a], c[b]), ha="center", va="center", fontsize=8, zorder=4)
+    for p, colour, label in (
         (scene.start_cm, "gold", "start"),
         (scene.goal_cm, "tab:green", "goal"),
     ):
         ax3.add_collection3d(
             Poly3DCollection(_cube_faces(p, CUBE_CM), facecolor=colour, edgecolor="k")
         )
-        ax2.add_patch(
-            Rectangle(
-                (p[0] - CUBE_CM / 2, p[1] - CUBE_CM / 2),
-                CUBE_CM,
-                CUBE_CM,
-                facecolor=colour,
-                edgecolor="k",
-                label=name,
+        for ax, view in views:
+            a, b = view.axes
+            ax.add_patch(
+                Rectangle(
+                    (p[a] - CUBE_CM / 2, p[b] - CUBE_CM / 2),
+                    CUBE_CM,
+                    CUBE_CM,
+                    facecolor=colour,
+                    edgecolor="k",
+                    label=label if view is TOP else None,
+                    zorder=5,
+                )
             )
-        )
-    for label, pts, colour, style in curves:
-        ax3.plot(pts[:, 0], pts[:, 1], pts[:, 2], style, color=colour, label=label)
-        ax2.plot(pts[:, 0], pts[:, 1], style, color=colour, label=label)
-    cp = plan.control_points_cm
-    ax3.plot(cp[:, 0], cp[:, 1], cp[:, 2], ":", color="tab:blue", alpha=0.5, marker="o", ms=3)
-    # Equal scale on all axes, so spheres look like spheres ("to scale").
+    for curve in curves:
+        pts = curve.points_cm
+        # in 3D, short pieces: each is sorted by depth against the spheres, so the curve is
+        # drawn in front of a sphere only where it is in front
+        cuts = np.linspace(0, len(pts) - 1, SEGMENTS_3D + 1).astype(int)
+        for k, (i, j) in enumerate(itertools.pairwise(cuts)):
+            seg = pts[i : j + 1]
+            ax3.plot(*seg.T, curve.style, color=curve.colour, label=None if k else curve.label)
+        for ax, view in views:
+            a, b = view.axes
+            ax.plot(pts[:, a], pts[:, b], curve.style, color=curve.colour, alpha=0.45, zorder=1)
+            front = np.where(hidden(pts, scene, view), np.nan, 1.0)
+            ax.plot(pts[:, a] * front, pts[:, b] * front, curve.style, color=curve.colour, zorder=3)
+    side = views[1][0]
+    side.axhline(scene.table_z_cm, color="saddlebrown", lw=1.5, label="table")
+
+    # equal scale on all axes, so that spheres look like spheres ("to scale")
     allpts = np.vstack(
-        [pts for _, pts, _, _ in curves]
+        [c.points_cm for c in curves]
         + [scene.start_cm, scene.goal_cm]
         + [o.center_cm + s * o.radius_cm for o in scene.obstacles for s in (-1, 1)]
     )
-    lo, hi = allpts.min(axis=0) - 1.0, allpts.max(axis=0) + 1.0
-    ax3.set_xlim(lo[0], hi[0])
-    ax3.set_ylim(lo[1], hi[1])
-    ax3.set_zlim(lo[2], hi[2])
-    ax3.set_box_aspect(tuple(hi - lo))
-    ax3.set_xlabel("x (cm)")
-    ax3.set_ylabel("y (cm)")
-    ax3.set_zlabel("z (cm)")
-    ax3.set_title(f"3D: length {plan.length_cm:.3f} cm")
-    ax2.set_aspect("equal")
-    ax2.set_xlabel("x (cm)")
-    ax2.set_ylabel("y (cm)")
-    ax2.set_title("top view")
-    ax2.legend(loc="best", fontsize=8)
-    ax3.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    lo, hi = allpts.min(axis=0) - 1.5, allpts.max(axis=0) + 1.5
+    ax3.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]))
+    ax3.set_box_aspect(tuple(hi - lo), zoom=1.15)
+    lo[2] = min(lo[2], scene.table_z_cm - 1.0)  # the side view shows the table
+    ax3.set(xlabel=AXIS[0], ylabel=AXIS[1], zlabel=AXIS[2], title="3D")
+    for ax, view in views:
+        a, b = view.axes
+        ax.set(xlim=(lo[a], hi[a]), ylim=(lo[b], hi[b]), title=view.title)
+        ax.set(xlabel=AXIS[a], ylabel=AXIS[b])
+        ax.set_aspect("equal")
+    handles = [h for ax in (ax3, views[0][0], side) for h in ax.get_legend_handles_labels()[0]]
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=9)
+    what = f"{name}: " if name else ""
+    initial = (
+        "" if plan.initial is None else f"{plan.initial.length_cm:.2f} cm without optimisation, "
+    )
+    fig.suptitle(f"{what}{initial}{plan.length_cm:.2f} cm optimised ({plan.preset})")
+    fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -109,8 +109,12 @@ class Plan:
     initial: CurveReport | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def points_at(self, s: ArrayLike) -> FloatArray:
+        """Tool points at curve parameters `s` in [0, 1]."""
+        return bezier.evaluate(self.control_points_cm, s)
+
     def to_json(self) -> dict[str, Any]:
-        """The `labvolt plan --json` object of DESIGN.md."""
+        """The `labvolt plan --json` object of docs/scenes.md."""
         return {
             "preset": self.preset,
             "seed": self.seed,

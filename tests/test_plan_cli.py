@@ -38,6 +38,23 @@ def test_plot_writes_a_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert str(png) in capsys.readouterr().out
 
 
+def test_the_views_hide_a_curve_only_behind_a_sphere() -> None:
+    """A point over a sphere shows in the top view and hides in the side view if it lies
+    behind (+y); beside the sphere's outline it always shows."""
+    import numpy as np
+
+    from planner.figure import SIDE, TOP, hidden
+    from planner.scene import load_scene
+
+    scene = load_scene("scenes/paper_case1.toml")
+    c, r = np.asarray(scene.obstacles[0].center_cm), scene.obstacles[0].radius_cm
+    x, y, z = np.eye(3) * (r + 1)
+    above, below, behind, before, beside = c + z, c - z, c + y, c - y, c + x
+    pts = np.array([above, below, behind, before, beside])
+    assert hidden(pts, scene, TOP).tolist() == [False, True, False, False, False]
+    assert hidden(pts, scene, SIDE).tolist() == [False, False, True, False, False]
+
+
 def _write(tmp_path: Path, text: str) -> str:
     f = tmp_path / "scene.toml"
     f.write_text(text)

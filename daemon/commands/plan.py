@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 HELP = (
     "plan a collision-free Bezier path: for a scene file (no arm, no daemon needed), or by "
@@ -126,7 +127,7 @@ def _offline(args: argparse.Namespace) -> int:
         try:
             from planner.figure import save_figure
 
-            save_figure(scene, plan, args.plot)
+            save_figure(scene, plan, args.plot, name=Path(args.scene).stem)
         except ImportError:
             print(
                 "labvolt plan: --plot needs matplotlib (pip install labvolt[plot])", file=sys.stderr
