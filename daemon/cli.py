@@ -1,3 +1,4 @@
+# PYTHON_ARGCOMPLETE_OK  (argcomplete's marker: `labvolt` completes in bash and zsh)
 """`labvolt` command line: one console script, one small module per subcommand.
 
 Each module in `daemon.commands` exposes `HELP`, `add_arguments(parser)` and
@@ -65,7 +66,12 @@ def _version() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    if "_ARGCOMPLETE" in os.environ:  # the shell asks for completions: answer and exit
+        import argcomplete
+
+        argcomplete.autocomplete(parser)
+    args = parser.parse_args(argv)
     try:
         return int(args._run(args))
     except BrokenPipeError:  # `labvolt state --follow | head`: the reader left, not an error

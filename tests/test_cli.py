@@ -98,6 +98,24 @@ def test_usage_errors_exit_2_in_the_flags_words() -> None:
     assert r.returncode == 0 and r.stdout.startswith("labvolt ")
 
 
+def test_the_shell_completes_commands_and_joints(tmp_path: Path) -> None:
+    """What bash asks through argcomplete (`eval "$(register-python-argcomplete labvolt)"`)."""
+
+    def complete(line: str) -> list[str]:
+        out = tmp_path / "completions"
+        env = {
+            **os.environ, "_ARGCOMPLETE": "1", "COMP_LINE": line, "COMP_POINT": str(len(line)),
+            "_ARGCOMPLETE_IFS": "\n", "_ARGCOMPLETE_STDOUT_FILENAME": str(out),
+        }  # fmt: skip
+        r = subprocess.run(LABVOLT, env=env, capture_output=True)
+        assert r.returncode == 0, r.stderr
+        return sorted(out.read_text().split())
+
+    assert complete("labvolt mo") == ["move"]
+    assert complete("labvolt jog wr") == ["wrist_pitch", "wrist_roll"]
+    assert "--speed-scale" in complete("labvolt move --")
+
+
 def test_exit_statuses_and_piped_progress(rig: Rig) -> None:
     c = ["--connect", rig.endpoint, "--wait-daemon", "15"]
     r = labvolt("move", "--xyz", *CASE1_GOAL, *c)
