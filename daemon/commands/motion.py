@@ -64,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument("action", nargs="?", choices=("open", "close"), help="open or close")
         p.add_argument("--mm", type=finite, help="opening width instead, mm")
     elif name == "jog":
-        from drivers.labvolt5250.model import JOINTS
+        from drivers.labvolt5250.joints import JOINTS
 
         p.add_argument("joint", choices=JOINTS, help="the joint to move")
         p.add_argument("delta_deg", type=finite, metavar="DELTA_DEG", help="degrees (signed)")
@@ -137,7 +137,7 @@ def move_request(args: argparse.Namespace) -> MoveRequest | str:
             return "--pitch goes with --xyz, not --joints"
         if not 4 <= len(args.joints) <= 5:
             return f"--joints takes 4 or 5 angles: {JOINT_ORDER}"
-        from drivers.labvolt5250.model import JOINTS
+        from drivers.labvolt5250.joints import JOINTS
 
         target = {"joints_deg": dict(zip(JOINTS, args.joints, strict=False))}
     options: dict[str, object] = {"speed_scale": args.speed_scale}

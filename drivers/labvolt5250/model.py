@@ -22,12 +22,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+# re-exported: the model is where most code looks for them
+from drivers.labvolt5250.joints import AXES as AXES
+from drivers.labvolt5250.joints import JOINTS as JOINTS
+
 FloatArray = NDArray[np.float64]
 
-# Controller order of the six axes, as in its `P` line and `RUN` command.
-AXES: tuple[str, ...] = ("gripper", "wrist_roll", "wrist_pitch", "elbow", "shoulder", "base")
-# The five joints in the order people name them (base outwards).
-JOINTS: tuple[str, ...] = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
