@@ -392,6 +392,19 @@ def load_config(path: Path | str | None = None, /, **overrides: Any) -> DaemonCo
         _TOML_FILE.reset(token)
 
 
+def with_scene_table(cfg: DaemonConfig, table_z_cm: float, scene: Path) -> DaemonConfig:
+    """The one table height: a scene file's `[table]` is the plane the daemon plans above
+    and the fake robot it starts checks against. A config's `[arm] table_z_cm` that says
+    otherwise is refused rather than one of them silently winning."""
+    if "table_z_cm" in cfg.arm.model_fields_set and cfg.arm.table_z_cm != table_z_cm:
+        raise ConfigError(
+            f"the table is at z = {table_z_cm:g} cm in {scene} but at {cfg.arm.table_z_cm:g} cm "
+            "in the config's [arm] table_z_cm: give it once"
+        )
+    arm = cfg.arm.model_copy(update={"table_z_cm": table_z_cm})
+    return cfg.model_copy(update={"arm": arm})
+
+
 def _nest(flat: dict[str, Any]) -> dict[str, Any]:
     """`{"control.rate_hz": 5}` -> `{"control": {"rate_hz": 5}}`; None values are dropped."""
     out: dict[str, Any] = {}

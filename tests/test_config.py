@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,6 +16,7 @@ from daemon.config import (
     load_config,
     run_line_max_bytes,
     tick_tx_bytes,
+    with_scene_table,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -131,3 +135,27 @@ def test_a_configured_watchdog_must_be_fed_by_the_tick_rate() -> None:
     assert load_config(None, **{"controller.watchdog_s": 0.5}).controller.watchdog_s == 0.5
     with pytest.raises(ConfigError, match=r"does not feed controller.watchdog_s=0.15"):
         load_config(None, **{"controller.watchdog_s": 0.15})
+
+
+def test_the_scene_files_table_is_the_one_table(tmp_path: Path) -> None:
+    scene = tmp_path / "scene.toml"
+    cfg = with_scene_table(load_config(), 4.0, scene)
+    assert cfg.arm.table_z_cm == 4.0  # what the planner plans above
+    said = load_config(write(tmp_path, "[arm]\ntable_z_cm = 4.0\n"))
+    assert with_scene_table(said, 4.0, scene).arm.table_z_cm == 4.0
+    other = load_config(write(tmp_path, "[arm]\ntable_z_cm = 2.5\n"))
+    with pytest.raises(ConfigError, match=r"z = 4 cm in .*scene.toml but at 2.5 cm"):
+        with_scene_table(other, 4.0, scene)
+
+
+def test_a_daemon_told_two_tables_refuses_to_start(tmp_path: Path) -> None:
+    scene = tmp_path / "scene.toml"
+    scene.write_text((REPO / "scenes/paper_case1.toml").read_text() + "\n[table]\nz_cm = 3.0\n")
+    config = write(tmp_path, "[arm]\ntable_z_cm = 1.0\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--scene", str(scene),
+         "--config", str(config)],
+        capture_output=True, text=True, timeout=60, cwd=REPO,
+        env={**os.environ, "XDG_STATE_HOME": str(tmp_path)},
+    )  # fmt: skip
+    assert r.returncode == 2 and "give it once" in r.stderr, r.stderr

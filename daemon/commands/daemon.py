@@ -66,10 +66,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from daemon.config import ConfigError, load_config
+    from daemon.config import ConfigError, load_config, with_scene_table
     from daemon.logging import configure
     from daemon.realtime import renice_this_thread
-    from planner.scene import SceneError, load_scene
+    from planner.scene import SceneError, Sphere, load_scene
 
     try:
         cfg = load_config(
@@ -86,8 +86,13 @@ def _run(args: argparse.Namespace) -> int:
                 "planner.scene": args.scene,
             },
         )
-        # a scene file is one format with one parser; the daemon takes its obstacles
-        obstacles = load_scene(cfg.planner.scene).obstacles if cfg.planner.scene else ()
+        # a scene file is one format with one parser; the daemon takes its obstacles and
+        # its table (which the fake robot it starts is given too)
+        obstacles: tuple[Sphere, ...] = ()
+        if cfg.planner.scene:
+            scene = load_scene(cfg.planner.scene)
+            obstacles = scene.obstacles
+            cfg = with_scene_table(cfg, scene.table_z_cm, cfg.planner.scene)
     except (ConfigError, SceneError) as exc:
         print(f"labvolt daemon: {exc}", file=sys.stderr)
         return EXIT_USAGE
