@@ -420,6 +420,10 @@ def _soak(pid: int, endpoint: str, client: Client, obs: Observer, seconds: float
     samples.append((time.monotonic() - t0, footprint(pid)))
     faults = [e for e in obs.events if e["kind"] == "fault"]
     done = sum(m.get("end") == "motion_done" for m in moves)
+    for m in moves:  # what became of the others: said, not left to guess
+        if m.get("end") != "motion_done":
+            why = m.get("end") or m["reply"].get("error") or m["reply"]
+            print(f"move to {m['goal']} not done: {why}")
     print(f"\nbench/load.py --soak {seconds:g}: {done} moves done of {len(moves)}, {queries} "
           f"queries, {len(faults)} faults\n")  # fmt: skip
     print("| minute | RSS daemon + planner (MB) | daemon RSS (MB) | fds | threads |")
