@@ -145,7 +145,8 @@ def running(
             [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(link),
              "--listen", endpoint, "--journal", str(journal), "--rate", str(rate),
              "--log-file", str(tmp / "daemon.log"), "--scene", str(scene)],
-            env={**os.environ, **(env or {})},
+            # its own state folder: the robot lock of a daemon the user runs is not ours
+            env={**os.environ, "XDG_STATE_HOME": str(tmp / "state"), **(env or {})},
         )  # fmt: skip
         procs.append(daemon)
         yield Running(endpoint, daemon, fake, link, control, record, journal)
