@@ -28,18 +28,9 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
 
-import numpy as np
-
 from daemon.supervisor import Refused
-from drivers.labvolt5250.model import (
-    ArmModel,
-    IKError,
-    JointLimitViolation,
-    JointPosition,
-    Unreachable,
-)
-from planner.clearance import curve_sphere_clearance
-from planner.plan import PREFERRED_PITCH_DEG, Plan, PlanError, plan_motion
+from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
+from planner.plan import Plan, PlanError, plan_motion
 from planner.scene import Sphere
 from planner.timing import TimingLimits
 
@@ -65,120 +56,22 @@ class PlanJob:
     time_budget_s: float
 
 
-# ---------------------------------------------------------------- the judgement (worker side)
+# ---------------------------------------------------------------- the plan (worker side)
 
 
-def judge_and_plan(job: PlanJob) -> Plan:
-    """Plan, or raise PlanError with the API's code.
-
-    A goal's own problems are refused as such, naming the goal: out of reach or beyond a
-    joint limit (`unreachable`, `joint_limit`), inside an obstacle's margin (`collision`).
-    When the goal is fine but no collision-free curve is found, and the same goal plans
-    without the obstacles, the obstacles block every path: `no_path`.
-    """
-    deadline = time.monotonic() + job.time_budget_s  # one budget for the whole job
-
-    def attempt(obstacles: tuple[Sphere, ...]) -> Plan:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            budget = job.time_budget_s
-            raise PlanError("no_path", f"no plan found within its time budget {budget:g} s")
-        try:
-            return plan_motion(
-                job.start, job.goal, obstacles, job.arm, preset=job.preset,
-                margin_cm=job.margin_cm, limits=job.limits, speed_scale=job.speed_scale,
-                time_budget_s=left,
-            )  # fmt: skip
-        except JointLimitViolation as exc:
-            raise PlanError("joint_limit", str(exc)) from None
-        except IKError as exc:
-            raise PlanError("unreachable", str(exc)) from None
-
-    arm = job.arm
-    if isinstance(job.goal, JointPosition):
-        goal_xyz = arm.fk(job.goal)
-    else:
-        goal_xyz = np.asarray(job.goal[0], dtype=float)
-        pitch = job.goal[1]
-        if pitch is not None:  # the arm model says at once whether the pose exists
-            why = _pose_problem(arm, goal_xyz, pitch)
-            if why is not None:
-                raise PlanError(why[0], f"the goal {_cm(goal_xyz)} cm is out of reach: {why[1]}")
-    inside = goal_collision(goal_xyz, job.obstacles, job.margin_cm)
-    if inside is not None:
-        raise PlanError("collision", inside)
+def plan_job(job: PlanJob) -> Plan:
+    """The planner's one entry point does the whole judgement (reach, joint limits, table,
+    obstacles, then the search within the budget) and names what is wrong; the daemon wires."""
     try:
-        try:
-            return attempt(job.obstacles)
-        except PlanError as blocked:
-            if blocked.code == "no_path" or not job.obstacles:
-                raise
-            attempt(())  # the goal's own problem (reach, limits) is refused as such
-            raise PlanError(
-                "no_path", f"no collision-free path to the goal: {blocked.message}"
-            ) from None
-    except PlanError as refused:
-        # out of reach or limits along every path, or no answer within the budget: the
-        # goal itself may be the problem, and a person should hear so
-        about_goal = refused.code in ("unreachable", "joint_limit") or (
-            refused.code == "no_path" and time.monotonic() >= deadline
-        )
-        if isinstance(job.goal, JointPosition) or not about_goal:
-            raise
-        raise _unreachable_goal(arm, goal_xyz, refused) from None
-
-
-def goal_collision(xyz: Any, obstacles: tuple[Sphere, ...], margin_cm: float) -> str | None:
-    """Which obstacle (with the margin) holds the goal's tool point, in words; None if none.
-
-    A goal there is the request's own problem (`collision`), not the obstacles' blocking
-    every path (`no_path`), so it is told apart before planning. The clearance is the
-    planner's exact one (a point is a Bezier curve of degree 0).
-    """
-    if not obstacles:
-        return None
-    p = np.asarray(xyz, dtype=float).reshape(3)
-    centers = np.array([o.center_cm for o in obstacles])
-    radii = np.array([o.radius_cm for o in obstacles])
-    gaps = curve_sphere_clearance(p[None], centers, radii)[0]
-    i = int(np.argmin(gaps))
-    gap = float(gaps[i])
-    if gap >= margin_cm:
-        return None
-    where = "inside" if gap < 0 else f"{gap:.2f} cm from (margin {margin_cm:g} cm)"
-    c = obstacles[i].center_cm
-    return (
-        f"the goal ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is {where} obstacle {i + 1} "
-        f"(centre ({c[0]:g}, {c[1]:g}, {c[2]:g}) cm, diameter {2 * obstacles[i].radius_cm:g} cm)"
-    )
-
-
-def _pose_problem(arm: ArmModel, xyz: Any, pitch: float) -> tuple[str, str] | None:
-    try:
-        arm.ik(xyz, pitch)
-    except Unreachable:
-        return "unreachable", f"too far for the arm with the tool pitched at {pitch:g} deg"
-    except JointLimitViolation as exc:
-        return "joint_limit", f"with the tool pitched at {pitch:g} deg, {exc}"
-    return None
-
-
-def _unreachable_goal(arm: ArmModel, xyz: Any, refused: PlanError) -> PlanError:
-    """The planner found no path inside the reach or the limits: say what is wrong with
-    the goal itself, seen with the tool pointing down (the planner's preferred pitch)."""
-    why = _pose_problem(arm, xyz, PREFERRED_PITCH_DEG)
-    if why is None:
-        return PlanError(refused.code, f"no plan to the goal {_cm(xyz)} cm: {refused.message}")
-    return PlanError(
-        refused.code,
-        f"the goal {_cm(xyz)} cm is out of reach: {why[1]}; no path from the arm's pose "
-        f"reaches it with another pitch either ({refused.message})",
-    )
-
-
-def _cm(xyz: Any) -> str:
-    x, y, z = (float(v) for v in np.asarray(xyz, dtype=float).reshape(3))
-    return f"({x:g}, {y:g}, {z:g})"
+        return plan_motion(
+            job.start, job.goal, job.obstacles, job.arm, preset=job.preset,
+            margin_cm=job.margin_cm, limits=job.limits, speed_scale=job.speed_scale,
+            time_budget_s=job.time_budget_s,
+        )  # fmt: skip
+    except JointLimitViolation as exc:  # the model's own refusals, should one slip through
+        raise PlanError("joint_limit", str(exc)) from None
+    except IKError as exc:
+        raise PlanError("unreachable", str(exc)) from None
 
 
 def _worker_main(conn: Connection) -> None:
@@ -191,9 +84,9 @@ def _worker_main(conn: Connection) -> None:
             return
         result: Plan | Refused
         try:
-            result = judge_and_plan(job)
+            result = plan_job(job)
         except PlanError as exc:
-            result = Refused(exc.code, exc.message)  # type: ignore[arg-type]
+            result = Refused(exc.code, exc.message)
         except Exception as exc:  # a planner bug is a refusal with its name, never silence
             result = Refused("fault", f"planner error: {exc!r}")
         conn.send(result)

@@ -66,10 +66,17 @@ ARM_FTOL_CM = 1e-6  # the whole-arm stage stops when an iteration gains less len
 WARM_START_ITERATIONS = 5  # whole arm: tool-point-only iterations before the sampled stage
 
 
-class PlanError(Exception):
-    """No plan: .code is unreachable, joint_limit, collision or no_path."""
+PlanErrorCode = Literal["invalid_request", "unreachable", "joint_limit", "collision", "no_path"]
 
-    def __init__(self, code: str, message: str) -> None:
+
+class PlanError(Exception):
+    """No plan, and why, in the API's words (a test keeps the codes within the API's).
+
+    `invalid_request` a bad argument; `unreachable` / `joint_limit` / `collision` the start or
+    goal itself (out of reach, beyond a limit, inside an obstacle or the table); `no_path`
+    only a clear goal that no collision-free path reaches within the budget."""
+
+    def __init__(self, code: PlanErrorCode, message: str) -> None:
         super().__init__(message)
         self.code = code
         self.message = message
@@ -156,7 +163,12 @@ class _Problem:
     def check_time(self) -> None:
         """Called by every optimiser iteration: a caller must never wait past its budget."""
         if self.deadline is not None and time.perf_counter() > self.deadline:
-            raise PlanError("no_path", f"no collision-free plan found within {self.budget_s:g} s")
+            g = self.goal
+            raise PlanError(
+                "no_path",
+                f"no collision-free path to the goal ({g[0]:g}, {g[1]:g}, {g[2]:g}) cm found "
+                f"within the planning budget of {self.budget_s:g} s",
+            )
 
     def link_radii(self) -> FloatArray:
         r = self.arm.radii
@@ -227,34 +239,45 @@ class _Problem:
         return out
 
 
+def _why(err: IKError) -> str:
+    """The model's reason without the point it repeats: '... reach with ...: the gap'."""
+    text = str(err)
+    return text.split(": ", 1)[1] if ": " in text and text.startswith("(") else text
+
+
 def _check_endpoint(
     arm: ArmModel, name: str, xyz: FloatArray, pitch: float | None, elbow_up: bool
 ) -> float:
     """The pitch to use at an endpoint, or PlanError naming why there is none."""
+    where = f"the {name} ({xyz[0]:g}, {xyz[1]:g}, {xyz[2]:g}) cm"
     if pitch is not None:
         try:
             arm.ik(xyz, pitch)
         except JointLimitViolation as err:
-            raise PlanError("joint_limit", f"{name}: {err}") from None
+            raise PlanError(
+                "joint_limit", f"{where} with the tool pitched at {pitch:g} deg: {err}"
+            ) from None
         except IKError as err:
-            raise PlanError("unreachable", f"{name}: {err}") from None
+            raise PlanError("unreachable", f"{where} is out of reach: {_why(err)}") from None
         return float(pitch)
     grid = np.arange(-150.0, 150.5, 1.0)
     q, ok = arm.ik_array(np.repeat(xyz[None], grid.size, 0), grid, elbow_up)
     feasible = ok & (arm.limit_excess_deg(q) == 0)
     if not feasible.any():
+        down = f"pitched at {PREFERRED_PITCH_DEG:g} deg"
         try:
             arm.ik(xyz, PREFERRED_PITCH_DEG)
         except JointLimitViolation as err:
             raise PlanError(
-                "joint_limit", f"{name}: no tool pitch reaches it within the limits ({err})"
-            ) from None
-        except IKError:
-            pass
-        raise PlanError(
-            "unreachable",
-            f"{name} ({xyz[0]:.2f}, {xyz[1]:.2f}, {xyz[2]:.2f}) cm is out of the arm's reach",
-        )
+                "joint_limit", f"{where}: no tool pitch reaches it within the joint limits "
+                f"(with the tool {down}, {err})",
+            ) from None  # fmt: skip
+        except IKError as err:
+            raise PlanError(
+                "unreachable", f"{where} is out of reach at every tool pitch (with the tool "
+                f"{down}: {_why(err)})",
+            ) from None  # fmt: skip
+        raise PlanError("unreachable", f"{where} is out of reach at every tool pitch")
     k = round(PITCH_SLACK_DEG)
     padded = np.pad(feasible, k, constant_values=False)
     robust = np.array([padded[i : i + 2 * k + 1].all() for i in range(grid.size)])
@@ -636,16 +659,18 @@ def _build(
     whole_arm: bool,
 ) -> _Problem:
     if margin < 0 or not np.isfinite(margin):
-        raise PlanError("no_path", f"margin_cm must be a finite number >= 0, got {margin}")
+        raise PlanError("invalid_request", f"margin_cm must be a finite number >= 0, got {margin}")
     centers = np.array([o.center_cm for o in obstacles], dtype=float).reshape(-1, 3)
     radii = np.array([o.radius_cm for o in obstacles], dtype=float)
     for name, p in (("start", start), ("goal", goal)):
         for i, (c, r) in enumerate(zip(centers, radii, strict=True)):
             if np.linalg.norm(p - c) < r + margin:
+                gap = float(np.linalg.norm(p - c) - r)
+                how = "inside" if gap < 0 else f"{gap:.2f} cm from (margin {margin:g} cm)"
                 raise PlanError(
                     "collision",
-                    f"{name} ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is within {margin:g} cm of "
-                    f"obstacle {i + 1} (centre {np.round(c, 3).tolist()}, radius {r:g} cm)",
+                    f"the {name} ({p[0]:g}, {p[1]:g}, {p[2]:g}) cm is {how} obstacle {i + 1} "
+                    f"(centre ({c[0]:g}, {c[1]:g}, {c[2]:g}) cm, diameter {2 * r:g} cm)",
                 )
     p0 = _check_endpoint(arm, "start", start, pitch0, elbow_up)
     p1 = _check_endpoint(arm, "goal", goal, pitch1, elbow_up)
@@ -669,7 +694,9 @@ def _deadline(t0: float, budget_s: float | None) -> float | None:
     if budget_s is None:
         return None
     if not (np.isfinite(budget_s) and budget_s > 0):
-        raise PlanError("no_path", f"time_budget_s must be a finite number > 0, got {budget_s}")
+        raise PlanError(
+            "invalid_request", f"time_budget_s must be a finite number > 0, got {budget_s}"
+        )
     return t0 + float(budget_s)
 
 
@@ -763,7 +790,9 @@ def _optimise(
         polished = _optimise_default(prob, n, x0=found[1:-1].ravel())
         valid = [c for c in (polished, found) if _defect(prob, _evaluate(prob, c)) is None]
         return min(valid, key=bezier.arc_length) if valid else ctrl
-    raise PlanError("no_path", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    raise PlanError(
+        "invalid_request", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})"
+    )
 
 
 def plan_path(
@@ -853,7 +882,7 @@ def plan_motion(
     try:
         arm.check_limits(start)
     except JointLimitViolation as err:
-        raise PlanError("joint_limit", f"start pose: {err}") from None
+        raise PlanError("joint_limit", f"the start pose (the arm's measured pose): {err}") from None
     start_xyz = arm.fk(start)
     q_up, _ = arm.ik_array(start_xyz[None], np.array([start.wrist_pitch]), True)
     elbow_up = bool(np.allclose(q_up[0, 1:3], [start.shoulder, start.elbow], atol=1e-6))
@@ -861,20 +890,20 @@ def plan_motion(
         try:
             arm.check_limits(goal)
         except JointLimitViolation as err:
-            raise PlanError("joint_limit", f"goal pose: {err}") from None
+            raise PlanError("joint_limit", f"the goal pose: {err}") from None
         goal_xyz = arm.fk(goal)
         goal_pitch: float | None = float(goal.wrist_pitch)
     else:
         goal_xyz = np.asarray(goal[0], dtype=float).reshape(3)
         goal_pitch = None if goal[1] is None else float(goal[1])
     if not np.all(np.isfinite(goal_xyz)):
-        raise PlanError("unreachable", "goal is not a finite point")
+        raise PlanError("invalid_request", "the goal is not a finite point")
     try:
         scaled = limits.scaled(speed_scale)
     except ValueError as err:
-        raise PlanError("no_path", str(err)) from None
+        raise PlanError("invalid_request", str(err)) from None
     if np.linalg.norm(goal_xyz - start_xyz) < 1e-6:
-        raise PlanError("no_path", "the goal is where the arm already is")
+        raise PlanError("invalid_request", "the goal is where the arm already is")
     prob = _build(
         arm,
         start_xyz,

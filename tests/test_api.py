@@ -55,14 +55,16 @@ def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> Non
     assert refuse(rig, client, "cmd/move", {"target": {"xyz_cm": [200, 0, 0]}}) == "unreachable"
     # refusals name the goal and what is wrong with it, for a person
     far = refusal(rig, client, "cmd/move", {"target": {"xyz_cm": [200, 0, 0], "pitch_deg": -90}})
-    assert far["code"] == "unreachable" and "(200, 0, 0) cm is out of reach" in far["message"]
+    assert far["code"] == "unreachable", far
+    assert "the goal (200, 0, 0) cm is out of reach" in far["message"]
+    assert "beyond the" in far["message"]  # and by how far, in cm
     folded = refusal(rig, client, "cmd/plan", {"target": {"xyz_cm": [1, 2, 3], "pitch_deg": -90}})
     assert folded["code"] == "joint_limit", folded
-    assert (
-        "(1, 2, 3) cm is out of reach" in folded["message"] and "wrist_pitch" in folded["message"]
-    )
+    assert "the goal (1, 2, 3) cm with the tool pitched at -90 deg" in folded["message"]
+    assert "wrist_pitch" in folded["message"] and "deg beyond" in folded["message"]
     near = refusal(rig, client, "cmd/plan", {"target": {"xyz_cm": [1, 2, 3]}})
-    assert "the goal (1, 2, 3) cm is out of reach" in near["message"], near
+    # folded in, some pitch reaches it within the limits: the goal is fine, no path is found
+    assert near["code"] == "no_path" and "the goal (1, 2, 3) cm" in near["message"], near
     over = {"target": {"joints_deg": {"base": 0, "shoulder": 150, "elbow": 0, "wrist_pitch": 0}}}
     assert refuse(rig, client, "cmd/move", over) == "joint_limit"
     assert refuse(rig, client, "cmd/plan", over) == "joint_limit"

@@ -273,11 +273,11 @@ def test_time_budget_ends_planning_with_no_path() -> None:
         plan_path(CASE2, ARM, "default", whole_arm=True, time_budget_s=1e-3)
     elapsed = time.perf_counter() - t0
     assert info.value.code == "no_path"
-    assert "within 0.001 s" in info.value.message
+    assert "planning budget of 0.001 s" in info.value.message
     assert elapsed < 0.5  # one optimiser iteration past the budget, not a whole plan
     with pytest.raises(PlanError) as info:
         plan_motion(ARM.home(), (CASE2.goal_cm, None), CASE2.obstacles, ARM, time_budget_s=1e-3)
-    assert info.value.code == "no_path" and "within 0.001 s" in info.value.message
+    assert info.value.code == "no_path" and "planning budget of 0.001 s" in info.value.message
 
 
 def test_ample_time_budget_changes_nothing() -> None:

@@ -74,7 +74,7 @@ BASE = "[start]\nxyz_cm = [45.087, 16.498, 25.399]\n[goal]\nxyz_cm = {goal}\n"
             "[planner] unknown key 'speed'",
             2,
         ),
-        (BASE.format(goal="[150.0, 0.0, 20.0]"), "out of the arm's reach", 1),
+        (BASE.format(goal="[150.0, 0.0, 20.0]"), "out of reach at every tool pitch", 1),
         (
             BASE.format(goal="[21.62, -27.067, 20.614]")
             + "[[obstacles]]\ncenter_cm = [21.0, -27.0, 21.0]\ndiameter_cm = 4.0\n",

@@ -144,3 +144,12 @@ def test_one_joint_vocabulary() -> None:
     """The wire's joint names are the arm model's, in its order."""
     assert get_args(JointName) == JOINT_NAMES
     assert tuple(JointsDeg.model_fields) == JOINT_NAMES
+
+
+def test_the_planners_codes_are_the_apis() -> None:
+    import typing
+
+    from daemon.wire.schema import ERROR_CODES
+    from planner.plan import PlanErrorCode
+
+    assert set(typing.get_args(PlanErrorCode)) <= set(ERROR_CODES)
