@@ -512,6 +512,7 @@ class Executor:
             self._outage_ref = (here, self.arm.to_counts(sent) if sent else here)
         self._connected = False
         self._ticks.clear()
+        self.driver.forget_motion()  # what was sent since it fell silent may never have arrived
         self._drop_motion("fault", message)
         self._emit(LinkDown(message))
 

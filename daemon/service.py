@@ -232,8 +232,12 @@ class Daemon:
             case Synced():
                 sup.on_synced()
             case LinkDown(message=msg):
-                self._mode(sup.on_link_down(msg))
+                t = sup.on_link_down(msg)
+                self._mode(t)
                 self._event("disconnected", message=msg)
+                if t is not None and t.new == "fault":  # a typed fault, like every other
+                    safety("fault", fault="link_down", message=msg)
+                    self._event("fault", code="link_down", message=msg)
             case HomingProgress(step=step, index=i, total=total):
                 sup.on_home_progress(i, total)
                 self._event("homing_progress", step=step, index=i, total=total)

@@ -10,9 +10,10 @@ Rules kept here so that the service cannot forget one:
   counts after (re)connecting — never a jump to a stale setpoint;
 - one motion at a time, reserved from its acceptance (before planning) to its end: while a
   motion is reserved nothing else may move the arm or change the scene it was planned in;
-- e-stop latches until `reset`; a tripped limit or a collision-suspect following error
-  also requires homing again (the arm may have lost its position); so does an outage after
-  which the controller's counts do not prove that it kept its homing;
+- e-stop and every fault (a lost link included, after it is back) latch until `reset`; a
+  tripped limit or a collision-suspect following error also requires homing again (the arm
+  may have lost its position); so does an outage after which the controller's counts do not
+  prove that it kept its homing;
 - starting HARDHOME ends the old homing: a homing that is stopped leaves the arm unhomed;
 - every refusal carries an error code of the API and a message for a person.
 
@@ -149,9 +150,8 @@ class Supervisor:
             self.homed = False
         if self.mode == "disconnected":
             return self._go(self._rest_mode(), "controller answered REMOTE")
-        if self.mode == "fault" and self.fault is not None and self.fault.kind == "link_down":
-            self.fault = None
-            return self._go(self._rest_mode(), "link restored")
+        # a link_down fault stays until `reset`, like every fault (docs/api.md): a motion it
+        # cut short, or the controller's power cycle, is acknowledged before anything moves
         return None
 
     def on_synced(self) -> None:

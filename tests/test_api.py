@@ -110,7 +110,10 @@ def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> Non
     wait_for(lambda: watch.mode() == "fault", 5, "link-loss fault")
     assert refuse(rig, client, "cmd/move", XYZ) == "link_down"
     assert refuse(rig, client, "cmd/gripper", {"action": "open"}) == "link_down"
-    watch.wait_mode("idle", 15)  # reconnected, re-synced to the measured counts
+    watch.wait_event("connected", 15, homing_kept=True)  # reconnected; the fault stays
+    assert refuse(rig, client, "cmd/move", XYZ) == "fault"
+    assert client.request_json("cmd/reset")["ok"]
+    watch.wait_mode("idle", 5)  # re-synced to the measured counts
 
 
 def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> None:

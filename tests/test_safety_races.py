@@ -369,7 +369,9 @@ def test_7_a_controller_power_cycle_forces_unhomed(
     st = watch.wait_mode("fault", 5)
     assert st["fault"]["code"] == "link_down"
     rig.start_fake(record=tmp_path / "record2.jsonl")
-    watch.wait_mode("unhomed", 20)
+    watch.wait_event("connected", 20, homing_kept=False)
+    assert client.request_json("cmd/reset")["ok"]  # the link_down fault stays until reset
+    watch.wait_mode("unhomed", 5)
     reply = client.request_json("cmd/move", move(A))
     assert code(reply) == "not_homed", reply
     assert runs(rig) == []  # nothing was sent to the power-cycled controller
@@ -385,9 +387,10 @@ def test_7b_an_unplugged_cable_keeps_the_homing_the_counts_prove(
     home(client, watch)
     rig.inject("drop:1s")
     watch.wait_mode("fault", 5)
-    watch.wait_mode("idle", 20)
-    connected = [e for e in watch.events if e["kind"] == "connected"]
-    assert connected[-1]["details"]["homing_kept"] is True, connected[-1]
+    watch.wait_event("connected", 20, homing_kept=True)
+    assert code(client.request_json("cmd/move", move(A))) == "fault"  # until reset
+    assert client.request_json("cmd/reset")["ok"]
+    watch.wait_mode("idle", 5)
     assert wait_for(lambda: code(client.request_json("cmd/move", move(A))) == "ok", 5, "a move")
 
 

@@ -494,6 +494,22 @@ def test_hardhome_forgets_the_previous_setpoint() -> None:
     assert isinstance(reading, PositionReading) and reading.counts == (0,) * 6
 
 
+def test_setpoints_lost_in_a_silence_are_forgotten_no_false_following_error() -> None:
+    """The daemon gives a silent controller up for lost (the link stays open): the RUNs it
+    streamed meanwhile never arrived, so the next reading must not be judged against them
+    (issue 12's fault campaign found the next motion faulting `following error`)."""
+    sim = homed_line()
+    sim.inject("silence:0.5s")
+    for k in range(3):  # three ticks into the silence: lost, 8 degrees of shoulder
+        with contextlib.suppress(Timeout, Busy):
+            sim.wait(sim.stream(JointPosition(0.0, 108.0 - 2.0 * (k + 1), 0.0, 0.0), 99), 0.1)
+    sim.session.forget_motion()
+    sim.run_for(0.7)
+    assert not sim.session.moving
+    reading = sim.wait(sim.stream(None, 50), 0.5)  # the arm never left home: no error
+    assert isinstance(reading, PositionReading) and reading.counts == (0,) * 6
+
+
 # ---------------------------------------------------------------- e-stop and limits
 
 

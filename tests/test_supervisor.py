@@ -151,8 +151,13 @@ def test_link_loss_resyncs_before_motion_and_keeps_home_only_when_proven() -> No
     assert code(s.refuse_motion()) == "link_down"
     s.release_motion()
     s.on_connected(homing_kept=True)
+    assert mode(s) == "fault"  # the link is back; the fault stays until reset
+    assert code(s.refuse_motion()) == "fault" and s.refuse_reset() is None
+    s.on_synced()
+    assert code(s.refuse_motion()) == "fault"
+    s.on_reset()
     assert mode(s) == "idle"
-    assert code(s.refuse_motion()) == "busy"
+    assert code(s.refuse_motion()) == "busy"  # re-reading the position after the reset
     s.on_synced()
     assert s.refuse_motion() is None
 
@@ -161,6 +166,9 @@ def test_link_loss_needs_home_when_the_counts_do_not_prove_it() -> None:
     s = idle()
     s.on_link_down("device vanished")
     s.on_connected(homing_kept=False)
+    s.on_synced()
+    assert mode(s) == "fault"
+    s.on_reset()
     s.on_synced()
     assert mode(s) == "unhomed"
     assert code(s.refuse_motion()) == "not_homed"

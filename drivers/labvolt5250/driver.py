@@ -258,6 +258,11 @@ class Driver:
         """A RUN has been sent whose >END has not arrived."""
         return self._session.moving
 
+    def forget_motion(self) -> None:
+        """See Session.forget_motion: the controller was given up for lost (it fell silent)."""
+        with self._lock:
+            self._session.forget_motion()
+
     # ---- session commands ----------------------------------------------------------
 
     def remote(self) -> None:

@@ -761,6 +761,14 @@ class Session:
             if req.kind in PROMPT_KINDS:
                 self._fail(req, error)
 
+    def forget_motion(self) -> None:
+        """The caller gave the controller up for lost while the link stayed open (it fell
+        silent): the RUNs sent meanwhile may never have arrived, so neither the
+        following-error reference (the last setpoint sent) nor a pending `>END` holds. Without
+        this, the first reading after the outage is judged against a setpoint the arm never
+        got: a false following error on the next motion."""
+        self._forget_motion()
+
     def _forget_motion(self) -> None:
         self._runs_pending = 0
         self._prev_setpoint = None
