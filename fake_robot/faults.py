@@ -7,10 +7,15 @@ control channel, so a test, a shell user and the TUI demo all say the same thing
 
     drop[@T][:DOWN]        close the pty (the device vanishes) and bring it back at the same
                            symlink after DOWN (default 1s; 0 = never)
+    unplug[@T][:DOWN]      the USB adapter is pulled and plugged back after DOWN (default 2s;
+                           0 = never): the device vanishes, and comes back as another device
+                           (another /dev/pts/N) behind the same stable path, as an adapter
+                           re-enumerated behind /dev/serial/by-id does
     garbage[@T][:N]        send N (default 16) non-ASCII noise bytes, then CR LF
     silence@T:FOR          the controller neither reads nor answers for FOR
     delay@T:BY[:FOR]       every reply is held back BY, for FOR (default: from then on)
-    dropreply[@T][:N]      the next N (default 1) reply lines are never sent
+    dropreply[@T][:N[:TEXT]] the next N (default 1) reply lines (only those starting with
+                           TEXT, e.g. `>END`, when given; case-insensitive) are never sent
     stuck[@T]:AXIS[:FOR]   AXIS stops following its setpoint (for FOR; default: for good)
     estop[@T]              the e-stop button is pressed (>ESTOP, latched until SET ESTOP 0)
     limit[@T]:AXIS         AXIS's limit switch trips (>LIMIT, motion stops)
@@ -28,7 +33,7 @@ from dataclasses import dataclass
 
 from drivers.labvolt5250.model import AXES
 
-KINDS = ("drop", "garbage", "silence", "delay", "dropreply", "stuck", "estop", "limit")
+KINDS = ("drop", "unplug", "garbage", "silence", "delay", "dropreply", "stuck", "estop", "limit")
 
 
 class FaultSpecError(ValueError):
@@ -45,6 +50,7 @@ class Fault:
     count: int = 1  # garbage: bytes; dropreply: lines
     delay: float = 0.0  # delay: by how much
     axis: int = -1  # stuck/limit
+    text: str = ""  # dropreply: only lines starting with this
 
 
 _TIME = re.compile(r"^([0-9]*\.?[0-9]+)(ms|s)?$")
@@ -83,17 +89,17 @@ def parse_item(item: str) -> Fault:
         raise FaultSpecError(f"{what}: unknown kind {kind!r} (one of {', '.join(KINDS)})")
     at = parse_time(at_text, what) if at_text else 0.0
     need = {"silence": 1, "delay": 1, "stuck": 1, "limit": 1}.get(kind, 0)
-    most = {"estop": 0, "limit": 1, "drop": 1, "garbage": 1, "dropreply": 1, "silence": 1}.get(
-        kind, 2
-    )
+    most = {"estop": 0, "limit": 1, "drop": 1, "unplug": 1, "garbage": 1, "silence": 1}.get(kind, 2)
     if not need <= len(args) <= most:
         raise FaultSpecError(f"{what}: {kind} takes {need}..{most} ':' arguments")
-    if kind == "drop":
-        down = parse_time(args[0], what) if args else 1.0
+    if kind in ("drop", "unplug"):
+        down = parse_time(args[0], what) if args else (1.0 if kind == "drop" else 2.0)
         return Fault(kind, at, duration=down if down > 0 else math.inf)
-    if kind in ("garbage", "dropreply"):
-        default = 16 if kind == "garbage" else 1
-        return Fault(kind, at, count=_count(args[0], what) if args else default)
+    if kind == "garbage":
+        return Fault(kind, at, count=_count(args[0], what) if args else 16)
+    if kind == "dropreply":
+        text = args[1].strip().upper() if len(args) > 1 else ""
+        return Fault(kind, at, count=_count(args[0], what) if args else 1, text=text)
     if kind == "silence":
         return Fault(kind, at, duration=parse_time(args[0], what))
     if kind == "delay":

@@ -121,6 +121,8 @@ class FakeRobotServer:
         self._silent_until = -math.inf
         self._delay_by = 0.0
         self._drop_replies = 0
+        self._drop_prefixed: dict[str, int] = {}  # dropreply with TEXT: lines left to drop
+        self._spare: tuple[int, int] | None = None  # unplugged: the device it comes back as
         self._link_up = False
         self._record: _RecordWriter | None = None
         self._next_sample = 0.0
@@ -162,6 +164,10 @@ class FakeRobotServer:
             self._thread.join(timeout=5)
             self._thread = None
         self._close_pty()
+        if self._spare is not None:
+            for fd in self._spare:
+                os.close(fd)
+            self._spare = None
         for sock, _ in list(self._clients.values()):
             sock.close()
         self._clients.clear()
@@ -228,10 +234,15 @@ class FakeRobotServer:
 
     # ---- pty --------------------------------------------------------------------------
 
-    def _open_pty(self) -> None:
+    @staticmethod
+    def _new_pty() -> tuple[int, int]:
         master, slave = os.openpty()
         tty.setraw(slave)  # at once: else bytes written before the client opens come back echoed
         os.set_blocking(master, False)
+        return master, slave
+
+    def _open_pty(self, pair: tuple[int, int] | None = None) -> None:
+        master, slave = pair or self._new_pty()
         self._master, self._slave = master, slave
         target = os.ttyname(slave)
         if self.link_path.exists() and not self.link_path.is_symlink():
@@ -427,8 +438,15 @@ class FakeRobotServer:
             text = reply_text(reply)
             if now < self._silent_until:
                 continue
-            if self._drop_replies > 0:
-                self._drop_replies -= 1
+            prefix = next(
+                (p for p, n in self._drop_prefixed.items() if n and text.upper().startswith(p)),
+                None,
+            )
+            if prefix is not None or self._drop_replies > 0:
+                if prefix is not None:
+                    self._drop_prefixed[prefix] -= 1
+                else:
+                    self._drop_replies -= 1
                 self._log(now, fault={"kind": "dropreply", "line": text})
                 continue
             data = text.encode("ascii") + b"\r\n"
@@ -499,6 +517,17 @@ class FakeRobotServer:
                     self._schedule(f, end, "end")
             elif self._master < 0:
                 self._open_pty()
+        elif f.kind == "unplug":
+            if timed.action == "start" and self._master >= 0:
+                # the device it comes back as is allocated while the old one still exists,
+                # so it gets another /dev/pts number: only the stable path stays the same
+                self._spare = self._new_pty()
+                self._close_pty()
+                if math.isfinite(end):
+                    self._schedule(f, end, "end")
+            elif timed.action == "end" and self._spare is not None:
+                spare, self._spare = self._spare, None
+                self._open_pty(spare)
         elif f.kind == "garbage":
             noise = bytes(self._rng.randrange(0x80, 0x100) for _ in range(f.count))
             self._queue_tx(noise + b"\r\n", None, now)
@@ -509,7 +538,10 @@ class FakeRobotServer:
             if timed.action == "start" and math.isfinite(end):
                 self._schedule(f, end, "end")
         elif f.kind == "dropreply":
-            self._drop_replies += f.count
+            if f.text:
+                self._drop_prefixed[f.text] = self._drop_prefixed.get(f.text, 0) + f.count
+            else:
+                self._drop_replies += f.count
         elif f.kind == "stuck":
             stuck = timed.action == "start"
             self._emit(ctl.set_stuck(f.axis, stuck, now), now)

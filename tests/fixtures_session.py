@@ -119,6 +119,7 @@ class SimLine:
         self._silent_until = -math.inf
         self._delay_by = 0.0
         self._drop_replies = 0
+        self._drop_prefixed: dict[str, int] = {}
 
     @property
     def controller(self) -> Controller:
@@ -296,6 +297,13 @@ class SimLine:
         for reply in replies:
             if at < self._silent_until:
                 continue
+            text = encode_reply(reply).decode("ascii", "replace").upper()
+            prefix = next(
+                (p for p, n in self._drop_prefixed.items() if n and text.startswith(p)), None
+            )
+            if prefix is not None:
+                self._drop_prefixed[prefix] -= 1
+                continue
             if self._drop_replies > 0:
                 self._drop_replies -= 1
                 continue
@@ -350,7 +358,7 @@ class SimLine:
     def _start(self, f: Fault) -> None:
         now = self.now
         match f.kind:
-            case "drop":
+            case "drop" | "unplug":
                 self.unplug()
                 if math.isfinite(f.duration):
                     self.at(f.duration, self.plug)
@@ -364,7 +372,10 @@ class SimLine:
                 if math.isfinite(f.duration):
                     self.at(f.duration, lambda: setattr(self, "_delay_by", 0.0))
             case "dropreply":
-                self._drop_replies += f.count
+                if f.text:
+                    self._drop_prefixed[f.text] = self._drop_prefixed.get(f.text, 0) + f.count
+                else:
+                    self._drop_replies += f.count
             case "stuck":
                 self._peer_says(self.controller.set_stuck(f.axis, True, now), now)
                 if math.isfinite(f.duration):

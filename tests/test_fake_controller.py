@@ -36,7 +36,7 @@ from drivers.labvolt5250.protocol import (
     UnknownCommand,
 )
 from fake_robot.controller import BASE, ELBOW, SHOULDER, Controller, ControllerSettings
-from fake_robot.faults import FaultSpecError, parse_faults
+from fake_robot.faults import Fault, FaultSpecError, parse_faults
 from planner.scene import Scene, Sphere
 
 ARM = ArmModel()
@@ -294,6 +294,8 @@ def test_fault_spec_grammar() -> None:
     assert faults[2].count == 20 and faults[3].duration == 1.5 and faults[4].duration == 2.0
     assert parse_faults("delay@1s:200ms:3s")[0].delay == 0.2
     assert parse_faults("limit:elbow")[0].axis == ELBOW
+    assert parse_faults("unplug")[0].duration == 2.0 and parse_faults("unplug:0")[0].duration > 9
+    assert parse_faults("dropreply:2:>end")[0] == Fault("dropreply", count=2, text=">END")
     for bad in ("fly@1s", "silence@1s", "stuck:knee", "garbage@x", "estop:1", "garbage:0"):
         with pytest.raises(FaultSpecError):
             parse_faults(bad)

@@ -110,6 +110,37 @@ def test_link_drop_and_back_at_same_symlink(server: FakeRobotServer, link: Path)
     assert server.state()["link_up"]
 
 
+def test_unplugged_adapter_comes_back_as_another_device_at_the_same_path(
+    server: FakeRobotServer, link: Path
+) -> None:
+    before = os.path.realpath(link)
+    port = open_port(link, 0.5)
+    assert ask(port, b"REMOTE\r") == [b">OK"]
+    server.inject("unplug:0.4s")
+    time.sleep(0.1)
+    assert not link.exists()  # the device is gone, not only silent
+    with pytest.raises(serial.SerialException):
+        port.write(b"GET POS\r")
+        port.readline()
+    port.close()
+    deadline = time.monotonic() + 3
+    while not link.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert os.path.realpath(link) != before  # another /dev/pts/N behind the stable path
+    with open_port(link) as again:
+        assert ask(again, b"GET POS\r") == [b"P 0 0 0 0 0 0 0 0"]  # the same controller
+
+
+def test_dropreply_with_text_drops_only_those_lines(server: FakeRobotServer, link: Path) -> None:
+    with open_port(link, 2.0) as port:
+        ask(port, b"REMOTE\r")
+        server.inject("dropreply:1:>END")
+        port.write(b"HARDHOME\r")
+        got = [port.readline() for _ in range(7)]
+        assert got[:6] == [b">STEP %d\r\n" % i for i in range(1, 7)] and got[6] == b""
+        assert ask(port, b"GET POS\r") == [b"P 0 0 0 0 0 0 0 0"]  # the P lines still come
+
+
 def test_garbage_silence_delay_and_dropped_reply(server: FakeRobotServer, link: Path) -> None:
     with open_port(link, 1.0) as port:
         assert ask(port, b"REMOTE\r") == [b">OK"]
