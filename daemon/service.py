@@ -70,6 +70,7 @@ from daemon.wire.schema import (
     Event,
     EventKind,
     FaultInfo,
+    FaultKind,
     GripperRequest,
     JogRequest,
     JointsDeg,
@@ -236,8 +237,7 @@ class Daemon:
                 self._mode(t)
                 self._event("disconnected", message=msg)
                 if t is not None and t.new == "fault":  # a typed fault, like every other
-                    safety("fault", fault="link_down", message=msg)
-                    self._event("fault", code="link_down", message=msg)
+                    self._fault_said("link_down", msg)
             case HomingProgress(step=step, index=i, total=total):
                 sup.on_home_progress(i, total)
                 self._event("homing_progress", step=step, index=i, total=total)
@@ -251,6 +251,7 @@ class Daemon:
                 self._event("homing_stopped", message=msg, stopped=stopped)
                 if ended is not None and not stopped:
                     self._mode(sup.on_fault("home_failed", msg))
+                    self._fault_said("home_failed", msg)
             case MotionStarted(motion_id=mid):
                 if mid not in self._starting:  # nobody waits for it (cannot happen: the
                     self._submit(StopMotion())  # executor keeps the start deadline): stop
@@ -283,8 +284,7 @@ class Daemon:
                 self._event("estop", source=source)
             case Fault(kind=kind, message=msg):
                 self._mode(sup.on_fault(kind, msg))
-                safety("fault", fault=kind, message=msg)
-                self._event("fault", code=kind, message=msg)
+                self._fault_said(kind, msg)
             case ResetDone() | ResetFailed():
                 if isinstance(ev, ResetDone):
                     self._mode(sup.on_reset())
@@ -292,6 +292,11 @@ class Daemon:
                 waiter, self._reset = self._reset, None
                 if waiter is not None and not waiter.done():
                     waiter.set_result(ev)
+
+    def _fault_said(self, kind: FaultKind, message: str) -> None:
+        """Every fault, whatever found it: a safety record and a typed `fault` event."""
+        self.journal.safety("fault", fault=kind, message=message)
+        self._event("fault", code=kind, message=message)
 
     def _resolve_start(self, motion_id: str, refusal: str | None) -> None:
         """Tell the request waiting for its motion how the start went (it releases the
