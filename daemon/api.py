@@ -7,7 +7,8 @@ without the daemon's state is decided there, at once and at no cost to the event
   several keys (`labvolt/arm1/cmd/*`, `labvolt/*/cmd/estop`) is refused with an error reply
   by every command it reaches, so one query can never run several commands or reach several
   robots; the read-only `scene` answers any key expression that reaches it;
-- a payload larger than `api.max_payload_bytes` is refused before it is decoded or parsed;
+- a payload larger than `api.max_payload_bytes` is refused before it is decoded or parsed
+  (but for `cmd/estop`, whose payload is never parsed: an e-stop is never refused);
 - `scene` gets are answered from the cached reply of the current scene version;
 - `cmd/estop` latches the e-stop in the executor on this very thread (it needs no queue),
   then goes to the loop to be recorded and answered;
@@ -139,7 +140,7 @@ class DaemonApi:
             return
         size = len(query.payload) if query.payload is not None else 0
         limit = self.settings.max_payload_bytes
-        if size > limit:
+        if size > limit and key != "cmd/estop":  # an e-stop is never refused: it stops first
             _answer(
                 query,
                 full,

@@ -625,7 +625,7 @@ class Daemon:
     async def on_estop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
         # the api already latched the e-stop in the executor, on Zenoh's thread; an e-stop
         # is never refused for its payload: stop first, complain never
-        text = payload.decode("utf-8", "replace")[:200] if payload else ""
+        text = payload[:800].decode("utf-8", "replace")[:200] if payload else ""
         self.journal.safety("request", key=ctx.key, requester=ctx.requester, payload=text)
         self._cancelled = self.sup.motion_reserved
         self._on_loop_event(EstopSeen("cmd/estop"))

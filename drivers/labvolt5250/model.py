@@ -153,6 +153,11 @@ class Unreachable(IKError):
     """The target is outside the arm's reach for the requested tool pitch."""
 
 
+def _readable(value: float) -> str:
+    """Two decimals for a person, not 300 digits for a requested 1e300 (the fuzz found it)."""
+    return f"{value:.2f}" if abs(value) < 1e6 else f"{value:.3g}"
+
+
 class JointLimitViolation(IKError):
     """A pose (or every pose that reaches a target) breaks a named joint limit."""
 
@@ -161,10 +166,10 @@ class JointLimitViolation(IKError):
         where = f" ({detail})" if detail else ""
         unit = " mm" if joint.startswith("gripper") else " deg"
         beyond = value - high if value > high else low - value
-        amount = f"{beyond:.2f}" if beyond >= 0.01 else f"{beyond:.1e}"
+        amount = _readable(beyond) if beyond >= 0.01 else f"{beyond:.1e}"
         by = f", {amount}{unit} beyond" if math.isfinite(beyond) and beyond > 0 else ""
         super().__init__(
-            f"{joint} would be {value:.2f}{unit}, outside its limits "
+            f"{joint} would be {_readable(value)}{unit}, outside its limits "
             f"[{low:g}, {high:g}]{unit}{by}{where}"
         )
 
