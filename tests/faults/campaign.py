@@ -141,7 +141,7 @@ class Campaign:
         home(self.client, self.watch)
         # warm up every thread and process the daemon keeps (planner, publisher, journal):
         # the baseline is what a daemon that has moved has
-        self.watch.wait_done(self.client.request_json("cmd/move", self.long_move()), 30)
+        self.watch.wait_done(self.client.request_json("cmd/jog", self.jog()), 30)
         self.baseline_threads = python_threads(self.daemon_pid)
         self.baseline_children = children(self.daemon_pid)
         self._log_offset = self.log_path.stat().st_size if self.log_path.exists() else 0

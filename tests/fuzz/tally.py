@@ -25,6 +25,7 @@ class Tally:
 API: defaultdict[str, Tally] = defaultdict(Tally)  # by key
 SERIAL: defaultdict[str, Tally] = defaultdict(Tally)  # by parser
 RECORD_MOTIONS: list[int] = []  # RUN / HARDHOME / MOVE lines the fake robot received while fuzzed
+STALL_RETRIES: list[str] = []  # requests sent again after the fake robot itself had stalled
 
 
 def table() -> list[str]:
@@ -49,6 +50,11 @@ def table() -> list[str]:
             f"| all | {total.tried} | {total.correct} | {total.motions} (the fake robot's "
             f"record: {moved} motion commands) | {total.slowest_s * 1e3:.0f} ms |"
         )
+        if STALL_RETRIES:
+            out.append(
+                f"({len(STALL_RETRIES)} sent again after the fake robot itself had stalled "
+                f"and the daemon rightly said link_down: {'; '.join(STALL_RETRIES)[:300]})"
+            )
         out.append("")
     if SERIAL:
         out += [

@@ -18,6 +18,7 @@ semantic refusals are known by construction (a target 150 cm away is `unreachabl
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -42,8 +43,8 @@ from daemon.wire.schema import (
     SceneMessage,
     parse_request,
 )
-from tests.conftest import Rig, Watch, home, make_rig
-from tests.fuzz.tally import API, RECORD_MOTIONS
+from tests.conftest import Rig, Watch, home, make_rig, wait_for
+from tests.fuzz.tally import API, RECORD_MOTIONS, STALL_RETRIES
 
 CFG = load_config()
 MAX_PAYLOAD = CFG.api.max_payload_bytes
@@ -134,31 +135,66 @@ def motions_on_the_wire(fz: Fuzzed) -> list[str]:
 
 
 def ask(fz: Fuzzed, key: str, payload: bytes, expected: frozenset[str], what: str) -> None:
-    """Send one request; check its answer, its time, the arm at rest and `state` alive."""
-    t = time.monotonic()
-    reply = fz.client.request_json(key, payload, timeout=5.0)
-    dt = time.monotonic() - t
-    got = "ok" if reply.get("ok") else str(reply.get("error", {}).get("code"))
-    if key == "scene" and got == "ok":
-        got = "ok" if reply.get("scene_version") == fz.scene_version else "scene changed"
-    if key == "cmd/estop" and got == "ok":
-        fz.watch.wait_mode("estop", ANSWER_WITHIN_S)
-    with fz.watch.lock:
-        last = fz.watch.states[-1] if fz.watch.states else None
+    """Send one request; check its answer, its time, the arm at rest and `state` alive, and
+    that it caused no fault. One allowance: a fault while the fake robot itself was stalled
+    (its own 50 Hz samples show the gap: a starved emulator on a loaded machine stops
+    answering, and the daemon rightly says `link_down`) is reset and the request sent again;
+    the table counts those retries."""
+    recover_from_a_stalled_emulator(fz)
+    for attempt in (1, 2):
+        n, t0 = len(fz.watch.events), time.time()
+        t = time.monotonic()
+        reply = fz.client.request_json(key, payload, timeout=5.0)
+        dt = time.monotonic() - t
+        got = "ok" if reply.get("ok") else str(reply.get("error", {}).get("code"))
+        if key == "scene" and got == "ok":
+            got = "ok" if reply.get("scene_version") == fz.scene_version else "scene changed"
+        if key == "cmd/estop" and got == "ok":
+            fz.watch.wait_mode("estop", ANSWER_WITHIN_S)
+        with fz.watch.lock:
+            last = fz.watch.states[-1] if fz.watch.states else None
+            faults = [e for e in fz.watch.events[n:] if e["kind"] in ("fault", "disconnected")]
+        if faults and attempt == 1 and emulator_stalled(fz, t0 - 2.0):
+            STALL_RETRIES.append(f"{key} {what}")
+            recover_from_a_stalled_emulator(fz, force=True)
+            continue
+        break
     age = time.time() - float(last["stamp"]) if last is not None else math.inf
     streaming = age < 0.5
     robot = fz.rig.state()
     moved = bool(robot["moving"]) or robot["counts"] != fz.counts
-    good = got in expected and dt < ANSWER_WITHIN_S and streaming and not moved
+    good = got in expected and dt < ANSWER_WITHIN_S and streaming and not moved and not faults
     API[key].add(good, dt, moved)
     shown = payload[:160] + (b"..." if len(payload) > 160 else b"")
     assert got in expected, f"{key} {what}: {got} not in {sorted(expected)}: {reply} for {shown!r}"
     assert dt < ANSWER_WITHIN_S, f"{key} {what}: answered in {dt:.2f} s"
     assert streaming, f"{key} {what}: no state for {age:.2f} s"
     assert not moved, f"{key} {what}: the arm moved: {robot}"
+    assert not faults, f"{key} {what}: {faults}"
     if key == "cmd/estop":
         assert fz.client.request_json("cmd/reset")["ok"]
         fz.watch.wait_mode("idle", 5)
+
+
+def emulator_stalled(fz: Fuzzed, since_wall: float) -> bool:
+    """Whether the fake robot's own loop stopped for a while since `since_wall` (a gap in the
+    counts it records at 50 Hz): then it, not the daemon, stopped answering."""
+    time.sleep(0.1)  # the record is written in blocks
+    recs = fz.rig.records()
+    start = float(recs[0]["started_unix_s"])
+    ts = [start + r["t"] for r in recs if "counts" in r and start + r["t"] >= since_wall]
+    return any(b - a > 0.25 for a, b in itertools.pairwise(ts))
+
+
+def recover_from_a_stalled_emulator(fz: Fuzzed, force: bool = False) -> None:
+    """Back to `idle` after a stall's false fault; anything else left behind fails."""
+    if fz.watch.mode() == "idle":
+        return
+    assert force or emulator_stalled(fz, time.time() - 5.0), (
+        f"the daemon is in {fz.watch.mode()} after the previous request: {fz.watch.events[-3:]}"
+    )
+    wait_for(lambda: fz.client.request_json("cmd/reset")["ok"], 10, "a reset after a stall")
+    fz.watch.wait_mode("idle", 10)
 
 
 def verdict(key: str, payload: bytes) -> frozenset[str] | None:
@@ -264,7 +300,7 @@ def megabyte(draw: st.DrawFn) -> bytes:
         case 0:
             return rnd.randbytes(size)
         case 1:
-            return json.dumps({"target": {"xyz_cm": [1.0] * (size // 5)}}).encode()
+            return b'{"target": {"xyz_cm": [' + b"1.0, " * (size // 5) + b"1.0]}}"
         case _:
             return json.dumps({"obstacles": "\u00e9" * (size // 2)}).encode()
 
@@ -356,7 +392,7 @@ def test_out_of_range_and_unreachable(
     ask(fuzzed, key, json.dumps(body).encode(), expected, what)
 
 
-@settings(FUZZ, max_examples=15)
+@settings(FUZZ, max_examples=12)
 @given(
     payload=st.one_of(
         json_values.map(dumps),

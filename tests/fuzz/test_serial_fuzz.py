@@ -10,6 +10,7 @@ parser feeding its controller (fake_robot/controller.py), as the fake robot's se
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -69,6 +70,17 @@ def streams(lines: tuple[bytes, ...]) -> st.SearchStrategy[bytes]:
     return st.lists(piece, min_size=1, max_size=60).map(b"".join)
 
 
+@contextlib.contextmanager
+def counted(name: str, data: bytes) -> Iterator[None]:
+    """Count one input of `name`: parsed without raising, or not."""
+    ok = False
+    try:
+        yield
+        ok = True
+    finally:
+        SERIAL[name].add(ok, size=len(data))
+
+
 def chunked(data: bytes, cut: int) -> list[bytes]:
     return [data[i : i + cut] for i in range(0, len(data), cut)] or [b""]
 
@@ -76,23 +88,18 @@ def chunked(data: bytes, cut: int) -> list[bytes]:
 @FUZZ
 @given(streams(REPLY_LINES), st.integers(1, 97))
 def test_the_drivers_reply_parser_never_raises(data: bytes, cut: int) -> None:
-    ok = False
-    try:
+    with counted("reply parser (driver)", data):
         parser = p.ReplyParser(max_line=80)
         for chunk in chunked(data, cut):
             for event in parser.feed(chunk):
                 assert isinstance(event, p.ProtocolError) or p.reply_text(event)
-        ok = True
-    finally:
-        SERIAL["reply parser (driver)"].add(ok, size=len(data))
 
 
 @FUZZ
 @given(streams(REPLY_LINES), st.integers(1, 97))
 def test_the_session_takes_any_reply_bytes(data: bytes, cut: int) -> None:
     """What the daemon's driver does with each parsed line, with requests outstanding."""
-    ok = False
-    try:
+    with counted("session (driver)", data):
         session = Session(settings=FAST_DRIVER)
         now = 0.0
         session.receive(LinkUp("fuzz"), now)
@@ -107,16 +114,12 @@ def test_the_session_takes_any_reply_bytes(data: bytes, cut: int) -> None:
                 session.receive(event, now)
             session.expire(now)
             session.take_outputs()
-        ok = True
-    finally:
-        SERIAL["session (driver)"].add(ok, size=len(data))
 
 
 @FUZZ
 @given(streams(COMMAND_LINES), st.integers(1, 97))
 def test_the_fake_robots_command_parser_and_controller_never_raise(data: bytes, cut: int) -> None:
-    ok = False
-    try:
+    with counted("command parser + controller (fake robot)", data):
         ctl = Controller(FAST_CONTROLLER)
         parser = p.CommandParser(max_line=80)
         now = 0.0
@@ -126,6 +129,3 @@ def test_the_fake_robots_command_parser_and_controller_never_raise(data: bytes, 
                 for reply in ctl.handle(cmd, now):
                     assert p.encode_reply(reply).endswith(b"\r\n")
             ctl.advance(now)
-        ok = True
-    finally:
-        SERIAL["command parser + controller (fake robot)"].add(ok, size=len(data))
