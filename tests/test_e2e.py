@@ -105,7 +105,9 @@ def test_estop_during_a_move_stops_the_stream(rig: Rig, client: Client) -> None:
     assert client.request_json("cmd/reset")["ok"]
     st = watch.wait_mode("idle", 5)
     assert st["setpoint_deg"] == st["joints_deg"]  # re-synced: no jump after the reset
-    assert "motion_aborted" in watch.kinds() and "reset" in watch.kinds()
+    # events travel apart from the reply and the state: on a loaded machine a moment later
+    watch.wait_event("motion_aborted", 2)
+    watch.wait_event("reset", 2)
 
 
 def _children(pid: int) -> list[int]:

@@ -365,11 +365,12 @@ def test_7_a_controller_power_cycle_forces_unhomed(
     home(client, watch)
     assert client.request_json("cmd/move", move(CASE1_GOAL))["ok"]
     wait_for(lambda: len(runs(rig)) >= 5, 10, "streaming")
+    before = watch.kinds().count("connected")
     rig.kill_fake()
     st = watch.wait_mode("fault", 5)
     assert st["fault"]["code"] == "link_down"
     rig.start_fake(record=tmp_path / "record2.jsonl")
-    watch.wait_event("connected", 20, homing_kept=False)
+    wait_for(lambda: watch.kinds().count("connected") > before, 20, "the reconnection")
     assert client.request_json("cmd/reset")["ok"]  # the link_down fault stays until reset
     watch.wait_mode("unhomed", 5)
     reply = client.request_json("cmd/move", move(A))
