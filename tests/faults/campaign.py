@@ -171,8 +171,8 @@ class Campaign:
         d, f = self.rig.daemon, self.rig.fake
         return d is not None and d.poll() is None and f is not None and f.poll() is None
 
-    def ready(self) -> None:
-        """Idle and homed, whatever the previous scenario left (or a fresh rig)."""
+    def ready(self) -> bool:
+        """Idle and homed, whatever the previous scenario left; False: a fresh rig was needed."""
         try:
             if not self.healthy():
                 raise AssertionError("a process of the rig has ended")
@@ -183,6 +183,8 @@ class Campaign:
             self.watch.wait_mode("idle", 10)
         except (AssertionError, NoDaemon):
             self.restart()
+            return False
+        return True
 
     def request(self, key: str, body: Any = None, timeout: float = 10.0) -> dict[str, Any]:
         return self.client.request_json(key, body, timeout)
@@ -271,7 +273,8 @@ class Campaign:
     def run(self, sc: Scenario, row: Row) -> None:
         """Inject `sc` and check everything the issue asks of it (AssertionError if not)."""
         t_start = time.monotonic()
-        self.ready()
+        if not self.ready():
+            row.notes.append("on a fresh rig: the previous scenario left this one unusable")
         watch, rig = self.watch, self.rig
         n0 = len(watch.events)
         runs0 = len(self.runs_between(0, 1e12))

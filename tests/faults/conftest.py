@@ -62,7 +62,7 @@ def table(rows: list[Row]) -> list[str]:
         runs = "-" if r.runs_after is None else str(r.runs_after)
         out.append(
             f"| {sc.title} | `{sc.inject}` | {r.detected} | {lat} | {runs} | {r.link} "
-            f"| {r.recovery} | {r.seconds:.1f} | {r.result} |"
+            f"| {r.recovery} | {r.seconds:.1f} | {'; '.join([r.result, *r.notes])} |"
         )
     return out
 
