@@ -14,7 +14,8 @@ without the daemon's state is decided there, at once and at no cost to the event
 - at most `api.max_in_flight` requests are served at once; beyond that `busy`, at once.
 
 Everything else goes to the daemon's event loop (`call_soon_threadsafe`) with a
-RequestContext: who asked, and the deadline after which its answer no longer matters (the
+RequestContext: who asked (what Zenoh says of the querying session, never a name the client
+wrote: see Requester), and the deadline after which its answer no longer matters (the
 client's `timeout_s` from its attachment, else `api.default_timeout_s`). Every query gets
 exactly one reply, whatever happens in the handler: an exception becomes a `fault` refusal.
 """
@@ -37,9 +38,29 @@ from daemon.wire.schema import Event, Reply, State
 
 
 @dataclass(frozen=True)
+class Requester:
+    """Who sent a request, as far as Zenoh can tell the daemon (docs/security.md).
+
+    `zid`: the querying session's Zenoh id, from the query's Zenoh source info (None: the
+    query carried none). `user`: the name Zenoh authenticated for that session, where it
+    gives one to the daemon: the common name of the certificate on the session's own
+    mutual-TLS link to this daemon. Behind a router the router authenticates (and its ACL
+    decides); the daemon then knows the zid only. A name a client writes into its payload
+    or attachment is never taken.
+    """
+
+    zid: str | None
+    user: str | None = None
+
+    def record(self) -> dict[str, str | None]:
+        """As the journal writes it."""
+        return {"user": self.user, "zid": self.zid}
+
+
+@dataclass(frozen=True)
 class RequestContext:
     key: str
-    requester: str | None
+    requester: Requester
     received: float  # time.monotonic()
     deadline: float  # time.monotonic() after which the requester no longer waits
 
@@ -150,7 +171,6 @@ class DaemonApi:
                 ),
             )
             return
-        ctx = self._context(key, query)
         if key == "cmd/estop":
             self._estop_now()  # before anything else, on this thread
         else:
@@ -171,6 +191,7 @@ class DaemonApi:
                     ),
                 )
                 return
+        ctx = self._context(key, query)
         payload = query.payload.to_bytes() if query.payload is not None else None
         try:
             self._loop.call_soon_threadsafe(self._start, key, query, payload, ctx)
@@ -181,22 +202,36 @@ class DaemonApi:
     def _context(self, key: str, query: zenoh.Query) -> RequestContext:
         now = time.monotonic()
         s = self.settings
-        timeout, requester = s.default_timeout_s, None
-        info = query.source_info
-        if info is not None:
-            requester = str(info.source_id.zid)
-        if query.attachment is not None:
+        timeout = s.default_timeout_s
+        if query.attachment is not None:  # the deadline only: nothing in it names anyone
             try:
                 meta = json.loads(query.attachment.to_bytes())
                 value = meta.get("timeout_s") if isinstance(meta, dict) else None
                 if isinstance(value, int | float) and value > 0:
                     timeout = float(value)
-                zid = meta.get("zid") if isinstance(meta, dict) else None
-                if requester is None and isinstance(zid, str):
-                    requester = zid[:64]
             except (ValueError, UnicodeDecodeError):
                 pass
+        requester = self._requester(query)
         return RequestContext(key, requester, now, now + min(timeout, s.max_timeout_s))
+
+    def _requester(self, query: zenoh.Query) -> Requester:
+        """Who asked, from what Zenoh says (docs/security.md), never from the payload or the
+        attachment: the querying session's Zenoh id from the query's source info, and the
+        name Zenoh authenticated on that session's own link to this daemon (a TLS
+        certificate's common name), when it is linked here directly."""
+        info = query.source_info
+        if info is None:
+            return Requester(None)
+        zid = str(info.source_id.zid)
+        user = None
+        try:
+            for link in self.session.info.links():
+                if str(link.zid) == zid and link.auth_identifier:
+                    user = link.auth_identifier
+                    break
+        except zenoh.ZError:  # the session is closing: the zid alone
+            pass
+        return Requester(zid, user)
 
     def _done(self, key: str) -> None:
         if key != "cmd/estop":

@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "scene": "scene",
     "plan": "plan",
     "fake-robot": "fake_robot",
+    "router": "router",
 }
 
 

@@ -400,14 +400,18 @@ class Daemon:
         if not self.journal.accepting():
             return Reply.refuse("busy", "the journal is behind; try again")
         text = payload.decode("utf-8", "replace")[:2000] if payload else ""
-        self.journal.routine("request", key=ctx.key, requester=ctx.requester, payload=text)
+        self.journal.routine(
+            "request", key=ctx.key, requester=ctx.requester.record(), payload=text
+        )
         try:
             return parse_request(model, payload)
         except RequestError as exc:
             return self._refused(ctx, "invalid_request", str(exc))
 
     def _refused(self, ctx: RequestContext, code: ErrorCode, message: str) -> Reply:
-        self.journal.routine("refused", key=ctx.key, code=code, message=message)
+        self.journal.routine(
+            "refused", key=ctx.key, requester=ctx.requester.record(), code=code, message=message
+        )
         return Reply.refuse(code, message)
 
     async def on_move(self, payload: bytes | None, ctx: RequestContext) -> Reply:
@@ -513,7 +517,7 @@ class Daemon:
             summary = _summary(plan)
             stream = MotionStream(uuid.uuid4().hex[:12], plan.trajectory, start, goal_pose)
             self.journal.safety(
-                "plan", motion_id=stream.motion_id, requester=ctx.requester,
+                "plan", motion_id=stream.motion_id, requester=ctx.requester.record(),
                 scene_version=scene.version, **summary.model_dump(),
                 goal_counts=list(self.cfg.arm.to_counts(goal_pose)),
             )  # fmt: skip
@@ -617,7 +621,9 @@ class Daemon:
         # the api already latched the e-stop in the executor, on Zenoh's thread; an e-stop
         # is never refused for its payload: stop first, complain never
         text = payload.decode("utf-8", "replace")[:200] if payload else ""
-        self.journal.safety("request", key=ctx.key, requester=ctx.requester, payload=text)
+        self.journal.safety(
+            "request", key=ctx.key, requester=ctx.requester.record(), payload=text
+        )
         self._cancelled = self.sup.motion_reserved
         self._on_loop_event(EstopSeen("cmd/estop"))
         return Reply(ok=True)
@@ -732,7 +738,7 @@ class Daemon:
             return self._refused(ctx, refusal.code, refusal.message)
         self.scene = SceneState.of_message(self.scene.version + 1, scene)
         self.journal.safety(
-            "scene", requester=ctx.requester, version=self.scene.version,
+            "scene", requester=ctx.requester.record(), version=self.scene.version,
             obstacles=[o.model_dump() for o in scene.obstacles],
         )  # fmt: skip
         return Reply(ok=True, scene=scene, scene_version=self.scene.version)

@@ -7,12 +7,18 @@ refuse.
 
 It waits for the daemon's `alive` token before the first request (a peer that has just
 connected may not have learnt the daemon's queryables yet), attaches its timeout (the
-daemon drops work it could not answer in time) and its Zenoh id to each request, and turns
-silence into NoDaemon.
+daemon drops work it could not answer in time), stamps each request with Zenoh's source
+info (its session's id: what the daemon journals as the requester), and turns silence into
+NoDaemon.
+
+Credentials, TLS and the router to go through are the Zenoh config file's business
+(`config_file`, the CLI's --zenoh-config; deploy/ has examples): behind an access-control
+router a client runs in `client` mode.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections.abc import Callable
@@ -54,6 +60,7 @@ class Client:
         self.prefix = prefix(robot)
         self.zid = str(self.session.zid())
         self._subs: list[zenoh.Subscriber[Any]] = []
+        self._sn = itertools.count(1)
 
     def wait_alive(self, timeout: float = 5.0) -> bool:
         """True once the daemon's liveliness token is visible."""
@@ -134,8 +141,9 @@ class Client:
         replies = self.session.get(
             self.prefix + key,
             payload=payload,
-            attachment=request_attachment(timeout, self.zid),
+            attachment=request_attachment(timeout),
             timeout=timeout,
+            source_info=zenoh.SourceInfo(self.session.id, next(self._sn)),
         )
         for r in replies:
             if r.ok is not None:

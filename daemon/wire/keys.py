@@ -37,12 +37,10 @@ def prefix(robot: str) -> str:
     return f"labvolt/{robot}/"
 
 
-def request_attachment(timeout_s: float, zid: str | None = None) -> bytes:
-    """What a client attaches to a request: its deadline, relative (clocks differ)."""
-    meta: dict[str, Any] = {"timeout_s": timeout_s}
-    if zid is not None:
-        meta["zid"] = zid
-    return json.dumps(meta).encode()
+def request_attachment(timeout_s: float) -> bytes:
+    """What a client attaches to a request: its deadline, relative (clocks differ). Nothing
+    that names the client: the daemon takes who asked from Zenoh (docs/security.md)."""
+    return json.dumps({"timeout_s": timeout_s}).encode()
 
 
 def make_zenoh_config(
@@ -52,15 +50,18 @@ def make_zenoh_config(
     config_file: Path | None = None,
     multicast: bool = False,
 ) -> zenoh.Config:
-    """A config file wins over everything; else loopback-friendly peer defaults."""
+    """A config file wins over everything; else loopback-friendly peer defaults.
+
+    A peer given nothing to listen on listens nowhere: Zenoh's own default for a peer is
+    every interface on a random port, where anyone could connect to an operator's client
+    unauthenticated (and answer its requests in the daemon's name)."""
     if config_file is not None:
         return zenoh.Config.from_file(str(config_file))
     conf: dict[str, Any] = {
         "mode": mode,
         "scouting": {"multicast": {"enabled": multicast}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": list(listen or [])},
     }
-    if listen:
-        conf["listen"] = {"endpoints": list(listen)}
     if connect:
         conf["connect"] = {"endpoints": list(connect)}
     return zenoh.Config.from_json5(json.dumps(conf))
