@@ -75,6 +75,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:  # a Ctrl-C that no command turned into its own outcome
         print(f"labvolt {args.command}: interrupted", file=sys.stderr)
         return 1
+    except Exception as exc:
+        from daemon.wire.client import NoDaemon  # only on this path: the CLI starts light
+
+        if not isinstance(exc, NoDaemon):
+            raise
+        # the daemon was seen (its liveliness token) but this request got no reply: behind an
+        # access-control router, a request this user's role may not send is dropped there
+        print(
+            f"labvolt {args.command}: {exc}: the daemon stopped, or the router's access "
+            "control does not let this user send it (docs/security.md)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

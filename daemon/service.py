@@ -400,9 +400,7 @@ class Daemon:
         if not self.journal.accepting():
             return Reply.refuse("busy", "the journal is behind; try again")
         text = payload.decode("utf-8", "replace")[:2000] if payload else ""
-        self.journal.routine(
-            "request", key=ctx.key, requester=ctx.requester.record(), payload=text
-        )
+        self.journal.routine("request", key=ctx.key, requester=ctx.requester.record(), payload=text)
         try:
             return parse_request(model, payload)
         except RequestError as exc:
@@ -621,9 +619,7 @@ class Daemon:
         # the api already latched the e-stop in the executor, on Zenoh's thread; an e-stop
         # is never refused for its payload: stop first, complain never
         text = payload.decode("utf-8", "replace")[:200] if payload else ""
-        self.journal.safety(
-            "request", key=ctx.key, requester=ctx.requester.record(), payload=text
-        )
+        self.journal.safety("request", key=ctx.key, requester=ctx.requester.record(), payload=text)
         self._cancelled = self.sup.motion_reserved
         self._on_loop_event(EstopSeen("cmd/estop"))
         return Reply(ok=True)

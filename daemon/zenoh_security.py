@@ -30,6 +30,8 @@ class Exposure:
     mtls: bool  # tls/quic listeners ask for a certificate signed by root_ca_certificate
     access_control: bool
     default_permission: str | None
+    login: str | None = None  # the user this node logs in as where it connects (usrpwd)
+    certificate: bool = False  # it presents a client certificate where it connects (TLS)
 
     def unauthenticated_beyond_loopback(self) -> list[str]:
         """Listen endpoints that another machine can reach and where nobody must log in."""
@@ -47,6 +49,12 @@ class Exposure:
             ways.append(f"user/password ({self.usrpwd_dictionary})")
         if self.mtls:
             ways.append("client certificates (mutual TLS)")
+        if self.listen and not ways:
+            ways.append("nobody logs in here")
+        if self.login:
+            ways.append(f"logs in as {self.login!r}")
+        if self.certificate:
+            ways.append("presents a client certificate")
         return ", ".join(ways) if ways else "none"
 
     def acl_words(self) -> str:
@@ -70,6 +78,8 @@ def exposure(conf: zenoh.Config) -> Exposure:
         mtls=bool(tls.get("enable_mtls")),
         access_control=bool(acl.get("enabled")),
         default_permission=acl.get("default_permission"),
+        login=usrpwd.get("user") or None,
+        certificate=bool(tls.get("connect_certificate")),
     )
 
 

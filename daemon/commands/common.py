@@ -80,9 +80,26 @@ def where(args: argparse.Namespace) -> str:
 
 
 def open_client(args: argparse.Namespace) -> Client:
+    """A Zenoh session for the client; else exit 3, saying why. Zenoh tells a refused login
+    (no or wrong credentials, no certificate) only as "Unable to connect", like an endpoint
+    where nothing listens; a Zenoh `client` fails at once, a `peer` keeps trying."""
+    import zenoh
+
     from daemon.wire.client import Client
 
-    return Client(args.robot, args.connect, args.listen, args.zenoh_config)
+    try:
+        return Client(args.robot, args.connect, args.listen, args.zenoh_config)
+    except zenoh.ZError as exc:
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        hint = ""
+        if "connect" in text.lower():
+            hint = (
+                ": nothing listens there, or the router refused this login (no or wrong "
+                "user/password or certificate in --zenoh-config; docs/security.md)"
+            )
+        print(f"labvolt {args.command}: cannot connect to {where(args)}{hint} ({text})",
+              file=sys.stderr)  # fmt: skip
+        sys.exit(EXIT_NO_DAEMON)
 
 
 def connect(args: argparse.Namespace, name: str, *, controller: bool = False) -> Client:

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     import zenoh
 
     from daemon.config import DaemonConfig
+    from daemon.zenoh_security import Exposure
     from planner.scene import Sphere
 
 HELP = "run the daemon that owns the arm's serial link and serves it over Zenoh"
@@ -39,7 +40,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", help="robot id: Zenoh prefix labvolt/<robot>/ (default arm1)")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
-    p.add_argument("--zenoh-config", type=Path, help="a standard Zenoh JSON5 config file")
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help="a standard Zenoh JSON5 config file (mode, endpoints, credentials, TLS: "
+        "deploy/, docs/security.md); it wins over --listen/--connect",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="listen beyond loopback even where nobody must log in (anyone who reaches the "
+        "endpoint could move the arm): refused without this flag",
+    )
     p.add_argument(
         "--journal", type=Path, help="journal file (default: ~/.local/state/labvolt/<robot>/)"
     )
@@ -100,12 +112,17 @@ def _run(args: argparse.Namespace) -> int:
     # the process's own set-up, before any other thread exists (they inherit the niceness)
     nice = renice_this_thread(cfg.control.process_nice)
     sys.setswitchinterval(cfg.control.gil_switch_interval_s)
-    session = _open_alone(cfg)
-    if isinstance(session, int):
-        return session
+    opened = _open_alone(cfg, args.insecure)
+    if isinstance(opened, int):
+        return opened
+    session, seen = opened
     try:
         configure(cfg.log_path, cfg.log_level)
-        return _with_controller(args, cfg, obstacles, session, nice)
+        if open_to_all := seen.unauthenticated_beyond_loopback():
+            import structlog
+
+            structlog.get_logger("daemon").warning("insecure_listener", endpoints=open_to_all)
+        return _with_controller(args, cfg, obstacles, (session, seen), nice)
     finally:
         session.close()  # type: ignore[no-untyped-call]
 
@@ -135,14 +152,33 @@ def _robot_lock(cfg: DaemonConfig) -> IO[bytes] | int:
     return f
 
 
-def _open_alone(cfg: DaemonConfig) -> zenoh.Session | int:
-    """The daemon's Zenoh session, or the exit status and a line saying why not."""
+def _open_alone(cfg: DaemonConfig, insecure: bool) -> tuple[zenoh.Session, Exposure] | int:
+    """The daemon's Zenoh session and what it exposes, or the exit status and a line saying
+    why not: among the reasons, a listener beyond loopback where nobody must log in, unless
+    `insecure` (docs/security.md)."""
     import zenoh
 
     from daemon.wire.keys import make_zenoh_config, prefix
+    from daemon.zenoh_security import exposure
 
     z = cfg.zenoh
-    conf = make_zenoh_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting)
+    try:
+        conf = make_zenoh_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting)
+    except zenoh.ZError as exc:
+        print(f"labvolt daemon: {z.config_file}: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return EXIT_USAGE
+    seen = exposure(conf)
+    open_to_all = seen.unauthenticated_beyond_loopback()
+    if open_to_all and not insecure:
+        print(
+            f"labvolt daemon: refusing to listen on {', '.join(open_to_all)} without "
+            "authentication: anyone who reaches it could move the arm. Listen on loopback "
+            "only, connect to a router with access control (--zenoh-config, deploy/), give "
+            "the daemon's own Zenoh config usrpwd or mutual TLS (docs/security.md), or pass "
+            "--insecure",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -165,14 +201,14 @@ def _open_alone(cfg: DaemonConfig) -> zenoh.Session | int:
             file=sys.stderr,
         )
         return EXIT_ALREADY_RUNNING
-    return session
+    return session, seen
 
 
 def _with_controller(
     args: argparse.Namespace,
     cfg: DaemonConfig,
     obstacles: tuple[Sphere, ...],
-    session: zenoh.Session,
+    opened: tuple[zenoh.Session, Exposure],
     nice: str | None,
 ) -> int:
     from daemon.supervise_fake import FakeChild, FakeStartError, fake_settings
@@ -192,7 +228,8 @@ def _with_controller(
             return EXIT_USAGE
         port = str(fake.link)
     try:
-        block = startup_block(cfg, port, fake is not None, len(obstacles), nice)
+        session, seen = opened
+        block = startup_block(cfg, port, fake is not None, len(obstacles), nice, seen)
         print(block, file=sys.stderr, flush=True)
         return _serve(cfg, port, obstacles, session)
     finally:
@@ -201,15 +238,25 @@ def _with_controller(
 
 
 def startup_block(
-    cfg: DaemonConfig, port: str, fake: bool, n_obstacles: int, nice: str | None
+    cfg: DaemonConfig,
+    port: str,
+    fake: bool,
+    n_obstacles: int,
+    nice: str | None,
+    seen: Exposure | None = None,
 ) -> str:
-    """Where everything is, in a few lines a person reads once."""
+    """Where everything is, in a few lines a person reads once (`seen`: what the Zenoh
+    session really exposes, from its config; else the settings)."""
     from daemon.config import link_utilization, tick_rx_bytes, tick_tx_bytes
     from daemon.realtime import realtime_problem
 
     z = cfg.zenoh
-    listen = f"listening on {', '.join(z.listen)}" if z.listen else "not listening"
-    connect = f", connecting to {', '.join(z.connect)}" if z.connect else ""
+    mode: str = z.mode
+    listens, connects = list(z.listen), list(z.connect)
+    if seen is not None:
+        mode, listens, connects = seen.mode, list(seen.listen), list(seen.connect)
+    listen = f"listening on {', '.join(listens)}" if listens else "not listening"
+    connect = f", connecting to {', '.join(connects)}" if connects else ""
     zconf = f" (config {z.config_file})" if z.config_file else ""
     out, inn = link_utilization(cfg)
     rt = realtime_problem(cfg.control.realtime_priority)
@@ -217,7 +264,7 @@ def startup_block(
     scene = f", {n_obstacles} obstacles" if n_obstacles else ""
     lines = [
         f"labvolt daemon: robot {cfg.robot!r} (keys labvolt/{cfg.robot}/...)",
-        f"  zenoh      {z.mode}, {listen}{connect}{zconf}",
+        f"  zenoh      {mode}, {listen}{connect}{zconf}",
         f"  controller {controller}, {cfg.serial.baud} baud{scene}",
         f"  control    {cfg.control.rate_hz:g} Hz: up to {tick_tx_bytes(cfg)} bytes out and "
         f"{tick_rx_bytes(cfg)} in a tick, {max(out, inn):.0%} of the link",
@@ -226,6 +273,13 @@ def startup_block(
         f"  journal    {cfg.journal_path}",
         f"  log        {cfg.log_path} ({cfg.log_level})",
     ]
+    if seen is not None:
+        lines.insert(2, f"  auth       {seen.auth_words()}")
+        if open_to_all := seen.unauthenticated_beyond_loopback():
+            lines.append(
+                f"  WARNING    listening on {', '.join(open_to_all)} where nobody must log in "
+                "(--insecure): anyone who reaches it can move the arm"
+            )
     return "\n".join(lines)
 
 

@@ -85,7 +85,9 @@ def run(args: argparse.Namespace) -> int:
             "enable_mtls (deploy/, docs/security.md), listen on loopback only, or pass "
             "--insecure"
         )
-    zenoh.init_log_from_env_or(f"{args.zenoh_log},{ACL_LOG_TARGET}" if args.acl_log else args.zenoh_log)
+    zenoh.init_log_from_env_or(
+        f"{args.zenoh_log},{ACL_LOG_TARGET}" if args.acl_log else args.zenoh_log
+    )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
