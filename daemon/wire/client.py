@@ -18,6 +18,7 @@ router a client runs in `client` mode.
 
 from __future__ import annotations
 
+import copy
 import itertools
 import json
 import time
@@ -61,6 +62,16 @@ class Client:
         self.zid = str(self.session.zid())
         self._subs: list[zenoh.Subscriber[Any]] = []
         self._sn = itertools.count(1)
+        self._owns_session = True
+
+    def for_robot(self, robot: str) -> Client:
+        """Another robot's keys over this client's session (one operator, several arms behind
+        one router). Closing it undeclares its own subscriptions only; the session closes
+        with this client."""
+        other = copy.copy(self)
+        other.robot, other.prefix = robot, prefix(robot)
+        other._subs, other._owns_session = [], False
+        return other
 
     def wait_alive(self, timeout: float = 5.0) -> bool:
         """True once the daemon's liveliness token is visible."""
@@ -163,7 +174,7 @@ class Client:
         for s in self._subs:
             s.undeclare()  # type: ignore[no-untyped-call]
         self._subs.clear()
-        if not self.session.is_closed():
+        if self._owns_session and not self.session.is_closed():
             self.session.close()  # type: ignore[no-untyped-call]
 
     def __enter__(self) -> Client:
