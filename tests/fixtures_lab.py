@@ -146,14 +146,16 @@ class LabRig(Rig):
 
 
 @contextlib.contextmanager
-def lab_rig(tmp: Path, robot: str, router_endpoint: str) -> Iterator[LabRig]:
+def lab_rig(
+    tmp: Path, robot: str, router_endpoint: str, config_text: str | None = None
+) -> Iterator[LabRig]:
     """Robot `robot`'s fake robot and daemon, the daemon logging in to the router as `robot`
-    (deploy/daemon-arm1.json5 with this robot's name and password)."""
+    (deploy/daemon-arm1.json5 with this robot's name and password), or with `config_text`."""
     d = tmp / robot
     d.mkdir()
     conf = d / "daemon.json5"
-    conf.write_text(
-        derived(
+    if config_text is None:
+        config_text = derived(
             DEPLOY / "daemon-arm1.json5",
             {
                 "connect/endpoints": [router_endpoint],
@@ -161,7 +163,7 @@ def lab_rig(tmp: Path, robot: str, router_endpoint: str) -> Iterator[LabRig]:
                 "transport/auth/usrpwd/password": PASSWORDS[robot],
             },
         )
-    )
+    conf.write_text(config_text)
     r = LabRig(
         d, router_endpoint, d / "lv5250", d / "ctl.sock", d / "record.jsonl",
         d / "journal.jsonl", REPO / "scenes" / "paper_case1.toml",
