@@ -13,6 +13,9 @@ without the daemon's state is decided there, at once and at no cost to the event
   then goes to the loop to be recorded and answered;
 - at most `api.max_in_flight` requests are served at once; beyond that `busy`, at once.
 
+Each refusal decided here is journalled too (`record_refusal`: the journal writer's bounded
+queue, never blocking this thread), with who asked.
+
 Everything else goes to the daemon's event loop (`call_soon_threadsafe`) with a
 RequestContext: who asked (what Zenoh says of the querying session, never a name the client
 wrote: see Requester), and the deadline after which its answer no longer matters (the
@@ -69,6 +72,9 @@ class RequestContext:
 
 
 Handler = Callable[[bytes | None, RequestContext], Awaitable[Reply]]
+# a refusal decided on Zenoh's thread, for the journal: key, requester, code, message (it
+# must not block: the journal writer's bounded `routine` queue)
+RefusalRecord = Callable[[str, Requester, str, str], None]
 
 log = structlog.get_logger("daemon.api")
 
@@ -86,6 +92,7 @@ class DaemonApi:
         *,
         estop_now: Callable[[], None],
         scene_reply: Callable[[], bytes],
+        record_refusal: RefusalRecord | None = None,
     ) -> None:
         missing = set(QUERY_KEYS) - set(handlers) - {"scene"}
         if missing:
@@ -97,6 +104,7 @@ class DaemonApi:
         self._handlers = handlers
         self._estop_now = estop_now
         self._scene_reply = scene_reply
+        self._record_refusal = record_refusal
         self._tasks: set[asyncio.Task[None]] = set()
         self._lock = threading.Lock()
         self.in_flight = 0
@@ -140,7 +148,9 @@ class DaemonApi:
                 self._on_query(key, full, query)
             except Exception as exc:  # never silence, whatever happened
                 log.exception("query_failed", key=key)
-                _answer(query, full, Reply.refuse("fault", f"internal error on {key}: {exc}"))
+                refusal = Reply.refuse("fault", f"internal error on {key}: {exc}")
+                self._refused_here(key, query, refusal)
+                _answer(query, full, refusal)
 
         return on_query
 
@@ -155,21 +165,20 @@ class DaemonApi:
                 f"{key} answers only a query for exactly {full}, not {asked}: one query runs "
                 "at most one command on one robot",
             )
+            self._refused_here(key, query, refusal)
             query.reply_err(refusal.to_json())
             query.drop()  # type: ignore[no-untyped-call]
             return
         size = len(query.payload) if query.payload is not None else 0
         limit = self.settings.max_payload_bytes
         if size > limit:
-            _answer(
-                query,
-                full,
-                Reply.refuse(
-                    "invalid_request",
-                    f"the payload is {_size(size)}; {key} takes at most {_size(limit)} "
-                    "(api.max_payload_bytes)",
-                ),
+            refusal = Reply.refuse(
+                "invalid_request",
+                f"the payload is {_size(size)}; {key} takes at most {_size(limit)} "
+                "(api.max_payload_bytes)",
             )
+            self._refused_here(key, query, refusal)
+            _answer(query, full, refusal)
             return
         if key == "cmd/estop":
             self._estop_now()  # before anything else, on this thread
@@ -181,15 +190,13 @@ class DaemonApi:
                 else:
                     self.refused_busy += 1
             if full_up:
-                _answer(
-                    query,
-                    full,
-                    Reply.refuse(
-                        "busy",
-                        f"the daemon is serving {self.settings.max_in_flight} requests "
-                        "(api.max_in_flight); try again",
-                    ),
+                refusal = Reply.refuse(
+                    "busy",
+                    f"the daemon is serving {self.settings.max_in_flight} requests "
+                    "(api.max_in_flight); try again",
                 )
+                self._refused_here(key, query, refusal)
+                _answer(query, full, refusal)
                 return
         ctx = self._context(key, query)
         payload = query.payload.to_bytes() if query.payload is not None else None
@@ -233,6 +240,13 @@ class DaemonApi:
             pass
         return Requester(zid, user)
 
+    def _refused_here(self, key: str, query: zenoh.Query, refusal: Reply) -> None:
+        """Journal a refusal decided on this thread, with who asked (never blocking: a full
+        journal queue counts it as dropped instead)."""
+        if self._record_refusal is not None and refusal.error is not None:
+            error = refusal.error
+            self._record_refusal(key, self._requester(query), error.code, error.message)
+
     def _done(self, key: str) -> None:
         if key != "cmd/estop":
             with self._lock:
@@ -255,6 +269,8 @@ class DaemonApi:
         except Exception as exc:  # a bug must still be answered, never silence
             log.exception("handler_failed", key=key)
             reply = Reply.refuse("fault", f"internal error while serving {key}: {exc}")
+            if self._record_refusal is not None and reply.error is not None:
+                self._record_refusal(key, ctx.requester, "fault", reply.error.message)
         finally:
             self._done(key)
         _answer(query, self.prefix + key, reply)

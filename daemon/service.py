@@ -32,7 +32,7 @@ import structlog
 import zenoh
 from pydantic import BaseModel
 
-from daemon.api import DaemonApi, RequestContext
+from daemon.api import DaemonApi, RequestContext, Requester
 from daemon.config import DaemonConfig
 from daemon.executor import Executor, InboxFull, Snapshot
 from daemon.journal import Journal, JournalWriter
@@ -179,6 +179,7 @@ class Daemon:
             self.api = DaemonApi(
                 self._session, self.cfg.robot, self._handlers(), self._loop, self.cfg.api,
                 estop_now=self.executor.estop, scene_reply=lambda: self.scene.reply,
+                record_refusal=self._refused_on_zenoh_thread,
             )  # fmt: skip
             self.journal.safety("daemon_started", port=self.port, robot=self.cfg.robot)
             log.info("daemon_started", port=self.port, robot=self.cfg.robot)
@@ -405,6 +406,14 @@ class Daemon:
             return parse_request(model, payload)
         except RequestError as exc:
             return self._refused(ctx, "invalid_request", str(exc))
+
+    def _refused_on_zenoh_thread(
+        self, key: str, requester: Requester, code: str, message: str
+    ) -> None:
+        """A refusal the api decided on Zenoh's thread (wildcard, oversize, busy for load)."""
+        self.journal.routine(
+            "refused", key=key, requester=requester.record(), code=code, message=message
+        )
 
     def _refused(self, ctx: RequestContext, code: ErrorCode, message: str) -> Reply:
         self.journal.routine(

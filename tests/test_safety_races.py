@@ -240,6 +240,13 @@ def test_4_a_wildcard_query_runs_no_command(rig_client: tuple[Rig, Client]) -> N
     for cmd in ("STOP", "SET ESTOP", "HARDHOME"):
         assert sent_since(rig, t0, cmd) == [], cmd
     assert not [r for r in rig.journal_records() if r["kind"] == "estop"]
+    refused = [
+        r for r in rig.journal_records()
+        if r["kind"] == "refused" and r.get("code") == "invalid_request"
+    ]  # fmt: skip
+    assert refused, "the wildcard refusals are not journalled"
+    # a raw query without Zenoh source info: the daemon cannot tell whose (docs/security.md)
+    assert all(r["requester"] == {"user": None, "zid": None} for r in refused), refused
 
 
 # ---------------------------------------------------------------- 5. bounded work
