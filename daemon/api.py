@@ -37,7 +37,7 @@ import zenoh
 
 from daemon.config import ApiSection
 from daemon.wire.keys import QUERY_KEYS, prefix
-from daemon.wire.schema import Event, Reply, State
+from daemon.wire.schema import ErrorCode, Event, Reply, State
 
 
 @dataclass(frozen=True)
@@ -172,13 +172,13 @@ class DaemonApi:
         size = len(query.payload) if query.payload is not None else 0
         limit = self.settings.max_payload_bytes
         if size > limit:
-            refusal = Reply.refuse(
+            self._refuse_here(
+                key,
+                query,
                 "invalid_request",
                 f"the payload is {_size(size)}; {key} takes at most {_size(limit)} "
                 "(api.max_payload_bytes)",
             )
-            self._refused_here(key, query, refusal)
-            _answer(query, full, refusal)
             return
         if key == "cmd/estop":
             self._estop_now()  # before anything else, on this thread
@@ -190,13 +190,13 @@ class DaemonApi:
                 else:
                     self.refused_busy += 1
             if full_up:
-                refusal = Reply.refuse(
+                self._refuse_here(
+                    key,
+                    query,
                     "busy",
                     f"the daemon is serving {self.settings.max_in_flight} requests "
                     "(api.max_in_flight); try again",
                 )
-                self._refused_here(key, query, refusal)
-                _answer(query, full, refusal)
                 return
         ctx = self._context(key, query)
         payload = query.payload.to_bytes() if query.payload is not None else None
@@ -239,6 +239,12 @@ class DaemonApi:
         except zenoh.ZError:  # the session is closing: the zid alone
             pass
         return Requester(zid, user)
+
+    def _refuse_here(self, key: str, query: zenoh.Query, code: ErrorCode, message: str) -> None:
+        """Refuse on this thread: journalled, then answered."""
+        refusal = Reply.refuse(code, message)
+        self._refused_here(key, query, refusal)
+        _answer(query, self.prefix + key, refusal)
 
     def _refused_here(self, key: str, query: zenoh.Query, refusal: Reply) -> None:
         """Journal a refusal decided on this thread, with who asked (never blocking: a full
