@@ -93,12 +93,13 @@ class Router:
 
 
 @contextlib.contextmanager
-def router(tmp: Path, name: str, config_text: str, endpoint: str) -> Iterator[Router]:
-    """`labvolt router --config FILE` as a person starts it, until it prints its endpoints."""
+def router(tmp: Path, name: str, config_text: str, endpoint: str, *args: str) -> Iterator[Router]:
+    """`labvolt router --config FILE [args]` as a person starts it, until it prints its
+    endpoints; its output (stdout and stderr) collected in `output`."""
     path = tmp / f"{name}.json5"
     path.write_text(config_text)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "daemon.cli", "router", "--config", str(path)],
+        [sys.executable, "-m", "daemon.cli", "router", "--config", str(path), *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -215,7 +216,7 @@ def make_lab(tmp: Path, robots: tuple[str, ...] = ("arm1",), far: bool = False) 
         },
     )
     with contextlib.ExitStack() as stack:
-        r1 = stack.enter_context(router(tmp, "router1", conf1, e1))
+        r1 = stack.enter_context(router(tmp, "router1", conf1, e1, "--acl-log"))
         r2 = None
         if far:
             e2 = endpoint(free_port())

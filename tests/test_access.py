@@ -104,6 +104,13 @@ def test_observer_commands_are_denied_and_change_nothing(
     assert len(runs(rig)) == n_runs, "the fake robot received RUN lines after the denials"
     assert requests_of(lab, observer.zid) == []  # never reached the daemon
     assert len(rig.journal_records()) == n_journal
+    # the router's access-control log has each, with the session's id and its login
+    for key in DENIED_FOR_OBSERVERS:
+        assert any(
+            observer.zid in line and "Username(olga)" in line and "unauthorized" in line
+            and line.rstrip().endswith(f"labvolt/arm1/{key}")
+            for line in lab.router1.output
+        ), key  # fmt: skip
 
 
 def test_observer_estop_stops_a_moving_arm(
