@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "scene": "scene",
     "plan": "plan",
     "fake-robot": "fake_robot",
+    "router": "router",
 }
 
 
@@ -79,6 +80,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     except KeyboardInterrupt:  # a Ctrl-C that no command turned into its own outcome
         print(f"labvolt {args.command}: interrupted", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        from daemon.wire.client import NoDaemon  # only on this path: the CLI starts light
+
+        if not isinstance(exc, NoDaemon):
+            raise
+        # the daemon was seen (its liveliness token) but this request got no reply: behind an
+        # access-control router, a request this user's role may not send is dropped there
+        print(
+            f"labvolt {args.command}: {exc}: the daemon stopped, or the router's access "
+            "control does not let this user send it (docs/security.md)",
+            file=sys.stderr,
+        )
         return 1
 
 

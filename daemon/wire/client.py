@@ -7,12 +7,19 @@ refuse.
 
 It waits for the daemon's `alive` token before the first request (a peer that has just
 connected may not have learnt the daemon's queryables yet), attaches its timeout (the
-daemon drops work it could not answer in time) and its Zenoh id to each request, and turns
-silence into NoDaemon.
+daemon drops work it could not answer in time), stamps each request with Zenoh's source
+info (its session's id: what the daemon journals as the requester), and turns silence into
+NoDaemon.
+
+Credentials, TLS and the router to go through are the Zenoh config file's business
+(`config_file`, the CLI's --zenoh-config; deploy/ has examples): behind an access-control
+router a client runs in `client` mode.
 """
 
 from __future__ import annotations
 
+import copy
+import itertools
 import json
 import time
 from collections.abc import Callable
@@ -54,6 +61,17 @@ class Client:
         self.prefix = prefix(robot)
         self.zid = str(self.session.zid())
         self._subs: list[zenoh.Subscriber[Any]] = []
+        self._sn = itertools.count(1)
+        self._owns_session = True
+
+    def for_robot(self, robot: str) -> Client:
+        """Another robot's keys over this client's session (one operator, several arms behind
+        one router). Closing it undeclares its own subscriptions only; the session closes
+        with this client."""
+        other = copy.copy(self)
+        other.robot, other.prefix = robot, prefix(robot)
+        other._subs, other._owns_session = [], False
+        return other
 
     def wait_alive(self, timeout: float = 5.0) -> bool:
         """True once the daemon's liveliness token is visible."""
@@ -134,8 +152,9 @@ class Client:
         replies = self.session.get(
             self.prefix + key,
             payload=payload,
-            attachment=request_attachment(timeout, self.zid),
+            attachment=request_attachment(timeout),
             timeout=timeout,
+            source_info=zenoh.SourceInfo(self.session.id, next(self._sn)),
         )
         for r in replies:
             if r.ok is not None:
@@ -155,7 +174,7 @@ class Client:
         for s in self._subs:
             s.undeclare()  # type: ignore[no-untyped-call]
         self._subs.clear()
-        if not self.session.is_closed():
+        if self._owns_session and not self.session.is_closed():
             self.session.close()  # type: ignore[no-untyped-call]
 
     def __enter__(self) -> Client:
