@@ -167,8 +167,7 @@ def main() -> None:
     args = ap.parse_args()
     with (
         tempfile.TemporaryDirectory(prefix="labvolt-bench-") as tmp,
-        # a state directory of its own: the daemon's one-per-robot lock is not another's
-        running(Path(tmp), CASE2, env={"XDG_STATE_HOME": str(Path(tmp) / "state")}) as r,
+        running(Path(tmp), CASE2) as r,  # its own state folder (the robot lock): harness
     ):
         client = connect(r.endpoint)
         try:

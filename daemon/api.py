@@ -7,14 +7,19 @@ without the daemon's state is decided there, at once and at no cost to the event
   several keys (`labvolt/arm1/cmd/*`, `labvolt/*/cmd/estop`) is refused with an error reply
   by every command it reaches, so one query can never run several commands or reach several
   robots; the read-only `scene` answers any key expression that reaches it;
-- a payload larger than `api.max_payload_bytes` is refused before it is decoded or parsed;
+- a payload larger than `api.max_payload_bytes` is refused before it is decoded or parsed
+  (but for `cmd/estop`, whose payload is never parsed: an e-stop is never refused);
 - `scene` gets are answered from the cached reply of the current scene version;
 - `cmd/estop` latches the e-stop in the executor on this very thread (it needs no queue),
   then goes to the loop to be recorded and answered;
 - at most `api.max_in_flight` requests are served at once; beyond that `busy`, at once.
 
+Each refusal decided here is journalled too (`record_refusal`: the journal writer's bounded
+queue, never blocking this thread), with who asked.
+
 Everything else goes to the daemon's event loop (`call_soon_threadsafe`) with a
-RequestContext: who asked, and the deadline after which its answer no longer matters (the
+RequestContext: who asked (what Zenoh says of the querying session, never a name the client
+wrote: see Requester), and the deadline after which its answer no longer matters (the
 client's `timeout_s` from its attachment, else `api.default_timeout_s`). Every query gets
 exactly one reply, whatever happens in the handler: an exception becomes a `fault` refusal.
 """
@@ -33,13 +38,33 @@ import zenoh
 
 from daemon.config import ApiSection
 from daemon.wire.keys import QUERY_KEYS, prefix
-from daemon.wire.schema import Event, Reply, State
+from daemon.wire.schema import ErrorCode, Event, Reply, State
+
+
+@dataclass(frozen=True)
+class Requester:
+    """Who sent a request, as far as Zenoh can tell the daemon (docs/security.md).
+
+    `zid`: the querying session's Zenoh id, from the query's Zenoh source info (None: the
+    query carried none). `user`: the name Zenoh authenticated for that session, where it
+    gives one to the daemon: the common name of the certificate on the session's own
+    mutual-TLS link to this daemon. Behind a router the router authenticates (and its ACL
+    decides); the daemon then knows the zid only. A name a client writes into its payload
+    or attachment is never taken.
+    """
+
+    zid: str | None
+    user: str | None = None
+
+    def record(self) -> dict[str, str | None]:
+        """As the journal writes it."""
+        return {"user": self.user, "zid": self.zid}
 
 
 @dataclass(frozen=True)
 class RequestContext:
     key: str
-    requester: str | None
+    requester: Requester
     received: float  # time.monotonic()
     deadline: float  # time.monotonic() after which the requester no longer waits
 
@@ -48,6 +73,9 @@ class RequestContext:
 
 
 Handler = Callable[[bytes | None, RequestContext], Awaitable[Reply]]
+# a refusal decided on Zenoh's thread, for the journal: key, requester, code, message (it
+# must not block: the journal writer's bounded `routine` queue)
+RefusalRecord = Callable[[str, Requester, str, str], None]
 
 log = structlog.get_logger("daemon.api")
 
@@ -65,6 +93,7 @@ class DaemonApi:
         *,
         estop_now: Callable[[], None],
         scene_reply: Callable[[], bytes],
+        record_refusal: RefusalRecord | None = None,
     ) -> None:
         missing = set(QUERY_KEYS) - set(handlers) - {"scene"}
         if missing:
@@ -76,6 +105,7 @@ class DaemonApi:
         self._handlers = handlers
         self._estop_now = estop_now
         self._scene_reply = scene_reply
+        self._record_refusal = record_refusal
         self._tasks: set[asyncio.Task[None]] = set()
         self._lock = threading.Lock()
         self.in_flight = 0
@@ -119,7 +149,9 @@ class DaemonApi:
                 self._on_query(key, full, query)
             except Exception as exc:  # never silence, whatever happened
                 log.exception("query_failed", key=key)
-                _answer(query, full, Reply.refuse("fault", f"internal error on {key}: {exc}"))
+                refusal = Reply.refuse("fault", f"internal error on {key}: {exc}")
+                self._refused_here(key, query, refusal)
+                _answer(query, full, refusal)
 
         return on_query
 
@@ -134,23 +166,21 @@ class DaemonApi:
                 f"{key} answers only a query for exactly {full}, not {asked}: one query runs "
                 "at most one command on one robot",
             )
+            self._refused_here(key, query, refusal)
             query.reply_err(refusal.to_json())
             query.drop()  # type: ignore[no-untyped-call]
             return
         size = len(query.payload) if query.payload is not None else 0
         limit = self.settings.max_payload_bytes
-        if size > limit:
-            _answer(
+        if size > limit and key != "cmd/estop":  # an e-stop is never refused: it stops first
+            self._refuse_here(
+                key,
                 query,
-                full,
-                Reply.refuse(
-                    "invalid_request",
-                    f"the payload is {_size(size)}; {key} takes at most {_size(limit)} "
-                    "(api.max_payload_bytes)",
-                ),
+                "invalid_request",
+                f"the payload is {_size(size)}; {key} takes at most {_size(limit)} "
+                "(api.max_payload_bytes)",
             )
             return
-        ctx = self._context(key, query)
         if key == "cmd/estop":
             self._estop_now()  # before anything else, on this thread
         else:
@@ -161,16 +191,15 @@ class DaemonApi:
                 else:
                     self.refused_busy += 1
             if full_up:
-                _answer(
+                self._refuse_here(
+                    key,
                     query,
-                    full,
-                    Reply.refuse(
-                        "busy",
-                        f"the daemon is serving {self.settings.max_in_flight} requests "
-                        "(api.max_in_flight); try again",
-                    ),
+                    "busy",
+                    f"the daemon is serving {self.settings.max_in_flight} requests "
+                    "(api.max_in_flight); try again",
                 )
                 return
+        ctx = self._context(key, query)
         payload = query.payload.to_bytes() if query.payload is not None else None
         try:
             self._loop.call_soon_threadsafe(self._start, key, query, payload, ctx)
@@ -181,22 +210,49 @@ class DaemonApi:
     def _context(self, key: str, query: zenoh.Query) -> RequestContext:
         now = time.monotonic()
         s = self.settings
-        timeout, requester = s.default_timeout_s, None
-        info = query.source_info
-        if info is not None:
-            requester = str(info.source_id.zid)
-        if query.attachment is not None:
+        timeout = s.default_timeout_s
+        if query.attachment is not None:  # the deadline only: nothing in it names anyone
             try:
                 meta = json.loads(query.attachment.to_bytes())
                 value = meta.get("timeout_s") if isinstance(meta, dict) else None
                 if isinstance(value, int | float) and value > 0:
                     timeout = float(value)
-                zid = meta.get("zid") if isinstance(meta, dict) else None
-                if requester is None and isinstance(zid, str):
-                    requester = zid[:64]
             except (ValueError, UnicodeDecodeError):
                 pass
+        requester = self._requester(query)
         return RequestContext(key, requester, now, now + min(timeout, s.max_timeout_s))
+
+    def _requester(self, query: zenoh.Query) -> Requester:
+        """Who asked, from what Zenoh says (docs/security.md), never from the payload or the
+        attachment: the querying session's Zenoh id from the query's source info, and the
+        name Zenoh authenticated on that session's own link to this daemon (a TLS
+        certificate's common name), when it is linked here directly."""
+        info = query.source_info
+        if info is None:
+            return Requester(None)
+        zid = str(info.source_id.zid)
+        user = None
+        try:
+            for link in self.session.info.links():
+                if str(link.zid) == zid and link.auth_identifier:
+                    user = link.auth_identifier
+                    break
+        except zenoh.ZError:  # the session is closing: the zid alone
+            pass
+        return Requester(zid, user)
+
+    def _refuse_here(self, key: str, query: zenoh.Query, code: ErrorCode, message: str) -> None:
+        """Refuse on this thread: journalled, then answered."""
+        refusal = Reply.refuse(code, message)
+        self._refused_here(key, query, refusal)
+        _answer(query, self.prefix + key, refusal)
+
+    def _refused_here(self, key: str, query: zenoh.Query, refusal: Reply) -> None:
+        """Journal a refusal decided on this thread, with who asked (never blocking: a full
+        journal queue counts it as dropped instead)."""
+        if self._record_refusal is not None and refusal.error is not None:
+            error = refusal.error
+            self._record_refusal(key, self._requester(query), error.code, error.message)
 
     def _done(self, key: str) -> None:
         if key != "cmd/estop":
@@ -220,6 +276,8 @@ class DaemonApi:
         except Exception as exc:  # a bug must still be answered, never silence
             log.exception("handler_failed", key=key)
             reply = Reply.refuse("fault", f"internal error while serving {key}: {exc}")
+            if self._record_refusal is not None and reply.error is not None:
+                self._record_refusal(key, ctx.requester, "fault", reply.error.message)
         finally:
             self._done(key)
         _answer(query, self.prefix + key, reply)

@@ -1,3 +1,4 @@
+# PYTHON_ARGCOMPLETE_OK  (argcomplete's marker: `labvolt` completes in bash and zsh)
 """`labvolt` command line: one console script, one small module per subcommand.
 
 Each module in `daemon.commands` exposes `HELP`, `add_arguments(parser)` and
@@ -30,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "scene": "scene",
     "plan": "plan",
     "fake-robot": "fake_robot",
+    "router": "router",
     "tui": "tui",
     "demo": "demo",
 }
@@ -67,7 +69,12 @@ def _version() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    if "_ARGCOMPLETE" in os.environ:  # the shell asks for completions: answer and exit
+        import argcomplete
+
+        argcomplete.autocomplete(parser)
+    args = parser.parse_args(argv)
     try:
         return int(args._run(args))
     except BrokenPipeError:  # `labvolt state --follow | head`: the reader left, not an error
@@ -75,6 +82,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     except KeyboardInterrupt:  # a Ctrl-C that no command turned into its own outcome
         print(f"labvolt {args.command}: interrupted", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        from daemon.wire.client import NoDaemon  # only on this path: the CLI starts light
+
+        if not isinstance(exc, NoDaemon):
+            raise
+        # the daemon was seen (its liveliness token) but this request got no reply: behind an
+        # access-control router, a request this user's role may not send is dropped there
+        print(
+            f"labvolt {args.command}: {exc}: the daemon stopped, or the router's access "
+            "control does not let this user send it (docs/security.md)",
+            file=sys.stderr,
+        )
         return 1
 
 

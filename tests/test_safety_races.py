@@ -240,6 +240,13 @@ def test_4_a_wildcard_query_runs_no_command(rig_client: tuple[Rig, Client]) -> N
     for cmd in ("STOP", "SET ESTOP", "HARDHOME"):
         assert sent_since(rig, t0, cmd) == [], cmd
     assert not [r for r in rig.journal_records() if r["kind"] == "estop"]
+    refused = [
+        r for r in rig.journal_records()
+        if r["kind"] == "refused" and r.get("code") == "invalid_request"
+    ]  # fmt: skip
+    assert refused, "the wildcard refusals are not journalled"
+    # a raw query without Zenoh source info: the daemon cannot tell whose (docs/security.md)
+    assert all(r["requester"] == {"user": None, "zid": None} for r in refused), refused
 
 
 # ---------------------------------------------------------------- 5. bounded work
@@ -365,11 +372,14 @@ def test_7_a_controller_power_cycle_forces_unhomed(
     home(client, watch)
     assert client.request_json("cmd/move", move(CASE1_GOAL))["ok"]
     wait_for(lambda: len(runs(rig)) >= 5, 10, "streaming")
+    before = watch.kinds().count("connected")
     rig.kill_fake()
     st = watch.wait_mode("fault", 5)
     assert st["fault"]["code"] == "link_down"
     rig.start_fake(record=tmp_path / "record2.jsonl")
-    watch.wait_mode("unhomed", 20)
+    wait_for(lambda: watch.kinds().count("connected") > before, 20, "the reconnection")
+    assert client.request_json("cmd/reset")["ok"]  # the link_down fault stays until reset
+    watch.wait_mode("unhomed", 5)
     reply = client.request_json("cmd/move", move(A))
     assert code(reply) == "not_homed", reply
     assert runs(rig) == []  # nothing was sent to the power-cycled controller
@@ -385,9 +395,10 @@ def test_7b_an_unplugged_cable_keeps_the_homing_the_counts_prove(
     home(client, watch)
     rig.inject("drop:1s")
     watch.wait_mode("fault", 5)
-    watch.wait_mode("idle", 20)
-    connected = [e for e in watch.events if e["kind"] == "connected"]
-    assert connected[-1]["details"]["homing_kept"] is True, connected[-1]
+    watch.wait_event("connected", 20, homing_kept=True)
+    assert code(client.request_json("cmd/move", move(A))) == "fault"  # until reset
+    assert client.request_json("cmd/reset")["ok"]
+    watch.wait_mode("idle", 5)
     assert wait_for(lambda: code(client.request_json("cmd/move", move(A))) == "ok", 5, "a move")
 
 
