@@ -172,3 +172,19 @@ def test_over_the_top_solution_exists_behind_the_base() -> None:
     p = ARM.fk(pose)
     sols = ARM.ik(p, 60.0)
     assert any(np.allclose(s.as_array(), pose.as_array(), atol=1e-6) for s in sols)
+
+
+def test_the_lab_volt_model_is_an_arm_the_planner_can_plan_for() -> None:
+    """Checked by mypy (the assignment) and at run time (the margins' one computation)."""
+    import numpy as np
+
+    from drivers.labvolt5250.model import ArmModel
+    from planner.arm import Arm
+
+    model = ArmModel()
+    arm: Arm = model
+    home = model.home().as_array()
+    q = np.array([home, home + np.array([0.0, 200.0, 0.0, 0.0])])
+    margins = arm.limit_margins_deg(q)
+    assert margins.shape == (2, 8) and (margins[0] > 0).all()
+    assert arm.limit_excess_deg(q)[1] == -margins[1].min() > 0

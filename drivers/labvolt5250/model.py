@@ -26,6 +26,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from drivers.labvolt5250.joints import AXES as AXES
 from drivers.labvolt5250.joints import JOINTS as JOINTS
 
+# how this model fails: the planner's own words (planner/arm.py), re-exported for drivers
+from planner.arm import IKError as IKError
+from planner.arm import JointLimitViolation as JointLimitViolation
+from planner.arm import Unreachable as Unreachable
+
 FloatArray = NDArray[np.float64]
 
 
@@ -143,35 +148,6 @@ class JointPosition:
 
     def as_dict(self) -> dict[str, float]:
         return {name: float(getattr(self, name)) for name in JOINTS}
-
-
-class IKError(ValueError):
-    """No pose of the arm puts the tool point at the target."""
-
-
-class Unreachable(IKError):
-    """The target is outside the arm's reach for the requested tool pitch."""
-
-
-def _readable(value: float) -> str:
-    """Two decimals for a person, not 300 digits for a requested 1e300 (the fuzz found it)."""
-    return f"{value:.2f}" if abs(value) < 1e6 else f"{value:.3g}"
-
-
-class JointLimitViolation(IKError):
-    """A pose (or every pose that reaches a target) breaks a named joint limit."""
-
-    def __init__(self, joint: str, value: float, low: float, high: float, detail: str = "") -> None:
-        self.joint, self.value, self.low, self.high = joint, value, low, high
-        where = f" ({detail})" if detail else ""
-        unit = " mm" if joint.startswith("gripper") else " deg"
-        beyond = value - high if value > high else low - value
-        amount = _readable(beyond) if beyond >= 0.01 else f"{beyond:.1e}"
-        by = f", {amount}{unit} beyond" if math.isfinite(beyond) and beyond > 0 else ""
-        super().__init__(
-            f"{joint} would be {_readable(value)}{unit}, outside its limits "
-            f"[{low:g}, {high:g}]{unit}{by}{where}"
-        )
 
 
 # IK of a pose exactly at a limit comes back slightly beyond it: 1e-13 deg usually, up to a
@@ -338,17 +314,34 @@ class ArmModel(_Settings):
         out[3] = _relative_within(out[2], out[3], lim.wrist_pitch_rel_deg)
         return out
 
-    def limit_excess_deg(self, q: ArrayLike) -> FloatArray:
-        """How far (degrees) each pose's worst limit is exceeded; 0 when all hold."""
+    def limit_margins_deg(self, q: ArrayLike) -> FloatArray:
+        """Signed degrees inside each joint limit per pose (N, 8), < 0 outside: the lower
+        bound, then the upper, of base, shoulder, elbow - shoulder and wrist_pitch - elbow.
+        The one computation of the limits that moving the tool point involves: the planner
+        takes its slopes from it, `limit_excess_deg` and `check_limits` their verdicts."""
         qa = np.asarray(q, dtype=float).reshape(-1, 4)
         values, low, high = self._limit_values(qa)
-        excess = np.maximum(low - values, values - high)
-        return np.asarray(np.maximum(np.max(excess, axis=1), 0.0), dtype=float)
+        return np.concatenate([values - low, high - values], axis=1)
+
+    def limit_excess_deg(self, q: ArrayLike) -> FloatArray:
+        """How far (degrees) each pose's worst limit is exceeded; 0 when all hold."""
+        worst = np.min(self.limit_margins_deg(q), axis=1)
+        return np.asarray(np.maximum(-worst, 0.0), dtype=float)
+
+    def raise_for_limits(self, q: ArrayLike, detail: str = "") -> None:
+        """Raise `JointLimitViolation` naming the worst limit pose q (4,) breaks, if any."""
+        qa = np.asarray(q, dtype=float).reshape(4)
+        if self.limit_excess_deg(qa[None, :])[0] > 0:
+            self._raise_worst_limit(qa, detail)
+
+    def ik_check(self, xyz_cm: ArrayLike, pitch_deg: float) -> None:
+        """Raise `Unreachable` or `JointLimitViolation` if no pose within the limits reaches
+        the target at that pitch (the planner's question; `ik` gives the poses)."""
+        self.ik(xyz_cm, pitch_deg)
 
     def _raise_worst_limit(self, q: FloatArray, detail: str = "") -> None:
         values, low, high = self._limit_values(q.reshape(1, 4))
-        excess = np.maximum(low - values[0], values[0] - high)
-        k = int(np.argmax(excess))
+        k = int(np.argmin(self.limit_margins_deg(q)[0])) % 4
         raise JointLimitViolation(_LIMIT_NAMES[k], float(values[0, k]), low[k], high[k], detail)
 
     def check_limits(self, j: JointPosition) -> None:
