@@ -19,12 +19,19 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import settings
 
 from daemon.journal import read_records
 from daemon.supervise_fake import fake_control, stop_process
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
+
+# Property tests draw the same examples on every run (CI's verdict is about the code, not the
+# draw); `HYPOTHESIS_PROFILE=explore make unit` draws new ones to look for more.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.register_profile("explore", max_examples=500)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def free_port() -> int:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -67,15 +67,26 @@ coords = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
 curves = st.integers(1, 8).flatmap(lambda n: arrays(np.float64, (n + 1, 3), elements=coords))
 
 
+# found by hypothesis: a curve passing within 1e-4 cm of the centres, a near-double root
+NEAR_TANGENT = (
+    np.array([[1.0, 0, 0], [0, 0, 0], [0, -5.0, 0]] + [[0.0, 0, 0]] * 6),
+    np.full((3, 3), -6.103515625e-05),
+)
+
+
 @settings(max_examples=60, deadline=None)
 @given(curves, arrays(np.float64, (3, 3), elements=coords))
+@example(*NEAR_TANGENT)
 def test_exact_never_above_samples_and_close_to_dense(
     ctrl: np.ndarray, centers: np.ndarray
 ) -> None:
     d, _ = clearance.curve_center_distances(ctrl, centers)
     pts = bezier.evaluate(ctrl, np.linspace(0, 1, 20_001))
     dense = np.array([np.linalg.norm(pts - c, axis=1).min() for c in centers])
-    assert np.all(d <= dense + 1e-7)  # every candidate is a point of the curve
+    # every candidate is a point of the curve; a minimum where the curve all but touches a
+    # centre is a near-double root of the distance's derivative, which the polynomial root
+    # finder places to ~sqrt(eps) of the curve's scale: 4e-7 cm was seen, 1e-6 cm = 10 nm
+    assert np.all(d <= dense + 1e-6)
     # 20001 samples: the true minimum is at most speed * half a step below them
     speed = np.linalg.norm(np.diff(pts, axis=0), axis=1).max()
     assert np.all(d >= dense - speed - 1e-7)
