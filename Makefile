@@ -19,8 +19,18 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
+# The suite mostly waits for real motions at 9600 baud, so it runs in TEST_WORKERS processes
+# (each test has its own ports, ptys and state folder); the standing proof suites run after,
+# in one process, so that their tables (faults survived, fuzz counts) print in the log.
+TEST_WORKERS ?= 2
+PROOF_SUITES := tests/faults tests/fuzz
+
 unit: $(STAMP)
-	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
+	@for args in "-n $(TEST_WORKERS) $(PROOF_SUITES:%=--ignore=%)" "$(PROOF_SUITES)"; do \
+		echo "pytest -q $$args"; $(BIN)/python -m pytest -q $$args; rc=$$?; \
+		if [ $$rc -eq 5 ]; then echo "no tests collected: $$args"; exit 1; fi; \
+		if [ $$rc -ne 0 ]; then exit $$rc; fi; \
+	done
 
 test: lint unit
 
