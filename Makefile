@@ -19,14 +19,18 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-# The suite mostly waits for real motions at 9600 baud, so it runs in TEST_WORKERS processes
-# (each test has its own ports, ptys and state folder); the standing proof suites run after,
-# in one process, so that their tables (faults survived, fuzz counts) print in the log.
-TEST_WORKERS ?= 2
+# The standing proof suites run last, on their own, so that their tables (faults survived,
+# fuzz counts) print in the log. `make unit TEST_WORKERS=2` runs the rest in two processes
+# (pytest-xdist: the suite mostly waits for motions at 9600 baud; 508 -> 279 s here), but not
+# by default: on two cores the other worker's CPU-bound tests can delay a daemon's control
+# loop past its overrun bound (seen once: a 126 ms late tick), and CI's verdict must not
+# depend on the draw of neighbours.
+TEST_WORKERS ?= 1
 PROOF_SUITES := tests/faults tests/fuzz
+PARALLEL := $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS))
 
 unit: $(STAMP)
-	@for args in "-n $(TEST_WORKERS) $(PROOF_SUITES:%=--ignore=%)" "$(PROOF_SUITES)"; do \
+	@for args in "$(PARALLEL) $(PROOF_SUITES:%=--ignore=%)" "$(PROOF_SUITES)"; do \
 		echo "pytest -q $$args"; $(BIN)/python -m pytest -q $$args; rc=$$?; \
 		if [ $$rc -eq 5 ]; then echo "no tests collected: $$args"; exit 1; fi; \
 		if [ $$rc -ne 0 ]; then exit $$rc; fi; \
