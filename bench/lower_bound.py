@@ -17,6 +17,7 @@ Pure numpy/scipy: no clock, no I/O.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,9 @@ _BAND_REL = 1.0
 _BAND_ABS_CM = 1.0
 # A sphere counts as touched by the polyline when a segment comes this close (cm).
 _CONTACT_TOL_CM = 1e-6
+# Screened local minima this close to the best (relative) are refined, at most SCREEN_MAX.
+SCREEN_KEEP = 0.005
+SCREEN_MAX = 2
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,7 @@ class ShortestPath:
     accuracy_cm: float  # |estimate - independent estimate|: a fair error bar
     vertices_cm: FloatArray  # the finest polyline, (N+1, 3)
     touched: tuple[int, ...]  # indices of the spheres the path wraps, in path order
-    local_minima_cm: tuple[float, ...]  # distinct local minima the multi-start found (sorted)
+    local_minima_cm: tuple[float, ...]  # distinct local minima at the screening resolution
     starts: int  # how many initial guesses were tried
 
     @property
@@ -347,8 +351,15 @@ def shortest_path(
     n_sides: int = 8,
     n_mixed: int = 8,
     seed: int = 0,
+    starts: Sequence[ArrayLike] = (),
+    screen_segments: int = 40,
 ) -> ShortestPath:
-    """Shortest point path keeping `margin_cm` from every sphere; see the module docstring."""
+    """Shortest point path keeping `margin_cm` from every sphere; see the module docstring.
+
+    `starts`: more initial guesses, any polylines from start to goal (other planners'
+    answers: each is re-polished in its own class). Every guess is first optimised at
+    `screen_segments`; those within SCREEN_KEEP of the best are refined at `segments`, the
+    best of them again at 2 x `segments`."""
     start = np.asarray(start_cm, dtype=float).reshape(3)
     goal = np.asarray(goal_cm, dtype=float).reshape(3)
     centers = np.asarray(centers_cm, dtype=float).reshape(-1, 3)
@@ -376,17 +387,28 @@ def shortest_path(
             0,
         )
 
-    guesses = _initial_guesses(start, goal, centers, radii, segments, n_sides, n_mixed, seed)
-    found: list[FloatArray] = []
+    coarse = min(screen_segments, segments)
+    guesses = _initial_guesses(start, goal, centers, radii, coarse, n_sides, n_mixed, seed)
+    guesses += [_resample(np.asarray(g, dtype=float), coarse) for g in starts]
+    screened: list[FloatArray] = []
     for g in guesses:
         pts = _optimise_polyline(g, start, goal, centers, radii)
         if pts is not None:
+            screened.append(pts)
+    if not screened:
+        raise RuntimeError("no feasible polyline found from any start")
+    screen_len = np.array([_length(f) for f in screened])
+    minima = sorted({round(float(v), 6) for v in screen_len})
+    keep = np.flatnonzero(screen_len <= screen_len.min() * (1.0 + SCREEN_KEEP))
+    found: list[FloatArray] = []
+    for i in keep[np.argsort(screen_len[keep])][:SCREEN_MAX]:
+        pts = _optimise_polyline(_resample(screened[i], segments), start, goal, centers, radii)
+        if pts is not None:
             found.append(pts)
     if not found:
-        raise RuntimeError("no feasible polyline found from any start")
+        raise RuntimeError(f"the {segments}-segment refinement failed")
     lengths = np.array([_length(f) for f in found])
     best = found[int(np.argmin(lengths))]
-    minima = sorted({round(float(v), 6) for v in lengths})
 
     fine = _optimise_polyline(_resample(best, 2 * segments), start, goal, centers, radii)
     if fine is None:

@@ -162,26 +162,40 @@ def arc_length(ctrl: ArrayLike, tol: float = 1e-9) -> float:
     return total
 
 
+def gauss_nodes(edges: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Nodes and weights of the composite 16-point Gauss-Legendre rule on panels `edges`."""
+    e = np.asarray(edges, dtype=float)
+    half = 0.5 * np.diff(e)
+    t = (half[:, None] * _GL_X[None, :] + (0.5 * (e[:-1] + e[1:]))[:, None]).ravel()
+    w = (half[:, None] * _GL_W[None, :]).ravel()
+    return t, w
+
+
 class LengthRule:
     """Fixed composite Gauss-Legendre rule for lengths of whole swarms of degree-n curves.
 
     Optimisers call this thousands of times, so the basis is precomputed once; with 8 panels
     of 16 points it matches `arc_length` to ~1e-10 cm on the smooth curves they explore (the
     reported length is always the adaptive one). `gradient` is exact for the rule.
+    `from_derivative_basis` makes the same rule for any curve linear in its points (a spline).
     """
 
     def __init__(self, n: int, panels: int = 8) -> None:
-        edges = np.linspace(0.0, 1.0, panels + 1)
-        half = 0.5 * np.diff(edges)
-        t = (half[:, None] * _GL_X[None, :] + (0.5 * (edges[:-1] + edges[1:]))[:, None]).ravel()
-        self.n = n
+        t, w = gauss_nodes(np.linspace(0.0, 1.0, panels + 1))
         self.t = t
-        self.weights = (half[:, None] * _GL_W[None, :]).ravel()
+        self.weights = w
         # P'(t_q) = D @ P: derivative basis applied to the control points directly.
         self.dbasis = n * (
             np.hstack([bernstein(n - 1, t), np.zeros((t.size, 1))])
             - np.hstack([np.zeros((t.size, 1)), bernstein(n - 1, t)])
         )
+
+    @classmethod
+    def from_derivative_basis(cls, t: FloatArray, dbasis: FloatArray, weights: FloatArray) -> LengthRule:
+        """The rule of a curve whose tangent at nodes t is dbasis @ points."""
+        rule = cls.__new__(cls)
+        rule.t, rule.dbasis, rule.weights = t, dbasis, weights
+        return rule
 
     def lengths(self, ctrl: ArrayLike) -> FloatArray:
         """Lengths (S,) of a batch (S, n+1, d) (or one curve, then shape ())."""
@@ -197,6 +211,25 @@ class LengthRule:
         unit = v / np.maximum(speed, 1e-300)[:, None]
         grad: FloatArray = self.dbasis.T @ (self.weights[:, None] * unit)
         return float(self.weights @ speed), grad
+
+    def hessian(self, ctrl: ArrayLike) -> FloatArray:
+        """Hessian of the length w.r.t. the inner points (flattened, first and last held):
+        the speed's second derivative is (I - u u^T) / speed, u the unit tangent."""
+        v = self.dbasis @ np.asarray(ctrl, dtype=float)
+        speed = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
+        unit = v / speed[:, None]
+        proj = np.eye(3)[None] - unit[:, :, None] * unit[:, None, :]
+        d = self.dbasis[:, 1:-1]
+        h = np.einsum("ki,kab,kj->iajb", d * (self.weights / speed)[:, None], proj, d)
+        m = 3 * d.shape[1]
+        out: FloatArray = h.reshape(m, m)
+        return out
+
+    def energy_hessian(self) -> FloatArray:
+        """Hessian of 0.5 * integral |P'|^2 w.r.t. the inner points (flattened): constant."""
+        d = self.dbasis[:, 1:-1]
+        out: FloatArray = np.kron(d.T @ (self.weights[:, None] * d), np.eye(3))
+        return out
 
 
 def polyline_length(ctrl: ArrayLike, steps: int) -> float:

@@ -15,7 +15,7 @@ each shared joint point once (K d + 1 points, first = start, last = goal); `join
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -40,6 +40,25 @@ class Spline:
     def size(self) -> int:
         """Number of de Boor points, start and goal included."""
         return int(self.to_pieces.shape[1])
+
+    @cached_property
+    def greville(self) -> FloatArray:
+        """Where each de Boor point pulls hardest: the mean of its d interior knots. De Boor
+        points at a + g (b - a) make the straight line from a to b at constant speed."""
+        d = self.degree
+        out: FloatArray = np.array([self.knots[i + 1 : i + d + 1].mean() for i in range(self.size)])
+        return out
+
+    @cached_property
+    def length_rule(self) -> bezier.LengthRule:
+        """The optimisers' fixed length rule: two 16-point panels per span."""
+        t, w = bezier.gauss_nodes(np.linspace(0.0, 1.0, 2 * self.spans + 1))
+        return bezier.LengthRule.from_derivative_basis(t, self.derivative_basis(t), w)
+
+    def line(self, start: FloatArray, goal: FloatArray) -> FloatArray:
+        """De Boor points of the straight line from start to goal, at constant speed."""
+        out: FloatArray = start + self.greville[:, None] * (goal - start)
+        return out
 
     def pieces(self, deboor: ArrayLike) -> FloatArray:
         """Piece control points (K, d+1, 3) of de Boor points (m, 3)."""

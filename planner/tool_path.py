@@ -1,0 +1,275 @@
+"""The shortest tool path among spheres: a C2 cubic spline (planner.spline) optimised by SLSQP.
+
+Constraints: the exact clearance of every (piece, sphere) pair, from the nearest point of the
+piece to the centre (planner.clearance: roots of the squared distance's derivative), with
+its gradient by the envelope theorem. Why the stages:
+
+1. Energy first. 0.5 * integral |P'(s)|^2 ds is a quadratic of the de Boor points, so in
+   variables scaled by its exact, constant Hessian SLSQP needs ~15 steps for any number of
+   spans (the length's Hessian is singular along re-parametrisations and SLSQP crawls).
+   Its optimum is collision-free and within ~0.1 % of the shortest path on its sides of the
+   spheres (a spline minimising energy must also run at constant speed).
+2. Sides. From the straight line a path passes each sphere on the side the sphere leaves
+   open, which is the wrong one where spheres crowd. Every sphere the answer touches is tried
+   on its other side (the answer bumped through it, energy-solved again); distinct answers
+   are the candidates, so what is tried follows what the solution touches.
+3. Then length, on the candidates within KEEP_REL of the best: SLSQP on the true length in
+   variables scaled by the length's Hessian, on SCREEN_SPANS x 2^k spans, enough for two per
+   touched sphere (a span cannot follow a sphere and leave it as well); doubled, up to
+   MAX_SPANS, while SLSQP ends infeasible.
+
+Every objective call checks the caller's deadline.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner import bezier, clearance, slsqp, spline
+
+FloatArray = NDArray[np.float64]
+
+DEGREE = 3
+SCREEN_SPANS = 4
+MIN_SPANS = 8
+MAX_SPANS = 32
+SCREEN_ITERATIONS = 60
+POLISH_ITERATIONS = 40
+RESTORE_ITERATIONS = 10
+ENERGY_FTOL = 1e-7  # cm^2
+LENGTH_FTOL = 1e-7  # cm
+TOUCH_CM = 1e-4  # a sphere is touched when the curve comes this close to its required clearance
+SAFETY_CM = 1e-6  # constraints aim this far inside
+KEEP_REL = 2e-3  # energy answers within this fraction of the best are polished
+MAX_POLISHED = 3
+FLIP_DEPTH = 1.2  # a flipped start passes this many radii beyond the far side of the sphere
+BAND_CM = 2.0  # (piece, sphere) pairs certainly further than this beyond their need are skipped
+
+
+@dataclass(frozen=True)
+class Task:
+    """Start, goal and the spheres, each with the clearance its centre needs (radius + what
+    must stay free), a box for the de Boor points and the caller's deadline check."""
+
+    start: FloatArray
+    goal: FloatArray
+    centers: FloatArray  # (S, 3)
+    need: FloatArray  # (S,)
+    box: tuple[FloatArray, FloatArray]  # per-coordinate bounds (3,), (3,)
+    check_time: Callable[[], None]
+
+
+@dataclass(frozen=True)
+class Path:
+    """A candidate: de Boor points of a family, its true length and exact clearance slack."""
+
+    family: spline.Spline
+    deboor: FloatArray
+    length_cm: float
+    slack_cm: float  # smallest clearance less need over the spheres (>= -SAFETY_CM: free)
+
+    @property
+    def pieces(self) -> FloatArray:
+        return self.family.pieces(self.deboor)
+
+
+class Solver:
+    """Objectives and exact sphere terms of one spline family between the task's ends."""
+
+    def __init__(self, task: Task, family: spline.Spline) -> None:
+        self.task = task
+        self.family = family
+        self.rule = family.length_rule
+        self.blocks = family.to_pieces.reshape(family.spans, family.degree + 1, family.size)
+        self.ends = np.zeros((family.size, 3))
+        self.ends[0], self.ends[-1] = task.start, task.goal
+        self.box = (np.tile(task.box[0], family.size - 2), np.tile(task.box[1], family.size - 2))
+        self._cache: tuple[bytes, FloatArray, FloatArray] | None = None
+
+    def full(self, x: FloatArray) -> FloatArray:
+        p = self.ends.copy()
+        p[1:-1] = x.reshape(-1, 3)
+        return p
+
+    def energy(self, x: FloatArray) -> tuple[float, FloatArray]:
+        self.task.check_time()
+        v = self.rule.dbasis @ self.full(x)
+        grad = self.rule.dbasis.T @ (self.rule.weights[:, None] * v)
+        return 0.5 * float(self.rule.weights @ np.einsum("ij,ij->i", v, v)), grad[1:-1].ravel()
+
+    def length(self, x: FloatArray) -> tuple[float, FloatArray]:
+        self.task.check_time()
+        value, grad = self.rule.gradient(self.full(x))
+        return value, grad[1:-1].ravel()
+
+    def nearest(self, deboor: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per (piece, sphere): distance to the centre, local parameter, piece points (K, d+1, 3)."""
+        pieces = self.family.pieces(deboor)
+        d, t = clearance.curve_center_distances(pieces, self.task.centers)
+        return d, t, pieces
+
+    def sphere_terms(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Clearance slack of every (piece, sphere) pair and its Jacobian.
+
+        Pairs that a certain bound puts more than BAND_CM beyond their need (the piece lies
+        in the ball around its control points' mean that holds them all) keep that bound
+        as their value and a zero gradient: they cannot be active, and the roots of their
+        distance would cost more than everything else."""
+        key = x.tobytes()
+        if self._cache is None or self._cache[0] != key:
+            pieces = self.family.pieces(self.full(x))
+            k_count, s_count = self.family.spans, self.task.centers.shape[0]
+            mid = pieces.mean(axis=1)
+            ball = np.linalg.norm(pieces - mid[:, None], axis=-1).max(axis=1)
+            gap = np.linalg.norm(self.task.centers[None] - mid[:, None], axis=-1) - ball[:, None]
+            values = gap - self.task.need[None] - SAFETY_CM
+            jac = np.zeros((k_count, s_count, x.size))
+            rows, cols = np.nonzero(values < BAND_CM)
+            if rows.size:
+                d, t = clearance.pair_distances(pieces[rows], self.task.centers[cols])
+                b = bezier.bernstein(self.family.degree, t)  # (P, d+1)
+                pts = np.einsum("pi,pid->pd", b, pieces[rows])
+                unit = (pts - self.task.centers[cols]) / np.maximum(d, 1e-12)[:, None]
+                weight = np.einsum("pi,pim->pm", b, self.blocks[rows])[:, 1:-1]
+                jac[rows, cols] = (weight[:, :, None] * unit[:, None, :]).reshape(rows.size, -1)
+                values[rows, cols] = d - self.task.need[cols] - SAFETY_CM
+            self._cache = (key, values.ravel(), jac.reshape(k_count * s_count, -1))
+        return self._cache[1], self._cache[2]
+
+    def solve(self, deboor: FloatArray, energy: bool, maxiter: int) -> Path:
+        x0 = deboor[1:-1].ravel()
+        if not self.task.centers.shape[0]:
+            x = x0
+        elif energy:
+            x = slsqp.minimize(
+                self.energy,
+                x0,
+                [self.sphere_terms],
+                maxiter,
+                self.box,
+                self.rule.energy_hessian(),
+                ENERGY_FTOL,
+            )
+        else:
+            hess = self.rule.hessian(deboor)
+            x = slsqp.minimize(
+                self.length, x0, [self.sphere_terms], maxiter, self.box, hess, LENGTH_FTOL
+            )
+            if not _free(self.judge(self.full(x))):
+                x = self.restore(x)
+        return self.judge(self.full(x))
+
+    def restore(self, x_end: FloatArray) -> FloatArray:
+        """The nearest collision-free curve to SLSQP's last (slightly infeasible) iterate, in
+        the energy's metric: a quadratic with its exact Hessian, so a few steps."""
+        metric = self.rule.energy_hessian()
+
+        def distance(x: FloatArray) -> tuple[float, FloatArray]:
+            self.task.check_time()
+            dx = metric @ (x - x_end)
+            return 0.5 * float((x - x_end) @ dx), dx
+
+        return slsqp.minimize(
+            distance, x_end, [self.sphere_terms], RESTORE_ITERATIONS, self.box, metric, 1e-12
+        )
+
+    def judge(self, deboor: FloatArray) -> Path:
+        pieces = self.family.pieces(deboor)
+        slack = np.inf
+        if self.task.centers.shape[0]:
+            d, _ = clearance.curve_center_distances(pieces, self.task.centers)
+            slack = float((d.min(axis=0) - self.task.need).min())
+        return Path(self.family, deboor, spline.arc_length(pieces), slack)
+
+    def touches(self, deboor: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Spheres the curve touches: their indices, global parameters and contact points."""
+        d, t, pieces = self.nearest(deboor)
+        k = np.argmin(d, axis=0)
+        cols = np.arange(d.shape[1])
+        slack = d[k, cols] - self.task.need
+        hit = np.flatnonzero(slack < TOUCH_CM)
+        s = (k[hit] + t[k[hit], hit]) / self.family.spans
+        return hit, s, spline.evaluate(pieces, s)
+
+    def flipped(self, deboor: FloatArray, sphere: int, s: float, contact: FloatArray) -> FloatArray:
+        """The curve bumped through `sphere` to its far side, around parameter s."""
+        c = self.task.centers[sphere]
+        r = float(self.task.need[sphere])
+        tangent = self.family.derivative_basis([s])[0] @ deboor
+        tangent /= max(float(np.linalg.norm(tangent)), 1e-12)
+        normal = contact - c
+        normal -= (normal @ tangent) * tangent
+        size = float(np.linalg.norm(normal))
+        if size < 1e-9:  # the curve runs through the centre: any side is the other side
+            normal = np.cross(tangent, [0.0, 0.0, 1.0])
+            size = float(np.linalg.norm(normal))
+        normal /= max(size, 1e-12)
+        length = max(spline.arc_length(self.family.pieces(deboor)), 1e-9)
+        width = max(2.5 * r / length, 1.5 / self.family.spans)
+        bump = np.clip(1.0 - np.abs(self.family.greville - s) / width, 0.0, 1.0)
+        bump[0] = bump[-1] = 0.0
+        out: FloatArray = deboor - bump[:, None] * (2.0 + FLIP_DEPTH) * r * normal[None, :]
+        return out
+
+
+def _refined(path: Path, spans: int) -> FloatArray:
+    """De Boor points of the same curve on `spans` spans (a multiple of the path's)."""
+    family = spline.family(DEGREE, spans)
+    s = np.linspace(0.0, 1.0, 8 * spans + 1)
+    return family.fit(path.family.basis(s) @ path.deboor, s)
+
+
+def _spans_for(touched: int) -> int:
+    spans = SCREEN_SPANS
+    while spans < max(MIN_SPANS, 2 * (touched + 1)) and spans < MAX_SPANS:
+        spans *= 2
+    return spans
+
+
+def _free(path: Path) -> bool:
+    return path.slack_cm >= -SAFETY_CM
+
+
+def candidates(task: Task) -> list[Path]:
+    """Collision-free local optima around the spheres, shortest first (see the module
+    docstring); at least one (the energy answer from the straight line) unless SLSQP found
+    no collision-free curve, then the least colliding one."""
+    screen = Solver(task, spline.family(DEGREE, SCREEN_SPANS))
+    first = screen.solve(screen.family.line(task.start, task.goal), True, SCREEN_ITERATIONS)
+    hit, s, contact = screen.touches(first.deboor)
+    found = [first]
+    for sphere, where, point in zip(hit, s, contact, strict=True):
+        start = screen.flipped(first.deboor, int(sphere), float(where), point)
+        other = screen.solve(start, True, SCREEN_ITERATIONS)
+        if _free(other) and all(abs(other.length_cm - f.length_cm) > 1e-6 for f in found):
+            found.append(other)
+    free = [f for f in found if _free(f)]
+    if not free:
+        return [max(found, key=lambda f: f.slack_cm)]
+    free.sort(key=lambda f: f.length_cm)
+    if not len(hit):  # nothing touched: the straight line
+        return free[:1]
+    out: list[Path] = []
+    for cand in free[:MAX_POLISHED]:
+        if cand.length_cm > free[0].length_cm * (1.0 + KEEP_REL):
+            break
+        touched = len(screen.touches(cand.deboor)[0])
+        spans = _spans_for(touched)
+        best = cand
+        while True:
+            solver = Solver(task, spline.family(DEGREE, spans))
+            polished = solver.solve(_refined(cand, spans), False, POLISH_ITERATIONS)
+            if _free(polished):
+                if polished.length_cm < best.length_cm:
+                    best = polished
+                break
+            if spans * 2 > MAX_SPANS:
+                break
+            spans *= 2
+        out.append(best)
+    out.sort(key=lambda f: f.length_cm)
+    return out
