@@ -170,18 +170,27 @@ def capsule_clearances(
     return out_clr, out_grad
 
 
-def limit_slack(arm: ArmModel, samples: ArmSamples) -> tuple[FloatArray, FloatArray]:
-    """Signed degrees to the nearest joint limit (absolute and relative) per sample, <0
-    outside, and its gradient w.r.t. the tool point and pitch, (N, 4)."""
+def signed_limits(arm: ArmModel, q: FloatArray) -> FloatArray:
+    """Signed degrees inside each joint limit per pose (N, 8), <0 outside: the lower bound,
+    then the upper, of base, shoulder, elbow - shoulder and wrist_pitch - elbow.
+
+    `ArmModel.limit_excess_deg` is 0 everywhere inside, which gives an optimiser no slope;
+    this is the same set of limits, signed."""
     lim = arm.limits
-    q, dq = samples.q, samples.dq
-    slack = np.concatenate([q @ _LIMITED.T, -(q @ _LIMITED.T)], axis=1)  # (N, 8)
     ranges = (lim.base_deg, lim.shoulder_deg, lim.elbow_rel_deg, lim.wrist_pitch_rel_deg)
-    slack[:, :4] -= np.array([rg.low for rg in ranges])
-    slack[:, 4:] += np.array([rg.high for rg in ranges])
-    k = np.argmin(slack, axis=1)
-    rows = np.arange(q.shape[0])
-    out: FloatArray = slack[rows, k]
-    sign = np.where(k < 4, 1.0, -1.0)[:, None]
-    dout: FloatArray = sign * (_LIMITED[k % 4][:, None, :] @ dq)[:, 0, :]
-    return out, dout
+    values = q @ _LIMITED.T
+    out: FloatArray = np.concatenate(
+        [
+            values - np.array([rg.low for rg in ranges]),
+            np.array([rg.high for rg in ranges]) - values,
+        ],
+        axis=1,
+    )
+    return out
+
+
+def limit_slacks(arm: ArmModel, samples: ArmSamples) -> tuple[FloatArray, FloatArray]:
+    """`signed_limits` of the samples (N, 8) and their gradients w.r.t. the tool point and
+    pitch (N, 8, 4)."""
+    d = np.einsum("ij,njk->nik", _LIMITED, samples.dq)
+    return signed_limits(arm, samples.q), np.concatenate([d, -d], axis=1)

@@ -191,7 +191,9 @@ class LengthRule:
         )
 
     @classmethod
-    def from_derivative_basis(cls, t: FloatArray, dbasis: FloatArray, weights: FloatArray) -> LengthRule:
+    def from_derivative_basis(
+        cls, t: FloatArray, dbasis: FloatArray, weights: FloatArray
+    ) -> LengthRule:
         """The rule of a curve whose tangent at nodes t is dbasis @ points."""
         rule = cls.__new__(cls)
         rule.t, rule.dbasis, rule.weights = t, dbasis, weights

@@ -1,44 +1,58 @@
 """The planning pipeline: scene (or measured pose) + goal + arm -> a checked, timed Plan.
 
-Two presets optimise the inner control points of one Bézier curve (first = start, last = goal):
+Two presets:
 
-- `paper`: the paper's method, a particle swarm (planner.pso.PAPER) on the curve of the
-  paper's degree (its initial curve's), cost = true length + a penalty for clearance below
-  the margin, unreachable samples and joint-limit excess along the curve.
-- `default`: deterministic and fast. SLSQP from the straight line on a quartic (degree 4: as
-  close to the true shortest path as degrees 5-12 within 1e-5 relative on the paper's cases,
-  with fewer variables and iterations), minimising the length with the EXACT clearance of
-  each sphere as a constraint (its gradient by the envelope theorem at the nearest point).
-  With the whole arm, the tool point must clear every sphere by margin + gripper radius (a
-  necessary condition, exact); if the sampled whole-arm check or the joint path then fails, a
-  second SLSQP adds those sampled constraints (exact Jacobian, planner.arm_path; the worst
-  sample of each sphere, the table, the limits and the reach, as a smooth lower bound). With
-  the whole arm, both stages run in variables scaled by the length's Hessian, and the first is
-  cut short as a warm start unless the arm already clears everything. If the result
-  still cannot be executed, a short converging swarm seeded with it looks for another way
-  round and SLSQP polishes the swarm's best.
+- `paper`: the paper's method, a particle swarm (planner.pso.PAPER) on the inner control
+  points of ONE Bézier curve of the paper's degree (its initial curve's), cost = true length
+  + a penalty for clearance below the margin, unreachable samples and joint-limit excess
+  along the curve; the tool pitch is interpolated linearly from start to goal.
+- `default`: deterministic (the seed changes nothing) and fast. The curve is a C2 cubic
+  spline (planner.spline) and the tool pitch along it is a decision variable:
+  1. planner.tool_path finds the shortest tool paths around the spheres (energy, then each
+     touched sphere tried on its other side, then the true length on more spans); with the
+     whole arm the tool point must clear every sphere by margin + gripper radius (a
+     necessary condition, exact);
+  2. candidates are taken shortest first; one that can be executed as it is (reach, joint
+     limits and, with the whole arm, every link capsule against every sphere and the table)
+     is the answer; otherwise SLSQP re-solves it with those sampled checks as constraints
+     (exact Jacobians, planner.arm_path; the worst sample of each limit and of the reach, a
+     smooth lower bound per sphere and table for the arm) and the pitch free: PITCH_DEGREE-1
+     Bernstein coefficients added to the linear pitch, zero at the ends. The shortest
+     executable curve is kept; a candidate no shorter than it is not tried.
+  3. Last resort, when no candidate can be executed: a converging swarm (fixed seed,
+     FALLBACK_BUDGET_S at most) over the spline, polished as in 2.
 
-Whole arm: the tool pitch is interpolated linearly in t from the start pitch to the goal pitch
-(given, or chosen near "pointing down" with 5 deg of slack to every limit), IK is solved on the
-curve's elbow branch, and the upper-arm, forearm and gripper capsules are checked against every
-sphere and the table at the samples of the timing grid. `arm_clearance_cm` is the sampled
-minimum less half the largest link-point move between samples (a conservative allowance for
-what happens between samples).
+Whole arm: IK is solved on the curve's elbow branch at the curve's pitch, and the upper-arm,
+forearm and gripper capsules are checked against every sphere and the table at the samples
+of the timing grid. `arm_clearance_cm` is the sampled minimum less half the largest
+link-point move between samples (a conservative allowance for what happens between them).
+Spheres that cannot come within reach of any link (beyond the arm's length from the
+shoulder) are left out of every optimiser and check; they still count in the reported tool
+clearance.
+
+`labvolt plan --json` (DESIGN.md), what changed with composite curves: `control_points_cm`
+is still one list of points, first = start, last = goal, but it holds the pieces' Bézier
+control points joined, each shared joint point once: `spans` pieces of degree
+`piece_degree`, spans * piece_degree + 1 points, piece k being points[k*d : k*d + d + 1];
+one piece (the paper preset, the unoptimised curve) is one Bézier curve as before. Both
+`optimized` and `unoptimized` gain `piece_degree` and `spans`; `optimized` gains
+`pitch_control_deg`: the Bernstein coefficients of the tool pitch over the curve's global
+parameter s in [0, 1] (span k covers [k/spans, (k+1)/spans]), first = start pitch, last =
+goal pitch. Every other field means what it meant.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import minimize as sp_minimize
 
 from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
-from planner import arm_path, bezier, clearance, pso
+from planner import arm_path, bezier, clearance, pso, slsqp, spline, tool_path
 from planner.scene import Scene, Sphere
 from planner.timing import TimingLimits, Trajectory, paper_time_s, time_parametrize
 
@@ -46,12 +60,18 @@ FloatArray = NDArray[np.float64]
 PresetName = Literal["paper", "default"]
 PRESETS: tuple[str, ...] = ("paper", "default")
 DEFAULT_LIMITS = TimingLimits()
-# The default preset's fallback search when its local optimum fails: a converging swarm.
+# The default preset's last resort when no candidate can be executed: a converging swarm.
 FALLBACK_SWARM = pso.PSOSettings(swarm=60, iterations=80, w=0.72, vmax_start=0.2, vmax_end=2e-3)
+FALLBACK_SEED = 0  # the default preset gives the same plan whatever the seed
+FALLBACK_BUDGET_S = 1.0
 
-DEFAULT_DEGREE = 4
+DEFAULT_DEGREE = 4  # the paper preset's curve when the scene names neither degree nor curve
 PREFERRED_PITCH_DEG = -90.0  # tool pointing down, as in most of the paper's poses
 PITCH_SLACK_DEG = 5.0
+PITCH_DEGREE = 4  # the pitch along the path: degree-4 Bernstein, 3 free coefficients
+PITCH_FREEDOM_DEG = 75.0  # each free coefficient within this of the linear pitch
+PITCH_RANGE_DEG = 175.0  # and every pitch coefficient within +-this (IK's angle range)
+PITCH_COST = 1e-7  # cm per deg^2 of pitch coefficient: among equal curves, the straightest pitch
 OPT_SAMPLES = 100  # samples of the curve seen by the optimisers' sampled checks
 FINAL_SAMPLES = 401  # samples of the timing grid and of the final whole-arm check
 PENALTY = 1e3  # cost per cm (or degree) of constraint violation in the swarm's cost
@@ -59,11 +79,10 @@ SAFETY_CM = 1e-6  # constraints aim this far inside, so the verified clearance i
 LIMIT_BUFFER_DEG = 0.5  # sampled joint-limit constraints aim this far inside (at most)
 SOFTMIN_PER_CM = 30.0
 ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (samples ~1 cm apart)
-# Whole-arm SLSQP runs in variables scaled by the length's Hessian, its eigenvalues floored at
-# this fraction of the largest (sliding control points along the curve is nearly free).
-CURVATURE_FLOOR = 0.05
-ARM_FTOL_CM = 1e-6  # the whole-arm stage stops when an iteration gains less length than this
-WARM_START_ITERATIONS = 5  # whole arm: tool-point-only iterations before the sampled stage
+STAGE_ITERATIONS = 100
+STAGE_FTOL_CM = 1e-6  # the sampled stage stops when an iteration gains less length than this
+ARM_CANDIDATES = 2  # whole arm: candidates given the (costly) sampled stage
+CHUNK = 512  # spheres per batch in the final checks, between deadline checks
 
 
 class PlanError(Exception):
@@ -81,10 +100,14 @@ class CurveReport:
     length_cm: float
     paper_time_s: float
     min_clearance_cm: float | None
+    piece_degree: int
+    spans: int = 1
 
     def to_json(self) -> dict[str, Any]:
         return {
             "control_points_cm": self.control_points_cm.tolist(),
+            "piece_degree": self.piece_degree,
+            "spans": self.spans,
             "length_cm": self.length_cm,
             "paper_time_s": self.paper_time_s,
             "min_clearance_cm": self.min_clearance_cm,
@@ -95,7 +118,10 @@ class CurveReport:
 class Plan:
     preset: str
     seed: int
-    control_points_cm: FloatArray
+    control_points_cm: FloatArray  # joined pieces (module docstring)
+    piece_degree: int
+    spans: int
+    pitch_control_deg: FloatArray  # Bernstein coefficients of the pitch over s
     length_cm: float
     paper_time_s: float
     duration_s: float
@@ -109,14 +135,31 @@ class Plan:
     initial: CurveReport | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def pieces_cm(self) -> FloatArray:
+        """The pieces' control points, (spans, piece_degree + 1, 3)."""
+        return spline.split(self.control_points_cm, self.piece_degree)
+
+    def points_at(self, s: ArrayLike) -> FloatArray:
+        """Tool points (M, 3) at global curve parameters s in [0, 1]."""
+        return spline.evaluate(self.pieces_cm, s)
+
+    def pitch_at(self, s: ArrayLike) -> FloatArray:
+        """Tool pitch (M,) in degrees at global curve parameters s in [0, 1]."""
+        out: FloatArray = bezier.evaluate(self.pitch_control_deg[:, None], s)[:, 0]
+        return out
+
     def to_json(self) -> dict[str, Any]:
-        """The `labvolt plan --json` object of DESIGN.md."""
+        """The `labvolt plan --json` object of DESIGN.md (extended: module docstring)."""
         return {
             "preset": self.preset,
             "seed": self.seed,
             "unoptimized": None if self.initial is None else self.initial.to_json(),
             "optimized": {
                 "control_points_cm": self.control_points_cm.tolist(),
+                "piece_degree": self.piece_degree,
+                "spans": self.spans,
+                "pitch_control_deg": self.pitch_control_deg.tolist(),
                 "length_cm": self.length_cm,
                 "paper_time_s": self.paper_time_s,
                 "duration_s": self.duration_s,
@@ -131,13 +174,27 @@ class Plan:
 # ---- the problem: everything the optimisers evaluate --------------------------------------
 
 
+@dataclass(frozen=True)
+class _Curve:
+    """What a plan follows: the pieces (K, d+1, 3) and the pitch's Bernstein coefficients."""
+
+    pieces: FloatArray
+    pitch: FloatArray
+
+    def key(self) -> bytes:
+        return self.pieces.tobytes() + b"|" + self.pitch.tobytes()
+
+
 @dataclass
 class _Problem:
     arm: ArmModel
     start: FloatArray
     goal: FloatArray
-    centers: FloatArray
+    centers: FloatArray  # the spheres within reach of the arm (see _build)
     radii: FloatArray
+    index: NDArray[np.int64]  # their numbers in the scene (0-based)
+    far_centers: FloatArray  # the others: out of reach of every link
+    far_radii: FloatArray
     table_z: float
     margin: float
     pitch0: float
@@ -150,7 +207,8 @@ class _Problem:
     deadline: float | None = None  # time.perf_counter() value when the budget runs out
 
     def check_time(self) -> None:
-        """Called by every optimiser iteration: a caller must never wait past its budget."""
+        """Called by every optimiser iteration and between batches of spheres: a caller must
+        never wait past its budget."""
         if self.deadline is not None and time.perf_counter() > self.deadline:
             raise PlanError("no_path", f"no collision-free plan found within {self.budget_s:g} s")
 
@@ -158,9 +216,9 @@ class _Problem:
         r = self.arm.radii
         return np.array([r.upper_arm_cm, r.forearm_cm, r.gripper_cm])
 
-    def pitches(self, t: FloatArray) -> FloatArray:
-        out: FloatArray = self.pitch0 + (self.pitch1 - self.pitch0) * t
-        return out
+    def linear_pitch(self) -> FloatArray:
+        """The pitch rule without freedom: linear from the start pitch to the goal pitch."""
+        return np.array([self.pitch0, self.pitch1])
 
     def reach_slack(self, xyz: FloatArray, pitch: FloatArray) -> FloatArray:
         """cm by which the wrist centre is inside the arm's annulus of reach (<0: out)."""
@@ -177,50 +235,68 @@ class _Problem:
         """Degrees the sampled limit constraints keep inside: LIMIT_BUFFER_DEG, less where an
         endpoint itself is closer to a limit (it cannot move)."""
         ends = np.array([self.start, self.goal])
-        q, _ = self.arm.ik_array(ends, np.array([self.pitch0, self.pitch1]), self.elbow_up)
-        return float(min(LIMIT_BUFFER_DEG, 0.5 * max(float(self.limit_slack(q).min()), 0.0)))
+        q, _ = self.arm.ik_array(ends, self.linear_pitch(), self.elbow_up)
+        slack = float(arm_path.signed_limits(self.arm, q).min())
+        return float(min(LIMIT_BUFFER_DEG, 0.5 * max(slack, 0.0)))
 
-    def limit_slack(self, q: FloatArray) -> FloatArray:
-        """Signed degrees to the nearest joint limit (absolute and relative), <0 outside.
-
-        `ArmModel.limit_excess_deg` is 0 everywhere inside, which gives an optimiser no slope;
-        this is the same set of limits, signed."""
-        lim = self.arm.limits
-        values = np.stack([q[:, 0], q[:, 1], q[:, 2] - q[:, 1], q[:, 3] - q[:, 2]], axis=1)
-        ranges = (lim.base_deg, lim.shoulder_deg, lim.elbow_rel_deg, lim.wrist_pitch_rel_deg)
-        low = np.array([r.low for r in ranges])
-        high = np.array([r.high for r in ranges])
-        out: FloatArray = np.minimum(values - low, high - values).min(axis=1)
-        return out
-
-    def sampled(self, pts: FloatArray, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Per sample (..., M): reach slack, joint-limit slack and whole-arm clearance.
-
-        pts (..., M, 3) on the curve at parameters t (M,)."""
+    def sampled(
+        self, pts: FloatArray, pitch: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per sample (..., M): reach slack, joint-limit slack and whole-arm clearance of
+        points (..., M, 3) at pitches (M,)."""
         shape = pts.shape[:-1]
         flat = pts.reshape(-1, 3)
-        pitch = np.broadcast_to(self.pitches(t), shape).reshape(-1)
-        reach = self.reach_slack(flat, pitch)
-        q, _ = self.arm.ik_array(flat, pitch, self.elbow_up)
-        slack = self.limit_slack(q)
+        w = np.broadcast_to(pitch, shape).reshape(-1)
+        reach = self.reach_slack(flat, w)
+        q, _ = self.arm.ik_array(flat, w, self.elbow_up)
+        slack = arm_path.signed_limits(self.arm, q).min(axis=1)
         arm_clr = self.arm_clearance(q) if self.whole_arm else np.full(flat.shape[0], np.inf)
         return reach.reshape(shape), slack.reshape(shape), arm_clr.reshape(shape)
 
-    def arm_clearances(self, q: FloatArray) -> FloatArray:
-        """(N, K+1): smallest clearance of the three link capsules to each sphere and (last
-        column) to the table, per pose."""
+    def arm_clearance(self, q: FloatArray) -> FloatArray:
+        """Smallest clearance of the three link capsules to any sphere or the table, per
+        pose; spheres in batches of CHUNK between deadline checks."""
         lp = self.arm.link_points(q)  # (N, 4, 3)
         a, b = lp[:, :-1], lp[:, 1:]
         lr = self.link_radii()
-        table = clearance.capsule_plane_clearance(a, b, lr, self.table_z).min(axis=1)
-        spheres = clearance.capsule_sphere_clearance(a, b, lr, self.centers, self.radii)
-        out: FloatArray = np.concatenate([spheres.min(axis=1), table[:, None]], axis=1)
+        out: FloatArray = clearance.capsule_plane_clearance(a, b, lr, self.table_z).min(axis=1)
+        for k in range(0, self.centers.shape[0], CHUNK):
+            self.check_time()
+            c, r = self.centers[k : k + CHUNK], self.radii[k : k + CHUNK]
+            spheres = clearance.capsule_sphere_clearance(a, b, lr, c, r)
+            out = np.minimum(out, spheres.min(axis=(1, 2)))
         return out
 
-    def arm_clearance(self, q: FloatArray) -> FloatArray:
-        """Smallest clearance of the whole arm to anything, per pose."""
-        out: FloatArray = self.arm_clearances(q).min(axis=1)
+    def tool_clearances(self, pieces: FloatArray) -> FloatArray:
+        """Exact clearance of the curve to each sphere within reach, in batches."""
+        out = np.empty(self.centers.shape[0])
+        for k in range(0, self.centers.shape[0], CHUNK):
+            self.check_time()
+            d, _ = clearance.curve_sphere_clearance(
+                pieces, self.centers[k : k + CHUNK], self.radii[k : k + CHUNK]
+            )
+            out[k : k + CHUNK] = d.min(axis=0)
         return out
+
+    def tool_task(self, extra_cm: float) -> tool_path.Task:
+        """The tool-point problem: clear every sphere by margin + extra_cm."""
+        box = _workspace_box(self)
+        return tool_path.Task(
+            self.start, self.goal, self.centers, self.radii + self.margin + extra_cm, box,
+            self.check_time,
+        )  # fmt: skip
+
+
+def _workspace_box(prob: _Problem) -> tuple[FloatArray, FloatArray]:
+    """Box for the de Boor points: the arm's reach around its base, grown by half.
+
+    Control points need not be reachable (only the curve must be), hence the slack; without
+    a box an infeasible subproblem can send them kilometres away."""
+    g = prob.arm.geometry
+    reach = g.upper_arm_cm + g.forearm_cm + g.tool_cm + abs(g.radial_offset_cm)
+    lo = np.array([-1.5 * reach, -1.5 * reach, prob.table_z - 0.5 * reach])
+    hi = np.array([1.5 * reach, 1.5 * reach, g.shoulder_height_cm + 1.5 * reach])
+    return lo, hi
 
 
 def _check_endpoint(
@@ -267,7 +343,7 @@ def _check_endpoint(
 class _Evaluation:
     length: float
     clearance: float | None
-    clearances: FloatArray
+    clearances: FloatArray  # per sphere within reach
     reach_ok: bool
     max_excess: float
     arm_clearance: float | None
@@ -276,35 +352,58 @@ class _Evaluation:
     t: FloatArray
 
 
-def _evaluate(prob: _Problem, ctrl: FloatArray) -> _Evaluation:
-    key = np.ascontiguousarray(ctrl, dtype=float).tobytes()
+def _evaluate(prob: _Problem, curve: _Curve) -> _Evaluation:
+    key = curve.key()
     if key not in prob.evaluations:
-        prob.evaluations[key] = _judge(prob, ctrl)
+        prob.evaluations[key] = _judge(prob, curve)
     return prob.evaluations[key]
 
 
-def _judge(prob: _Problem, ctrl: FloatArray) -> _Evaluation:
-    length = bezier.arc_length(ctrl)
-    if prob.centers.shape[0]:
-        clr, _ = clearance.curve_sphere_clearance(ctrl, prob.centers, prob.radii)
-        cmin: float | None = float(clr.min())
-    else:
-        clr, cmin = np.zeros(0), None
+def _pitch_at(pitch: FloatArray, s: FloatArray) -> FloatArray:
+    out: FloatArray = bezier.bernstein(pitch.size - 1, s) @ pitch
+    return out
+
+
+def _judge(prob: _Problem, curve: _Curve) -> _Evaluation:
+    length = spline.arc_length(curve.pieces)
+    clr = prob.tool_clearances(curve.pieces)
+    cmin = _tool_clearance_all(prob, curve.pieces, float(clr.min()) if clr.size else np.inf)
     t = np.linspace(0.0, 1.0, FINAL_SAMPLES)
-    pts = bezier.evaluate(ctrl, t)
-    pitch = prob.pitches(t)
+    pts = spline.evaluate(curve.pieces, t)
+    pitch = _pitch_at(curve.pitch, t)
     reach = prob.reach_slack(pts, pitch)
     q, _ = prob.arm.ik_array(pts, pitch, prob.elbow_up)
     excess = prob.arm.limit_excess_deg(q)
     arm_clr: float | None = None
     if prob.whole_arm:
-        arm_clr = _refined_arm_clearance(prob, ctrl, t, q)
+        arm_clr = _refined_arm_clearance(prob, curve, t, q)
     return _Evaluation(
         length, cmin, clr, bool(np.all(reach >= -1e-9)), float(excess.max()), arm_clr, q, pts, t
     )
 
 
-def _refined_arm_clearance(prob: _Problem, ctrl: FloatArray, t: FloatArray, q: FloatArray) -> float:
+def _tool_clearance_all(prob: _Problem, pieces: FloatArray, near_min: float) -> float | None:
+    """The exact smallest tool clearance over every sphere of the scene: the far spheres
+    are computed only where their certain bound could beat the near ones' minimum."""
+    if not prob.far_centers.shape[0]:
+        return None if not np.isfinite(near_min) else near_min
+    g = prob.arm.geometry
+    reach = g.upper_arm_cm + g.forearm_cm + g.tool_cm + abs(g.radial_offset_cm)
+    shoulder = np.array([0.0, 0.0, g.shoulder_height_cm])
+    bound = np.linalg.norm(prob.far_centers - shoulder, axis=1) - prob.far_radii - reach
+    best = near_min
+    for k in np.argsort(bound):
+        if bound[k] >= best:
+            break
+        prob.check_time()
+        d, _ = clearance.curve_sphere_clearance(
+            pieces, prob.far_centers[k : k + 1], prob.far_radii[k : k + 1]
+        )
+        best = min(best, float(d.min()))
+    return best
+
+
+def _refined_arm_clearance(prob: _Problem, curve: _Curve, t: FloatArray, q: FloatArray) -> float:
     """Sampled whole-arm clearance, resampled 32x finer around every sample that could hide
     the minimum, less half the largest link-point move left between the fine samples."""
     clr = prob.arm_clearance(q)
@@ -315,48 +414,42 @@ def _refined_arm_clearance(prob: _Problem, ctrl: FloatArray, t: FloatArray, q: F
     # Every suspect's window, 65 fine samples each, as one batch.
     lo, hi = t[np.maximum(suspect - 1, 0)], t[np.minimum(suspect + 1, t.size - 1)]
     tf = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 65)[None, :]  # (S, 65)
-    pf = bezier.evaluate(ctrl, tf.ravel())
-    qf, _ = prob.arm.ik_array(pf, prob.pitches(tf.ravel()), prob.elbow_up)
+    pf = spline.evaluate(curve.pieces, tf.ravel())
+    qf, _ = prob.arm.ik_array(pf, _pitch_at(curve.pitch, tf.ravel()), prob.elbow_up)
     best = min(float(clr.min()), float(prob.arm_clearance(qf).min()))
     lpf = prob.arm.link_points(qf).reshape(*tf.shape, 4, 3)
     fine_step = float(np.linalg.norm(np.diff(lpf, axis=1), axis=-1).max())
     return best - 0.5 * fine_step
 
 
-# ---- optimisers ---------------------------------------------------------------------------
+# ---- the swarm (the paper preset; the default preset's last resort) -----------------------
 
 
-def _inner_to_ctrl(prob: _Problem, x: FloatArray, n: int) -> FloatArray:
-    xs = np.asarray(x, dtype=float).reshape(-1, n - 1, 3)
-    s = xs.shape[0]
-    ctrl = np.empty((s, n + 1, 3))
-    ctrl[:, 0], ctrl[:, -1], ctrl[:, 1:-1] = prob.start, prob.goal, xs
-    return ctrl
-
-
-def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
-    rule = bezier.LengthRule(n)
+def _swarm_cost(prob: _Problem, family: spline.Spline) -> pso.Cost:
+    rule = family.length_rule
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
-    basis = bezier.bernstein(n, t)
+    basis = family.basis(t)
+    pitch = _pitch_at(prob.linear_pitch(), t)
     lr_tool = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
     buffer_deg = prob.limit_buffer()
+    ends = np.array([prob.start, prob.goal])
 
     def cost(x: FloatArray) -> FloatArray:
         prob.check_time()
-        ctrl = _inner_to_ctrl(prob, x, n)
-        total = rule.lengths(ctrl)
+        deboor = _with_ends(ends, x, family.size)
+        total = rule.lengths(deboor)
         if prob.centers.shape[0]:
             # Exact clearance only where a certain lower bound cannot rule a violation out:
             # the penalty is the same, at about a quarter of the root finding.
+            pieces = (family.to_pieces @ deboor).reshape(-1, family.degree + 1, 3)
             need = prob.radii + prob.margin + lr_tool
-            rows, cols = np.nonzero(clearance.distance_lower_bound(ctrl, prob.centers) < need)
+            rows, cols = np.nonzero(clearance.distance_lower_bound(pieces, prob.centers) < need)
             if rows.size:
-                d, _ = clearance.pair_distances(ctrl[rows], prob.centers[cols])
-                short = np.zeros(ctrl.shape[0])
-                np.add.at(short, rows, np.maximum(need[cols] - d, 0.0))
+                d, _ = clearance.pair_distances(pieces[rows], prob.centers[cols])
+                short = np.zeros(deboor.shape[0])
+                np.add.at(short, rows // family.spans, np.maximum(need[cols] - d, 0.0))
                 total = total + PENALTY * short
-        pts = basis @ ctrl
-        reach, slack, arm_clr = prob.sampled(pts, t)
+        reach, slack, arm_clr = prob.sampled(basis @ deboor, pitch)
         total = total + PENALTY * np.maximum(-reach, 0.0).sum(axis=1)
         total = total + PENALTY * 0.1 * np.maximum(buffer_deg - slack, 0.0).sum(axis=1)
         if prob.whole_arm:
@@ -369,251 +462,181 @@ def _swarm_cost(prob: _Problem, n: int) -> pso.Cost:
     return cost
 
 
+def _with_ends(ends: FloatArray, x: FloatArray, size: int) -> FloatArray:
+    """De Boor points (S, size, 3) of particles x (S, 3 (size - 2)) between fixed ends."""
+    xs = np.asarray(x, dtype=float).reshape(-1, size - 2, 3)
+    out = np.empty((xs.shape[0], size, 3))
+    out[:, 0], out[:, -1], out[:, 1:-1] = ends[0], ends[1], xs
+    return out
+
+
+def _swarm(
+    prob: _Problem,
+    family: spline.Spline,
+    initial: FloatArray,
+    rng: np.random.Generator,
+    settings: pso.PSOSettings,
+    stop: Callable[[], bool] | None = None,
+) -> FloatArray:
+    """De Boor points of the swarm's best, seeded with `initial` (de Boor points)."""
+    pts = np.vstack([prob.start, prob.goal, prob.centers, initial])
+    lo = np.tile(pts.min(axis=0) - 10.0, family.size - 2)
+    hi = np.tile(pts.max(axis=0) + 10.0, family.size - 2)
+    seeds = initial[1:-1].reshape(1, -1)
+    result = pso.minimize(_swarm_cost(prob, family), lo, hi, settings, rng, seeds, stop)
+    out: FloatArray = _with_ends(np.array([prob.start, prob.goal]), result.x, family.size)[0]
+    return out
+
+
 def _optimise_paper(
     prob: _Problem, initial: FloatArray, seed: int, settings: pso.PSOSettings
-) -> FloatArray:
-    n = initial.shape[0] - 1
-    pts = np.vstack([prob.start, prob.goal, prob.centers, initial])
-    lo = np.tile(pts.min(axis=0) - 10.0, n - 1)
-    hi = np.tile(pts.max(axis=0) + 10.0, n - 1)
-    result = pso.minimize(
-        _swarm_cost(prob, n),
-        lo,
-        hi,
-        settings,
-        np.random.default_rng(seed),
-        seeds=initial[1:-1].reshape(1, -1),
-    )
-    out: FloatArray = _inner_to_ctrl(prob, result.x, n)[0]
+) -> _Curve:
+    family = spline.family(initial.shape[0] - 1, 1)
+    deboor = _swarm(prob, family, initial, np.random.default_rng(seed), settings)
+    return _Curve(family.pieces(deboor), prob.linear_pitch())
+
+
+# ---- the default preset -------------------------------------------------------------------
+
+
+def _pitch_box(prob: _Problem) -> tuple[FloatArray, FloatArray]:
+    """Bounds of the free pitch coefficients: within PITCH_FREEDOM_DEG of the linear pitch
+    and, by the convex hull of the Bernstein form, the whole pitch within +-PITCH_RANGE_DEG."""
+    lin = prob.pitch0 + (prob.pitch1 - prob.pitch0) * np.arange(1, PITCH_DEGREE) / PITCH_DEGREE
+    lo = np.maximum(-PITCH_FREEDOM_DEG, -PITCH_RANGE_DEG - lin)
+    hi = np.minimum(PITCH_FREEDOM_DEG, PITCH_RANGE_DEG - lin)
+    return lo, hi
+
+
+def _pitch_control(prob: _Problem, free: FloatArray) -> FloatArray:
+    """Bernstein coefficients of the linear pitch (degree-elevated) plus the free ones."""
+    lin = prob.pitch0 + (prob.pitch1 - prob.pitch0) * np.arange(PITCH_DEGREE + 1) / PITCH_DEGREE
+    out: FloatArray = lin.copy()
+    out[1:-1] += free
     return out
 
 
-def _softmin_weights(values: FloatArray, beta: float) -> tuple[FloatArray, FloatArray]:
-    """Smooth lower bound of the column minima (min - log(N)/beta <= softmin <= min) and its
-    derivative w.r.t. every entry (the softmax weights; each column sums to 1)."""
-    m = values.min(axis=0)
-    e = np.exp(-beta * (values - m))
-    total = e.sum(axis=0)
-    out: FloatArray = m - np.log(total) / beta
-    weights: FloatArray = e / total
-    return out, weights
+def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float) -> _Curve:
+    """SLSQP on a candidate with the sampled reach, limit and (whole arm) capsule checks as
+    constraints, the pitch free (module docstring, step 2)."""
+    family = path.family
+    solver = tool_path.Solver(prob.tool_task(extra_cm), family)
+    nx, npitch = 3 * (family.size - 2), PITCH_DEGREE - 1
+    t = np.linspace(0.0, 1.0, OPT_SAMPLES)
+    basis = family.basis(t)
+    inner = basis[:, 1:-1]
+    pitch_inner = bezier.bernstein(PITCH_DEGREE, t)[:, 1:-1]  # (M, P)
+    pitch_lin = _pitch_at(prob.linear_pitch(), t)
+    buffer_deg = prob.limit_buffer()
+    link_radii = prob.link_radii()
 
+    def objective(v: FloatArray) -> tuple[float, FloatArray]:
+        length, grad = solver.length(v[:nx])
+        c = v[nx:]
+        return length + PITCH_COST * float(c @ c), np.concatenate([grad, 2 * PITCH_COST * c])
 
-def _slsqp(
-    objective: Any,
-    x0: FloatArray,
-    constraints: list[dict[str, Any]],
-    maxiter: int,
-    bounds: list[tuple[float, float]],
-    ftol: float = 1e-9,
-) -> FloatArray:
-    """SLSQP inside the arm's workspace box (an infeasible subproblem can otherwise send the
-    control points kilometres away)."""
-    res = sp_minimize(
-        objective,
-        np.clip(x0, [b[0] for b in bounds], [b[1] for b in bounds]),
-        jac=True,
-        method="SLSQP",
-        constraints=constraints,
-        bounds=bounds,
-        options={"maxiter": maxiter, "ftol": ftol},
-    )
-    out: FloatArray = res.x
-    return out
-
-
-def _length_hessian(rule: bezier.LengthRule, ctrl: FloatArray) -> FloatArray:
-    """Hessian of the curve length w.r.t. the inner control points (flattened): the speed's
-    second derivative is (I - u u^T) / speed, u the unit tangent."""
-    v = rule.dbasis @ ctrl
-    speed = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
-    unit = v / speed[:, None]
-    proj = np.eye(3)[None] - unit[:, :, None] * unit[:, None, :]
-    d = rule.dbasis[:, 1:-1]
-    h = np.einsum("ki,kab,kj->iajb", d * (rule.weights / speed)[:, None], proj, d)
-    m = 3 * d.shape[1]
-    out: FloatArray = h.reshape(m, m)
-    return out
-
-
-def _scaled_slsqp(
-    objective: Any,
-    x0: FloatArray,
-    terms: list[Any],
-    maxiter: int,
-    bounds: list[tuple[float, float]],
-    hessian: FloatArray,
-    ftol: float = 1e-9,
-) -> FloatArray:
-    """SLSQP in z, x = x0 + S z with S^T H S ~ I: its quasi-Newton model starts at the
-    identity, so it starts near the length's true curvature instead of learning it over
-    dozens of iterations (what makes the whole-arm stages slow). `terms` map x to
-    (values, Jacobian); the workspace box becomes linear constraints on z."""
-    evals, evecs = np.linalg.eigh(hessian)
-    evals = np.maximum(evals, CURVATURE_FLOOR * max(float(evals.max()), 1e-12))
-    scale = evecs / np.sqrt(evals)[None, :]
-    lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
-    ref = np.clip(x0, lo, hi)
-
-    def at(z: FloatArray) -> FloatArray:
-        out: FloatArray = ref + scale @ z
-        return out
-
-    def obj(z: FloatArray) -> tuple[float, FloatArray]:
-        value, grad = objective(at(z))
-        return value, grad @ scale
-
-    box_jac = np.vstack([scale, -scale])
-    constraints: list[dict[str, Any]] = [
-        {
-            "type": "ineq",
-            "fun": lambda z: np.concatenate([at(z) - lo, hi - at(z)]),
-            "jac": lambda z: box_jac,
-        }
-    ]
-    for f in terms:
-        constraints.append(
-            {
-                "type": "ineq",
-                "fun": lambda z, f=f: f(at(z))[0],
-                "jac": lambda z, f=f: f(at(z))[1] @ scale,
-            }
-        )
-    res = sp_minimize(
-        obj,
-        np.zeros(ref.size),
-        jac=True,
-        method="SLSQP",
-        constraints=constraints,
-        options={"maxiter": maxiter, "ftol": ftol},
-    )
-    return at(res.x)
-
-
-def _workspace_bounds(prob: _Problem, n: int) -> list[tuple[float, float]]:
-    """Box for the inner control points: the arm's reach around its base, grown by half.
-
-    Control points need not be reachable (only the curve must be), hence the slack."""
-    g = prob.arm.geometry
-    reach = g.upper_arm_cm + g.forearm_cm + g.tool_cm + abs(g.radial_offset_cm)
-    lo = np.array([-1.5 * reach, -1.5 * reach, prob.table_z - 0.5 * reach])
-    hi = np.array([1.5 * reach, 1.5 * reach, g.shoulder_height_cm + 1.5 * reach])
-    return [
-        (float(a), float(b)) for a, b in zip(np.tile(lo, n - 1), np.tile(hi, n - 1), strict=True)
-    ]
-
-
-def _optimise_default(prob: _Problem, n: int, x0: FloatArray | None = None) -> FloatArray:
-    rule = bezier.LengthRule(n)
-    base = np.linspace(prob.start, prob.goal, n + 1)
-    start_x = base[1:-1].ravel() if x0 is None else x0
-    need = prob.radii + prob.margin + SAFETY_CM
-    if prob.whole_arm:
-        need = need + prob.arm.radii.gripper_cm
-
-    def full(x: FloatArray) -> FloatArray:
-        p = base.copy()
-        p[1:-1] = x.reshape(-1, 3)
-        return p
-
-    def objective(x: FloatArray) -> tuple[float, FloatArray]:
-        prob.check_time()
-        length, grad = rule.gradient(full(x))
-        return length, grad[1:-1].ravel()
+    def sphere_terms(v: FloatArray) -> tuple[FloatArray, FloatArray]:
+        values, jac = solver.sphere_terms(v[:nx])
+        return values, np.hstack([jac, np.zeros((jac.shape[0], npitch))])
 
     cache: dict[bytes, tuple[FloatArray, FloatArray]] = {}
 
-    def sphere_terms(x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        key = x.tobytes()
-        if key not in cache:
-            p = full(x)
-            d, t = clearance.curve_center_distances(p, prob.centers)
-            b = bezier.bernstein(n, t)
-            unit = (b @ p - prob.centers) / np.maximum(d, 1e-12)[:, None]
-            jac = (b[:, 1:-1, None] * unit[:, None, :]).reshape(len(d), -1)
-            cache.clear()
-            cache[key] = (d - need, jac)
-        return cache[key]
-
-    constraints: list[dict[str, Any]] = []
-    if prob.centers.shape[0]:
-        constraints.append(
-            {
-                "type": "ineq",
-                "fun": lambda x: sphere_terms(x)[0],
-                "jac": lambda x: sphere_terms(x)[1],
-            }
+    def sampled_terms(v: FloatArray) -> tuple[FloatArray, FloatArray]:
+        key = v.tobytes()
+        if key in cache:
+            return cache[key]
+        pts = basis @ solver.full(v[:nx])
+        pitch = pitch_lin + pitch_inner @ v[nx:]
+        s = arm_path.arm_samples(prob.arm, pts, pitch, prob.elbow_up)
+        rows: list[FloatArray] = []
+        values: list[FloatArray] = []
+        # the worst sample of the reach and of each joint limit (one constraint each: SLSQP's
+        # QP grows with the constraint count and the worst sample is what matters)
+        lim, dlim = arm_path.limit_slacks(prob.arm, s)
+        worst = np.concatenate([[np.argmin(s.reach)], np.argmin(lim, axis=0)])
+        cols = np.arange(lim.shape[1])
+        values.append(
+            np.concatenate([[s.reach[worst[0]] - SAFETY_CM], lim[worst[1:], cols] - buffer_deg])
         )
-    bounds = _workspace_bounds(prob, n)
-    if not constraints:
-        x = start_x
-    elif prob.whole_arm:
-        # Only a warm start for the whole-arm stage: a few scaled iterations.
-        hess = _length_hessian(rule, full(start_x))
-        x = _scaled_slsqp(objective, start_x, [sphere_terms], WARM_START_ITERATIONS, bounds, hess)
-    else:
-        x = _slsqp(objective, start_x, constraints, 200, bounds)
-    # The second stage's sampled reach, joint limits and whole-arm clearance, as constraints
-    # with exact gradients (planner.arm_path).
-    t = np.linspace(0.0, 1.0, OPT_SAMPLES)
-    basis = bezier.bernstein(n, t)
-    inner = basis[:, 1:-1]
-    pitch = prob.pitches(t)
-    buffer_deg = prob.limit_buffer()
-    link_radii = prob.link_radii()
-    arm_cache: dict[bytes, tuple[FloatArray, FloatArray]] = {}
-
-    def sampled_terms(x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        # One constraint per quantity (the worst sample), not one per sample: SLSQP's QP
-        # grows with the constraint count and the worst sample is what matters.
-        key = x.tobytes()
-        if key in arm_cache:
-            return arm_cache[key]
-        s = arm_path.arm_samples(prob.arm, basis @ full(x), pitch, prob.elbow_up)
-        lim, dlim = arm_path.limit_slack(prob.arm, s)
-        kr, kl = int(np.argmin(s.reach)), int(np.argmin(lim))
-        values = [s.reach[kr] - SAFETY_CM, lim[kl] - buffer_deg]
-        grads = [np.outer(inner[kr], s.dreach[kr]).ravel(), np.outer(inner[kl], dlim[kl]).ravel()]
-        vals = np.array(values)
-        jac = np.array(grads)
+        grads = np.concatenate([s.dreach[worst[:1]], dlim[worst[1:], cols]])  # (9, 4)
+        rows.append(_chain(inner[worst], pitch_inner[worst], grads))
         if prob.whole_arm:
             clr, dclr = arm_path.capsule_clearances(
                 s, link_radii, prob.centers, prob.radii, prob.table_z
             )
-            soft, weights = _softmin_weights(clr, SOFTMIN_PER_CM)
-            # d softmin / dx_i = sum_n w_n B_ni d clr_n / dP_n
-            # (one matmul over the samples; einsum's three-operand loop was slower)
-            wd = (weights[:, :, None] * dclr).reshape(len(t), -1)
-            per_point = (inner.T @ wd).reshape(inner.shape[1], -1, 3)
-            djac = per_point.transpose(1, 0, 2).reshape(clr.shape[1], -1)
-            vals = np.concatenate([vals, soft - prob.margin - ARM_BUFFER_CM])
-            jac = np.vstack([jac, djac])
-        arm_cache.clear()
-        arm_cache[key] = (vals, jac)
-        return vals, jac
+            soft, weights = slsqp.softmin_weights(clr, SOFTMIN_PER_CM)
+            wd = weights[:, :, None] * dclr  # (M, K+1, 4)
+            geo = (inner.T @ wd[..., :3].reshape(len(t), -1)).reshape(inner.shape[1], -1, 3)
+            rows.append(
+                np.hstack(
+                    [
+                        geo.transpose(1, 0, 2).reshape(clr.shape[1], -1),
+                        (pitch_inner.T @ wd[..., 3]).T,
+                    ]
+                )
+            )
+            values.append(soft - prob.margin - ARM_BUFFER_CM)
+        cache.clear()
+        cache[key] = (np.concatenate(values), np.vstack(rows))
+        return cache[key]
 
-    # The whole-arm warm start is converged without the arm only if its sampled checks pass
-    # (else the second stage runs at once; its result gets the full check in any case).
-    warm = prob.whole_arm and bool(constraints)
-    if warm and bool(np.all(sampled_terms(x)[0] >= 0)):
-        x = _scaled_slsqp(objective, x, [sphere_terms], 200, bounds, _length_hessian(rule, full(x)))
-    if not warm or bool(np.all(sampled_terms(x)[0] >= 0)):
-        ev = _evaluate(prob, full(x))
-        arm_bad = prob.whole_arm and (ev.arm_clearance is None or ev.arm_clearance < prob.margin)
-        if not (arm_bad or ev.max_excess > 0 or not ev.reach_ok):
-            return full(x)
-    terms = ([sphere_terms] if prob.centers.shape[0] else []) + [sampled_terms]
-    if prob.whole_arm:
-        hess = _length_hessian(rule, full(x))
-        return full(_scaled_slsqp(objective, x, terms, 300, bounds, hess, ARM_FTOL_CM))
-    constraints.append(
-        {
-            "type": "ineq",
-            "fun": lambda x: sampled_terms(x)[0],
-            "jac": lambda x: sampled_terms(x)[1],
-        }
+    v0 = np.concatenate([path.deboor[1:-1].ravel(), np.zeros(npitch)])
+    plo, phi = _pitch_box(prob)
+    box = (np.concatenate([solver.box[0], plo]), np.concatenate([solver.box[1], phi]))
+    hess = np.zeros((nx + npitch, nx + npitch))
+    hess[:nx, :nx] = family.length_rule.hessian(path.deboor)
+    hess[nx:, nx:] = 2 * PITCH_COST * np.eye(npitch)
+    terms = [sphere_terms, sampled_terms] if prob.centers.shape[0] else [sampled_terms]
+    v = slsqp.minimize(objective, v0, terms, STAGE_ITERATIONS, box, hess, STAGE_FTOL_CM)
+    return _Curve(family.pieces(solver.full(v[:nx])), _pitch_control(prob, v[nx:]))
+
+
+def _chain(inner: FloatArray, pitch_inner: FloatArray, grads: FloatArray) -> FloatArray:
+    """Jacobian rows w.r.t. [inner de Boor points, free pitch] of per-sample quantities whose
+    gradients w.r.t. (tool point, pitch) are `grads` (R, 4), at samples with curve weights
+    `inner` (R, m-2) and pitch weights `pitch_inner` (R, P)."""
+    geo = (inner[:, :, None] * grads[:, None, :3]).reshape(inner.shape[0], -1)
+    out: FloatArray = np.hstack([geo, pitch_inner * grads[:, 3:4]])
+    return out
+
+
+def _optimise_default(prob: _Problem) -> _Curve:
+    extra = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
+    best: _Curve | None = None
+    best_length = np.inf
+    paths = tool_path.candidates(prob.tool_task(extra))
+    for path in paths[:ARM_CANDIDATES] if prob.whole_arm else paths:
+        if path.length_cm >= best_length:
+            break
+        curve = _Curve(path.pieces, prob.linear_pitch())
+        if _defect(prob, _evaluate(prob, curve)) is not None:
+            curve = _executable(prob, path, extra)
+        ev = _evaluate(prob, curve)
+        if _defect(prob, ev) is None and ev.length < best_length:
+            best, best_length = curve, ev.length
+    if best is not None:
+        return best
+    return _fallback(prob, extra)
+
+
+def _fallback(prob: _Problem, extra: float) -> _Curve:
+    """The last resort (module docstring, step 3): the least bad curve if nothing works."""
+    family = spline.family(tool_path.DEGREE, tool_path.SCREEN_SPANS)
+    ends = prob.start, prob.goal
+    until = time.perf_counter() + FALLBACK_BUDGET_S
+    found = _swarm(
+        prob,
+        family,
+        family.line(*ends),
+        np.random.default_rng(FALLBACK_SEED),
+        FALLBACK_SWARM,
+        stop=lambda: time.perf_counter() > until,
     )
-    return full(_slsqp(objective, x, constraints, 300, bounds))
+    solver = tool_path.Solver(prob.tool_task(extra), family)
+    curve = _executable(prob, solver.judge(found), extra)
+    linear = _Curve(family.pieces(found), prob.linear_pitch())
+    valid = [c for c in (curve, linear) if _defect(prob, _evaluate(prob, c)) is None]
+    return min(valid, key=lambda c: _evaluate(prob, c).length) if valid else curve
 
 
 # ---- public entry points ------------------------------------------------------------------
@@ -636,16 +659,28 @@ def _build(
     centers = np.array([o.center_cm for o in obstacles], dtype=float).reshape(-1, 3)
     radii = np.array([o.radius_cm for o in obstacles], dtype=float)
     for name, p in (("start", start), ("goal", goal)):
-        for i, (c, r) in enumerate(zip(centers, radii, strict=True)):
-            if np.linalg.norm(p - c) < r + margin:
-                raise PlanError(
-                    "collision",
-                    f"{name} ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is within {margin:g} cm of "
-                    f"obstacle {i + 1} (centre {np.round(c, 3).tolist()}, radius {r:g} cm)",
-                )
+        inside = np.flatnonzero(np.linalg.norm(centers - p, axis=1) < radii + margin)
+        if inside.size:
+            i = int(inside[0])
+            raise PlanError(
+                "collision",
+                f"{name} ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is within {margin:g} cm of "
+                f"obstacle {i + 1} (centre {np.round(centers[i], 3).tolist()}, radius "
+                f"{radii[i]:g} cm)",
+            )
     p0 = _check_endpoint(arm, "start", start, pitch0, elbow_up)
     p1 = _check_endpoint(arm, "goal", goal, pitch1, elbow_up)
-    return _Problem(arm, start, goal, centers, radii, table_z, margin, p0, p1, elbow_up, whole_arm)
+    # Every link point lies within the arm's length of the shoulder joint: a sphere further
+    # than that plus the thickest link and the margin can touch nothing.
+    g, r = arm.geometry, arm.radii
+    reach = g.upper_arm_cm + g.forearm_cm + g.tool_cm + abs(g.radial_offset_cm)
+    reach += max(r.upper_arm_cm, r.forearm_cm, r.gripper_cm) + margin
+    shoulder = np.array([0.0, 0.0, g.shoulder_height_cm])
+    near = np.linalg.norm(centers - shoulder, axis=1) - radii <= reach
+    return _Problem(
+        arm, start, goal, centers[near], radii[near], np.flatnonzero(near), centers[~near],
+        radii[~near], table_z, margin, p0, p1, elbow_up, whole_arm,
+    )  # fmt: skip
 
 
 def _deadline(t0: float, budget_s: float | None) -> float | None:
@@ -671,7 +706,7 @@ def _defect(prob: _Problem, ev: _Evaluation) -> PlanError | None:
         k = int(np.argmin(ev.clearances))
         return PlanError(
             "collision",
-            f"no path keeps {prob.margin:g} cm from obstacle {k + 1} "
+            f"no path keeps {prob.margin:g} cm from obstacle {prob.index[k] + 1} "
             f"(centre {np.round(prob.centers[k], 3).tolist()}): best clearance "
             f"{ev.clearances[k]:.4f} cm",
         )
@@ -686,14 +721,14 @@ def _defect(prob: _Problem, ev: _Evaluation) -> PlanError | None:
 
 def _finish(
     prob: _Problem,
-    ctrl: FloatArray,
+    curve: _Curve,
     preset: str,
     seed: int,
     t_start: float,
     limits: TimingLimits,
     initial: CurveReport | None,
 ) -> Plan:
-    ev = _evaluate(prob, ctrl)
+    ev = _evaluate(prob, curve)
     defect = _defect(prob, ev)
     if defect is not None:
         raise defect
@@ -701,7 +736,10 @@ def _finish(
     return Plan(
         preset=preset,
         seed=seed,
-        control_points_cm=ctrl,
+        control_points_cm=spline.join(curve.pieces),
+        piece_degree=curve.pieces.shape[1] - 1,
+        spans=curve.pieces.shape[0],
+        pitch_control_deg=curve.pitch,
         length_cm=ev.length,
         paper_time_s=paper_time_s(ev.length),
         duration_s=traj.duration_s,
@@ -724,7 +762,7 @@ def _optimise(
     degree: int | None,
     swarm: int | None,
     iterations: int | None,
-) -> FloatArray:
+) -> _Curve:
     if preset == "paper":
         if initial is None:
             n = degree or DEFAULT_DEGREE
@@ -736,16 +774,7 @@ def _optimise(
         )
         return _optimise_paper(prob, initial, seed, settings)
     if preset == "default":
-        n = degree or DEFAULT_DEGREE
-        ctrl = _optimise_default(prob, n)
-        if _defect(prob, _evaluate(prob, ctrl)) is None:
-            return ctrl
-        # The local optimum from the straight line is not executable: a short swarm looks
-        # for another way round, seeded with that optimum, and SLSQP polishes its best.
-        found = _optimise_paper(prob, ctrl, seed, FALLBACK_SWARM)
-        polished = _optimise_default(prob, n, x0=found[1:-1].ravel())
-        valid = [c for c in (polished, found) if _defect(prob, _evaluate(prob, c)) is None]
-        return min(valid, key=bezier.arc_length) if valid else ctrl
+        return _optimise_default(prob)
     raise PlanError("no_path", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
 
 
@@ -789,26 +818,41 @@ def plan_path(
         init,
         init_length,
         paper_time_s(init_length),
-        float(clearance.curve_sphere_clearance(init, prob.centers, prob.radii)[0].min())
-        if prob.centers.shape[0]
+        float(clearance.curve_sphere_clearance(init, scene.centers, scene.radii)[0].min())
+        if scene.obstacles
         else None,
+        init.shape[0] - 1,
     )
     paper_init = init if (preset == "paper" and cfg.degree is None) else None
-    ctrl = _optimise(prob, preset, seed_v, paper_init, cfg.degree, cfg.swarm, cfg.iterations)
-    return _finish(prob, ctrl, preset, seed_v, t0, limits, init_report)
+    curve = _optimise(prob, preset, seed_v, paper_init, cfg.degree, cfg.swarm, cfg.iterations)
+    return _finish(prob, curve, preset, seed_v, t0, limits, init_report)
 
 
 def curve_arm_clearance(
-    scene: Scene, arm: ArmModel, control_points_cm: ArrayLike, margin_cm: float = 0.0
+    scene: Scene,
+    arm: ArmModel,
+    control_points_cm: ArrayLike,
+    margin_cm: float = 0.0,
+    *,
+    piece_degree: int | None = None,
+    pitch_control_deg: ArrayLike | None = None,
 ) -> float:
     """Whole-arm clearance (cm) of any curve of the scene, judged exactly as a plan's own
-    (same pitch law, elbow branch, capsules and refinement): to ask whether a tool-point-only
-    curve, such as the paper's, would be safe for the real arm."""
+    (elbow branch, capsules and refinement): to ask whether a tool-point-only curve, such as
+    the paper's, would be safe for the real arm. A composite curve gives its piece degree
+    (default: one Bézier curve) and a plan its pitch (default: the linear rule)."""
     prob = _build(
         arm, scene.start_cm, scene.goal_cm, scene.obstacles, scene.table_z_cm, margin_cm,
         scene.start_pitch_deg, scene.goal_pitch_deg, True, True,
     )  # fmt: skip
-    value = _evaluate(prob, np.asarray(control_points_cm, dtype=float)).arm_clearance
+    points = np.asarray(control_points_cm, dtype=float)
+    pieces = spline.split(points, piece_degree or points.shape[0] - 1)
+    pitch = (
+        prob.linear_pitch()
+        if pitch_control_deg is None
+        else np.asarray(pitch_control_deg, dtype=float)
+    )
+    value = _evaluate(prob, _Curve(pieces, pitch)).arm_clearance
     assert value is not None
     return value
 
@@ -871,5 +915,5 @@ def plan_motion(
         True,
     )
     prob.budget_s, prob.deadline = time_budget_s, deadline
-    ctrl = _optimise(prob, preset, seed, None, None, None, None)
-    return _finish(prob, ctrl, preset, seed, t0, scaled, None)
+    curve = _optimise(prob, preset, seed, None, None, None, None)
+    return _finish(prob, curve, preset, seed, t0, scaled, None)

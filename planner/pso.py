@@ -63,8 +63,11 @@ def minimize(
     settings: PSOSettings,
     rng: np.random.Generator,
     seeds: FloatArray | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> PSOResult:
-    """Minimise cost over the box [lower, upper]; `seeds` (k, D) replace the first particles."""
+    """Minimise cost over the box [lower, upper]; `seeds` (k, D) replace the first particles.
+
+    `stop`, asked before each iteration, ends the run early with the best so far (a budget)."""
     lo, hi = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
     span = hi - lo
     s, d = settings.swarm, lo.size
@@ -77,9 +80,13 @@ def minimize(
     pbest, pcost = x.copy(), f.copy()
     g = int(np.argmin(pcost))
     gbest, gcost = pbest[g].copy(), float(pcost[g])
-    history = np.empty(settings.iterations)
+    history = np.full(settings.iterations, gcost)
     ratio = settings.vmax_end / settings.vmax_start
+    done = 0
     for it in range(settings.iterations):
+        if stop is not None and stop():
+            break
+        done += 1
         frac = it / max(settings.iterations - 1, 1)
         vmax = settings.vmax_start * ratio**frac * span
         r1, r2 = rng.random((s, d)), rng.random((s, d))
@@ -96,4 +103,4 @@ def minimize(
         if pcost[g] < gcost:
             gbest, gcost = pbest[g].copy(), float(pcost[g])
         history[it] = gcost
-    return PSOResult(gbest, gcost, history, s * (settings.iterations + 1))
+    return PSOResult(gbest, gcost, history[:done], s * (done + 1))

@@ -51,7 +51,10 @@ class Spline:
 
     @cached_property
     def length_rule(self) -> bezier.LengthRule:
-        """The optimisers' fixed length rule: two 16-point panels per span."""
+        """The optimisers' fixed length rule: two 16-point panels per span (one curve: the
+        Bezier rule itself)."""
+        if self.spans == 1:
+            return bezier.LengthRule(self.degree)
         t, w = bezier.gauss_nodes(np.linspace(0.0, 1.0, 2 * self.spans + 1))
         return bezier.LengthRule.from_derivative_basis(t, self.derivative_basis(t), w)
 
@@ -70,6 +73,8 @@ class Spline:
     def basis(self, s: ArrayLike) -> FloatArray:
         """B[j, i]: weight of de Boor point i in the curve at global parameter s_j, (M, m)."""
         ss = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, 1.0)
+        if self.spans == 1:  # one Bezier curve: its own basis, to the last bit
+            return bezier.bernstein(self.degree, ss)
         out: FloatArray = BSpline(self.knots, np.eye(self.size), self.degree)(ss)
         return out
 
@@ -101,7 +106,7 @@ def family(degree: int, spans: int, mult: int = 1) -> Spline:
     local = np.linspace(0.0, 1.0, degree + 1)
     inv = np.linalg.inv(bezier.bernstein(degree, local))
     rows = [inv @ basis((k + local) / spans) for k in range(spans)]
-    to_pieces = np.vstack(rows)
+    to_pieces = np.eye(degree + 1) if spans == 1 else np.vstack(rows)
     to_pieces[np.abs(to_pieces) < 1e-14] = 0.0
     to_pieces.setflags(write=False)
     knots.setflags(write=False)

@@ -38,6 +38,7 @@ SCREEN_SPANS = 4
 MIN_SPANS = 8
 MAX_SPANS = 32
 SCREEN_ITERATIONS = 60
+FLIP_ITERATIONS = 20
 POLISH_ITERATIONS = 40
 RESTORE_ITERATIONS = 10
 ENERGY_FTOL = 1e-7  # cm^2
@@ -107,7 +108,7 @@ class Solver:
         return value, grad[1:-1].ravel()
 
     def nearest(self, deboor: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Per (piece, sphere): distance to the centre, local parameter, piece points (K, d+1, 3)."""
+        """Per (piece, sphere): distance to the centre and local parameter; the pieces."""
         pieces = self.family.pieces(deboor)
         d, t = clearance.curve_center_distances(pieces, self.task.centers)
         return d, t, pieces
@@ -185,7 +186,7 @@ class Solver:
             slack = float((d.min(axis=0) - self.task.need).min())
         return Path(self.family, deboor, spline.arc_length(pieces), slack)
 
-    def touches(self, deboor: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def touches(self, deboor: FloatArray) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
         """Spheres the curve touches: their indices, global parameters and contact points."""
         d, t, pieces = self.nearest(deboor)
         k = np.argmin(d, axis=0)
@@ -244,7 +245,7 @@ def candidates(task: Task) -> list[Path]:
     found = [first]
     for sphere, where, point in zip(hit, s, contact, strict=True):
         start = screen.flipped(first.deboor, int(sphere), float(where), point)
-        other = screen.solve(start, True, SCREEN_ITERATIONS)
+        other = screen.solve(start, True, FLIP_ITERATIONS)
         if _free(other) and all(abs(other.length_cm - f.length_cm) > 1e-6 for f in found):
             found.append(other)
     free = [f for f in found if _free(f)]
