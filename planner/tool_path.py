@@ -39,14 +39,14 @@ MIN_SPANS = 8
 MAX_SPANS = 32
 SCREEN_ITERATIONS = 60
 FLIP_ITERATIONS = 20
-POLISH_ITERATIONS = 40
+POLISH_ITERATIONS = 20
 RESTORE_ITERATIONS = 10
 ENERGY_FTOL = 1e-7  # cm^2
 LENGTH_FTOL = 1e-7  # cm
 TOUCH_CM = 1e-4  # a sphere is touched when the curve comes this close to its required clearance
 SAFETY_CM = 1e-6  # constraints aim this far inside
-KEEP_REL = 2e-3  # energy answers within this fraction of the best are polished
-MAX_POLISHED = 3
+KEEP_REL = 5e-4  # energy answers within this fraction of the best are polished
+MAX_POLISHED = 2
 FLIP_DEPTH = 1.2  # a flipped start passes this many radii beyond the far side of the sphere
 BAND_CM = 2.0  # (piece, sphere) pairs certainly further than this beyond their need are skipped
 
@@ -66,7 +66,7 @@ class Task:
 
 @dataclass(frozen=True)
 class Path:
-    """A candidate: de Boor points of a family, its true length and exact clearance slack."""
+    """A candidate: de Boor points of a family, its length and exact clearance slack."""
 
     family: spline.Spline
     deboor: FloatArray
@@ -179,12 +179,14 @@ class Solver:
         )
 
     def judge(self, deboor: FloatArray) -> Path:
+        """The exact clearance slack and the fixed rule's length (candidates are compared
+        by it; the plan reports the adaptive, true length)."""
         pieces = self.family.pieces(deboor)
         slack = np.inf
         if self.task.centers.shape[0]:
             d, _ = clearance.curve_center_distances(pieces, self.task.centers)
             slack = float((d.min(axis=0) - self.task.need).min())
-        return Path(self.family, deboor, spline.arc_length(pieces), slack)
+        return Path(self.family, deboor, float(self.rule.lengths(deboor)), slack)
 
     def touches(self, deboor: FloatArray) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
         """Spheres the curve touches: their indices, global parameters and contact points."""
@@ -196,10 +198,12 @@ class Solver:
         s = (k[hit] + t[k[hit], hit]) / self.family.spans
         return hit, s, spline.evaluate(pieces, s)
 
-    def flipped(self, deboor: FloatArray, sphere: int, s: float, contact: FloatArray) -> FloatArray:
-        """The curve bumped through `sphere` to its far side, around parameter s."""
+    def side(
+        self, deboor: FloatArray, s: float, contact: FloatArray, sphere: int
+    ) -> tuple[FloatArray, FloatArray]:
+        """The curve's unit tangent at s and the unit normal from the sphere's centre to
+        the contact, square to the tangent: the side the curve passes on."""
         c = self.task.centers[sphere]
-        r = float(self.task.need[sphere])
         tangent = self.family.derivative_basis([s])[0] @ deboor
         tangent /= max(float(np.linalg.norm(tangent)), 1e-12)
         normal = contact - c
@@ -208,8 +212,34 @@ class Solver:
         if size < 1e-9:  # the curve runs through the centre: any side is the other side
             normal = np.cross(tangent, [0.0, 0.0, 1.0])
             size = float(np.linalg.norm(normal))
-        normal /= max(size, 1e-12)
-        length = max(spline.arc_length(self.family.pieces(deboor)), 1e-9)
+        return tangent, normal / max(size, 1e-12)
+
+    def flip_bound(self, sphere: int, tangent: FloatArray, normal: FloatArray) -> float:
+        """A lower bound of the length of any path that crosses the plane through the
+        sphere's centre square to `tangent` on the far side (beyond -normal * need):
+        the shortest path from start to goal through the line bounding that half-plane,
+        in closed form by unfolding the two ends about the line."""
+        a, b = self.task.start, self.task.goal
+        c, r = self.task.centers[sphere], float(self.task.need[sphere])
+        # The unconstrained best crossing is the segment's own: if it is on the far side
+        # already, the bound is the straight line.
+        denom = float((b - a) @ tangent)
+        if abs(denom) > 1e-12:
+            lam = float((c - a) @ tangent) / denom
+            if 0.0 <= lam <= 1.0 and float((a + lam * (b - a) - c) @ normal) <= -r:
+                return float(np.linalg.norm(b - a))
+        q0, e = c - r * normal, np.cross(tangent, normal)
+        la, lb = float((a - q0) @ e), float((b - q0) @ e)
+        da = float(np.linalg.norm(a - q0 - la * e))
+        db = float(np.linalg.norm(b - q0 - lb * e))
+        return float(np.hypot(lb - la, da + db))
+
+    def flipped(
+        self, deboor: FloatArray, s: float, sphere: int, tangent: FloatArray, normal: FloatArray
+    ) -> FloatArray:
+        """The curve bumped through `sphere` to its far side, around parameter s."""
+        r = float(self.task.need[sphere])
+        length = max(float(self.rule.lengths(deboor)), 1e-9)
         width = max(2.5 * r / length, 1.5 / self.family.spans)
         bump = np.clip(1.0 - np.abs(self.family.greville - s) / width, 0.0, 1.0)
         bump[0] = bump[-1] = 0.0
@@ -244,7 +274,10 @@ def candidates(task: Task) -> list[Path]:
     hit, s, contact = screen.touches(first.deboor)
     found = [first]
     for sphere, where, point in zip(hit, s, contact, strict=True):
-        start = screen.flipped(first.deboor, int(sphere), float(where), point)
+        tangent, normal = screen.side(first.deboor, float(where), point, int(sphere))
+        if screen.flip_bound(int(sphere), tangent, normal) >= first.length_cm:
+            continue  # no path on that side can be shorter
+        start = screen.flipped(first.deboor, float(where), int(sphere), tangent, normal)
         other = screen.solve(start, True, FLIP_ITERATIONS)
         if _free(other) and all(abs(other.length_cm - f.length_cm) > 1e-6 for f in found):
             found.append(other)
@@ -255,22 +288,24 @@ def candidates(task: Task) -> list[Path]:
     if not len(hit):  # nothing touched: the straight line
         return free[:1]
     out: list[Path] = []
-    for cand in free[:MAX_POLISHED]:
-        if cand.length_cm > free[0].length_cm * (1.0 + KEEP_REL):
-            break
-        touched = len(screen.touches(cand.deboor)[0])
-        spans = _spans_for(touched)
-        best = cand
-        while True:
-            solver = Solver(task, spline.family(DEGREE, spans))
-            polished = solver.solve(_refined(cand, spans), False, POLISH_ITERATIONS)
-            if _free(polished):
-                if polished.length_cm < best.length_cm:
-                    best = polished
-                break
-            if spans * 2 > MAX_SPANS:
-                break
-            spans *= 2
-        out.append(best)
+    for rank, cand in enumerate(free):
+        if rank >= MAX_POLISHED or cand.length_cm > free[0].length_cm * (1.0 + KEEP_REL):
+            out.append(cand)  # a longer side, kept unpolished in case the best cannot be driven
+            continue
+        out.append(_polished(task, screen, cand))
     out.sort(key=lambda f: f.length_cm)
     return out
+
+
+def _polished(task: Task, screen: Solver, cand: Path) -> Path:
+    """The length optimum near an energy answer; spans doubled while SLSQP ends infeasible."""
+    spans = _spans_for(len(screen.touches(cand.deboor)[0]))
+    while True:
+        polished = Solver(task, spline.family(DEGREE, spans)).solve(
+            _refined(cand, spans), False, POLISH_ITERATIONS
+        )
+        if _free(polished):
+            return polished if polished.length_cm < cand.length_cm else cand
+        if spans * 2 > MAX_SPANS:
+            return cand
+        spans *= 2
