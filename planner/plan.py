@@ -516,12 +516,13 @@ def _pitch_control(prob: _Problem, free: FloatArray) -> FloatArray:
     return out
 
 
-def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float) -> _Curve:
+def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float, move_curve: bool) -> _Curve:
     """SLSQP on a candidate with the sampled reach, limit and (whole arm) capsule checks as
-    constraints, the pitch free (module docstring, step 2)."""
+    constraints and the pitch free (module docstring, step 2); the curve too if move_curve,
+    else only the pitch (a shortest tool path kept as it is, if the arm can follow it)."""
     family = path.family
     solver = tool_path.Solver(prob.tool_task(extra_cm), family)
-    nx, npitch = 3 * (family.size - 2), PITCH_DEGREE - 1
+    nx, npitch = 3 * (family.size - 2) if move_curve else 0, PITCH_DEGREE - 1
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
     basis = family.basis(t)
     inner = basis[:, 1:-1]
@@ -530,8 +531,12 @@ def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float) -> _Curve
     buffer_deg = prob.limit_buffer()
     link_radii = prob.link_radii()
 
+    def deboor(v: FloatArray) -> FloatArray:
+        return solver.full(v[:nx]) if move_curve else path.deboor
+
     def objective(v: FloatArray) -> tuple[float, FloatArray]:
-        length, grad = solver.length(v[:nx])
+        prob.check_time()
+        length, grad = solver.length(v[:nx]) if move_curve else (0.0, np.zeros(0))
         c = v[nx:]
         return length + PITCH_COST * float(c @ c), np.concatenate([grad, 2 * PITCH_COST * c])
 
@@ -545,58 +550,59 @@ def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float) -> _Curve
         key = v.tobytes()
         if key in cache:
             return cache[key]
-        pts = basis @ solver.full(v[:nx])
         pitch = pitch_lin + pitch_inner @ v[nx:]
-        s = arm_path.arm_samples(prob.arm, pts, pitch, prob.elbow_up)
-        rows: list[FloatArray] = []
-        values: list[FloatArray] = []
+        s = arm_path.arm_samples(prob.arm, basis @ deboor(v), pitch, prob.elbow_up)
         # the worst sample of the reach and of each joint limit (one constraint each: SLSQP's
         # QP grows with the constraint count and the worst sample is what matters)
         lim, dlim = arm_path.limit_slacks(prob.arm, s)
         worst = np.concatenate([[np.argmin(s.reach)], np.argmin(lim, axis=0)])
         cols = np.arange(lim.shape[1])
-        values.append(
+        values = [
             np.concatenate([[s.reach[worst[0]] - SAFETY_CM], lim[worst[1:], cols] - buffer_deg])
-        )
+        ]
         grads = np.concatenate([s.dreach[worst[:1]], dlim[worst[1:], cols]])  # (9, 4)
-        rows.append(_chain(inner[worst], pitch_inner[worst], grads))
+        rows = [_chain(inner[worst], pitch_inner[worst], grads, move_curve)]
         if prob.whole_arm:
             clr, dclr = arm_path.capsule_clearances(
                 s, link_radii, prob.centers, prob.radii, prob.table_z
             )
             soft, weights = slsqp.softmin_weights(clr, SOFTMIN_PER_CM)
             wd = weights[:, :, None] * dclr  # (M, K+1, 4)
-            geo = (inner.T @ wd[..., :3].reshape(len(t), -1)).reshape(inner.shape[1], -1, 3)
-            rows.append(
-                np.hstack(
-                    [
-                        geo.transpose(1, 0, 2).reshape(clr.shape[1], -1),
-                        (pitch_inner.T @ wd[..., 3]).T,
-                    ]
-                )
-            )
+            jac = [(pitch_inner.T @ wd[..., 3]).T]
+            if move_curve:
+                geo = (inner.T @ wd[..., :3].reshape(len(t), -1)).reshape(inner.shape[1], -1, 3)
+                jac.insert(0, geo.transpose(1, 0, 2).reshape(clr.shape[1], -1))
+            rows.append(np.hstack(jac))
             values.append(soft - prob.margin - ARM_BUFFER_CM)
         cache.clear()
         cache[key] = (np.concatenate(values), np.vstack(rows))
         return cache[key]
 
-    v0 = np.concatenate([path.deboor[1:-1].ravel(), np.zeros(npitch)])
     plo, phi = _pitch_box(prob)
-    box = (np.concatenate([solver.box[0], plo]), np.concatenate([solver.box[1], phi]))
-    hess = np.zeros((nx + npitch, nx + npitch))
-    hess[:nx, :nx] = family.length_rule.hessian(path.deboor)
-    hess[nx:, nx:] = 2 * PITCH_COST * np.eye(npitch)
-    terms = [sphere_terms, sampled_terms] if prob.centers.shape[0] else [sampled_terms]
+    hess = 2 * PITCH_COST * np.eye(nx + npitch)
+    terms = [sampled_terms]
+    if move_curve:
+        v0 = np.concatenate([path.deboor[1:-1].ravel(), np.zeros(npitch)])
+        box = (np.concatenate([solver.box[0], plo]), np.concatenate([solver.box[1], phi]))
+        hess[:nx, :nx] = family.length_rule.hessian(path.deboor)
+        if prob.centers.shape[0]:
+            terms.insert(0, sphere_terms)
+    else:
+        v0, box = np.zeros(npitch), (plo, phi)
     v = slsqp.minimize(objective, v0, terms, STAGE_ITERATIONS, box, hess, STAGE_FTOL_CM)
-    return _Curve(family.pieces(solver.full(v[:nx])), _pitch_control(prob, v[nx:]))
+    return _Curve(family.pieces(deboor(v)), _pitch_control(prob, v[nx:]))
 
 
-def _chain(inner: FloatArray, pitch_inner: FloatArray, grads: FloatArray) -> FloatArray:
-    """Jacobian rows w.r.t. [inner de Boor points, free pitch] of per-sample quantities whose
-    gradients w.r.t. (tool point, pitch) are `grads` (R, 4), at samples with curve weights
-    `inner` (R, m-2) and pitch weights `pitch_inner` (R, P)."""
-    geo = (inner[:, :, None] * grads[:, None, :3]).reshape(inner.shape[0], -1)
-    out: FloatArray = np.hstack([geo, pitch_inner * grads[:, 3:4]])
+def _chain(
+    inner: FloatArray, pitch_inner: FloatArray, grads: FloatArray, move_curve: bool
+) -> FloatArray:
+    """Jacobian rows w.r.t. [inner de Boor points (if move_curve), free pitch] of per-sample
+    quantities whose gradients w.r.t. (tool point, pitch) are `grads` (R, 4), at samples with
+    curve weights `inner` (R, m-2) and pitch weights `pitch_inner` (R, P)."""
+    out: FloatArray = pitch_inner * grads[:, 3:4]
+    if move_curve:
+        geo = (inner[:, :, None] * grads[:, None, :3]).reshape(inner.shape[0], -1)
+        out = np.hstack([geo, out])
     return out
 
 
@@ -609,8 +615,10 @@ def _optimise_default(prob: _Problem) -> _Curve:
         if path.length_cm >= best_length:
             break
         curve = _Curve(path.pieces, prob.linear_pitch())
-        if _defect(prob, _evaluate(prob, curve)) is not None:
-            curve = _executable(prob, path, extra)
+        for move_curve in (False, True):
+            if _defect(prob, _evaluate(prob, curve)) is None:
+                break
+            curve = _executable(prob, path, extra, move_curve)
         ev = _evaluate(prob, curve)
         if _defect(prob, ev) is None and ev.length < best_length:
             best, best_length = curve, ev.length
@@ -633,7 +641,7 @@ def _fallback(prob: _Problem, extra: float) -> _Curve:
         stop=lambda: time.perf_counter() > until,
     )
     solver = tool_path.Solver(prob.tool_task(extra), family)
-    curve = _executable(prob, solver.judge(found), extra)
+    curve = _executable(prob, solver.judge(found), extra, True)
     linear = _Curve(family.pieces(found), prob.linear_pitch())
     valid = [c for c in (curve, linear) if _defect(prob, _evaluate(prob, c)) is None]
     return min(valid, key=lambda c: _evaluate(prob, c).length) if valid else curve

@@ -142,6 +142,34 @@ def evaluate(pieces: ArrayLike, s: ArrayLike) -> FloatArray:
     return out
 
 
-def arc_length(pieces: ArrayLike) -> float:
-    """True arc length of a composite curve: the pieces' adaptive lengths, summed."""
-    return float(sum(bezier.arc_length(q) for q in np.asarray(pieces, dtype=float)))
+def arc_length(pieces: ArrayLike, tol: float = 1e-9) -> float:
+    """True arc length of a composite curve (absolute error well under tol cm per piece).
+
+    Pieces whose hodograph's control points all lie on one side of a plane through the
+    origin never stop (the speed is smooth there): they are integrated together, by 4 and 8
+    Gauss-Legendre panels, and kept where the two agree to tol. The rest go through
+    `bezier.arc_length`, which also splits where the curve can stop."""
+    p = np.asarray(pieces, dtype=float)
+    if not np.all(np.isfinite(p)):
+        raise ValueError("control points must be finite")
+    d = bezier.derivative(p)  # (K, n, 3)
+    mean = d.mean(axis=1)
+    smooth = np.all(
+        np.einsum("knj,kj->kn", d, mean) > 1e-9 * np.einsum("kj,kj->k", mean, mean)[:, None], axis=1
+    )
+    total = 0.0
+    if smooth.any():
+        coarse = _panel_lengths(d[smooth], 4)
+        fine = _panel_lengths(d[smooth], 8)
+        good = np.abs(fine - coarse) <= tol
+        total += float(fine[good].sum())
+        smooth[np.flatnonzero(smooth)[~good]] = False
+    return total + float(sum(bezier.arc_length(q) for q in p[~smooth]))
+
+
+def _panel_lengths(hodographs: FloatArray, panels: int) -> FloatArray:
+    """Lengths of pieces from their hodographs (K, n, 3) by `panels` 16-point panels."""
+    t, w = bezier.gauss_nodes(np.linspace(0.0, 1.0, panels + 1))
+    speed = np.linalg.norm(bezier.bernstein(hodographs.shape[1] - 1, t) @ hodographs, axis=-1)
+    out: FloatArray = speed @ w
+    return out
