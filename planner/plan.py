@@ -72,6 +72,7 @@ PITCH_DEGREE = 4  # the pitch along the path: degree-4 Bernstein, 3 free coeffic
 PITCH_FREEDOM_DEG = 75.0  # each free coefficient within this of the linear pitch
 PITCH_RANGE_DEG = 175.0  # and every pitch coefficient within +-this (IK's angle range)
 PITCH_COST = 1e-7  # cm per deg^2 of pitch coefficient: among equal curves, the straightest pitch
+PITCH_STEP_DEG = 10.0  # SLSQP's first steps in the pitch coefficients are about this large
 OPT_SAMPLES = 100  # samples of the curve seen by the optimisers' sampled checks
 FINAL_SAMPLES = 401  # samples of the timing grid and of the final whole-arm check
 PENALTY = 1e3  # cost per cm (or degree) of constraint violation in the swarm's cost
@@ -80,7 +81,8 @@ LIMIT_BUFFER_DEG = 0.5  # sampled joint-limit constraints aim this far inside (a
 SOFTMIN_PER_CM = 30.0
 ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (samples ~1 cm apart)
 STAGE_ITERATIONS = 100
-STAGE_FTOL_CM = 1e-6  # the sampled stage stops when an iteration gains less length than this
+PITCH_ITERATIONS = 15  # the pitch alone: a quick try (SLSQP wanders when it cannot succeed)
+STAGE_FTOL_CM = 1e-4  # the sampled stage stops when an iteration gains less length than this
 ARM_CANDIDATES = 2  # whole arm: candidates given the (costly) sampled stage
 CHUNK = 512  # spheres per batch in the final checks, between deadline checks
 
@@ -579,7 +581,8 @@ def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float, move_curv
         return cache[key]
 
     plo, phi = _pitch_box(prob)
-    hess = 2 * PITCH_COST * np.eye(nx + npitch)
+    # The pitch hardly changes the objective: its scale is set instead (one step ~ this much).
+    hess = np.eye(nx + npitch) / PITCH_STEP_DEG**2
     terms = [sampled_terms]
     if move_curve:
         v0 = np.concatenate([path.deboor[1:-1].ravel(), np.zeros(npitch)])
@@ -589,7 +592,8 @@ def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float, move_curv
             terms.insert(0, sphere_terms)
     else:
         v0, box = np.zeros(npitch), (plo, phi)
-    v = slsqp.minimize(objective, v0, terms, STAGE_ITERATIONS, box, hess, STAGE_FTOL_CM)
+    iterations = STAGE_ITERATIONS if move_curve else PITCH_ITERATIONS
+    v = slsqp.minimize(objective, v0, terms, iterations, box, hess, STAGE_FTOL_CM)
     return _Curve(family.pieces(deboor(v)), _pitch_control(prob, v[nx:]))
 
 
@@ -610,12 +614,19 @@ def _optimise_default(prob: _Problem) -> _Curve:
     extra = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
     best: _Curve | None = None
     best_length = np.inf
-    paths = tool_path.candidates(prob.tool_task(extra))
-    for path in paths[:ARM_CANDIDATES] if prob.whole_arm else paths:
-        if path.length_cm >= best_length:
+    # With the whole arm the sampled stage optimises the length itself: it starts from the
+    # energy answers, and moving the pitch alone seldom clears a link.
+    paths = tool_path.candidates(prob.tool_task(extra), polish=not prob.whole_arm)
+    stages = (True,) if prob.whole_arm else (False, True)
+    # Shortest first; with the whole arm, cheapest estimate first, and a candidate whose
+    # estimate is no better than an executable answer is not tried.
+    order = [(_arm_estimate(prob, p) if prob.whole_arm else p.length_cm, p) for p in paths]
+    order.sort(key=lambda item: item[0])
+    for estimate, path in order[:ARM_CANDIDATES] if prob.whole_arm else order:
+        if estimate >= best_length:
             break
         curve = _Curve(path.pieces, prob.linear_pitch())
-        for move_curve in (False, True):
+        for move_curve in stages:
             if _defect(prob, _evaluate(prob, curve)) is None:
                 break
             curve = _executable(prob, path, extra, move_curve)
@@ -625,6 +636,18 @@ def _optimise_default(prob: _Problem) -> _Curve:
     if best is not None:
         return best
     return _fallback(prob, extra)
+
+
+def _arm_estimate(prob: _Problem, path: tool_path.Path) -> float:
+    """What a candidate may cost with the whole arm, to try the cheapest first: its length
+    plus the sampled depth of the arm in obstacles (cm) and of the limits' excess (0.1 cm
+    per degree) with the linear pitch; the tool path's length is only a lower bound."""
+    t = np.linspace(0.0, 1.0, OPT_SAMPLES)
+    reach, slack, arm_clr = prob.sampled(
+        spline.evaluate(path.pieces, t), _pitch_at(prob.linear_pitch(), t)
+    )
+    deficit = max(0.0, prob.margin - float(arm_clr.min())) + max(0.0, -float(reach.min()))
+    return path.length_cm + deficit + 0.1 * max(0.0, -float(slack.min()))
 
 
 def _fallback(prob: _Problem, extra: float) -> _Curve:

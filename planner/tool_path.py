@@ -48,6 +48,7 @@ SAFETY_CM = 1e-6  # constraints aim this far inside
 KEEP_REL = 5e-4  # energy answers within this fraction of the best are polished
 MAX_POLISHED = 2
 FLIP_DEPTH = 1.2  # a flipped start passes this many radii beyond the far side of the sphere
+SAME_CM = 0.05  # answers whose de Boor points all agree this closely are one
 BAND_CM = 2.0  # (piece, sphere) pairs certainly further than this beyond their need are skipped
 
 
@@ -261,14 +262,21 @@ def _spans_for(touched: int) -> int:
     return spans
 
 
+def _distinct(a: Path, b: Path) -> bool:
+    """Two answers of one family are the same local optimum (up to SLSQP's tolerance) when
+    no de Boor point differs by more than SAME_CM."""
+    return bool(np.abs(a.deboor - b.deboor).max() > SAME_CM)
+
+
 def _free(path: Path) -> bool:
     return path.slack_cm >= -SAFETY_CM
 
 
-def candidates(task: Task) -> list[Path]:
+def candidates(task: Task, polish: bool = True) -> list[Path]:
     """Collision-free local optima around the spheres, shortest first (see the module
     docstring); at least one (the energy answer from the straight line) unless SLSQP found
-    no collision-free curve, then the least colliding one."""
+    no collision-free curve, then the least colliding one. Without `polish`, the energy
+    answers (for a caller that optimises the length itself under more constraints)."""
     screen = Solver(task, spline.family(DEGREE, SCREEN_SPANS))
     first = screen.solve(screen.family.line(task.start, task.goal), True, SCREEN_ITERATIONS)
     hit, s, contact = screen.touches(first.deboor)
@@ -279,7 +287,7 @@ def candidates(task: Task) -> list[Path]:
             continue  # no path on that side can be shorter
         start = screen.flipped(first.deboor, float(where), int(sphere), tangent, normal)
         other = screen.solve(start, True, FLIP_ITERATIONS)
-        if _free(other) and all(abs(other.length_cm - f.length_cm) > 1e-6 for f in found):
+        if _free(other) and all(_distinct(other, f) for f in found):
             found.append(other)
     free = [f for f in found if _free(f)]
     if not free:
@@ -287,6 +295,8 @@ def candidates(task: Task) -> list[Path]:
     free.sort(key=lambda f: f.length_cm)
     if not len(hit):  # nothing touched: the straight line
         return free[:1]
+    if not polish:
+        return free
     out: list[Path] = []
     for rank, cand in enumerate(free):
         if rank >= MAX_POLISHED or cand.length_cm > free[0].length_cm * (1.0 + KEEP_REL):
