@@ -1,4 +1,7 @@
-"""OMPL's planners on the same scene as a point robot: the peers of the Bezier planner.
+"""OMPL's planners on the same scene: the peers of the Bezier planner.
+
+The tool point: a point robot among the spheres (`solve`). The whole arm: OMPL in the
+joint space with the planner's own capsule checks (`solve_joint_space`).
 
 The checks are exact for spheres, so OMPL is judged on its search, not on a coarse collision
 check: a state is valid outside every inflated sphere, and a motion is valid when the whole
@@ -8,8 +11,9 @@ space is a box around the scene. OMPL's answer is a polyline; its corners are re
 
 from __future__ import annotations
 
+import itertools
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,12 +22,15 @@ from ompl import geometric as og
 from ompl import util as ou
 
 from bench.lower_bound import polyline_clearance, segment_sphere_distance
+from drivers.labvolt5250.model import ArmModel
+from planner.clearance import capsule_plane_clearance, capsule_sphere_clearance
 
 FloatArray = NDArray[np.float64]
 
 BOX_PAD_CM = 10.0  # the state space: the scene's bounding box grown by this much each side
 PLANNERS: dict[str, type] = {
     "RRTConnect": og.RRTConnect,
+    "RRTstar": og.RRTstar,
     "BITstar": og.BITstar,
     "AORRTC": og.AORRTC,
 }
@@ -38,6 +45,7 @@ class PeerRun:
     max_corner_deg: float  # largest turn between consecutive segments
     vertices: int
     status: str  # OMPL's PlannerStatus, to explain a failure
+    points: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))  # the polyline
 
 
 def quiet() -> None:
@@ -133,4 +141,181 @@ def solve(
         max_corner_deg(pts),
         len(pts),
         str(status),
+        pts,
     )
+
+
+# ---- the whole arm: OMPL in the joint space ------------------------------------------------
+
+JOINT_STEP_DEG = 0.5  # motion checks sample every joint at least this finely
+
+
+def _absolute(rel: FloatArray) -> FloatArray:
+    """[base, shoulder, elbow - shoulder, wrist_pitch - elbow] -> the model's absolute angles."""
+    out = np.array(rel, dtype=float)
+    out[..., 2] += out[..., 1]
+    out[..., 3] += out[..., 2]
+    return out
+
+
+def _relative(q: FloatArray) -> FloatArray:
+    out = np.array(q, dtype=float)
+    out[..., 3] -= q[..., 2]
+    out[..., 2] -= q[..., 1]
+    return out
+
+
+class _ArmCheck:
+    """The planner's whole-arm judgement of poses: capsules (upper arm, forearm, gripper)
+    against every sphere and the table, by the planner's own clearance functions; along a
+    motion, the sampled minimum less half the largest link-point move between samples."""
+
+    def __init__(
+        self, arm: ArmModel, centers: FloatArray, radii: FloatArray, table_z: float, margin: float
+    ) -> None:
+        self.arm, self.centers, self.radii = arm, centers, radii
+        self.table_z, self.margin = table_z, margin
+        r = arm.radii
+        self.link_radii = np.array([r.upper_arm_cm, r.forearm_cm, r.gripper_cm])
+
+    def clearance(self, rel: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Per pose (N, 4 relative angles): arm clearance, and the link points (N, 4, 3)."""
+        lp = self.arm.link_points(_absolute(rel.reshape(-1, 4)))
+        a, b = lp[:, :-1], lp[:, 1:]
+        table = capsule_plane_clearance(a, b, self.link_radii, self.table_z).min(axis=1)
+        if self.centers.shape[0]:
+            spheres = capsule_sphere_clearance(a, b, self.link_radii, self.centers, self.radii)
+            table = np.minimum(table, spheres.min(axis=(1, 2)))
+        return table, lp
+
+    def motion(self, a: FloatArray, b: FloatArray) -> float:
+        """Conservative clearance of the straight joint-space motion a -> b."""
+        steps = max(1, int(np.ceil(np.abs(b - a).max() / JOINT_STEP_DEG)))
+        lam = np.linspace(0.0, 1.0, steps + 1)[:, None]
+        clr, lp = self.clearance(a + lam * (b - a))
+        move = np.linalg.norm(np.diff(lp, axis=0), axis=-1).max() if steps else 0.0
+        return float(clr.min() - 0.5 * move)
+
+
+class _JointMotionValidator(ob.MotionValidator):  # type: ignore[misc]
+    def __init__(self, si: ob.SpaceInformation, check: _ArmCheck) -> None:
+        super().__init__(si)
+        self._check = check
+
+    def checkMotion(self, a: ob.State, b: ob.State) -> bool:
+        pa = np.array([a[k] for k in range(4)])
+        pb = np.array([b[k] for k in range(4)])
+        return self._check.motion(pa, pb) >= self._check.margin
+
+
+class _ToolLength(ob.OptimizationObjective):  # type: ignore[misc]
+    """Cost of a joint-space motion: the length of the tool point's path along it (the
+    planner's objective); heuristic: the straight distance between its ends (admissible)."""
+
+    def __init__(self, si: ob.SpaceInformation, arm: ArmModel) -> None:
+        super().__init__(si)
+        self._arm = arm
+
+    def _tool(self, s: ob.State, t: ob.State, n: int) -> FloatArray:
+        a = np.array([s[k] for k in range(4)])
+        b = np.array([t[k] for k in range(4)])
+        lam = np.linspace(0.0, 1.0, n)[:, None]
+        return self._arm.fk_array(_absolute(a + lam * (b - a)))
+
+    def stateCost(self, s: ob.State) -> ob.Cost:
+        return ob.Cost(0.0)
+
+    def motionCost(self, s: ob.State, t: ob.State) -> ob.Cost:
+        pts = self._tool(s, t, 9)
+        return ob.Cost(float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()))
+
+    def motionCostHeuristic(self, s: ob.State, t: ob.State) -> ob.Cost:
+        pts = self._tool(s, t, 2)
+        return ob.Cost(float(np.linalg.norm(pts[1] - pts[0])))
+
+
+@dataclass(frozen=True)
+class ArmPeerRun:
+    solved: bool
+    length_cm: float  # the tool point's path along the joint-space polyline (dense FK)
+    time_s: float
+    arm_clearance_cm: float  # conservative, by the same capsule check
+    status: str
+
+
+def tool_path_length(arm: ArmModel, rel_path: FloatArray, step_deg: float = 0.05) -> float:
+    """Length of the tool point's path along a joint-space polyline (relative angles)."""
+    total = 0.0
+    for a, b in itertools.pairwise(rel_path):
+        n = max(1, int(np.ceil(np.abs(b - a).max() / step_deg)))
+        lam = np.linspace(0.0, 1.0, n + 1)[:, None]
+        pts = arm.fk_array(_absolute(a + lam * (b - a)))
+        total += float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    return total
+
+
+def solve_joint_space(
+    arm: ArmModel,
+    q_start: FloatArray,
+    q_goal: FloatArray,
+    centers: FloatArray,
+    radii: FloatArray,
+    table_z: float,
+    margin: float,
+    planner: str,
+    budget_s: float,
+    *,
+    simplify: bool = False,
+) -> ArmPeerRun:
+    """One OMPL run for the whole arm between two poses (absolute [base, shoulder, elbow,
+    wrist_pitch] degrees). The state is [base, shoulder, elbow - shoulder, wrist_pitch -
+    elbow], so the state space's box is exactly the joint limits; a state is valid, and a
+    motion too, when the planner's capsule check keeps `margin` from spheres and table; the
+    objective is the tool point's path length."""
+    lim = arm.limits
+    ranges = (lim.base_deg, lim.shoulder_deg, lim.elbow_rel_deg, lim.wrist_pitch_rel_deg)
+    space = ob.RealVectorStateSpace(4)
+    bounds = ob.RealVectorBounds(4)
+    for k, rg in enumerate(ranges):
+        bounds.setLow(k, float(rg.low))
+        bounds.setHigh(k, float(rg.high))
+    space.setBounds(bounds)
+    ss = og.SimpleSetup(space)
+    check = _ArmCheck(arm, centers, radii, table_z, margin)
+
+    def valid(s: ob.State) -> bool:
+        return bool(check.clearance(np.array([s[k] for k in range(4)]))[0][0] >= margin)
+
+    ss.setStateValidityChecker(valid)
+    si = ss.getSpaceInformation()
+    validator = _JointMotionValidator(si, check)
+    si.setMotionValidator(validator)
+    a, b = space.allocState(), space.allocState()
+    low = np.array([rg.low for rg in ranges])
+    high = np.array([rg.high for rg in ranges])
+    # poses exactly at a limit come out of IK a rounding error beyond it: OMPL would refuse
+    ends = np.clip(_relative(np.array([q_start, q_goal])), low, high)
+    for k in range(4):
+        a[k], b[k] = float(ends[0, k]), float(ends[1, k])
+    ss.setStartAndGoalStates(a, b)
+    objective = _ToolLength(si, arm)
+    ss.setOptimizationObjective(objective)
+    ss.setPlanner(PLANNERS[planner](si))
+    t0 = time.perf_counter()
+    status = ss.solve(budget_s)
+    solved = bool(status) and ss.haveExactSolutionPath()
+    if solved and simplify:
+        ss.simplifySolution()
+    elapsed = time.perf_counter() - t0
+    if not solved and check.motion(ends[0], ends[1]) >= margin:
+        # AORRTC refuses a free straight motion ("zero-length path found"): that is its answer
+        return ArmPeerRun(
+            True, tool_path_length(arm, ends), elapsed, check.motion(ends[0], ends[1]),
+            "straight joint motion (refused by the planner as zero-length)",
+        )  # fmt: skip
+    if not solved:
+        return ArmPeerRun(False, float("nan"), elapsed, float("nan"), str(status))
+    path = ss.getSolutionPath()
+    rel = np.array([[path.getState(i)[k] for k in range(4)] for i in range(path.getStateCount())])
+    clr = min(check.motion(p, q) for p, q in itertools.pairwise(rel))
+    return ArmPeerRun(True, tool_path_length(arm, rel), elapsed, clr, str(status))

@@ -44,7 +44,7 @@ from daemon.client import Client
 from daemon.journal import read_records
 from daemon.supervise_fake import fake_control, stop_process
 from drivers.labvolt5250.model import ArmModel
-from planner.bezier import evaluate
+from planner import spline
 from planner.clearance import capsule_sphere_clearance
 from planner.scene import load_scene
 
@@ -215,7 +215,10 @@ def report(
         plan = m["plan"]
         firsts = [t - (len(line) + 1) * byte_s for t, line in run_lines if t > m["t_req"]]
         first_setpoint.append(firsts[0] - m["t_req"] - plan["plan_time_s"])
-        curve = evaluate(np.array(plan["control_points_cm"]), np.linspace(0, 1, 4001))
+        points = np.array(plan["control_points_cm"])
+        # a composite curve's pieces (planner.plan); one Bezier curve if the reply says none
+        pieces = spline.split(points, plan.get("piece_degree") or points.shape[0] - 1)
+        curve = spline.evaluate(pieces, np.linspace(0, 1, 4001))
         q = np.array(
             [arm.from_counts(c).as_array() for t, c in counts if m["t_req"] <= t <= m["t_end"]]
         )

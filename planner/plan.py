@@ -50,6 +50,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import ThreadpoolController
 
 from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
 from planner import arm_path, bezier, clearance, pso, slsqp, spline, tool_path
@@ -85,6 +86,12 @@ PITCH_ITERATIONS = 15  # the pitch alone: a quick try (SLSQP wanders when it can
 STAGE_FTOL_CM = 1e-4  # the sampled stage stops when an iteration gains less length than this
 ARM_CANDIDATES = 2  # whole arm: candidates given the (costly) sampled stage
 CHUNK = 512  # spheres per batch in the final checks, between deadline checks
+
+
+# Planning runs with one BLAS thread: SLSQP's small dense LAPACK steps were 10x slower with
+# OpenBLAS's threads on a busy 2-core machine (0.9 ms a step instead of 0.07). threadpoolctl
+# sets the loaded BLAS libraries' thread count for the call and restores it after.
+_BLAS = ThreadpoolController()
 
 
 class PlanError(Exception):
@@ -823,6 +830,25 @@ def plan_path(
     """Plan a scene (the `labvolt plan` command). Arguments override the scene's [planner].
 
     With `time_budget_s`, PlanError("no_path") once that much time has gone without a plan."""
+    with _BLAS.limit(limits=1, user_api="blas"):
+        return _plan_path(
+            scene, arm, preset, whole_arm=whole_arm, margin_cm=margin_cm, seed=seed,
+            limits=limits, time_budget_s=time_budget_s,
+        )  # fmt: skip
+
+
+def _plan_path(
+    scene: Scene,
+    arm: ArmModel,
+    preset: str | None = "default",
+    *,
+    whole_arm: bool | None = None,
+    margin_cm: float | None = None,
+    seed: int | None = None,
+    limits: TimingLimits = DEFAULT_LIMITS,
+    time_budget_s: float | None = None,
+) -> Plan:
+    """`plan_path` with the BLAS limited."""
     t0 = time.perf_counter()
     deadline = _deadline(t0, time_budget_s)
     cfg = scene.planner
@@ -906,6 +932,27 @@ def plan_motion(
     The whole arm is always checked. The start's elbow branch is kept along the path. With
     `time_budget_s`, PlanError("no_path") once that much time has gone without a plan.
     """
+    with _BLAS.limit(limits=1, user_api="blas"):
+        return _plan_motion(
+            start, goal, obstacles, arm, preset=preset, margin_cm=margin_cm, limits=limits,
+            speed_scale=speed_scale, seed=seed, time_budget_s=time_budget_s,
+        )  # fmt: skip
+
+
+def _plan_motion(
+    start: JointPosition,
+    goal: JointPosition | tuple[ArrayLike, float | None],
+    obstacles: Sequence[Sphere],
+    arm: ArmModel,
+    *,
+    preset: str = "default",
+    margin_cm: float = 1.0,
+    limits: TimingLimits = DEFAULT_LIMITS,
+    speed_scale: float = 1.0,
+    seed: int = 0,
+    time_budget_s: float | None = None,
+) -> Plan:
+    """`plan_motion` with the BLAS limited."""
     t0 = time.perf_counter()
     deadline = _deadline(t0, time_budget_s)
     try:
