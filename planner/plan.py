@@ -70,7 +70,7 @@ DEFAULT_DEGREE = 4  # the paper preset's curve when the scene names neither degr
 PREFERRED_PITCH_DEG = -90.0  # tool pointing down, as in most of the paper's poses
 PITCH_SLACK_DEG = 5.0
 PITCH_DEGREE = 4  # the pitch along the path: degree-4 Bernstein, 3 free coefficients
-PITCH_FREEDOM_DEG = 75.0  # each free coefficient within this of the linear pitch
+PITCH_FREEDOM_DEG = 60.0  # each free coefficient within this of the linear pitch
 PITCH_RANGE_DEG = 175.0  # and every pitch coefficient within +-this (IK's angle range)
 PITCH_COST = 1e-7  # cm per deg^2 of pitch coefficient: among equal curves, the straightest pitch
 PITCH_STEP_DEG = 10.0  # SLSQP's first steps in the pitch coefficients are about this large
@@ -84,7 +84,7 @@ ARM_BUFFER_CM = 0.1  # sampled whole-arm constraints aim this far inside (sample
 STAGE_ITERATIONS = 100
 PITCH_ITERATIONS = 15  # the pitch alone: a quick try (SLSQP wanders when it cannot succeed)
 STAGE_FTOL_CM = 1e-4  # the sampled stage stops when an iteration gains less length than this
-ARM_CANDIDATES = 2  # whole arm: candidates given the (costly) sampled stage
+ARM_CANDIDATES = 3  # whole arm: candidates given the (costly) sampled stage
 CHUNK = 512  # spheres per batch in the final checks, between deadline checks
 
 
@@ -262,18 +262,31 @@ class _Problem:
         arm_clr = self.arm_clearance(q) if self.whole_arm else np.full(flat.shape[0], np.inf)
         return reach.reshape(shape), slack.reshape(shape), arm_clr.reshape(shape)
 
-    def arm_clearance(self, q: FloatArray) -> FloatArray:
-        """Smallest clearance of the three link capsules to any sphere or the table, per
-        pose; spheres in batches of CHUNK between deadline checks."""
+    def arm_clearances(self, q: FloatArray, which: NDArray[np.int64] | None = None) -> FloatArray:
+        """(N, K+1): smallest clearance of the three link capsules to each sphere (or to the
+        spheres `which`) and, last column, to the table, per pose; spheres in batches of
+        CHUNK between deadline checks."""
         lp = self.arm.link_points(q)  # (N, 4, 3)
         a, b = lp[:, :-1], lp[:, 1:]
         lr = self.link_radii()
-        out: FloatArray = clearance.capsule_plane_clearance(a, b, lr, self.table_z).min(axis=1)
-        for k in range(0, self.centers.shape[0], CHUNK):
+        centers, radii = (
+            (self.centers, self.radii)
+            if which is None
+            else (self.centers[which], self.radii[which])
+        )
+        out = np.empty((q.shape[0], centers.shape[0] + 1))
+        out[:, -1] = clearance.capsule_plane_clearance(a, b, lr, self.table_z).min(axis=1)
+        for k in range(0, centers.shape[0], CHUNK):
             self.check_time()
-            c, r = self.centers[k : k + CHUNK], self.radii[k : k + CHUNK]
-            spheres = clearance.capsule_sphere_clearance(a, b, lr, c, r)
-            out = np.minimum(out, spheres.min(axis=(1, 2)))
+            spheres = clearance.capsule_sphere_clearance(
+                a, b, lr, centers[k : k + CHUNK], radii[k : k + CHUNK]
+            )
+            out[:, k : k + spheres.shape[-1]] = spheres.min(axis=1)
+        return out
+
+    def arm_clearance(self, q: FloatArray) -> FloatArray:
+        """Smallest clearance of the three link capsules to any sphere or the table, per pose."""
+        out: FloatArray = self.arm_clearances(q).min(axis=1)
         return out
 
     def tool_clearances(self, pieces: FloatArray) -> FloatArray:
@@ -413,19 +426,30 @@ def _tool_clearance_all(prob: _Problem, pieces: FloatArray, near_min: float) -> 
 
 
 def _refined_arm_clearance(prob: _Problem, curve: _Curve, t: FloatArray, q: FloatArray) -> float:
-    """Sampled whole-arm clearance, resampled 32x finer around every sample that could hide
-    the minimum, less half the largest link-point move left between the fine samples."""
-    clr = prob.arm_clearance(q)
+    """Sampled whole-arm clearance, resampled 32x finer between every sample that could hide
+    the minimum and its neighbours, less half the largest link-point move left between the
+    fine samples. A sample could hide it when its clearance less the links' largest move to
+    a neighbour is not above the minimum; only spheres (and the table) that pass that test
+    at some such sample are resampled."""
+    per = prob.arm_clearances(q)  # (N, K+1)
+    clr = per.min(axis=1)
+    low = float(clr.min())
+    if low < prob.margin:  # it fails already: finer samples can only lower it
+        return low
     lp = prob.arm.link_points(q)
     step = np.linalg.norm(np.diff(lp, axis=0), axis=-1).max(axis=1)  # (N-1,)
     around = np.maximum(np.concatenate([[0.0], step]), np.concatenate([step, [0.0]]))
-    suspect = np.flatnonzero(clr - around <= clr.min() + 1e-9)
-    # Every suspect's window, 65 fine samples each, as one batch.
-    lo, hi = t[np.maximum(suspect - 1, 0)], t[np.minimum(suspect + 1, t.size - 1)]
-    tf = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 65)[None, :]  # (S, 65)
+    suspect = np.flatnonzero(clr - around <= low + 1e-9)
+    gaps = np.unique(np.clip(np.concatenate([suspect - 1, suspect]), 0, t.size - 2))
+    columns = np.flatnonzero((per[suspect] - around[suspect, None]).min(axis=0) <= low + 1e-9)
+    tf = t[gaps, None] + (t[gaps + 1] - t[gaps])[:, None] * np.linspace(0.0, 1.0, 33)[None, :]
     pf = spline.evaluate(curve.pieces, tf.ravel())
     qf, _ = prob.arm.ik_array(pf, _pitch_at(curve.pitch, tf.ravel()), prob.elbow_up)
-    best = min(float(clr.min()), float(prob.arm_clearance(qf).min()))
+    spheres = columns[columns < prob.centers.shape[0]]
+    fine = prob.arm_clearances(qf, spheres)
+    if prob.centers.shape[0] not in columns:
+        fine = fine[:, :-1]
+    best = min(low, float(fine.min())) if fine.size else low
     lpf = prob.arm.link_points(qf).reshape(*tf.shape, 4, 3)
     fine_step = float(np.linalg.norm(np.diff(lpf, axis=1), axis=-1).max())
     return best - 0.5 * fine_step
@@ -623,8 +647,11 @@ def _optimise_default(prob: _Problem) -> _Curve:
     best_length = np.inf
     # With the whole arm the sampled stage optimises the length itself: it starts from the
     # energy answers, and moving the pitch alone seldom clears a link.
-    paths = tool_path.candidates(prob.tool_task(extra), polish=not prob.whole_arm)
+    task = prob.tool_task(extra)
+    paths = tool_path.candidates(task, polish=not prob.whole_arm)
     stages = (True,) if prob.whole_arm else (False, True)
+    if prob.whole_arm:
+        paths += _arm_flips(prob, task, paths[0])
     # Shortest first; with the whole arm, cheapest estimate first, and a candidate whose
     # estimate is no better than an executable answer is not tried.
     order = [(_arm_estimate(prob, p) if prob.whole_arm else p.length_cm, p) for p in paths]
@@ -643,6 +670,23 @@ def _optimise_default(prob: _Problem) -> _Curve:
     if best is not None:
         return best
     return _fallback(prob, extra)
+
+
+def _arm_flips(prob: _Problem, task: tool_path.Task, path: tool_path.Path) -> list[tool_path.Path]:
+    """More candidates for the whole arm: where a link of the arm (at the linear pitch) goes
+    through a sphere that the tool path passes, the tool path tried on its other side."""
+    t = np.linspace(0.0, 1.0, OPT_SAMPLES)
+    q, _ = prob.arm.ik_array(
+        spline.evaluate(path.pieces, t), _pitch_at(prob.linear_pitch(), t), prob.elbow_up
+    )
+    per = prob.arm_clearances(q)[:, :-1]  # per sphere
+    out: list[tool_path.Path] = []
+    for sphere in np.flatnonzero(per.min(axis=0) < prob.margin):
+        where = float(t[int(np.argmin(per[:, sphere]))])
+        other = tool_path.flip(task, path, int(sphere), where, np.inf)
+        if other is not None:
+            out.append(other)
+    return out
 
 
 def _arm_estimate(prob: _Problem, path: tool_path.Path) -> float:

@@ -40,6 +40,7 @@ MAX_SPANS = 32
 SCREEN_ITERATIONS = 60
 FLIP_ITERATIONS = 20
 POLISH_ITERATIONS = 20
+PRE_ENERGY = 0
 RESTORE_ITERATIONS = 10
 ENERGY_FTOL = 1e-7  # cm^2
 LENGTH_FTOL = 1e-7  # cm
@@ -49,7 +50,7 @@ KEEP_REL = 5e-4  # energy answers within this fraction of the best are polished
 MAX_POLISHED = 2
 FLIP_DEPTH = 1.2  # a flipped start passes this many radii beyond the far side of the sphere
 SAME_CM = 0.05  # answers whose de Boor points all agree this closely are one
-BAND_CM = 2.0  # (piece, sphere) pairs certainly further than this beyond their need are skipped
+BAND_CM = 1.0  # (piece, sphere) pairs certainly further than this beyond their need are skipped
 
 
 @dataclass(frozen=True)
@@ -279,15 +280,11 @@ def candidates(task: Task, polish: bool = True) -> list[Path]:
     answers (for a caller that optimises the length itself under more constraints)."""
     screen = Solver(task, spline.family(DEGREE, SCREEN_SPANS))
     first = screen.solve(screen.family.line(task.start, task.goal), True, SCREEN_ITERATIONS)
-    hit, s, contact = screen.touches(first.deboor)
+    hit, s, _ = screen.touches(first.deboor)
     found = [first]
-    for sphere, where, point in zip(hit, s, contact, strict=True):
-        tangent, normal = screen.side(first.deboor, float(where), point, int(sphere))
-        if screen.flip_bound(int(sphere), tangent, normal) >= first.length_cm:
-            continue  # no path on that side can be shorter
-        start = screen.flipped(first.deboor, float(where), int(sphere), tangent, normal)
-        other = screen.solve(start, True, FLIP_ITERATIONS)
-        if _free(other) and all(_distinct(other, f) for f in found):
+    for sphere, where in zip(hit, s, strict=True):
+        other = flip(task, first, int(sphere), float(where), first.length_cm)
+        if other is not None and all(_distinct(other, f) for f in found):
             found.append(other)
     free = [f for f in found if _free(f)]
     if not free:
@@ -307,13 +304,29 @@ def candidates(task: Task, polish: bool = True) -> list[Path]:
     return out
 
 
+def flip(task: Task, path: Path, sphere: int, s: float, worth_cm: float) -> Path | None:
+    """The energy answer from `path` bumped through `sphere` at parameter s to its other
+    side; None when no path on that side can be shorter than worth_cm (a certain bound), or
+    SLSQP found none collision-free."""
+    solver = Solver(task, path.family)
+    point = path.family.basis([s])[0] @ path.deboor
+    tangent, normal = solver.side(path.deboor, s, point, sphere)
+    if solver.flip_bound(sphere, tangent, normal) >= worth_cm:
+        return None
+    start = solver.flipped(path.deboor, s, sphere, tangent, normal)
+    other = solver.solve(start, True, FLIP_ITERATIONS)
+    return other if _free(other) else None
+
+
 def _polished(task: Task, screen: Solver, cand: Path) -> Path:
     """The length optimum near an energy answer; spans doubled while SLSQP ends infeasible."""
     spans = _spans_for(len(screen.touches(cand.deboor)[0]))
     while True:
-        polished = Solver(task, spline.family(DEGREE, spans)).solve(
-            _refined(cand, spans), False, POLISH_ITERATIONS
-        )
+        solver = Solver(task, spline.family(DEGREE, spans))
+        start = _refined(cand, spans)
+        if PRE_ENERGY:
+            start = solver.solve(start, True, SCREEN_ITERATIONS).deboor
+        polished = solver.solve(start, False, POLISH_ITERATIONS)
         if _free(polished):
             return polished if polished.length_cm < cand.length_cm else cand
         if spans * 2 > MAX_SPANS:
