@@ -212,6 +212,7 @@ class _Problem:
     whole_arm: bool
     # Curves already judged (the pipeline judges its answer, then reports it).
     evaluations: dict[bytes, _Evaluation] = field(default_factory=dict, repr=False)
+    exact_failures: bool = False  # refine the whole-arm clearance of failing curves too
     budget_s: float | None = None  # planning time allowed, from `deadline`'s start
     deadline: float | None = None  # time.perf_counter() value when the budget runs out
 
@@ -434,10 +435,11 @@ def _refined_arm_clearance(prob: _Problem, curve: _Curve, t: FloatArray, q: Floa
     per = prob.arm_clearances(q)  # (N, K+1)
     clr = per.min(axis=1)
     low = float(clr.min())
-    if low < prob.margin:  # it fails already: finer samples can only lower it
-        return low
     lp = prob.arm.link_points(q)
     step = np.linalg.norm(np.diff(lp, axis=0), axis=-1).max(axis=1)  # (N-1,)
+    if low < prob.margin and not prob.exact_failures:
+        # it fails already (finer samples can only lower it): a cheaper conservative value
+        return low - 0.5 * float(step.max())
     around = np.maximum(np.concatenate([[0.0], step]), np.concatenate([step, [0.0]]))
     suspect = np.flatnonzero(clr - around <= low + 1e-9)
     gaps = np.unique(np.clip(np.concatenate([suspect - 1, suspect]), 0, t.size - 2))
@@ -946,6 +948,7 @@ def curve_arm_clearance(
         arm, scene.start_cm, scene.goal_cm, scene.obstacles, scene.table_z_cm, margin_cm,
         scene.start_pitch_deg, scene.goal_pitch_deg, True, True,
     )  # fmt: skip
+    prob.exact_failures = True
     points = np.asarray(control_points_cm, dtype=float)
     pieces = spline.split(points, piece_degree or points.shape[0] - 1)
     pitch = (

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from drivers.labvolt5250.model import ArmModel, JointPosition
-from planner import bezier, clearance
-from planner.plan import PlanError, curve_arm_clearance, plan_motion, plan_path
-from planner.scene import Scene, Sphere, load_scene
+from planner import bezier, clearance, spline
+from planner.plan import Plan, PlanError, curve_arm_clearance, plan_motion, plan_path
+from planner.scene import PlannerSettings, Scene, Sphere, load_scene
 
 ARM = ArmModel()
 CASE1 = load_scene("scenes/paper_case1.toml")
@@ -39,12 +39,11 @@ def _shortest(scene: Scene, margin: float) -> float:
     return math.sqrt(da * da - r * r) + math.sqrt(db * db - r * r) + r * arc
 
 
-def _dense_arm_clearance(scene: Scene, plan) -> float:  # type: ignore[no-untyped-def]
-    """Brute force: 4000 poses along the curve, 200 points on every link, no capsules code."""
+def _dense_arm_clearance(scene: Scene, plan: Plan) -> float:
+    """Brute force: 4000 poses along the curve at the plan's pitch, 200 points on every link,
+    no capsules code."""
     t = np.linspace(0, 1, 4000)
-    pts = bezier.evaluate(plan.control_points_cm, t)
-    p0, p1 = plan.pitch_deg
-    q, ok = ARM.ik_array(pts, p0 + (p1 - p0) * t)
+    q, ok = ARM.ik_array(plan.points_at(t), plan.pitch_at(t))
     assert ok.all()
     lp = ARM.link_points(q)
     radii = [ARM.radii.upper_arm_cm, ARM.radii.forearm_cm, ARM.radii.gripper_cm]
@@ -72,6 +71,8 @@ def test_paper_preset_reproduces_table3(paper_plans, case: str) -> None:  # type
     assert plan.joint_path_ok
     assert plan.arm_clearance_cm is None  # whole_arm = false in the paper's scenes
     assert plan.control_points_cm.shape[0] == (5 if case == "case1" else 7)  # paper's degrees
+    assert plan.spans == 1 and plan.piece_degree == plan.control_points_cm.shape[0] - 1
+    assert np.array_equal(plan.pitch_control_deg, plan.pitch_deg)  # the paper's linear pitch
 
 
 @pytest.mark.parametrize(("case", "scene"), [("case1", CASE1), ("case2", CASE2)])
@@ -88,7 +89,8 @@ def test_default_preset_is_nearly_the_true_shortest_path(
     assert plan.min_clearance_cm >= margin
     assert plan.joint_path_ok
     # reported numbers are the curve's own
-    assert plan.length_cm == pytest.approx(bezier.arc_length(plan.control_points_cm), abs=1e-9)
+    pieces = spline.split(plan.control_points_cm, plan.piece_degree)
+    assert plan.length_cm == pytest.approx(sum(bezier.arc_length(p) for p in pieces), abs=1e-9)
     assert plan.paper_time_s == pytest.approx(plan.length_cm / 7.5)
     assert np.allclose(plan.control_points_cm[[0, -1]], [scene.start_cm, scene.goal_cm])
 
@@ -104,7 +106,13 @@ def test_whole_arm_plan_is_collision_free_for_every_link(scene: Scene) -> None:
     # the tool-point optimum is not safe for the real arm (the gripper sweeps an obstacle)
     tool_only_arm = _dense_arm_clearance(scene, tool_only)
     assert tool_only_arm < 0.0
-    judged = curve_arm_clearance(scene, ARM, tool_only.control_points_cm)
+    judged = curve_arm_clearance(
+        scene,
+        ARM,
+        tool_only.control_points_cm,
+        piece_degree=tool_only.piece_degree,
+        pitch_control_deg=tool_only.pitch_control_deg,
+    )
     assert judged <= tool_only_arm + 1e-9
     assert plan.length_cm > tool_only.length_cm  # what safety costs
 
@@ -121,12 +129,17 @@ def test_json_has_exactly_the_design_fields() -> None:
     assert set(doc) == {"preset", "seed", "unoptimized", "optimized", "plan_time_s"}
     assert set(doc["unoptimized"]) == {
         "control_points_cm",
+        "piece_degree",
+        "spans",
         "length_cm",
         "paper_time_s",
         "min_clearance_cm",
     }
     assert set(doc["optimized"]) == {
         "control_points_cm",
+        "piece_degree",
+        "spans",
+        "pitch_control_deg",
         "length_cm",
         "paper_time_s",
         "duration_s",
@@ -215,23 +228,25 @@ def test_unknown_preset_is_refused() -> None:
         plan_path(CASE1, ARM, "fastest")
 
 
-def test_default_falls_back_to_a_swarm_when_its_local_optimum_fails(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    import planner.plan as planning
+def test_default_falls_back_to_a_swarm_when_no_candidate_can_be_executed(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from planner import tool_path
 
-    real = planning._optimise_default
     calls: list[int] = []
 
-    def first_one_fails(prob, n, x0=None):  # type: ignore[no-untyped-def]
-        calls.append(n)
-        if len(calls) == 1:  # pretend SLSQP got stuck on the straight line through sphere 1
-            return np.linspace(prob.start, prob.goal, n + 1)
-        return real(prob, n, x0)
+    def stuck(task, polish=True):  # type: ignore[no-untyped-def]
+        # pretend SLSQP got stuck on the straight line through the spheres
+        calls.append(1)
+        solver = tool_path.Solver(task, spline.family(3, 4))
+        return [solver.judge(solver.family.line(task.start, task.goal))]
 
-    monkeypatch.setattr(planning, "_optimise_default", first_one_fails)
-    plan = plan_path(CASE2, ARM, "default")
-    assert len(calls) == 2
+    monkeypatch.setattr(tool_path, "candidates", stuck)
+    plan = plan_path(CASE2, ARM, "default", seed=3)
+    assert calls == [1]
     assert plan.min_clearance_cm >= 0.0
-    assert (plan.length_cm - _shortest(CASE2, 0.0)) / _shortest(CASE2, 0.0) <= 1e-4
+    assert plan.length_cm <= PAPER_WITH_PSO["case2"]  # the swarm + polish finds a way round
+    # the last resort is seeded by the planner, not the caller: same plan whatever the seed
+    again = plan_path(CASE2, ARM, "default", seed=11)
+    assert np.array_equal(plan.control_points_cm, again.control_points_cm)
 
 
 def test_joint_limit_refusal_names_the_limit() -> None:
@@ -242,7 +257,8 @@ def test_joint_limit_refusal_names_the_limit() -> None:
     prob = planning._build(
         ARM, CASE1.start_cm, CASE1.goal_cm, CASE1.obstacles, 0.0, 0.0, None, None, True, False
     )
-    ev = planning._evaluate(prob, np.linspace(CASE1.start_cm, CASE1.goal_cm, 5))
+    line = planning._Curve(np.linspace(CASE1.start_cm, CASE1.goal_cm, 5)[None], prob.linear_pitch())
+    ev = planning._evaluate(prob, line)
     assert planning._defect(prob, ev) is None
     joints = ev.joints.copy()
     joints[200, 0] = 170.0  # one sample with the base past its 155 deg limit
@@ -304,40 +320,42 @@ def test_whole_arm_gradients_match_central_differences(elbow_up: bool) -> None:
     assert pts.shape[0] > 30
     radii = np.array([ARM.radii.upper_arm_cm, ARM.radii.forearm_cm, ARM.radii.gripper_cm])
 
-    def values(p: np.ndarray) -> list[np.ndarray]:
-        s = arm_path.arm_samples(ARM, p, pitch, elbow_up)
+    def values(p: np.ndarray, w: np.ndarray) -> list[np.ndarray]:
+        s = arm_path.arm_samples(ARM, p, w, elbow_up)
         clr, _ = arm_path.capsule_clearances(s, radii, CASE2.centers, CASE2.radii, 0.0)
-        return [s.points, s.q, s.reach, clr, arm_path.limit_slack(ARM, s)[0]]
+        return [s.points, s.q, s.reach, clr, arm_path.limit_slacks(ARM, s)[0]]
 
     s = arm_path.arm_samples(ARM, pts, pitch, elbow_up)
     _, dclr = arm_path.capsule_clearances(s, radii, CASE2.centers, CASE2.radii, 0.0)
-    grads = [s.dpoints, s.dq, s.dreach, dclr, arm_path.limit_slack(ARM, s)[1]]
+    grads = [s.dpoints, s.dq, s.dreach, dclr, arm_path.limit_slacks(ARM, s)[1]]
     h = 1e-6
-    for j in range(3):
-        step = np.zeros(3)
-        step[j] = h
-        plus, minus = values(pts + step), values(pts - step)
+    for j in range(4):  # the tool point's coordinates, then the pitch
+        step, turn = np.zeros(3), 0.0
+        if j < 3:
+            step[j] = h
+        else:
+            turn = h
+        plus, minus = values(pts + step, pitch + turn), values(pts - step, pitch - turn)
         names = ("points", "q", "reach", "clr", "limit")
         for name, g, a, b in zip(names, grads, plus, minus, strict=True):
-            assert np.allclose((a - b) / (2 * h), g[..., j], atol=1e-5), name
+            assert np.allclose((a - b) / (2 * h), g[..., j], atol=1e-5), (name, j)
     # the values themselves are the planner's own whole-arm check's
     prob_q, _ = ARM.ik_array(pts, pitch, elbow_up)
     assert np.allclose(s.q, prob_q) and np.allclose(s.points, ARM.link_points(prob_q))
 
 
 def test_length_hessian_matches_differences_of_the_gradient() -> None:
-    from planner.plan import _length_hessian
-
-    rule = bezier.LengthRule(4)
-    ctrl = np.random.default_rng(5).normal(0.0, 10.0, (5, 3))
-    hess = _length_hessian(rule, ctrl)
-    h = 1e-6
-    for i in range(9):
-        step = np.zeros(9)
-        step[i] = h
-        plus, minus = ctrl.copy(), ctrl.copy()
-        plus[1:-1] += step.reshape(3, 3)
-        minus[1:-1] -= step.reshape(3, 3)
-        diff = (rule.gradient(plus)[1][1:-1] - rule.gradient(minus)[1][1:-1]).ravel() / (2 * h)
-        assert np.allclose(diff, hess[:, i], atol=1e-5)
-    assert np.allclose(hess, hess.T)
+    for rule, size in ((bezier.LengthRule(4), 5), (spline.family(3, 4).length_rule, 7)):
+        ctrl = np.random.default_rng(5).normal(0.0, 10.0, (size, 3))
+        hess = rule.hessian(ctrl)
+        h = 1e-6
+        inner = 3 * (size - 2)
+        for i in range(inner):
+            step = np.zeros(inner)
+            step[i] = h
+            plus, minus = ctrl.copy(), ctrl.copy()
+            plus[1:-1] += step.reshape(-1, 3)
+            minus[1:-1] -= step.reshape(-1, 3)
+            diff = (rule.gradient(plus)[1][1:-1] - rule.gradient(minus)[1][1:-1]).ravel() / (2 * h)
+            assert np.allclose(diff, hess[:, i], atol=1e-5)
+        assert np.allclose(hess, hess.T)
