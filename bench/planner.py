@@ -291,10 +291,20 @@ def bench_case(name: str, scene: Scene, arm: ArmModel, cfg: Config, margin: floa
     ]
 
 
-def _arm_clearance_of(scene: Scene, arm: ArmModel, ctrl: np.ndarray, margin: float) -> float:
-    """Whole-arm clearance of a given curve, judged by the planner's own rule (pitch law,
-    elbow branch, capsules, refinement): a tool-point-only curve gets the same test as a plan."""
-    return float(curve_arm_clearance(scene, arm, ctrl, margin))
+def _arm_clearance_of(
+    scene: Scene, arm: ArmModel, ctrl: np.ndarray, margin: float, plan: Plan | None = None
+) -> float:
+    """Whole-arm clearance of a given curve (a plan's: its pieces and pitch), judged by the
+    planner's own rule (elbow branch, capsules, refinement): a tool-point-only curve gets the
+    same test as a plan."""
+    if plan is None:
+        return float(curve_arm_clearance(scene, arm, ctrl, margin))
+    return float(
+        curve_arm_clearance(
+            scene, arm, ctrl, margin, piece_degree=plan.piece_degree,
+            pitch_control_deg=plan.pitch_control_deg,
+        )
+    )  # fmt: skip
 
 
 def _safe(arm_clearance: float) -> str:
@@ -337,7 +347,7 @@ def bench_whole_arm(names: Sequence[str], arm: ArmModel, cfg: Config) -> list[st
             p = plans[0]
             arm_c = p.arm_clearance_cm
             if arm_c is None:  # a tool-point plan: judge it by the whole-arm rule anyway
-                arm_c = _arm_clearance_of(scene, arm, p.control_points_cm, 0.0)
+                arm_c = _arm_clearance_of(scene, arm, p.control_points_cm, 0.0, p)
             ms = 1e3 * _median([q.plan_time_s for q in plans])
             cost = ""
             if preset == "default" and not whole:

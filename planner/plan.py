@@ -67,6 +67,9 @@ FALLBACK_SEED = 0  # the default preset gives the same plan whatever the seed
 FALLBACK_BUDGET_S = 1.0
 
 DEFAULT_DEGREE = 4  # the paper preset's curve when the scene names neither degree nor curve
+# The paper's initial curve has a control point per sphere: beyond this degree (a scene's
+# [planner] degree has the same cap) there is no unoptimised curve to report or start from.
+MAX_PAPER_DEGREE = 20
 PREFERRED_PITCH_DEG = -90.0  # tool pointing down, as in most of the paper's poses
 PITCH_SLACK_DEG = 5.0
 PITCH_DEGREE = 4  # the pitch along the path: degree-4 Bernstein, 3 free coefficients
@@ -916,17 +919,20 @@ def _plan_path(
     )
     prob.budget_s, prob.deadline = time_budget_s, deadline
     init = scene.initial_curve()
-    init_length = bezier.arc_length(init)
-    init_report = CurveReport(
-        init,
-        init_length,
-        paper_time_s(init_length),
-        float(clearance.curve_sphere_clearance(init, scene.centers, scene.radii)[0].min())
-        if scene.obstacles
-        else None,
-        init.shape[0] - 1,
-    )
-    paper_init = init if (preset == "paper" and cfg.degree is None) else None
+    init_report: CurveReport | None = None
+    paper_init: FloatArray | None = None
+    if init.shape[0] - 1 <= MAX_PAPER_DEGREE:  # the paper's rule: one control point a sphere
+        init_length = bezier.arc_length(init)
+        init_report = CurveReport(
+            init,
+            init_length,
+            paper_time_s(init_length),
+            float(clearance.curve_sphere_clearance(init, scene.centers, scene.radii)[0].min())
+            if scene.obstacles
+            else None,
+            init.shape[0] - 1,
+        )
+        paper_init = init if (preset == "paper" and cfg.degree is None) else None
     curve = _optimise(prob, preset, seed_v, paper_init, cfg.degree, cfg.swarm, cfg.iterations)
     return _finish(prob, curve, preset, seed_v, t0, limits, init_report)
 

@@ -223,13 +223,16 @@ class Solver:
         in closed form by unfolding the two ends about the line."""
         a, b = self.task.start, self.task.goal
         c, r = self.task.centers[sphere], float(self.task.need[sphere])
-        # The unconstrained best crossing is the segment's own: if it is on the far side
-        # already, the bound is the straight line.
-        denom = float((b - a) @ tangent)
-        if abs(denom) > 1e-12:
-            lam = float((c - a) @ tangent) / denom
-            if 0.0 <= lam <= 1.0 and float((a + lam * (b - a) - c) @ normal) <= -r:
-                return float(np.linalg.norm(b - a))
+        # The best crossing of the whole plane: where the segment from a to b (or to b's
+        # mirror image, when both ends are on one side) meets it. If it is on the far side
+        # already, that is the bound; else the best is on the half-plane's edge (convexity).
+        side_a, side_b = float((a - c) @ tangent), float((b - c) @ tangent)
+        mirror = b if side_a * side_b <= 0 else b - 2.0 * side_b * tangent
+        span = float((mirror - a) @ tangent)
+        if abs(span) > 1e-12:
+            cross = a + (-side_a / span) * (mirror - a)
+            if float((cross - c) @ normal) <= -r:
+                return float(np.linalg.norm(mirror - a))
         q0, e = c - r * normal, np.cross(tangent, normal)
         la, lb = float((a - q0) @ e), float((b - q0) @ e)
         da = float(np.linalg.norm(a - q0 - la * e))

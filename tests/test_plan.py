@@ -16,7 +16,7 @@ import pytest
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from planner import bezier, clearance, spline
 from planner.plan import Plan, PlanError, curve_arm_clearance, plan_motion, plan_path
-from planner.scene import PlannerSettings, Scene, Sphere, load_scene
+from planner.scene import Scene, Sphere, load_scene
 
 ARM = ArmModel()
 CASE1 = load_scene("scenes/paper_case1.toml")

@@ -37,7 +37,7 @@ def _summary(plan: object) -> str:
     arm = "not checked" if plan.arm_clearance_cm is None else f"{plan.arm_clearance_cm:.4f} cm"
     clr = "no obstacles" if plan.min_clearance_cm is None else f"{plan.min_clearance_cm:.4f} cm"
     lines.append(
-        f"optimized ({plan.preset}, degree {plan.control_points_cm.shape[0] - 1}): length "
+        f"optimized ({plan.preset}, {plan.spans} x degree {plan.piece_degree}): length "
         f"{plan.length_cm:.4f} cm, paper time {plan.paper_time_s:.3f} s, duration "
         f"{plan.duration_s:.3f} s"
     )
