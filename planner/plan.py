@@ -88,6 +88,8 @@ STAGE_ITERATIONS = 100
 PITCH_ITERATIONS = 15  # the pitch alone: a quick try (SLSQP wanders when it cannot succeed)
 STAGE_FTOL_CM = 1e-4  # the sampled stage stops when an iteration gains less length than this
 ARM_CANDIDATES = 3  # whole arm: candidates given the (costly) sampled stage
+ARM_FLIP_WORTH = 0.05  # whole arm: flips around the arm's spheres when the best is this much
+# longer than the first candidate's estimate (or none could be executed)
 CHUNK = 512  # spheres per batch in the final checks, between deadline checks
 
 
@@ -648,33 +650,53 @@ def _chain(
 
 def _optimise_default(prob: _Problem) -> _Curve:
     extra = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
-    best: _Curve | None = None
-    best_length = np.inf
     # With the whole arm the sampled stage optimises the length itself: it starts from the
     # energy answers, and moving the pitch alone seldom clears a link.
     task = prob.tool_task(extra)
     paths = tool_path.candidates(task, polish=not prob.whole_arm)
+    if not prob.whole_arm:
+        best, _ = _best_executable(prob, [(p.length_cm, p) for p in paths], extra)
+    else:
+        # cheapest estimate first; where the arm (not the tool) meets a sphere, the tool
+        # path's other side of it too, when the first answers are no good or much longer
+        order = sorted(((_arm_estimate(prob, p), p) for p in paths), key=lambda e: e[0])
+        best, tried = _best_executable(prob, order[:ARM_CANDIDATES], extra)
+        length = np.inf if best is None else _evaluate(prob, best).length
+        if length > order[0][0] * (1.0 + ARM_FLIP_WORTH):
+            flips = [(_arm_estimate(prob, p), p) for p in _arm_flips(prob, task, paths[0])]
+            more, _ = _best_executable(
+                prob, sorted(flips, key=lambda e: e[0])[: ARM_CANDIDATES - tried], extra, length
+            )
+            best = more or best
+    return best if best is not None else _fallback(prob, extra)
+
+
+def _best_executable(
+    prob: _Problem,
+    order: Sequence[tuple[float, tool_path.Path]],
+    extra: float,
+    to_beat: float = np.inf,
+) -> tuple[_Curve | None, int]:
+    """The shortest executable curve from candidates in order of what they may cost (a
+    candidate that may cost no less than an executable answer is not tried), and how many
+    were tried. Each is tried as it is, then with the pitch free (tool point only), then
+    with the curve free as well (module docstring, step 2)."""
     stages = (True,) if prob.whole_arm else (False, True)
-    if prob.whole_arm:
-        paths += _arm_flips(prob, task, paths[0])
-    # Shortest first; with the whole arm, cheapest estimate first, and a candidate whose
-    # estimate is no better than an executable answer is not tried.
-    order = [(_arm_estimate(prob, p) if prob.whole_arm else p.length_cm, p) for p in paths]
-    order.sort(key=lambda item: item[0])
-    for estimate, path in order[:ARM_CANDIDATES] if prob.whole_arm else order:
-        if estimate >= best_length:
+    best: _Curve | None = None
+    tried = 0
+    for estimate, path in order:
+        if estimate >= to_beat:
             break
+        tried += 1
         curve = _Curve(path.pieces, prob.linear_pitch())
         for move_curve in stages:
             if _defect(prob, _evaluate(prob, curve)) is None:
                 break
             curve = _executable(prob, path, extra, move_curve)
         ev = _evaluate(prob, curve)
-        if _defect(prob, ev) is None and ev.length < best_length:
-            best, best_length = curve, ev.length
-    if best is not None:
-        return best
-    return _fallback(prob, extra)
+        if _defect(prob, ev) is None and ev.length < to_beat:
+            best, to_beat = curve, ev.length
+    return best, tried
 
 
 def _arm_flips(prob: _Problem, task: tool_path.Task, path: tool_path.Path) -> list[tool_path.Path]:
