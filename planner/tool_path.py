@@ -39,13 +39,13 @@ MIN_SPANS = 8
 MAX_SPANS = 32
 SCREEN_ITERATIONS = 60
 FLIP_ITERATIONS = 20
-POLISH_ITERATIONS = 20
+POLISH_ITERATIONS = 30
 PRE_ENERGY = 0
 RESTORE_ITERATIONS = 10
 ENERGY_FTOL = 1e-7  # cm^2
 LENGTH_FTOL = 1e-7  # cm
 TOUCH_CM = 1e-4  # a sphere is touched when the curve comes this close to its required clearance
-SAFETY_CM = 1e-6  # constraints aim this far inside
+SAFETY_CM = 1e-5  # constraints aim this far inside (SLSQP's last step may overshoot a little)
 KEEP_REL = 5e-4  # energy answers within this fraction of the best are polished
 MAX_POLISHED = 2
 FLIP_DEPTH = 1.2  # a flipped start passes this many radii beyond the far side of the sphere
@@ -73,7 +73,7 @@ class Path:
     family: spline.Spline
     deboor: FloatArray
     length_cm: float
-    slack_cm: float  # smallest clearance less need over the spheres (>= -SAFETY_CM: free)
+    slack_cm: float  # smallest clearance less need over the spheres (>= 0: free)
 
     @property
     def pieces(self) -> FloatArray:
@@ -273,7 +273,7 @@ def _distinct(a: Path, b: Path) -> bool:
 
 
 def _free(path: Path) -> bool:
-    return path.slack_cm >= -SAFETY_CM
+    return path.slack_cm >= 0.0
 
 
 def candidates(task: Task, polish: bool = True) -> list[Path]:
@@ -282,7 +282,10 @@ def candidates(task: Task, polish: bool = True) -> list[Path]:
     no collision-free curve, then the least colliding one. Without `polish`, the energy
     answers (for a caller that optimises the length itself under more constraints)."""
     screen = Solver(task, spline.family(DEGREE, SCREEN_SPANS))
-    first = screen.solve(screen.family.line(task.start, task.goal), True, SCREEN_ITERATIONS)
+    line = screen.judge(screen.family.line(task.start, task.goal))
+    if _free(line):
+        return [line]
+    first = screen.solve(line.deboor, True, SCREEN_ITERATIONS)
     hit, s, _ = screen.touches(first.deboor)
     found = [first]
     for sphere, where in zip(hit, s, strict=True):
