@@ -11,14 +11,19 @@ Two presets:
   1. planner.tool_path finds the shortest tool paths around the spheres (energy, then each
      touched sphere tried on its other side, then the true length on more spans); with the
      whole arm the tool point must clear every sphere by margin + gripper radius (a
-     necessary condition, exact);
-  2. candidates are taken shortest first; one that can be executed as it is (reach, joint
-     limits and, with the whole arm, every link capsule against every sphere and the table)
-     is the answer; otherwise SLSQP re-solves it with those sampled checks as constraints
-     (exact Jacobians, planner.arm_path; the worst sample of each limit and of the reach, a
-     smooth lower bound per sphere and table for the arm) and the pitch free: PITCH_DEGREE-1
-     Bernstein coefficients added to the linear pitch, zero at the ends. The shortest
-     executable curve is kept; a candidate no shorter than it is not tried.
+     necessary condition, exact), and the energy answers are taken as they are;
+  2. candidates are taken shortest first (whole arm: by length plus how deep the arm, at
+     the linear pitch, goes into the spheres). One that can be executed as it is (reach,
+     joint limits and, with the whole arm, every link capsule against every sphere and the
+     table) is the answer. Otherwise SLSQP re-solves it with those sampled checks as
+     constraints (exact Jacobians, planner.arm_path; the worst sample of each limit and of
+     the reach, a smooth lower bound per sphere and table for the arm) and the pitch free:
+     PITCH_DEGREE-1 Bernstein coefficients added to the linear pitch, zero at the ends;
+     with the tool point only, first the pitch alone (the shortest tool path kept if the arm
+     can follow it), then the curve too. The shortest executable curve is kept; a
+     candidate that cannot beat it is not tried. With the whole arm, where a link goes
+     through a sphere the tool path passes, that sphere's other side becomes a candidate
+     too when the first answers are no good or ARM_FLIP_WORTH longer than estimated.
   3. Last resort, when no candidate can be executed: a converging swarm (fixed seed,
      FALLBACK_BUDGET_S at most) over the spline, polished as in 2.
 

@@ -44,7 +44,7 @@ PRE_ENERGY = 0
 RESTORE_ITERATIONS = 10
 ENERGY_FTOL = 1e-7  # cm^2
 LENGTH_FTOL = 1e-7  # cm
-TOUCH_CM = 1e-4  # a sphere is touched when the curve comes this close to its required clearance
+TOUCH_CM = 1e-3  # a sphere is touched when the curve comes this close to its required clearance
 SAFETY_CM = 1e-5  # constraints aim this far inside (SLSQP's last step may overshoot a little)
 KEEP_REL = 5e-4  # energy answers within this fraction of the best are polished
 MAX_POLISHED = 2
@@ -296,8 +296,6 @@ def candidates(task: Task, polish: bool = True) -> list[Path]:
     if not free:
         return [max(found, key=lambda f: f.slack_cm)]
     free.sort(key=lambda f: f.length_cm)
-    if not len(hit):  # nothing touched: the straight line
-        return free[:1]
     if not polish:
         return free
     out: list[Path] = []
