@@ -695,7 +695,8 @@ def _best_executable(
         tried += 1
         curve = _Curve(path.pieces, prob.linear_pitch())
         for move_curve in stages:
-            if _defect(prob, _evaluate(prob, curve)) is None:
+            # (an estimate above the tool path's length: its samples already fail)
+            if estimate <= path.length_cm and _defect(prob, _evaluate(prob, curve)) is None:
                 break
             curve = _executable(prob, path, extra, move_curve)
         ev = _evaluate(prob, curve)
