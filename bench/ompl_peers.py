@@ -85,6 +85,23 @@ class _SegmentValidator(ob.MotionValidator):  # type: ignore[misc]
         return True
 
 
+def _run(
+    ss: og.SimpleSetup, budget_s: float, simplify: bool, dims: int
+) -> tuple[bool, float, str, FloatArray]:
+    """Solve (and simplify): solved, wall time of both, OMPL's status, the path's states."""
+    t0 = time.perf_counter()
+    status = ss.solve(budget_s)
+    solved = bool(status) and ss.haveExactSolutionPath()
+    if solved and simplify:
+        ss.simplifySolution()
+    elapsed = time.perf_counter() - t0
+    if not solved:
+        return False, elapsed, str(status), np.zeros((0, dims))
+    path = ss.getSolutionPath()
+    states = [[path.getState(i)[k] for k in range(dims)] for i in range(path.getStateCount())]
+    return True, elapsed, str(status), np.array(states)
+
+
 def solve(
     start: FloatArray,
     goal: FloatArray,
@@ -122,16 +139,9 @@ def solve(
     ss.setStartAndGoalStates(a, b)
     ss.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
     ss.setPlanner(PLANNERS[planner](si))
-    t0 = time.perf_counter()
-    status = ss.solve(budget_s)
-    solved = bool(status) and ss.haveExactSolutionPath()
-    if solved and simplify:
-        ss.simplifySolution()
-    elapsed = time.perf_counter() - t0
+    solved, elapsed, status, pts = _run(ss, budget_s, simplify, 3)
     if not solved:
-        return PeerRun(False, float("nan"), elapsed, float("nan"), float("nan"), 0, str(status))
-    path = ss.getSolutionPath()
-    pts = np.array([[path.getState(i)[k] for k in range(3)] for i in range(path.getStateCount())])
+        return PeerRun(False, float("nan"), elapsed, float("nan"), float("nan"), 0, status)
     length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
     return PeerRun(
         True,
@@ -140,7 +150,7 @@ def solve(
         polyline_clearance(pts, centers, radii),
         max_corner_deg(pts),
         len(pts),
-        str(status),
+        status,
         pts,
     )
 
@@ -301,12 +311,7 @@ def solve_joint_space(
     objective = _ToolLength(si, arm)
     ss.setOptimizationObjective(objective)
     ss.setPlanner(PLANNERS[planner](si))
-    t0 = time.perf_counter()
-    status = ss.solve(budget_s)
-    solved = bool(status) and ss.haveExactSolutionPath()
-    if solved and simplify:
-        ss.simplifySolution()
-    elapsed = time.perf_counter() - t0
+    solved, elapsed, status, rel = _run(ss, budget_s, simplify, 4)
     if not solved and check.motion(ends[0], ends[1]) >= margin:
         # AORRTC refuses a free straight motion ("zero-length path found"): that is its answer
         return ArmPeerRun(
@@ -314,8 +319,6 @@ def solve_joint_space(
             "straight joint motion (refused by the planner as zero-length)",
         )  # fmt: skip
     if not solved:
-        return ArmPeerRun(False, float("nan"), elapsed, float("nan"), str(status))
-    path = ss.getSolutionPath()
-    rel = np.array([[path.getState(i)[k] for k in range(4)] for i in range(path.getStateCount())])
+        return ArmPeerRun(False, float("nan"), elapsed, float("nan"), status)
     clr = min(check.motion(p, q) for p, q in itertools.pairwise(rel))
-    return ArmPeerRun(True, tool_path_length(arm, rel), elapsed, clr, str(status))
+    return ArmPeerRun(True, tool_path_length(arm, rel), elapsed, clr, status)

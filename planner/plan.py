@@ -48,10 +48,11 @@ goal pitch. Every other field means what it meant.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -102,6 +103,18 @@ CHUNK = 512  # spheres per batch in the final checks, between deadline checks
 # OpenBLAS's threads on a busy 2-core machine (0.9 ms a step instead of 0.07). threadpoolctl
 # sets the loaded BLAS libraries' thread count for the call and restores it after.
 _BLAS = ThreadpoolController()
+_Entry = TypeVar("_Entry", bound=Callable[..., Any])
+
+
+def _one_blas_thread(entry: _Entry) -> _Entry:
+    """The public entry points run with one BLAS thread (see _BLAS)."""
+
+    @functools.wraps(entry)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        with _BLAS.limit(limits=1, user_api="blas"):
+            return entry(*args, **kwargs)
+
+    return cast(_Entry, run)
 
 
 class PlanError(Exception):
@@ -893,6 +906,7 @@ def _optimise(
     raise PlanError("no_path", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
 
 
+@_one_blas_thread
 def plan_path(
     scene: Scene,
     arm: ArmModel,
@@ -907,25 +921,6 @@ def plan_path(
     """Plan a scene (the `labvolt plan` command). Arguments override the scene's [planner].
 
     With `time_budget_s`, PlanError("no_path") once that much time has gone without a plan."""
-    with _BLAS.limit(limits=1, user_api="blas"):
-        return _plan_path(
-            scene, arm, preset, whole_arm=whole_arm, margin_cm=margin_cm, seed=seed,
-            limits=limits, time_budget_s=time_budget_s,
-        )  # fmt: skip
-
-
-def _plan_path(
-    scene: Scene,
-    arm: ArmModel,
-    preset: str | None = "default",
-    *,
-    whole_arm: bool | None = None,
-    margin_cm: float | None = None,
-    seed: int | None = None,
-    limits: TimingLimits = DEFAULT_LIMITS,
-    time_budget_s: float | None = None,
-) -> Plan:
-    """`plan_path` with the BLAS limited."""
     t0 = time.perf_counter()
     deadline = _deadline(t0, time_budget_s)
     cfg = scene.planner
@@ -965,6 +960,7 @@ def _plan_path(
     return _finish(prob, curve, preset, seed_v, t0, limits, init_report)
 
 
+@_one_blas_thread
 def curve_arm_clearance(
     scene: Scene,
     arm: ArmModel,
@@ -995,6 +991,7 @@ def curve_arm_clearance(
     return value
 
 
+@_one_blas_thread
 def plan_motion(
     start: JointPosition,
     goal: JointPosition | tuple[ArrayLike, float | None],
@@ -1013,27 +1010,6 @@ def plan_motion(
     The whole arm is always checked. The start's elbow branch is kept along the path. With
     `time_budget_s`, PlanError("no_path") once that much time has gone without a plan.
     """
-    with _BLAS.limit(limits=1, user_api="blas"):
-        return _plan_motion(
-            start, goal, obstacles, arm, preset=preset, margin_cm=margin_cm, limits=limits,
-            speed_scale=speed_scale, seed=seed, time_budget_s=time_budget_s,
-        )  # fmt: skip
-
-
-def _plan_motion(
-    start: JointPosition,
-    goal: JointPosition | tuple[ArrayLike, float | None],
-    obstacles: Sequence[Sphere],
-    arm: ArmModel,
-    *,
-    preset: str = "default",
-    margin_cm: float = 1.0,
-    limits: TimingLimits = DEFAULT_LIMITS,
-    speed_scale: float = 1.0,
-    seed: int = 0,
-    time_budget_s: float | None = None,
-) -> Plan:
-    """`plan_motion` with the BLAS limited."""
     t0 = time.perf_counter()
     deadline = _deadline(t0, time_budget_s)
     try:

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from bench.unseen import dense_arm_clearance
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from planner import bezier, clearance, spline
 from planner.plan import Plan, PlanError, curve_arm_clearance, plan_motion, plan_path
@@ -40,21 +41,9 @@ def _shortest(scene: Scene, margin: float) -> float:
 
 
 def _dense_arm_clearance(scene: Scene, plan: Plan) -> float:
-    """Brute force: 4000 poses along the curve at the plan's pitch, 200 points on every link,
-    no capsules code."""
-    t = np.linspace(0, 1, 4000)
-    q, ok = ARM.ik_array(plan.points_at(t), plan.pitch_at(t))
-    assert ok.all()
-    lp = ARM.link_points(q)
-    radii = [ARM.radii.upper_arm_cm, ARM.radii.forearm_cm, ARM.radii.gripper_cm]
-    lam = np.linspace(0, 1, 200)[None, :, None]
-    best = np.inf
-    for k, r in enumerate(radii):
-        seg = lp[:, k, None, :] + lam * (lp[:, k + 1, None, :] - lp[:, k, None, :])
-        best = min(best, float(seg[..., 2].min()) - r - scene.table_z_cm)
-        for c, rs in zip(scene.centers, scene.radii, strict=True):
-            best = min(best, float(np.linalg.norm(seg - c, axis=-1).min()) - r - rs)
-    return best
+    dense = dense_arm_clearance(ARM, scene, plan)  # brute force, no capsule code
+    assert np.isfinite(dense)  # every pose reachable
+    return dense
 
 
 @pytest.fixture(scope="module")
