@@ -129,6 +129,7 @@ class Method:
     name: str
     lengths: list[list[float]] = field(default_factory=list)  # per scene, per run
     times: list[float] = field(default_factory=list)
+    cpu: list[float] = field(default_factory=list)  # this process's CPU time of each run
     ok: list[bool] = field(default_factory=list)  # per run: collision-free and within limits
     executable: list[list[bool]] = field(default_factory=list)  # per scene, per run (OMPL)
     notes: list[str] = field(default_factory=list)
@@ -194,6 +195,7 @@ def run_planner(
         lengths: list[float] = []
         pts: list[FloatArray] = []
         for seed in seeds:
+            c0 = time.process_time()
             try:
                 p = plan_path(scene, arm, preset, whole_arm=whole, seed=seed)
             except PlanError as err:
@@ -202,6 +204,7 @@ def run_planner(
                 lengths.append(float("nan"))
                 method.ok.append(False)
                 continue
+            method.cpu.append(time.process_time() - c0)
             row.append(p)
             lengths.append(p.length_cm)
             method.times.append(p.plan_time_s)
@@ -233,9 +236,11 @@ def run_tool_peer(
         pts: list[FloatArray] = []
         execs: list[bool] = []
         for _ in range(runs):
+            c0 = time.process_time()
             r = ompl_peers.solve(
                 scene.start_cm, scene.goal_cm, scene.centers, scene.radii, planner, budget
             )
+            method.cpu.append(time.process_time() - c0)
             method.times.append(r.time_s)
             if not r.solved:
                 # OMPL refuses a free straight line ("zero-length path"): that line is its answer
@@ -292,10 +297,12 @@ def run_arm_peer(
         ]
         lengths = []
         for _ in range(runs):
+            c0 = time.process_time()
             r = ompl_peers.solve_joint_space(
                 arm, q[0], q[1], scene.centers, scene.radii, scene.table_z_cm, 0.0, planner,
                 budget, simplify=simplify,
             )  # fmt: skip
+            method.cpu.append(time.process_time() - c0)
             method.times.append(r.time_s)
             lengths.append(r.length_cm if r.solved else float("nan"))
             method.ok.append(r.solved and r.arm_clearance_cm >= 0.0)
@@ -321,8 +328,9 @@ def _gaps(method: Method, bound: Sequence[float]) -> list[float]:
 
 def table(methods: Sequence[tuple[Method, str]], bound: Sequence[float]) -> list[str]:
     out = [
-        "| method | collision-free, in limits | median gap | worst gap | median time | p90 time |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| method | collision-free, in limits | median gap | worst gap | median time | p90 time "
+        "| median CPU |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for m, label in methods:
         gaps = _gaps(m, bound)
@@ -331,7 +339,7 @@ def table(methods: Sequence[tuple[Method, str]], bound: Sequence[float]) -> list
         out.append(
             f"| {label} | {sum(m.ok)}/{runs} | {_pct(gaps, 50):+.4f} % | "
             f"{max(gaps, default=float('nan')):+.3f} % | {_ms(_pct(times, 50))} | "
-            f"{_ms(_pct(times, 90))} |"
+            f"{_ms(_pct(times, 90))} | {_ms(_pct(m.cpu, 50))} |"
         )
     return out
 

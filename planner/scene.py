@@ -35,7 +35,9 @@ class _Strict(BaseModel):
 
 
 class PlannerSettings(_Strict):
-    """The optional [planner] table; None means "the preset decides"."""
+    """The optional [planner] table; None means "the preset decides". `swarm`, `iterations`
+    and `degree` (of its one Bézier curve) are the paper preset's; `default` plans a spline
+    whose spans the scene decides, and needs no seed."""
 
     preset: Preset = "default"
     margin_cm: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
