@@ -45,9 +45,7 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path) -> None:
                 "--",
             )
         )
-    curves.append(
-        (f"optimised ({plan.preset})", bezier.evaluate(plan.control_points_cm, t), "tab:blue", "-")
-    )
+    curves.append((f"optimised ({plan.preset})", plan.points_at(t), "tab:blue", "-"))
 
     fig = plt.figure(figsize=(12, 5.5))
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
