@@ -85,10 +85,16 @@ class _SegmentValidator(ob.MotionValidator):  # type: ignore[misc]
         return True
 
 
+# Every OMPL object a run made, kept to the end of the process: the nanobind bindings were seen
+# to crash (segfault in libompl) when a setup holding Python validators or objectives was freed.
+_KEEP: list[object] = []
+
+
 def _run(
-    ss: og.SimpleSetup, budget_s: float, simplify: bool, dims: int
+    ss: og.SimpleSetup, budget_s: float, simplify: bool, dims: int, *keep: object
 ) -> tuple[bool, float, str, FloatArray]:
     """Solve (and simplify): solved, wall time of both, OMPL's status, the path's states."""
+    _KEEP.append((ss, *keep))
     t0 = time.perf_counter()
     status = ss.solve(budget_s)
     solved = bool(status) and ss.haveExactSolutionPath()
@@ -139,7 +145,7 @@ def solve(
     ss.setStartAndGoalStates(a, b)
     ss.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
     ss.setPlanner(PLANNERS[planner](si))
-    solved, elapsed, status, pts = _run(ss, budget_s, simplify, 3)
+    solved, elapsed, status, pts = _run(ss, budget_s, simplify, 3, si, validator, space, valid)
     if not solved:
         return PeerRun(False, float("nan"), elapsed, float("nan"), float("nan"), 0, status)
     length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
@@ -311,7 +317,9 @@ def solve_joint_space(
     objective = _ToolLength(si, arm)
     ss.setOptimizationObjective(objective)
     ss.setPlanner(PLANNERS[planner](si))
-    solved, elapsed, status, rel = _run(ss, budget_s, simplify, 4)
+    solved, elapsed, status, rel = _run(
+        ss, budget_s, simplify, 4, si, validator, objective, space, valid
+    )
     if not solved and check.motion(ends[0], ends[1]) >= margin:
         # AORRTC refuses a free straight motion ("zero-length path found"): that is its answer
         return ArmPeerRun(
