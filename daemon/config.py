@@ -3,7 +3,7 @@
 Precedence: explicit overrides (command-line flags) > environment > TOML file > defaults.
 Nested values use `__` in the environment (`LABVOLT_SERIAL__BAUD=19200`).
 
-Every hardware value that nobody has confirmed on a real controller (LABVOLT5250.md marks
+Every hardware value that nobody has confirmed on a real controller (docs/protocol.md marks
 them *assumed*) is a setting here with a comment saying so, never a constant in code. The
 arm's calibration, geometry and joint limits are the arm model's own pydantic model, embedded
 as `arm` rather than repeated field by field.
@@ -26,6 +26,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from daemon.wire.keys import default_endpoint
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
@@ -34,7 +35,7 @@ if TYPE_CHECKING:
     from planner.timing import TimingLimits
 
 BITS_PER_BYTE = 10  # 8N1: start bit + 8 data bits + stop bit
-LINK_BUDGET_FRACTION = 0.9  # DESIGN.md: refuse a rate whose traffic exceeds 90 % of the link
+LINK_BUDGET_FRACTION = 0.9  # refuse a rate whose traffic exceeds 90 % of the link (docs/api.md)
 
 
 class ConfigError(ValueError):
@@ -42,13 +43,16 @@ class ConfigError(ValueError):
 
 
 class _Section(BaseModel):
+    """One `[section]` of the daemon's settings (the names say so: the driver, the planner and
+    the emulator have Settings of their own)."""
+
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
 
 
-class SerialSettings(LinkSettings):
+class SerialSection(LinkSettings):
     """The controller's serial line: the driver's own LinkSettings, plus reply timeouts.
 
-    8N1 at 9600 baud without flow control is *sure* in LABVOLT5250.md; the line ending
+    8N1 at 9600 baud without flow control is *sure* (docs/protocol.md); the line ending
     (CR or CR LF, both accepted by the controller) is assumed to be free to choose.
     """
 
@@ -68,8 +72,8 @@ class SerialSettings(LinkSettings):
         return LinkSettings(**{**fields, "port": device})
 
 
-class ControllerSettings(_Section):
-    """Controller behaviours LABVOLT5250.md lists as unknown: all *assumed*, all settings."""
+class ControllerSection(_Section):
+    """Controller behaviours docs/protocol.md lists as unknown: all *assumed*, all settings."""
 
     # assumed: speed % maps linearly to joint speed, this fast at 99 %.
     max_joint_speed_deg_s: float = Field(60.0, gt=0)
@@ -83,31 +87,38 @@ class ControllerSettings(_Section):
     run_fixed_fields: tuple[int, int, int] = (0, 0, 1)
     # assumed: the controller answers >ERR to a command before REMOTE.
     err_before_remote: bool = True
-    # assumed: a lost USB link does not lose the encoder counts, so the arm stays homed.
-    keep_home_after_link_loss: bool = True
+    # assumed: nobody knows whether the controller keeps its homing over a USB unplug or a
+    # power dip. "if_counts_match": kept only if the controller kept its REMOTE session (see
+    # err_before_remote) and its counts after the outage lie within homing_counts_tolerance of
+    # where the arm was and was last sent; "lost": always home again after an outage.
+    homing_after_link_loss: Literal["if_counts_match", "lost"] = "if_counts_match"
+    homing_counts_tolerance: int = Field(50, ge=0)
+    # assumed: HARDHOME sends one >STEP per axis (the emulator does); only the progress
+    # display uses it (None: unknown, progress shows steps without a total).
+    hardhome_steps: int | None = Field(6, ge=1)
     # assumed: the gripper's speed at 99 %.
     max_gripper_speed_mm_s: float = Field(20.0, gt=0)
     min_speed_pct: int = Field(1, ge=1, le=99)
     max_speed_pct: int = Field(99, ge=1, le=99)
 
     @model_validator(mode="after")
-    def _speed_order(self) -> ControllerSettings:
+    def _speed_order(self) -> ControllerSection:
         if self.min_speed_pct > self.max_speed_pct:
             raise ValueError("min_speed_pct must not exceed max_speed_pct")
         return self
 
 
-class ZenohSettings(_Section):
-    """Where the daemon is reached (DESIGN.md: peer mode on loopback, scouting off)."""
+class ZenohSection(_Section):
+    """Where the daemon is reached (docs/api.md: peer mode on loopback, scouting off)."""
 
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=lambda: [default_endpoint()])  # $LABVOLT_ENDPOINT
     connect: list[str] = Field(default_factory=list)
     config_file: Path | None = None  # a standard Zenoh JSON5 file; its values win
     multicast_scouting: bool = False
 
 
-class PlannerSettings(_Section):
+class PlannerSection(_Section):
     """Planning defaults for `cmd/move`; the daemon always plans the whole arm."""
 
     preset: Literal["default", "paper"] = "default"
@@ -118,7 +129,18 @@ class PlannerSettings(_Section):
     tool_speed_cm_s: float = Field(7.5, gt=0)  # the paper's nominal tool speed
     # wall time one plan may take; a request that needs longer is refused `no_path`
     time_budget_s: float = Field(2.0, gt=0)
+    # the `paper` preset's swarm takes seconds: its own budget (a request's deadline caps both)
+    paper_time_budget_s: float = Field(30.0, gt=0)
+    # plans run in a worker process; one that overruns its budget by this much is killed
+    kill_grace_s: float = Field(0.5, gt=0)
+    queue_size: int = Field(2, ge=0)  # cmd/plan requests waiting; beyond: `busy` at once
+    # niceness of what-if plans (cmd/plan); a move's plan runs at control.process_nice, so on a
+    # loaded machine the operator's move wins the CPU from queries
+    worker_nice: int = Field(5, ge=-20, le=19)
     scene: Path | None = None  # a scene file (planner/scene.py): its obstacles
+
+    def budget_s(self, preset: str) -> float:
+        return self.paper_time_budget_s if preset == "paper" else self.time_budget_s
 
     def timing_limits(self) -> TimingLimits:
         """The planner's time law under these limits (the same for every joint)."""
@@ -131,7 +153,7 @@ class PlannerSettings(_Section):
         )
 
 
-class ControlSettings(_Section):
+class ControlSection(_Section):
     """The fixed-rate streaming loop and its safety tolerances."""
 
     rate_hz: float = Field(10.0, gt=0, le=1000)
@@ -143,6 +165,39 @@ class ControlSettings(_Section):
     settle_timeout_s: float = Field(3.0, gt=0)  # after the last setpoint / a STOP
     max_missed_replies: int = Field(2, ge=1)  # consecutive silent ticks before link_down
     jog_max_deg: float = Field(10.0, gt=0)
+    # a tick this many periods late while streaming is a controlled stop (`overrun` fault):
+    # the arm has stood at its last setpoint that long, and the loop cannot be trusted
+    max_late_periods: float = Field(1.0, gt=0)
+    # a motion starts only if the arm is this close to the pose it was planned from ...
+    start_tolerance_deg: float = Field(0.5, gt=0)
+    # ... and its first RUN leaves within this long of the plan's acceptance
+    start_timeout_s: float = Field(0.5, gt=0)
+    # longest motion accepted (a tiny speed_scale could otherwise hold the arm for days)
+    max_motion_s: float = Field(600.0, gt=0)
+    # SCHED_FIFO priority of the control loop and the serial reader (needs CAP_SYS_NICE;
+    # without it they run at normal priority); None: never ask
+    realtime_priority: int | None = Field(20, ge=1, le=99)
+    # longest a woken control loop waits for Python's GIL while another thread runs
+    gil_switch_interval_s: float = Field(0.001, gt=0, le=0.1)
+    # niceness of the daemon's other threads (Zenoh's, the event loop's): below 0 they win the
+    # CPU from other programs (needs CAP_SYS_NICE); None: leave it
+    process_nice: int | None = Field(-5, ge=-20, le=19)
+
+
+class ApiSection(_Section):
+    """Bounds on what clients can ask of the daemon: every queue and payload is bounded."""
+
+    # the largest payload any key accepts (cmd/scene's obstacles included); larger ones are
+    # refused before they are parsed
+    max_payload_bytes: int = Field(65536, ge=1024)
+    max_obstacles: int = Field(100, ge=1)
+    # requests being served at once (planning ones included); beyond: `busy` at once
+    max_in_flight: int = Field(32, ge=1)
+    # a request's deadline: the client's timeout from its attachment, else this; capped
+    default_timeout_s: float = Field(10.0, gt=0)
+    max_timeout_s: float = Field(60.0, gt=0)
+    # journal records waiting to be written before requests are refused `busy`
+    journal_backlog: int = Field(2000, ge=10)
 
 
 class DaemonConfig(BaseSettings):
@@ -157,14 +212,17 @@ class DaemonConfig(BaseSettings):
     )
 
     robot: str = Field("arm1", pattern=r"^[A-Za-z0-9_\-]+$")
-    journal: Path = Field(default_factory=lambda: default_data_dir() / "journal.jsonl")
-    log_file: Path | None = None  # JSON lines; None: the data directory's daemon.log
+    # None: this robot's own folder, <XDG_STATE_HOME or ~/.local/state>/labvolt/<robot>/
+    # (never a file two daemons share)
+    journal: Path | None = None
+    log_file: Path | None = None  # JSON lines
     log_level: Literal["debug", "info", "warning", "error"] = "info"
-    serial: SerialSettings = Field(default_factory=SerialSettings)
-    controller: ControllerSettings = Field(default_factory=ControllerSettings)
-    control: ControlSettings = Field(default_factory=ControlSettings)
-    planner: PlannerSettings = Field(default_factory=PlannerSettings)
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    serial: SerialSection = Field(default_factory=SerialSection)
+    controller: ControllerSection = Field(default_factory=ControllerSection)
+    control: ControlSection = Field(default_factory=ControlSection)
+    planner: PlannerSection = Field(default_factory=PlannerSection)
+    zenoh: ZenohSection = Field(default_factory=ZenohSection)
+    api: ApiSection = Field(default_factory=ApiSection)
     arm: ArmModel = Field(default_factory=ArmModel)
 
     @field_validator("journal", "log_file", mode="before")
@@ -218,6 +276,14 @@ class DaemonConfig(BaseSettings):
     def period_s(self) -> float:
         return 1.0 / self.control.rate_hz
 
+    @property
+    def journal_path(self) -> Path:
+        return self.journal or state_dir(self.robot) / "journal.jsonl"
+
+    @property
+    def log_path(self) -> Path:
+        return self.log_file or state_dir(self.robot) / "daemon.log"
+
     def driver_settings(self) -> DriverSettings:
         """The driver's session settings, from the one place each value is configured."""
         ctl, ser, con = self.controller, self.serial, self.control
@@ -228,7 +294,7 @@ class DaemonConfig(BaseSettings):
                 hardhome_s=ser.hardhome_timeout_s,
             ),
             run_replaces_target=ctl.run_replaces_target,
-            keep_home_after_link_loss=ctl.keep_home_after_link_loss,
+            keep_home_after_link_loss=ctl.homing_after_link_loss != "lost",
             max_joint_speed_deg_s=ctl.max_joint_speed_deg_s,
             max_gripper_speed_mm_s=ctl.max_gripper_speed_mm_s,
             following_error_deg=con.following_error_deg,
@@ -240,9 +306,10 @@ class DaemonConfig(BaseSettings):
 _TOML_FILE: contextvars.ContextVar[Path | None] = contextvars.ContextVar("toml", default=None)
 
 
-def default_data_dir() -> Path:
-    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return Path(base) / "labvolt"
+def state_dir(robot: str) -> Path:
+    """Where one robot's daemon keeps its journal and log (the XDG state directory)."""
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "labvolt" / robot
 
 
 def run_line_max_bytes(cfg: DaemonConfig) -> int:
@@ -305,7 +372,7 @@ def format_validation_error(err: ValidationError) -> str:
     return f"invalid setting {loc}: {msg}{more}" if loc else f"invalid setting {msg}{more}"
 
 
-def load_config(path: Path | str | None = None, **overrides: Any) -> DaemonConfig:
+def load_config(path: Path | str | None = None, /, **overrides: Any) -> DaemonConfig:
     """Read settings; any problem raises ConfigError with a one-line message."""
     toml: Path | None = None
     if path is not None:

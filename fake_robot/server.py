@@ -7,7 +7,7 @@ bytes and time. One thread runs one `select` loop that
   (a command really takes ~1.04 ms a byte to arrive), on absolute deadlines;
 * advances the controller's simulated time from the wall clock (t = seconds since start);
 * writes replies one byte-time apart, on absolute deadlines (sleeping a fixed time per byte
-  loses ~9 % of the rate here, deadlines lose ~0.1 %: shared/PITFALLS.md);
+  loses ~9 % of the rate here, deadlines lose ~0.1 %: measured on this project's machine);
 * fires the scheduled and injected faults, writes the record and serves the control socket.
 
 `baud=0` turns pacing off (fast tests).
@@ -26,6 +26,7 @@ import socket
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -83,9 +84,15 @@ class FakeRobotServer:
         control_path: str | Path | None = None,
         arm: ArmModel | None = None,
         seed: int = 0,
+        thread_setup: Callable[[str], object] | None = None,
+        on_end: Callable[[], object] | None = None,
     ) -> None:
         if baud < 0:
             raise ValueError(f"baud must be >= 0 (0 = no pacing), got {baud}")
+        # run first on each of the server's threads, with its role ("pacing" or "record"):
+        # e.g. its scheduling priority
+        self._thread_setup = thread_setup
+        self._on_end = on_end  # called when the pacing thread ends, for whatever reason
         self.link_path = Path(link_path)
         self.baud = baud
         self.byte_time = BITS_PER_BYTE / baud if baud else 0.0
@@ -115,7 +122,7 @@ class FakeRobotServer:
         self._delay_by = 0.0
         self._drop_replies = 0
         self._link_up = False
-        self._record: IO[str] | None = None
+        self._record: _RecordWriter | None = None
         self._next_sample = 0.0
         self._collisions_logged = 0
         self._control: socket.socket | None = None
@@ -133,7 +140,9 @@ class FakeRobotServer:
         self._t0 = time.monotonic()
         self._open_pty()
         if self._record_path is not None:
-            self._record = self._record_path.open("w", encoding="utf-8")
+            self._record = _RecordWriter(self._record_path, self._thread_setup)
+            # the wall clock of t = 0, so a reader can place the record among its own events
+            self._log(0.0, started_unix_s=round(time.time() - (time.monotonic() - self._t0), 6))
         if self._control_path is not None:
             self._open_control()
         self._wake_r, self._wake_w = os.pipe()
@@ -221,7 +230,7 @@ class FakeRobotServer:
 
     def _open_pty(self) -> None:
         master, slave = os.openpty()
-        tty.setraw(slave)  # at once: otherwise early bytes come back echoed (PITFALLS.md)
+        tty.setraw(slave)  # at once: else bytes written before the client opens come back echoed
         os.set_blocking(master, False)
         self._master, self._slave = master, slave
         target = os.ttyname(slave)
@@ -321,6 +330,8 @@ class FakeRobotServer:
                 os.write(self._wake_w, b"x")
 
     def _run(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup("pacing")
         try:
             while self._running:
                 self._step()
@@ -328,8 +339,8 @@ class FakeRobotServer:
             self.error = exc
             raise
         finally:
-            if self._record is not None:
-                self._record.flush()
+            if self._on_end is not None:
+                self._on_end()
 
     def _step(self) -> None:
         fds = [self._wake_r]
@@ -513,18 +524,54 @@ class FakeRobotServer:
 
     def _log(self, now: float, **entry: Any) -> None:
         if self._record is not None:
-            self._record.write(json.dumps({"t": round(now, 4), **entry}) + "\n")
+            self._record.put(json.dumps({"t": round(now, 4), **entry}))
 
     def _record_tick(self, now: float) -> None:
         if self._record is None:
             return
         coll = self.controller.collisions
         for e in coll[self._collisions_logged :]:
-            self._record.write(json.dumps({"t": round(e.t, 4), "collision": e.as_dict()}) + "\n")
+            self._record.put(json.dumps({"t": round(e.t, 4), "collision": e.as_dict()}))
         self._collisions_logged = len(coll)
         if now >= self._next_sample:
             self._log(now, counts=list(self.controller.counts))
-            self._record.flush()  # once per counts tick: live readers see the record
             self._next_sample += RECORD_PERIOD_S
             if self._next_sample <= now:  # fell behind (a stalled machine): skip, don't burst
                 self._next_sample = now + RECORD_PERIOD_S
+
+
+class _RecordWriter:
+    """The record's own thread: the pacing loop hands it lines and never waits for the disk
+    (a real controller does not stall while its host's disk is busy: on this machine a
+    write() to a file sometimes blocked for 100-300 ms while other processes fsync'd).
+    Each batch is flushed, so live readers see the record within milliseconds."""
+
+    def __init__(self, path: Path, thread_setup: Callable[[str], object] | None) -> None:
+        self._file: IO[str] = path.open("w", encoding="utf-8")
+        self._thread_setup = thread_setup
+        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="fake-robot-record", daemon=True)
+        self._thread.start()
+
+    def put(self, line: str) -> None:
+        self._lines.put(line)
+
+    def close(self) -> None:
+        """Write everything handed over, then close."""
+        self._lines.put(None)
+        self._thread.join(timeout=10)
+        self._file.close()
+
+    def _run(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup("record")
+        while True:
+            batch = [self._lines.get()]
+            with contextlib.suppress(queue.Empty):
+                while len(batch) < 1000:
+                    batch.append(self._lines.get_nowait())
+            done = None in batch
+            self._file.write("".join(f"{line}\n" for line in batch if line is not None))
+            self._file.flush()
+            if done:
+                return

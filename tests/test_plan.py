@@ -37,7 +37,7 @@ def _shortest(scene: Scene, margin: float) -> float:
     da, db = np.linalg.norm(a - c), np.linalg.norm(b - c)
     theta = math.acos(float(np.dot(a - c, b - c)) / (da * db))
     arc = theta - math.acos(r / da) - math.acos(r / db)
-    return math.sqrt(da * da - r * r) + math.sqrt(db * db - r * r) + r * arc
+    return float(math.sqrt(da * da - r * r) + math.sqrt(db * db - r * r) + r * arc)
 
 
 def _dense_arm_clearance(scene: Scene, plan: Plan) -> float:
@@ -56,7 +56,7 @@ def paper_plans() -> dict[str, object]:
 def test_paper_preset_reproduces_table3(paper_plans, case: str) -> None:  # type: ignore[no-untyped-def]
     plan = paper_plans[case]
     assert plan.length_cm <= PAPER_WITH_PSO[case]
-    assert plan.min_clearance_cm >= 0.0
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 0.0
     assert plan.joint_path_ok
     assert plan.arm_clearance_cm is None  # whole_arm = false in the paper's scenes
     assert plan.control_points_cm.shape[0] == (5 if case == "case1" else 7)  # paper's degrees
@@ -75,7 +75,7 @@ def test_default_preset_is_nearly_the_true_shortest_path(
     assert (plan.length_cm - shortest) / shortest <= tolerance
     if margin == 0.0:  # the paper's own setting
         assert plan.length_cm <= PAPER_WITH_PSO[case]
-    assert plan.min_clearance_cm >= margin
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= margin
     assert plan.joint_path_ok
     # reported numbers are the curve's own
     pieces = spline.split(plan.control_points_cm, plan.piece_degree)
@@ -171,7 +171,7 @@ def test_plan_motion_from_home_keeps_the_whole_arm_clear() -> None:
     assert np.allclose(traj.joints_at(0), home.as_array(), atol=1e-9)  # no jump at the start
     assert np.allclose(traj.tcp_at(traj.duration_s), CASE2.goal_cm, atol=1e-9)
     assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 1.0
-    assert plan.min_clearance_cm >= 1.0
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 1.0
     slow = plan_motion(home, (CASE2.goal_cm, None), CASE2.obstacles, ARM, speed_scale=0.5)
     assert slow.duration_s > 1.9 * plan.duration_s
 
@@ -231,7 +231,7 @@ def test_default_falls_back_to_a_swarm_when_no_candidate_can_be_executed(monkeyp
     monkeypatch.setattr(tool_path, "candidates", stuck)
     plan = plan_path(CASE2, ARM, "default", seed=3)
     assert calls == [1]
-    assert plan.min_clearance_cm >= 0.0
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 0.0
     assert plan.length_cm <= PAPER_WITH_PSO["case2"]  # the swarm + polish finds a way round
     # the last resort is seeded by the planner, not the caller: same plan whatever the seed
     again = plan_path(CASE2, ARM, "default", seed=11)

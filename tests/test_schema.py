@@ -4,22 +4,27 @@ from __future__ import annotations
 
 import contextlib
 import json
+from typing import get_args
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from daemon.schema import (
+from daemon.service import SceneState
+from daemon.wire.schema import (
     ERROR_CODES,
     EmptyRequest,
     GripperRequest,
     JogRequest,
+    JointName,
+    JointsDeg,
     MoveRequest,
     Reply,
     RequestError,
     SceneMessage,
     parse_request,
 )
+from drivers.labvolt5250.model import JOINTS as JOINT_NAMES
 
 XYZ = {"target": {"xyz_cm": [21.62, -27.067, 20.614], "pitch_deg": -90}}
 JOINTS = {
@@ -41,8 +46,13 @@ def test_design_examples_parse() -> None:
 @pytest.mark.parametrize(
     ("payload", "needle"),
     [
-        ('{"target": {"xyz_cm": [1, 2, NaN]}}', "NaN"),
-        ('{"target": {"xyz_cm": [1, 2, Infinity]}}', "Infinity"),
+        ('{"target": {"xyz_cm": [1, 2, NaN]}}', "target.xyz_cm.2: Input should be a finite"),
+        ('{"target": {"xyz_cm": [1, 2, Infinity]}}', "target.xyz_cm.2: Input should be a finite"),
+        ('{"target": {"xyz_cm": [1, 2, 3]}, "options": {"speed_scale": 1e-6}}', "speed_scale"),
+        ('{"target": {"xyz_cm": [1, 2, 3], "pitch_deg": -450}}', "target.pitch_deg"),
+        ('{"target": {"xyz_cm": [1, 2, 3], "pitch_deg": 180.5}}', "less than or equal to 180"),
+        ("[" * 100_000, "not valid JSON"),
+        ('{"target": ' + "[" * 3000 + "]" * 3000 + "}", "recursion limit"),
         ('{"target": {"xyz_cm": [1, 2, 1e999]}}', "target.xyz_cm.2"),
         ('{"target": {"xyz_cm": [1, 2, "3"]}}', "target.xyz_cm.2"),
         ('{"target": {"xyz_cm": [1, 2]}}', "target.xyz_cm"),
@@ -96,11 +106,13 @@ def test_gripper_jog_scene() -> None:
 
 def test_scene_message_and_planner_spheres_round_trip() -> None:
     text = '{"obstacles": [{"center_cm": [1.5, -2, 3], "diameter_cm": 4}]}'
-    spheres = parse_request(SceneMessage, text).spheres()
+    state = SceneState.of_message(7, parse_request(SceneMessage, text))
+    spheres = state.obstacles
     assert spheres[0].radius_cm == 2.0 and spheres[0].center_cm.tolist() == [1.5, -2.0, 3.0]
-    back = SceneMessage.of(spheres)
-    assert back == parse_request(SceneMessage, text)
-    assert SceneMessage.of(()).obstacles == ()
+    back = Reply.model_validate_json(state.reply)
+    assert back.scene == parse_request(SceneMessage, text) and back.scene_version == 7
+    empty = Reply.model_validate_json(SceneState.of(1, ()).reply)
+    assert empty.scene is not None and empty.scene.obstacles == ()
 
 
 def test_refusal_reply_shape() -> None:
@@ -120,9 +132,15 @@ def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
 
 @given(
     st.tuples(*[st.floats(allow_nan=False, allow_infinity=False)] * 3),
-    st.floats(min_value=0, max_value=1, exclude_min=True),
+    st.floats(min_value=0.01, max_value=1),
 )
 def test_valid_moves_round_trip(xyz: tuple[float, float, float], scale: float) -> None:
     payload = json.dumps({"target": {"xyz_cm": list(xyz)}, "options": {"speed_scale": scale}})
     m = parse_request(MoveRequest, payload)
     assert m.target.xyz_cm == xyz and m.options.speed_scale == scale
+
+
+def test_one_joint_vocabulary() -> None:
+    """The wire's joint names are the arm model's, in its order."""
+    assert get_args(JointName) == JOINT_NAMES
+    assert tuple(JointsDeg.model_fields) == JOINT_NAMES

@@ -13,6 +13,14 @@ HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from daemon.commands.common import Formatter, epilog
+
+    parser.formatter_class = Formatter
+    parser.epilog = epilog(
+        "labvolt fake-robot --link /tmp/lv5250",
+        "labvolt fake-robot --link /tmp/lv5250 --scene scenes/paper_case1.toml "
+        '--record /tmp/record.jsonl --faults "garbage@2s:20,drop@5s:2s"',
+    )
     parser.add_argument(
         "--link", required=True, help="symlink to create for the device, e.g. /tmp/lv5250"
     )
@@ -33,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--control", help="UNIX socket for run-time faults and state (one JSON object a line)"
+    )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=30,
+        help="SCHED_FIFO priority of the emulator's thread, if allowed (default 30)",
     )
     parser.add_argument(
         "--set",
@@ -66,9 +80,12 @@ def _settings(pairs: list[str]) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from daemon.realtime import promote_current_thread
     from fake_robot.faults import FaultSpecError, parse_faults
     from fake_robot.server import FakeRobotServer
 
+    done = threading.Event()
+    prio = args.realtime_priority
     try:
         settings = _settings(args.set)
         faults = parse_faults(args.faults)
@@ -85,20 +102,28 @@ def run(args: argparse.Namespace) -> int:
             faults=faults,
             record=args.record,
             control_path=args.control,
+            # the emulated controller has a CPU of its own: on a loaded machine its threads
+            # ask for SCHED_FIFO (above the daemon's loop), as the hardware would run. Every
+            # thread of this process is real-time, and the main thread sleeps until the end:
+            # a normal-priority thread waiting for the GIL makes a real-time holder hand it
+            # over and wait until that thread gets a CPU (seen: 100-200 ms stalls under load)
+            thread_setup=lambda role: promote_current_thread(
+                None if prio is None else prio - (role == "record")
+            ),
+            on_end=done.set,
         )
         server.start()
     except (ValueError, FaultSpecError, OSError) as exc:
         print(f"labvolt fake-robot: {exc}", file=sys.stderr)
         return 2
-    done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     print(f"fake-robot: {args.link} ready at {args.baud} baud", file=sys.stderr, flush=True)
     try:
-        while not done.wait(0.2):
-            if server.error is not None:
-                print(f"labvolt fake-robot: server failed: {server.error!r}", file=sys.stderr)
-                return 1
+        done.wait()  # a signal, or the server's thread ended
+        if server.error is not None:
+            print(f"labvolt fake-robot: server failed: {server.error!r}", file=sys.stderr)
+            return 1
     finally:
         server.stop()
     return 0

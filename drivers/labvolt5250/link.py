@@ -19,20 +19,21 @@ import os
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Literal
 
 import serial
 from pydantic import BaseModel, ConfigDict, Field
 
+from drivers.labvolt5250.events import LinkEvent, LinkLost, LinkUp
 from drivers.labvolt5250.protocol import (
     DEFAULT_MAX_LINE,
     Command,
     ProtocolError,
-    Reply,
     ReplyParser,
     encode_command,
 )
+
+__all__ = ["LinkDownError", "LinkEvent", "LinkLost", "LinkSettings", "LinkUp", "SerialLink"]
 
 _ENDINGS = {"CR": b"\r", "CRLF": b"\r\n"}
 _PARITY = {
@@ -47,7 +48,7 @@ _PARITY = {
 class LinkSettings(BaseModel):
     """Serial line settings; field names match the daemon's `[serial]` section.
 
-    9600 8N1 without flow control is *sure* (LABVOLT5250.md); the line ending is
+    9600 8N1 without flow control is *sure* (docs/protocol.md); the line ending is
     the client's choice (the controller accepts CR and CR LF).
     """
 
@@ -74,21 +75,6 @@ class LinkSettings(BaseModel):
     reconnect_factor: float = Field(2.0, ge=1.0)
 
 
-@dataclass(frozen=True)
-class LinkUp:
-    """The port is open (again); any reply pending from before is gone."""
-
-    port: str
-
-
-@dataclass(frozen=True)
-class LinkLost:
-    """The port failed or vanished; the link keeps trying to reopen it."""
-
-    reason: str
-
-
-LinkEvent = Reply | ProtocolError | LinkUp | LinkLost
 EventCallback = Callable[[LinkEvent, float], None]
 """Called from the reader thread with each event and its time.monotonic() stamp; keep it short."""
 
@@ -106,10 +92,12 @@ class SerialLink:
         on_event: EventCallback,
         *,
         serial_factory: Callable[..., serial.Serial] = serial.Serial,
+        thread_setup: Callable[[], object] | None = None,
     ) -> None:
         self.settings = settings
         self._on_event = on_event
         self._factory = serial_factory
+        self._thread_setup = thread_setup  # run first on the reader thread (e.g. its priority)
         self._ending = _ENDINGS[settings.line_ending]
         self._port: serial.Serial | None = None
         self._write_lock = threading.Lock()
@@ -167,6 +155,12 @@ class SerialLink:
     def send(self, commands: Sequence[Command]) -> int:
         """Write the commands in one write; returns the bytes written.
 
+        The bytes go to the kernel's buffer (a few KB), which sends them at the line's
+        rate, in one non-blocking write: never tcdrain (`flush()`), which holds the caller
+        for the wire time (62 ms for a tick at 9600 baud), nor pyserial's `write()`, which
+        after writing waits in select() until the device side is ready again (on a pty:
+        until the other end has read; a starved emulator then stalls the control loop).
+        A full kernel buffer (seconds of traffic the device has not taken) is a dead link.
         Raises LinkDownError when the port is not open or the write fails (the
         reader thread then reports LinkLost and reconnects).
         """
@@ -176,8 +170,10 @@ class SerialLink:
             if port is None or not self._up.is_set():
                 raise LinkDownError(f"serial link {self.settings.port} is down")
             try:
-                written = port.write(data)
-                port.flush()
+                written = _write_now(port, data)
+            except BlockingIOError:
+                self._broken = "the serial line does not drain (the kernel's buffer is full)"
+                raise LinkDownError(self._broken) from None
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 # TypeError/AttributeError: pyserial's fd vanished under a concurrent close
                 self._broken = f"write failed: {exc}"
@@ -206,6 +202,7 @@ class SerialLink:
             dsrdtr=s.dsrdtr,
             timeout=s.poll_s,
             write_timeout=s.write_timeout_s,
+            exclusive=True,  # one program on the controller's line: a second open fails
         )
 
     def _close_port(self) -> None:
@@ -217,6 +214,8 @@ class SerialLink:
                 port.close()
 
     def _run(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup()
         backoff = self.settings.reconnect_initial_s
         reported_down = False
         while not self._stopping.is_set():
@@ -274,3 +273,12 @@ class SerialLink:
                 self.protocol_errors += 1
             self._emit(event)
         return None
+
+
+def _write_now(port: serial.Serial, data: bytes) -> int:
+    """One write of `data` to the port's descriptor (opened non-blocking by pyserial)."""
+    try:
+        fd = port.fileno()
+    except (AttributeError, ValueError, OSError, NotImplementedError):
+        return int(port.write(data) or 0)  # a port without a descriptor (tests' fakes)
+    return os.write(fd, data)

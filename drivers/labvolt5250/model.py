@@ -1,7 +1,7 @@
 """The Lab-Volt 5250 arm: geometry, kinematics, joint limits and encoder calibration.
 
 Pure: no I/O, no clock. Every number is a setting whose default is the calibrated arm of
-shared/LABVOLT5250.md (elemprod/lv5250); other arms differ by a few per cent, so owners
+docs/protocol.md (elemprod/lv5250); other arms differ by a few per cent, so owners
 override them in the daemon's config. Units are centimetres and degrees throughout, because
 the paper's scenes are in centimetres; the controller's own unit, the encoder count, appears
 only in the calibration (`to_counts` / `from_counts`).
@@ -55,7 +55,7 @@ class Range(_Settings):
 
 
 class Geometry(_Settings):
-    """Link lengths of one measured arm (LABVOLT5250.md gives them in mm). Likely, not sure."""
+    """Link lengths of one measured arm (docs/protocol.md). Likely, not sure."""
 
     shoulder_height_cm: Positive = 38.4
     upper_arm_cm: Positive = 36.04
@@ -159,13 +159,20 @@ class JointLimitViolation(IKError):
     def __init__(self, joint: str, value: float, low: float, high: float, detail: str = "") -> None:
         self.joint, self.value, self.low, self.high = joint, value, low, high
         where = f" ({detail})" if detail else ""
+        unit = " mm" if joint.startswith("gripper") else " deg"
+        beyond = value - high if value > high else low - value
+        amount = f"{beyond:.2f}" if beyond >= 0.01 else f"{beyond:.1e}"
+        by = f", {amount}{unit} beyond" if math.isfinite(beyond) and beyond > 0 else ""
         super().__init__(
-            f"{joint} would be {value:.2f}, outside its limits [{low:g}, {high:g}]{where}"
+            f"{joint} would be {value:.2f}{unit}, outside its limits "
+            f"[{low:g}, {high:g}]{unit}{by}{where}"
         )
 
 
-# IK of a pose exactly at a limit comes back a few 1e-13 deg beyond it; that much is rounding.
-_LIMIT_ROUNDING_DEG = 1e-9
+# IK of a pose exactly at a limit comes back slightly beyond it: 1e-13 deg usually, up to a
+# few 1e-9 deg near full stretch (arccos near 1 keeps half the digits: hypothesis found
+# 3.1e-9 deg at an elbow bent 0.0005 deg). That much is rounding (1e-6 deg: 0.0007 counts).
+_LIMIT_ROUNDING_DEG = 1e-6
 
 # Names of the checked quantities, the columns of `_limit_values`.
 _LIMIT_NAMES = ("base", "shoulder", "elbow relative to shoulder", "wrist_pitch relative to elbow")
@@ -271,7 +278,7 @@ class ArmModel(_Settings):
         if not candidates:
             raise Unreachable(
                 f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is out of the arm's reach "
-                f"with the tool pitched at {pitch_deg:g} deg"
+                f"with the tool pitched at {pitch_deg:g} deg: {self._reach_gap(p, pitch_deg)}"
             )
         solutions: list[JointPosition] = []
         seen: list[FloatArray] = []
@@ -290,6 +297,23 @@ class ArmModel(_Settings):
             self.check_limits(sol)
         return solutions
 
+    def _reach_gap(self, p: FloatArray, pitch_deg: float) -> str:
+        """How far the wrist would be from where the upper arm and forearm can put it."""
+        g = self.geometry
+        w = math.radians(pitch_deg)
+        r = math.hypot(p[0], p[1]) - g.radial_offset_cm - g.tool_cm * math.cos(w)
+        d = math.hypot(r, p[2] - g.shoulder_height_cm - g.tool_cm * math.sin(w))
+        far, near = g.upper_arm_cm + g.forearm_cm, abs(g.upper_arm_cm - g.forearm_cm)
+        if d > far:
+            return (
+                f"its wrist would be {d:.1f} cm from the shoulder axis, {d - far:.1f} cm beyond "
+                f"the {far:.1f} cm the upper arm and forearm reach"
+            )
+        return (
+            f"its wrist would be {d:.1f} cm from the shoulder axis, {near - d:.1f} cm closer "
+            f"than the {near:.1f} cm the upper arm and forearm fold to"
+        )
+
     # ---- limits -----------------------------------------------------------------------
 
     def _limit_values(self, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -305,9 +329,8 @@ class ArmModel(_Settings):
         out = np.array(q, dtype=float)
         out[0] = np.clip(out[0], lim.base_deg.low, lim.base_deg.high)
         out[1] = np.clip(out[1], lim.shoulder_deg.low, lim.shoulder_deg.high)
-        out[2] = out[1] + np.clip(out[2] - out[1], lim.elbow_rel_deg.low, lim.elbow_rel_deg.high)
-        rel = np.clip(out[3] - out[2], lim.wrist_pitch_rel_deg.low, lim.wrist_pitch_rel_deg.high)
-        out[3] = out[2] + rel
+        out[2] = _relative_within(out[1], out[2], lim.elbow_rel_deg)
+        out[3] = _relative_within(out[2], out[3], lim.wrist_pitch_rel_deg)
         return out
 
     def limit_excess_deg(self, q: ArrayLike) -> FloatArray:
@@ -416,3 +439,14 @@ def _canonical(q: FloatArray) -> FloatArray:
     out[:, 2] = out[:, 1] + _wrap(q[:, 2] - out[:, 1])
     out[:, 3] = out[:, 2] + _wrap(q[:, 3] - out[:, 2])
     return out
+
+
+def _relative_within(base: float, value: float, limits: Range) -> float:
+    """`value` moved (if needed) so that `value - base` lies within the limits exactly: base +
+    a clipped difference can round one ulp beyond the limit (hypothesis found 85 + 1e-14)."""
+    v = float(base + np.clip(value - base, limits.low, limits.high))
+    while v - base > limits.high:
+        v = math.nextafter(v, -math.inf)
+    while v - base < limits.low:
+        v = math.nextafter(v, math.inf)
+    return v
