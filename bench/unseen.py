@@ -32,6 +32,7 @@ if __package__ in (None, ""):
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import argparse
+import functools
 import os
 import statistics
 import time
@@ -41,7 +42,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from bench.lower_bound import shortest_path
+from bench.lower_bound import polyline_clearance, shortest_path
 from drivers.labvolt5250.model import ArmModel, IKError
 from planner import clearance
 from planner.plan import Plan, PlanError, plan_path
@@ -245,7 +246,7 @@ def run_tool_peer(
             if not r.solved:
                 # OMPL refuses a free straight line ("zero-length path"): that line is its answer
                 line = np.array([scene.start_cm, scene.goal_cm])
-                free = ompl_peers.polyline_clearance(line, scene.centers, scene.radii) >= 0
+                free = polyline_clearance(line, scene.centers, scene.radii) >= 0
                 r = (
                     replace(
                         r,
@@ -265,8 +266,7 @@ def run_tool_peer(
             pts.append(r.points)
             execs.append(executable_polyline(arm, r.points))
             method.ok.append(
-                ompl_peers.polyline_clearance(r.points, scene.centers, scene.radii) >= 0
-                and execs[-1]
+                polyline_clearance(r.points, scene.centers, scene.radii) >= 0 and execs[-1]
             )
         method.lengths.append(lengths)
         method.polylines.append(pts)
@@ -402,7 +402,7 @@ def verdicts(
             for i in solved
             if np.isfinite(whole.median_length(i)) and max(whole.lengths[i]) > m.best(i)
         ]
-        ratio = [
+        ratios = [
             m.best(i) / whole.median_length(i)
             for i in solved
             if np.isfinite(whole.median_length(i))
@@ -411,7 +411,7 @@ def verdicts(
             f"- whole arm vs {label}: it solves {len(solved)} scenes; `default` plans all of "
             f"them but {len(missed)} ({_verdict(not missed)}); longer than its best run on "
             f"{len(longer)} ({_verdict(not longer)}); its length / ours: median "
-            f"{_pct(ratio, 50):.3f}, min {min(ratio, default=float('nan')):.3f}; median time "
+            f"{_pct(ratios, 50):.3f}, min {min(ratios, default=float('nan')):.3f}; median time "
             f"{_ms(_pct(m.times, 50))}"
         )
     return out
@@ -472,7 +472,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if ompl:
         for budget in (0.05, 0.5):
             m = Method(f"OMPL AORRTC {budget:g} s")
-            step(m.name, lambda m=m, b=budget: run_tool_peer(m, arm, family, "AORRTC", b, runs))
+            step(m.name, functools.partial(run_tool_peer, m, arm, family, "AORRTC", budget, runs))
             peers.append((m, m.name))
         for name, budget, simplify, label in (
             ("AORRTC", 0.5, False, "OMPL AORRTC 0.5 s, joint space, whole arm"),
@@ -481,8 +481,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             m = Method(label)
             step(
                 label,
-                lambda m=m, n=name, b=budget, s=simplify: run_arm_peer(
-                    m, arm, family, arm_plans, n, b, s, runs
+                functools.partial(
+                    run_arm_peer, m, arm, family, arm_plans, name, budget, simplify, runs
                 ),
             )
             arm_peers.append((m, label))
