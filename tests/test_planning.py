@@ -48,11 +48,15 @@ async def test_a_plan_comes_back_from_the_worker(planner: Planner) -> None:
 
 
 async def test_the_budget_holds_for_any_scene_size(planner: Planner) -> None:
-    """10^4 spheres far away: the planner's own checks are not enough, the kill is."""
-    far = tuple(Sphere(np.array([500.0 + i, 0.0, 0.0]), 0.5) for i in range(10_000))
+    """5*10^4 small spheres within the arm's reach, behind its base and off every path: the
+    planner's own checks are not enough (its first exact clearance over all of them takes
+    ~2 s here), the kill is. Spheres out of reach would not do: the planner drops them."""
+    rng = np.random.default_rng(0)
+    centers = rng.uniform([-60.0, -60.0, 60.0], [-40.0, 60.0, 80.0], (50_000, 3))
+    many = tuple(Sphere(c, 0.01) for c in centers)
     t0 = time.monotonic()
     with pytest.raises(Refused) as err:
-        await planner.plan(lambda: job(far, 0.3), urgent=True, deadline=time.monotonic() + 10)
+        await planner.plan(lambda: job(many, 0.3), urgent=True, deadline=time.monotonic() + 10)
     took = time.monotonic() - t0
     assert err.value.code == "no_path" and "the planner was stopped" in err.value.message
     assert planner.kills == 1  # the budget held by force, not by the planner's own checks
