@@ -396,12 +396,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         for margin in cfg.margins:
             print("\n".join(bench_case(name, scene, arm, cfg, margin)), flush=True)
     print("\n".join(bench_whole_arm(CASES, arm, cfg)), flush=True)
-    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    print(
-        f"Total benchmark time {time.perf_counter() - t0:.0f} s; load average {load} "
-        f"on {os.cpu_count()} CPUs (times are wall clock on a shared machine)."
-    )
+    print(f"Total benchmark time {load_note(time.perf_counter() - t0)}")
     return 0
+
+
+def load_note(elapsed_s: float) -> str:
+    """How long a run took and how busy the machine was meanwhile: its wall-clock times mean
+    little without the load (the machine is shared)."""
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    return (
+        f"{elapsed_s:.0f} s; load average {load} on {os.cpu_count()} CPUs (times are wall "
+        "clock on a shared machine)."
+    )
 
 
 if __name__ == "__main__":

@@ -33,7 +33,6 @@ if __package__ in (None, ""):
 
 import argparse
 import functools
-import os
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -43,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bench.lower_bound import polyline_clearance, shortest_path
+from bench.planner import load_note
 from drivers.labvolt5250.model import ArmModel, IKError
 from planner import clearance
 from planner.plan import Plan, PlanError, plan_path
@@ -502,11 +502,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("\n".join(table(rows + peers + arm_peers, bound)))
     print()
     print("\n".join(verdicts(tool, whole, peers, arm_peers, bound)))
-    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    print(
-        f"\nTotal {time.perf_counter() - t_start:.0f} s; load average {load} on "
-        f"{os.cpu_count()} CPUs (wall-clock times on a shared machine)."
-    )
+    print(f"\nTotal {load_note(time.perf_counter() - t_start)}")
     return 0
 
 
