@@ -104,7 +104,7 @@ def test_the_budget_holds_among_thousands_of_spheres_within_reach() -> None:
     try:
         plan_path(Scene(CASE2.start_cm, CASE2.goal_cm, obstacles), ARM, time_budget_s=0.3)
     except PlanError as err:
-        assert err.code == "no_path" and "within 0.3 s" in err.message
+        assert err.code == "no_path" and "planning budget of 0.3 s" in err.message
     assert time.perf_counter() - t0 < 1.3  # the budget, plus one optimiser step at most
 
 
