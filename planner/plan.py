@@ -860,9 +860,30 @@ def _deadline(t0: float, budget_s: float | None) -> float | None:
 
 
 def _defect(prob: _Problem, ev: _Evaluation) -> PlanError | None:
-    """Why this curve cannot be executed (the first reason), or None if it can."""
+    """Why this curve cannot be executed (the first reason), or None if it can.
+
+    The goal itself was judged before the search (_build), so a curve that collides is
+    `no_path` (docs/api.md: no collision-free path was found), and that comes before its
+    joint limits: `joint_limit` is for collision-free paths that all break one (a goal
+    caged by spheres is no_path, whatever limits the best curve through them breaks)."""
     if not ev.reach_ok:
         return PlanError("unreachable", "no curve found that stays inside the arm's reach")
+    g = prob.goal
+    to_goal = f"no collision-free path to the goal ({g[0]:g}, {g[1]:g}, {g[2]:g}) cm"
+    if ev.clearance is not None and ev.clearance < prob.margin - 1e-9:
+        k = int(np.argmin(ev.clearances))
+        return PlanError(
+            "no_path",
+            f"{to_goal}: none keeps {prob.margin:g} cm from obstacle {prob.index[k] + 1} "
+            f"(centre {np.round(prob.centers[k], 3).tolist()}): best clearance "
+            f"{ev.clearances[k]:.4f} cm",
+        )
+    if ev.arm_clearance is not None and ev.arm_clearance < prob.margin - 1e-9:
+        return PlanError(
+            "no_path",
+            f"{to_goal}: none keeps the whole arm {prob.margin:g} cm from the obstacles and "
+            f"the table (best arm clearance {ev.arm_clearance:.3f} cm)",
+        )
     if ev.max_excess > 0:
         worst = ev.joints[int(np.argmax(prob.arm.limit_excess_deg(ev.joints)))]
         try:
@@ -870,20 +891,6 @@ def _defect(prob: _Problem, ev: _Evaluation) -> PlanError | None:
         except JointLimitViolation as err:
             return PlanError("joint_limit", f"every path found breaks a joint limit: {err}")
         return PlanError("joint_limit", "every path found breaks a joint limit")
-    if ev.clearance is not None and ev.clearance < prob.margin - 1e-9:
-        k = int(np.argmin(ev.clearances))
-        return PlanError(
-            "collision",
-            f"no path keeps {prob.margin:g} cm from obstacle {prob.index[k] + 1} "
-            f"(centre {np.round(prob.centers[k], 3).tolist()}): best clearance "
-            f"{ev.clearances[k]:.4f} cm",
-        )
-    if ev.arm_clearance is not None and ev.arm_clearance < prob.margin - 1e-9:
-        return PlanError(
-            "collision",
-            f"no path keeps the whole arm {prob.margin:g} cm from the obstacles and the table "
-            f"(best arm clearance {ev.arm_clearance:.3f} cm)",
-        )
     return None
 
 
