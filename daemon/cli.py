@@ -32,6 +32,8 @@ COMMANDS: dict[str, str] = {
     "plan": "plan",
     "fake-robot": "fake_robot",
     "router": "router",
+    "tui": "tui",
+    "demo": "demo",
 }
 
 
