@@ -291,10 +291,20 @@ def bench_case(name: str, scene: Scene, arm: ArmModel, cfg: Config, margin: floa
     ]
 
 
-def _arm_clearance_of(scene: Scene, arm: ArmModel, ctrl: np.ndarray, margin: float) -> float:
-    """Whole-arm clearance of a given curve, judged by the planner's own rule (pitch law,
-    elbow branch, capsules, refinement): a tool-point-only curve gets the same test as a plan."""
-    return float(curve_arm_clearance(scene, arm, ctrl, margin))
+def _arm_clearance_of(
+    scene: Scene, arm: ArmModel, ctrl: np.ndarray, margin: float, plan: Plan | None = None
+) -> float:
+    """Whole-arm clearance of a given curve (a plan's: its pieces and pitch), judged by the
+    planner's own rule (elbow branch, capsules, refinement): a tool-point-only curve gets the
+    same test as a plan."""
+    if plan is None:
+        return float(curve_arm_clearance(scene, arm, ctrl, margin))
+    return float(
+        curve_arm_clearance(
+            scene, arm, ctrl, margin, piece_degree=plan.piece_degree,
+            pitch_control_deg=plan.pitch_control_deg,
+        )
+    )  # fmt: skip
 
 
 def _safe(arm_clearance: float) -> str:
@@ -337,7 +347,7 @@ def bench_whole_arm(names: Sequence[str], arm: ArmModel, cfg: Config) -> list[st
             p = plans[0]
             arm_c = p.arm_clearance_cm
             if arm_c is None:  # a tool-point plan: judge it by the whole-arm rule anyway
-                arm_c = _arm_clearance_of(scene, arm, p.control_points_cm, 0.0)
+                arm_c = _arm_clearance_of(scene, arm, p.control_points_cm, 0.0, p)
             ms = 1e3 * _median([q.plan_time_s for q in plans])
             cost = ""
             if preset == "default" and not whole:
@@ -386,12 +396,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         for margin in cfg.margins:
             print("\n".join(bench_case(name, scene, arm, cfg, margin)), flush=True)
     print("\n".join(bench_whole_arm(CASES, arm, cfg)), flush=True)
-    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    print(
-        f"Total benchmark time {time.perf_counter() - t0:.0f} s; load average {load} "
-        f"on {os.cpu_count()} CPUs (times are wall clock on a shared machine)."
-    )
+    print(f"Total benchmark time {load_note(time.perf_counter() - t0)}")
     return 0
+
+
+def load_note(elapsed_s: float) -> str:
+    """How long a run took and how busy the machine was meanwhile: its wall-clock times mean
+    little without the load (the machine is shared)."""
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    return (
+        f"{elapsed_s:.0f} s; load average {load} on {os.cpu_count()} CPUs (times are wall "
+        "clock on a shared machine)."
+    )
 
 
 if __name__ == "__main__":
