@@ -8,6 +8,7 @@ planner's interface and never back.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
@@ -46,7 +47,8 @@ class JointLimitViolation(IKError):
 
 
 class Pose(Protocol):
-    """A pose of the four joints that move the tool point, degrees."""
+    """An arm pose: degrees (the four joints that move the tool point, and the roll) and the
+    gripper's opening, mm."""
 
     @property
     def base(self) -> float: ...
@@ -56,6 +58,10 @@ class Pose(Protocol):
     def elbow(self) -> float: ...
     @property
     def wrist_pitch(self) -> float: ...
+    @property
+    def wrist_roll(self) -> float: ...
+    @property
+    def gripper_mm(self) -> float: ...
     def as_array(self) -> FloatArray:
         """[base, shoulder, elbow, wrist_pitch]."""
         ...
@@ -97,6 +103,10 @@ class Arm(Protocol):
     @property
     def table_z_cm(self) -> float: ...
 
+    def fk(self, j: Pose) -> FloatArray:
+        """The tool point (3,) of a pose."""
+        ...
+
     def fk_array(self, q: ArrayLike) -> FloatArray:
         """Tool points (N, 3) of poses q (N, 4)."""
         ...
@@ -111,9 +121,13 @@ class Arm(Protocol):
         """Closed-form IK of N targets on one branch: poses (N, 4) and which exist."""
         ...
 
-    def ik_check(self, xyz_cm: ArrayLike, pitch_deg: float) -> None:
-        """Raise `Unreachable` or `JointLimitViolation` (with a message a person reads) if no
-        pose within the limits reaches the target at that pitch."""
+    def ik(self, xyz_cm: ArrayLike, pitch_deg: float) -> Sequence[Pose]:
+        """Every pose within the limits that reaches the target at that pitch; else raise
+        `Unreachable` or `JointLimitViolation`, with a message a person reads."""
+        ...
+
+    def check_limits(self, j: Pose) -> None:
+        """Raise `JointLimitViolation` naming the first limit the pose breaks."""
         ...
 
     def limit_margins_deg(self, q: ArrayLike) -> FloatArray:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.labvolt5250.model import ArmModel
+from planner.arm import Arm
 
 FloatArray = NDArray[np.float64]
 _EPS = 1e-9
@@ -44,9 +44,7 @@ class ArmSamples:
     dreach: FloatArray  # (N, 4)
 
 
-def arm_samples(
-    arm: ArmModel, pts: FloatArray, pitch_deg: FloatArray, elbow_up: bool
-) -> ArmSamples:
+def arm_samples(arm: Arm, pts: FloatArray, pitch_deg: FloatArray, elbow_up: bool) -> ArmSamples:
     """IK of tool points (N, 3) at pitches (N,) on one elbow branch, with derivatives."""
 
     g = arm.geometry
@@ -170,26 +168,14 @@ def capsule_clearances(
     return out_clr, out_grad
 
 
-def signed_limits(arm: ArmModel, q: FloatArray) -> FloatArray:
+def signed_limits(arm: Arm, q: FloatArray) -> FloatArray:
     """Signed degrees inside each joint limit per pose (N, 8), <0 outside: the lower bound,
-    then the upper, of base, shoulder, elbow - shoulder and wrist_pitch - elbow.
-
-    `ArmModel.limit_excess_deg` is 0 everywhere inside, which gives an optimiser no slope;
-    this is the same set of limits, signed."""
-    lim = arm.limits
-    ranges = (lim.base_deg, lim.shoulder_deg, lim.elbow_rel_deg, lim.wrist_pitch_rel_deg)
-    values = q @ _LIMITED.T
-    out: FloatArray = np.concatenate(
-        [
-            values - np.array([rg.low for rg in ranges]),
-            np.array([rg.high for rg in ranges]) - values,
-        ],
-        axis=1,
-    )
-    return out
+    then the upper, of base, shoulder, elbow - shoulder and wrist_pitch - elbow (the arm's own
+    `limit_margins_deg`, which its limit verdicts come from too: one computation)."""
+    return arm.limit_margins_deg(q)
 
 
-def limit_slacks(arm: ArmModel, samples: ArmSamples) -> tuple[FloatArray, FloatArray]:
+def limit_slacks(arm: Arm, samples: ArmSamples) -> tuple[FloatArray, FloatArray]:
     """`signed_limits` of the samples (N, 8) and their gradients w.r.t. the tool point and
     pitch (N, 8, 4)."""
     d = np.einsum("ij,njk->nik", _LIMITED, samples.dq)

@@ -58,8 +58,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import ThreadpoolController
 
-from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
 from planner import arm_path, bezier, clearance, pso, slsqp, spline, tool_path
+from planner.arm import Arm, IKError, JointLimitViolation, Pose
 from planner.scene import Scene, Sphere
 from planner.timing import TimingLimits, Trajectory, paper_time_s, time_parametrize
 
@@ -226,7 +226,7 @@ class _Curve:
 
 @dataclass
 class _Problem:
-    arm: ArmModel
+    arm: Arm
     start: FloatArray
     goal: FloatArray
     centers: FloatArray  # the spheres within reach of the arm (see _build)
@@ -364,7 +364,7 @@ def _why(err: IKError) -> str:
 
 
 def _check_endpoint(
-    arm: ArmModel, name: str, xyz: FloatArray, pitch: float | None, elbow_up: bool
+    arm: Arm, name: str, xyz: FloatArray, pitch: float | None, elbow_up: bool
 ) -> float:
     """The pitch to use at an endpoint, or PlanError naming why there is none."""
     where = f"the {name} ({xyz[0]:g}, {xyz[1]:g}, {xyz[2]:g}) cm"
@@ -794,7 +794,7 @@ def _fallback(prob: _Problem, extra: float) -> _Curve:
 
 
 def _build(
-    arm: ArmModel,
+    arm: Arm,
     start: FloatArray,
     goal: FloatArray,
     obstacles: Sequence[Sphere],
@@ -887,7 +887,7 @@ def _defect(prob: _Problem, ev: _Evaluation) -> PlanError | None:
     if ev.max_excess > 0:
         worst = ev.joints[int(np.argmax(prob.arm.limit_excess_deg(ev.joints)))]
         try:
-            prob.arm.check_limits(JointPosition.from_array(worst))
+            prob.arm.raise_for_limits(worst)
         except JointLimitViolation as err:
             return PlanError("joint_limit", f"every path found breaks a joint limit: {err}")
         return PlanError("joint_limit", "every path found breaks a joint limit")
@@ -958,7 +958,7 @@ def _optimise(
 @_one_blas_thread
 def plan_path(
     scene: Scene,
-    arm: ArmModel,
+    arm: Arm,
     preset: str | None = "default",
     *,
     whole_arm: bool | None = None,
@@ -1012,7 +1012,7 @@ def plan_path(
 @_one_blas_thread
 def curve_arm_clearance(
     scene: Scene,
-    arm: ArmModel,
+    arm: Arm,
     control_points_cm: ArrayLike,
     margin_cm: float = 0.0,
     *,
@@ -1042,10 +1042,10 @@ def curve_arm_clearance(
 
 @_one_blas_thread
 def plan_motion(
-    start: JointPosition,
-    goal: JointPosition | tuple[ArrayLike, float | None],
+    start: Pose,
+    goal: Pose | tuple[ArrayLike, float | None],
     obstacles: Sequence[Sphere],
-    arm: ArmModel,
+    arm: Arm,
     *,
     preset: str = "default",
     margin_cm: float = 1.0,
@@ -1068,7 +1068,7 @@ def plan_motion(
     start_xyz = arm.fk(start)
     q_up, _ = arm.ik_array(start_xyz[None], np.array([start.wrist_pitch]), True)
     elbow_up = bool(np.allclose(q_up[0, 1:3], [start.shoulder, start.elbow], atol=1e-6))
-    if isinstance(goal, JointPosition):
+    if not isinstance(goal, tuple):
         try:
             arm.check_limits(goal)
         except JointLimitViolation as err:

@@ -188,3 +188,19 @@ def test_the_lab_volt_model_is_an_arm_the_planner_can_plan_for() -> None:
     margins = arm.limit_margins_deg(q)
     assert margins.shape == (2, 8) and (margins[0] > 0).all()
     assert arm.limit_excess_deg(q)[1] == -margins[1].min() > 0
+
+
+def test_the_planner_imports_nothing_of_a_driver() -> None:
+    """planner/ plans for its own `Arm` protocol; the dependency points the other way."""
+    import pkgutil
+    import subprocess
+    import sys
+
+    import planner
+
+    names = [f"planner.{m.name}" for m in pkgutil.iter_modules(planner.__path__)]
+    names.remove("planner.figure")  # matplotlib, an optional extra
+    loaded = "sorted(m for m in sys.modules if m.startswith('drivers'))"
+    code = f"import sys; import {', '.join(names)}; print({loaded})"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

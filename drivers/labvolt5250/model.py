@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,6 +30,9 @@ from drivers.labvolt5250.joints import JOINTS as JOINTS
 from planner.arm import IKError as IKError
 from planner.arm import JointLimitViolation as JointLimitViolation
 from planner.arm import Unreachable as Unreachable
+
+if TYPE_CHECKING:
+    from planner.arm import Pose
 
 FloatArray = NDArray[np.float64]
 
@@ -170,7 +173,7 @@ class ArmModel(_Settings):
 
     # ---- kinematics -------------------------------------------------------------------
 
-    def fk(self, j: JointPosition) -> FloatArray:
+    def fk(self, j: Pose) -> FloatArray:
         """Tool point (cm) of a pose; the wrist roll does not move it."""
         return np.asarray(self.fk_array(j.as_array()[None, :])[0], dtype=float)
 
@@ -334,17 +337,12 @@ class ArmModel(_Settings):
         if self.limit_excess_deg(qa[None, :])[0] > 0:
             self._raise_worst_limit(qa, detail)
 
-    def ik_check(self, xyz_cm: ArrayLike, pitch_deg: float) -> None:
-        """Raise `Unreachable` or `JointLimitViolation` if no pose within the limits reaches
-        the target at that pitch (the planner's question; `ik` gives the poses)."""
-        self.ik(xyz_cm, pitch_deg)
-
     def _raise_worst_limit(self, q: FloatArray, detail: str = "") -> None:
         values, low, high = self._limit_values(q.reshape(1, 4))
         k = int(np.argmin(self.limit_margins_deg(q)[0])) % 4
         raise JointLimitViolation(_LIMIT_NAMES[k], float(values[0, k]), low[k], high[k], detail)
 
-    def check_limits(self, j: JointPosition) -> None:
+    def check_limits(self, j: Pose) -> None:
         """Raise `JointLimitViolation` naming the first limit the pose breaks."""
         values = (j.base, j.shoulder, j.elbow, j.wrist_pitch, j.wrist_roll, j.gripper_mm)
         if not all(math.isfinite(v) for v in values):
