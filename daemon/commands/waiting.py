@@ -11,7 +11,9 @@ from __future__ import annotations
 import contextlib
 import math
 import queue
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -58,15 +60,32 @@ class Watcher:
         timeout_s: float,
         name: str,
     ) -> Outcome:
-        """Until `judge` gives an outcome; Ctrl-C sends cmd/stop and waits for the end."""
+        """Until `judge` gives an outcome; Ctrl-C sends cmd/stop and waits for the end.
+
+        Ctrl-C sets a flag rather than raising KeyboardInterrupt: raised wherever the main
+        thread happens to be, it can land in a Zenoh callback that runs there, and Zenoh
+        swallows a callback's exception (the move then ran to its end, Ctrl-C unheard)."""
+        interrupted = threading.Event()
+        previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
+        try:
+            return self._wait(judge, progress, timeout_s, name, interrupted)
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    def _wait(
+        self,
+        judge: Callable[[Event], Outcome | None],
+        progress: Callable[[Event | None, State | None], None],
+        timeout_s: float,
+        name: str,
+        interrupted: threading.Event,
+    ) -> Outcome:
         end = time.monotonic() + timeout_s
         stopping: float | None = None
         while True:
-            try:
-                outcome = self._next(judge, progress, end)
-                if outcome is None and not self.client.wait_alive(0.5):
-                    outcome = Outcome(EXIT_NO_DAEMON, "the daemon went away")
-            except KeyboardInterrupt:
+            outcome = self._next(judge, progress, end, interrupted)
+            if interrupted.is_set():
+                interrupted.clear()
                 if stopping is not None:
                     return Outcome(EXIT_FAILED, "interrupted again: left without waiting")
                 print(f"labvolt {name}: Ctrl-C: sending cmd/stop", file=sys.stderr, flush=True)
@@ -76,6 +95,8 @@ class Watcher:
                 stopping = time.monotonic()
                 end = stopping + 10.0
                 continue
+            if outcome is None and not self.client.wait_alive(0.5):
+                outcome = Outcome(EXIT_NO_DAEMON, "the daemon went away")
             if outcome is not None:
                 return outcome
             if time.monotonic() >= end:
@@ -86,10 +107,11 @@ class Watcher:
         judge: Callable[[Event], Outcome | None],
         progress: Callable[[Event | None, State | None], None],
         end: float,
+        interrupted: threading.Event,
     ) -> Outcome | None:
-        """Events for up to a second (or to `end`); an outcome if one came."""
+        """Events for up to a second (or to `end`, or Ctrl-C); an outcome if one came."""
         until = min(end, time.monotonic() + 1.0)
-        while (left := until - time.monotonic()) > 0:
+        while (left := until - time.monotonic()) > 0 and not interrupted.is_set():
             try:
                 e = self.events.get(timeout=min(left, 0.1))
             except queue.Empty:
