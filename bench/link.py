@@ -8,10 +8,15 @@ and a GET POS, then read the P line. Lock-step, the wire limit of a cycle is
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)  # as bench/stream.py
+
 import argparse
 import tempfile
 import time
-from pathlib import Path
 
 import serial
 

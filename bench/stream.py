@@ -152,7 +152,7 @@ def report(
         firsts = [t - (len(line) + 1) * byte_s for t, line in run_lines if t > m["t_req"]]
         first_setpoint.append(firsts[0] - m["t_req"] - plan["plan_time_s"])
         points = np.array(plan["control_points_cm"])
-        # a composite curve's pieces (planner.plan); one Bezier curve if the reply says none
+        # a composite curve's pieces (the reply's piece_degree); one Bezier curve if none
         pieces = spline.split(points, plan.get("piece_degree") or points.shape[0] - 1)
         curve = spline.evaluate(pieces, np.linspace(0, 1, 4001))
         q = np.array(

@@ -775,6 +775,7 @@ def _xyz(v: Any) -> tuple[float, float, float]:
 def _summary(plan: Plan) -> PlanSummary:
     return PlanSummary(
         control_points_cm=[_xyz(p) for p in plan.control_points_cm],
+        piece_degree=plan.piece_degree,
         length_cm=float(plan.length_cm),
         duration_s=float(plan.duration_s),
         min_clearance_cm=float(plan.min_clearance_cm) if plan.min_clearance_cm is not None else 1e9,

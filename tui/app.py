@@ -452,7 +452,9 @@ class LabvoltApp(App[None]):
         )
         planned = None
         if m.plan is not None:
-            planned = curve_points(tuple(vec3(p) for p in m.plan.plan.control_points_cm))
+            summary = m.plan.plan
+            ctrl = tuple(vec3(p) for p in summary.control_points_cm)
+            planned = curve_points(ctrl, summary.piece_degree)
         key = (
             id(m.task),
             id(m.plan),

@@ -22,7 +22,7 @@ from rich.text import Text
 
 from daemon.wire.schema import Event, Mode, Obstacle, PlanSummary, Reply, State
 from drivers.labvolt5250.model import ArmModel
-from planner import bezier
+from planner import bezier, spline
 from planner.scene import Scene, load_scene, parse_scene
 
 Vec3 = tuple[float, float, float]
@@ -143,9 +143,13 @@ def _arc_length(ctrl: tuple[Vec3, ...]) -> float:
 
 
 @functools.lru_cache(maxsize=16)
-def curve_points(ctrl: tuple[Vec3, ...], n: int = 200) -> NDArray[np.float64]:
-    """Points along a Bézier curve, for drawing (cached: a curve is drawn at every tick)."""
-    pts = np.asarray(bezier.evaluate(np.array(ctrl), np.linspace(0.0, 1.0, n)), dtype=float)
+def curve_points(
+    ctrl: tuple[Vec3, ...], piece_degree: int | None = None, n: int = 200
+) -> NDArray[np.float64]:
+    """Points along a curve, for drawing (cached: a curve is drawn at every tick): Bézier
+    pieces of `piece_degree` joined (a plan's spline), or one Bézier curve of them all."""
+    pieces = spline.split(np.array(ctrl), piece_degree or len(ctrl) - 1)
+    pts = np.asarray(spline.evaluate(pieces, np.linspace(0.0, 1.0, n)), dtype=float)
     pts.flags.writeable = False
     return pts
 

@@ -167,7 +167,10 @@ class FaultInfo(Message):
 
 
 class PlanSummary(Message):
+    # Bezier pieces of degree `piece_degree` joined, each joint point once (piece k is
+    # points[k*d : k*d + d + 1]); no `piece_degree`: one Bezier curve of all the points
     control_points_cm: list[tuple[float, float, float]]
+    piece_degree: int | None = None
     length_cm: float
     duration_s: float
     min_clearance_cm: float
