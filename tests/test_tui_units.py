@@ -220,3 +220,23 @@ def test_tui_and_demo_are_subcommands(capsys: pytest.CaptureFixture[str]) -> Non
         assert port_in_use(endpoint)
         assert main(["demo", "--endpoint", endpoint]) == 2
     assert "is in use" in capsys.readouterr().err
+
+
+def test_a_plans_spline_is_drawn_as_its_pieces() -> None:
+    """Two cubic pieces joined at (3, 3, 0): the drawn curve passes through the joint point
+    and ends at the goal; read as one Bezier curve of all seven points it would not."""
+    from tui.model import curve_points
+
+    ctrl = (
+        (0.0, 0, 0),
+        (0.0, 2, 0),
+        (1.0, 3, 0),
+        (3.0, 3, 0),
+        (6.0, 3, 0),
+        (6.0, 0, 0),
+        (6.0, -3, 0),
+    )
+    drawn = curve_points(ctrl, 3, 401)
+    assert np.allclose(drawn[200], ctrl[3]) and np.allclose(drawn[-1], ctrl[-1])
+    one_curve = curve_points(ctrl, None, 401)
+    assert not np.allclose(one_curve[200], ctrl[3])
