@@ -22,7 +22,12 @@ class IKError(ValueError):
 
 
 class Unreachable(IKError):
-    """The target is outside the arm's reach for the requested tool pitch."""
+    """The target is outside the arm's reach for the requested tool pitch; `reason` says by
+    how much, without the target (a caller that names the target itself adds only this)."""
+
+    def __init__(self, message: str, reason: str | None = None) -> None:
+        super().__init__(message)
+        self.reason = message if reason is None else reason
 
 
 def readable(value: float) -> str:

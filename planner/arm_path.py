@@ -168,15 +168,8 @@ def capsule_clearances(
     return out_clr, out_grad
 
 
-def signed_limits(arm: Arm, q: FloatArray) -> FloatArray:
-    """Signed degrees inside each joint limit per pose (N, 8), <0 outside: the lower bound,
-    then the upper, of base, shoulder, elbow - shoulder and wrist_pitch - elbow (the arm's own
-    `limit_margins_deg`, which its limit verdicts come from too: one computation)."""
-    return arm.limit_margins_deg(q)
-
-
 def limit_slacks(arm: Arm, samples: ArmSamples) -> tuple[FloatArray, FloatArray]:
-    """`signed_limits` of the samples (N, 8) and their gradients w.r.t. the tool point and
-    pitch (N, 8, 4)."""
+    """The arm's `limit_margins_deg` of the samples (N, 8) and their gradients w.r.t. the
+    tool point and pitch (N, 8, 4)."""
     d = np.einsum("ij,njk->nik", _LIMITED, samples.dq)
-    return signed_limits(arm, samples.q), np.concatenate([d, -d], axis=1)
+    return arm.limit_margins_deg(samples.q), np.concatenate([d, -d], axis=1)

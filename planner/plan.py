@@ -59,7 +59,7 @@ from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import ThreadpoolController
 
 from planner import arm_path, bezier, clearance, pso, slsqp, spline, tool_path
-from planner.arm import Arm, IKError, JointLimitViolation, Pose
+from planner.arm import Arm, JointLimitViolation, Pose, Unreachable
 from planner.scene import Scene, Sphere
 from planner.timing import TimingLimits, Trajectory, paper_time_s, time_parametrize
 
@@ -281,7 +281,7 @@ class _Problem:
         endpoint itself is closer to a limit (it cannot move)."""
         ends = np.array([self.start, self.goal])
         q, _ = self.arm.ik_array(ends, self.linear_pitch(), self.elbow_up)
-        slack = float(arm_path.signed_limits(self.arm, q).min())
+        slack = float(self.arm.limit_margins_deg(q).min())
         return float(min(LIMIT_BUFFER_DEG, 0.5 * max(slack, 0.0)))
 
     def sampled(
@@ -294,7 +294,7 @@ class _Problem:
         w = np.broadcast_to(pitch, shape).reshape(-1)
         reach = self.reach_slack(flat, w)
         q, _ = self.arm.ik_array(flat, w, self.elbow_up)
-        slack = arm_path.signed_limits(self.arm, q).min(axis=1)
+        slack = self.arm.limit_margins_deg(q).min(axis=1)
         arm_clr = self.arm_clearance(q) if self.whole_arm else np.full(flat.shape[0], np.inf)
         return reach.reshape(shape), slack.reshape(shape), arm_clr.reshape(shape)
 
@@ -357,12 +357,6 @@ def _workspace_box(prob: _Problem) -> tuple[FloatArray, FloatArray]:
     return lo, hi
 
 
-def _why(err: IKError) -> str:
-    """The model's reason without the point it repeats: '... reach with ...: the gap'."""
-    text = str(err)
-    return text.split(": ", 1)[1] if ": " in text and text.startswith("(") else text
-
-
 def _check_endpoint(
     arm: Arm, name: str, xyz: FloatArray, pitch: float | None, elbow_up: bool
 ) -> float:
@@ -375,8 +369,8 @@ def _check_endpoint(
             raise PlanError(
                 "joint_limit", f"{where} with the tool pitched at {pitch:g} deg: {err}"
             ) from None
-        except IKError as err:
-            raise PlanError("unreachable", f"{where} is out of reach: {_why(err)}") from None
+        except Unreachable as err:
+            raise PlanError("unreachable", f"{where} is out of reach {err.reason}") from None
         return float(pitch)
     grid = np.arange(-150.0, 150.5, 1.0)
     q, ok = arm.ik_array(np.repeat(xyz[None], grid.size, 0), grid, elbow_up)
@@ -390,11 +384,10 @@ def _check_endpoint(
                 "joint_limit", f"{where}: no tool pitch reaches it within the joint limits "
                 f"(with the tool {down}, {err})",
             ) from None  # fmt: skip
-        except IKError as err:
+        except Unreachable as err:
             raise PlanError(
-                "unreachable", f"{where} is out of reach at every tool pitch (with the tool "
-                f"{down}: {_why(err)})",
-            ) from None  # fmt: skip
+                "unreachable", f"{where} is out of reach at every tool pitch ({err.reason})"
+            ) from None
         raise PlanError("unreachable", f"{where} is out of reach at every tool pitch")
     k = round(PITCH_SLACK_DEG)
     padded = np.pad(feasible, k, constant_values=False)

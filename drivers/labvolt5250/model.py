@@ -260,9 +260,10 @@ class ArmModel(_Settings):
                 if ok[0]:
                     candidates.append(q[0])
         if not candidates:
+            reason = f"with the tool pitched at {pitch_deg:g} deg: {self._reach_gap(p, pitch_deg)}"
             raise Unreachable(
-                f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is out of the arm's reach "
-                f"with the tool pitched at {pitch_deg:g} deg: {self._reach_gap(p, pitch_deg)}"
+                f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) cm is out of the arm's reach {reason}",
+                reason,
             )
         solutions: list[JointPosition] = []
         seen: list[FloatArray] = []
