@@ -127,7 +127,7 @@ def _planner_row(scene: Scene, arm: ArmModel, preset: str, runs: int, margin: fl
 
 def scene_line_free(scene: Scene, radii: np.ndarray) -> bool:
     line = np.vstack([scene.start_cm, scene.goal_cm])
-    return polyline_clearance(line, scene.centers, radii) > 0.0
+    return polyline_clearance(line, scene.obstacles.centers_cm, radii) > 0.0
 
 
 def _peer_rows(scene: Scene, margin: float, runs: int) -> list[Row]:
@@ -138,11 +138,17 @@ def _peer_rows(scene: Scene, margin: float, runs: int) -> list[Row]:
             Row("OMPL", 0, float("nan"), float("nan"), float("nan"), None, f"not installed ({err})")
         ]
     rows = []
-    radii = scene.radii + margin
+    radii = scene.obstacles.radii_cm + margin
     for label, name, budget, simplify in PEERS:
         out = [
             ompl_peers.solve(
-                scene.start_cm, scene.goal_cm, scene.centers, radii, name, budget, simplify=simplify
+                scene.start_cm,
+                scene.goal_cm,
+                scene.obstacles.centers_cm,
+                radii,
+                name,
+                budget,
+                simplify=simplify,
             )
             for _ in range(runs)
         ]
@@ -243,8 +249,8 @@ def bench_case(name: str, scene: Scene, arm: ArmModel, cfg: Config, margin: floa
     lb = shortest_path(
         scene.start_cm,
         scene.goal_cm,
-        scene.centers,
-        scene.radii,
+        scene.obstacles.centers_cm,
+        scene.obstacles.radii_cm,
         margin_cm=margin,
         segments=cfg.segments,
         n_sides=cfg.n_sides,
@@ -252,7 +258,7 @@ def bench_case(name: str, scene: Scene, arm: ArmModel, cfg: Config, margin: floa
     )
     lb_s = time.perf_counter() - t0
     line = np.vstack([scene.start_cm, scene.goal_cm])
-    line_clr = polyline_clearance(line, scene.centers, scene.radii)
+    line_clr = polyline_clearance(line, scene.obstacles.centers_cm, scene.obstacles.radii_cm)
     rows = [
         Row(
             "straight line (lower bound too)",
@@ -331,7 +337,11 @@ def bench_whole_arm(names: Sequence[str], arm: ArmModel, cfg: Config) -> list[st
     for name in names:
         scene = load_scene(ROOT / "scenes" / f"{name}.toml")
         init = scene.initial_curve()
-        init_tool = float(curve_sphere_clearance(init, scene.centers, scene.radii)[0].min())
+        init_tool = float(
+            curve_sphere_clearance(init, scene.obstacles.centers_cm, scene.obstacles.radii_cm)[
+                0
+            ].min()
+        )
         init_arm = _arm_clearance_of(scene, arm, init, 0.0)
         out.append(
             f"| {name} | paper's initial curve | 1 | {arc_length(init):.4f} | - "

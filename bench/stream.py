@@ -144,7 +144,7 @@ def report(
     ]
     counts = [(r["t"] + offset, r["counts"]) for r in recs if "counts" in r]
     scene = load_scene(SCENE)
-    centers, radii = scene.centers, scene.radii
+    centers, radii = scene.obstacles.centers_cm, scene.obstacles.radii_cm
     radius = np.array([arm.radii.upper_arm_cm, arm.radii.forearm_cm, arm.radii.gripper_cm])
     first_setpoint, tracking, clear_tool, clear_arm = [], [], [], []
     for m in moves:

@@ -46,7 +46,7 @@ from bench.planner import load_note
 from drivers.labvolt5250.model import ArmModel, IKError
 from planner import clearance
 from planner.plan import Plan, PlanError, plan_path
-from planner.scene import PlannerSettings, Scene, Sphere
+from planner.scene import Obstacles, PlannerSettings, Scene
 
 FloatArray = NDArray[np.float64]
 
@@ -57,15 +57,15 @@ MIN_SPAN_CM = 30.0
 ENDPOINT_ARM_CLEARANCE_CM = 1.0  # every sphere this far from the arm's links at start and goal
 
 
-def _arm_clear_at(arm: ArmModel, xyz: FloatArray, spheres: list[Sphere]) -> bool:
+def _arm_clear_at(arm: ArmModel, xyz: FloatArray, spheres: Obstacles) -> bool:
     """The arm at xyz (pitch -90) keeps ENDPOINT_ARM_CLEARANCE_CM from every sphere."""
     (pose,) = arm.ik(xyz, -90.0)[:1]
     lp = arm.link_points(pose.as_array()[None])
     r = arm.radii
     lr = np.array([r.upper_arm_cm, r.forearm_cm, r.gripper_cm])
-    centers = np.array([s.center_cm for s in spheres])
-    radii = np.array([s.radius_cm for s in spheres])
-    clr = clearance.capsule_sphere_clearance(lp[:, :-1], lp[:, 1:], lr, centers, radii)
+    clr = clearance.capsule_sphere_clearance(
+        lp[:, :-1], lp[:, 1:], lr, spheres.centers_cm, spheres.radii_cm
+    )
     return bool(clr.min() >= ENDPOINT_ARM_CLEARANCE_CM)
 
 
@@ -104,12 +104,13 @@ def _scene(arm: ArmModel, rng: np.random.Generator, crowded: bool) -> Scene:
             diameters = rng.uniform(5.0, 10.0, k)
             ts = np.sort(rng.uniform(0.1, 0.9, k))
             offsets = rng.uniform(0.0, 10.0, k)
-        spheres = [
-            Sphere(a + t * (b - a) + off * _perpendicular(axis, rng), 0.5 * d)
-            for t, d, off in zip(ts, diameters, offsets, strict=True)
+        centers = [
+            a + t * (b - a) + off * _perpendicular(axis, rng)
+            for t, off in zip(ts, offsets, strict=True)
         ]
+        spheres = Obstacles.of_diameters(centers, diameters)
         if _arm_clear_at(arm, a, spheres) and _arm_clear_at(arm, b, spheres):
-            return Scene(a, b, tuple(spheres), planner=PlannerSettings(margin_cm=0.0))
+            return Scene(a, b, spheres, planner=PlannerSettings(margin_cm=0.0))
 
 
 def scenes(seed: int = SCENE_SEED, count: int = CROWDED + SCATTERED) -> list[Scene]:
@@ -159,7 +160,7 @@ def dense_arm_clearance(arm: ArmModel, scene: Scene, plan: Plan) -> float:
     for k, r in enumerate(radii):
         seg = lp[:, k, None, :] + lam * (lp[:, k + 1, None, :] - lp[:, k, None, :])
         best = min(best, float(seg[..., 2].min()) - r - scene.table_z_cm)
-        for c, rs in zip(scene.centers, scene.radii, strict=True):
+        for c, rs in zip(scene.obstacles.centers_cm, scene.obstacles.radii_cm, strict=True):
             best = min(best, float(np.linalg.norm(seg - c, axis=-1).min()) - r - rs)
     return best
 
@@ -239,14 +240,22 @@ def run_tool_peer(
         for _ in range(runs):
             c0 = time.process_time()
             r = ompl_peers.solve(
-                scene.start_cm, scene.goal_cm, scene.centers, scene.radii, planner, budget
+                scene.start_cm,
+                scene.goal_cm,
+                scene.obstacles.centers_cm,
+                scene.obstacles.radii_cm,
+                planner,
+                budget,
             )
             method.cpu.append(time.process_time() - c0)
             method.times.append(r.time_s)
             if not r.solved:
                 # OMPL refuses a free straight line ("zero-length path"): that line is its answer
                 line = np.array([scene.start_cm, scene.goal_cm])
-                free = polyline_clearance(line, scene.centers, scene.radii) >= 0
+                free = (
+                    polyline_clearance(line, scene.obstacles.centers_cm, scene.obstacles.radii_cm)
+                    >= 0
+                )
                 r = (
                     replace(
                         r,
@@ -266,7 +275,9 @@ def run_tool_peer(
             pts.append(r.points)
             execs.append(executable_polyline(arm, r.points))
             method.ok.append(
-                polyline_clearance(r.points, scene.centers, scene.radii) >= 0 and execs[-1]
+                polyline_clearance(r.points, scene.obstacles.centers_cm, scene.obstacles.radii_cm)
+                >= 0
+                and execs[-1]
             )
         method.lengths.append(lengths)
         method.polylines.append(pts)
@@ -299,8 +310,8 @@ def run_arm_peer(
         for _ in range(runs):
             c0 = time.process_time()
             r = ompl_peers.solve_joint_space(
-                arm, q[0], q[1], scene.centers, scene.radii, scene.table_z_cm, 0.0, planner,
-                budget, simplify=simplify,
+                arm, q[0], q[1], scene.obstacles.centers_cm, scene.obstacles.radii_cm,
+                scene.table_z_cm, 0.0, planner, budget, simplify=simplify,
             )  # fmt: skip
             method.cpu.append(time.process_time() - c0)
             method.times.append(r.time_s)
@@ -492,7 +503,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for i, scene in enumerate(family):
             starts = [p for m, _ in [(tool, ""), (paper, ""), *peers] for p in m.polylines[i]]
             lb = shortest_path(
-                scene.start_cm, scene.goal_cm, scene.centers, scene.radii, starts=starts
+                scene.start_cm,
+                scene.goal_cm,
+                scene.obstacles.centers_cm,
+                scene.obstacles.radii_cm,
+                starts=starts,
             )
             bound.append(lb.length_cm)
 

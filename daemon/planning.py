@@ -31,7 +31,7 @@ from typing import Any
 from daemon.supervisor import Refused
 from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
 from planner.plan import Plan, PlanError, plan_motion
-from planner.scene import Sphere
+from planner.scene import Obstacles
 from planner.timing import TimingLimits
 
 Goal = JointPosition | tuple[tuple[float, float, float], float | None]
@@ -47,7 +47,7 @@ class PlanJob:
 
     start: JointPosition
     goal: Goal
-    obstacles: tuple[Sphere, ...]
+    obstacles: Obstacles
     arm: ArmModel
     preset: str
     margin_cm: float

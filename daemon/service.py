@@ -27,7 +27,6 @@ import uuid
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-import numpy as np
 import structlog
 import zenoh
 from pydantic import BaseModel
@@ -78,7 +77,6 @@ from daemon.wire.schema import (
     MotionInfo,
     MoveOptions,
     MoveRequest,
-    Obstacle,
     PlanSummary,
     Reply,
     RequestError,
@@ -88,7 +86,7 @@ from daemon.wire.schema import (
 )
 from drivers.labvolt5250.model import JointLimitViolation, JointPosition
 from planner.plan import Plan
-from planner.scene import Sphere
+from planner.scene import Obstacles
 
 log = structlog.get_logger("daemon")
 M = TypeVar("M", bound=BaseModel)
@@ -99,23 +97,17 @@ class SceneState:
     """The obstacles the daemon plans in, one immutable version at a time."""
 
     version: int
-    obstacles: tuple[Sphere, ...]
+    obstacles: Obstacles
     reply: bytes  # the `scene` query's answer, serialised once per version
 
     @classmethod
     def of_message(cls, version: int, msg: SceneMessage) -> SceneState:
-        """The wire's obstacles as the planner's spheres (the one place the two forms meet)."""
-        spheres = tuple(Sphere(np.asarray(o.center_cm), o.diameter_cm / 2.0) for o in msg.obstacles)
-        return cls.of(version, spheres)
+        """The wire's obstacles as the planner's (the one place the two forms meet)."""
+        return cls.of(version, Obstacles.of_diameters(*msg.arrays()))
 
     @classmethod
-    def of(cls, version: int, obstacles: tuple[Sphere, ...]) -> SceneState:
-        msg = SceneMessage(
-            obstacles=tuple(
-                Obstacle(center_cm=_xyz(s.center_cm), diameter_cm=2.0 * float(s.radius_cm))
-                for s in obstacles
-            )
-        )
+    def of(cls, version: int, obstacles: Obstacles) -> SceneState:
+        msg = SceneMessage.of_arrays(obstacles.centers_cm, obstacles.diameters_cm)
         return cls(version, obstacles, Reply(ok=True, scene=msg, scene_version=version).to_json())
 
 
@@ -124,12 +116,12 @@ class Daemon:
         self,
         cfg: DaemonConfig,
         port: str,
-        obstacles: tuple[Sphere, ...] = (),
+        obstacles: Obstacles | None = None,
         session: zenoh.Session | None = None,
     ) -> None:
         self.cfg = cfg
         self.port = port
-        self.scene = SceneState.of(1, obstacles)
+        self.scene = SceneState.of(1, obstacles or Obstacles.none())
         self.sup = Supervisor()
         journal = Journal(cfg.journal_path)
         self.recovered = journal.recovered

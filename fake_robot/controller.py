@@ -98,18 +98,18 @@ class ControllerSettings(BaseModel):
     collision_step_s: float = Field(default=0.005, gt=0)
 
 
-class SphereLike(Protocol):
+class ObstaclesLike(Protocol):
     @property
-    def center_cm(self) -> ArrayLike: ...
+    def centers_cm(self) -> ArrayLike: ...
     @property
-    def radius_cm(self) -> float: ...
+    def radii_cm(self) -> ArrayLike: ...
 
 
 class SceneLike(Protocol):
     """What the controller needs of planner.scene.Scene (kept structural: no planner import)."""
 
     @property
-    def obstacles(self) -> Sequence[SphereLike]: ...
+    def obstacles(self) -> ObstaclesLike: ...
     @property
     def table_z_cm(self) -> float: ...
 
@@ -509,10 +509,11 @@ class Controller:
             depth_table = table_z - (np.minimum(a[:, 2], b[:, 2]) - link_r[li])
             for n in np.nonzero(depth_table > 0)[0]:
                 found.append(CollisionEvent(times[int(n)], name, None, float(depth_table[n])))
-            for oi, sphere in enumerate(self.scene.obstacles):
-                c = np.asarray(sphere.center_cm, dtype=float)
+            centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
+            radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
+            for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
                 d = _segment_point_distance(a, b, c)
-                depth = link_r[li] + float(sphere.radius_cm) - d
+                depth = link_r[li] + float(r) - d
                 for n in np.nonzero(depth > 0)[0]:
                     found.append(CollisionEvent(times[int(n)], name, oi, float(depth[n])))
         self.collisions += sorted(found, key=lambda e: e.t)

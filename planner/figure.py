@@ -54,16 +54,16 @@ def _cube_faces(center: FloatArray, size: float) -> list[list[FloatArray]]:
 def hidden(points_cm: FloatArray, scene: Scene, view: _View) -> np.ndarray[Any, np.dtype[np.bool_]]:
     """Which points a sphere hides in `view`: inside its outline and behind its centre (a
     point of a collision-free path inside the outline is above or below the whole sphere)."""
-    if not scene.obstacles:
+    if not len(scene.obstacles):
         return np.zeros(len(points_cm), dtype=bool)
+    centers, radii = scene.obstacles.centers_cm, scene.obstacles.radii_cm
     a, b = view.axes
-    d2 = (points_cm[:, None, a] - scene.centers[None, :, a]) ** 2 + (
-        points_cm[:, None, b] - scene.centers[None, :, b]
+    d2 = (points_cm[:, None, a] - centers[None, :, a]) ** 2 + (
+        points_cm[:, None, b] - centers[None, :, b]
     ) ** 2
-    inside = d2 < scene.radii[None, :] ** 2
+    inside = d2 < radii[None, :] ** 2
     behind = (
-        view.toward_viewer * (points_cm[:, None, view.depth] - scene.centers[None, :, view.depth])
-        < 0
+        view.toward_viewer * (points_cm[:, None, view.depth] - centers[None, :, view.depth]) < 0
     )
     return np.asarray(np.any(inside & behind, axis=1))
 
@@ -107,8 +107,8 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> N
     views = [(fig.add_subplot(grid[1]), TOP), (fig.add_subplot(grid[2]), SIDE)]
 
     u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
-    for i, o in enumerate(scene.obstacles):
-        c, r = o.center_cm, o.radius_cm
+    obstacles = scene.obstacles
+    for i, (c, r) in enumerate(zip(obstacles.centers_cm, obstacles.radii_cm, strict=True)):
         ax3.plot_surface(
             c[0] + r * np.cos(u) * np.sin(v),
             c[1] + r * np.sin(u) * np.sin(v),
@@ -161,7 +161,7 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> N
     allpts = np.vstack(
         [c.points_cm for c in curves]
         + [scene.start_cm, scene.goal_cm]
-        + [o.center_cm + s * o.radius_cm for o in scene.obstacles for s in (-1, 1)]
+        + [scene.obstacles.centers_cm + s * scene.obstacles.radii_cm[:, None] for s in (-1, 1)]
     )
     lo, hi = allpts.min(axis=0) - 1.5, allpts.max(axis=0) + 1.5
     ax3.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]))

@@ -60,7 +60,7 @@ from threadpoolctl import ThreadpoolController
 
 from planner import arm_path, bezier, clearance, pso, slsqp, spline, tool_path
 from planner.arm import Arm, JointLimitViolation, Pose, Unreachable
-from planner.scene import Scene, Sphere
+from planner.scene import Obstacles, Scene
 from planner.timing import TimingLimits, Trajectory, paper_time_s, time_parametrize
 
 FloatArray = NDArray[np.float64]
@@ -790,7 +790,7 @@ def _build(
     arm: Arm,
     start: FloatArray,
     goal: FloatArray,
-    obstacles: Sequence[Sphere],
+    obstacles: Obstacles,
     table_z: float,
     margin: float,
     pitch0: float | None,
@@ -800,8 +800,7 @@ def _build(
 ) -> _Problem:
     if margin < 0 or not np.isfinite(margin):
         raise PlanError("invalid_request", f"margin_cm must be a finite number >= 0, got {margin}")
-    centers = np.array([o.center_cm for o in obstacles], dtype=float).reshape(-1, 3)
-    radii = np.array([o.radius_cm for o in obstacles], dtype=float)
+    centers, radii = obstacles.centers_cm, obstacles.radii_cm
     for name, p in (("start", start), ("goal", goal)):
         inside = np.flatnonzero(np.linalg.norm(centers - p, axis=1) < radii + margin)
         if inside.size:
@@ -992,8 +991,12 @@ def plan_path(
             init,
             init_length,
             paper_time_s(init_length),
-            float(clearance.curve_sphere_clearance(init, scene.centers, scene.radii)[0].min())
-            if scene.obstacles
+            float(
+                clearance.curve_sphere_clearance(
+                    init, scene.obstacles.centers_cm, scene.obstacles.radii_cm
+                )[0].min()
+            )
+            if len(scene.obstacles)
             else None,
             init.shape[0] - 1,
         )
@@ -1037,7 +1040,7 @@ def curve_arm_clearance(
 def plan_motion(
     start: Pose,
     goal: Pose | tuple[ArrayLike, float | None],
-    obstacles: Sequence[Sphere],
+    obstacles: Obstacles,
     arm: Arm,
     *,
     preset: str = "default",

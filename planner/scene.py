@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 FloatArray = NDArray[np.float64]
@@ -100,18 +100,66 @@ class _SceneFile(_Strict):
     planner: PlannerSettings = PlannerSettings()
 
 
-@dataclass(frozen=True)
-class Sphere:
-    """An obstacle's spherical envelope (the paper's model of every obstacle)."""
+@dataclass(frozen=True, eq=False)
+class Obstacles:
+    """A scene's obstacles as the paper models every one, a sphere: the centres (N, 3) and
+    radii (N,) as arrays, because every consumer (exact clearance, capsule checks, the fake
+    robot's collision record) works on all of them at once. Scene files and the wire give
+    diameters (`of_diameters`); the arrays are read-only, so one value is shared safely."""
 
-    center_cm: FloatArray
-    radius_cm: float
+    centers_cm: FloatArray
+    radii_cm: FloatArray
 
     def __post_init__(self) -> None:
-        c = np.asarray(self.center_cm, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(c)) and math.isfinite(self.radius_cm)) or self.radius_cm <= 0:
-            raise SceneError(f"sphere {c.tolist()} r={self.radius_cm}: not a finite positive size")
-        object.__setattr__(self, "center_cm", c)
+        c = np.array(self.centers_cm, dtype=float).reshape(-1, 3)
+        r = np.array(self.radii_cm, dtype=float).reshape(-1)
+        if c.shape[0] != r.shape[0]:
+            raise SceneError(f"{c.shape[0]} obstacle centres but {r.shape[0]} radii")
+        for i in range(r.shape[0]):
+            if not (np.all(np.isfinite(c[i])) and math.isfinite(r[i]) and r[i] > 0):
+                raise SceneError(
+                    f"obstacle {i + 1} (centre {c[i].tolist()}, radius {r[i]} cm): "
+                    "not a finite positive size"
+                )
+        c.setflags(write=False)
+        r.setflags(write=False)
+        object.__setattr__(self, "centers_cm", c)
+        object.__setattr__(self, "radii_cm", r)
+
+    @classmethod
+    def of_diameters(cls, centers_cm: ArrayLike, diameters_cm: ArrayLike) -> Obstacles:
+        return cls(np.asarray(centers_cm, dtype=float), 0.5 * np.asarray(diameters_cm, dtype=float))
+
+    @classmethod
+    def none(cls) -> Obstacles:
+        return cls(np.zeros((0, 3)), np.zeros(0))
+
+    @property
+    def diameters_cm(self) -> FloatArray:
+        out: FloatArray = 2.0 * self.radii_cm
+        return out
+
+    def __len__(self) -> int:
+        return int(self.radii_cm.shape[0])
+
+    def __add__(self, other: Obstacles) -> Obstacles:
+        return Obstacles(
+            np.vstack([self.centers_cm, other.centers_cm]),
+            np.concatenate([self.radii_cm, other.radii_cm]),
+        )
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, Obstacles)
+            and np.array_equal(self.centers_cm, other.centers_cm)
+            and np.array_equal(self.radii_cm, other.radii_cm)
+        )
+
+    def containing(self, point_cm: ArrayLike) -> int | None:
+        """The index of the first obstacle whose inside holds the point, else None."""
+        d = np.linalg.norm(self.centers_cm - np.asarray(point_cm, dtype=float), axis=1)
+        inside = np.flatnonzero(d < self.radii_cm)
+        return int(inside[0]) if inside.size else None
 
 
 @dataclass(frozen=True)
@@ -121,26 +169,18 @@ class Scene:
 
     start_cm: FloatArray
     goal_cm: FloatArray
-    obstacles: tuple[Sphere, ...] = ()
+    obstacles: Obstacles = field(default_factory=Obstacles.none)
     table_z_cm: float = 0.0
     planner: PlannerSettings = field(default_factory=PlannerSettings)
     initial_control_points_cm: FloatArray | None = None
     start_pitch_deg: float | None = None
     goal_pitch_deg: float | None = None
 
-    @property
-    def centers(self) -> FloatArray:
-        return np.array([o.center_cm for o in self.obstacles]).reshape(-1, 3)
-
-    @property
-    def radii(self) -> FloatArray:
-        return np.array([o.radius_cm for o in self.obstacles], dtype=float)
-
     def initial_curve(self) -> FloatArray:
         """The paper's initial curve: the obstacle centres as inner control points."""
         if self.initial_control_points_cm is not None:
             return np.asarray(self.initial_control_points_cm, dtype=float)
-        return np.vstack([self.start_cm, self.centers, self.goal_cm])
+        return np.vstack([self.start_cm, self.obstacles.centers_cm, self.goal_cm])
 
 
 def _describe(err: ValidationError) -> str:
@@ -200,10 +240,6 @@ def _model_of(annotation: Any) -> type[BaseModel] | None:
     return None
 
 
-def _inside(point: FloatArray, sphere: Sphere) -> bool:
-    return float(np.linalg.norm(point - sphere.center_cm)) < sphere.radius_cm
-
-
 def parse_scene(data: dict[str, Any]) -> Scene:
     """Validate a scene dict (as TOML gives it) and build the Scene."""
     if not isinstance(data, dict):
@@ -212,17 +248,20 @@ def parse_scene(data: dict[str, Any]) -> Scene:
         raw = _SceneFile.model_validate(data)
     except ValidationError as err:
         raise SceneError(_describe(err)) from None
-    obstacles = tuple(Sphere(np.array(o.center_cm), 0.5 * o.diameter_cm) for o in raw.obstacles)
+    obstacles = Obstacles.of_diameters(
+        [o.center_cm for o in raw.obstacles], [o.diameter_cm for o in raw.obstacles]
+    )
     start, goal = np.array(raw.start.xyz_cm), np.array(raw.goal.xyz_cm)
     if np.allclose(start, goal, atol=1e-9):
         raise SceneError("start and goal are the same point: nothing to plan")
     for name, p in (("start", start), ("goal", goal)):
-        for i, o in enumerate(obstacles):
-            if _inside(p, o):
-                raise SceneError(
-                    f"{name} {p.round(3).tolist()} is inside obstacle {i + 1} "
-                    f"(centre {o.center_cm.round(3).tolist()}, diameter {2 * o.radius_cm:g} cm)"
-                )
+        i = obstacles.containing(p)
+        if i is not None:
+            raise SceneError(
+                f"{name} {p.round(3).tolist()} is inside obstacle {i + 1} (centre "
+                f"{obstacles.centers_cm[i].round(3).tolist()}, diameter "
+                f"{obstacles.diameters_cm[i]:g} cm)"
+            )
         if p[2] < raw.table.z_cm:
             raise SceneError(
                 f"{name} {p.round(3).tolist()} is below the table (z = {raw.table.z_cm:g})"

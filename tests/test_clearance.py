@@ -23,13 +23,18 @@ def _dense_clearance(ctrl: np.ndarray, centers: np.ndarray, radii: np.ndarray) -
 @pytest.mark.parametrize("scene", SCENES, ids=["case1", "case2"])
 def test_paper_initial_curves_match_a_million_samples(scene) -> None:  # type: ignore[no-untyped-def]
     ctrl = scene.initial_curve()
-    exact, t = clearance.curve_sphere_clearance(ctrl, scene.centers, scene.radii)
-    dense = _dense_clearance(ctrl, scene.centers, scene.radii)
+    exact, t = clearance.curve_sphere_clearance(
+        ctrl, scene.obstacles.centers_cm, scene.obstacles.radii_cm
+    )
+    dense = _dense_clearance(ctrl, scene.obstacles.centers_cm, scene.obstacles.radii_cm)
     # a million samples are within ~1e-9 cm of the minimum (the distance is flat there)
     assert np.all(exact <= dense + 1e-9)
     assert np.allclose(exact, dense, atol=1e-6)
     # the reported parameter is where that distance is attained
-    at_t = np.linalg.norm(bezier.evaluate(ctrl, t) - scene.centers, axis=1) - scene.radii
+    at_t = (
+        np.linalg.norm(bezier.evaluate(ctrl, t) - scene.obstacles.centers_cm, axis=1)
+        - scene.obstacles.radii_cm
+    )
     assert np.allclose(at_t, exact, atol=1e-12)
 
 
@@ -55,9 +60,16 @@ def test_swarm_batch_equals_one_curve_at_a_time() -> None:
     rng = np.random.default_rng(3)
     swarm = scene.initial_curve() + rng.normal(0, 3, (20, 7, 3))
     swarm[:, 0], swarm[:, -1] = scene.start_cm, scene.goal_cm
-    batch, _ = clearance.curve_sphere_clearance(swarm, scene.centers, scene.radii)
+    batch, _ = clearance.curve_sphere_clearance(
+        swarm, scene.obstacles.centers_cm, scene.obstacles.radii_cm
+    )
     one = np.array(
-        [clearance.curve_sphere_clearance(c, scene.centers, scene.radii)[0] for c in swarm]
+        [
+            clearance.curve_sphere_clearance(
+                c, scene.obstacles.centers_cm, scene.obstacles.radii_cm
+            )[0]
+            for c in swarm
+        ]
     )
     assert batch.shape == (20, 5)
     assert np.allclose(batch, one, atol=1e-12)
@@ -141,8 +153,8 @@ def test_pair_distances_equal_the_full_table() -> None:
     scene = SCENES[1]
     rng = np.random.default_rng(9)
     swarm = scene.initial_curve() + rng.normal(0, 2, (6, 7, 3))
-    full, t_full = clearance.curve_center_distances(swarm, scene.centers)
+    full, t_full = clearance.curve_center_distances(swarm, scene.obstacles.centers_cm)
     rows, cols = np.array([0, 2, 5, 5]), np.array([4, 0, 1, 3])
-    d, t = clearance.pair_distances(swarm[rows], scene.centers[cols])
+    d, t = clearance.pair_distances(swarm[rows], scene.obstacles.centers_cm[cols])
     assert np.allclose(d, full[rows, cols], atol=1e-12)
     assert np.allclose(t, t_full[rows, cols], atol=1e-12)

@@ -37,7 +37,7 @@ from drivers.labvolt5250.protocol import (
 )
 from fake_robot.controller import BASE, ELBOW, SHOULDER, Controller, ControllerSettings
 from fake_robot.faults import Fault, FaultSpecError, parse_faults
-from planner.scene import Scene, Sphere
+from planner.scene import Obstacles, Scene
 
 ARM = ArmModel()
 FAST = ControllerSettings(hardhome_duration_s=1.0)
@@ -257,7 +257,8 @@ def test_collision_ground_truth_with_obstacle_and_table() -> None:
     goal = JointPosition(base=90, shoulder=90, elbow=0, wrist_pitch=-90)
     # an obstacle on the tool's way at base = 45 deg
     mid = ARM.fk(JointPosition(base=45, shoulder=90, elbow=0, wrist_pitch=-90))
-    scene = Scene(start_cm=ARM.fk(start), goal_cm=ARM.fk(goal), obstacles=(Sphere(mid, 3.0),))
+    obstacle = Obstacles(mid, np.array([3.0]))
+    scene = Scene(start_cm=ARM.fk(start), goal_cm=ARM.fk(goal), obstacles=obstacle)
     c = homed(scene=scene)
     c.handle(Run(99, ARM.to_counts(start)), 5.0)
     c.advance(20.0)

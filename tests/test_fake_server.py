@@ -190,11 +190,12 @@ def test_estop_limit_and_stuck_axis(server: FakeRobotServer, link: Path) -> None
 
 def test_record_has_rx_tx_counts_and_collisions(link: Path, tmp_path: Path) -> None:
     from drivers.labvolt5250.model import ArmModel, JointPosition
-    from planner.scene import Scene, Sphere
+    from planner.scene import Obstacles, Scene
 
     arm = ArmModel()
     pose = JointPosition(base=30, shoulder=90, elbow=0, wrist_pitch=-90)
-    scene = Scene(start_cm=arm.fk(pose), goal_cm=arm.fk(pose), obstacles=(Sphere(arm.fk(pose), 2),))
+    obstacle = Obstacles.of_diameters(arm.fk(pose), [4.0])
+    scene = Scene(start_cm=arm.fk(pose), goal_cm=arm.fk(pose), obstacles=obstacle)
     record = tmp_path / "rec.jsonl"
     with (
         FakeRobotServer(link, baud=0, settings=FAST, scene=scene, record=record),

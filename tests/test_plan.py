@@ -17,23 +17,24 @@ from bench.unseen import dense_arm_clearance
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from planner import bezier, clearance, spline
 from planner.plan import Plan, PlanError, curve_arm_clearance, plan_motion, plan_path
-from planner.scene import Scene, Sphere, load_scene
+from planner.scene import Obstacles, Scene, load_scene
 
 ARM = ArmModel()
 CASE1 = load_scene("scenes/paper_case1.toml")
 CASE2 = load_scene("scenes/paper_case2.toml")
+NO_OBSTACLES = Obstacles.none()
 PAPER_WITH_PSO = {"case1": 63.499, "case2": 49.773}
 
 
 def _shortest(scene: Scene, margin: float) -> float:
     a, b = scene.start_cm, scene.goal_cm
-    radii = scene.radii + margin
-    d, _ = clearance.curve_sphere_clearance(np.array([a, b]), scene.centers, radii)
+    radii = scene.obstacles.radii_cm + margin
+    d, _ = clearance.curve_sphere_clearance(np.array([a, b]), scene.obstacles.centers_cm, radii)
     pierced = np.flatnonzero(d < 0)
     if pierced.size == 0:
         return float(np.linalg.norm(b - a))
     assert pierced.size == 1, "reference only covers one pierced sphere"
-    c, r = scene.centers[pierced[0]], radii[pierced[0]]
+    c, r = scene.obstacles.centers_cm[pierced[0]], radii[pierced[0]]
     da, db = np.linalg.norm(a - c), np.linalg.norm(b - c)
     theta = math.acos(float(np.dot(a - c, b - c)) / (da * db))
     arc = theta - math.acos(r / da) - math.acos(r / db)
@@ -178,13 +179,13 @@ def test_plan_motion_from_home_keeps_the_whole_arm_clear() -> None:
 
 def test_plan_motion_to_joint_goal_ends_at_that_pose() -> None:
     goal = JointPosition(base=20.0, shoulder=40.0, elbow=-40.0, wrist_pitch=-90.0)
-    plan = plan_motion(ARM.home(), goal, (), ARM)
+    plan = plan_motion(ARM.home(), goal, NO_OBSTACLES, ARM)
     assert np.allclose(plan.trajectory.joints_at(plan.duration_s), goal.as_array(), atol=1e-6)
 
 
 def test_unreachable_goal_is_named() -> None:
     with pytest.raises(PlanError) as info:
-        plan_motion(ARM.home(), ([200.0, 0.0, 20.0], None), (), ARM)
+        plan_motion(ARM.home(), ([200.0, 0.0, 20.0], None), NO_OBSTACLES, ARM)
     assert info.value.code == "unreachable"
     assert "goal" in info.value.message and "reach" in info.value.message
 
@@ -192,15 +193,15 @@ def test_unreachable_goal_is_named() -> None:
 def test_goal_needing_a_broken_joint_limit_is_named() -> None:
     # reachable pointing down only with the wrist bent past its relative limit
     with pytest.raises(PlanError) as info:
-        plan_motion(ARM.home(), (CASE1.goal_cm, -90.0), (), ARM)
+        plan_motion(ARM.home(), (CASE1.goal_cm, -90.0), NO_OBSTACLES, ARM)
     assert info.value.code == "joint_limit"
     assert "wrist_pitch" in info.value.message
 
 
 def test_goal_inside_an_obstacle_is_a_collision() -> None:
-    sphere = Sphere(CASE2.goal_cm + np.array([0.0, 0.0, 0.5]), 2.0)
+    sphere = Obstacles(CASE2.goal_cm + np.array([0.0, 0.0, 0.5]), np.array([2.0]))
     with pytest.raises(PlanError) as info:
-        plan_motion(ARM.home(), (CASE2.goal_cm, None), (sphere,), ARM)
+        plan_motion(ARM.home(), (CASE2.goal_cm, None), sphere, ARM)
     assert info.value.code == "collision"
     assert "obstacle 1" in info.value.message
 
@@ -208,7 +209,7 @@ def test_goal_inside_an_obstacle_is_a_collision() -> None:
 def test_start_pose_outside_the_limits_is_refused() -> None:
     bad = JointPosition(base=0.0, shoulder=130.0, elbow=0.0, wrist_pitch=0.0)
     with pytest.raises(PlanError) as info:
-        plan_motion(bad, (CASE2.goal_cm, None), (), ARM)
+        plan_motion(bad, (CASE2.goal_cm, None), NO_OBSTACLES, ARM)
     assert info.value.code == "joint_limit" and "shoulder" in info.value.message
 
 
@@ -294,7 +295,7 @@ def test_ample_time_budget_changes_nothing() -> None:
 @pytest.mark.parametrize("budget", [0.0, -1.0, math.nan, math.inf])
 def test_bad_time_budget_is_named(budget: float) -> None:
     with pytest.raises(PlanError, match="time_budget_s"):
-        plan_motion(ARM.home(), (CASE2.goal_cm, None), (), ARM, time_budget_s=budget)
+        plan_motion(ARM.home(), (CASE2.goal_cm, None), NO_OBSTACLES, ARM, time_budget_s=budget)
 
 
 @pytest.mark.parametrize("elbow_up", [True, False])
@@ -311,11 +312,15 @@ def test_whole_arm_gradients_match_central_differences(elbow_up: bool) -> None:
 
     def values(p: np.ndarray, w: np.ndarray) -> list[np.ndarray]:
         s = arm_path.arm_samples(ARM, p, w, elbow_up)
-        clr, _ = arm_path.capsule_clearances(s, radii, CASE2.centers, CASE2.radii, 0.0)
+        clr, _ = arm_path.capsule_clearances(
+            s, radii, CASE2.obstacles.centers_cm, CASE2.obstacles.radii_cm, 0.0
+        )
         return [s.points, s.q, s.reach, clr, arm_path.limit_slacks(ARM, s)[0]]
 
     s = arm_path.arm_samples(ARM, pts, pitch, elbow_up)
-    _, dclr = arm_path.capsule_clearances(s, radii, CASE2.centers, CASE2.radii, 0.0)
+    _, dclr = arm_path.capsule_clearances(
+        s, radii, CASE2.obstacles.centers_cm, CASE2.obstacles.radii_cm, 0.0
+    )
     grads = [s.dpoints, s.dq, s.dreach, dclr, arm_path.limit_slacks(ARM, s)[1]]
     h = 1e-6
     for j in range(4):  # the tool point's coordinates, then the pitch

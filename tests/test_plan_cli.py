@@ -47,7 +47,7 @@ def test_the_views_hide_a_curve_only_behind_a_sphere() -> None:
     from planner.scene import load_scene
 
     scene = load_scene("scenes/paper_case1.toml")
-    c, r = np.asarray(scene.obstacles[0].center_cm), scene.obstacles[0].radius_cm
+    c, r = scene.obstacles.centers_cm[0], float(scene.obstacles.radii_cm[0])
     x, y, z = np.eye(3) * (r + 1)
     above, below, behind, before, beside = c + z, c - z, c + y, c - y, c + x
     pts = np.array([above, below, behind, before, beside])

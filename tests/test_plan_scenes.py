@@ -12,7 +12,7 @@ from bench.unseen import scenes
 from drivers.labvolt5250.model import ArmModel
 from planner import clearance, spline, tool_path
 from planner.plan import PlanError, plan_motion, plan_path
-from planner.scene import PlannerSettings, Scene, Sphere, load_scene
+from planner.scene import Obstacles, PlannerSettings, Scene, load_scene
 
 ARM = ArmModel()
 UNSEEN = scenes()
@@ -83,15 +83,15 @@ def test_spheres_out_of_reach_change_nothing() -> None:
     rng = np.random.default_rng(0)
     far = rng.normal(size=(10_000, 3))
     far = 200.0 * far / np.linalg.norm(far, axis=1, keepdims=True) + np.array([0, 0, 38.4])
-    obstacles = CASE2.obstacles + tuple(Sphere(c, 3.0) for c in far)
+    obstacles = CASE2.obstacles + Obstacles(far, np.full(len(far), 3.0))
     goal = (CASE2.goal_cm, None)
     plan = plan_motion(ARM.home(), goal, obstacles, ARM, time_budget_s=10.0)
     alone = plan_motion(ARM.home(), goal, CASE2.obstacles, ARM)
     assert np.array_equal(plan.control_points_cm, alone.control_points_cm)
     # the reported tool clearance is still the exact minimum over every sphere
-    centers = np.array([o.center_cm for o in obstacles])
-    radii = np.array([o.radius_cm for o in obstacles])
-    exact = clearance.curve_sphere_clearance(plan.pieces_cm, centers, radii)[0].min()
+    exact = clearance.curve_sphere_clearance(
+        plan.pieces_cm, obstacles.centers_cm, obstacles.radii_cm
+    )[0].min()
     assert plan.min_clearance_cm == pytest.approx(float(exact), abs=1e-12)
 
 
@@ -99,7 +99,8 @@ def test_the_budget_holds_among_thousands_of_spheres_within_reach() -> None:
     rng = np.random.default_rng(1)
     centers = rng.uniform([-40, -40, 5], [40, 40, 60], (3000, 3))
     keep = np.linalg.norm(centers[:, None] - np.array([CASE2.start_cm, CASE2.goal_cm]), axis=2)
-    obstacles = tuple(Sphere(c, 0.4) for c in centers[(keep > 4.0).all(axis=1)])
+    kept = centers[(keep > 4.0).all(axis=1)]
+    obstacles = Obstacles(kept, np.full(len(kept), 0.4))
     t0 = time.perf_counter()
     try:
         plan_path(Scene(CASE2.start_cm, CASE2.goal_cm, obstacles), ARM, time_budget_s=0.3)
@@ -112,15 +113,22 @@ def test_skipped_sphere_pairs_are_never_nearer_than_they_say() -> None:
     scene = UNSEEN[30]
     box = (np.full(3, -100.0), np.full(3, 100.0))
     task = tool_path.Task(
-        scene.start_cm, scene.goal_cm, scene.centers, scene.radii, box, lambda: None
+        scene.start_cm,
+        scene.goal_cm,
+        scene.obstacles.centers_cm,
+        scene.obstacles.radii_cm,
+        box,
+        lambda: None,
     )
     solver = tool_path.Solver(task, spline.family(3, 8))
     rng = np.random.default_rng(2)
     deboor = solver.family.line(scene.start_cm, scene.goal_cm) + rng.normal(0, 2, (11, 3))
     deboor[[0, -1]] = scene.start_cm, scene.goal_cm
     values, jac = solver.sphere_terms(deboor[1:-1].ravel())
-    d, _ = clearance.curve_center_distances(solver.family.pieces(deboor), scene.centers)
-    exact = (d - scene.radii[None] - tool_path.SAFETY_CM).ravel()
+    d, _ = clearance.curve_center_distances(
+        solver.family.pieces(deboor), scene.obstacles.centers_cm
+    )
+    exact = (d - scene.obstacles.radii_cm[None] - tool_path.SAFETY_CM).ravel()
     assert np.all(values <= exact + 1e-9)
     near = np.abs(jac).sum(axis=1) > 0
     assert near.any() and np.allclose(values[near], exact[near], atol=1e-9)

@@ -14,7 +14,7 @@ import pytest
 from daemon.config import load_config
 from daemon.planning import PlanJob, Planner
 from daemon.supervisor import Refused
-from planner.scene import Sphere
+from planner.scene import Obstacles
 
 CFG = load_config()
 ARM = CFG.arm
@@ -23,10 +23,10 @@ GOAL = ((35.0, 20.0, 35.0), None)
 
 
 def job(
-    obstacles: tuple[Sphere, ...] = (), budget: float = 2.0, preset: str = "default"
+    obstacles: Obstacles | None = None, budget: float = 2.0, preset: str = "default"
 ) -> PlanJob:
     return PlanJob(
-        start=HOME, goal=GOAL, obstacles=obstacles, arm=ARM, preset=preset,
+        start=HOME, goal=GOAL, obstacles=obstacles or Obstacles.none(), arm=ARM, preset=preset,
         margin_cm=1.0, limits=CFG.planner.timing_limits(), speed_scale=1.0, time_budget_s=budget,
     )  # fmt: skip
 
@@ -53,7 +53,7 @@ async def test_the_budget_holds_for_any_scene_size(planner: Planner) -> None:
     ~2 s here), the kill is. Spheres out of reach would not do: the planner drops them."""
     rng = np.random.default_rng(0)
     centers = rng.uniform([-60.0, -60.0, 60.0], [-40.0, 60.0, 80.0], (50_000, 3))
-    many = tuple(Sphere(c, 0.01) for c in centers)
+    many = Obstacles(centers, np.full(len(centers), 0.01))
     t0 = time.monotonic()
     with pytest.raises(Refused) as err:
         await planner.plan(lambda: job(many, 0.3), urgent=True, deadline=time.monotonic() + 10)

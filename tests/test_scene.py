@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner.scene import Scene, SceneError, Sphere, load_scene, parse_scene
+from planner.scene import Obstacles, Scene, SceneError, load_scene, parse_scene
 
 GOOD = """
 [start]
@@ -25,19 +25,23 @@ def test_paper_case1_is_table1_with_section7_diameters() -> None:
     s = load_scene("scenes/paper_case1.toml")
     assert s.start_cm.tolist() == [22.26, -32.88, 25.56]
     assert s.goal_cm.tolist() == [54.521, 20.685, 15.028]
-    assert (2 * s.radii).tolist() == [6.5, 5.5, 4.0]
-    assert s.centers[1].tolist() == [35.039, -8.045, 23.017]
+    assert (2 * s.obstacles.radii_cm).tolist() == [6.5, 5.5, 4.0]
+    assert s.obstacles.centers_cm[1].tolist() == [35.039, -8.045, 23.017]
     # the paper's initial 4th-order curve: start, the three centres, goal
-    assert np.array_equal(s.initial_curve(), np.vstack([s.start_cm, s.centers, s.goal_cm]))
+    assert np.array_equal(
+        s.initial_curve(), np.vstack([s.start_cm, s.obstacles.centers_cm, s.goal_cm])
+    )
     assert s.planner.whole_arm is False
     assert s.planner.margin_cm == 0.0
 
 
 def test_paper_case2_is_table2_with_section8_diameters() -> None:
     s = load_scene("scenes/paper_case2.toml")
-    assert (2 * s.radii).tolist() == [3.5, 5.5, 3.0, 6.0, 4.7]
+    assert (2 * s.obstacles.radii_cm).tolist() == [3.5, 5.5, 3.0, 6.0, 4.7]
     assert s.initial_curve().shape == (7, 3)  # 6th order
-    assert np.array_equal(s.initial_curve(), np.vstack([s.start_cm, s.centers, s.goal_cm]))
+    assert np.array_equal(
+        s.initial_curve(), np.vstack([s.start_cm, s.obstacles.centers_cm, s.goal_cm])
+    )
     assert s.planner.whole_arm is False
 
 
@@ -116,10 +120,21 @@ def test_parse_scene_refuses_non_tables() -> None:
         parse_scene([1, 2])  # type: ignore[arg-type]
 
 
-def test_sphere_and_scene_built_in_code() -> None:
-    s = Scene(start_cm=np.zeros(3), goal_cm=np.ones(3), obstacles=(Sphere(np.ones(3) * 5, 2.0),))
-    assert s.radii.tolist() == [2.0]
-    with pytest.raises(SceneError):
-        Sphere(np.array([0.0, np.nan, 0.0]), 1.0)
-    with pytest.raises(SceneError):
-        Sphere(np.zeros(3), 0.0)
+def test_obstacles_and_scene_built_in_code() -> None:
+    one = Obstacles(np.ones(3) * 5, np.array([2.0]))
+    s = Scene(start_cm=np.zeros(3), goal_cm=np.ones(3), obstacles=one)
+    assert s.obstacles.radii_cm.tolist() == [2.0] and s.obstacles.centers_cm.shape == (1, 3)
+    assert len(Scene(start_cm=np.zeros(3), goal_cm=np.ones(3)).obstacles) == 0
+    with pytest.raises(SceneError, match=r"obstacle 2 .*finite positive"):
+        Obstacles.of_diameters([[1.0, 2.0, 3.0], [0.0, np.nan, 0.0]], [1.0, 1.0])
+    with pytest.raises(SceneError, match=r"obstacle 1 .*finite positive"):
+        Obstacles.of_diameters(np.zeros(3), [0.0])
+    with pytest.raises(SceneError, match="2 obstacle centres but 1 radii"):
+        Obstacles.of_diameters(np.zeros((2, 3)), [1.0])
+    # one value, shared by the daemon's scene versions and the planner: nobody can edit it
+    with pytest.raises(ValueError):
+        s.obstacles.radii_cm[0] = 5.0
+    both = s.obstacles + Obstacles.of_diameters([[0.0, 0.0, 9.0]], [4.0])
+    assert both.radii_cm.tolist() == [2.0, 2.0] and both.containing([0.0, 0.0, 10.0]) == 1
+    assert both == Obstacles.of_diameters(both.centers_cm.copy(), [4.0, 4.0])
+    assert both != s.obstacles

@@ -25,6 +25,7 @@ from daemon.wire.schema import (
     parse_request,
 )
 from drivers.labvolt5250.model import JOINTS as JOINT_NAMES
+from planner.scene import Obstacles
 
 XYZ = {"target": {"xyz_cm": [21.62, -27.067, 20.614], "pitch_deg": -90}}
 JOINTS = {
@@ -107,11 +108,12 @@ def test_gripper_jog_scene() -> None:
 def test_scene_message_and_planner_spheres_round_trip() -> None:
     text = '{"obstacles": [{"center_cm": [1.5, -2, 3], "diameter_cm": 4}]}'
     state = SceneState.of_message(7, parse_request(SceneMessage, text))
-    spheres = state.obstacles
-    assert spheres[0].radius_cm == 2.0 and spheres[0].center_cm.tolist() == [1.5, -2.0, 3.0]
+    obstacles = state.obstacles
+    assert obstacles.radii_cm.tolist() == [2.0]
+    assert obstacles.centers_cm.tolist() == [[1.5, -2.0, 3.0]]
     back = Reply.model_validate_json(state.reply)
     assert back.scene == parse_request(SceneMessage, text) and back.scene_version == 7
-    empty = Reply.model_validate_json(SceneState.of(1, ()).reply)
+    empty = Reply.model_validate_json(SceneState.of(1, Obstacles.none()).reply)
     assert empty.scene is not None and empty.scene.obstacles == ()
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.text import Text
 
-from daemon.wire.schema import Event, Mode, Obstacle, PlanSummary, Reply, State
+from daemon.wire.schema import Event, Mode, Obstacle, PlanSummary, Reply, SceneMessage, State
 from drivers.labvolt5250.model import ArmModel
 from planner import bezier, spline
 from planner.scene import Scene, load_scene, parse_scene
@@ -82,10 +82,9 @@ class Task:
             goal_cm=vec3(scene.goal_cm),
             start_pitch_deg=scene.start_pitch_deg,
             goal_pitch_deg=scene.goal_pitch_deg,
-            obstacles=tuple(
-                Obstacle(center_cm=vec3(o.center_cm), diameter_cm=2.0 * o.radius_cm)
-                for o in scene.obstacles
-            ),
+            obstacles=SceneMessage.of_arrays(
+                scene.obstacles.centers_cm, scene.obstacles.diameters_cm
+            ).obstacles,
             table_z_cm=scene.table_z_cm,
             preset=scene.planner.preset,
             initial_cm=tuple(vec3(p) for p in initial),

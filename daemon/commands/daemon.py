@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
     from daemon.config import DaemonConfig
     from daemon.zenoh_security import Exposure
-    from planner.scene import Sphere
+    from planner.scene import Obstacles
 
 HELP = "run the daemon that owns the arm's serial link and serves it over Zenoh"
 EXIT_ALREADY_RUNNING = EXIT_NO_DAEMON  # "not connected": this one does not get the arm
@@ -100,7 +100,7 @@ def _run(args: argparse.Namespace) -> int:
         )
         # a scene file is one format with one parser; the daemon takes its obstacles and
         # its table (which the fake robot it starts is given too)
-        obstacles: tuple[Sphere, ...] = ()
+        obstacles = Obstacles.none()
         if cfg.planner.scene:
             scene = load_scene(cfg.planner.scene)
             obstacles = scene.obstacles
@@ -212,7 +212,7 @@ def _open_alone(cfg: DaemonConfig, insecure: bool) -> tuple[zenoh.Session, Expos
 def _with_controller(
     args: argparse.Namespace,
     cfg: DaemonConfig,
-    obstacles: tuple[Sphere, ...],
+    obstacles: Obstacles,
     opened: tuple[zenoh.Session, Exposure],
     nice: str | None,
 ) -> int:
@@ -288,9 +288,7 @@ def startup_block(
     return "\n".join(lines)
 
 
-def _serve(
-    cfg: DaemonConfig, port: str, obstacles: tuple[Sphere, ...], session: zenoh.Session
-) -> int:
+def _serve(cfg: DaemonConfig, port: str, obstacles: Obstacles, session: zenoh.Session) -> int:
     import asyncio
 
     from daemon.service import Daemon

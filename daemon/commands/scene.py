@@ -32,11 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from daemon.wire.schema import Obstacle, SceneMessage
+    from daemon.wire.schema import SceneMessage
 
     if (args.action == "set") != (args.file is not None):
         return fail("scene", "give a scene FILE with set, and only with set", EXIT_USAGE)
-    obstacles: tuple[Obstacle, ...] = ()
+    request = SceneMessage(obstacles=())
     if args.action == "set":
         from planner.scene import SceneError, load_scene
 
@@ -44,18 +44,12 @@ def run(args: argparse.Namespace) -> int:
             scene = load_scene(args.file)
         except SceneError as exc:
             return fail("scene", str(exc), EXIT_USAGE)
-        obstacles = tuple(
-            Obstacle(
-                center_cm=(float(o.center_cm[0]), float(o.center_cm[1]), float(o.center_cm[2])),
-                diameter_cm=2.0 * o.radius_cm,
-            )
-            for o in scene.obstacles
-        )
+        request = SceneMessage.of_arrays(scene.obstacles.centers_cm, scene.obstacles.diameters_cm)
     with connect(args, "scene") as client:
         if args.action == "show":
             reply = client.scene(timeout=args.timeout)
         else:
-            reply = client.set_scene(SceneMessage(obstacles=obstacles), timeout=args.timeout)
+            reply = client.set_scene(request, timeout=args.timeout)
     if args.json:
         print(reply.model_dump_json(exclude_none=True))
     if not reply.ok:

@@ -12,6 +12,7 @@ daemon/wire/client.py) without the daemon's own dependencies.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -149,6 +150,28 @@ class SceneMessage(Strict):
     """`cmd/scene` request and `scene` reply: the obstacles, as in scene files."""
 
     obstacles: tuple[Obstacle, ...]
+
+    @classmethod
+    def of_arrays(
+        cls, centers_cm: Iterable[Iterable[float]], diameters_cm: Iterable[float]
+    ) -> SceneMessage:
+        """The wire form of obstacles held as arrays (planner.scene.Obstacles: the one
+        domain type; the wire keeps no import of the planner)."""
+        return cls(
+            obstacles=tuple(
+                Obstacle(center_cm=_vec3(c), diameter_cm=float(d))
+                for c, d in zip(centers_cm, diameters_cm, strict=True)
+            )
+        )
+
+    def arrays(self) -> tuple[list[tuple[float, float, float]], list[float]]:
+        """Centres and diameters, for planner.scene.Obstacles.of_diameters."""
+        return [o.center_cm for o in self.obstacles], [o.diameter_cm for o in self.obstacles]
+
+
+def _vec3(v: Iterable[float]) -> tuple[float, float, float]:
+    x, y, z = (float(a) for a in v)
+    return (x, y, z)
 
 
 # ---------------------------------------------------------------- replies
