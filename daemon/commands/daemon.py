@@ -81,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
     from daemon.config import ConfigError, load_config, with_scene_table
     from daemon.logging import configure
     from daemon.realtime import renice_this_thread
-    from planner.scene import SceneError, load_scene
+    from planner.scene import Obstacles, SceneError, load_scene
 
     try:
         cfg = load_config(
