@@ -6,6 +6,8 @@ eigenvalues of f''s companion matrix (batched over curves and spheres, so a whol
 one LAPACK call), are polished by Newton steps and tried together with both ends. Every
 candidate is a point of the curve, so a spurious one can only raise the minimum it competes
 with, never hide it: the result cannot step over a thin obstacle the way fixed samples do.
+`pair_distances_from` is the optimiser's cheap local search (Newton from the last iterate's
+nearest point): it may miss a minimum, so it is never a final check.
 
 Segment/capsule <-> sphere is closed form (projection clipped to the segment).
 Negative clearance means penetration.
@@ -21,6 +23,8 @@ from numpy.typing import ArrayLike, NDArray
 from planner.bezier import bernstein, to_power
 
 FloatArray = NDArray[np.float64]
+
+WARM_STARTS = np.array([0.0, 0.5, 1.0])  # local searches start here too
 
 
 @lru_cache(maxsize=32)
@@ -40,42 +44,81 @@ def _powers(t: FloatArray, degree: int) -> FloatArray:
     return out
 
 
+@lru_cache(maxsize=32)
+def _derivative_scatter(n: int) -> FloatArray:
+    """D with f' = vec(a_i . a_j) @ D: the squared distance's derivative, degree 2n - 1."""
+    out: FloatArray = _product_scatter(n).T[:, 1:] * np.arange(1, 2 * n + 1)
+    out.setflags(write=False)
+    return out
+
+
 def _nearest(q: FloatArray, newton_steps: int) -> tuple[FloatArray, FloatArray]:
     """Nearest approach to the origin of a batch of curves in monomial form q (B, n+1, 3)."""
     b_count, n = q.shape[0], q.shape[1] - 1
-    prod = (q @ q.transpose(0, 2, 1)).reshape(b_count, -1)
-    f = prod @ _product_scatter(n).T  # (B, 2n+1), f(t) = |P(t) - c|^2 = sum f_m t^m
-    df = f[:, 1:] * np.arange(1, 2 * n + 1)  # degree 2n-1
-    ddf = df[:, 1:] * np.arange(1, 2 * n)
     m = 2 * n - 1
-    roots: FloatArray = np.zeros((b_count, 0))
+    cand = np.zeros((b_count, 2 + m))
+    cand[:, 1] = 1.0
     if m >= 1:
+        prod = (q @ q.transpose(0, 2, 1)).reshape(b_count, -1)
+        df = prod @ _derivative_scatter(n)  # f'(t) = sum df_k t^k, f = |P(t) - c|^2
         lead = df[:, -1]
-        scale = np.maximum(np.max(np.abs(df), axis=-1), 1e-300)
+        scale = np.abs(df).max(axis=1)
         # A vanishing leading coefficient (the curve is really of lower degree) would divide
         # by zero; nudging it adds only a huge spurious root, far outside [0, 1].
-        lead = np.where(np.abs(lead) < 1e-13 * scale, 1e-13 * scale, lead)
+        tiny = np.abs(lead) <= 1e-13 * scale
+        if tiny.any():
+            lead = np.where(tiny, 1e-13 * scale + (scale == 0.0), lead)
         comp = np.zeros((b_count, m, m))
-        comp[:, 0, :] = -df[:, m - 1 :: -1][:, :m] / lead[:, None]
+        comp[:, 0, :] = df[:, m - 1 :: -1] / -lead[:, None]
         idx = np.arange(m - 1)
         comp[:, idx + 1, idx] = 1.0
         roots = np.clip(np.linalg.eigvals(comp).real, 0.0, 1.0)
+        ddf = df[:, 1:] * np.arange(1, m + 1)
         for _ in range(newton_steps):
             tp = _powers(roots, m)
-            g = (tp @ df[:, :, None])[..., 0]
-            h = (tp[..., :-1] @ ddf[:, :, None])[..., 0]
-            step = np.where(np.abs(h) > 1e-300, g / np.where(h == 0, 1.0, h), 0.0)
-            roots = np.clip(roots - step, 0.0, 1.0)
-    ends = np.broadcast_to(np.array([0.0, 1.0]), (b_count, 2))
-    cand = np.concatenate([ends, roots], axis=-1)
-    # Distances from the curve points themselves (not from f's coefficients) for accuracy.
-    pts = _powers(cand, n) @ q
-    dist = np.linalg.norm(pts, axis=-1)
-    best = np.argmin(dist, axis=-1)
-    rows = np.arange(b_count)
+            g = np.einsum("bki,bi->bk", tp, df)
+            h = np.einsum("bki,bi->bk", tp[..., :-1], ddf)
+            roots = np.clip(roots - g / np.where(h == 0.0, np.inf, h), 0.0, 1.0)
+        cand[:, 2:] = roots
+    return _closest(q, cand)
+
+
+def _closest(q: FloatArray, cand: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The candidate parameters (B, C) nearest the origin: their distance and parameter.
+    Distances from the curve points themselves (not from f's coefficients) for accuracy."""
+    pts = _powers(cand, q.shape[1] - 1) @ q
+    dist = np.sqrt(np.einsum("bkj,bkj->bk", pts, pts))
+    best = dist.argmin(axis=1)
+    rows = np.arange(q.shape[0])
     dmin: FloatArray = dist[rows, best]
     tmin: FloatArray = cand[rows, best]
     return dmin, tmin
+
+
+def _nearest_from(
+    q: FloatArray, t0: FloatArray, newton_steps: int
+) -> tuple[FloatArray, FloatArray]:
+    """The nearest of the local minima of |P(t)| reached from the starts t0 (B, S) for
+    curves in monomial form q: Newton steps on the squared distance's derivative (none
+    where it is not convex: towards a maximum), and both ends. It can miss a minimum none
+    of the starts leads to, so its distance may be too high: for the optimiser's
+    iterations, never for a final check."""
+    n = q.shape[1] - 1
+    k = np.arange(n + 1)
+    dq = q[:, 1:] * k[1:, None]  # P'
+    ddq = dq[:, 1:] * k[1:-1, None]  # P''
+    t = t0.copy()
+    for _ in range(newton_steps):
+        tp = _powers(t, n)  # (B, S, n+1)
+        p = tp @ q
+        dp = tp[..., :-1] @ dq
+        ddp = tp[..., :-2] @ ddq if n >= 2 else np.zeros_like(p)
+        g = np.einsum("bsj,bsj->bs", p, dp)
+        h = np.einsum("bsj,bsj->bs", dp, dp) + np.einsum("bsj,bsj->bs", p, ddp)
+        t = np.clip(t - g / np.where(h > 0.0, h, np.inf), 0.0, 1.0)
+    cand = np.empty((q.shape[0], t.shape[1] + 2))
+    cand[:, 0], cand[:, 1], cand[:, 2:] = 0.0, 1.0, t
+    return _closest(q, cand)
 
 
 def curve_center_distances(
@@ -108,6 +151,19 @@ def pair_distances(ctrl: ArrayLike, points: ArrayLike) -> tuple[FloatArray, Floa
     q = to_power(np.asarray(ctrl, dtype=float)).copy()
     q[:, 0, :] -= np.asarray(points, dtype=float).reshape(-1, 3)
     return _nearest(q, 1)
+
+
+def pair_distances_from(
+    ctrl: ArrayLike, points: ArrayLike, t0: ArrayLike, newton_steps: int = 2
+) -> tuple[FloatArray, FloatArray]:
+    """`pair_distances` searched locally from the parameters t0 (B,) of a nearby curve's
+    answer and from WARM_STARTS (see `_nearest_from`): a distance that may be too high,
+    never too low for the point it names, cheaper than all the roots."""
+    q = to_power(np.asarray(ctrl, dtype=float)).copy()
+    q[:, 0, :] -= np.asarray(points, dtype=float).reshape(-1, 3)
+    tt = np.asarray(t0, dtype=float).reshape(-1, 1)
+    starts = np.concatenate([tt, np.broadcast_to(WARM_STARTS, (tt.shape[0], WARM_STARTS.size))], 1)
+    return _nearest_from(q, starts, newton_steps)
 
 
 def distance_lower_bound(ctrl: ArrayLike, centers: ArrayLike, samples: int = 33) -> FloatArray:

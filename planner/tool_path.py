@@ -2,7 +2,8 @@
 
 Constraints: the exact clearance of every (piece, sphere) pair, from the nearest point of the
 piece to the centre (planner.clearance: roots of the squared distance's derivative), with
-its gradient by the envelope theorem. Why the stages:
+its gradient by the envelope theorem (inside SLSQP's iterations each pair's nearest point is
+searched from the last iterate's; every answer is judged from all the roots). Why the stages:
 
 1. Energy first. 0.5 * integral |P'(s)|^2 ds is a quadratic of the de Boor points, so in
    variables scaled by its exact, constant Hessian SLSQP needs ~15 steps for any number of
@@ -50,6 +51,7 @@ KEEP_REL = 5e-4  # energy answers within this fraction of the best are polished
 MAX_POLISHED = 2
 FLIP_DEPTH = 1.2  # a flipped start passes this many radii beyond the far side of the sphere
 SAME_CM = 0.05  # answers whose de Boor points all agree this closely are one
+WARM_STEPS = 3  # Newton steps of a pair's nearest point from its last iterate's
 BAND_CM = 1.0  # (piece, sphere) pairs certainly further than this beyond their need are skipped
 
 
@@ -91,7 +93,9 @@ class Solver:
         self.ends = np.zeros((family.size, 3))
         self.ends[0], self.ends[-1] = task.start, task.goal
         self.box = (np.tile(task.box[0], family.size - 2), np.tile(task.box[1], family.size - 2))
-        self._cache: tuple[bytes, FloatArray, FloatArray] | None = None
+        self._cache: tuple[bytes, bool, FloatArray, FloatArray] | None = None
+        # each (piece, sphere) pair's nearest parameter at the last iterate (nan: not yet)
+        self._near_t = np.full((family.spans, task.centers.shape[0]), np.nan)
 
     def full(self, x: FloatArray) -> FloatArray:
         p = self.ends.copy()
@@ -116,14 +120,26 @@ class Solver:
         return d, t, pieces
 
     def sphere_terms(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Clearance slack of every (piece, sphere) pair and its Jacobian.
+        """Clearance slack of every (piece, sphere) pair and its Jacobian, for SLSQP's
+        iterations: each pair's nearest point is searched from the last iterate's (see
+        `_terms`)."""
+        return self._terms(x, True)
 
-        Pairs that a certain bound puts more than BAND_CM beyond their need (the piece lies
+    def exact_terms(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """`sphere_terms` from every root of every pair: for the restoring step, whose answer
+        must be free."""
+        return self._terms(x, False)
+
+    def _terms(self, x: FloatArray, warm: bool) -> tuple[FloatArray, FloatArray]:
+        """Pairs that a certain bound puts more than BAND_CM beyond their need (the piece lies
         in the ball around its control points' mean that holds them all) keep that bound
         as their value and a zero gradient: they cannot be active, and the roots of their
-        distance would cost more than everything else."""
+        distance would cost more than everything else. With `warm`, a pair seen at the last
+        iterate is searched locally from its nearest point there (Newton steps): a value
+        that is too high (a farther minimum became the nearest) costs at worst a restoring
+        step, as every answer is judged from all the roots."""
         key = x.tobytes()
-        if self._cache is None or self._cache[0] != key:
+        if self._cache is None or self._cache[0] != key or self._cache[1] != warm:
             pieces = self.family.pieces(self.full(x))
             k_count, s_count = self.family.spans, self.task.centers.shape[0]
             mid = pieces.mean(axis=1)
@@ -133,15 +149,27 @@ class Solver:
             jac = np.zeros((k_count, s_count, x.size))
             rows, cols = np.nonzero(values < BAND_CM)
             if rows.size:
-                d, t = clearance.pair_distances(pieces[rows], self.task.centers[cols])
+                t0 = self._near_t[rows, cols]
+                seen = np.isfinite(t0) if warm else np.zeros(rows.size, dtype=bool)
+                d, t = np.empty(rows.size), np.empty(rows.size)
+                if seen.any():
+                    d[seen], t[seen] = clearance.pair_distances_from(
+                        pieces[rows[seen]], self.task.centers[cols[seen]], t0[seen], WARM_STEPS
+                    )
+                if not seen.all():
+                    new = ~seen
+                    d[new], t[new] = clearance.pair_distances(
+                        pieces[rows[new]], self.task.centers[cols[new]]
+                    )
+                self._near_t[rows, cols] = t
                 b = bezier.bernstein(self.family.degree, t)  # (P, d+1)
                 pts = np.einsum("pi,pid->pd", b, pieces[rows])
                 unit = (pts - self.task.centers[cols]) / np.maximum(d, 1e-12)[:, None]
                 weight = np.einsum("pi,pim->pm", b, self.blocks[rows])[:, 1:-1]
                 jac[rows, cols] = (weight[:, :, None] * unit[:, None, :]).reshape(rows.size, -1)
                 values[rows, cols] = d - self.task.need[cols] - SAFETY_CM
-            self._cache = (key, values.ravel(), jac.reshape(k_count * s_count, -1))
-        return self._cache[1], self._cache[2]
+            self._cache = (key, warm, values.ravel(), jac.reshape(k_count * s_count, -1))
+        return self._cache[2], self._cache[3]
 
     def solve(self, deboor: FloatArray, energy: bool, maxiter: int) -> Path:
         x0 = deboor[1:-1].ravel()
@@ -177,7 +205,7 @@ class Solver:
             return 0.5 * float((x - x_end) @ dx), dx
 
         return slsqp.minimize(
-            distance, x_end, [self.sphere_terms], RESTORE_ITERATIONS, self.box, metric, 1e-12
+            distance, x_end, [self.exact_terms], RESTORE_ITERATIONS, self.box, metric, 1e-12
         )
 
     def judge(self, deboor: FloatArray) -> Path:

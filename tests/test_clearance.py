@@ -146,3 +146,34 @@ def test_pair_distances_equal_the_full_table() -> None:
     d, t = clearance.pair_distances(swarm[rows], scene.centers[cols])
     assert np.allclose(d, full[rows, cols], atol=1e-12)
     assert np.allclose(t, t_full[rows, cols], atol=1e-12)
+
+
+cubics = arrays(np.float64, (4, 3), elements=coords)
+
+
+@settings(max_examples=80, deadline=None)
+@given(cubics, arrays(np.float64, 3, elements=coords), st.floats(0, 1))
+def test_local_search_names_a_curve_point_never_below_the_exact_minimum(
+    ctrl: np.ndarray, center: np.ndarray, t0: float
+) -> None:
+    exact, _ = clearance.pair_distances(ctrl[None], center[None])
+    d, t = clearance.pair_distances_from(ctrl[None], center[None], [t0], newton_steps=3)
+    # a point of the curve: the distance it reports is the distance there
+    at_t = np.linalg.norm(bezier.evaluate(ctrl, t)[0] - center)
+    assert d[0] == pytest.approx(at_t, abs=1e-9)
+    # too high at worst (a missed minimum), never too low: the final checks stay exact
+    assert d[0] >= exact[0] - 1e-9
+
+
+def test_local_search_from_the_last_answer_agrees_with_the_exact_one() -> None:
+    """SLSQP's next iterate moves the curve a little: searched from the nearest point of the
+    curve before the move, the moved curve's distance is the exact one."""
+    scene = SCENES[1]
+    rng = np.random.default_rng(4)
+    ctrl = rng.normal(0, 4, (200, 4, 3)) + scene.centers[0]
+    centers = np.repeat(scene.centers[:1], 200, axis=0)
+    _, t_before = clearance.pair_distances(ctrl, centers)
+    moved = ctrl + rng.normal(0, 0.05, ctrl.shape)
+    exact, _ = clearance.pair_distances(moved, centers)
+    d, _ = clearance.pair_distances_from(moved, centers, t_before, newton_steps=3)
+    assert np.allclose(d, exact, atol=1e-9)

@@ -126,6 +126,31 @@ def test_skipped_sphere_pairs_are_never_nearer_than_they_say() -> None:
     assert near.any() and np.allclose(values[near], exact[near], atol=1e-9)
 
 
+def test_candidates_are_judged_from_every_root_not_from_the_local_search() -> None:
+    """SLSQP's iterations search each pair's nearest point from the last iterate's; the
+    slack a candidate reports (which decides free or not) is the all-roots one."""
+    scene = UNSEEN[30]
+    box = (np.full(3, -100.0), np.full(3, 100.0))
+    task = tool_path.Task(
+        scene.start_cm, scene.goal_cm, scene.centers, scene.radii, box, lambda: None
+    )
+    found = tool_path.candidates(task)
+    assert found
+    for path in found:
+        d, _ = clearance.curve_center_distances(path.pieces, scene.centers)
+        assert path.slack_cm == float((d.min(axis=0) - scene.radii).min())
+    # the restoring step's terms are the exact ones too, whatever was searched before
+    solver = tool_path.Solver(task, found[0].family)
+    x = found[0].deboor[1:-1].ravel()
+    warm, _ = solver.sphere_terms(x + 0.3)
+    warm, _ = solver.sphere_terms(x)
+    exact, _ = solver.exact_terms(x)
+    d, _ = clearance.curve_center_distances(found[0].pieces, scene.centers)
+    near = exact < tool_path.BAND_CM
+    assert np.allclose(exact[near], (d - scene.radii - tool_path.SAFETY_CM).ravel()[near])
+    assert np.all(warm >= exact - 1e-9)
+
+
 def test_the_flip_bound_is_below_every_path_through_the_far_side() -> None:
     rng = np.random.default_rng(3)
     for _ in range(20):
