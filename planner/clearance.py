@@ -6,7 +6,7 @@ eigenvalues of f''s companion matrix (batched over curves and spheres, so a whol
 one LAPACK call), are polished by Newton steps and tried together with both ends. Every
 candidate is a point of the curve, so a spurious one can only raise the minimum it competes
 with, never hide it: the result cannot step over a thin obstacle the way fixed samples do.
-`pair_distances_from` is the optimiser's cheap local search (Newton from the last iterate's
+`local_nearest` is the optimiser's cheap local search (Newton from the last iterate's
 nearest point): it may miss a minimum, so it is never a final check.
 
 Segment/capsule <-> sphere is closed form (projection clipped to the segment).
@@ -80,45 +80,54 @@ def _nearest(q: FloatArray, newton_steps: int) -> tuple[FloatArray, FloatArray]:
             h = np.einsum("bki,bi->bk", tp[..., :-1], ddf)
             roots = np.clip(roots - g / np.where(h == 0.0, np.inf, h), 0.0, 1.0)
         cand[:, 2:] = roots
-    return _closest(q, cand)
+    d, t, _ = _closest_points(q, cand)
+    return d, t
 
 
-def _closest(q: FloatArray, cand: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """The candidate parameters (B, C) nearest the origin: their distance and parameter.
-    Distances from the curve points themselves (not from f's coefficients) for accuracy."""
+def _closest_points(q: FloatArray, cand: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The candidate parameters (B, C) nearest the origin: their distance, parameter and
+    point (B, 3). Distances from the curve points themselves (not from f's coefficients)
+    for accuracy."""
     pts = _powers(cand, q.shape[1] - 1) @ q
-    dist = np.sqrt(np.einsum("bkj,bkj->bk", pts, pts))
-    best = dist.argmin(axis=1)
+    sq = np.einsum("bkj,bkj->bk", pts, pts)
+    best = sq.argmin(axis=1)
     rows = np.arange(q.shape[0])
-    dmin: FloatArray = dist[rows, best]
+    point: FloatArray = pts[rows, best]
     tmin: FloatArray = cand[rows, best]
-    return dmin, tmin
+    return np.sqrt(sq[rows, best]), tmin, point
 
 
-def _nearest_from(
+def local_nearest(
     q: FloatArray, t0: FloatArray, newton_steps: int
-) -> tuple[FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The nearest of the local minima of |P(t)| reached from the starts t0 (B, S) for
-    curves in monomial form q: Newton steps on the squared distance's derivative (none
-    where it is not convex: towards a maximum), and both ends. It can miss a minimum none
-    of the starts leads to, so its distance may be too high: for the optimiser's
-    iterations, never for a final check."""
-    n = q.shape[1] - 1
-    k = np.arange(n + 1)
-    dq = q[:, 1:] * k[1:, None]  # P'
-    ddq = dq[:, 1:] * k[1:-1, None]  # P''
-    t = t0.copy()
+    curves in monomial form q (B, n+1, 3): Newton steps on the squared distance's
+    derivative (none where it is not convex: towards a maximum), and both ends. Returns
+    the distance, the parameter and the point. It can miss a minimum none of the starts
+    leads to, so its distance may be too high: for the optimiser's iterations, never for a
+    final check."""
+    b_count, n = q.shape[0], q.shape[1] - 1
+    m = 2 * n - 1
+    prod = (q @ q.transpose(0, 2, 1)).reshape(b_count, -1)
+    df = prod @ _derivative_scatter(n)  # (B, m+1)
+    ddf = df[:, 1:] * _exponents(m)[1:]
+    t = t0
     for _ in range(newton_steps):
-        tp = _powers(t, n)  # (B, S, n+1)
-        p = tp @ q
-        dp = tp[..., :-1] @ dq
-        ddp = tp[..., :-2] @ ddq if n >= 2 else np.zeros_like(p)
-        g = np.einsum("bsj,bsj->bs", p, dp)
-        h = np.einsum("bsj,bsj->bs", dp, dp) + np.einsum("bsj,bsj->bs", p, ddp)
-        t = np.clip(t - g / np.where(h > 0.0, h, np.inf), 0.0, 1.0)
-    cand = np.empty((q.shape[0], t.shape[1] + 2))
+        tp = t[..., None] ** _exponents(m)  # (B, S, m+1)
+        g = np.einsum("bsi,bi->bs", tp, df)
+        h = np.einsum("bsi,bi->bs", tp[..., :-1], ddf)
+        step = g * ((h > 0.0) / np.maximum(h, 1e-30))
+        t = np.minimum(np.maximum(t - step, 0.0), 1.0)
+    cand = np.empty((b_count, t.shape[1] + 2))
     cand[:, 0], cand[:, 1], cand[:, 2:] = 0.0, 1.0, t
-    return _closest(q, cand)
+    return _closest_points(q, cand)
+
+
+@lru_cache(maxsize=32)
+def _exponents(m: int) -> FloatArray:
+    out = np.arange(m + 1.0)
+    out.setflags(write=False)
+    return out
 
 
 def curve_center_distances(
@@ -157,13 +166,14 @@ def pair_distances_from(
     ctrl: ArrayLike, points: ArrayLike, t0: ArrayLike, newton_steps: int = 2
 ) -> tuple[FloatArray, FloatArray]:
     """`pair_distances` searched locally from the parameters t0 (B,) of a nearby curve's
-    answer and from WARM_STARTS (see `_nearest_from`): a distance that may be too high,
+    answer and from WARM_STARTS (see `local_nearest`): a distance that may be too high,
     never too low for the point it names, cheaper than all the roots."""
     q = to_power(np.asarray(ctrl, dtype=float)).copy()
     q[:, 0, :] -= np.asarray(points, dtype=float).reshape(-1, 3)
     tt = np.asarray(t0, dtype=float).reshape(-1, 1)
     starts = np.concatenate([tt, np.broadcast_to(WARM_STARTS, (tt.shape[0], WARM_STARTS.size))], 1)
-    return _nearest_from(q, starts, newton_steps)
+    d, t, _ = local_nearest(q, starts, newton_steps)
+    return d, t
 
 
 def distance_lower_bound(ctrl: ArrayLike, centers: ArrayLike, samples: int = 33) -> FloatArray:

@@ -89,7 +89,9 @@ class Solver:
         self.task = task
         self.family = family
         self.rule = family.length_rule
-        self.blocks = family.to_pieces.reshape(family.spans, family.degree + 1, family.size)
+        # de Boor points -> each piece's monomial coefficients (lowest order first)
+        blocks = family.to_pieces.reshape(family.spans, family.degree + 1, family.size)
+        self.power_blocks = bezier.power_matrix(family.degree) @ blocks
         self.ends = np.zeros((family.size, 3))
         self.ends[0], self.ends[-1] = task.start, task.goal
         self.box = (np.tile(task.box[0], family.size - 2), np.tile(task.box[1], family.size - 2))
@@ -140,32 +142,35 @@ class Solver:
         step, as every answer is judged from all the roots."""
         key = x.tobytes()
         if self._cache is None or self._cache[0] != key or self._cache[1] != warm:
-            pieces = self.family.pieces(self.full(x))
+            p = self.full(x)
+            pieces = self.family.pieces(p)
             k_count, s_count = self.family.spans, self.task.centers.shape[0]
-            mid = pieces.mean(axis=1)
-            ball = np.linalg.norm(pieces - mid[:, None], axis=-1).max(axis=1)
-            gap = np.linalg.norm(self.task.centers[None] - mid[:, None], axis=-1) - ball[:, None]
+            centers = self.task.centers
+            mid = pieces.sum(axis=1) * (1.0 / pieces.shape[1])
+            off = pieces - mid[:, None]
+            ball = np.sqrt(np.einsum("kij,kij->ki", off, off).max(axis=1))
+            rel = centers[None] - mid[:, None]
+            gap = np.sqrt(np.einsum("ksj,ksj->ks", rel, rel)) - ball[:, None]
             values = gap - self.task.need[None] - SAFETY_CM
             jac = np.zeros((k_count, s_count, x.size))
             rows, cols = np.nonzero(values < BAND_CM)
             if rows.size:
-                t0 = self._near_t[rows, cols]
-                seen = np.isfinite(t0) if warm else np.zeros(rows.size, dtype=bool)
-                d, t = np.empty(rows.size), np.empty(rows.size)
-                if seen.any():
-                    d[seen], t[seen] = clearance.pair_distances_from(
-                        pieces[rows[seen]], self.task.centers[cols[seen]], t0[seen], WARM_STEPS
-                    )
-                if not seen.all():
-                    new = ~seen
-                    d[new], t[new] = clearance.pair_distances(
-                        pieces[rows[new]], self.task.centers[cols[new]]
-                    )
-                self._near_t[rows, cols] = t
-                b = bezier.bernstein(self.family.degree, t)  # (P, d+1)
-                pts = np.einsum("pi,pid->pd", b, pieces[rows])
-                unit = (pts - self.task.centers[cols]) / np.maximum(d, 1e-12)[:, None]
-                weight = np.einsum("pi,pim->pm", b, self.blocks[rows])[:, 1:-1]
+                q = self.power_blocks[rows] @ p
+                q[:, 0] -= centers[cols]
+                if warm:
+                    t0 = self._near_t[rows, cols]
+                    starts = np.empty((rows.size, 1 + clearance.WARM_STARTS.size))
+                    starts[:, 0] = np.where(np.isfinite(t0), t0, 0.5)
+                    starts[:, 1:] = clearance.WARM_STARTS
+                    d, t, point = clearance.local_nearest(q, starts, WARM_STEPS)
+                    self._near_t[rows, cols] = t
+                else:
+                    d, t = clearance.pair_distances(pieces[rows], centers[cols])
+                    point = (t[:, None] ** np.arange(self.family.degree + 1.0))[:, None] @ q
+                    point = point[:, 0]
+                unit = point / np.maximum(d, 1e-12)[:, None]
+                tp = t[:, None] ** np.arange(self.family.degree + 1.0)
+                weight = np.einsum("pi,pim->pm", tp, self.power_blocks[rows])[:, 1:-1]
                 jac[rows, cols] = (weight[:, :, None] * unit[:, None, :]).reshape(rows.size, -1)
                 values[rows, cols] = d - self.task.need[cols] - SAFETY_CM
             self._cache = (key, warm, values.ravel(), jac.reshape(k_count * s_count, -1))
