@@ -25,6 +25,7 @@ from planner.bezier import bernstein, to_power
 FloatArray = NDArray[np.float64]
 
 WARM_STARTS = np.array([0.0, 0.5, 1.0])  # local searches start here too
+LOCAL_TOL = 1e-10  # and stop when no Newton step moves a parameter more than this
 
 
 @lru_cache(maxsize=32)
@@ -55,6 +56,8 @@ def _derivative_scatter(n: int) -> FloatArray:
 def _nearest(q: FloatArray, newton_steps: int) -> tuple[FloatArray, FloatArray]:
     """Nearest approach to the origin of a batch of curves in monomial form q (B, n+1, 3)."""
     b_count, n = q.shape[0], q.shape[1] - 1
+    if not b_count:
+        return np.zeros(0), np.zeros(0)
     m = 2 * n - 1
     cand = np.zeros((b_count, 2 + m))
     cand[:, 1] = 1.0
@@ -102,11 +105,14 @@ def local_nearest(
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The nearest of the local minima of |P(t)| reached from the starts t0 (B, S) for
     curves in monomial form q (B, n+1, 3): Newton steps on the squared distance's
-    derivative (none where it is not convex: towards a maximum), and both ends. Returns
+    derivative (none where it is not convex: towards a maximum; at most newton_steps,
+    fewer once they all stop moving), and both ends. Returns
     the distance, the parameter and the point. It can miss a minimum none of the starts
     leads to, so its distance may be too high: for the optimiser's iterations, never for a
     final check."""
     b_count, n = q.shape[0], q.shape[1] - 1
+    if not b_count:
+        return np.zeros(0), np.zeros(0), np.zeros((0, 3))
     m = 2 * n - 1
     prod = (q @ q.transpose(0, 2, 1)).reshape(b_count, -1)
     df = prod @ _derivative_scatter(n)  # (B, m+1)
@@ -118,6 +124,8 @@ def local_nearest(
         h = np.einsum("bsi,bi->bs", tp[..., :-1], ddf)
         step = g * ((h > 0.0) / np.maximum(h, 1e-30))
         t = np.minimum(np.maximum(t - step, 0.0), 1.0)
+        if float(np.abs(step).max()) < LOCAL_TOL:
+            break
     cand = np.empty((b_count, t.shape[1] + 2))
     cand[:, 0], cand[:, 1], cand[:, 2:] = 0.0, 1.0, t
     return _closest_points(q, cand)

@@ -40,7 +40,7 @@ MIN_SPANS = 8
 MAX_SPANS = 32
 SCREEN_ITERATIONS = 60
 FLIP_ITERATIONS = 20
-POLISH_ITERATIONS = 30
+POLISH_ITERATIONS = 26
 PRE_ENERGY = 0
 RESTORE_ITERATIONS = 10
 ENERGY_FTOL = 1e-7  # cm^2
@@ -116,9 +116,15 @@ class Solver:
         return value, grad[1:-1].ravel()
 
     def nearest(self, deboor: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Per (piece, sphere): distance to the centre and local parameter; the pieces."""
+        """Per (piece, sphere): distance to the centre and local parameter, exact where the
+        pair's certain bound is within TOUCH_CM of its need (inf elsewhere: it cannot touch);
+        the pieces."""
         pieces = self.family.pieces(deboor)
-        d, t = clearance.curve_center_distances(pieces, self.task.centers)
+        centers, need = self.task.centers, self.task.need
+        d = np.full((pieces.shape[0], centers.shape[0]), np.inf)
+        t = np.zeros_like(d)
+        rows, cols = np.nonzero(_pair_bounds(pieces, centers) - need < TOUCH_CM)
+        d[rows, cols], t[rows, cols] = clearance.pair_distances(pieces[rows], centers[cols])
         return d, t, pieces
 
     def sphere_terms(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -146,12 +152,7 @@ class Solver:
             pieces = self.family.pieces(p)
             k_count, s_count = self.family.spans, self.task.centers.shape[0]
             centers = self.task.centers
-            mid = pieces.sum(axis=1) * (1.0 / pieces.shape[1])
-            off = pieces - mid[:, None]
-            ball = np.sqrt(np.einsum("kij,kij->ki", off, off).max(axis=1))
-            rel = centers[None] - mid[:, None]
-            gap = np.sqrt(np.einsum("ksj,ksj->ks", rel, rel)) - ball[:, None]
-            values = gap - self.task.need[None] - SAFETY_CM
+            values = _pair_bounds(pieces, centers) - self.task.need[None] - SAFETY_CM
             jac = np.zeros((k_count, s_count, x.size))
             rows, cols = np.nonzero(values < BAND_CM)
             if rows.size:
@@ -219,8 +220,13 @@ class Solver:
         pieces = self.family.pieces(deboor)
         slack = np.inf
         if self.task.centers.shape[0]:
-            d, _ = clearance.curve_center_distances(pieces, self.task.centers)
-            slack = float((d.min(axis=0) - self.task.need).min())
+            centers, need = self.task.centers, self.task.need
+            # All the roots only of the pairs whose certain bound does not exceed what some
+            # piece's first point already shows: the others cannot hold the minimum.
+            ends = np.linalg.norm(pieces[:, 0, None] - centers[None], axis=-1) - need
+            rows, cols = np.nonzero(_pair_bounds(pieces, centers) - need <= ends.min())
+            d, _ = clearance.pair_distances(pieces[rows], centers[cols])
+            slack = float((d - need[cols]).min())
         return Path(self.family, deboor, float(self.rule.lengths(deboor)), slack)
 
     def touches(self, deboor: FloatArray) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
@@ -283,6 +289,17 @@ class Solver:
         bump[0] = bump[-1] = 0.0
         out: FloatArray = deboor - bump[:, None] * (2.0 + FLIP_DEPTH) * r * normal[None, :]
         return out
+
+
+def _pair_bounds(pieces: FloatArray, centers: FloatArray) -> FloatArray:
+    """A certain lower bound (K, S) of each piece's distance to each centre: the piece lies
+    in the ball around its control points' mean that holds them all."""
+    mid = pieces.sum(axis=1) * (1.0 / pieces.shape[1])
+    off = pieces - mid[:, None]
+    ball = np.sqrt(np.einsum("kij,kij->ki", off, off).max(axis=1))
+    rel = centers[None] - mid[:, None]
+    out: FloatArray = np.sqrt(np.einsum("ksj,ksj->ks", rel, rel)) - ball[:, None]
+    return out
 
 
 def _refined(path: Path, spans: int) -> FloatArray:

@@ -177,3 +177,10 @@ def test_local_search_from_the_last_answer_agrees_with_the_exact_one() -> None:
     exact, _ = clearance.pair_distances(moved, centers)
     d, _ = clearance.pair_distances_from(moved, centers, t_before, newton_steps=3)
     assert np.allclose(d, exact, atol=1e-9)
+
+
+def test_no_pairs_give_empty_answers() -> None:
+    d, t = clearance.pair_distances(np.zeros((0, 4, 3)), np.zeros((0, 3)))
+    assert d.shape == t.shape == (0,)
+    d, t = clearance.pair_distances_from(np.zeros((0, 4, 3)), np.zeros((0, 3)), np.zeros(0))
+    assert d.shape == t.shape == (0,)

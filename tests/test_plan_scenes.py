@@ -149,6 +149,11 @@ def test_candidates_are_judged_from_every_root_not_from_the_local_search() -> No
     near = exact < tool_path.BAND_CM
     assert np.allclose(exact[near], (d - scene.radii - tool_path.SAFETY_CM).ravel()[near])
     assert np.all(warm >= exact - 1e-9)
+    # the spheres it touches, from the pairs that can touch, are those of the full table
+    hit, _, _ = solver.touches(found[0].deboor)
+    k = np.argmin(d, axis=0)
+    slack = d[k, np.arange(d.shape[1])] - scene.radii
+    assert hit.size and hit.tolist() == np.flatnonzero(slack < tool_path.TOUCH_CM).tolist()
 
 
 def test_the_flip_bound_is_below_every_path_through_the_far_side() -> None:
