@@ -184,6 +184,35 @@ def pair_distances_from(
     return d, t
 
 
+def piece_center_bounds(pieces: FloatArray, centers: FloatArray) -> FloatArray:
+    """A certain lower bound (K, S) of each piece's (K, n+1, 3) distance to each centre
+    (S, 3): the piece lies in the ball around its control points' mean that holds them all."""
+    mid = pieces.sum(axis=1) * (1.0 / pieces.shape[1])
+    off = pieces - mid[:, None]
+    ball = np.sqrt(np.einsum("kij,kij->ki", off, off).max(axis=1))
+    rel = centers[None] - mid[:, None]
+    out: FloatArray = np.sqrt(np.einsum("ksj,ksj->ks", rel, rel)) - ball[:, None]
+    return out
+
+
+def composite_sphere_clearance(
+    pieces: ArrayLike, centers: ArrayLike, radii: ArrayLike
+) -> FloatArray:
+    """Exact clearance (S,) of a composite curve (K pieces (K, n+1, 3)) to each sphere: all
+    the roots only of the pairs whose certain bound does not exceed the distance of some
+    piece's first point to that centre (the others cannot hold the sphere's minimum)."""
+    p = np.asarray(pieces, dtype=float)
+    c = np.asarray(centers, dtype=float).reshape(-1, 3)
+    r = np.asarray(radii, dtype=float).reshape(-1)
+    ends = np.linalg.norm(p[:, 0, None] - c[None], axis=-1).min(axis=0)  # (S,)
+    rows, cols = np.nonzero(piece_center_bounds(p, c) <= ends[None])
+    d, _ = pair_distances(p[rows], c[cols])
+    out = np.full(c.shape[0], np.inf)
+    np.minimum.at(out, cols, d)
+    result: FloatArray = out - r
+    return result
+
+
 def distance_lower_bound(ctrl: ArrayLike, centers: ArrayLike, samples: int = 33) -> FloatArray:
     """A cheap, certain lower bound (S, K) of curve-to-point distances, for pruning.
 

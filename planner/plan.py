@@ -330,10 +330,9 @@ class _Problem:
         out = np.empty(self.centers.shape[0])
         for k in range(0, self.centers.shape[0], CHUNK):
             self.check_time()
-            d, _ = clearance.curve_sphere_clearance(
+            out[k : k + CHUNK] = clearance.composite_sphere_clearance(
                 pieces, self.centers[k : k + CHUNK], self.radii[k : k + CHUNK]
             )
-            out[k : k + CHUNK] = d.min(axis=0)
         return out
 
     def tool_task(self, extra_cm: float) -> tool_path.Task:

@@ -123,7 +123,7 @@ class Solver:
         centers, need = self.task.centers, self.task.need
         d = np.full((pieces.shape[0], centers.shape[0]), np.inf)
         t = np.zeros_like(d)
-        rows, cols = np.nonzero(_pair_bounds(pieces, centers) - need < TOUCH_CM)
+        rows, cols = np.nonzero(clearance.piece_center_bounds(pieces, centers) - need < TOUCH_CM)
         d[rows, cols], t[rows, cols] = clearance.pair_distances(pieces[rows], centers[cols])
         return d, t, pieces
 
@@ -142,8 +142,8 @@ class Solver:
         """Pairs that a certain bound puts more than BAND_CM beyond their need (the piece lies
         in the ball around its control points' mean that holds them all) keep that bound
         as their value and a zero gradient: they cannot be active, and the roots of their
-        distance would cost more than everything else. With `warm`, a pair seen at the last
-        iterate is searched locally from its nearest point there (Newton steps): a value
+        distance would cost more than everything else. With `warm`, when every pair was seen
+        at the last iterate, each is searched locally from its nearest point there: a value
         that is too high (a farther minimum became the nearest) costs at worst a restoring
         step, as every answer is judged from all the roots."""
         key = x.tobytes()
@@ -152,23 +152,26 @@ class Solver:
             pieces = self.family.pieces(p)
             k_count, s_count = self.family.spans, self.task.centers.shape[0]
             centers = self.task.centers
-            values = _pair_bounds(pieces, centers) - self.task.need[None] - SAFETY_CM
+            values = (
+                clearance.piece_center_bounds(pieces, centers) - self.task.need[None] - SAFETY_CM
+            )
             jac = np.zeros((k_count, s_count, x.size))
             rows, cols = np.nonzero(values < BAND_CM)
             if rows.size:
                 q = self.power_blocks[rows] @ p
                 q[:, 0] -= centers[cols]
-                if warm:
-                    t0 = self._near_t[rows, cols]
+                t0 = self._near_t[rows, cols]
+                seen = np.isfinite(t0) if warm else np.zeros(rows.size, dtype=bool)
+                if seen.all():
                     starts = np.empty((rows.size, 1 + clearance.WARM_STARTS.size))
-                    starts[:, 0] = np.where(np.isfinite(t0), t0, 0.5)
+                    starts[:, 0] = t0
                     starts[:, 1:] = clearance.WARM_STARTS
                     d, t, point = clearance.local_nearest(q, starts, WARM_STEPS)
-                    self._near_t[rows, cols] = t
-                else:
+                else:  # all the roots, when some pair is new (or `warm` is off)
                     d, t = clearance.pair_distances(pieces[rows], centers[cols])
                     point = (t[:, None] ** np.arange(self.family.degree + 1.0))[:, None] @ q
                     point = point[:, 0]
+                self._near_t[rows, cols] = t
                 unit = point / np.maximum(d, 1e-12)[:, None]
                 tp = t[:, None] ** np.arange(self.family.degree + 1.0)
                 weight = np.einsum("pi,pim->pm", tp, self.power_blocks[rows])[:, 1:-1]
@@ -224,7 +227,9 @@ class Solver:
             # All the roots only of the pairs whose certain bound does not exceed what some
             # piece's first point already shows: the others cannot hold the minimum.
             ends = np.linalg.norm(pieces[:, 0, None] - centers[None], axis=-1) - need
-            rows, cols = np.nonzero(_pair_bounds(pieces, centers) - need <= ends.min())
+            rows, cols = np.nonzero(
+                clearance.piece_center_bounds(pieces, centers) - need <= ends.min()
+            )
             d, _ = clearance.pair_distances(pieces[rows], centers[cols])
             slack = float((d - need[cols]).min())
         return Path(self.family, deboor, float(self.rule.lengths(deboor)), slack)
@@ -289,17 +294,6 @@ class Solver:
         bump[0] = bump[-1] = 0.0
         out: FloatArray = deboor - bump[:, None] * (2.0 + FLIP_DEPTH) * r * normal[None, :]
         return out
-
-
-def _pair_bounds(pieces: FloatArray, centers: FloatArray) -> FloatArray:
-    """A certain lower bound (K, S) of each piece's distance to each centre: the piece lies
-    in the ball around its control points' mean that holds them all."""
-    mid = pieces.sum(axis=1) * (1.0 / pieces.shape[1])
-    off = pieces - mid[:, None]
-    ball = np.sqrt(np.einsum("kij,kij->ki", off, off).max(axis=1))
-    rel = centers[None] - mid[:, None]
-    out: FloatArray = np.sqrt(np.einsum("ksj,ksj->ks", rel, rel)) - ball[:, None]
-    return out
 
 
 def _refined(path: Path, spans: int) -> FloatArray:

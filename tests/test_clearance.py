@@ -184,3 +184,15 @@ def test_no_pairs_give_empty_answers() -> None:
     assert d.shape == t.shape == (0,)
     d, t = clearance.pair_distances_from(np.zeros((0, 4, 3)), np.zeros((0, 3)), np.zeros(0))
     assert d.shape == t.shape == (0,)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(0, 2**32 - 1))
+def test_composite_clearance_equals_the_full_table(pieces: int, seed: int) -> None:
+    """Pruned by the certain bounds, the per-sphere minimum is the full table's, bit for bit."""
+    rng = np.random.default_rng(seed)
+    ctrl = np.cumsum(rng.normal(0, 3, (pieces, 4, 3)), axis=1)
+    centers, radii = rng.normal(0, 6, (7, 3)), rng.uniform(0.5, 3, 7)
+    full, _ = clearance.curve_sphere_clearance(ctrl, centers, radii)
+    fast = clearance.composite_sphere_clearance(ctrl, centers, radii)
+    assert np.array_equal(fast, full.min(axis=0))
