@@ -390,7 +390,8 @@ def _check_endpoint(
         raise PlanError("unreachable", f"{where} is out of reach at every tool pitch")
     k = round(PITCH_SLACK_DEG)
     padded = np.pad(feasible, k, constant_values=False)
-    robust = np.array([padded[i : i + 2 * k + 1].all() for i in range(grid.size)])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1)
+    robust: NDArray[np.bool_] = np.all(windows, axis=1)
     pool = robust if robust.any() else feasible
     order = np.argsort(np.abs(grid - PREFERRED_PITCH_DEG), kind="stable")
     best = next(int(i) for i in order if pool[i])
@@ -986,7 +987,7 @@ def plan_path(
     init_report: CurveReport | None = None
     paper_init: FloatArray | None = None
     if init.shape[0] - 1 <= MAX_PAPER_DEGREE:  # the paper's rule: one control point a sphere
-        init_length = bezier.arc_length(init)
+        init_length = spline.arc_length(init[None])  # one piece: batched, adaptive if need be
         init_report = CurveReport(
             init,
             init_length,

@@ -153,10 +153,11 @@ def arc_length(pieces: ArrayLike, tol: float = 1e-9) -> float:
     if not np.all(np.isfinite(p)):
         raise ValueError("control points must be finite")
     d = bezier.derivative(p)  # (K, n, 3)
-    mean = d.mean(axis=1)
-    smooth = np.all(
-        np.einsum("knj,kj->kn", d, mean) > 1e-9 * np.einsum("kj,kj->k", mean, mean)[:, None], axis=1
-    )
+    smooth = _never_stops(d)
+    if not smooth.all():
+        # the control polygon is a loose hull: each half's (de Casteljau at 1/2) is tighter
+        left, right = _halves(d[~smooth])
+        smooth[np.flatnonzero(~smooth)] = _never_stops(left) & _never_stops(right)
     total = 0.0
     if smooth.any():
         coarse = _panel_lengths(d[smooth], 4)
@@ -165,6 +166,28 @@ def arc_length(pieces: ArrayLike, tol: float = 1e-9) -> float:
         total += float(fine[good].sum())
         smooth[np.flatnonzero(smooth)[~good]] = False
     return total + float(sum(bezier.arc_length(q) for q in p[~smooth]))
+
+
+def _never_stops(hodographs: FloatArray) -> NDArray[np.bool_]:
+    """Pieces (K,) whose hodograph's (K, n, 3) control points all lie on the side of a plane
+    through the origin that their mean points to: the speed cannot vanish there."""
+    mean = hodographs.mean(axis=1)
+    side = np.einsum("knj,kj->kn", hodographs, mean)
+    out: NDArray[np.bool_] = np.all(
+        side > 1e-9 * np.einsum("kj,kj->k", mean, mean)[:, None], axis=1
+    )
+    return out
+
+
+def _halves(ctrl: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """de Casteljau at t = 1/2 of a batch of curves (K, n+1, 3): both halves' points."""
+    work = ctrl.copy()
+    left, right = [work[:, 0]], [work[:, -1]]
+    for _ in range(ctrl.shape[1] - 1):
+        work = 0.5 * (work[:, :-1] + work[:, 1:])
+        left.append(work[:, 0])
+        right.append(work[:, -1])
+    return np.stack(left, axis=1), np.stack(right[::-1], axis=1)
 
 
 def _panel_lengths(hodographs: FloatArray, panels: int) -> FloatArray:

@@ -71,3 +71,14 @@ def test_arc_length_equals_the_pieces_adaptive_lengths_even_with_a_cusp() -> Non
         assert spline.arc_length(p) == pytest.approx(expected, abs=1e-8)
     with pytest.raises(ValueError, match="finite"):
         spline.arc_length(np.full((1, 4, 3), np.nan))
+
+
+def test_arc_length_of_a_piece_slowing_down_inside_is_the_adaptive_one() -> None:
+    """A hodograph whose middle control point points back (a piece that slows down, as the
+    length polish leaves some) fails the one-plane test on the whole piece, not on its halves:
+    it is integrated by the panels, and agrees with the adaptive rule."""
+    piece = np.array([[0.0, 0.0, 0.0], [0.2, 1.14, 0.25], [0.2, 1.13, 0.25], [0.12, 2.05, 0.40]])
+    hodograph = bezier.derivative(piece)
+    mean = hodograph.mean(axis=0)
+    assert (hodograph @ mean).min() < 0  # the whole piece's polygon cannot certify it
+    assert spline.arc_length(piece[None]) == pytest.approx(bezier.arc_length(piece), abs=1e-12)
