@@ -48,11 +48,18 @@ async def test_a_plan_comes_back_from_the_worker(planner: Planner) -> None:
 
 
 async def test_the_budget_holds_for_any_scene_size(planner: Planner) -> None:
-    """5*10^4 small spheres within the arm's reach, behind its base and off every path: the
-    planner's own checks are not enough (its first exact clearance over all of them takes
-    ~2 s here), the kill is. Spheres out of reach would not do: the planner drops them."""
+    """10^5 small spheres in a shell 6-7 cm around the tool's straight path: the planner's
+    own checks are not enough (its first exact clearances, where no certain bound can rule a
+    sphere out, take ~1.4 s here), the kill is. Spheres out of reach would not do (the
+    planner drops them), nor far from the path (the bounds skip them: it stops in time)."""
     rng = np.random.default_rng(0)
-    centers = rng.uniform([-60.0, -60.0, 60.0], [-40.0, 60.0, 80.0], (50_000, 3))
+    a, b = np.asarray(ARM.fk(HOME)), np.array(GOAL[0])
+    axis = (b - a) / np.linalg.norm(b - a)
+    side = rng.normal(size=(100_000, 3))
+    side -= (side @ axis)[:, None] * axis
+    side /= np.linalg.norm(side, axis=1)[:, None]
+    along = rng.uniform(0.0, 1.0, (100_000, 1)) * (b - a)
+    centers = a + along + rng.uniform(6.0, 7.0, (100_000, 1)) * side
     many = tuple(Sphere(c, 0.01) for c in centers)
     t0 = time.monotonic()
     with pytest.raises(Refused) as err:
