@@ -104,12 +104,11 @@ def local_nearest(
     q: FloatArray, t0: FloatArray, newton_steps: int
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The nearest of the local minima of |P(t)| reached from the starts t0 (B, S) for
-    curves in monomial form q (B, n+1, 3): Newton steps on the squared distance's
-    derivative (none where it is not convex: towards a maximum; at most newton_steps,
-    fewer once they all stop moving), and both ends. Returns
-    the distance, the parameter and the point. It can miss a minimum none of the starts
-    leads to, so its distance may be too high: for the optimiser's iterations, never for a
-    final check."""
+    curves in monomial form q (B, n+1, 3), and both ends: its distance, parameter and point.
+    Newton steps on the squared distance's derivative (none where it is not convex: that
+    way lies a maximum), at most newton_steps, fewer once none moves. It can miss a minimum
+    none of the starts leads to, so its distance may be too high: for the optimiser's
+    iterations, never for a final check."""
     b_count, n = q.shape[0], q.shape[1] - 1
     if not b_count:
         return np.zeros(0), np.zeros(0), np.zeros((0, 3))
@@ -171,7 +170,7 @@ def pair_distances(ctrl: ArrayLike, points: ArrayLike) -> tuple[FloatArray, Floa
 
 
 def pair_distances_from(
-    ctrl: ArrayLike, points: ArrayLike, t0: ArrayLike, newton_steps: int = 2
+    ctrl: ArrayLike, points: ArrayLike, t0: ArrayLike, newton_steps: int = 3
 ) -> tuple[FloatArray, FloatArray]:
     """`pair_distances` searched locally from the parameters t0 (B,) of a nearby curve's
     answer and from WARM_STARTS (see `local_nearest`): a distance that may be too high,
