@@ -134,6 +134,43 @@ def test_skipped_sphere_pairs_are_never_nearer_than_they_say() -> None:
     assert near.any() and np.allclose(values[near], exact[near], atol=1e-9)
 
 
+def test_candidates_are_judged_from_every_root_not_from_the_local_search() -> None:
+    """SLSQP's iterations search each pair's nearest point from the last iterate's; the
+    slack a candidate reports (which decides free or not) is the all-roots one."""
+    scene = UNSEEN[30]
+    box = (np.full(3, -100.0), np.full(3, 100.0))
+    task = tool_path.Task(
+        scene.start_cm,
+        scene.goal_cm,
+        scene.obstacles.centers_cm,
+        scene.obstacles.radii_cm,
+        box,
+        lambda: None,
+    )
+    found = tool_path.candidates(task)
+    assert found
+    for path in found:
+        d, _ = clearance.curve_center_distances(path.pieces, scene.obstacles.centers_cm)
+        assert path.slack_cm == float((d.min(axis=0) - scene.obstacles.radii_cm).min())
+    # the restoring step's terms are the exact ones too, whatever was searched before
+    solver = tool_path.Solver(task, found[0].family)
+    x = found[0].deboor[1:-1].ravel()
+    warm, _ = solver.sphere_terms(x + 0.3)
+    warm, _ = solver.sphere_terms(x)
+    exact, _ = solver.exact_terms(x)
+    d, _ = clearance.curve_center_distances(found[0].pieces, scene.obstacles.centers_cm)
+    near = exact < tool_path.BAND_CM
+    assert np.allclose(
+        exact[near], (d - scene.obstacles.radii_cm - tool_path.SAFETY_CM).ravel()[near]
+    )
+    assert np.all(warm >= exact - 1e-9)
+    # the spheres it touches, from the pairs that can touch, are those of the full table
+    hit, _, _ = solver.touches(found[0].deboor)
+    k = np.argmin(d, axis=0)
+    slack = d[k, np.arange(d.shape[1])] - scene.obstacles.radii_cm
+    assert hit.size and hit.tolist() == np.flatnonzero(slack < tool_path.TOUCH_CM).tolist()
+
+
 def test_the_flip_bound_is_below_every_path_through_the_far_side() -> None:
     rng = np.random.default_rng(3)
     for _ in range(20):
