@@ -802,9 +802,8 @@ def _build(
         raise PlanError("invalid_request", f"margin_cm must be a finite number >= 0, got {margin}")
     centers, radii = obstacles.centers_cm, obstacles.radii_cm
     for name, p in (("start", start), ("goal", goal)):
-        inside = np.flatnonzero(np.linalg.norm(centers - p, axis=1) < radii + margin)
-        if inside.size:
-            i = int(inside[0])
+        i = obstacles.containing(p, margin)
+        if i is not None:
             c, rad = centers[i], float(radii[i])
             gap = float(np.linalg.norm(p - c) - rad)
             how = "inside" if gap < 0 else f"{gap:.2f} cm from (margin {margin:g} cm)"

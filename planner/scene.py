@@ -155,10 +155,11 @@ class Obstacles:
             and np.array_equal(self.radii_cm, other.radii_cm)
         )
 
-    def containing(self, point_cm: ArrayLike) -> int | None:
-        """The index of the first obstacle whose inside holds the point, else None."""
+    def containing(self, point_cm: ArrayLike, margin_cm: float = 0.0) -> int | None:
+        """The index of the first obstacle whose inside, grown by margin_cm, holds the
+        point, else None."""
         d = np.linalg.norm(self.centers_cm - np.asarray(point_cm, dtype=float), axis=1)
-        inside = np.flatnonzero(d < self.radii_cm)
+        inside = np.flatnonzero(d < self.radii_cm + margin_cm)
         return int(inside[0]) if inside.size else None
 
 

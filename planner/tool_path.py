@@ -167,13 +167,13 @@ class Solver:
                     starts[:, 0] = t0
                     starts[:, 1:] = clearance.WARM_STARTS
                     d, t, point = clearance.local_nearest(q, starts, WARM_STEPS)
+                    tp = t[:, None] ** np.arange(self.family.degree + 1.0)
                 else:  # all the roots, when some pair is new (or `warm` is off)
                     d, t = clearance.pair_distances(pieces[rows], centers[cols])
-                    point = (t[:, None] ** np.arange(self.family.degree + 1.0))[:, None] @ q
-                    point = point[:, 0]
+                    tp = t[:, None] ** np.arange(self.family.degree + 1.0)
+                    point = (tp[:, None] @ q)[:, 0]
                 self._near_t[rows, cols] = t
                 unit = point / np.maximum(d, 1e-12)[:, None]
-                tp = t[:, None] ** np.arange(self.family.degree + 1.0)
                 weight = np.einsum("pi,pim->pm", tp, self.power_blocks[rows])[:, 1:-1]
                 jac[rows, cols] = (weight[:, :, None] * unit[:, None, :]).reshape(rows.size, -1)
                 values[rows, cols] = d - self.task.need[cols] - SAFETY_CM

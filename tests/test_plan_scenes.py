@@ -109,17 +109,18 @@ def test_the_budget_holds_among_thousands_of_spheres_within_reach() -> None:
     assert time.perf_counter() - t0 < 1.3  # the budget, plus one optimiser step at most
 
 
+def _task(scene: Scene) -> tool_path.Task:
+    """The scene's tool-point task in a box 100 cm each way, with no deadline."""
+    box = (np.full(3, -100.0), np.full(3, 100.0))
+    o = scene.obstacles
+    return tool_path.Task(
+        scene.start_cm, scene.goal_cm, o.centers_cm, o.radii_cm, box, lambda: None
+    )
+
+
 def test_skipped_sphere_pairs_are_never_nearer_than_they_say() -> None:
     scene = UNSEEN[30]
-    box = (np.full(3, -100.0), np.full(3, 100.0))
-    task = tool_path.Task(
-        scene.start_cm,
-        scene.goal_cm,
-        scene.obstacles.centers_cm,
-        scene.obstacles.radii_cm,
-        box,
-        lambda: None,
-    )
+    task = _task(scene)
     solver = tool_path.Solver(task, spline.family(3, 8))
     rng = np.random.default_rng(2)
     deboor = solver.family.line(scene.start_cm, scene.goal_cm) + rng.normal(0, 2, (11, 3))
@@ -138,15 +139,7 @@ def test_candidates_are_judged_from_every_root_not_from_the_local_search() -> No
     """SLSQP's iterations search each pair's nearest point from the last iterate's; the
     slack a candidate reports (which decides free or not) is the all-roots one."""
     scene = UNSEEN[30]
-    box = (np.full(3, -100.0), np.full(3, 100.0))
-    task = tool_path.Task(
-        scene.start_cm,
-        scene.goal_cm,
-        scene.obstacles.centers_cm,
-        scene.obstacles.radii_cm,
-        box,
-        lambda: None,
-    )
+    task = _task(scene)
     found = tool_path.candidates(task)
     assert found
     for path in found:
