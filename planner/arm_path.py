@@ -30,6 +30,26 @@ _EPS = 1e-9
 # The limited quantities as combinations of [base, shoulder, elbow, wrist_pitch]: base,
 # shoulder, elbow - shoulder, wrist_pitch - elbow.
 _LIMITED = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, -1.0, 1.0, 0], [0, 0, -1.0, 1.0]])
+_ABSOLUTE = np.linalg.inv(_LIMITED)
+
+
+def limited(q: FloatArray) -> FloatArray:
+    """[base, shoulder, elbow, wrist_pitch] (N, 4) -> the limited coordinates (N, 4)."""
+    out: FloatArray = q @ _LIMITED.T
+    return out
+
+
+def absolute(u: FloatArray) -> FloatArray:
+    """The limited coordinates (N, 4) -> [base, shoulder, elbow, wrist_pitch] (N, 4)."""
+    out: FloatArray = u @ _ABSOLUTE.T
+    return out
+
+
+def limit_box_deg(arm: Arm) -> tuple[FloatArray, FloatArray]:
+    """The joint limits as a box of the limited coordinates (their margins are linear in the
+    angles: at the zero pose they are minus the lower bounds and the upper bounds)."""
+    m = arm.limit_margins_deg(np.zeros((1, 4)))[0]
+    return -m[:4], m[4:]
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,11 @@ Two presets:
      can follow it), then the curve too. The shortest executable curve is kept; a
      candidate that cannot beat it is not tried. With the whole arm, where a link goes
      through a sphere the tool path passes, that sphere's other side becomes a candidate
-     too when the first answers are no good or ARM_FLIP_WORTH longer than estimated.
+     too when the first answers are no good or ARM_FLIP_WORTH longer than estimated. If
+     they still are, the sampled stage also starts from a curve free for every link: the
+     tool path of a joint-space search (planner.joint_path, RRT-Connect and shortcuts,
+     fixed seed) fitted by a spline, its pitch fitted too. From candidates that need a
+     link on another side of a sphere SLSQP can diverge; from a free start it shortens.
   3. Last resort, when no candidate can be executed: a converging swarm (fixed seed,
      FALLBACK_BUDGET_S at most) over the spline, polished as in 2.
 
@@ -58,7 +62,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import ThreadpoolController
 
-from planner import arm_path, bezier, clearance, pso, slsqp, spline, tool_path
+from planner import arm_path, bezier, clearance, joint_path, pso, slsqp, spline, tool_path
 from planner.arm import Arm, JointLimitViolation, Pose, Unreachable
 from planner.scene import Obstacles, Scene
 from planner.timing import TimingLimits, Trajectory, paper_time_s, time_parametrize
@@ -96,6 +100,11 @@ STAGE_FTOL_CM = 1e-4  # the sampled stage stops when an iteration gains less len
 ARM_CANDIDATES = 3  # whole arm: candidates given the (costly) sampled stage
 ARM_FLIP_WORTH = 0.05  # whole arm: flips around the arm's spheres when the best is this much
 # longer than the first candidate's estimate (or none could be executed)
+JOINT_SEARCH = joint_path.SearchSettings()
+JOINT_SEED = 0  # the joint-space start's samples: fixed, so a scene gives one plan
+JOINT_BUFFER_CM = 0.5  # the joint-space start clears the margin by this (its fit moves it)
+JOINT_SPANS = 8  # spans of the spline fitted to the joint-space start's tool path
+RADIAL_MIN_CM = 1.0  # joint-space states keep the tool point this far in front of the base
 CHUNK = 512  # spheres per batch in the final checks, between deadline checks
 
 
@@ -590,7 +599,13 @@ def _pitch_control(prob: _Problem, free: FloatArray) -> FloatArray:
     return out
 
 
-def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float, move_curve: bool) -> _Curve:
+def _executable(
+    prob: _Problem,
+    path: tool_path.Path,
+    extra_cm: float,
+    move_curve: bool,
+    pitch_free: FloatArray | None = None,
+) -> _Curve:
     """SLSQP on a candidate with the sampled reach, limit and (whole arm) capsule checks as
     constraints and the pitch free (module docstring, step 2); the curve too if move_curve,
     else only the pitch (a shortest tool path kept as it is, if the arm can follow it)."""
@@ -657,7 +672,8 @@ def _executable(prob: _Problem, path: tool_path.Path, extra_cm: float, move_curv
     hess = np.eye(nx + npitch) / PITCH_STEP_DEG**2
     terms = [sampled_terms]
     if move_curve:
-        v0 = np.concatenate([path.deboor[1:-1].ravel(), np.zeros(npitch)])
+        pitch_start = np.zeros(npitch) if pitch_free is None else pitch_free
+        v0 = np.concatenate([path.deboor[1:-1].ravel(), pitch_start])
         box = (np.concatenate([solver.box[0], plo]), np.concatenate([solver.box[1], phi]))
         hess[:nx, :nx] = family.length_rule.hessian(path.deboor)
         if prob.centers.shape[0]:
@@ -694,15 +710,75 @@ def _optimise_default(prob: _Problem) -> _Curve:
         # cheapest estimate first; where the arm (not the tool) meets a sphere, the tool
         # path's other side of it too, when the first answers are no good or much longer
         order = sorted(((_arm_estimate(prob, p), p) for p in paths), key=lambda e: e[0])
+        worth = order[0][0] * (1.0 + ARM_FLIP_WORTH)
         best, tried = _best_executable(prob, order[:ARM_CANDIDATES], extra)
         length = np.inf if best is None else _evaluate(prob, best).length
-        if length > order[0][0] * (1.0 + ARM_FLIP_WORTH):
+        if length > worth:
             flips = [(_arm_estimate(prob, p), p) for p in _arm_flips(prob, task, paths[0])]
             more, _ = _best_executable(
                 prob, sorted(flips, key=lambda e: e[0])[: ARM_CANDIDATES - tried], extra, length
             )
             best = more or best
+            length = np.inf if best is None else _evaluate(prob, best).length
+        if length > worth:
+            # every answer far from its estimate: a start free for every link (the sampled
+            # stage diverges from candidates that need a link on another side of a sphere)
+            start = _joint_start(prob, task)
+            if start is not None:
+                fit = _Curve(start[0].pieces, _pitch_control(prob, start[1]))
+                for curve in (_executable(prob, start[0], extra, True, start[1]), fit):
+                    ev = _evaluate(prob, curve)
+                    if _defect(prob, ev) is None and ev.length < length:
+                        best, length = curve, ev.length
     return best if best is not None else _fallback(prob, extra)
+
+
+def _joint_start(prob: _Problem, task: tool_path.Task) -> tuple[tool_path.Path, FloatArray] | None:
+    """A start for the whole arm's sampled stage that is free for every link (planner.
+    joint_path): the tool path of a joint-space search fitted by a spline, and the free
+    pitch coefficients fitted to its wrist pitch; None if the search finds none."""
+    low, high = arm_path.limit_box_deg(prob.arm)
+    buffer_deg = prob.limit_buffer()
+    q_ends, _ = prob.arm.ik_array(
+        np.array([prob.start, prob.goal]), prob.linear_pitch(), prob.elbow_up
+    )
+    ends = arm_path.limited(q_ends)
+    need = prob.margin + JOINT_BUFFER_CM
+    need = max(prob.margin, min(need, float(prob.arm_clearance(q_ends).min())))
+
+    def free(u: FloatArray) -> NDArray[np.bool_]:
+        q = arm_path.absolute(u)
+        lp = prob.arm.link_points(q)
+        b = np.radians(q[:, 0])
+        radial = lp[:, 3, 0] * np.cos(b) + lp[:, 3, 1] * np.sin(b)
+        branch = u[:, 2] < 0 if prob.elbow_up else u[:, 2] > 0
+        ok: NDArray[np.bool_] = branch & (radial > RADIAL_MIN_CM)
+        if ok.any():
+            ok[ok] = prob.arm_clearance(q[ok]) >= need
+        return ok
+
+    if not free(ends).all():
+        return None
+    rng = np.random.default_rng(JOINT_SEED)
+    found = joint_path.connect(
+        ends[0], ends[1], low + buffer_deg, high - buffer_deg, free, rng, JOINT_SEARCH,
+        prob.check_time,
+    )  # fmt: skip
+    if found is None:
+        return None
+    # the polyline's tool path, densely, and a spline through it by least squares
+    dense = joint_path.densify(found, 1.0)
+    q = arm_path.absolute(dense)
+    pts = prob.arm.fk_array(q)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1) + 1e-9
+    s = np.concatenate([[0.0], np.cumsum(seg)]) / seg.sum()
+    family = spline.family(tool_path.DEGREE, JOINT_SPANS)
+    path = tool_path.Solver(task, family).judge(family.fit(pts, s))
+    plo, phi = _pitch_box(prob)
+    pitch_inner = bezier.bernstein(PITCH_DEGREE, s)[:, 1:-1]
+    rest = (q[:, 3] - _pitch_at(prob.linear_pitch(), s) + 180.0) % 360.0 - 180.0
+    coef, *_ = np.linalg.lstsq(pitch_inner, rest, rcond=None)
+    return path, np.clip(coef, plo, phi)
 
 
 def _best_executable(

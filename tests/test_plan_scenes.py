@@ -8,9 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from bench.unseen import scenes
+from bench.unseen import dense_arm_clearance, scenes
 from drivers.labvolt5250.model import ArmModel
 from planner import clearance, spline, tool_path
+from planner import plan as plan_module
 from planner.plan import PlanError, plan_motion, plan_path
 from planner.scene import Obstacles, PlannerSettings, Scene, load_scene
 
@@ -179,3 +180,18 @@ def test_the_flip_bound_is_below_every_path_through_the_far_side() -> None:
         for lam, beyond in rng.uniform([-20, 0], [20, 10], (200, 2)):
             q = c - (2.0 + beyond) * normal + lam * e  # a crossing on the far side
             assert np.linalg.norm(q - a) + np.linalg.norm(b - q) >= bound - 1e-9
+
+
+def test_where_every_tool_path_needs_a_link_on_another_side_the_joint_space_start_wins(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # scene 38: all three tool-path candidates put the arm through a sphere; from them the
+    # sampled stage diverges (out of reach) or ends 20 % longer than the arm's short way
+    scene = UNSEEN[38]
+    plan = plan_path(scene, ARM, "default", whole_arm=True)
+    assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 0.0
+    assert dense_arm_clearance(ARM, scene, plan) >= 0.0  # brute force, no capsule code
+    assert ARM.limit_excess_deg(plan.trajectory.joints).max() == 0.0
+    monkeypatch.setattr(plan_module, "_joint_start", lambda *args: None)
+    without = plan_path(scene, ARM, "default", whole_arm=True)
+    assert plan.length_cm < without.length_cm * 0.9
