@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from planner import joint_path
+from drivers.labvolt5250.model import ArmModel
+from planner import arm_path, joint_path
 from planner.joint_path import SearchSettings
 
 LOW, HIGH = np.full(4, -100.0), np.full(4, 100.0)
@@ -104,3 +105,17 @@ def test_densify_keeps_the_vertices_and_the_step() -> None:
     for v in path:
         assert (np.abs(dense - v).max(axis=1) < 1e-12).any()
     assert np.abs(np.diff(dense, axis=0)).max() <= 2.0 + 1e-12
+
+
+def test_the_limited_coordinates_are_the_models_limits() -> None:
+    arm = ArmModel()
+    low, high = arm_path.limit_box_deg(arm)
+    lim = arm.limits
+    ranges = (lim.base_deg, lim.shoulder_deg, lim.elbow_rel_deg, lim.wrist_pitch_rel_deg)
+    assert np.array_equal(low, [r.low for r in ranges])
+    assert np.array_equal(high, [r.high for r in ranges])
+    q = np.random.default_rng(0).uniform(-150.0, 150.0, (50, 4))
+    assert np.allclose(arm_path.absolute(arm_path.limited(q)), q)
+    u = arm_path.limited(q)
+    inside = ((u >= low) & (u <= high)).all(axis=1)
+    assert np.array_equal(inside, arm.limit_excess_deg(q) == 0.0)
