@@ -3,12 +3,15 @@ CPU time per plan, since on a shared machine only a comparison in one run means 
 
     .venv/bin/python bench/versus.py 31236f7 7b904f2      # those commits against the checkout
     .venv/bin/python bench/versus.py 7b904f2 --runs 15 --rounds 3
+    .venv/bin/python bench/versus.py 2f6a64e --unseen     # which unseen scenes' plans changed
 
 Each commit is exported (`git archive`) to a temporary folder and timed in a child process
 of its own, with that folder first on the path; the commits take turns, round by round, so
 a drift of the machine's speed falls on all of them alike. A row: `default` preset, CPU
 median of `--runs` plans, averaged over the rounds; the whole arm's length says the plans
-are the same (or not) across commits.
+are the same (or not) across commits. With `--unseen`, instead: bench/unseen.py's 40
+scenes planned once each by every commit (tool point and whole arm), and the scenes whose
+length differs from the checkout's by more than SAME_CM.
 """
 
 from __future__ import annotations
@@ -48,6 +51,22 @@ for case in ("paper_case1", "paper_case2"):
 print(json.dumps(out))
 """
 
+UNSEEN = """
+import json, sys, time
+from bench.unseen import scenes
+from drivers.labvolt5250.model import ArmModel
+from planner.plan import plan_path
+arm = ArmModel()
+out = {}
+for i, scene in enumerate(scenes()):
+    for name, whole in (("tool point", False), ("whole arm", True)):
+        t0 = time.process_time()
+        plan = plan_path(scene, arm, "default", whole_arm=whole)
+        out[f"{i}|{name}"] = [time.process_time() - t0, plan.length_cm]
+print(json.dumps(out))
+"""
+SAME_CM = 1e-6
+
 
 def export(rev: str, into: Path) -> Path:
     """The tree of commit `rev` in a folder of its own; the checkout itself for "HEAD"."""
@@ -67,10 +86,10 @@ def export(rev: str, into: Path) -> Path:
     return folder
 
 
-def time_tree(tree: Path, runs: int) -> dict[str, list[float]]:
+def time_tree(tree: Path, runs: int, script: str = TIMING) -> dict[str, list[float]]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
     done = subprocess.run(
-        [sys.executable, "-c", TIMING, str(runs)],
+        [sys.executable, "-c", script, str(runs)],
         cwd=tree,
         env=env,
         check=True,
@@ -86,8 +105,11 @@ def main() -> int:
     p.add_argument("revs", nargs="+", help="commits to time against the checkout")
     p.add_argument("--runs", type=int, default=15, help="plans a case per round (default 15)")
     p.add_argument("--rounds", type=int, default=2, help="alternating rounds (default 2)")
+    p.add_argument("--unseen", action="store_true", help="compare the unseen scenes' plans")
     args = p.parse_args()
     revs = [*args.revs, "HEAD"]
+    if args.unseen:
+        return compare_unseen(revs)
     with tempfile.TemporaryDirectory(prefix="labvolt-versus-") as tmp:
         trees = {rev: export(rev, Path(tmp)) for rev in revs}
         seen: dict[str, list[dict[str, list[float]]]] = {rev: [] for rev in revs}
@@ -111,6 +133,27 @@ def main() -> int:
                 f"| {ms[1]:.1f} ms | {ms[2]:.1f} ms ({whole:.4f} cm) |"
             )
     print(f"\nload average {load} on {os.cpu_count()} CPUs")
+    return 0
+
+
+def compare_unseen(revs: list[str]) -> int:
+    with tempfile.TemporaryDirectory(prefix="labvolt-versus-") as tmp:
+        seen = {rev: time_tree(export(rev, Path(tmp)), 1, UNSEEN) for rev in revs}
+    here = seen["HEAD"]
+    for rev in revs[:-1]:
+        for name in ("tool point", "whole arm"):
+            keys = [k for k in here if k.endswith(f"|{name}")]
+            changed = [k for k in keys if abs(seen[rev][k][1] - here[k][1]) > SAME_CM]
+            cpu = [statistics.median(seen[r][k][0] for k in keys) * 1e3 for r in (rev, "HEAD")]
+            print(
+                f"{name}: {len(changed)} of {len(keys)} scenes differ from {rev} by more than "
+                f"{SAME_CM:g} cm; median CPU {cpu[0]:.1f} ms ({rev}) / {cpu[1]:.1f} ms (checkout)"
+            )
+            for k in changed:
+                a, b = seen[rev][k][1], here[k][1]
+                print(
+                    f"  scene {k.split('|')[0]}: {a:.4f} -> {b:.4f} cm ({100 * (b / a - 1):+.2f} %)"
+                )
     return 0
 
 
