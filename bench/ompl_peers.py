@@ -23,7 +23,9 @@ from ompl import util as ou
 
 from bench.lower_bound import polyline_clearance, segment_sphere_distance
 from drivers.labvolt5250.model import ArmModel
+from planner.arm_path import absolute, limited
 from planner.clearance import capsule_plane_clearance, capsule_sphere_clearance
+from planner.joint_path import densify
 
 FloatArray = NDArray[np.float64]
 
@@ -166,21 +168,6 @@ def solve(
 JOINT_STEP_DEG = 0.5  # motion checks sample every joint at least this finely
 
 
-def _absolute(rel: FloatArray) -> FloatArray:
-    """[base, shoulder, elbow - shoulder, wrist_pitch - elbow] -> the model's absolute angles."""
-    out = np.array(rel, dtype=float)
-    out[..., 2] += out[..., 1]
-    out[..., 3] += out[..., 2]
-    return out
-
-
-def _relative(q: FloatArray) -> FloatArray:
-    out = np.array(q, dtype=float)
-    out[..., 3] -= q[..., 2]
-    out[..., 2] -= q[..., 1]
-    return out
-
-
 class _ArmCheck:
     """The planner's whole-arm judgement of poses: capsules (upper arm, forearm, gripper)
     against every sphere and the table, by the planner's own clearance functions; along a
@@ -196,7 +183,7 @@ class _ArmCheck:
 
     def clearance(self, rel: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Per pose (N, 4 relative angles): arm clearance, and the link points (N, 4, 3)."""
-        lp = self.arm.link_points(_absolute(rel.reshape(-1, 4)))
+        lp = self.arm.link_points(absolute(rel.reshape(-1, 4)))
         a, b = lp[:, :-1], lp[:, 1:]
         table = capsule_plane_clearance(a, b, self.link_radii, self.table_z).min(axis=1)
         if self.centers.shape[0]:
@@ -206,10 +193,8 @@ class _ArmCheck:
 
     def motion(self, a: FloatArray, b: FloatArray) -> float:
         """Conservative clearance of the straight joint-space motion a -> b."""
-        steps = max(1, int(np.ceil(np.abs(b - a).max() / JOINT_STEP_DEG)))
-        lam = np.linspace(0.0, 1.0, steps + 1)[:, None]
-        clr, lp = self.clearance(a + lam * (b - a))
-        move = np.linalg.norm(np.diff(lp, axis=0), axis=-1).max() if steps else 0.0
+        clr, lp = self.clearance(densify(np.array([a, b]), JOINT_STEP_DEG))
+        move = np.linalg.norm(np.diff(lp, axis=0), axis=-1).max()
         return float(clr.min() - 0.5 * move)
 
 
@@ -236,7 +221,7 @@ class _ToolLength(ob.OptimizationObjective):  # type: ignore[misc]
         a = np.array([s[k] for k in range(4)])
         b = np.array([t[k] for k in range(4)])
         lam = np.linspace(0.0, 1.0, n)[:, None]
-        return self._arm.fk_array(_absolute(a + lam * (b - a)))
+        return self._arm.fk_array(absolute(a + lam * (b - a)))
 
     def stateCost(self, s: ob.State) -> ob.Cost:
         return ob.Cost(0.0)
@@ -261,13 +246,8 @@ class ArmPeerRun:
 
 def tool_path_length(arm: ArmModel, rel_path: FloatArray, step_deg: float = 0.05) -> float:
     """Length of the tool point's path along a joint-space polyline (relative angles)."""
-    total = 0.0
-    for a, b in itertools.pairwise(rel_path):
-        n = max(1, int(np.ceil(np.abs(b - a).max() / step_deg)))
-        lam = np.linspace(0.0, 1.0, n + 1)[:, None]
-        pts = arm.fk_array(_absolute(a + lam * (b - a)))
-        total += float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-    return total
+    pts = arm.fk_array(absolute(densify(rel_path, step_deg)))
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
 
 def solve_joint_space(
@@ -310,7 +290,7 @@ def solve_joint_space(
     low = np.array([rg.low for rg in ranges])
     high = np.array([rg.high for rg in ranges])
     # poses exactly at a limit come out of IK a rounding error beyond it: OMPL would refuse
-    ends = np.clip(_relative(np.array([q_start, q_goal])), low, high)
+    ends = np.clip(limited(np.array([q_start, q_goal])), low, high)
     for k in range(4):
         a[k], b[k] = float(ends[0, k]), float(ends[1, k])
     ss.setStartAndGoalStates(a, b)

@@ -743,8 +743,9 @@ def _joint_start(prob: _Problem, task: tool_path.Task) -> tuple[tool_path.Path, 
         np.array([prob.start, prob.goal]), prob.linear_pitch(), prob.elbow_up
     )
     ends = arm_path.limited(q_ends)
-    need = prob.margin + JOINT_BUFFER_CM
-    need = max(prob.margin, min(need, float(prob.arm_clearance(q_ends).min())))
+    # the buffer, where the ends allow it (a free state next to an end must be possible)
+    ends_clr = float(prob.arm_clearance(q_ends).min())
+    need = max(prob.margin, min(prob.margin + JOINT_BUFFER_CM, ends_clr))
 
     def free(u: FloatArray) -> NDArray[np.bool_]:
         q = arm_path.absolute(u)
