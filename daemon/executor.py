@@ -1,27 +1,22 @@
-"""The fixed-rate loop: one thread that streams setpoints through the controller session.
+"""The fixed-rate loop: the threaded shell around the loop's pure core (daemon/loop_core.py).
 
-The Driver (drivers/labvolt5250/driver.py) owns the wire: reply matching, limit checks on
-every setpoint and the following-error check. This loop only decides *what* to send and
-*when*. Each tick, on absolute deadlines that nothing re-phases (a command waits for the
-next tick, so no caller can add ticks to the link's budget): collect the position readings
-that have arrived, apply driver events and the daemon's commands, then `driver.stream()` the
-next setpoint (RUN at the speed that completes the step within the tick, plus GET POS, in one
-write that never blocks) and publish a snapshot. At 9600 baud a `P` reply arrives during the
-next tick, so the loop never waits for it.
+The core decides; this shell keeps time, talks to the driver and runs blocking jobs. Every
+step of the core, and the writes it asks for, happen under one lock, whichever thread brings
+the input: the loop thread's ticks, the daemon's requests (reserve, start, stop, home, reset,
+scene) and the e-stop from Zenoh's thread. So a request's effect is settled when its call
+returns: once `stop()` has returned, no RUN of anything accepted before it can leave.
 
-Safety rules kept here:
-- A motion starts only at a tick where the measured pose is still the one it was planned
-  from, its scene is still the daemon's, and its acceptance is recent (StartMotion).
-- The trajectory clock advances one period per tick, never by the wall clock: a late tick
-  continues where the last setpoint left off, and a tick later than
-  `control.max_late_periods` stops the motion with an `overrun` fault. The arm never skips
-  ahead along (or off) its path.
-- Every STOP, and an e-stop from any thread, goes out at once (driver.send_stop /
-  latch_estop), never queued behind a blocking command; a STOP also ends a HARDHOME.
+The Driver (drivers/labvolt5250/driver.py) owns the wire: reply matching, limit checks on every
+setpoint and the following-error check. Each tick, on absolute deadlines that nothing
+re-phases: collect the position readings that have arrived, apply the driver's events and the
+jobs' outcomes, then `driver.stream()` the core's setpoint (RUN at the speed that completes the
+step within the tick, plus GET POS, in one write that never blocks) and publish a snapshot. At
+9600 baud a `P` reply arrives during the next tick, so the loop never waits for it.
 
-Blocking session commands (the reconnection probe and REMOTE, HARDHOME, SET ESTOP 0) run on
-one worker thread; their outcomes come back through the inbox, so this object's state
-changes on the loop thread alone. While HARDHOME runs nothing is streamed.
+Blocking session commands (the reconnection probe and REMOTE, HARDHOME, SET ESTOP 0) run on one
+worker thread; their outcomes come back through a queue the tick drains. The driver's events
+come through another: the reader thread never takes this shell's lock (the lock order is always
+this shell's, then the driver's).
 """
 
 from __future__ import annotations
@@ -34,33 +29,52 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from daemon.config import DaemonConfig
-from daemon.loop_events import (
-    AbortOutcome,
-    Connected,
-    EstopSeen,
-    Fault,
-    Home,
-    Homed,
-    HomingEnded,
-    HomingProgress,
-    LinkDown,
-    LoopCommand,
-    LoopEvent,
-    MotionAborted,
-    MotionDone,
-    MotionRefused,
-    MotionStarted,
-    Reset,
-    ResetDone,
-    ResetFailed,
-    StartMotion,
-    StopMotion,
-    Stopped,
-    Synced,
+from daemon.loop_core import (
+    Activity,
+    AlreadyStarted,
+    BadLineSeen,
+    ConnectDone,
+    ControllerEstop,
+    ControllerRefused,
+    CoreInput,
+    CoreOutput,
+    CoreSettings,
+    Emit,
+    Estop,
+    ForgetMotion,
+    HomeDone,
+    HomeRequest,
+    HomeStep,
+    JobKind,
+    LimitSeen,
+    LinkLostSeen,
+    LinkUpSeen,
+    LoopCore,
+    NotSent,
+    ReadingFailed,
+    ReadingIn,
+    ReadingLost,
+    Refusal,
+    Release,
+    Replaced,
+    Reserve,
+    ResetJobDone,
+    ResetRequest,
+    RunJob,
+    SceneChange,
+    SendSetpoint,
+    SendStop,
+    Sent,
+    SetHomed,
+    Start,
+    Stop,
+    StopAnswered,
+    Tick,
+    Ticket,
 )
+from daemon.loop_events import Fault, LoopEvent, StartMotion
 from daemon.realtime import promote_current_thread
-from daemon.streaming import LoopReport, LoopStats, MotionStream, next_deadline
-from daemon.wire.schema import FaultKind
+from daemon.streaming import LoopReport, LoopStats, next_deadline
 from drivers.labvolt5250.driver import (
     BadLine,
     Busy,
@@ -73,7 +87,6 @@ from drivers.labvolt5250.driver import (
     FollowingError,
     HomingAborted,
     LimitHit,
-    LimitTripped,
     NotHomed,
     PositionReading,
     Refused,
@@ -83,14 +96,8 @@ from drivers.labvolt5250.driver import (
 )
 from drivers.labvolt5250.driver import LinkDown as DriverLinkDown
 from drivers.labvolt5250.link import LinkLost, LinkUp
-from drivers.labvolt5250.model import JOINTS, JointPosition
+from drivers.labvolt5250.model import JointPosition
 from drivers.labvolt5250.protocol import Counts
-
-INBOX_SIZE = 64
-
-
-class InboxFull(RuntimeError):
-    """The loop has not taken its last INBOX_SIZE commands: it is stalled."""
 
 
 @dataclass(frozen=True)
@@ -113,65 +120,43 @@ class Snapshot:
     setpoint: JointPosition | None
     motion_id: str | None
     progress: float | None
+    activity: Activity | None  # what the loop is doing to the arm: the published mode
     report: LoopReport
     link_up: bool
 
 
-@dataclass
-class _Motion:
-    stream: MotionStream
-    t_s: float = 0.0  # trajectory time of the last setpoint sent (one period per tick)
-    finished_streaming: bool = False
-    settle_deadline: float = 0.0
-
-
-@dataclass(frozen=True)
-class _EstopNow:
-    """cmd/estop, already latched in the driver: the loop drops its motion."""
-
-
-@dataclass(frozen=True)
-class _JobDone:
-    what: str
-    value: object
-    error: DriverError | None
-
-
-@dataclass(frozen=True)
-class _Probe:
-    """What the reconnection job learnt: did the controller keep its REMOTE session (None:
-    not asked), and the first position after REMOTE."""
-
-    session_kept: bool | None
-    reading: PositionReading
-
-
-_Inbox = LoopCommand | _EstopNow | _JobDone
+def core_settings(cfg: DaemonConfig) -> CoreSettings:
+    """The configuration's values the loop's core decides with."""
+    c, ctl = cfg.control, cfg.controller
+    return CoreSettings(
+        period_s=cfg.period_s,
+        max_missed_replies=c.max_missed_replies,
+        max_late_periods=c.max_late_periods,
+        settle_timeout_s=c.settle_timeout_s,
+        position_tolerance_deg=c.position_tolerance_deg,
+        reply_timeout_s=cfg.serial.reply_timeout_s,
+        min_speed_pct=ctl.min_speed_pct,
+        max_speed_pct=ctl.max_speed_pct,
+        err_before_remote=ctl.err_before_remote,
+        homing_after_link_loss=ctl.homing_after_link_loss,
+        homing_counts_tolerance=ctl.homing_counts_tolerance,
+        hardhome_steps=ctl.hardhome_steps,
+    )
 
 
 class _Worker:
     """One thread running blocking driver calls in order; each outcome goes to `done`."""
 
-    def __init__(self, done: Callable[[_JobDone], None]) -> None:
-        self._jobs: queue.Queue[tuple[str, Callable[[], object]] | None] = queue.Queue(8)
+    def __init__(self, done: Callable[[CoreInput], None]) -> None:
+        self._jobs: queue.Queue[tuple[JobKind, Callable[[], CoreInput]] | None] = queue.Queue(8)
         self._done = done
-        self.busy: str | None = None
-        self.queued: set[str] = set()
         self._thread = threading.Thread(target=self._run, name="labvolt-session", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
 
-    def submit(self, what: str, job: Callable[[], object]) -> bool:
-        """Queue `job` unless one of its kind is already waiting or running (False)."""
-        if what in self.queued or self.busy == what:
-            return False
-        self.queued.add(what)
-        self._jobs.put((what, job))
-        return True
-
-    def idle(self) -> bool:
-        return self.busy is None and not self.queued
+    def submit(self, kind: JobKind, job: Callable[[], CoreInput]) -> None:
+        self._jobs.put_nowait((kind, job))  # bounded by the core: one job of a kind at a time
 
     def close(self) -> None:
         self._jobs.put(None)
@@ -179,18 +164,8 @@ class _Worker:
 
     def _run(self) -> None:
         while (item := self._jobs.get()) is not None:
-            what, job = item
-            self.busy = what
-            self.queued.discard(what)
-            value: object = None
-            error: DriverError | None = None
-            try:
-                value = job()
-            except DriverError as exc:
-                error = exc
-            finally:
-                self.busy = None
-            self._done(_JobDone(what, value, error))
+            _kind, job = item
+            self._done(job())
 
 
 class Executor:
@@ -200,44 +175,28 @@ class Executor:
         port: str,
         on_event: Callable[[LoopEvent], None],
         on_tick: Callable[[Snapshot], None],
-        scene_version: Callable[[], int] = lambda: 0,
     ) -> None:
         self.cfg = cfg
         self.arm = cfg.arm
         self.period = cfg.period_s
         self._on_event = on_event
         self._on_tick = on_tick
-        self._scene_version = scene_version
-        self._inbox: queue.Queue[_Inbox] = queue.Queue(INBOX_SIZE)
-        self._driver_events: queue.Queue[DriverEvent] = queue.Queue()
+        self._lock = threading.Lock()
+        self._heard_q: queue.Queue[CoreInput] = queue.Queue(cfg.driver_settings().event_queue_size)
+        self._jobs_done: queue.Queue[CoreInput] = queue.Queue()  # at most one per job kind
         self.driver = Driver(
             cfg.serial.link(port), cfg.arm, cfg.driver_settings(), self._heard,
             thread_setup=self._promote,
         )  # fmt: skip
-        self._worker = _Worker(self._job_done)
+        self.core = LoopCore(core_settings(cfg), cfg.arm, self.driver.speed_law)
+        self._worker = _Worker(self._jobs_done.put)
         self.stats = LoopStats(self.period, cfg.serial.baud)
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
-        self._estop = threading.Event()  # cmd/estop: no motion may start while set
         self._ticks: list[Request[PositionReading]] = []
-        self._missed = 0
-        # a tick's reply may be late by this much before it counts as missed
-        self._reply_budget = self.period * (cfg.control.max_missed_replies + 1)
-        self._max_late_s = self.period * cfg.control.max_late_periods
-        self._motion: _Motion | None = None
-        self._pending: StartMotion | None = None  # starts at this tick's RUN, if still valid
-        self._stop_req: Request[None] | None = None  # the STOP whose >OK we wait for
-        self._stop_acked_at: float | None = None  # readings sent after this are at rest
-        self._stopping = False
-        self._last_stop_at = -1e9
+        self._stop_req: Request[None] | None = None  # the STOP whose >OK the core awaits
+        self._tick_sent = 0
         self.measured: Measured | None = None
-        self.setpoint: JointPosition | None = None
-        self._outage_ref: tuple[Counts, Counts] | None = None
-        self._sync_wanted = False
-        self._after_sync: list[LoopEvent] = []
-        self._connected = False
-        self._next_remote = 0.0
-        self._home_steps = 0
         self.realtime: dict[str, str | None] = {}  # thread -> why not real-time (None: it is)
 
     def _promote(self) -> None:
@@ -250,7 +209,7 @@ class Executor:
         m = self.measured
         return None if m is None else m.position
 
-    # ------------------------------------------------------------ control from other threads
+    # ------------------------------------------------------------ life cycle
 
     def start(self) -> None:
         self._running.set()
@@ -266,32 +225,79 @@ class Executor:
         self.driver.close()
         self._worker.close()
 
-    def submit(self, command: LoopCommand) -> None:
-        """Hand a command to the loop; it acts at its next tick. InboxFull if it is stalled."""
-        self._put(command)
+    # ------------------------------------------------------------ the daemon's requests
+
+    def reserve(self, ticket: Ticket, *, replace: bool = False) -> Refusal | Replaced | None:
+        """Take the motion slot (None), take it over from the running motion (Replaced: it is
+        being stopped), or the refusal."""
+        for out in self._step(Reserve(ticket, replace)):
+            if isinstance(out, Refusal | Replaced):
+                return out
+        return None
+
+    def holds(self, ticket: Ticket) -> bool:
+        with self._lock:
+            return self.core.holds(ticket)
+
+    def release(self, ticket: Ticket) -> str | None:
+        """Give the slot back; the motion's id if it had already started (it keeps the slot)."""
+        for out in self._step(Release(ticket)):
+            if isinstance(out, AlreadyStarted):
+                return out.motion_id
+        return None
+
+    def start_motion(self, ticket: Ticket, cmd: StartMotion) -> None:
+        """Start at the next tick if the ticket still holds the slot (the outcome is an event:
+        MotionStarted or MotionRefused)."""
+        self._step(Start(ticket, cmd))
+
+    def stop(self) -> None:
+        """Controlled stop: settled when this returns (see the module docstring)."""
+        self._step(Stop(controller_moving=self.driver.moving))
+
+    def home(self) -> Refusal | None:
+        return _refusal(self._step(HomeRequest()))
+
+    def reset(self) -> None:
+        self._step(ResetRequest())
+
+    def change_scene(self, version: int) -> Refusal | None:
+        return _refusal(self._step(SceneChange(version)))
 
     def estop(self) -> None:
-        """Latch now, from any thread: no RUN, MOVE or HARDHOME leaves after this returns,
-        STOP is on its way, and the loop drops its motion at its next tick."""
-        self._estop.set()
+        """Latch now, from any thread: no RUN, MOVE or HARDHOME leaves after this returns, STOP
+        is on its way, and every trajectory is dropped. The driver is latched before the lock
+        is taken, so an e-stop never waits for a tick."""
         self.driver.latch_estop()
-        with contextlib.suppress(InboxFull):  # the latch above already holds the arm
-            self._put(_EstopNow())
+        self._step(Estop("cmd/estop"))
 
-    def _put(self, item: _Inbox) -> None:
-        try:
-            self._inbox.put_nowait(item)
-        except queue.Full:
-            raise InboxFull("the control loop is not taking commands") from None
+    def activity(self) -> str | None:
+        with self._lock:
+            return self.core.activity
 
     # ------------------------------------------------------------ other threads' side
 
     def _heard(self, event: DriverEvent, _t: float) -> None:
-        """Driver events arrive on the serial reader thread; the loop applies them."""
-        self._driver_events.put(event)
-
-    def _job_done(self, done: _JobDone) -> None:
-        self._inbox.put(done)  # blocking put: a job's outcome is never dropped
+        """Driver events arrive on the serial reader thread; the tick applies them."""
+        match event:
+            case LinkUp():
+                inp: CoreInput | None = LinkUpSeen()
+            case LinkLost(reason=reason):
+                inp = LinkLostSeen(reason)
+            case EstopPressed():
+                inp = ControllerEstop()
+            case LimitHit(text=text):
+                inp = LimitSeen(text)
+            case Refused(text=text):
+                inp = ControllerRefused(text)
+            case BadLine(error=error):
+                self.stats.error()
+                inp = BadLineSeen(error.reason)
+            case _:
+                inp = None  # MoveDone, HomingStep, Stray: arrival is judged from positions
+        if inp is not None:
+            with contextlib.suppress(queue.Full):  # a flood of events: the tick is behind
+                self._heard_q.put_nowait(inp)
 
     # ------------------------------------------------------------ the loop
 
@@ -305,313 +311,99 @@ class Executor:
             # late = the gap since the previous tick beyond a period, whether this one woke
             # late or the previous one ran long: the arm has waited that long for a setpoint
             late, previous = woke - previous - self.period, woke
-            sent = 0
+            self._tick_sent = 0
             try:
-                sent = self._tick(woke, late)
+                self._tick(late)
             except Exception as exc:  # a bug must stop motion, not kill the thread silently
-                self._fault("protocol", f"executor error: {exc!r}")
+                self._bug(exc)
             deadline, overran = next_deadline(deadline, time.monotonic(), self.period)
-            self.stats.tick(deadline - self.period, woke, sent, overran)
+            self.stats.tick(deadline - self.period, woke, self._tick_sent, overran)
 
-    def _tick(self, now: float, late_s: float) -> int:
-        self._collect_readings(now)
-        self._drain_driver_events()
-        self._drain_inbox(now)
-        self._check_stop(now)
-        if self.driver.connected and not self._connected:
-            self._try_reconnect(now)
-        sent = 0
-        if self.driver.connected and self._connected and self._worker.busy != "home":
-            if late_s > self._max_late_s and self._motion is not None:
-                self._fault(
-                    "overrun",
-                    f"the control loop ran {late_s * 1e3:.0f} ms late (limit "
-                    f"{self._max_late_s * 1e3:.0f} ms, control.max_late_periods): stopped",
-                )
-            sent = self._stream(now)
-        self._on_tick(self._snapshot())
-        return sent
+    def _tick(self, late_s: float) -> None:
+        with self._lock:
+            for inp in self._collect_readings(time.monotonic()):
+                self._step_locked(inp)
+            self._check_stop(time.monotonic())
+            for q in (self._heard_q, self._jobs_done):
+                while True:
+                    try:
+                        inp = q.get_nowait()
+                    except queue.Empty:
+                        break
+                    self._step_locked(inp)
+            self._step_locked(Tick(late_s, self.driver.connected))
+            snap = self._snapshot()
+        self._on_tick(snap)
 
-    # ------------------------------------------------------------ streaming
+    def _bug(self, exc: Exception) -> None:
+        """A bug in a tick: drop every trajectory, STOP, and report it as a fault."""
+        with contextlib.suppress(Exception), self._lock:
+            self._step_locked(Stop())
+        with contextlib.suppress(DriverError):
+            self.driver.send_stop()
+        self._on_event(Fault("protocol", f"executor error: {exc!r}"))
 
-    def _stream(self, now: float) -> int:
-        first = self._begin_pending(now)
-        target, speed, t_next = self._next_setpoint(now)
+    # ------------------------------------------------------------ stepping the core
+
+    def _step(self, inp: CoreInput) -> list[CoreOutput]:
+        with self._lock:
+            return self._step_locked(inp)
+
+    def _step_locked(self, inp: CoreInput) -> list[CoreOutput]:
+        outs = self.core.step(inp, time.monotonic())
+        for out in outs:
+            self._perform(out)
+        return outs
+
+    def _perform(self, out: CoreOutput) -> None:
+        match out:
+            case SendSetpoint(target=target, speed=speed):
+                self._step_locked(self._stream(target, speed))
+            case SendStop(answer=answer, behind=behind):
+                self._send_stop(answer, behind)
+            case ForgetMotion():
+                self._ticks.clear()
+                self.driver.forget_motion()
+            case RunJob(kind=kind):
+                self._worker.submit(kind, self._job(kind))
+            case SetHomed(homed=homed):
+                self.driver.homed = homed
+            case Emit(event=event):
+                self._on_event(event)
+            case Refusal() | Replaced() | AlreadyStarted():
+                pass  # answers for the caller
+            case _:
+                raise AssertionError(f"unknown output {out!r}")
+
+    def _stream(self, target: JointPosition | None, speed: int) -> CoreInput:
+        budget = self.core.settings.reply_budget_s
         try:
-            req = self.driver.stream(target, speed, timeout=self._reply_budget)
+            req = self.driver.stream(target, speed, timeout=budget)
         except SetpointRejected as exc:  # the driver's limit check: nothing was sent
-            self._fault("joint_limit", str(exc))
-            return 0
-        except (EstopActive, NotHomed) as exc:
-            self._fault("protocol", f"setpoint not sent: {exc}")
-            return 0
-        except (Busy, DriverLinkDown):  # resynchronising, or the link event is on its way
-            if first is not None:
-                self._motion = None
-                self._emit(MotionRefused(first, "the serial line is resynchronising; try again"))
-            return 0
+            return NotSent("rejected", str(exc))
+        except EstopActive as exc:
+            return NotSent("estop", str(exc))
+        except NotHomed as exc:
+            return NotSent("unhomed", str(exc))
+        except (Busy, DriverLinkDown) as exc:
+            return NotSent("busy", str(exc))
         self._ticks.append(req)
-        m = self._motion
-        if target is not None and m is not None:
-            m.t_s = t_next  # only a setpoint that left moves the trajectory clock on
-            self.setpoint = target
-            if first is not None:
-                self._emit(MotionStarted(first))
-            if m.t_s >= m.stream.duration_s:
-                m.finished_streaming = True
-                m.settle_deadline = now + self.cfg.control.settle_timeout_s
-        return req.sent_bytes
+        self._tick_sent += req.sent_bytes
+        return Sent()
 
-    def _begin_pending(self, now: float) -> str | None:
-        """Start the pending motion if it still holds (its id), else refuse it (None)."""
-        cmd, self._pending = self._pending, None
-        if cmd is None:
-            return None
-        why = self._start_problem(cmd, now)
-        if why is not None:
-            self._emit(MotionRefused(cmd.stream.motion_id, why))
-            return None
-        self._motion = _Motion(cmd.stream)
-        return cmd.stream.motion_id
-
-    def _start_problem(self, cmd: StartMotion, now: float) -> str | None:
-        """Why `cmd` may not start at this tick (None: it may)."""
-        if self._estop.is_set():
-            return "the emergency stop is latched"
-        if now > cmd.not_after:
-            late = (now - cmd.not_after) * 1e3
-            return f"the control loop reached it {late:.0f} ms after its start deadline"
-        if cmd.scene_version != self._scene_version():
-            return "the scene changed after the motion was planned"
-        if self._motion is not None or self._stopping or self._sync_wanted:
-            return "the arm is not at rest with a re-synced setpoint"
-        m = self.measured
-        if m is None or now - m.t > 3 * self.period + self._reply_budget:
-            return "no fresh position reading of the arm"
-        name, off = _largest_offset(m.position, cmd.stream.start)
-        if off > cmd.start_tolerance_deg:
-            unit = "mm" if name == "gripper_mm" else "deg"
-            return (
-                f"the arm is {off:.2f} {unit} ({name}) from the pose the motion was planned "
-                f"from (tolerance {cmd.start_tolerance_deg:g}); plan again"
-            )
-        return None
-
-    def _next_setpoint(self, now: float) -> tuple[JointPosition | None, int, float]:
-        """The setpoint for the end of this tick (None: GET POS only), its RUN speed, and
-        the trajectory time it belongs to: one period after the last one sent."""
-        m = self._motion
-        if m is None or self._estop.is_set():
-            return None, 0, 0.0
-        if m.finished_streaming:
-            if now > m.settle_deadline:
-                self._fault("following_error", "the arm did not settle at the goal")
-            return None, 0, m.t_s
-        start = self.setpoint if m.t_s > 0 else m.stream.start
-        t_next = min(m.t_s + self.period, m.stream.duration_s)
-        target = m.stream.setpoint_at(t_next)
-        ctl = self.cfg.controller
-        speed = self.driver.speed_law.speed_for(
-            start or target, target, self.period, ctl.min_speed_pct, ctl.max_speed_pct
-        )
-        return target, speed, t_next
-
-    def _collect_readings(self, now: float) -> None:
-        pending: list[Request[PositionReading]] = []
-        for req in self._ticks:
-            if not req.done() and now < req.deadline:
-                pending.append(req)
-                continue
-            try:
-                reading = req.result(0)  # done, or overdue: abandoned as a Timeout
-            except FollowingError as exc:
-                self._missed = 0
-                self._on_reading(exc.reading, req.sent_at)
-                if self._motion is not None:
-                    self._fault("following_error", str(exc))
-                continue
-            except Timeout:
-                self._silent()
-                continue
-            except (EstopActive, LimitTripped, DriverError):
-                continue  # the driver's event says why; the tick only lost its reading
-            self._missed = 0
-            self._on_reading(reading, req.sent_at)
-        self._ticks = pending
-
-    def _silent(self) -> None:
-        self._missed += 1
-        if self._missed > self.cfg.control.max_missed_replies:
-            self._missed = 0
-            self._next_remote = time.monotonic() + self.cfg.serial.reply_timeout_s
-            self._lost("the controller stopped answering GET POS")
-
-    def _on_reading(self, reading: PositionReading, sent_at: float) -> None:
-        counts = reading.counts
-        self.measured = Measured(counts, reading.joints, reading.t)
-        if self._sync_wanted:
-            self._sync_wanted = False
-            self.setpoint = reading.joints  # re-sync: never a jump to a stale setpoint
-            for event in self._after_sync:  # homed / reset count only once re-synced
-                self._emit(event)
-            self._after_sync.clear()
-            self._emit(Synced(counts))
-        m = self._motion
-        if m is not None and m.finished_streaming and self._arrived(m.stream.goal):
-            self._motion = None
-            self._emit(MotionDone(m.stream.motion_id, counts))
-        acked = self._stop_acked_at
-        if self._stopping and acked is not None and sent_at > acked:
-            self._stopping, self._stop_acked_at = False, None
-            self.setpoint = reading.joints
-            self._emit(Stopped(counts))
-
-    def _arrived(self, goal: JointPosition) -> bool:
-        pos = self.position
-        if pos is None:
-            return False
-        tol = self.cfg.control.position_tolerance_deg
-        return all(abs(getattr(pos, n) - getattr(goal, n)) <= tol for n in JOINTS) and abs(
-            pos.gripper_mm - goal.gripper_mm
-        ) <= max(tol, 0.01)
-
-    # ------------------------------------------------------------ driver events
-
-    def _drain_driver_events(self) -> None:
-        while True:
-            try:
-                event = self._driver_events.get_nowait()
-            except queue.Empty:
-                return
-            match event:
-                case LinkUp():
-                    self._connected = False
-                    self._next_remote = 0.0
-                case LinkLost(reason=reason):
-                    self._lost(f"link lost: {reason}")
-                case EstopPressed():
-                    self._estop.set()
-                    self._drop_motion("estop", "emergency stop on the controller")
-                    self._emit(EstopSeen("controller"))
-                case LimitHit(text=text):
-                    self._fault("limit", f"a limit switch tripped (>LIMIT {text})".strip())
-                case Refused(text=text):
-                    self._fault("controller", f"the controller refused a command (>ERR {text})")
-                case BadLine(error=error):
-                    self.stats.error()
-                    if self._motion is not None:
-                        self._fault("protocol", f"protocol error: {error.reason}")
-                case _:
-                    pass  # MoveDone, HomingStep, Stray: arrival is judged from positions
-
-    def _lost(self, message: str) -> None:
-        """The controller is unreachable: stop streaming, remember where the arm was."""
-        if self._connected and self.measured is not None:
-            here = self.measured.counts
-            sent = self.setpoint
-            self._outage_ref = (here, self.arm.to_counts(sent) if sent else here)
-        self._connected = False
-        self._ticks.clear()
-        self.driver.forget_motion()  # what was sent since it fell silent may never have arrived
-        self._drop_motion("fault", message)
-        self._emit(LinkDown(message))
-
-    def _try_reconnect(self, now: float) -> None:
-        if now < self._next_remote or not self._worker.idle():
-            return
-        self._next_remote = now + max(self.cfg.serial.reply_timeout_s, 1.0)
-        self._worker.submit("connect", self._reconnect)
-
-    def _reconnect(self) -> _Probe:
-        """Worker job: did the controller keep its session, then REMOTE and read the counts.
-
-        A controller that lost power answers commands before REMOTE with `>ERR` (assumed:
-        controller.err_before_remote), so a GET POS before REMOTE tells a power cycle from
-        an unplugged cable; the counts after REMOTE tell whether the axes moved meanwhile.
-        """
-        kept: bool | None = None
-        if self.cfg.controller.err_before_remote:
-            try:
-                self.driver.read_position()
-                kept = True
-            except ControllerError:
-                kept = False
-        self.driver.remote()
-        return _Probe(kept, self.driver.read_position())
-
-    def _homing_kept(self, probe: _Probe) -> tuple[bool, str]:
-        """Whether the homing survived the outage: only if the counts prove it."""
-        ctl = self.cfg.controller
-        ref = self._outage_ref
-        if ref is None:
-            return False, "no homing to keep"
-        if ctl.homing_after_link_loss == "lost":
-            return False, "controller.homing_after_link_loss = 'lost'"
-        if probe.session_kept is False:
-            return False, "the controller lost its session (power cycle or reset): home again"
-        tol = ctl.homing_counts_tolerance
-        for axis, c, a, b in zip(
-            ("gripper", "wrist_roll", "wrist_pitch", "elbow", "shoulder", "base"),
-            probe.reading.counts,
-            *ref,
-            strict=True,
-        ):
-            if not min(a, b) - tol <= c <= max(a, b) + tol:
-                return False, (
-                    f"the {axis} counts jumped to {c} (were {a}, last sent {b}): the controller "
-                    "lost its position; home again"
-                )
-        return True, "the counts match the last position: homing kept"
-
-    # ------------------------------------------------------------ commands
-
-    def _drain_inbox(self, now: float) -> None:
-        while True:
-            try:
-                item = self._inbox.get_nowait()
-            except queue.Empty:
-                return
-            match item:
-                case _JobDone():
-                    self._session_done(item)
-                case StartMotion():
-                    if self._pending is not None:
-                        self._emit(MotionRefused(item.stream.motion_id, "another motion waits"))
-                    else:
-                        self._pending = item
-                case StopMotion():
-                    self._stop()
-                case Home():
-                    self._home_steps = 0
-                    self._worker.submit("home", self._home)
-                case Reset():
-                    self._worker.submit("reset", self.driver.clear_estop)
-                case _EstopNow():
-                    self._drop_motion("estop", "emergency stop requested")
-
-    def _stop(self) -> None:
-        """Controlled stop: drop the motion, STOP now (a HARDHOME in progress ends with it).
-
-        With nothing known to move, one STOP a second is enough: a flood of stop requests
-        must not fill the link (the ticks' bytes come first)."""
-        moving = self._motion is not None or self._pending is not None or self.driver.moving
-        self._drop_motion("stopped", "stop requested")
-        if self._worker.busy == "home":
-            with contextlib.suppress(DriverError):
-                self.driver.send_stop()  # the HARDHOME job ends with HomingAborted
-            return
-        now = time.monotonic()
-        if not moving and now - self._last_stop_at < 1.0:
-            return
-        self._last_stop_at = now
-        self._stopping, self._stop_acked_at = True, None
+    def _send_stop(self, answer: bool, behind: bool) -> None:
         try:
-            self._stop_req = self.driver.send_stop()
-        except DriverLinkDown:
-            self._stopping, self._stop_req = False, None
+            req = self.driver.send_stop()
+        except DriverError as exc:
+            if answer:
+                self._step_locked(StopAnswered(time.monotonic(), str(exc)))
             return
-        if self._stop_req is None:  # sent raw while resynchronising: at rest from now on
-            self._stop_acked_at = time.monotonic()
+        if not answer or behind:
+            return
+        if req is None:  # sent raw while resynchronising: at rest from now on
+            self._step_locked(StopAnswered(time.monotonic()))
+        else:
+            self._stop_req = req
 
     def _check_stop(self, now: float) -> None:
         req = self._stop_req
@@ -621,104 +413,112 @@ class Executor:
         try:
             req.result(0)
         except DriverError as exc:
-            if self._stopping:
-                self._stopping = False
-                self._fault("controller", f"STOP was not acknowledged: {exc}")
+            self._step_locked(StopAnswered(req.sent_at, str(exc)))
             return
-        self._stop_acked_at = req.sent_at
+        self._step_locked(StopAnswered(req.sent_at))
 
-    def _home(self) -> None:
-        if self.driver.moving:
-            self.driver.stop()  # HARDHOME is refused while a RUN is still moving
-        self.driver.hardhome(self._home_step)
+    def _collect_readings(self, now: float) -> list[CoreInput]:
+        pending: list[Request[PositionReading]] = []
+        out: list[CoreInput] = []
+        for req in self._ticks:
+            if not req.done() and now < req.deadline:
+                pending.append(req)
+                continue
+            try:
+                reading = req.result(0)  # done, or overdue: abandoned as a Timeout
+            except FollowingError as exc:
+                out.append(self._reading(exc.reading, req.sent_at, str(exc)))
+                continue
+            except Timeout:
+                out.append(ReadingLost())
+                continue
+            except DriverError:
+                out.append(ReadingFailed())
+                continue
+            out.append(self._reading(reading, req.sent_at, None))
+        self._ticks = pending
+        return out
+
+    def _reading(self, r: PositionReading, sent_at: float, error: str | None) -> ReadingIn:
+        self.measured = Measured(r.counts, r.joints, r.t)
+        return ReadingIn(r.counts, r.joints, r.t, sent_at, error)
+
+    # ------------------------------------------------------------ jobs (worker thread)
+
+    def _job(self, kind: JobKind) -> Callable[[], CoreInput]:
+        match kind:
+            case "connect":
+                return self._reconnect
+            case "home":
+                return self._home
+            case "reset":
+                return self._reset
+
+    def _reconnect(self) -> CoreInput:
+        """Did the controller keep its session, then REMOTE and read the counts.
+
+        A controller that lost power answers commands before REMOTE with `>ERR` (assumed:
+        controller.err_before_remote), so a GET POS before REMOTE tells a power cycle from
+        an unplugged cable; the counts after REMOTE tell whether the axes moved meanwhile.
+        """
+        kept: bool | None = None
+        try:
+            if self.cfg.controller.err_before_remote:
+                try:
+                    self.driver.read_position()
+                    kept = True
+                except ControllerError:
+                    kept = False
+            self.driver.remote()
+            reading = self.driver.read_position()
+        except DriverError as exc:
+            return ConnectDone(None, error=str(exc))
+        return ConnectDone(reading.counts, kept)
+
+    def _home(self) -> CoreInput:
+        try:
+            if self.driver.moving:
+                self.driver.stop()  # HARDHOME is refused while a RUN is still moving
+            self.driver.hardhome(self._home_step)
+        except DriverError as exc:
+            return HomeDone(str(exc), stopped=isinstance(exc, HomingAborted | EstopActive))
+        return HomeDone()
 
     def _home_step(self, text: str) -> None:
-        """On the serial reader thread: one `>STEP` line."""
-        self._home_steps += 1
-        self._emit(HomingProgress(text, self._home_steps, self.cfg.controller.hardhome_steps))
+        """On the serial reader thread: one `>STEP` line (applied at the next tick)."""
+        with contextlib.suppress(queue.Full):
+            self._heard_q.put_nowait(HomeStep(text))
 
-    def _session_done(self, done: _JobDone) -> None:
-        error = done.error
-        match done.what:
-            case "connect":
-                if error is None and isinstance(done.value, _Probe):
-                    kept, why = self._homing_kept(done.value)
-                    self.driver.homed = kept
-                    self._outage_ref = None
-                    self._connected = True
-                    self._sync_wanted = True
-                    self._emit(Connected(kept, why))
-            case "home":
-                if error is None:
-                    self.setpoint = None
-                    self._sync_wanted = True
-                    self._after_sync.append(Homed())
-                else:
-                    stopped = isinstance(error, HomingAborted | EstopActive)
-                    self._emit(HomingEnded(f"homing ended unhomed: {error}", stopped))
-            case "reset":
-                if error is None:
-                    self._estop.clear()
-                    self._sync_wanted = True
-                    self._after_sync.append(ResetDone())
-                elif isinstance(error, ControllerError):
-                    self._emit(
-                        ResetFailed(
-                            "the controller refused SET ESTOP 0 (>ERR): is its emergency-stop "
-                            "button still pressed? Release it, then reset again",
-                            refused=True,
-                        )
-                    )
-                else:
-                    self._emit(ResetFailed(f"SET ESTOP 0 failed: {error}", refused=False))
-
-    # ------------------------------------------------------------ faults and motion
-
-    def _fault(self, kind: FaultKind, message: str) -> None:
-        """Stop at once: no RUN from this tick on, STOP on the wire, a typed fault reported."""
-        self._drop_motion("fault", message)
-        with contextlib.suppress(DriverError):
-            self.driver.send_stop()
-        self._emit(Fault(kind, message))
-
-    def _drop_motion(self, outcome: AbortOutcome, reason: str) -> None:
-        """End the motion (or the one about to start) without another setpoint."""
-        pending, self._pending = self._pending, None
-        if pending is not None:
-            self._emit(MotionRefused(pending.stream.motion_id, f"{outcome}: {reason}"))
-        m, self._motion = self._motion, None
-        if m is not None:
-            self._emit(MotionAborted(m.stream.motion_id, reason, outcome))
+    def _reset(self) -> CoreInput:
+        try:
+            self.driver.clear_estop()
+        except ControllerError as exc:
+            return ResetJobDone(str(exc), refused=True, still_latched=self.driver.estop_latched)
+        except DriverError as exc:
+            return ResetJobDone(str(exc), refused=False, still_latched=self.driver.estop_latched)
+        return ResetJobDone(None, refused=False, still_latched=self.driver.estop_latched)
 
     # ------------------------------------------------------------ output
 
     def _snapshot(self) -> Snapshot:
-        m = self._motion
+        core = self.core
         meas = self.measured
         return Snapshot(
             tick=self.stats.ticks + 1,
             stamp=time.time(),
             counts=meas.counts if meas else None,
             position=meas.position if meas else None,
-            setpoint=self.setpoint,
-            motion_id=m.stream.motion_id if m else None,
-            progress=m.stream.progress(m.t_s) if m else None,
+            setpoint=core.setpoint,
+            motion_id=core.motion_id,
+            progress=core.progress,
+            activity=core.activity,
             report=self.stats.report(),
             link_up=self.driver.connected,
         )
 
-    def _emit(self, event: LoopEvent) -> None:
-        self._on_event(event)
 
-
-def _largest_offset(a: JointPosition, b: JointPosition) -> tuple[str, float]:
-    """The joint (or gripper) where two poses differ most, and by how much (deg / mm)."""
-    worst = ("", 0.0)
-    for name in (*JOINTS, "gripper_mm"):
-        off = abs(float(getattr(a, name)) - float(getattr(b, name)))
-        if off > worst[1]:
-            worst = (name, off)
-    return worst
+def _refusal(outs: list[CoreOutput]) -> Refusal | None:
+    return next((o for o in outs if isinstance(o, Refusal)), None)
 
 
 def _sleep_until(deadline: float, spin: bool) -> None:

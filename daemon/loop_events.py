@@ -1,9 +1,9 @@
 """What the daemon and its control loop say to each other: typed commands in, typed events out.
 
-The loop (daemon/executor.py) runs on its own thread; the daemon (daemon/service.py) on an
-asyncio loop. They share no mutable state: the daemon puts a `LoopCommand` in the executor's
-inbox, the executor hands every `LoopEvent` back through one callback, and each side `match`es
-on the type, so an event nobody handles is a type error, not a silently dropped string.
+The loop (daemon/executor.py around daemon/loop_core.py) runs on its own thread; the daemon
+(daemon/service.py) on an asyncio loop. The daemon's requests are calls into the loop's core
+(under its lock); the loop hands every `LoopEvent` back through one callback, and the daemon
+`match`es on the type.
 """
 
 from __future__ import annotations
@@ -28,24 +28,6 @@ class StartMotion:
     scene_version: int
     not_after: float
     start_tolerance_deg: float
-
-
-@dataclass(frozen=True)
-class StopMotion:
-    """Controlled stop: no further setpoint, STOP on the wire (also ends a HARDHOME)."""
-
-
-@dataclass(frozen=True)
-class Home:
-    """HARDHOME; progress comes back as HomingProgress, the end as Homed or HomingEnded."""
-
-
-@dataclass(frozen=True)
-class Reset:
-    """SET ESTOP 0, then re-read the position before anything may move."""
-
-
-LoopCommand = StartMotion | StopMotion | Home | Reset
 
 
 # ---------------------------------------------------------------- loop -> daemon

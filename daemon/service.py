@@ -6,13 +6,15 @@ Plans run in a worker process (daemon/planning.py) and journal records are writt
 writer thread (daemon/journal.py), so the loop never blocks on planning, fsync, Zenoh or the
 serial line.
 
-A motion is accepted atomically. Its request takes the one motion reservation first (so
-nothing else can move the arm or change the scene meanwhile); the planner reads the measured
-pose and the scene when it starts the job, not when the request arrived; the plan goes to the
-executor with its start pose, scene version and a start deadline, and the executor checks all
-three at the tick its first RUN would leave. The request is answered `ok` only once that
-first RUN has left, and refused (nothing moved) otherwise. A request whose client has stopped
-waiting (its deadline) is dropped, not run late.
+A motion is accepted atomically. Its request takes the one motion slot first, with a ticket
+of its own (the slot is the control loop's core: daemon/loop_core.py; nothing else can move
+the arm, home it or change the scene meanwhile); the planner reads the measured pose and the
+scene when it starts the job, not when the request arrived; the plan goes to the loop with its
+ticket, start pose, scene version and a start deadline, and the loop checks all of them at the
+tick its first RUN would leave. The request is answered `ok` only once that first RUN has
+left, and refused (nothing moved) otherwise: a request answered with an error never moves the
+arm. A stop revokes the ticket of a motion still being planned, so it never starts. A request
+whose client has stopped waiting (its deadline) is dropped, not run late.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import itertools
 import queue
 import threading
 import time
@@ -33,28 +36,25 @@ from pydantic import BaseModel
 
 from daemon.api import DaemonApi, RequestContext, Requester
 from daemon.config import DaemonConfig
-from daemon.executor import Executor, InboxFull, Snapshot
+from daemon.executor import Executor, Snapshot
 from daemon.journal import Journal, JournalWriter
+from daemon.loop_core import Replaced, Ticket, published_mode
 from daemon.loop_events import (
     Connected,
     EstopSeen,
     Fault,
-    Home,
     Homed,
     HomingEnded,
     HomingProgress,
     LinkDown,
-    LoopCommand,
     LoopEvent,
     MotionAborted,
     MotionDone,
     MotionRefused,
     MotionStarted,
-    Reset,
     ResetDone,
     ResetFailed,
     StartMotion,
-    StopMotion,
     Stopped,
     Synced,
 )
@@ -145,7 +145,7 @@ class Daemon:
         self._event_seq = 0
         self._starting: dict[str, asyncio.Future[str | None]] = {}  # motion id -> refusal
         self._motion_id: str | None = None  # the motion streaming now
-        self._cancelled = False  # a stop or e-stop came while a motion was being planned
+        self._tickets = itertools.count(1)  # one per motion request: its claim on the slot
         self._stopped: list[asyncio.Future[None]] = []
         self._reset: asyncio.Future[ResetDone | ResetFailed] | None = None
 
@@ -163,10 +163,8 @@ class Daemon:
                 self._session = await asyncio.to_thread(zenoh.open, conf)
             for mid in self.recovered:
                 log.warning("motion_interrupted", motion_id=mid)
-            self.executor = Executor(
-                self.cfg, self.port, self._from_executor, self._offer_state,
-                scene_version=lambda: self.scene.version,
-            )  # fmt: skip
+            self.executor = Executor(self.cfg, self.port, self._from_executor, self._offer_state)
+            self.executor.core.scene_version = self.scene.version
             self._publisher.start()
             self.executor.start()
             self.api = DaemonApi(
@@ -246,10 +244,6 @@ class Daemon:
                     self._mode(sup.on_fault("home_failed", msg))
                     self._fault_said("home_failed", msg)
             case MotionStarted(motion_id=mid):
-                if mid not in self._starting:  # nobody waits for it (cannot happen: the
-                    self._submit(StopMotion())  # executor keeps the start deadline): stop
-                    log.error("motion_started_unclaimed", motion_id=mid)
-                    return
                 self._motion_id = mid
                 self._mode(sup.on_motion_started())
                 safety("motion_started", motion_id=mid)
@@ -292,16 +286,15 @@ class Daemon:
         self._event("fault", code=kind, message=message)
 
     def _resolve_start(self, motion_id: str, refusal: str | None) -> None:
-        """Tell the request waiting for its motion how the start went (it releases the
-        reservation if refused: only it knows the reservation is still its own)."""
+        """Tell the request waiting for its motion how the start went."""
         fut = self._starting.pop(motion_id, None)
         if fut is not None and not fut.done():
             fut.set_result(refusal)
 
     def _end_motion(self, motion_id: str) -> None:
+        """(The slot is the loop's: it was freed with the motion's end, if it was this one's.)"""
         if motion_id == self._motion_id:
             self._motion_id = None
-            self.sup.release_motion()
 
     # ------------------------------------------------------------ state and events
 
@@ -336,7 +329,7 @@ class Daemon:
         state = State(
             seq=snap.tick,
             stamp=snap.stamp,
-            mode=self.sup.mode,
+            mode=published_mode(self.sup.mode, snap.activity),
             joints_deg=_joints(pos),
             gripper_mm=pos.gripper_mm if pos else None,
             counts=snap.counts,
@@ -367,16 +360,10 @@ class Daemon:
             self.journal.safety("mode", old=t.old, new=t.new, reason=t.reason)
             log.info("mode", old=t.old, new=t.new, reason=t.reason)
 
-    def _submit(self, command: LoopCommand) -> str | None:
-        """Hand a command to the control loop; the reason if it cannot take it."""
+    def _loop_ready(self) -> Executor | str:
+        """The control loop, or why there is none."""
         ex = self.executor
-        if ex is None:
-            return "the control loop is not running"
-        try:
-            ex.submit(command)
-        except InboxFull as exc:
-            return str(exc)
-        return None
+        return "the control loop is not running" if ex is None else ex
 
     # ------------------------------------------------------------ handlers
 
@@ -491,21 +478,30 @@ class Daemon:
     ) -> Reply:
         """Reserve, plan from the pose measured when planning starts, start (see module doc)."""
         replace = replace and self.sup.mode == "moving"
-        refusal = self.sup.reserve_motion(replace=replace)
+        refusal = self.sup.refuse_replace() if replace else self.sup.refuse_motion()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
-        self._cancelled = False
-        started = False
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        ticket = next(self._tickets)
+        taken = ex.reserve(ticket, replace=replace)
+        if taken is not None and not isinstance(taken, Replaced):
+            return self._refused(ctx, taken.code, taken.message)
         try:
-            if replace:
-                stopped = await self._stop_for_replace()
-                if stopped is not None:
-                    return self._refused(ctx, "fault", stopped)
+            if isinstance(taken, Replaced):
+                self._mode(self.sup.on_stop_requested())
+                if not await self._came_to_rest():
+                    return self._refused(
+                        ctx, "busy", "the running motion did not come to rest to be replaced"
+                    )
             scene = self.scene
             start_pose: list[JointPosition] = []
 
             def build() -> PlanJob | Refused:
-                problem = self.sup.refuse_motion(holder=True)
+                if not ex.holds(ticket):
+                    return Refused("busy", "a stop or an e-stop came before it was planned")
+                problem = self.sup.refuse_motion()
                 if problem is not None:
                     return Refused(problem.code, problem.message)
                 job, start = self._job(options, target, scene)
@@ -529,48 +525,40 @@ class Daemon:
                 scene_version=scene.version, **summary.model_dump(),
                 goal_counts=list(self.cfg.arm.to_counts(goal_pose)),
             )  # fmt: skip
-            reply = await self._start(ctx, stream, scene.version, summary)
-            started = reply.ok
-            return reply
+            return await self._start(ctx, ex, ticket, stream, scene.version, summary)
         finally:
-            if not started and self._motion_id is None:
-                self.sup.release_motion()
+            ex.release(ticket)  # a no-op once its motion has started (its end frees the slot)
 
-    async def _stop_for_replace(self) -> str | None:
-        """Stop the running motion and wait until the arm is at rest (None) or say why not."""
-        self._mode(self.sup.on_stop_requested())
+    async def _came_to_rest(self) -> bool:
+        """Wait until the stopped motion is at rest (False: not within settle_timeout_s)."""
         assert self._loop is not None
         fut: asyncio.Future[None] = self._loop.create_future()
         self._stopped.append(fut)
-        why = self._submit(StopMotion())
-        if why is not None:
-            return why
         try:
             await asyncio.wait_for(fut, self.cfg.control.settle_timeout_s)
         except TimeoutError:
-            return "the running motion did not come to rest to be replaced"
-        return None
+            return False
+        return True
 
     async def _start(
         self,
         ctx: RequestContext,
+        ex: Executor,
+        ticket: Ticket,
         stream: MotionStream,
         scene_version: int,
         summary: PlanSummary | None,
     ) -> Reply:
-        """Hand a planned motion to the executor and answer once its first RUN has left."""
+        """Hand a planned motion to the loop and answer once its first RUN has left: `ok` only
+        if it moves, an error only if it never will."""
         motion_id = stream.motion_id
-        if self._cancelled:
-            return self._refused(ctx, "busy", "a stop came while the motion was planned: not run")
         if ctx.left_s() <= 0:
             return self._refused(
                 ctx, "busy", "the request's deadline passed before the motion could start"
             )
-        refusal = self.sup.refuse_motion(holder=True)
+        refusal = self.sup.refuse_motion()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
-        if scene_version != self.scene.version:
-            return self._refused(ctx, "busy", "the scene changed while the motion was planned")
         if stream.duration_s > self.cfg.control.max_motion_s:
             return self._refused(
                 ctx,
@@ -582,18 +570,19 @@ class Daemon:
         fut: asyncio.Future[str | None] = self._loop.create_future()
         self._starting[motion_id] = fut
         c = self.cfg.control
-        why = self._submit(
+        ex.start_motion(
+            ticket,
             StartMotion(stream, scene_version, time.monotonic() + c.start_timeout_s,
-                        c.start_tolerance_deg)
+                        c.start_tolerance_deg),
         )  # fmt: skip
-        if why is not None:
-            self._starting.pop(motion_id, None)
-            return self._refused(ctx, "fault", why)
         try:
-            refused = await asyncio.wait_for(fut, c.start_timeout_s + 1.0)
+            refused = await asyncio.wait_for(asyncio.shield(fut), c.start_timeout_s + 1.0)
         except TimeoutError:
+            # settle it with the loop: either it has started (then it is ours: ok) or, once
+            # released, it never will
+            refused = None if ex.release(ticket) == motion_id else "the loop did not take it"
+        finally:
             self._starting.pop(motion_id, None)
-            return self._refused(ctx, "fault", "the control loop did not take the motion")
         if refused is not None:
             return self._refused(ctx, "busy", f"not started: {refused}")
         self._event(
@@ -608,9 +597,12 @@ class Daemon:
         refusal = self.sup.refuse_home()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
-        why = self._submit(Home())
-        if why is not None:
-            return self._refused(ctx, "fault", why)
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        taken = ex.home()  # refused while the motion slot is held: homing clears trajectories
+        if taken is not None:
+            return self._refused(ctx, taken.code, taken.message)
         self._mode(self.sup.on_home_started())
         return Reply(ok=True)
 
@@ -618,11 +610,11 @@ class Daemon:
         req = self._accept(ctx, EmptyRequest, payload)
         if isinstance(req, Reply):
             return req
-        self._cancelled = self.sup.motion_reserved  # a motion being planned is not run
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        ex.stop()  # settled here: nothing accepted before this reply moves after it
         self._mode(self.sup.on_stop_requested())
-        why = self._submit(StopMotion())
-        if why is not None:
-            return self._refused(ctx, "fault", why)
         return Reply(ok=True)
 
     async def on_estop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
@@ -630,7 +622,6 @@ class Daemon:
         # is never refused for its payload: stop first, complain never
         text = payload[:800].decode("utf-8", "replace")[:200] if payload else ""
         self.journal.safety("request", key=ctx.key, requester=ctx.requester.record(), payload=text)
-        self._cancelled = self.sup.motion_reserved
         self._on_loop_event(EstopSeen("cmd/estop"))
         return Reply(ok=True)
 
@@ -646,11 +637,11 @@ class Daemon:
         assert self._loop is not None
         fut = self._reset
         if fut is None:  # resets coalesce: one SET ESTOP 0 answers them all
+            ex = self._loop_ready()
+            if isinstance(ex, str):
+                return self._refused(ctx, "fault", ex)
             fut = self._reset = self._loop.create_future()
-            why = self._submit(Reset())
-            if why is not None:
-                self._reset = None
-                return self._refused(ctx, "fault", why)
+            ex.reset()
         timeout = self.cfg.serial.reply_timeout_s * 2 + self.cfg.period_s * 4
         try:
             done = await asyncio.wait_for(asyncio.shield(fut), timeout)
@@ -693,14 +684,18 @@ class Daemon:
         self, ctx: RequestContext, gripper_mm: float | None = None, roll_delta: float = 0
     ) -> Reply:
         """Roll or gripper only: the tool point stays, so no new collision is possible."""
-        refusal = self.sup.reserve_motion()
+        refusal = self.sup.refuse_motion()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
-        self._cancelled = False
-        started = False
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        ticket = next(self._tickets)
+        taken = ex.reserve(ticket)
+        if taken is not None:
+            return self._refused(ctx, "busy", "the arm is moving")
         try:
-            ex = self.executor
-            measured = ex.measured if ex is not None else None
+            measured = ex.measured
             if measured is None:
                 return self._refused(ctx, "link_down", "no measured position of the arm yet")
             a = measured.position
@@ -720,12 +715,9 @@ class Daemon:
                 self.cfg.period_s,
             )
             stream = MotionStream.straight(uuid.uuid4().hex[:12], a, b, dur)
-            reply = await self._start(ctx, stream, self.scene.version, None)
-            started = reply.ok
-            return reply
+            return await self._start(ctx, ex, ticket, stream, self.scene.version, None)
         finally:
-            if not started and self._motion_id is None:
-                self.sup.release_motion()
+            ex.release(ticket)  # a no-op once its motion has started (its end frees the slot)
 
     async def on_scene_set(self, payload: bytes | None, ctx: RequestContext) -> Reply:
         scene = self._accept(ctx, SceneMessage, payload)
@@ -742,6 +734,12 @@ class Daemon:
         refusal = self.sup.refuse_scene_change()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        taken = ex.change_scene(self.scene.version + 1)  # refused while the slot is held
+        if taken is not None:
+            return self._refused(ctx, taken.code, taken.message)
         self.scene = SceneState.of_message(self.scene.version + 1, scene)
         self.journal.safety(
             "scene", requester=ctx.requester.record(), version=self.scene.version,

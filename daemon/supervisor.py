@@ -8,8 +8,8 @@ no I/O).
 Rules kept here so that the service cannot forget one:
 - motion only from `idle`, and only once the setpoint has been re-synced to the measured
   counts after (re)connecting — never a jump to a stale setpoint;
-- one motion at a time, reserved from its acceptance (before planning) to its end: while a
-  motion is reserved nothing else may move the arm or change the scene it was planned in;
+- motion only while the arm is at rest in `idle` (the one motion slot itself, reserved from a
+  motion's acceptance to its end, is the control loop's: daemon/loop_core.py);
 - e-stop and every fault (a lost link included, after it is back) latch until `reset`; a
   tripped limit or a collision-suspect following error also requires homing again (the arm
   may have lost its position); so does an outage after which the controller's counts do not
@@ -56,15 +56,12 @@ class Supervisor:
         self.link_up = False
         self.estop_latched = False
         self.fault: Fault | None = None
-        self.motion_reserved = False  # a motion is being planned, started or run
-        self._replacing = False  # ... and it replaces the one running
         self.homing_step: tuple[int, int | None] = (0, None)  # (done, total) while homing
 
     # ------------------------------------------------------------ queries
 
-    def refuse_motion(self, *, holder: bool = False) -> Refused | None:
-        """Why a move/jog/gripper request may not start now (None: it may). `holder`: the
-        caller holds the motion reservation (it asks again before the first RUN)."""
+    def refuse_motion(self) -> Refused | None:
+        """Why a move/jog/gripper request may not start now (None: it may)."""
         if self.estop_latched:
             return Refused("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
@@ -80,8 +77,6 @@ class Supervisor:
             return Refused("not_homed", f"{why}; send home first")
         if self.mode in ("moving", "stopping"):
             return Refused("busy", f"the arm is {self.mode}")
-        if self.motion_reserved and not holder:
-            return Refused("busy", "another motion is being planned or started")
         if not self.synced:
             return Refused("busy", "re-reading the arm's position after reconnecting")
         if self.mode != "idle":
@@ -91,8 +86,6 @@ class Supervisor:
     def refuse_replace(self) -> Refused | None:
         """A move with `replace: true` may also be accepted while moving."""
         if self.mode == "moving" and not self.estop_latched and self.link_up:
-            if self.motion_reserved and self._replacing:
-                return Refused("busy", "another replacement is being planned")
             return None
         return self.refuse_motion()
 
@@ -101,8 +94,8 @@ class Supervisor:
             return Refused("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
             return Refused("link_down", "the controller's serial link is down")
-        if self.mode in ("moving", "stopping", "homing") or self.motion_reserved:
-            return Refused("busy", f"the arm is {self._busy_word()}")
+        if self.mode in ("moving", "stopping", "homing"):
+            return Refused("busy", f"the arm is {self.mode}")
         if self.mode == "fault" and self.fault is not None and not self._fault_cleared_by_home():
             return Refused("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
         return None
@@ -120,25 +113,9 @@ class Supervisor:
 
     def refuse_scene_change(self) -> Refused | None:
         """The scene changes only while no motion is reserved, planned or running."""
-        if self.mode in ("moving", "stopping") or self.motion_reserved:
-            return Refused(
-                "busy", f"the arm is {self._busy_word()}: the scene changes only while idle"
-            )
+        if self.mode in ("moving", "stopping"):
+            return Refused("busy", f"the arm is {self.mode}: the scene changes only while idle")
         return None
-
-    # ------------------------------------------------------------ the motion reservation
-
-    def reserve_motion(self, *, replace: bool = False) -> Refused | None:
-        """Take the one motion slot (None) or say why not."""
-        refusal = self.refuse_replace() if replace else self.refuse_motion()
-        if refusal is None:
-            self.motion_reserved = True
-            self._replacing = replace and self.mode == "moving"
-        return refusal
-
-    def release_motion(self) -> None:
-        self.motion_reserved = False
-        self._replacing = False
 
     # ------------------------------------------------------------ link
 
@@ -197,8 +174,7 @@ class Supervisor:
     # ------------------------------------------------------------ motion
 
     def on_motion_started(self) -> Transition | None:
-        """The first RUN of a reserved motion has left."""
-        assert self.motion_reserved, "motion started without a reservation"
+        """The first RUN of a motion has left."""
         if self.mode == "moving":
             return None
         return self._go("moving", "motion started")
@@ -252,9 +228,6 @@ class Supervisor:
 
     def _fault_cleared_by_home(self) -> bool:
         return self.fault is not None and self.fault.kind in FAULT_NEEDS_HOME | {"home_failed"}
-
-    def _busy_word(self) -> str:
-        return self.mode if self.mode in ("moving", "stopping", "homing") else "about to move"
 
     def _rest_mode(self) -> Mode:
         if not self.link_up:

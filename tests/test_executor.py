@@ -17,7 +17,6 @@ from daemon.executor import Executor
 from daemon.loop_events import (
     Connected,
     Fault,
-    Home,
     Homed,
     LoopEvent,
     MotionStarted,
@@ -98,13 +97,14 @@ def test_the_driver_refuses_an_out_of_limit_setpoint_before_the_wire(tmp_path: P
         ex.start()
         try:
             wait(Connected)
-            ex.submit(Home())
+            assert ex.home() is None
             wait(Homed)
             a = ex.position
             assert a is not None
             b = JointPosition(a.base, 150.0, a.elbow, a.wrist_pitch)  # shoulder limit: 120
             stream = MotionStream("m", line(a.as_array(), b.as_array(), 4.0), a, b)
-            ex.submit(StartMotion(stream, 0, time.monotonic() + 1.0, 0.5))
+            assert ex.reserve(1) is None
+            ex.start_motion(1, StartMotion(stream, 1, time.monotonic() + 1.0, 0.5))
             wait(MotionStarted)
             fault = wait(Fault, 8.0)
             assert fault.kind == "joint_limit" and "shoulder" in fault.message

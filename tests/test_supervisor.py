@@ -21,7 +21,6 @@ def idle() -> Supervisor:
 
 def moving() -> Supervisor:
     s = idle()
-    assert s.reserve_motion() is None
     s.on_motion_started()
     assert mode(s) == "moving"
     return s
@@ -67,39 +66,25 @@ def test_homing_refuses_motion_as_busy_with_its_progress() -> None:
     assert r is not None and r.code == "busy" and "homing in progress (2 of 6" in r.message
 
 
-def test_one_motion_at_a_time_from_acceptance_to_its_end() -> None:
-    s = idle()
-    assert s.reserve_motion() is None
-    assert mode(s) == "idle"  # being planned: still idle, but taken
-    assert code(s.reserve_motion()) == "busy"
+def test_nothing_else_while_moving() -> None:
+    """(The one motion slot, from acceptance to the end, is the loop core's: see
+    tests/test_loop_core.py.)"""
+    s = moving()
+    assert code(s.refuse_motion()) == "busy"
     assert code(s.refuse_home()) == "busy"
     assert code(s.refuse_scene_change()) == "busy"
-    assert s.refuse_motion(holder=True) is None  # the holder may still start it
-    s.on_motion_started()
-    assert mode(s) == "moving"
-    assert code(s.refuse_motion()) == "busy"
-    assert code(s.refuse_scene_change()) == "busy"
     s.on_motion_finished()
-    s.release_motion()
     assert mode(s) == "idle" and s.refuse_motion() is None and s.refuse_scene_change() is None
 
 
-def test_replace_is_accepted_once_while_moving() -> None:
+def test_replace_is_accepted_only_while_moving() -> None:
     s = moving()
-    s.release_motion()  # (the service releases when a motion ends; here: a new one)
-    assert s.reserve_motion(replace=True) is None
-    assert code(s.reserve_motion(replace=True)) == "busy"  # one replacement at a time
+    assert s.refuse_replace() is None
     s.on_stop_requested()
     assert mode(s) == "stopping"
     assert code(s.refuse_replace()) == "busy"
     s.on_motion_finished()
-    assert mode(s) == "idle" and s.refuse_motion(holder=True) is None
-
-
-def test_motion_against_the_rules_is_an_error() -> None:
-    s = idle()
-    with pytest.raises(AssertionError):
-        s.on_motion_started()  # not reserved
+    assert mode(s) == "idle" and s.refuse_motion() is None
 
 
 def test_reset_is_refused_while_moving_and_needs_something_to_clear() -> None:
@@ -149,7 +134,6 @@ def test_link_loss_resyncs_before_motion_and_keeps_home_only_when_proven() -> No
     s.on_link_down("device vanished")
     assert mode(s) == "fault" and s.fault is not None and s.fault.kind == "link_down"
     assert code(s.refuse_motion()) == "link_down"
-    s.release_motion()
     s.on_connected(homing_kept=True)
     assert mode(s) == "fault"  # the link is back; the fault stays until reset
     assert code(s.refuse_motion()) == "fault" and s.refuse_reset() is None
@@ -178,7 +162,6 @@ def test_link_loss_needs_home_when_the_counts_do_not_prove_it() -> None:
 def test_limit_and_following_error_need_home_again(kind: FaultKind) -> None:
     s = moving()
     s.on_fault(kind, "axis blocked")
-    s.release_motion()
     assert mode(s) == "fault"
     assert code(s.refuse_motion()) == "fault"
     s.on_reset()

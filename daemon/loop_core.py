@@ -1,0 +1,923 @@
+"""The control loop's decisions as pure code: typed inputs and a time in, typed outputs out.
+
+No clock, thread, lock, queue or port here (daemon/executor.py is the threaded shell that
+feeds it, under one lock, and carries out what it returns), so every safety rule below runs
+the same under a test's simulated time as on the wire (tests/test_loop_core_states.py drives
+it against the emulated controller in memory).
+
+The one motion slot lives here, and only here. A motion request takes it with a `Ticket`
+before it is planned; the slot is given back only by its holder (`Release`, when the request
+ends without a start) or by the end of the motion the holder started. A replacement takes it
+over from a running motion atomically: from that instant the old motion's end releases
+nothing, and the old motion is stopped at once. `Stop` means that nothing accepted before it
+moves afterwards: the holder is revoked (a motion still being planned can no longer start),
+the motion about to start and the one streaming are dropped, and STOP goes out, all in one
+step, so no RUN of theirs can leave after the stop returns. An e-stop does the same and
+latches. Homing is refused while the slot is held and clears every trajectory.
+
+Safety rules kept here:
+- A motion starts only at a tick where its ticket still holds the slot, the measured pose is
+  still the one it was planned from, its scene is still the daemon's, and its acceptance is
+  recent (StartMotion).
+- The trajectory clock advances one period per tick, never by the wall clock: a late tick
+  continues where the last setpoint left off, and a tick later than `max_late_periods`
+  stops the motion with an `overrun` fault. The arm never skips ahead along its path.
+- After a reconnection, a reset or homing, nothing moves until a fresh reading has re-synced
+  the setpoint (never a jump to a stale one).
+- A reset clears the e-stop only if no e-stop came while it ran and the driver's latch is
+  really clear: the published state is never `idle` while a latch holds.
+- When the controller falls silent, STOP is queued behind what is already on the line, so a
+  controller that wakes runs no more than the bytes already sent, then stops.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal, assert_never
+
+from daemon.loop_events import (
+    AbortOutcome,
+    Connected,
+    EstopSeen,
+    Fault,
+    Homed,
+    HomingEnded,
+    HomingProgress,
+    LinkDown,
+    LoopEvent,
+    MotionAborted,
+    MotionDone,
+    MotionRefused,
+    MotionStarted,
+    ResetDone,
+    ResetFailed,
+    StartMotion,
+    Stopped,
+    Synced,
+)
+from daemon.streaming import MotionStream
+from daemon.wire.schema import ErrorCode, FaultKind, Mode
+from drivers.labvolt5250.model import JOINTS, ArmModel, JointPosition
+from drivers.labvolt5250.protocol import Counts
+from drivers.labvolt5250.speed import SpeedLaw
+
+Ticket = int
+"""One motion request's claim on the slot (the daemon numbers them)."""
+
+JobKind = Literal["connect", "home", "reset"]
+Activity = Literal["moving", "stopping", "homing"]
+
+_AXES = ("gripper", "wrist_roll", "wrist_pitch", "elbow", "shoulder", "base")  # counts' order
+
+
+@dataclass(frozen=True)
+class CoreSettings:
+    """What the core needs of the configuration (plain values, so tests build it directly)."""
+
+    period_s: float
+    max_missed_replies: int
+    max_late_periods: float
+    settle_timeout_s: float
+    position_tolerance_deg: float
+    reply_timeout_s: float
+    min_speed_pct: int
+    max_speed_pct: int
+    err_before_remote: bool
+    homing_after_link_loss: Literal["if_counts_match", "lost"]
+    homing_counts_tolerance: int
+    hardhome_steps: int | None = None  # `>STEP` lines a HARDHOME sends, if known
+    stop_repeat_s: float = 1.0  # with nothing known to move, one STOP a second is enough
+
+    @property
+    def reply_budget_s(self) -> float:
+        """How late a tick's reading may be before it counts as missed."""
+        return self.period_s * (self.max_missed_replies + 1)
+
+
+# ---------------------------------------------------------------- inputs: the daemon's requests
+
+
+@dataclass(frozen=True)
+class Reserve:
+    """Take the slot for `ticket`; `replace`: take it over from the running motion."""
+
+    ticket: Ticket
+    replace: bool = False
+
+
+@dataclass(frozen=True)
+class Release:
+    """The holder's request ended without a start: give the slot back (and drop its start if
+    it is still waiting). A no-op for anyone who is not the holder, or once it has started."""
+
+    ticket: Ticket
+
+
+@dataclass(frozen=True)
+class Start:
+    """Start `motion` at the next tick if `ticket` still holds the slot then."""
+
+    ticket: Ticket
+    motion: StartMotion
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Controlled stop. `controller_moving`: the driver has a RUN whose >END has not come."""
+
+    controller_moving: bool = False
+
+
+@dataclass(frozen=True)
+class Estop:
+    """An e-stop (the driver's latch is already set by the shell)."""
+
+    source: str
+
+
+@dataclass(frozen=True)
+class HomeRequest:
+    """HARDHOME."""
+
+
+@dataclass(frozen=True)
+class ResetRequest:
+    """SET ESTOP 0, then re-read the position."""
+
+
+@dataclass(frozen=True)
+class SceneChange:
+    """The daemon's scene becomes `version` (refused while the slot is held)."""
+
+    version: int
+
+
+# ---------------------------------------------------------------- inputs: the wire and the jobs
+
+
+@dataclass(frozen=True)
+class Tick:
+    """A tick of the fixed-rate loop. `late_s`: how far past its period it woke; `link_up`:
+    the serial port is open."""
+
+    late_s: float
+    link_up: bool
+
+
+@dataclass(frozen=True)
+class Sent:
+    """The tick's write (RUN + GET POS, or GET POS) left."""
+
+
+@dataclass(frozen=True)
+class NotSent:
+    """The tick's write did not leave: the driver's limit check (`rejected`), its e-stop latch
+    (`estop`), homing state (`unhomed`) or a resynchronising / down line (`busy`)."""
+
+    why: Literal["rejected", "estop", "unhomed", "busy"]
+    message: str
+
+
+@dataclass(frozen=True)
+class ReadingIn:
+    """A tick's GET POS answered. `following_error`: the driver's message if the reading is too
+    far from the setpoint it answers."""
+
+    counts: Counts
+    position: JointPosition
+    t: float  # when the P line arrived
+    sent_at: float  # when its request left
+    following_error: str | None = None
+
+
+@dataclass(frozen=True)
+class ReadingLost:
+    """A tick's GET POS was not answered within the reply budget."""
+
+
+@dataclass(frozen=True)
+class ReadingFailed:
+    """A tick's reading failed for a reason a driver event already reports (e-stop, limit)."""
+
+
+@dataclass(frozen=True)
+class StopAnswered:
+    """The STOP's `>OK` (error None) or why not; `sent_at`: when the STOP left."""
+
+    sent_at: float
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class LinkUpSeen:
+    """The serial port opened (again)."""
+
+
+@dataclass(frozen=True)
+class LinkLostSeen:
+    reason: str
+
+
+@dataclass(frozen=True)
+class ControllerEstop:
+    """`>ESTOP` from the controller's button."""
+
+
+@dataclass(frozen=True)
+class LimitSeen:
+    text: str
+
+
+@dataclass(frozen=True)
+class ControllerRefused:
+    """`>ERR` to a command."""
+
+    text: str
+
+
+@dataclass(frozen=True)
+class BadLineSeen:
+    reason: str
+
+
+@dataclass(frozen=True)
+class HomeStep:
+    """One `>STEP` line of HARDHOME."""
+
+    text: str
+
+
+@dataclass(frozen=True)
+class ConnectDone:
+    """The reconnection job: `session_kept` (None: not asked) and the counts after REMOTE,
+    or the error that ended it."""
+
+    counts: Counts | None
+    session_kept: bool | None = None
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class HomeDone:
+    """HARDHOME ended: error None (homed), or why not; `stopped`: by a STOP or an e-stop."""
+
+    error: str | None = None
+    stopped: bool = False
+
+
+@dataclass(frozen=True)
+class ResetJobDone:
+    """SET ESTOP 0 answered (error None) or why not. `refused`: `>ERR` (the button is still
+    pressed). `still_latched`: the driver's latch after it (a later e-stop set it again)."""
+
+    error: str | None
+    refused: bool
+    still_latched: bool
+
+
+CoreInput = (
+    Reserve | Release | Start | Stop | Estop | HomeRequest | ResetRequest | SceneChange
+    | Tick | Sent | NotSent | ReadingIn | ReadingLost | ReadingFailed | StopAnswered
+    | LinkUpSeen | LinkLostSeen | ControllerEstop | LimitSeen | ControllerRefused | BadLineSeen
+    | HomeStep | ConnectDone | HomeDone | ResetJobDone
+)  # fmt: skip
+
+
+# ---------------------------------------------------------------- outputs
+
+
+@dataclass(frozen=True)
+class SendSetpoint:
+    """Stream this tick: RUN to `target` at `speed` % (None: GET POS only). Answer with Sent
+    or NotSent."""
+
+    target: JointPosition | None
+    speed: int
+
+
+@dataclass(frozen=True)
+class SendStop:
+    """STOP now (ends a HARDHOME too). `answer`: report its `>OK` as StopAnswered. `behind`:
+    the controller is silent; STOP goes out behind whatever is still in the line."""
+
+    answer: bool = False
+    behind: bool = False
+
+
+@dataclass(frozen=True)
+class ForgetMotion:
+    """Tell the driver that what it sent since the controller fell silent may never arrive."""
+
+
+@dataclass(frozen=True)
+class RunJob:
+    """Run a blocking session job on the worker (its outcome comes back as an input)."""
+
+    kind: JobKind
+
+
+@dataclass(frozen=True)
+class SetHomed:
+    """Whether the driver may send motion (the homing survived the outage or not)."""
+
+    homed: bool
+
+
+@dataclass(frozen=True)
+class Emit:
+    event: LoopEvent
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A request of the daemon's is refused: the API's error code and words for a person."""
+
+    code: ErrorCode
+    message: str
+
+
+@dataclass(frozen=True)
+class Replaced:
+    """The reservation took the slot over from the running motion `motion_id` (stopped now)."""
+
+    motion_id: str
+
+
+@dataclass(frozen=True)
+class AlreadyStarted:
+    """Release came for a ticket whose motion is already streaming: the slot stays its own."""
+
+    motion_id: str
+
+
+CoreOutput = (
+    SendSetpoint | SendStop | ForgetMotion | RunJob | SetHomed | Emit | Refusal | Replaced
+    | AlreadyStarted
+)  # fmt: skip
+
+
+# ---------------------------------------------------------------- the core
+
+
+@dataclass
+class _Motion:
+    ticket: Ticket
+    stream: MotionStream
+    t_s: float = 0.0  # trajectory time of the last setpoint sent (one period per tick)
+    started: bool = False  # its first RUN has left
+    finished_streaming: bool = False
+    settle_deadline: float = 0.0
+
+
+@dataclass
+class _Outage:
+    """Where the arm was when the controller fell silent, and the last setpoint sent."""
+
+    measured: Counts
+    sent: Counts
+
+
+@dataclass
+class LoopCore:
+    settings: CoreSettings
+    arm: ArmModel
+    speed_law: SpeedLaw
+    scene_version: int = 1
+    # the slot
+    holder: Ticket | None = None
+    _pending: tuple[Ticket, StartMotion] | None = None
+    _motion: _Motion | None = None
+    # the wire
+    connected: bool = False  # REMOTE answered since the port last opened
+    estop_latched: bool = False
+    _estop_count: int = 0  # e-stops so far: a reset clears only if none came while it ran
+    _reset_from: int = 0
+    measured: tuple[Counts, JointPosition, float] | None = None  # counts, pose, arrival time
+    setpoint: JointPosition | None = None
+    _stopping: bool = False
+    _stop_asked: bool = False  # a STOP whose >OK is awaited
+    _stop_acked_at: float | None = None  # readings sent after this are at rest
+    _last_stop_at: float = -1e9
+    _sync_wanted: bool = False
+    _after_sync: list[LoopEvent] = field(default_factory=list)
+    _outage: _Outage | None = None
+    _next_connect: float = 0.0
+    _missed: int = 0
+    _jobs: list[JobKind] = field(default_factory=list)  # queued or running, in order
+    _home_steps: int = 0
+    _out: list[CoreOutput] = field(default_factory=list)
+
+    # ------------------------------------------------------------ what the shell reads
+
+    @property
+    def activity(self) -> Activity | None:
+        """What the loop is doing to the arm right now: the published mode's source."""
+        if self._motion is not None and self._motion.started:
+            return "moving"
+        if self._stopping:
+            return "stopping"
+        if "home" in self._jobs:
+            return "homing"
+        return None
+
+    @property
+    def motion_id(self) -> str | None:
+        m = self._motion
+        return m.stream.motion_id if m is not None and m.started else None
+
+    @property
+    def progress(self) -> float | None:
+        m = self._motion
+        return m.stream.progress(m.t_s) if m is not None and m.started else None
+
+    @property
+    def streaming_ticket(self) -> Ticket | None:
+        m = self._motion
+        return m.ticket if m is not None else None
+
+    def holds(self, ticket: Ticket) -> bool:
+        return self.holder == ticket
+
+    @property
+    def jobs(self) -> Sequence[JobKind]:
+        return tuple(self._jobs)
+
+    # ------------------------------------------------------------ the one entry point
+
+    def step(self, inp: CoreInput, now: float) -> list[CoreOutput]:
+        """Apply one input at time `now` (monotonic s); what to do about it, in order."""
+        self._out = []
+        match inp:
+            case Reserve(ticket=t, replace=replace):
+                self._reserve(t, replace, now)
+            case Release(ticket=t):
+                self._release(t)
+            case Start(ticket=t, motion=cmd):
+                self._start(t, cmd)
+            case Stop(controller_moving=moving):
+                self._stop(now, moving)
+            case Estop(source=source):
+                self._estop(source)
+            case HomeRequest():
+                self._home()
+            case ResetRequest():
+                self._reset()
+            case SceneChange(version=v):
+                self._scene(v)
+            case Tick(late_s=late, link_up=up):
+                self._tick(now, late, up)
+            case Sent():
+                self._sent(now)
+            case NotSent(why=why, message=msg):
+                self._not_sent(why, msg)
+            case ReadingIn():
+                self._reading(inp)
+            case ReadingLost():
+                self._silent(now)
+            case ReadingFailed():
+                pass  # the driver's event says why; the tick only lost its reading
+            case StopAnswered(sent_at=at, error=error):
+                self._stop_answered(at, error)
+            case LinkUpSeen():
+                self.connected = False
+                self._next_connect = 0.0
+            case LinkLostSeen(reason=reason):
+                self._lost(f"link lost: {reason}", now, behind=False)
+            case ControllerEstop():
+                self._estop_count += 1
+                self.estop_latched = True
+                self._drop_all("estop", "emergency stop on the controller")
+                self._emit(EstopSeen("controller"))
+            case LimitSeen(text=text):
+                self._fault("limit", f"a limit switch tripped (>LIMIT {text})".strip())
+            case ControllerRefused(text=text):
+                self._fault("controller", f"the controller refused a command (>ERR {text})")
+            case BadLineSeen(reason=reason):
+                if self._motion is not None:
+                    self._fault("protocol", f"protocol error: {reason}")
+            case HomeStep(text=text):
+                self._home_steps += 1
+                self._emit(HomingProgress(text, self._home_steps, self.settings.hardhome_steps))
+            case ConnectDone():
+                self._connect_done(inp)
+            case HomeDone(error=error, stopped=stopped):
+                self._job_ended("home")
+                self._home_done(error, stopped)
+            case ResetJobDone():
+                self._job_ended("reset")
+                self._reset_done(inp)
+            case _:
+                assert_never(inp)
+        return self._out
+
+    # ------------------------------------------------------------ the slot
+
+    def _reserve(self, ticket: Ticket, replace: bool, now: float) -> None:
+        problem = self._reserve_problem()
+        if problem is not None:
+            self._out.append(problem)
+            return
+        m = self._motion
+        if self.holder is not None:
+            replaceable = replace and m is not None and m.started and m.ticket == self.holder
+            if not replaceable:
+                busy = "the arm is moving" if m is not None else "another motion is being planned"
+                self._out.append(Refusal("busy", f"{busy} or started"))
+                return
+            assert m is not None
+            self.holder = ticket  # taken over: the old motion's end releases nothing now
+            self._motion = None
+            self._emit(MotionAborted(m.stream.motion_id, "replaced by a new motion", "stopped"))
+            self._send_stop(now)
+            self._out.append(Replaced(m.stream.motion_id))
+            return
+        if self._stopping:
+            self._out.append(Refusal("busy", "the arm is stopping"))
+            return
+        self.holder = ticket
+
+    def _reserve_problem(self) -> Refusal | None:
+        if self.estop_latched:
+            return Refusal("estop_active", "emergency stop is latched; send reset first")
+        if not self.connected:
+            return Refusal("link_down", "the controller's serial link is down")
+        if "home" in self._jobs:
+            return Refusal("busy", "homing in progress")
+        if self._sync_wanted:
+            return Refusal("busy", "re-reading the arm's position before anything moves")
+        return None
+
+    def _release(self, ticket: Ticket) -> None:
+        m = self._motion
+        if m is not None and m.ticket == ticket:
+            self._out.append(AlreadyStarted(m.stream.motion_id))
+            return
+        p = self._pending
+        if p is not None and p[0] == ticket:
+            self._pending = None
+            self._emit(MotionRefused(p[1].stream.motion_id, "its request ended before it started"))
+        if self.holder == ticket:
+            self.holder = None
+
+    def _start(self, ticket: Ticket, cmd: StartMotion) -> None:
+        mid = cmd.stream.motion_id
+        if self.holder != ticket:
+            why = "a stop, an e-stop or a replacement came while it was planned: not run"
+            self._emit(MotionRefused(mid, why))
+        elif self._pending is not None or self._motion is not None:
+            self._emit(MotionRefused(mid, "another motion waits"))
+        else:
+            self._pending = (ticket, cmd)
+
+    def _scene(self, version: int) -> None:
+        if self.holder is not None or self._motion is not None or self._stopping:
+            word = "moving" if self._motion is not None else "about to move"
+            self._out.append(
+                Refusal("busy", f"the arm is {word}: the scene changes only while idle")
+            )
+            return
+        self.scene_version = version
+
+    def _end_motion(self, m: _Motion) -> None:
+        """The motion is over: its ticket's slot is free (unless a replacement holds it)."""
+        if self.holder == m.ticket:
+            self.holder = None
+
+    def _drop_all(self, outcome: AbortOutcome, reason: str) -> None:
+        """Revoke the slot and end every trajectory without another setpoint."""
+        self.holder = None
+        p, self._pending = self._pending, None
+        if p is not None:
+            self._emit(MotionRefused(p[1].stream.motion_id, f"{outcome}: {reason}"))
+        m, self._motion = self._motion, None
+        if m is not None:
+            if m.started:
+                self._emit(MotionAborted(m.stream.motion_id, reason, outcome))
+            else:
+                self._emit(MotionRefused(m.stream.motion_id, f"{outcome}: {reason}"))
+
+    # ------------------------------------------------------------ stop, e-stop, home, reset
+
+    def _stop(self, now: float, controller_moving: bool) -> None:
+        moving = self._motion is not None or self._pending is not None or controller_moving
+        self._drop_all("stopped", "stop requested")
+        if "home" in self._jobs:
+            self._out.append(SendStop())  # the HARDHOME job ends with HomingAborted
+            return
+        if not moving and now - self._last_stop_at < self.settings.stop_repeat_s:
+            return
+        self._send_stop(now)
+
+    def _send_stop(self, now: float) -> None:
+        self._last_stop_at = now
+        self._stopping, self._stop_acked_at, self._stop_asked = True, None, True
+        self._out.append(SendStop(answer=True))
+
+    def _stop_answered(self, sent_at: float, error: str | None) -> None:
+        if not self._stop_asked:
+            return
+        self._stop_asked = False
+        if error is None:
+            self._stop_acked_at = sent_at
+        elif self._stopping:
+            self._stopping = False
+            self._fault("controller", f"STOP was not acknowledged: {error}")
+
+    def _estop(self, source: str) -> None:
+        self._estop_count += 1
+        self.estop_latched = True
+        self._drop_all("estop", "emergency stop requested")
+
+    def _home(self) -> None:
+        if self.estop_latched:
+            self._out.append(Refusal("estop_active", "emergency stop is latched; reset first"))
+            return
+        if not self.connected:
+            self._out.append(Refusal("link_down", "the controller's serial link is down"))
+            return
+        busy = (
+            self.holder is not None or self._motion is not None or self._pending is not None
+            or self._stopping or "home" in self._jobs
+        )  # fmt: skip
+        if busy:
+            self._out.append(Refusal("busy", f"the arm is {self.activity or 'about to move'}"))
+            return
+        # HARDHOME re-zeroes the axes: no trajectory, setpoint or outage reference survives it
+        self.setpoint = None
+        self._outage = None
+        self._home_steps = 0
+        self._submit("home")
+
+    def _home_done(self, error: str | None, stopped: bool) -> None:
+        if error is None:
+            self.setpoint = None
+            self._sync_wanted = True
+            self._after_sync.append(Homed())
+        else:
+            self._emit(HomingEnded(f"homing ended unhomed: {error}", stopped))
+
+    def _reset(self) -> None:
+        self._reset_from = self._estop_count
+        self._submit("reset")
+
+    def _reset_done(self, done: ResetJobDone) -> None:
+        if done.error is not None:
+            if done.refused:
+                msg = (
+                    "the controller refused SET ESTOP 0 (>ERR): is its emergency-stop "
+                    "button still pressed? Release it, then reset again"
+                )
+            else:
+                msg = f"SET ESTOP 0 failed: {done.error}"
+            self._emit(ResetFailed(msg, refused=done.refused))
+            return
+        if done.still_latched or self._estop_count != self._reset_from:
+            self._emit(
+                ResetFailed(
+                    "another emergency stop came while the reset ran: it stays latched; "
+                    "reset again",
+                    refused=True,
+                )
+            )
+            return
+        self.estop_latched = False
+        self._sync_wanted = True
+        self._after_sync.append(ResetDone())
+
+    def _submit(self, kind: JobKind) -> None:
+        if kind in self._jobs:
+            return
+        self._jobs.append(kind)
+        self._out.append(RunJob(kind))
+
+    def _job_ended(self, kind: JobKind) -> None:
+        if kind in self._jobs:
+            self._jobs.remove(kind)
+
+    # ------------------------------------------------------------ the tick
+
+    def _tick(self, now: float, late_s: float, link_up: bool) -> None:
+        if link_up and not self.connected:
+            if now >= self._next_connect and not self._jobs:
+                self._next_connect = now + max(self.settings.reply_timeout_s, 1.0)
+                self._submit("connect")
+            return
+        if not (link_up and self.connected) or "home" in self._jobs:
+            return
+        max_late = self.settings.period_s * self.settings.max_late_periods
+        if late_s > max_late and self._motion is not None and self._motion.started:
+            self._fault(
+                "overrun",
+                f"the control loop ran {late_s * 1e3:.0f} ms late (limit "
+                f"{max_late * 1e3:.0f} ms, control.max_late_periods): stopped",
+            )
+        self._begin_pending(now)
+        self._out.append(self._next_setpoint(now))
+
+    def _begin_pending(self, now: float) -> None:
+        p, self._pending = self._pending, None
+        if p is None:
+            return
+        ticket, cmd = p
+        why = self._start_problem(ticket, cmd, now)
+        if why is not None:
+            self._emit(MotionRefused(cmd.stream.motion_id, why))
+            return
+        self._motion = _Motion(ticket, cmd.stream)
+
+    def _start_problem(self, ticket: Ticket, cmd: StartMotion, now: float) -> str | None:
+        """Why `cmd` may not start at this tick (None: it may)."""
+        if self.estop_latched:
+            return "the emergency stop is latched"
+        if self.holder != ticket:
+            return "its reservation was revoked (a stop or an e-stop came)"
+        if now > cmd.not_after:
+            late = (now - cmd.not_after) * 1e3
+            return f"the control loop reached it {late:.0f} ms after its start deadline"
+        if cmd.scene_version != self.scene_version:
+            return "the scene changed after the motion was planned"
+        if self._motion is not None or self._stopping or self._sync_wanted:
+            return "the arm is not at rest with a re-synced setpoint"
+        m = self.measured
+        budget = self.settings.reply_budget_s
+        if m is None or now - m[2] > 3 * self.settings.period_s + budget:
+            return "no fresh position reading of the arm"
+        name, off = largest_offset(m[1], cmd.stream.start)
+        if off > cmd.start_tolerance_deg:
+            unit = "mm" if name == "gripper_mm" else "deg"
+            return (
+                f"the arm is {off:.2f} {unit} ({name}) from the pose the motion was planned "
+                f"from (tolerance {cmd.start_tolerance_deg:g}); plan again"
+            )
+        return None
+
+    def _next_setpoint(self, now: float) -> SendSetpoint:
+        """The setpoint for the end of this tick (None: GET POS only) and its RUN speed."""
+        m = self._motion
+        if m is None or self.estop_latched:
+            return SendSetpoint(None, 0)
+        if m.finished_streaming:
+            if now > m.settle_deadline:
+                self._fault("following_error", "the arm did not settle at the goal")
+            return SendSetpoint(None, 0)
+        start = self.setpoint if m.t_s > 0 and self.setpoint is not None else m.stream.start
+        t_next = min(m.t_s + self.settings.period_s, m.stream.duration_s)
+        target = m.stream.setpoint_at(t_next)
+        s = self.settings
+        speed = self.speed_law.speed_for(
+            start, target, s.period_s, s.min_speed_pct, s.max_speed_pct
+        )
+        return SendSetpoint(target, speed)
+
+    def _sent(self, now: float) -> None:
+        """The tick's write left: only a setpoint that left moves the trajectory clock on."""
+        m = self._motion
+        if m is None or m.finished_streaming or self.estop_latched:
+            return
+        m.t_s = min(m.t_s + self.settings.period_s, m.stream.duration_s)
+        self.setpoint = m.stream.setpoint_at(m.t_s)
+        if not m.started:
+            m.started = True
+            self._emit(MotionStarted(m.stream.motion_id))
+        if m.t_s >= m.stream.duration_s:
+            m.finished_streaming = True
+            m.settle_deadline = now + self.settings.settle_timeout_s
+
+    def _not_sent(self, why: str, message: str) -> None:
+        m = self._motion
+        match why:
+            case "rejected":
+                self._fault("joint_limit", message)
+            case "estop":  # latched in the driver by an e-stop this core has not seen yet
+                self._estop_count += 1
+                self.estop_latched = True
+                self._drop_all("estop", "emergency stop latched")
+            case "unhomed":
+                self._fault("protocol", f"setpoint not sent: {message}")
+            case _:  # resynchronising, or the link event is on its way
+                if m is not None and not m.started:
+                    self._motion = None
+                    self._end_motion(m)
+                    self._emit(
+                        MotionRefused(
+                            m.stream.motion_id, "the serial line is resynchronising; try again"
+                        )
+                    )
+
+    # ------------------------------------------------------------ readings
+
+    def _reading(self, r: ReadingIn) -> None:
+        self._missed = 0
+        self.measured = (r.counts, r.position, r.t)
+        if r.following_error is not None and self._motion is not None:
+            self._fault("following_error", r.following_error)
+        if self._sync_wanted:
+            self._sync_wanted = False
+            self.setpoint = r.position  # re-sync: never a jump to a stale setpoint
+            for event in self._after_sync:  # homed / reset count only once re-synced
+                self._emit(event)
+            self._after_sync.clear()
+            self._emit(Synced(r.counts))
+        m = self._motion
+        if m is not None and m.finished_streaming and self._arrived(r.position, m.stream.goal):
+            self._motion = None
+            self._end_motion(m)
+            self._emit(MotionDone(m.stream.motion_id, r.counts))
+        acked = self._stop_acked_at
+        if self._stopping and acked is not None and r.sent_at > acked:
+            self._stopping, self._stop_acked_at = False, None
+            self.setpoint = r.position
+            self._emit(Stopped(r.counts))
+
+    def _arrived(self, pos: JointPosition, goal: JointPosition) -> bool:
+        tol = self.settings.position_tolerance_deg
+        return all(abs(getattr(pos, n) - getattr(goal, n)) <= tol for n in JOINTS) and abs(
+            pos.gripper_mm - goal.gripper_mm
+        ) <= max(tol, 0.01)
+
+    def _silent(self, now: float) -> None:
+        self._missed += 1
+        if self._missed > self.settings.max_missed_replies:
+            self._missed = 0
+            self._next_connect = now + self.settings.reply_timeout_s
+            self._lost("the controller stopped answering GET POS", now, behind=True)
+
+    def _lost(self, message: str, now: float, *, behind: bool) -> None:
+        """The controller is unreachable: stop streaming, remember where the arm was, and (when
+        it only fell silent) queue a STOP behind what the line still holds."""
+        if self.connected and self.measured is not None:
+            here = self.measured[0]
+            sent = self.setpoint
+            self._outage = _Outage(here, self.arm.to_counts(sent) if sent else here)
+        self.connected = False
+        self._stopping, self._stop_asked, self._stop_acked_at = False, False, None
+        self._out.append(ForgetMotion())
+        if behind:
+            self._out.append(SendStop(behind=True))
+        self._drop_all("fault", message)
+        self._emit(LinkDown(message))
+
+    def _connect_done(self, done: ConnectDone) -> None:
+        self._job_ended("connect")
+        if done.error is not None or done.counts is None:
+            return  # tried again at a later tick
+        kept, why = self._homing_kept(done)
+        self._out.append(SetHomed(kept))
+        self._outage = None
+        self.connected = True
+        self._sync_wanted = True
+        self._emit(Connected(kept, why))
+
+    def _homing_kept(self, probe: ConnectDone) -> tuple[bool, str]:
+        """Whether the homing survived the outage: only if the counts prove it."""
+        s = self.settings
+        ref = self._outage
+        if ref is None:
+            return False, "no homing to keep"
+        if s.homing_after_link_loss == "lost":
+            return False, "controller.homing_after_link_loss = 'lost'"
+        if probe.session_kept is False:
+            return False, "the controller lost its session (power cycle or reset): home again"
+        assert probe.counts is not None
+        tol = s.homing_counts_tolerance
+        for axis, c, a, b in zip(_AXES, probe.counts, ref.measured, ref.sent, strict=True):
+            if not min(a, b) - tol <= c <= max(a, b) + tol:
+                return False, (
+                    f"the {axis} counts jumped to {c} (were {a}, last sent {b}): the controller "
+                    "lost its position; home again"
+                )
+        return True, "the counts match the last position: homing kept"
+
+    # ------------------------------------------------------------ faults
+
+    def _fault(self, kind: FaultKind, message: str) -> None:
+        """Stop at once: no RUN from this tick on, STOP on the wire, a typed fault reported."""
+        self._drop_all("fault", message)
+        self._out.append(SendStop())
+        self._emit(Fault(kind, message))
+
+    def _emit(self, event: LoopEvent) -> None:
+        self._out.append(Emit(event))
+
+
+def published_mode(supervised: Mode, activity: Activity | None) -> Mode:
+    """The mode `state` shows: what the loop is doing to the arm, where it is doing something
+    (setpoints flowing, a stop coming to rest, homing), else the supervisor's latched mode."""
+    if activity == "moving":
+        return "moving"
+    if supervised in ("estop", "fault", "disconnected"):
+        return supervised
+    if activity is not None:
+        return activity
+    return "idle" if supervised in ("moving", "stopping") else supervised
+
+
+def largest_offset(a: JointPosition, b: JointPosition) -> tuple[str, float]:
+    """The joint (or gripper) where two poses differ most, and by how much (deg / mm)."""
+    worst = ("", 0.0)
+    for name in (*JOINTS, "gripper_mm"):
+        off = abs(float(getattr(a, name)) - float(getattr(b, name)))
+        if off > worst[1]:
+            worst = (name, off)
+    return worst
