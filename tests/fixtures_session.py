@@ -117,6 +117,7 @@ class SimLine:
         self._seq = itertools.count()
         self._rng = random.Random(seed)
         self._silent_until = -math.inf
+        self._paused_until = -math.inf  # a stopped controller: bytes wait in the line
         self._delay_by = 0.0
         self._drop_replies = 0
         self._drop_prefixed: dict[str, int] = {}
@@ -288,7 +289,7 @@ class SimLine:
         self.sent += data
         if self.now < self._silent_until:
             return  # a hung controller: what arrives now is lost
-        self._peer_clock = max(self._peer_clock, self.now)
+        self._peer_clock = max(self._peer_clock, self.now, self._paused_until)
         for byte in data:
             self._peer_clock += self.byte_s
             self._to_peer.append((self._peer_clock, byte))
@@ -389,6 +390,17 @@ class SimLine:
 
     def _unstick(self, axis: int) -> None:
         self._peer_says(self.controller.set_stuck(axis, False, self.now), self.now)
+
+    def pause(self, duration_s: float) -> None:
+        """The controller stops reading for `duration_s` (a SIGSTOP'd emulator): what is sent
+        meanwhile waits in the line and reaches it, in order, when it wakes."""
+        self._paused_until = max(self._paused_until, self.now + duration_s)
+        held = [b for _, b in self._to_peer]
+        self._to_peer.clear()
+        self._peer_clock = self._paused_until
+        for byte in held:
+            self._peer_clock += self.byte_s
+            self._to_peer.append((self._peer_clock, byte))
 
     def unplug(self) -> None:
         """The adapter is pulled: bytes in flight are lost, the link reports LinkLost."""
