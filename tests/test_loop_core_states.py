@@ -70,6 +70,7 @@ JOINTS4 = ("base", "shoulder", "elbow", "wrist_pitch")
 
 class LoopMachine(RuleBasedStateMachine):
     tickets = Bundle("tickets")
+    plans = Bundle("plans")  # (ticket, stream): planned from a pose the ticket held the slot at
 
     def __init__(self) -> None:
         super().__init__()
@@ -97,6 +98,9 @@ class LoopMachine(RuleBasedStateMachine):
 
     @rule(target=tickets, replace=st.booleans())
     def reserve(self, replace: bool) -> int:
+        return self.take_slot(replace)
+
+    def take_slot(self, replace: bool) -> int:
         self._next()
         ticket = next(self._numbers)
         answer = self.sim.answer(Reserve(ticket, replace))
@@ -105,56 +109,78 @@ class LoopMachine(RuleBasedStateMachine):
         return ticket
 
     @rule(
+        target=plans,
         ticket=consumes(tickets),
         joint=st.sampled_from([*JOINTS4, "wrist_roll", "gripper_mm"]),
         delta=st.floats(-25, 25),
-        late=st.booleans(),
     )
-    def plan_arrives(self, ticket: int, joint: str, delta: float, late: bool) -> None:
-        """The planner's answer: a motion from the measured pose, started with its ticket
-        (as the daemon does: only if the ticket still holds the slot when it is planned)."""
+    def plan_begins(self, ticket: int, joint: str, delta: float) -> tuple[int, MotionStream]:
+        return self.begin_plan(ticket, joint, delta)
+
+    def begin_plan(self, ticket: int, joint: str, delta: float) -> tuple[int, MotionStream]:
+        """The planner takes the job: as the daemon's, only if the ticket still holds the slot,
+        from the pose measured now (the motion is handed over later, in plan_arrives)."""
         self._next()
         sim = self.sim
+        mid = f"m{ticket}"
         if not sim.core.holds(ticket) or sim.core.measured is None:
-            sim.step(Release(ticket))
-            return
+            return ticket, _nothing(mid)
         start = sim.core.measured[1]
         goal = dataclasses.replace(start, **{joint: getattr(start, joint) + delta})
         try:
             sim.line.session.arm.check_limits(goal)
         except JointLimitViolation:
-            sim.step(Release(ticket))  # the planner refuses it
-            return
-        mid = f"m{ticket}"
+            return ticket, _nothing(mid)  # the planner refuses it
         if joint == "gripper_mm":
-            stream = MotionStream.straight(mid, start, goal, max(abs(delta) / 10, PERIOD_S))
-        else:
-            stream = linear_stream(mid, start, goal, JOINT_SPEED_DEG_S)
-        self._start(ticket, stream, late)
+            return ticket, MotionStream.straight(mid, start, goal, max(abs(delta) / 10, PERIOD_S))
+        return ticket, linear_stream(mid, start, goal, JOINT_SPEED_DEG_S)
 
-    @rule(ticket=consumes(tickets), overshoot=st.floats(1, 40))
-    def plan_beyond_a_limit(self, ticket: int, overshoot: float) -> None:
+    @rule(
+        target=plans,
+        replace=st.booleans(),
+        joint=st.sampled_from(JOINTS4),
+        delta=st.floats(-20, 20),
+    )
+    def request_move(self, replace: bool, joint: str, delta: float) -> tuple[int, MotionStream]:
+        """A move or jog request as the daemon takes it: the slot, then the planner's job."""
+        return self.begin_plan(self.take_slot(replace), joint, delta)
+
+    @rule(target=plans, ticket=consumes(tickets), overshoot=st.floats(1, 40))
+    def plan_beyond_a_limit(self, ticket: int, overshoot: float) -> tuple[int, MotionStream]:
         """A plan that ends beyond the shoulder's limit: the driver must stop it there."""
         self._next()
         sim = self.sim
+        mid = f"m{ticket}"
         if not sim.core.holds(ticket) or sim.core.measured is None:
-            sim.step(Release(ticket))
-            return
+            return ticket, _nothing(mid)
         start = sim.core.measured[1]
         high = sim.line.session.arm.limits.shoulder_deg.high
         goal = dataclasses.replace(start, shoulder=high + overshoot)
-        self._start(ticket, linear_stream(f"m{ticket}", start, goal, JOINT_SPEED_DEG_S), False)
+        return ticket, linear_stream(mid, start, goal, JOINT_SPEED_DEG_S)
 
-    def _start(self, ticket: int, stream: MotionStream, late: bool) -> None:
+    @rule(plan=consumes(plans), late=st.booleans())
+    def plan_arrives(self, plan: tuple[int, MotionStream], late: bool) -> None:
+        """The plan comes back (or comes back after its start deadline): the daemon hands it
+        to the loop with its ticket, whatever happened meanwhile (the loop judges)."""
+        self._next()
+        ticket, stream = plan
+        if stream.duration_s <= 0:  # refused by the planner: the request releases
+            self.sim.step(Release(ticket))
+            return
         sim = self.sim
         not_after = sim.now + (-0.05 if late else START_TIMEOUT_S)
         self.accepted_at[stream.motion_id] = self.step_no
         start = StartMotion(stream, sim.core.scene_version, not_after, START_TOLERANCE)
         sim.step(Start(ticket, start))
 
+    @rule(plan=consumes(plans))
+    def plan_never_comes(self, plan: tuple[int, MotionStream]) -> None:
+        """The planner died mid-plan or the request's deadline passed: the holder releases."""
+        self.plan_lost(plan[0])
+
     @rule(ticket=consumes(tickets))
     def plan_lost(self, ticket: int) -> None:
-        """The planner died, refused or its request's deadline passed: the holder releases."""
+        """The request ended before planning (its deadline, a refusal): the holder releases."""
         self._next()
         answer = self.sim.answer(Release(ticket))
         if isinstance(answer, AlreadyStarted):
@@ -189,7 +215,7 @@ class LoopMachine(RuleBasedStateMachine):
 
     # ------------------------------------------------------------ what happens to the loop
 
-    @rule(n=st.integers(1, 8))
+    @rule(n=st.integers(1, 15))
     def ticks(self, n: int) -> None:
         for _ in range(n):
             self._next()
@@ -277,13 +303,26 @@ class LoopMachine(RuleBasedStateMachine):
     _checked_speed = 0
 
 
+# 50 runs of 60 steps under the deterministic CI profile (3000 steps, about 15 s here); the
+# explore profile (`make fuzz`) runs as many as it asks for (500).
+EXAMPLES = 50 if settings.default.max_examples <= 100 else settings.default.max_examples
 LoopMachine.TestCase.settings = settings(
-    max_examples=40, stateful_step_count=60, deadline=None, database=None
+    max_examples=EXAMPLES, stateful_step_count=60, deadline=None, database=None
 )
 test_loop_core_states = LoopMachine.TestCase
 
 
+def _nothing(motion_id: str) -> MotionStream:
+    """No plan (the planner refused): a motion of no duration that is never started."""
+    p = JointPosition(0, 0, 0, 0)
+    return MotionStream.straight(motion_id, p, p, 0.0)
+
+
 # ---------------------------------------------------------------- the findings, shrunk
+
+
+def plan(m: LoopMachine, ticket: int, joint: str, delta: float, *, late: bool = False) -> None:
+    m.plan_arrives(m.begin_plan(ticket, joint, delta), late)
 
 
 def homed() -> LoopMachine:
@@ -296,16 +335,16 @@ def test_a_replacement_takes_the_slot_over_and_the_old_motion_frees_nothing() ->
     """A replace while moving: the old motion's end used to free the slot the replacement
     held, so it started unreserved, unpublished and unjournalled, and the slot leaked."""
     m = homed()
-    first = m.reserve(replace=False)
-    m.plan_arrives(first, "base", 20.0, late=False)
+    first = m.take_slot(replace=False)
+    plan(m, first, "base", 20.0)
     m.ticks(3)
     assert m.sim.core.activity == "moving"
-    second = m.reserve(replace=True)
+    second = m.take_slot(replace=True)
     assert m.sim.core.holder == second and m.sim.core.streaming_ticket is None
     m.ticks(4)  # the old one comes to rest: its end must not free the replacement's slot
     assert m.sim.core.holder == second
     assert isinstance(m.sim.answer(Reserve(999)), Refusal)  # the slot is taken
-    m.plan_arrives(second, "base", -10.0, late=False)
+    plan(m, second, "base", -10.0)
     m.ticks(8)
     m.replies_match_the_record()
     assert m.sim.seen(MotionStarted)[-1] == MotionStarted(f"m{second}")
@@ -317,8 +356,8 @@ def test_a_replacement_takes_the_slot_over_and_the_old_motion_frees_nothing() ->
 def test_home_during_a_motion_is_refused_and_homing_clears_every_trajectory() -> None:
     """Homing accepted during a motion used to resume the old trajectory from home: a jump."""
     m = homed()
-    t = m.reserve(replace=False)
-    m.plan_arrives(t, "base", 25.0, late=False)
+    t = m.take_slot(replace=False)
+    plan(m, t, "base", 25.0)
     m.ticks(2)
     refusal = m.sim.answer(HomeRequest())
     assert isinstance(refusal, Refusal) and refusal.code == "busy"
@@ -334,13 +373,14 @@ def test_home_during_a_motion_is_refused_and_homing_clears_every_trajectory() ->
 def test_a_stop_during_a_replacement_s_plan_revokes_it() -> None:
     """A stop while the replacement was being planned used to be lost: it ran anyway."""
     m = homed()
-    first = m.reserve(replace=False)
-    m.plan_arrives(first, "base", 20.0, late=False)
+    first = m.take_slot(replace=False)
+    plan(m, first, "base", 20.0)
     m.ticks(2)
-    second = m.reserve(replace=True)
-    m.ticks(1)
+    second = m.take_slot(replace=True)
+    m.ticks(4)  # the old motion comes to rest; the replacement is planned from there
+    planned = m.begin_plan(second, "base", -10.0)
     m.stop()  # answered: nothing accepted before it may move after it
-    m.plan_arrives(second, "base", -10.0, late=False)
+    m.plan_arrives(planned, late=False)
     m.ticks(10)
     m.replies_match_the_record()
     assert MotionStarted(f"m{second}") not in m.sim.seen(MotionStarted)
@@ -349,8 +389,8 @@ def test_a_stop_during_a_replacement_s_plan_revokes_it() -> None:
 
 def test_a_stop_between_start_and_first_tick_is_final() -> None:
     m = homed()
-    t = m.reserve(replace=False)
-    m.plan_arrives(t, "elbow", 15.0, late=False)
+    t = m.take_slot(replace=False)
+    plan(m, t, "elbow", 15.0)
     m.stop()
     m.ticks(5)
     assert m.sim.runs == [] and m.sim.seen(MotionRefused)
@@ -378,8 +418,8 @@ def test_a_controller_that_falls_silent_gets_a_stop_behind_the_bytes_it_holds() 
     """When the controller stalled, the RUNs already sent ran when it woke, and no STOP
     followed them: now STOP is queued behind them the moment the link is given up."""
     m = homed()
-    t = m.reserve(replace=False)
-    m.plan_arrives(t, "base", 25.0, late=False)
+    t = m.take_slot(replace=False)
+    plan(m, t, "base", 25.0)
     m.ticks(3)
     m.controller_paused(1.5)
     m.ticks(25)
@@ -392,8 +432,8 @@ def test_a_controller_that_falls_silent_gets_a_stop_behind_the_bytes_it_holds() 
 def test_a_request_answered_with_an_error_never_moves() -> None:
     """A late planner answer is refused at the tick, and nothing of it moves."""
     m = homed()
-    t = m.reserve(replace=False)
-    m.plan_arrives(t, "base", 10.0, late=True)
+    t = m.take_slot(replace=False)
+    plan(m, t, "base", 10.0, late=True)
     m.ticks(4)
     assert m.sim.runs == [] and m.sim.seen(MotionRefused)
     assert m.sim.core.holder == t  # still the holder's until it releases
@@ -404,12 +444,12 @@ def test_a_request_answered_with_an_error_never_moves() -> None:
 @pytest.mark.parametrize("replace", [False, True])
 def test_one_motion_at_a_time_from_acceptance_to_its_end(replace: bool) -> None:
     m = homed()
-    t = m.reserve(replace=False)
+    t = m.take_slot(replace=False)
     assert m.sim.core.holder == t
     for refused in (Reserve(500, replace), HomeRequest(), SceneChange(9)):
         r = m.sim.answer(refused)
         assert isinstance(r, Refusal) and r.code == "busy", r  # being planned: taken
-    m.plan_arrives(t, "shoulder", -10.0, late=False)
+    plan(m, t, "shoulder", -10.0)
     m.ticks(1)
     assert m.sim.answer(SceneChange(9)) is not None
     m.sim.until(lambda: bool(m.sim.seen(MotionDone)))
