@@ -305,7 +305,8 @@ class LoopMachine(RuleBasedStateMachine):
 
 # 50 runs of 60 steps under the deterministic CI profile (3000 steps, about 15 s here); the
 # explore profile (`make fuzz`) runs as many as it asks for (500).
-EXAMPLES = 50 if settings.default.max_examples <= 100 else settings.default.max_examples
+_PROFILE = settings.get_profile(settings.get_current_profile_name())
+EXAMPLES = 50 if _PROFILE.max_examples <= 100 else _PROFILE.max_examples
 LoopMachine.TestCase.settings = settings(
     max_examples=EXAMPLES, stateful_step_count=60, deadline=None, database=None
 )
