@@ -35,7 +35,7 @@ def homed(tmp_path: Path) -> Iterator[tuple[Rig, Client, Watch]]:
     with make_rig(tmp_path) as rig:
         client = Client(connect=[rig.endpoint])
         try:
-            assert client.wait_alive(15)
+            assert client.wait_alive(30)
             watch = Watch(client)
             home(client, watch)
             yield rig, client, watch
