@@ -12,9 +12,12 @@ as `arm` rather than repeated field by field.
 from __future__ import annotations
 
 import contextvars
+import difflib
 import math
 import os
+import tempfile
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -26,7 +29,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
-from daemon.wire.keys import default_endpoint
+from daemon.wire.keys import ENDPOINT_ENV, default_endpoint
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
@@ -36,6 +39,10 @@ if TYPE_CHECKING:
 
 BITS_PER_BYTE = 10  # 8N1: start bit + 8 data bits + stop bit
 LINK_BUDGET_FRACTION = 0.9  # refuse a rate whose traffic exceeds 90 % of the link (docs/api.md)
+ENV_PREFIX = "LABVOLT_"
+# LABVOLT_* variables that are not settings: the endpoint the daemon and its clients share,
+# and the file the TUI demo's test writes its last screen to
+OTHER_VARIABLES = frozenset({ENDPOINT_ENV, "LABVOLT_DEMO_CAPTURE"})
 
 
 class ConfigError(ValueError):
@@ -204,7 +211,7 @@ class DaemonConfig(BaseSettings):
     """Everything `labvolt daemon` can be told; see labvolt.toml for a commented example."""
 
     model_config = SettingsConfigDict(
-        env_prefix="LABVOLT_",
+        env_prefix=ENV_PREFIX,
         env_nested_delimiter="__",
         extra="forbid",
         validate_default=True,
@@ -243,6 +250,19 @@ class DaemonConfig(BaseSettings):
             raise ValueError(
                 f"planner.joint_speed_deg_s={self.planner.joint_speed_deg_s:g} exceeds "
                 f"controller.max_joint_speed_deg_s={top:g}: the arm could not follow the plan"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _starts_motions_in_time(self) -> DaemonConfig:
+        # a motion's first RUN leaves at the next tick: a period longer than the start
+        # deadline would refuse a motion accepted just after a tick, every time
+        limit = self.control.start_timeout_s
+        if self.period_s > limit:
+            raise ValueError(
+                f"control.rate_hz={self.control.rate_hz:g} is too slow: a tick every "
+                f"{self.period_s:g} s, longer than control.start_timeout_s={limit:g} within "
+                f"which a motion's first RUN must leave; use at least {1 / limit:g} Hz"
             )
         return self
 
@@ -364,12 +384,83 @@ def _eol_bytes(cfg: DaemonConfig) -> int:
 
 
 def format_validation_error(err: ValidationError) -> str:
-    """One line naming the first bad field, for start-up refusals."""
+    """One line naming the first bad field and the value it was given, for start-up
+    refusals."""
     first = err.errors()[0]
     loc = ".".join(str(p) for p in first["loc"])
     msg = first["msg"].removeprefix("Value error, ")
+    value = first.get("input")
+    if loc and isinstance(value, (str, int, float)) and len(str(value)) <= 40:
+        loc = f"{loc}={value:g}" if isinstance(value, float) else f"{loc}={value}"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
     return f"invalid setting {loc}: {msg}{more}" if loc else f"invalid setting {msg}{more}"
+
+
+def setting_variables() -> list[str]:
+    """Every `LABVOLT_*` variable the settings read: each field, a section as a whole too."""
+    names: list[str] = []
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, field in model.model_fields.items():
+            names.append(prefix + name.upper())
+            inner = field.annotation
+            if isinstance(inner, type) and issubclass(inner, BaseModel):
+                walk(inner, f"{prefix}{name.upper()}__")
+
+    walk(DaemonConfig, ENV_PREFIX)
+    return names
+
+
+def check_environment(environ: Mapping[str, str] | None = None) -> None:
+    """Refuse a `LABVOLT_*` variable that is no setting: pydantic-settings would ignore a
+    misspelt one, and the daemon would run without it."""
+    env = os.environ if environ is None else environ
+    known = setting_variables()
+    allowed = set(known) | OTHER_VARIABLES
+    for var in sorted(env):
+        upper = var.upper()  # pydantic-settings reads them case-insensitively
+        if not upper.startswith(ENV_PREFIX) or upper in allowed:
+            continue
+        # compared without the prefix all of them share, which would make any name look close
+        names = {v.removeprefix(ENV_PREFIX): v for v in [*known, *OTHER_VARIABLES]}
+        guess = difflib.get_close_matches(upper.removeprefix(ENV_PREFIX), names, n=1, cutoff=0.6)
+        hint = f"did you mean {names[guess[0]]}?" if guess else "labvolt.toml lists the settings"
+        raise ConfigError(
+            f"environment variable {var}={env[var]!r} is not a setting "
+            f"({ENV_PREFIX}<NAME> or {ENV_PREFIX}<SECTION>__<NAME>; {hint})"
+        )
+
+
+def check_writable(path: Path, setting: str, *, make_parents: bool = True) -> None:
+    """Refuse, before anything starts, a file that could not be written (the journal, the
+    log, the fake robot's record): it must not be a directory, and its directory (created
+    if `make_parents`, as the journal and the log do) must take a new file, or the file
+    itself an append. Nothing is left behind but that directory."""
+    where, parent = f"{setting}={path}", path.parent
+    if path.is_dir():
+        raise ConfigError(f"{where} is a directory: give a file (in it, say)")
+    try:
+        if make_parents:
+            parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot create its directory {parent}: {_why(exc)}") from None
+    if not parent.is_dir():
+        raise ConfigError(f"{where}: its directory {parent} does not exist")
+    try:
+        if path.exists():
+            with path.open("a+b"):
+                pass
+        else:
+            with tempfile.TemporaryFile(dir=parent):
+                pass
+    except OSError as exc:
+        if path.exists():
+            raise ConfigError(f"{where} cannot be written: {_why(exc)}") from None
+        raise ConfigError(f"{where}: no file can be made in {parent}: {_why(exc)}") from None
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
 
 
 def load_config(path: Path | str | None = None, /, **overrides: Any) -> DaemonConfig:
@@ -383,6 +474,7 @@ def load_config(path: Path | str | None = None, /, **overrides: Any) -> DaemonCo
             tomllib.loads(toml.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise ConfigError(f"config file {toml} is not valid TOML: {exc}") from None
+    check_environment()
     token = _TOML_FILE.set(toml)
     try:
         return DaemonConfig(**_nest(overrides))

@@ -140,15 +140,21 @@ class FakeRobotServer:
         if self._thread is not None:
             raise RuntimeError("server already started")
         self._t0 = time.monotonic()
-        self._open_pty()
-        if self._record_path is not None:
-            self._record = _RecordWriter(self._record_path, self._thread_setup)
-            # the wall clock of t = 0, so a reader can place the record among its own events
-            self._log(0.0, started_unix_s=round(time.time() - (time.monotonic() - self._t0), 6))
-        if self._control_path is not None:
-            self._open_control()
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_r, False)
+        # the link last: whoever waits for it to appear (`labvolt daemon --fake`) knows the
+        # server has its record and control socket; one that fails leaves nothing behind
+        try:
+            if self._record_path is not None:
+                self._record = _RecordWriter(self._record_path, self._thread_setup)
+                # the wall clock of t = 0, so a reader can place the record among its events
+                self._log(0.0, started_unix_s=round(time.time() - (time.monotonic() - self._t0), 6))
+            if self._control_path is not None:
+                self._open_control()
+            self._wake_r, self._wake_w = os.pipe()
+            os.set_blocking(self._wake_r, False)
+            self._open_pty()
+        except BaseException:
+            self.stop()
+            raise
         for f in self._initial:
             self._schedule(f, f.at)
         self._running = True

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,15 +21,32 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from planner.workspace import CoordinateCm, DiameterCm, LengthCm
+
 FloatArray = NDArray[np.float64]
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+# a point of the workspace: three coordinates, each within the workspace bound
+Vec3 = Annotated[list[CoordinateCm], Field(min_length=3, max_length=3)]
 Preset = Literal["paper", "default"]
 
 
 class SceneError(ValueError):
     """A scene file or dict that cannot be planned; the message is one line for a person."""
+
+
+class TooManyObstacles(SceneError):
+    """A scene with more obstacles than its reader accepts (the daemon: `api.max_obstacles`,
+    the bound of `cmd/scene` too)."""
+
+    def __init__(self, count: int, limit: int, where: str = "") -> None:
+        super().__init__(f"{where}the scene has {count} obstacles; at most {limit}")
+        self.count, self.limit = count, limit
+
+
+# an `[[obstacles]]` table header at the start of a line: counted in the text before it is
+# parsed, since parsing a file of 200,000 spheres takes longer than refusing it should
+_OBSTACLE_HEADER = re.compile(r"^[ \t]*\[\[[ \t]*obstacles[ \t]*\]\]", re.MULTILINE)
 
 
 class _Strict(BaseModel):
@@ -41,7 +59,7 @@ class PlannerSettings(_Strict):
     whose spans the scene decides, and needs no seed."""
 
     preset: Preset = "default"
-    margin_cm: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    margin_cm: LengthCm | None = None
     seed: Annotated[int, Field(ge=0)] = 0
     swarm: Annotated[int, Field(ge=2, le=100_000)] | None = None
     iterations: Annotated[int, Field(ge=1, le=100_000)] | None = None
@@ -74,13 +92,13 @@ class _Pose(_Strict):
 
 class _Obstacle(_Strict):
     center_cm: Vec3
-    diameter_cm: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    diameter_cm: DiameterCm
 
     _f = field_validator("center_cm", "diameter_cm", mode="before")(lambda cls, v: _floatify(v))
 
 
 class _Table(_Strict):
-    z_cm: Finite = 0.0
+    z_cm: CoordinateCm = 0.0
 
     _f = field_validator("z_cm", mode="before")(lambda cls, v: _floatify(v))
 
@@ -241,10 +259,14 @@ def _model_of(annotation: Any) -> type[BaseModel] | None:
     return None
 
 
-def parse_scene(data: dict[str, Any]) -> Scene:
-    """Validate a scene dict (as TOML gives it) and build the Scene."""
+def parse_scene(data: dict[str, Any], max_obstacles: int | None = None) -> Scene:
+    """Validate a scene dict (as TOML gives it) and build the Scene; more than
+    `max_obstacles` obstacles are refused before any is validated."""
     if not isinstance(data, dict):
         raise SceneError("a scene must be a table of keys")
+    listed = data.get("obstacles")
+    if max_obstacles is not None and isinstance(listed, list) and len(listed) > max_obstacles:
+        raise TooManyObstacles(len(listed), max_obstacles)
     try:
         raw = _SceneFile.model_validate(data)
     except ValidationError as err:
@@ -284,8 +306,8 @@ def parse_scene(data: dict[str, Any]) -> Scene:
     )
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Read and validate a TOML scene file."""
+def load_scene(path: str | Path, max_obstacles: int | None = None) -> Scene:
+    """Read and validate a TOML scene file of at most `max_obstacles` obstacles (if given)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -294,10 +316,16 @@ def load_scene(path: str | Path) -> Scene:
     except UnicodeDecodeError:
         raise SceneError(f"scene file {p} is not UTF-8 text") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise SceneError(f"{p}: not valid TOML: {err}") from None
-    try:
-        return parse_scene(data)
+        if max_obstacles is not None:
+            headers = len(_OBSTACLE_HEADER.findall(text))
+            if headers > max_obstacles:
+                raise TooManyObstacles(headers, max_obstacles)
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise SceneError(f"not valid TOML: {err}") from None
+        return parse_scene(data, max_obstacles)
+    except TooManyObstacles as err:
+        raise TooManyObstacles(err.count, err.limit, f"{p}: ") from None
     except SceneError as err:
         raise SceneError(f"{p}: {err}") from None

@@ -9,6 +9,7 @@ short block, where everything is.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from pathlib import Path
@@ -81,7 +82,7 @@ def _run(args: argparse.Namespace) -> int:
     from daemon.config import ConfigError, load_config, with_scene_table
     from daemon.logging import configure
     from daemon.realtime import renice_this_thread
-    from planner.scene import Obstacles, SceneError, load_scene
+    from planner.scene import Obstacles, SceneError, TooManyObstacles, load_scene
 
     try:
         cfg = load_config(
@@ -99,17 +100,22 @@ def _run(args: argparse.Namespace) -> int:
             },
         )
         # a scene file is one format with one parser; the daemon takes its obstacles and
-        # its table (which the fake robot it starts is given too)
+        # its table (which the fake robot it starts is given too), as many as `cmd/scene`
+        # may set
         obstacles = Obstacles.none()
+        most = cfg.api.max_obstacles
         if cfg.planner.scene:
-            scene = load_scene(cfg.planner.scene)
+            scene = load_scene(cfg.planner.scene, most)
             obstacles = scene.obstacles
             cfg = with_scene_table(cfg, scene.table_z_cm, cfg.planner.scene)
+        if args.fake and args.fake_scene:  # the fake robot's own: refused here, not by it
+            load_scene(args.fake_scene, most)
+        check_start(args, cfg)
+    except TooManyObstacles as exc:
+        print(f"labvolt daemon: {exc} (api.max_obstacles)", file=sys.stderr)
+        return EXIT_USAGE
     except (ConfigError, SceneError) as exc:
         print(f"labvolt daemon: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    if not args.fake and not Path(args.port).exists():
-        print(f"labvolt daemon: serial port {args.port} does not exist", file=sys.stderr)
         return EXIT_USAGE
     lock = _robot_lock(cfg)
     if isinstance(lock, int):
@@ -130,6 +136,82 @@ def _run(args: argparse.Namespace) -> int:
         return _with_controller(args, cfg, obstacles, (session, seen), nice)
     finally:
         session.close()  # type: ignore[no-untyped-call]
+
+
+def check_start(args: argparse.Namespace, cfg: DaemonConfig) -> None:
+    """The start-up checks of what the daemon was told, before it starts anything (no lock,
+    no Zenoh session, no fake robot): its serial port, and every file it would write.
+    Raises ConfigError with one line naming the problem."""
+    from daemon.config import ConfigError, check_writable
+
+    if not args.fake:
+        problem = serial_port_problem(args.port)
+        if problem is not None:
+            raise ConfigError(problem)
+    if args.fake and args.fake_record is not None:
+        check_writable(args.fake_record, "--fake-record", make_parents=False)
+    check_writable(cfg.journal_path, "journal")
+    check_writable(cfg.log_path, "log_file")
+
+
+def serial_port_problem(port: str) -> str | None:
+    """Why `port` cannot be the controller's serial line, or None: it must exist, be a
+    terminal character device (not a directory, a regular file or /dev/null) that this user
+    may open, and no other process may hold it. The driver opens its port `exclusive`
+    (pyserial's flock), so a second daemon on it would sit disconnected for ever; the lock
+    is tried here and let go at once, for the driver to take."""
+    import fcntl
+    import stat
+
+    try:
+        mode = os.stat(port).st_mode
+    except FileNotFoundError:
+        return f"serial port {port} does not exist"
+    except OSError as exc:
+        return f"serial port {port}: {exc.strerror}"
+    if not stat.S_ISCHR(mode):
+        kinds = {stat.S_IFDIR: "a directory", stat.S_IFREG: "a regular file"}
+        kind = kinds.get(stat.S_IFMT(mode), "a block device, a FIFO or a socket")
+        return f"serial port {port} is {kind}, not a character device"
+    try:
+        fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError as exc:
+        return f"cannot open serial port {port}: {exc.strerror}"
+    try:
+        if not os.isatty(fd):
+            return f"{port} is a character device but not a serial port (not a terminal)"
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return (
+                f"serial port {port} is held by another process ({_lock_holder(port)}): "
+                "stop it first (another daemon on the same controller would fight it)"
+            )
+    finally:
+        os.close(fd)  # lets the lock go
+    return None
+
+
+def _lock_holder(port: str) -> str:
+    """Who holds the flock on `port`, from /proc/locks: 'pid N: its command line', else
+    'unknown pid'."""
+    st = os.stat(port)
+    inode = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return "unknown pid"
+    for line in lines:
+        fields = line.split()  # "1: FLOCK  ADVISORY  WRITE 6342 00:1b:3 0 EOF"
+        if "FLOCK" in fields and "->" not in fields and inode in fields:
+            pid = fields[fields.index(inode) - 1]
+            try:
+                raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                return f"pid {pid}"
+            command = " ".join(raw.decode(errors="replace").split("\0")).strip()
+            return f"pid {pid}: {command[:80]}" if command else f"pid {pid}"
+    return "unknown pid"
 
 
 def _robot_lock(cfg: DaemonConfig) -> IO[bytes] | int:

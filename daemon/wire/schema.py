@@ -6,7 +6,8 @@ turns any bad payload into a RequestError with a one-line message naming the fie
 What the daemon publishes and replies is read leniently (unknown fields ignored), so a
 client keeps working against a newer daemon that says more.
 
-No import beyond pydantic: any Python program can use these models (with
+No import beyond pydantic (and planner/workspace.py, the workspace bound scene files share,
+which imports nothing else): any Python program can use these models (with
 daemon/wire/client.py) without the daemon's own dependencies.
 """
 
@@ -16,6 +17,8 @@ from collections.abc import Iterable
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from planner.workspace import CoordinateCm, DiameterCm
 
 ErrorCode = Literal[
     "invalid_request",
@@ -140,10 +143,10 @@ class JogRequest(Strict):
 
 
 class Obstacle(Strict):
-    """A sphere, as in scene files."""
+    """A sphere, as in scene files, and bounded to the same workspace (planner/workspace.py)."""
 
-    center_cm: Vec3
-    diameter_cm: Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+    center_cm: tuple[CoordinateCm, CoordinateCm, CoordinateCm]
+    diameter_cm: DiameterCm
 
 
 class SceneMessage(Strict):
