@@ -61,7 +61,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--log-level", choices=("debug", "info", "warning", "error"), help="(default info)"
     )
     p.add_argument("-v", "--verbose", action="store_true", help="--log-level debug")
-    p.add_argument("--rate", type=float, help="control rate in Hz (default 10)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        help="control rate in Hz (default 10): at least one tick per control.start_timeout_s, "
+        "at most what 90 %% of the link carries",
+    )
     p.add_argument("--scene", type=Path, help="scene TOML whose obstacles the daemon starts with")
     p.add_argument("--fake-scene", type=Path, help="scene for the fake robot (default: --scene)")
     p.add_argument("--fake-record", type=Path, help="the fake robot's JSON-lines record")
