@@ -34,7 +34,14 @@ from pydantic import BaseModel
 from daemon.api import DaemonApi, RequestContext, Requester
 from daemon.config import DaemonConfig
 from daemon.executor import Executor, InboxFull, Snapshot
-from daemon.journal import Journal, JournalWriter
+from daemon.journal import (
+    Journal,
+    JournalEvent,
+    JournalFailed,
+    JournalRecovered,
+    JournalWriter,
+    RecordUnwritable,
+)
 from daemon.loop_events import (
     Connected,
     EstopSeen,
@@ -125,7 +132,7 @@ class Daemon:
         self.sup = Supervisor()
         journal = Journal(cfg.journal_path)
         self.recovered = journal.recovered
-        self.journal = JournalWriter(journal, cfg.api.journal_backlog, self._journal_failed)
+        self.journal = JournalWriter(journal, cfg.api.journal_backlog, self._from_journal)
         p = cfg.planner
         self.planner = Planner(
             p.queue_size, p.kill_grace_s, p.worker_nice, move_nice=cfg.control.process_nice
@@ -153,6 +160,9 @@ class Daemon:
 
     async def run(self, stop: asyncio.Event) -> None:
         self._loop = asyncio.get_running_loop()
+        failure = self.journal.failure  # a failure said before there was a loop to tell
+        if failure is not None:
+            self._on_journal_health(failure)
         z = self.cfg.zenoh
         await self.planner.start()
         try:
@@ -204,9 +214,40 @@ class Daemon:
         )
         self.journal.close()
         self.journal.journal.close()
+        lost = self.journal.stats().held
+        if lost:
+            log.error("journal_records_lost", records=lost, reason=str(self.journal.failure))
 
-    def _journal_failed(self, kind: str, exc: Exception) -> None:
-        log.error("journal_failed", kind=kind, error=str(exc))
+    # ------------------------------------------------------------ journal -> loop
+
+    def _from_journal(self, event: JournalEvent) -> None:
+        """On the journal's writer thread: hand its health over to the loop."""
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(self._on_journal_health, event)
+                return
+        log.warning("journal_event_without_loop", journal_event=repr(event))
+
+    def _on_journal_health(self, event: JournalEvent) -> None:
+        """Nothing moves while the journal cannot record it: on its failure a `journal`
+        fault, a running motion or homing stopped; once it writes again motion waits only
+        for `reset` (the fault stays latched, like every fault)."""
+        sup = self.sup
+        match event:
+            case JournalFailed(reason=reason):
+                if not sup.journal_ok:
+                    return  # said already
+                log.error("journal_failed", reason=reason)
+                if sup.motion_reserved or sup.mode in ("moving", "stopping", "homing"):
+                    self._submit(StopMotion())
+                self._mode(sup.on_journal_failed(reason))
+                self._fault_said("journal", reason)
+            case JournalRecovered(gap=gap):
+                sup.on_journal_recovered()
+                log.warning("journal_recovered", **dataclasses.asdict(gap))
+            case RecordUnwritable(kind=kind, error=error):
+                log.error("journal_record_unwritable", kind=kind, error=error)
 
     # ------------------------------------------------------------ executor -> loop
 
@@ -594,8 +635,9 @@ class Daemon:
         except TimeoutError:
             self._starting.pop(motion_id, None)
             return self._refused(ctx, "fault", "the control loop did not take the motion")
-        if refused is not None:
-            return self._refused(ctx, "busy", f"not started: {refused}")
+        if refused is not None:  # a journal failure stopped it: say that, not busy
+            code: ErrorCode = "busy" if self.sup.journal_ok else "journal_unavailable"
+            return self._refused(ctx, code, f"not started: {refused}")
         self._event(
             "motion_started", motion_id=motion_id, duration_s=stream.duration_s, key=ctx.key
         )

@@ -15,6 +15,9 @@ Rules kept here so that the service cannot forget one:
   may have lost its position); so does an outage after which the controller's counts do not
   prove that it kept its homing;
 - starting HARDHOME ends the old homing: a homing that is stopped leaves the arm unhomed;
+- nothing moves while the journal cannot record it: motion and homing are refused
+  `journal_unavailable` from the journal's failure until it writes again, its `journal` fault
+  latches until `reset`, and `reset` itself waits for the journal (it could not be recorded);
 - every refusal carries an error code of the API and a message for a person.
 
 Each event method returns the Transition it caused (or None) for events and the journal.
@@ -59,12 +62,16 @@ class Supervisor:
         self.motion_reserved = False  # a motion is being planned, started or run
         self._replacing = False  # ... and it replaces the one running
         self.homing_step: tuple[int, int | None] = (0, None)  # (done, total) while homing
+        self.journal_ok = True  # the journal writes (see on_journal_failed)
+        self._journal_why = ""
 
     # ------------------------------------------------------------ queries
 
     def refuse_motion(self, *, holder: bool = False) -> Refused | None:
         """Why a move/jog/gripper request may not start now (None: it may). `holder`: the
         caller holds the motion reservation (it asks again before the first RUN)."""
+        if not self.journal_ok:
+            return self._journal_refusal()
         if self.estop_latched:
             return Refused("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
@@ -90,6 +97,8 @@ class Supervisor:
 
     def refuse_replace(self) -> Refused | None:
         """A move with `replace: true` may also be accepted while moving."""
+        if not self.journal_ok:
+            return self._journal_refusal()
         if self.mode == "moving" and not self.estop_latched and self.link_up:
             if self.motion_reserved and self._replacing:
                 return Refused("busy", "another replacement is being planned")
@@ -97,6 +106,8 @@ class Supervisor:
         return self.refuse_motion()
 
     def refuse_home(self) -> Refused | None:
+        if not self.journal_ok:
+            return self._journal_refusal()
         if self.estop_latched:
             return Refused("estop_active", "emergency stop is latched; send reset first")
         if not self.link_up:
@@ -108,6 +119,8 @@ class Supervisor:
         return None
 
     def refuse_reset(self) -> Refused | None:
+        if not self.journal_ok:  # what it clears could not be recorded: the latch stays
+            return self._journal_refusal()
         if not self.link_up:
             return Refused("link_down", "the controller's serial link is down")
         if self.mode in ("moving", "stopping"):
@@ -227,6 +240,15 @@ class Supervisor:
     def on_fault(self, kind: FaultKind, message: str) -> Transition | None:
         return self._fault(Fault(kind, message))
 
+    def on_journal_failed(self, reason: str) -> Transition | None:
+        """The journal cannot write: nothing may move until it can; a `journal` fault."""
+        self.journal_ok, self._journal_why = False, reason
+        return self._fault(Fault("journal", reason))
+
+    def on_journal_recovered(self) -> None:
+        """The journal writes again; its fault stays latched until `reset`."""
+        self.journal_ok, self._journal_why = True, ""
+
     def on_reset(self) -> Transition | None:
         """Clear a latched e-stop and any fault (the controller answered SET ESTOP 0)."""
         self.estop_latched = False
@@ -249,6 +271,12 @@ class Supervisor:
         if self.mode == "fault":
             return None
         return self._go("fault", f"{fault.kind}: {fault.message}")
+
+    def _journal_refusal(self) -> Refused:
+        return Refused(
+            "journal_unavailable",
+            f"the journal cannot be written ({self._journal_why}): nothing moves until it can",
+        )
 
     def _fault_cleared_by_home(self) -> bool:
         return self.fault is not None and self.fault.kind in FAULT_NEEDS_HOME | {"home_failed"}

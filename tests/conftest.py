@@ -126,11 +126,13 @@ def make_rig(
     scene: str = "paper_case1.toml",
     env: dict[str, str] | None = None,
     fake_settings: tuple[str, ...] = (),
+    journal: Path | None = None,
 ) -> Iterator[Rig]:
-    """A fake robot (extra `--set KEY=VALUE` settings) and a daemon (extra LABVOLT_* env)."""
+    """A fake robot (extra `--set KEY=VALUE` settings) and a daemon (extra LABVOLT_* env),
+    whose journal is `journal` (default: journal.jsonl in `tmp_path`)."""
     r = Rig(
         tmp_path, f"tcp/127.0.0.1:{free_port()}", tmp_path / "lv5250", tmp_path / "ctl.sock",
-        tmp_path / "record.jsonl", tmp_path / "journal.jsonl", REPO / "scenes" / scene,
+        tmp_path / "record.jsonl", journal or tmp_path / "journal.jsonl", REPO / "scenes" / scene,
         fake_settings=fake_settings,
     )  # fmt: skip
     try:
@@ -139,6 +141,46 @@ def make_rig(
         yield r
     finally:
         r.stop()
+
+
+@contextlib.contextmanager
+def rig_with_client(tmp_path: Path, **rig_args: Any) -> Iterator[tuple[Rig, Client]]:
+    """make_rig(tmp_path, **rig_args) and a client of its daemon, once the daemon is alive."""
+    with make_rig(tmp_path, **rig_args) as r:
+        c = Client(connect=[r.endpoint])
+        try:
+            assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+            yield r, c
+        finally:
+            c.close()
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Path]:
+    """A tmpfs of 64 KiB (or the size given as the fixture's param), unmounted after the
+    test; mounting needs root: skipped otherwise."""
+    where = tmp_path / "small_disk"
+    where.mkdir()
+    size = getattr(request, "param", "64k")
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        yield where
+    finally:  # lazily if a file is still open there (a failed test), never left mounted
+        if subprocess.run(["umount", str(where)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "--lazy", str(where)], check=True)
+
+
+def fill(disk: Path, leave: int = 0) -> Path:
+    """A filler file on `disk` that leaves about `leave` bytes free (0: not a block)."""
+    st = os.statvfs(disk)
+    filler = disk / "filler"
+    with open(filler, "wb", buffering=0) as f:
+        f.write(b"\0" * max(st.f_bavail * st.f_frsize - leave, 0))
+    return filler
 
 
 @pytest.fixture

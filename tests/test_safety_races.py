@@ -25,7 +25,7 @@ import pytest
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
 from drivers.labvolt5250.model import JOINTS, ArmModel
-from tests.conftest import Rig, Watch, home, make_rig, runs, wait_for
+from tests.conftest import Rig, Watch, home, rig_with_client, runs, wait_for
 
 ARM = ArmModel()
 CFG = load_config()
@@ -50,13 +50,8 @@ def rig_client(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple
     """A rig with extra daemon env / fake settings from the test's `rig_args` marker."""
     marker = request.node.get_closest_marker("rig_args")
     kwargs = marker.kwargs if marker else {}
-    with make_rig(tmp_path, **kwargs) as r:
-        c = Client(connect=[r.endpoint])
-        try:
-            assert c.wait_alive(15), "the daemon's liveliness token never appeared"
-            yield r, c
-        finally:
-            c.close()
+    with rig_with_client(tmp_path, **kwargs) as rc:
+        yield rc
 
 
 def counts_series(rig: Rig) -> tuple[list[float], list[list[int]]]:

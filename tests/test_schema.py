@@ -122,7 +122,7 @@ def test_refusal_reply_shape() -> None:
     assert body == {"ok": False, "error": {"code": "busy", "message": "the arm is moving"}}
     assert set(ERROR_CODES) == {
         "invalid_request", "unreachable", "joint_limit", "collision", "no_path",
-        "busy", "not_homed", "estop_active", "link_down", "fault",
+        "busy", "not_homed", "estop_active", "link_down", "fault", "journal_unavailable",
     }  # fmt: skip
 
 

@@ -209,3 +209,35 @@ def test_limit_fault_can_be_cleared_by_homing() -> None:
     s.on_home_done()
     s.on_synced()
     assert mode(s) == "idle" and s.fault is None and s.refuse_motion() is None
+
+
+def test_nothing_moves_while_the_journal_cannot_record_it() -> None:
+    s = moving()
+    t = s.on_journal_failed("disk full")
+    assert t is not None and (t.old, t.new) == ("moving", "fault")
+    assert s.fault is not None and s.fault.kind == "journal"
+    for refusal in (s.refuse_motion(), s.refuse_replace(), s.refuse_home(), s.refuse_reset()):
+        assert code(refusal) == "journal_unavailable" and "disk full" in refusal.message  # type: ignore[union-attr]
+    s.on_motion_finished()
+    s.release_motion()
+    # writing again: the fault stays latched until reset, like every fault
+    s.on_journal_recovered()
+    assert mode(s) == "fault" and code(s.refuse_motion()) == "fault"
+    assert code(s.refuse_home()) == "fault"  # homing does not clear it
+    assert s.refuse_reset() is None and s.needs_reset()
+    s.on_reset()
+    s.on_synced()
+    assert mode(s) == "idle" and s.refuse_motion() is None
+
+
+def test_a_journal_failure_under_an_estop_keeps_the_estop_and_refuses_its_reset() -> None:
+    s = idle()
+    s.on_estop("cmd/estop")
+    assert s.on_journal_failed("I/O error") is None  # the e-stop dominates
+    assert mode(s) == "estop" and code(s.refuse_reset()) == "journal_unavailable"
+    assert code(s.refuse_motion()) == "journal_unavailable"
+    s.on_journal_recovered()
+    assert s.refuse_reset() is None
+    s.on_reset()
+    s.on_synced()
+    assert s.refuse_motion() is None

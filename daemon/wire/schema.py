@@ -28,6 +28,7 @@ ErrorCode = Literal[
     "estop_active",
     "link_down",
     "fault",
+    "journal_unavailable",
 ]
 ERROR_CODES: tuple[str, ...] = ErrorCode.__args__  # type: ignore[attr-defined]
 
@@ -54,9 +55,11 @@ FaultKind = Literal[
     "joint_limit",
     "overrun",
     "home_failed",
+    "journal",
 ]
 """Why streaming stopped (`state.fault.code`). `limit` and `following_error` mean the arm may
-have lost its position (home again); the others need `cmd/reset`."""
+have lost its position (home again); the others need `cmd/reset` (`journal`: once the journal
+writes again)."""
 
 JointName = Literal["base", "shoulder", "elbow", "wrist_pitch", "wrist_roll"]
 
