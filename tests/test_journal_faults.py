@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 
+from daemon.journal import read_records
 from daemon.wire.client import Client
 from tests.conftest import Rig, Watch, fill, home, rig_with_client, runs, wait_for
 
@@ -146,3 +147,55 @@ def test_a_full_disk_stops_motion_and_every_motion_that_ran_is_journalled(
         f"{gap['held']} records held, {gap['dropped']} dropped, "
         f"{gap['recovered_at'] - gap['failed_at']:.1f} s"
     )
+
+
+def test_a_renamed_or_deleted_journal_is_created_again_and_keeps_everything_after(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Renamed while the daemon runs, then deleted: each time a `journal` fault, and the
+    journal created anew at its path holds every motion after it and `daemon_stopped`."""
+    journal = tmp_path / "journal.jsonl"
+    with rig_with_client(tmp_path, journal=journal) as (_, client):
+        watch = Watch(client)
+        home(client, watch)
+
+        def journal_faults() -> int:
+            with watch.lock:
+                return sum(
+                    e["kind"] == "fault" and e["details"]["code"] == "journal" for e in watch.events
+                )
+
+        ran: list[list[str]] = []  # the motions that ran, after each outage
+        sign = 3.0
+        for n, outage in enumerate(("rename", "delete"), 1):
+            if outage == "rename":
+                journal.rename(tmp_path / "journal.jsonl.1")
+            else:
+                journal.unlink()
+            ran.append([])
+            # this jog's records find the file gone: it is refused, or (if it was quicker
+            # than the writer's next batch) stopped, and journalled like any other
+            first = jog_and_wait(client, watch, sign)
+            assert code(first) in ("journal_unavailable", "fault", "ok"), first
+            if first.get("ok"):
+                ran[-1].append(first["motion_id"])
+                sign = -sign
+
+            wait_for(lambda: journal_faults() == len(ran), 5, f"journal fault {n}")
+            wait_for(lambda: code(client.request_json("cmd/reset")) == "ok", 5, "reset", 0.1)
+            watch.wait_mode("idle", 10)
+            reply = jog_and_wait(client, watch, sign)
+            assert code(reply) == "ok", reply
+            ran[-1].append(reply["motion_id"])
+            sign = -sign
+    old = [r["kind"] for r in read_records(tmp_path / "journal.jsonl.1")]
+    assert "journal_gap" not in old and "plan" not in old  # nothing after the rename
+    records = list(read_records(journal))
+    gap = records[0]
+    assert gap["kind"] == "journal_gap" and gap["reopened"], gap
+    assert "renamed or deleted" in gap["reason"]
+    for mid in ran[1]:  # those after the deletion (those before went with the deleted file)
+        kinds = {r["kind"] for r in records if r.get("motion_id") == mid}
+        assert {"plan", "motion_started", "motion_done"} <= kinds, (mid, kinds)
+    assert records[-1]["kind"] == "daemon_stopped"
+    assert "Traceback" not in capfd.readouterr().err
