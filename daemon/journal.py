@@ -233,7 +233,7 @@ class RecordUnwritable:
 
 JournalEvent = JournalFailed | JournalRecovered | RecordUnwritable
 _Queued = tuple[float, str, dict[str, Any]]
-_CHUNK = 500  # records a commit at most: what is held through an outage goes out in parts
+_CHUNK = 1000  # records a commit at most: what is held through an outage goes out in parts
 
 
 class JournalWriter:
