@@ -421,13 +421,16 @@ class Daemon:
             "cmd/scene": self.on_scene_set,
         }
 
-    def _accept(self, ctx: RequestContext, model: type[M], payload: bytes | None) -> M | Reply:
+    def _accept(
+        self, ctx: RequestContext, model: type[M], payload: bytes | None, *, stop: bool = False
+    ) -> M | Reply:
         """Journal the request and parse it: the request, or the refusal to send back.
 
         No request is accepted that the journal cannot record: when its writer falls behind,
         requests are refused `busy` (back-pressure) instead of queueing records without end.
+        A `stop` is never refused for that: it moves nothing, and it must always work.
         """
-        if not self.journal.accepting():
+        if not stop and not self.journal.accepting():
             return Reply.refuse("busy", "the journal is behind; try again")
         text = payload.decode("utf-8", "replace")[:2000] if payload else ""
         self.journal.routine("request", key=ctx.key, requester=ctx.requester.record(), payload=text)
@@ -649,7 +652,7 @@ class Daemon:
         return Reply(ok=True)
 
     async def on_stop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, EmptyRequest, payload)
+        req = self._accept(ctx, EmptyRequest, payload, stop=True)
         if isinstance(req, Reply):
             return req
         ex = self._loop_ready()
