@@ -32,6 +32,7 @@ from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
 
 if TYPE_CHECKING:
+    from daemon.planning import RestartSettings
     from planner.timing import TimingLimits
 
 BITS_PER_BYTE = 10  # 8N1: start bit + 8 data bits + stop bit
@@ -138,6 +139,34 @@ class PlannerSection(_Section):
     # loaded machine the operator's move wins the CPU from queries
     worker_nice: int = Field(5, ge=-20, le=19)
     scene: Path | None = None  # a scene file (planner/scene.py): its obstacles
+    # a worker that dies (at idle, mid-plan, while it starts) or cannot be started is started
+    # again: at once the first time, then after restart_backoff_s, doubling up to
+    # restart_backoff_max_s. More than max_restarts failures within restart_window_s and the
+    # planner is down (a `planner` fault): plans and moves are refused `fault` at once, and a
+    # new worker is tried every restart_backoff_max_s until one starts
+    restart_backoff_s: float = Field(0.1, gt=0)
+    restart_backoff_max_s: float = Field(5.0, gt=0)
+    max_restarts: int = Field(5, ge=0)
+    restart_window_s: float = Field(60.0, gt=0)
+    spawn_timeout_s: float = Field(60.0, gt=0)  # a worker not ready this long has failed
+
+    @model_validator(mode="after")
+    def _backoff_order(self) -> PlannerSection:
+        if self.restart_backoff_s > self.restart_backoff_max_s:
+            raise ValueError("restart_backoff_s must not exceed restart_backoff_max_s")
+        return self
+
+    def restart_settings(self) -> RestartSettings:
+        """How the planner restarts its worker (daemon/planning.py)."""
+        from daemon.planning import RestartSettings
+
+        return RestartSettings(
+            backoff_s=self.restart_backoff_s,
+            backoff_max_s=self.restart_backoff_max_s,
+            max_restarts=self.max_restarts,
+            window_s=self.restart_window_s,
+            spawn_timeout_s=self.spawn_timeout_s,
+        )
 
     def budget_s(self, preset: str) -> float:
         return self.paper_time_budget_s if preset == "paper" else self.time_budget_s

@@ -11,6 +11,16 @@ Admission is bounded and ordered: moves go before what-if plans (`cmd/plan`), at
 `queue_size` plans wait, and a job whose requester's deadline has passed (or leaves no time
 to plan) is refused instead of run late. A move's inputs (the measured pose, the scene) are
 read by its `build` callback at the moment the worker takes it, never when it was queued.
+
+The planner cannot die for good. A worker that dies (at idle, mid-plan, while it starts) or
+cannot be started is a failure: the plan it was running is answered `fault` with the reason,
+and a new worker is started, at once the first time and then after a growing delay
+(`RestartPolicy`, pure: the settings and the clock in, the delay and the verdict out). Past
+`max_restarts` failures within `window_s` the planner is down: `on_health(PlannerDown)`, the
+daemon's fault, and every plan is refused `fault` at once, naming why, while a new worker is
+tried every `backoff_max_s`; the first that starts is `on_health(PlannerUp)`. The dispatch
+task is itself supervised (a bug in it refuses what waits and starts it again), and whatever
+happens, a request is answered before its deadline: `plan()` stops waiting itself.
 """
 
 from __future__ import annotations
@@ -22,11 +32,18 @@ import heapq
 import itertools
 import multiprocessing
 import os
+import signal
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, TypeVar
+
+import structlog
 
 from daemon.supervisor import Refused
 from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
@@ -34,11 +51,17 @@ from planner.plan import Plan, PlanError, plan_motion
 from planner.scene import Obstacles
 from planner.timing import TimingLimits
 
+log = structlog.get_logger("daemon.planning")
+T = TypeVar("T")
+
 Goal = JointPosition | tuple[tuple[float, float, float], float | None]
 """A pose, or a tool point with an optional pitch (deg)."""
 
 MIN_PLAN_S = 0.1  # a job with less time than this to plan before its deadline is not started
 REPLY_MARGIN_S = 0.15  # a plan ends this long before its deadline, so its answer arrives in time
+# whatever the worker does, a request stops waiting this long before its deadline (a plan's
+# own answer, even from a killed plan, comes REPLY_MARGIN_S before it)
+GUARD_MARGIN_S = REPLY_MARGIN_S / 2
 
 
 @dataclass(frozen=True)
@@ -92,6 +115,177 @@ def _worker_main(conn: Connection) -> None:
         conn.send(result)
 
 
+# ---------------------------------------------------------------- restarts (pure)
+
+
+@dataclass(frozen=True)
+class RestartSettings:
+    """How the planner restarts its worker (the config's `[planner]` section says why)."""
+
+    backoff_s: float = 0.1  # the delay before the second restart in a row; doubles each time
+    backoff_max_s: float = 5.0  # ... up to this; a down planner tries a new worker this often
+    max_restarts: int = 5  # failures allowed within window_s; one more and the planner is down
+    window_s: float = 60.0
+    spawn_timeout_s: float = 60.0  # a worker not ready this long after its start has failed
+
+
+@dataclass(frozen=True)
+class PlannerDown:
+    """The planner could not be kept running: plans are refused `fault` until PlannerUp."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class PlannerUp:
+    """A worker started again after PlannerDown, `down_s` seconds later."""
+
+    down_s: float
+
+
+PlannerHealth = PlannerDown | PlannerUp
+
+
+class RestartPolicy:
+    """When to start a new worker, and when the planner is down: pure (no clock, no I/O).
+
+    The recent failures decide both: the first within the window restarts at once, the n-th
+    after `backoff_s * 2**(n-2)` (at most `backoff_max_s`), and more than `max_restarts`
+    within `window_s` is down, until a worker starts again. A failure after that, while the
+    window still holds the earlier ones, is down again at once: a worker that keeps dying
+    costs one attempt every `backoff_max_s`, never a tight loop.
+    """
+
+    def __init__(self, settings: RestartSettings) -> None:
+        self.settings = settings
+        self._failures: deque[float] = deque(maxlen=settings.max_restarts + 1)
+        self.last_failure: str | None = None
+        self.down_since: float | None = None
+
+    def failed(self, now: float, reason: str) -> tuple[float, PlannerDown | None]:
+        """A worker died or could not be started: the delay before the next start, and
+        PlannerDown if this failure is the one that takes the planner down."""
+        s = self.settings
+        self._failures.append(now)
+        self.last_failure = reason
+        recent = sum(1 for t in self._failures if now - t < s.window_s)
+        if recent > s.max_restarts:
+            if self.down_since is not None:
+                return s.backoff_max_s, None
+            self.down_since = now
+            return s.backoff_max_s, PlannerDown(self.down_words())
+        delay = 0.0 if recent <= 1 else min(s.backoff_s * 2 ** (recent - 2), s.backoff_max_s)
+        return delay, None
+
+    def started(self, now: float) -> PlannerUp | None:
+        """A worker is ready: PlannerUp if the planner was down."""
+        if self.down_since is None:
+            return None
+        up = PlannerUp(now - self.down_since)
+        self.down_since = None
+        return up
+
+    @property
+    def down(self) -> bool:
+        return self.down_since is not None
+
+    def down_words(self) -> str:
+        s = self.settings
+        return (
+            f"the planner is down: its worker process failed {s.max_restarts + 1} times within "
+            f"{s.window_s:g} s (last: {self.last_failure}); a new one is tried every "
+            f"{s.backoff_max_s:g} s"
+        )
+
+
+def exit_words(code: int | None) -> str:
+    """A process's exit status for a person."""
+    if code is None:
+        return "still running"
+    if code < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-code).name}"
+        return f"killed by signal {-code}"
+    return f"exited with status {code}"
+
+
+# ---------------------------------------------------------------- the worker (daemon side)
+
+
+class SpawnFailed(Exception):
+    """A worker process did not start, or died before it was ready; the message says why."""
+
+
+@dataclass(frozen=True)
+class _Died:
+    words: str  # what became of the process
+
+
+@dataclass(frozen=True)
+class _Overran:
+    pass
+
+
+@dataclass
+class _Worker:
+    """One started worker process and the daemon's end of its pipe. Its blocking methods run
+    in the planner's thread, one at a time; `kill` may come from the event loop meanwhile.
+
+    Only the planner's thread waits for the process (reaps it), and only after saying so
+    under the lock: a kill never reaches a pid that a reaped process left free for another."""
+
+    proc: Any  # multiprocessing's spawn-context Process
+    conn: Connection
+    lost: bool = False  # done with (Planner._lose): not used, and retired once
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _reaping: bool = False
+
+    @property
+    def pid(self) -> int:
+        pid: int = self.proc.pid
+        return pid
+
+    def call(self, job: PlanJob, timeout_s: float, nice: int) -> Plan | Refused | _Died | _Overran:
+        with contextlib.suppress(OSError):  # below the daemon's own needs CAP_SYS_NICE
+            os.setpriority(os.PRIO_PROCESS, self.pid, nice)
+        try:
+            self.conn.send(job)
+            if not self.conn.poll(timeout_s):
+                return _Overran()
+            result: Plan | Refused = self.conn.recv()
+            return result
+        except (EOFError, OSError):  # the process is gone (BrokenPipeError is an OSError)
+            return _Died(exit_words(self._wait(1.0)))
+        except Exception as exc:  # an answer that cannot be read: the pipe is out of step
+            return _Died(f"its answer could not be read: {exc!r}")
+
+    def kill(self) -> None:
+        """At once, from any thread (a signal, never a wait)."""
+        with self._lock:
+            if not self._reaping:
+                with contextlib.suppress(OSError):
+                    self.proc.kill()
+
+    def reap(self) -> str:
+        """Wait for the process to end (killing it if it still runs after a moment) and free
+        its pipe and handles; what became of it."""
+        if self._wait(1.0) is None:
+            self.proc.kill()
+            self.proc.join(5.0)
+        words = exit_words(self.proc.exitcode)
+        self.conn.close()
+        with contextlib.suppress(ValueError):  # still running after SIGKILL: leave it be
+            self.proc.close()
+        return words
+
+    def _wait(self, timeout_s: float) -> int | None:
+        with self._lock:
+            self._reaping = True
+        self.proc.join(timeout_s)
+        code: int | None = self.proc.exitcode
+        return code
+
+
 # ---------------------------------------------------------------- the pool (daemon side)
 
 
@@ -105,65 +299,157 @@ class _Queued:
 
 
 class Planner:
-    """The worker process and its queue; `plan()` is the only way in."""
+    """The worker process and its queue; `plan()` is the only way in.
+
+    `on_health` hears PlannerDown and PlannerUp (on the event loop); `spawned` is called
+    with each new worker's pid, in the planner's thread, as soon as it has started (a seam
+    for tests that kill it there)."""
 
     def __init__(
-        self, queue_size: int, kill_grace_s: float, nice: int, move_nice: int | None = None
+        self,
+        queue_size: int,
+        kill_grace_s: float,
+        nice: int,
+        move_nice: int | None = None,
+        *,
+        restart: RestartSettings | None = None,
+        on_health: Callable[[PlannerHealth], None] | None = None,
+        spawned: Callable[[int], None] | None = None,
     ) -> None:
         self.queue_size = queue_size
         self.kill_grace_s = kill_grace_s
         self.nice = nice
         self.move_nice = move_nice  # None: moves at `nice` too
+        self.restart = restart or RestartSettings()
+        self._policy = RestartPolicy(self.restart)
+        self._on_health = on_health
+        self._spawned = spawned
         self._ctx = multiprocessing.get_context("spawn")  # never fork a threaded process
-        self._proc: Any = None
-        self._conn: Connection | None = None
+        # every blocking step (start, plan, reap) runs here, one at a time, so close() can
+        # wait for the one under way
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="labvolt-planner")
+        self._worker: _Worker | None = None
+        self._retired: list[tuple[_Worker, bool]] = []  # ended, not reaped yet; True: failed
+        self._lock = threading.Lock()  # the process being started, and closing, between threads
+        self._starting: _Worker | None = None
+        self._closing = False
         self._heap: list[_Queued] = []
         self._seq = itertools.count()
         self._wake: asyncio.Event | None = None
+        self._tried: asyncio.Event | None = None  # the first start has succeeded or failed
         self._task: asyncio.Task[None] | None = None
-        self.kills = 0
+        self.kills = 0  # plans stopped for overrunning their budget
+        self.failures = 0  # workers that died or could not be started
         self.plans = 0
 
     async def start(self) -> None:
-        await asyncio.to_thread(self._spawn)
-        self._wake = asyncio.Event()
-        self._task = asyncio.create_task(self._serve(), name="planner-dispatch")
+        """Start the dispatch task; back once the first worker is ready, or failed to start
+        (then it is retried like any other: the planner is not needed to run the daemon)."""
+        self._wake, self._tried = asyncio.Event(), asyncio.Event()
+        self._task = asyncio.create_task(self._supervise(), name="planner-dispatch")
+        tried = asyncio.ensure_future(self._tried.wait())
+        await asyncio.wait((tried, self._task), return_when=asyncio.FIRST_COMPLETED)
+        tried.cancel()
 
     async def close(self) -> None:
+        """Stop in whatever state it is in: answer what waits, end the worker (and one being
+        started), wait for the planner's thread, reap every process."""
+        with self._lock:
+            self._closing = True
+            if self._starting is not None:
+                self._starting.kill()  # its start returns at once, and says it is stopping
         if self._task is not None:
             self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
+            try:
                 await self._task
-        for q in self._heap:
-            if not q.future.done():
-                q.future.set_exception(Refused("busy", "the daemon is stopping"))
-        self._heap.clear()
-        await asyncio.to_thread(self._stop_worker)
+            except asyncio.CancelledError:
+                pass
+            except Exception:  # cannot happen (_supervise catches all): still stop cleanly
+                log.exception("planner_dispatch_ended")
+        self._refuse_waiting(Refused("busy", "the daemon is stopping"))
+        if self._worker is not None:
+            self._lose(self._worker, failed=False)
+        await asyncio.to_thread(self._pool.shutdown, wait=True)
+        retired, self._retired = self._retired, []
+        for worker, _ in retired:
+            await asyncio.to_thread(worker.reap)
 
     def waiting(self) -> int:
         return len(self._heap)
+
+    @property
+    def worker_pid(self) -> int | None:
+        """The running worker's pid (None: none is running now)."""
+        return self._worker.pid if self._worker is not None else None
+
+    @property
+    def down(self) -> bool:
+        return self._policy.down
 
     async def plan(
         self, build: Callable[[], PlanJob | Refused], *, urgent: bool, deadline: float
     ) -> Plan:
         """Queue a job and wait for its plan; Refused for any refusal (`busy` at once if the
-        queue is full).
+        queue is full, `fault` at once if the planner is down), always before `deadline`.
 
         `build` runs on the event loop when the worker is free for this job; it returns the
         job (reading the measured pose then) or a Refused.
         """
+        assert self._wake is not None and self._task is not None, "Planner.start() first"
+        if self._closing:
+            raise Refused("busy", "the daemon is stopping")
+        if self._policy.down:
+            raise Refused("fault", self._policy.down_words())
+        if self._task.done():  # cannot happen (it is supervised); never wait for nobody
+            raise Refused("fault", "the planner's dispatch task has ended")
         if not urgent and sum(q.urgent_last for q in self._heap) >= self.queue_size:
             raise Refused("busy", f"the planner is busy ({self.queue_size} plans already waiting)")
-        assert self._wake is not None, "Planner.start() first"
         fut: asyncio.Future[Plan] = asyncio.get_running_loop().create_future()
         item = _Queued(0 if urgent else 1, next(self._seq), build, deadline, fut)
         heapq.heappush(self._heap, item)
         self._wake.set()
-        return await fut
+        try:
+            return await asyncio.wait_for(
+                asyncio.shield(fut), deadline - time.monotonic() - GUARD_MARGIN_S
+            )
+        except TimeoutError:
+            if fut.done():  # answered at the last moment
+                return fut.result()
+            fut.cancel()  # the dispatch skips it, or drops the plan it was making for it
+            raise self._late() from None
+
+    def _late(self) -> Refused:
+        if self._worker is None and self._policy.last_failure is not None:
+            return Refused(
+                "fault",
+                f"the planner is restarting ({self._policy.last_failure}): no plan before "
+                "the request's deadline",
+            )
+        return Refused("busy", "the request's deadline passed before the planner answered")
+
+    # ---- the dispatch task ------------------------------------------------------------------
+
+    async def _supervise(self) -> None:
+        """The dispatch, started again if it fails (a bug): what waits is refused `fault`, and
+        the failure counts like a worker's, so a dispatch that keeps failing is a fault too."""
+        while True:
+            try:
+                await self._serve()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                log.exception("planner_dispatch_failed")
+                self._refuse_waiting(Refused("fault", f"planner error: {exc!r}"))
+                if self._worker is not None:
+                    self._lose(self._worker, failed=False)
+                await self._failed(f"the planner's dispatch failed: {exc!r}")
 
     async def _serve(self) -> None:
         assert self._wake is not None
         while True:
+            if self._worker is None:
+                await self._respawn()
+                continue
             if not self._heap:
                 self._wake.clear()
                 await self._wake.wait()
@@ -174,14 +460,12 @@ class Planner:
             try:
                 plan = await self._run(item)
             except Refused as exc:
-                if not item.future.done():
-                    item.future.set_exception(exc)
+                _settle(item.future, exc)
+            except Exception as exc:  # a bug in a job's build: that request's fault alone
+                log.exception("planner_job_failed")
+                _settle(item.future, Refused("fault", f"planner error: {exc!r}"))
             else:
-                if not item.future.done():
-                    item.future.set_result(plan)
-            if self._conn is None:  # killed or died: a new worker before the next job
-                await asyncio.sleep(0)  # let the refusal go out first
-                await asyncio.to_thread(self._spawn)
+                _settle(item.future, plan)
 
     async def _run(self, item: _Queued) -> Plan:
         # the answer must reach the requester before its deadline, even from a killed plan
@@ -195,39 +479,110 @@ class Planner:
         job = dataclasses.replace(job, time_budget_s=budget)
         urgent = item.urgent_last == 0
         nice = self.move_nice if urgent and self.move_nice is not None else self.nice
-        result = await asyncio.to_thread(self._call, job, budget + self.kill_grace_s, nice)
-        if isinstance(result, Refused):
-            raise result
+        worker = self._worker
+        assert worker is not None
+        result = await self._in_thread(partial(worker.call, job, budget + self.kill_grace_s, nice))
+        match result:
+            case _Died(words=words):
+                self._lose(worker, failed=True)
+                raise Refused(
+                    "fault",
+                    f"the planner process died during this plan ({words}); it is restarted",
+                )
+            case _Overran():
+                self.kills += 1
+                self._lose(worker, failed=False)  # the next one starts once this refusal is out
+                raise Refused(
+                    "no_path",
+                    f"no plan within its time budget {job.time_budget_s:.2f} s: the planner was "
+                    f"stopped {budget + self.kill_grace_s:.2f} s after it started",
+                )
+            case Refused():
+                raise result
         self.plans += 1
         return result
 
-    # ---- worker process (called in a thread) ----------------------------------------------
+    async def _respawn(self) -> None:
+        """Reap the workers that ended, count the failures among them, and start a new one,
+        as often and as late as the restart policy says, until one is ready."""
+        retired, self._retired = self._retired, []
+        for worker, failed in retired:
+            words = await self._in_thread(worker.reap)
+            if failed:
+                await self._failed(f"the planner process died ({words})")
+        while self._worker is None:
+            try:
+                worker = await self._in_thread(self._start_worker)
+            except Exception as exc:
+                why = str(exc) if isinstance(exc, SpawnFailed) else repr(exc)
+                await self._failed(f"the planner process could not be started: {why}")
+                continue
+            finally:
+                if self._tried is not None:
+                    self._tried.set()
+            self._worker = worker
+            self._watch(worker)
+            up = self._policy.started(time.monotonic())
+            if up is not None:
+                log.info("planner_worker_started", pid=worker.pid, down_s=round(up.down_s, 3))
+                self._health(up)
 
-    def _call(self, job: PlanJob, timeout_s: float, nice: int) -> Plan | Refused:
-        conn = self._conn
-        if conn is None:
-            self._spawn()
-            conn = self._conn
-        assert conn is not None
-        with contextlib.suppress(OSError):  # below the daemon's own needs CAP_SYS_NICE
-            os.setpriority(os.PRIO_PROCESS, self._proc.pid, nice)
+    async def _failed(self, reason: str) -> None:
+        """One failure: the policy's delay waited, and if it is down, the daemon told and
+        everything waiting refused."""
+        self.failures += 1
+        delay, down = self._policy.failed(time.monotonic(), reason)
+        log.warning("planner_worker_failed", reason=reason, restart_in_s=delay)
+        if down is not None:
+            self._refuse_waiting(Refused("fault", down.reason))
+            self._health(down)
+        if delay > 0:
+            await asyncio.sleep(delay)
+
+    def _health(self, health: PlannerHealth) -> None:
+        if self._on_health is None:
+            return
         try:
-            conn.send(job)
-            if conn.poll(timeout_s):
-                result: Plan | Refused = conn.recv()
-                return result
-        except (EOFError, OSError, BrokenPipeError) as exc:
-            self._stop_worker()
-            return Refused("fault", f"the planner process died ({exc!r}); it was restarted")
-        self.kills += 1
-        self._stop_worker()  # _serve spawns the next one once this refusal is out
-        return Refused(
-            "no_path",
-            f"no plan within its time budget {job.time_budget_s:.2f} s: the planner was "
-            f"stopped {timeout_s:.2f} s after it started",
-        )
+            self._on_health(health)
+        except Exception:  # the listener's bug must not stop the planner
+            log.exception("planner_health_listener_failed")
 
-    def _spawn(self) -> None:
+    def _refuse_waiting(self, refusal: Refused) -> None:
+        heap, self._heap = self._heap, []
+        for q in heap:
+            _settle(q.future, refusal)
+
+    # ---- the worker's life ------------------------------------------------------------------
+
+    def _watch(self, worker: _Worker) -> None:
+        """Hear at once when the worker ends, even at idle (its sentinel becomes readable)."""
+        with contextlib.suppress(NotImplementedError):  # loops without add_reader: next job
+            asyncio.get_running_loop().add_reader(worker.proc.sentinel, self._ended, worker)
+
+    def _ended(self, worker: _Worker) -> None:
+        if worker is self._worker:
+            self._lose(worker, failed=True)
+            assert self._wake is not None
+            self._wake.set()
+
+    def _lose(self, worker: _Worker, *, failed: bool) -> None:
+        """The worker is done with: no longer watched, killed, reaped by the next respawn
+        (once, however many ways its end was heard: its sentinel, its pipe, a kill)."""
+        if worker.lost:
+            return
+        worker.lost = True
+        with contextlib.suppress(NotImplementedError, ValueError, OSError):
+            asyncio.get_running_loop().remove_reader(worker.proc.sentinel)
+        worker.kill()
+        if worker is self._worker:
+            self._worker = None
+        self._retired.append((worker, failed))
+
+    async def _in_thread(self, fn: Callable[[], T]) -> T:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn)
+
+    def _start_worker(self) -> _Worker:
+        """In the planner's thread: a new worker process, once it says it is ready."""
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=_worker_main, args=(child,), name="labvolt-planner", daemon=True
@@ -235,18 +590,42 @@ class Planner:
         # small matrices: one BLAS thread each (more only contend for the same two cores)
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
-        proc.start()
-        child.close()
-        if not parent.poll(60.0) or parent.recv() != "ready":
-            proc.kill()
-            raise RuntimeError("the planner process did not start")
-        self._proc, self._conn = proc, parent
+        worker = _Worker(proc, parent)
+        try:
+            with self._lock:  # close() kills the process being started under this lock
+                if self._closing:
+                    raise SpawnFailed("the daemon is stopping")
+                proc.start()
+                self._starting = worker
+        finally:
+            child.close()
+            if proc.pid is None:  # never started
+                parent.close()
+        why = ""
+        try:
+            if self._spawned is not None:
+                self._spawned(worker.pid)
+            if not parent.poll(self.restart.spawn_timeout_s):
+                why = f"it was not ready within {self.restart.spawn_timeout_s:g} s"
+            elif parent.recv() != "ready":
+                why = "it said something other than ready"
+        except (EOFError, OSError):
+            why = "it died before it was ready"
+        finally:
+            with self._lock:
+                self._starting = None
+                closing = self._closing
+        if why or closing:
+            words = worker.reap()
+            raise SpawnFailed("the daemon is stopping" if closing else f"{why} ({words})")
+        return worker
 
-    def _stop_worker(self) -> None:
-        proc, conn = self._proc, self._conn
-        self._proc = self._conn = None
-        if conn is not None:
-            conn.close()
-        if proc is not None:
-            proc.kill()
-            proc.join(5.0)
+
+def _settle(future: asyncio.Future[Plan], outcome: Plan | Refused) -> None:
+    """Answer a request once: a later outcome for a request already answered is dropped."""
+    if future.done():
+        return
+    if isinstance(outcome, Refused):
+        future.set_exception(outcome)
+    else:
+        future.set_result(outcome)

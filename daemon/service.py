@@ -58,7 +58,7 @@ from daemon.loop_events import (
     Stopped,
     Synced,
 )
-from daemon.planning import Goal, PlanJob, Planner
+from daemon.planning import Goal, PlanJob, Planner, PlannerDown, PlannerHealth
 from daemon.realtime import promote_current_thread
 from daemon.streaming import MotionStream
 from daemon.supervisor import Refused, Supervisor, Transition
@@ -128,8 +128,9 @@ class Daemon:
         self.journal = JournalWriter(journal, cfg.api.journal_backlog, self._journal_failed)
         p = cfg.planner
         self.planner = Planner(
-            p.queue_size, p.kill_grace_s, p.worker_nice, move_nice=cfg.control.process_nice
-        )
+            p.queue_size, p.kill_grace_s, p.worker_nice, move_nice=cfg.control.process_nice,
+            restart=p.restart_settings(), on_health=self._planner_health,
+        )  # fmt: skip
         self._session = session
         self._own_session = session is None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -207,6 +208,18 @@ class Daemon:
 
     def _journal_failed(self, kind: str, exc: Exception) -> None:
         log.error("journal_failed", kind=kind, error=str(exc))
+
+    def _planner_health(self, health: PlannerHealth) -> None:
+        """The planner's word on its worker (daemon/planning.py). Down is a daemon fault, a
+        `fault` event and a journal record, but not the arm's mode: the planner refuses plans
+        itself meanwhile, and stop, e-stop, home and the gripper still work. Back up is said
+        in the journal and the log."""
+        if isinstance(health, PlannerDown):
+            log.error("planner_down", reason=health.reason)
+            self._fault_said("planner", health.reason)
+        else:
+            log.info("planner_up", down_s=round(health.down_s, 3))
+            self.journal.safety("planner_up", down_s=round(health.down_s, 3))
 
     # ------------------------------------------------------------ executor -> loop
 

@@ -147,6 +147,20 @@ def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
         yield r
 
 
+@pytest.fixture
+def rig_client(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Rig, Client]]:
+    """A rig with extra daemon env / fake settings from the test's `rig_args` marker."""
+    marker = request.node.get_closest_marker("rig_args")
+    kwargs = marker.kwargs if marker else {}
+    with make_rig(tmp_path, **kwargs) as r:
+        c = Client(connect=[r.endpoint])
+        try:
+            assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+            yield r, c
+        finally:
+            c.close()
+
+
 class Watch:
     """Everything the daemon publishes, collected from a Zenoh subscriber."""
 

@@ -14,7 +14,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -25,7 +25,7 @@ import pytest
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
 from drivers.labvolt5250.model import JOINTS, ArmModel
-from tests.conftest import Rig, Watch, home, make_rig, runs, wait_for
+from tests.conftest import Rig, Watch, home, runs, wait_for
 
 ARM = ArmModel()
 CFG = load_config()
@@ -43,20 +43,6 @@ def move(xyz: list[float], **options: Any) -> dict[str, Any]:
     if options:
         body["options"] = options
     return body
-
-
-@pytest.fixture
-def rig_client(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Rig, Client]]:
-    """A rig with extra daemon env / fake settings from the test's `rig_args` marker."""
-    marker = request.node.get_closest_marker("rig_args")
-    kwargs = marker.kwargs if marker else {}
-    with make_rig(tmp_path, **kwargs) as r:
-        c = Client(connect=[r.endpoint])
-        try:
-            assert c.wait_alive(15), "the daemon's liveliness token never appeared"
-            yield r, c
-        finally:
-            c.close()
 
 
 def counts_series(rig: Rig) -> tuple[list[float], list[list[int]]]:

@@ -54,9 +54,12 @@ FaultKind = Literal[
     "joint_limit",
     "overrun",
     "home_failed",
+    "planner",
 ]
 """Why streaming stopped (`state.fault.code`). `limit` and `following_error` mean the arm may
-have lost its position (home again); the others need `cmd/reset`."""
+have lost its position (home again); the others need `cmd/reset`. `planner` is a `fault`
+event only, never a mode: the planner's worker cannot be kept running (plans are refused
+`fault` until it is back, said in the journal; nothing to reset)."""
 
 JointName = Literal["base", "shoulder", "elbow", "wrist_pitch", "wrist_roll"]
 
