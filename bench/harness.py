@@ -10,9 +10,11 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -62,6 +64,50 @@ def family(pid: int) -> list[int]:
             for task in Path(f"/proc/{p}/task").iterdir():
                 todo += [int(c) for c in (task / "children").read_text().split()]
     return out
+
+
+def planner_workers(daemon_pid: int) -> set[int]:
+    """The daemon's planner workers: its children that multiprocessing spawned (not its
+    resource tracker, the other child a spawning process has)."""
+    out = set()
+    with contextlib.suppress(OSError):
+        for task in Path(f"/proc/{daemon_pid}/task").iterdir():
+            for pid in (task / "children").read_text().split():
+                with contextlib.suppress(OSError):
+                    if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                        out.add(int(pid))
+    return out
+
+
+def kill(pid: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signal.SIGKILL)
+
+
+class Killer:
+    """Kills every new planner worker of the daemon as soon as it appears (polling /proc every
+    few ms: long before the child has imported the planner), until `stop()` or `limit` kills."""
+
+    def __init__(self, daemon_pid: int, known: set[int], limit: int | None = None) -> None:
+        self.daemon_pid, self.known, self.limit = daemon_pid, set(known), limit
+        self.killed: list[int] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for pid in planner_workers(self.daemon_pid) - self.known:
+                self.known.add(pid)
+                kill(pid)
+                self.killed.append(pid)
+                if self.limit is not None and len(self.killed) >= self.limit:
+                    return
+            time.sleep(0.002)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
 
 
 def cpu_s(pid: int) -> float:

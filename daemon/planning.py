@@ -334,6 +334,7 @@ class Planner:
         self._starting: _Worker | None = None
         self._closing = False
         self._heap: list[_Queued] = []
+        self._current: _Queued | None = None  # taken from the heap, being planned
         self._seq = itertools.count()
         self._wake: asyncio.Event | None = None
         self._tried: asyncio.Event | None = None  # the first start has succeeded or failed
@@ -454,7 +455,7 @@ class Planner:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            item = heapq.heappop(self._heap)
+            item = self._current = heapq.heappop(self._heap)
             if item.future.done():
                 continue
             try:
@@ -466,6 +467,7 @@ class Planner:
                 _settle(item.future, Refused("fault", f"planner error: {exc!r}"))
             else:
                 _settle(item.future, plan)
+            self._current = None
 
     async def _run(self, item: _Queued) -> Plan:
         # the answer must reach the requester before its deadline, even from a killed plan
@@ -514,12 +516,13 @@ class Planner:
             try:
                 worker = await self._in_thread(self._start_worker)
             except Exception as exc:
+                assert self._tried is not None
+                self._tried.set()  # start() is back, before the policy's delay
                 why = str(exc) if isinstance(exc, SpawnFailed) else repr(exc)
                 await self._failed(f"the planner process could not be started: {why}")
                 continue
-            finally:
-                if self._tried is not None:
-                    self._tried.set()
+            assert self._tried is not None
+            self._tried.set()
             self._worker = worker
             self._watch(worker)
             up = self._policy.started(time.monotonic())
@@ -548,7 +551,11 @@ class Planner:
             log.exception("planner_health_listener_failed")
 
     def _refuse_waiting(self, refusal: Refused) -> None:
+        """Every request waiting, and the one being planned (if any) too."""
         heap, self._heap = self._heap, []
+        if self._current is not None:
+            heap.append(self._current)
+            self._current = None
         for q in heap:
             _settle(q.future, refusal)
 

@@ -7,66 +7,19 @@ worker is back, and stops cleanly on SIGTERM. A planner that cannot be kept runn
 
 from __future__ import annotations
 
-import contextlib
-import os
 import signal
-import threading
 import time
-from pathlib import Path
 from typing import Any
 
 import pytest
 
+from bench.harness import Killer, kill, planner_workers
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import Rig, Watch, home, wait_for
 
 PLAN = {"target": {"xyz_cm": [35.0, 20.0, 35.0]}}
 NEAR_HOME = {"target": {"xyz_cm": [30.0, 5.0, 65.0]}}  # a move of ~2.5 s from home
 TIMEOUT_S = 4.0  # every request's deadline here
-
-
-def planner_workers(daemon_pid: int) -> set[int]:
-    """The daemon's planner workers: its children that multiprocessing spawned (not its
-    resource tracker, the other child a spawning process has)."""
-    out = set()
-    with contextlib.suppress(OSError):
-        for task in Path(f"/proc/{daemon_pid}/task").iterdir():
-            for pid in (task / "children").read_text().split():
-                with contextlib.suppress(OSError):
-                    if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes():
-                        out.add(int(pid))
-    return out
-
-
-def kill(pid: int) -> None:
-    with contextlib.suppress(ProcessLookupError):
-        os.kill(pid, signal.SIGKILL)
-
-
-class Killer:
-    """Kills every new planner worker of the daemon as soon as it appears (polling /proc every
-    few ms: long before the child has imported the planner), until `stop()` or `limit` kills."""
-
-    def __init__(self, daemon_pid: int, known: set[int], limit: int | None = None) -> None:
-        self.daemon_pid, self.known, self.limit = daemon_pid, set(known), limit
-        self.killed: list[int] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            for pid in planner_workers(self.daemon_pid) - self.known:
-                self.known.add(pid)
-                kill(pid)
-                self.killed.append(pid)
-                if self.limit is not None and len(self.killed) >= self.limit:
-                    return
-            time.sleep(0.002)
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
 
 
 def timed(client: Client, key: str, body: Any) -> tuple[dict[str, Any] | None, float]:
