@@ -455,9 +455,10 @@ class Planner:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            item = self._current = heapq.heappop(self._heap)
+            item = heapq.heappop(self._heap)
             if item.future.done():
                 continue
+            self._current = item
             try:
                 plan = await self._run(item)
             except Refused as exc:
