@@ -27,8 +27,8 @@ from textual.screen import Screen
 from textual.widgets import Footer, ProgressBar, RichLog, Static
 
 from daemon.wire.client import NoDaemon
-from daemon.wire.schema import Event as WireEvent
 from daemon.wire.schema import (
+    EVENT_ONLY_FAULTS,
     GripperRequest,
     JogRequest,
     MoveOptions,
@@ -38,6 +38,7 @@ from daemon.wire.schema import (
     State,
     Target,
 )
+from daemon.wire.schema import Event as WireEvent
 from drivers.labvolt5250.model import ArmModel
 from tui.feed import Feed
 from tui.model import (
@@ -276,7 +277,10 @@ class LabvoltApp(App[None]):
             fut = self._motion_end.pop(mid, None)
             if fut is not None and not fut.done():
                 fut.set_result(outcome)
-        if event.kind in ("estop", "fault"):
+        stops = event.kind == "estop" or (
+            event.kind == "fault" and event.details.get("code") not in EVENT_ONLY_FAULTS
+        )
+        if stops:
             for fut in self._motion_end.values():
                 if not fut.done():
                     fut.set_result(event.kind)

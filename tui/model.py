@@ -20,7 +20,16 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.text import Text
 
-from daemon.wire.schema import Event, Mode, Obstacle, PlanSummary, Reply, SceneMessage, State
+from daemon.wire.schema import (
+    EVENT_ONLY_FAULTS,
+    Event,
+    Mode,
+    Obstacle,
+    PlanSummary,
+    Reply,
+    SceneMessage,
+    State,
+)
 from drivers.labvolt5250.model import ArmModel
 from planner import bezier, spline
 from planner.scene import Scene, load_scene, parse_scene
@@ -312,7 +321,8 @@ class Model:
                     "bold yellow",
                 )
             case "fault":
-                self.run = None
+                if d.get("code") not in EVENT_ONLY_FAULTS:  # the planner down stops nothing
+                    self.run = None
                 return self._line(
                     ev.stamp, f"FAULT {d.get('code')}: {d.get('message', '')}", "bold red"
                 )

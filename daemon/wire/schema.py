@@ -60,6 +60,8 @@ FaultKind = Literal[
 have lost its position (home again); the others need `cmd/reset`. `planner` is a `fault`
 event only, never a mode: the planner's worker cannot be kept running (plans are refused
 `fault` until it is back, said in the journal; nothing to reset)."""
+EVENT_ONLY_FAULTS: frozenset[str] = frozenset({"planner"})
+"""Fault codes published as `fault` events that stop nothing: a motion running goes on."""
 
 JointName = Literal["base", "shoulder", "elbow", "wrist_pitch", "wrist_roll"]
 
