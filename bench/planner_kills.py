@@ -58,7 +58,7 @@ class Stage:
     kills: int = 0
     outcomes: Counter[str] = field(default_factory=Counter)
     slowest_s: float = 0.0
-    recovered_s: float = float("nan")
+    recovered_s: float = 0.0  # the longest wait for a plan after a kill
     downs: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -113,13 +113,14 @@ class Bench:
         return max(pids)
 
     def recover(self, stage: Stage) -> None:
-        """Until a plan is planned again (asked as any client would, counted in the stage)."""
+        """Until a plan is planned again (asked as any client would, counted in the stage);
+        the stage keeps its longest such wait."""
         t0 = time.monotonic()
         while stage.ask(self.client, "cmd/plan", PLAN, self.timeout) != "ok":
             if time.monotonic() - t0 > 120:
                 return
             time.sleep(0.5)
-        stage.recovered_s = time.monotonic() - t0
+        stage.recovered_s = max(stage.recovered_s, time.monotonic() - t0)
 
     def idle(self, stage: Stage, rounds: int) -> None:
         for _ in range(rounds):
@@ -193,19 +194,23 @@ class Bench:
 
 def table(stages: list[Stage], timeout: float) -> None:
     codes = ("ok", "died", "restarting", "down", "busy", "unanswered")
-    cols = ["stage", "kills", "requests", *codes, "other", "slowest reply s", "back after s",
-            "downs"]  # fmt: skip
+    cols = ["stage", "kills", "requests", *codes, "other", "slowest reply s",
+            "planned again after s", "downs"]  # fmt: skip
     print(f"\nbench/planner_kills.py: every request's deadline {timeout:g} s")
     print("(died: refused fault, the worker died during its plan; restarting: no worker before")
     print("its deadline; down: refused at once, the planner down; downs: `planner` faults)\n")
-    print("| " + " | ".join(cols) + " |")
-    print("|" + "|".join("-" * (len(c) + 2) for c in cols) + "|")
+    rows = []
     for s in stages:
         n = sum(s.outcomes.values())
         other = n - sum(s.outcomes[c] for c in codes)
         cells = [s.name, s.kills, n, *(s.outcomes[c] for c in codes), other,
                  f"{s.slowest_s:.2f}", f"{s.recovered_s:.1f}", s.downs]  # fmt: skip
-        print("| " + " | ".join(f"{v:>{len(c)}}" for v, c in zip(cells, cols, strict=True)) + " |")
+        rows.append([str(v) for v in cells])
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
+    print("| " + " | ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)) + " |")
+    print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    for r in rows:
+        print("| " + " | ".join(v.rjust(w) for v, w in zip(r, widths, strict=True)) + " |")
 
 
 def main() -> None:
