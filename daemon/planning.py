@@ -619,6 +619,8 @@ class Planner:
                 why = "it said something other than ready"
         except (EOFError, OSError):
             why = "it died before it was ready"
+        except Exception as exc:  # whatever it was, the process started is reaped below
+            why = f"its start failed: {exc!r}"
         finally:
             with self._lock:
                 self._starting = None
