@@ -149,13 +149,15 @@ def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
 
 @pytest.fixture
 def rig_client(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Rig, Client]]:
-    """A rig with extra daemon env / fake settings from the test's `rig_args` marker."""
+    """A rig with extra daemon env / fake settings from the test's `rig_args` marker (and
+    `alive_s`: how long the daemon may take to come up, 15 s unless said)."""
     marker = request.node.get_closest_marker("rig_args")
-    kwargs = marker.kwargs if marker else {}
+    kwargs = dict(marker.kwargs) if marker else {}
+    alive_s = float(kwargs.pop("alive_s", 15))
     with make_rig(tmp_path, **kwargs) as r:
         c = Client(connect=[r.endpoint])
         try:
-            assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+            assert c.wait_alive(alive_s), "the daemon's liveliness token never appeared"
             yield r, c
         finally:
             c.close()

@@ -45,6 +45,9 @@ def sigterm_exits_0(rig: Rig) -> None:
     assert rig.daemon.wait(15) == 0
 
 
+# alive_s: the daemon comes up after its own imports and its first planner worker's; on a
+# loaded machine (other suites on the same two cores) that has taken over 15 s
+@pytest.mark.rig_args(alive_s=45)
 def test_a_worker_killed_at_idle_and_again_as_it_starts_leaves_the_daemon_answering(
     rig_client: tuple[Rig, Client],
 ) -> None:
@@ -87,12 +90,13 @@ def test_a_worker_killed_at_idle_and_again_as_it_starts_leaves_the_daemon_answer
 
 
 @pytest.mark.rig_args(
+    alive_s=45,
     env={
         "LABVOLT_PLANNER__MAX_RESTARTS": "2",
         "LABVOLT_PLANNER__RESTART_WINDOW_S": "60",
         "LABVOLT_PLANNER__RESTART_BACKOFF_S": "0.05",
         "LABVOLT_PLANNER__RESTART_BACKOFF_MAX_S": "0.5",
-    }
+    },
 )
 def test_a_planner_that_cannot_be_kept_running_is_a_fault_then_comes_back(
     rig_client: tuple[Rig, Client],
