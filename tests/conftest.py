@@ -144,12 +144,15 @@ def make_rig(
 
 
 @contextlib.contextmanager
-def rig_with_client(tmp_path: Path, **rig_args: Any) -> Iterator[tuple[Rig, Client]]:
-    """make_rig(tmp_path, **rig_args) and a client of its daemon, once the daemon is alive."""
+def rig_with_client(
+    tmp_path: Path, alive_s: float = 30, **rig_args: Any
+) -> Iterator[tuple[Rig, Client]]:
+    """make_rig(tmp_path, **rig_args) and a client of its daemon, once the daemon is alive
+    (it may take `alive_s` to come up: its first planner worker starts first)."""
     with make_rig(tmp_path, **rig_args) as r:
         c = Client(connect=[r.endpoint])
         try:
-            assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+            assert c.wait_alive(alive_s), "the daemon's liveliness token never appeared"
             yield r, c
         finally:
             c.close()
@@ -187,6 +190,15 @@ def fill(disk: Path, leave: int = 0) -> Path:
 def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
     with make_rig(tmp_path, getattr(request, "param", "paper_case1.toml")) as r:
         yield r
+
+
+@pytest.fixture
+def rig_client(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Rig, Client]]:
+    """A rig with extra daemon env / fake settings from the test's `rig_args` marker (and
+    `alive_s`: how long the daemon may take to come up)."""
+    marker = request.node.get_closest_marker("rig_args")
+    with rig_with_client(tmp_path, **(marker.kwargs if marker else {})) as rc:
+        yield rc
 
 
 class Watch:

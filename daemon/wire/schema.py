@@ -59,10 +59,15 @@ FaultKind = Literal[
     "overrun",
     "home_failed",
     "journal",
+    "planner",
 ]
 """Why streaming stopped (`state.fault.code`). `limit` and `following_error` mean the arm may
 have lost its position (home again); the others need `cmd/reset` (`journal`: once the journal
-writes again)."""
+writes again). `planner` is a `fault` event only, never a mode: the planner's worker cannot be
+kept running (plans are refused `fault` until it is back, said in the journal; nothing to
+reset)."""
+EVENT_ONLY_FAULTS: frozenset[str] = frozenset({"planner"})
+"""Fault codes published as `fault` events that stop nothing: a motion running goes on."""
 
 JointName = Literal["base", "shoulder", "elbow", "wrist_pitch", "wrist_roll"]
 
