@@ -37,6 +37,7 @@ def main() -> None:
     args = ap.parse_args()
     rng = random.Random(args.seed)
     rows = []
+    all_trials: list[Trial] = []
     for name in ("replace while moving", "stop during the replacement's plan"):
         trials: list[Trial] = []
         t0 = time.monotonic()
@@ -58,6 +59,7 @@ def main() -> None:
             finally:
                 client.close()
                 other.close()
+        all_trials += trials
         replies = collections.Counter(f"{k}={v}" for t in trials for k, v in t.replies.items())
         modes = set().union(*(t.modes_while_running for t in trials))
         rows.append(
@@ -81,6 +83,9 @@ def main() -> None:
               f"{r[8]:.0f} |")  # fmt: skip
     for r in rows:
         print(f"replies, {r[0]}: {r[9]}")
+    for t in all_trials:
+        if t.slot_refusal:
+            print(f"a jog at rest afterwards was refused: {t.slot_refusal}")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from daemon.wire.client import Client, NoDaemon
-from tests.conftest import Rig, Watch
+from tests.conftest import Rig, Watch, wait_for
 
 CASE1_GOAL = [54.521, 20.685, 15.028]
 REPLACEMENT = [40.0, 10.0, 30.0]
@@ -50,6 +50,7 @@ class Trial:
     modes_while_running: set[str] = field(default_factory=set)  # published around each RUN
     unjournalled: list[str] = field(default_factory=list)  # outcomes without motion_started
     slot_free_after: bool = True  # a jog at rest afterwards is accepted
+    slot_refusal: str = ""  # ... or why not
 
     @property
     def clean(self) -> bool:
@@ -100,29 +101,40 @@ def unjournalled(rig: Rig) -> list[str]:
     return [m for m in ended if m not in started]
 
 
-def settle(client: Client, watch: Watch, timeout: float = 30) -> None:
-    """Wait until the arm is at rest, published idle."""
+def settle(client: Client, watch: Watch, timeout: float = 30, *replies: dict[str, Any]) -> None:
+    """Wait until the motions these replies started have ended, then for `idle` (a state
+    received before a reply can be older than the motion it started)."""
+    for r in replies:
+        if r.get("ok") and r.get("motion_id"):
+            mid = r["motion_id"]
+
+            def ended(mid: str = mid) -> bool:
+                with watch.lock:
+                    return any(
+                        e["kind"] in ("motion_done", "motion_aborted")
+                        and e.get("details", {}).get("motion_id") == mid
+                        for e in watch.events
+                    )
+
+            wait_for(ended, timeout, f"the end of motion {mid}")
     watch.wait_mode("idle", timeout)
     time.sleep(0.3)
 
 
-def slot_is_free(client: Client, watch: Watch) -> bool:
-    """At rest, a small jog is accepted (the slot did not leak) and ends."""
+def slot_is_free(client: Client, watch: Watch) -> str | None:
+    """At rest, a small jog is accepted (the slot did not leak) and ends: None, or the jog's
+    refusal."""
     r = ask(client, "cmd/jog", {"joint": "base", "delta_deg": 1.0})
     if not r.get("ok"):
-        return False
-    watch.wait_event("motion_done", 20, motion_id=r["motion_id"])
-    settle(client, watch)
-    return True
+        return f"{code(r)}: {r['error']['message']}"
+    settle(client, watch, 20, r)
+    return None
 
 
 def replace_while_moving(rig: Rig, client: Client, watch: Watch, after_s: float = 1.0) -> Trial:
     """A move, and `after_s` later its replacement (`replace: true`)."""
     trial = Trial()
-    first = ask(client, "cmd/move", move(BACK))
-    if first.get("ok"):
-        watch.wait_event("motion_done", 30, motion_id=first["motion_id"])
-    settle(client, watch)
+    settle(client, watch, 30, ask(client, "cmd/move", move(BACK)))
     t0 = time.time()
     r1 = ask(client, "cmd/move", move(CASE1_GOAL))
     trial.replies["move"] = code(r1)
@@ -130,7 +142,7 @@ def replace_while_moving(rig: Rig, client: Client, watch: Watch, after_s: float 
     r2 = ask(client, "cmd/move", move(REPLACEMENT, replace=True))
     t_reply = time.time()
     trial.replies["replace"] = code(r2)
-    settle(client, watch)
+    settle(client, watch, 30, r1, r2)
     if not r2.get("ok"):
         # the old motion was stopped when the replacement took the slot, before this reply
         trial.error_then_runs = sum(
@@ -138,7 +150,8 @@ def replace_while_moving(rig: Rig, client: Client, watch: Watch, after_s: float 
         )
     trial.modes_while_running = modes_around_runs(rig, watch, t0)
     trial.unjournalled = unjournalled(rig)
-    trial.slot_free_after = slot_is_free(client, watch)
+    trial.slot_refusal = slot_is_free(client, watch) or ""
+    trial.slot_free_after = not trial.slot_refusal
     return trial
 
 
@@ -147,10 +160,7 @@ def stop_during_replacement_plan(
 ) -> Trial:
     """A move; its replacement from one session; `stop_after_s` later a stop from another."""
     trial = Trial()
-    first = ask(client, "cmd/move", move(BACK))
-    if first.get("ok"):
-        watch.wait_event("motion_done", 30, motion_id=first["motion_id"])
-    settle(client, watch)
+    settle(client, watch, 30, ask(client, "cmd/move", move(BACK)))
     t0 = time.time()
     r1 = ask(client, "cmd/move", move(CASE1_GOAL))
     trial.replies["move"] = code(r1)
@@ -165,8 +175,9 @@ def stop_during_replacement_plan(
     t_stop = time.time()
     trial.replies["stop"] = code(stop)
     th.join(30)
-    trial.replies["replace"] = code(out.get("r", {"ok": False, "error": {"code": "silence"}}))
-    settle(client, watch)
+    r2 = out.get("r", {"ok": False, "error": {"code": "silence"}})
+    trial.replies["replace"] = code(r2)
+    settle(client, watch, 30, r1, r2)
     lines = rx_lines(rig, t0)
     # the stop's STOP is on the wire before its reply: the last STOP that arrived by then
     stops = [i for i, (t, line) in enumerate(lines) if line == "STOP" and t <= t_stop + 0.15]
@@ -174,5 +185,6 @@ def stop_during_replacement_plan(
         trial.runs_after_stop = sum(line.startswith("RUN") for _, line in lines[stops[-1] :])
     trial.modes_while_running = modes_around_runs(rig, watch, t0)
     trial.unjournalled = unjournalled(rig)
-    trial.slot_free_after = slot_is_free(client, watch)
+    trial.slot_refusal = slot_is_free(client, watch) or ""
+    trial.slot_free_after = not trial.slot_refusal
     return trial

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from daemon.wire.client import Client
-from tests.conftest import Rig, Watch, home, make_rig
+from tests.conftest import Rig, Watch, home, make_rig, wait_for
 from tests.fixtures_races import (
     CASE1_GOAL,
     ask,
@@ -79,15 +79,15 @@ def test_home_is_refused_during_a_motion_and_nothing_resumes_after_homing(
     h = ask(client, "cmd/home")
     assert code(h) == "busy", h
     assert ask(client, "cmd/stop")["ok"]
-    settle(client, watch)
+    settle(client, watch, 30, r)
     t_home = time.time()
     assert ask(client, "cmd/home")["ok"]
-    watch.wait_event("homed", 20)
+    wait_for(lambda: watch.kinds().count("homed") == 2, 20, "the second homing")
     settle(client, watch)
     time.sleep(1.0)
     after = [line for _, line in rx_lines(rig, t_home) if line.startswith("RUN")]
     assert after == [], after  # no trajectory survives homing
-    assert slot_is_free(client, watch)
+    assert slot_is_free(client, watch) is None
 
 
 def test_an_e_stop_storm_with_resets_never_publishes_idle_under_a_latch(
