@@ -120,12 +120,10 @@ class LoopMachine(RuleBasedStateMachine):
     def begin_plan(self, ticket: int, joint: str, delta: float) -> tuple[int, MotionStream]:
         """The planner takes the job: as the daemon's, only if the ticket still holds the slot,
         from the pose measured now (the motion is handed over later, in plan_arrives)."""
-        self._next()
-        sim = self.sim
-        mid = f"m{ticket}"
-        if not sim.core.holds(ticket) or sim.core.measured is None:
+        sim, mid = self.sim, f"m{ticket}"
+        start = self._planned_from(ticket)
+        if start is None:
             return ticket, _nothing(mid)
-        start = sim.core.measured[1]
         goal = dataclasses.replace(start, **{joint: getattr(start, joint) + delta})
         try:
             sim.line.session.arm.check_limits(goal)
@@ -148,15 +146,20 @@ class LoopMachine(RuleBasedStateMachine):
     @rule(target=plans, ticket=consumes(tickets), overshoot=st.floats(1, 40))
     def plan_beyond_a_limit(self, ticket: int, overshoot: float) -> tuple[int, MotionStream]:
         """A plan that ends beyond the shoulder's limit: the driver must stop it there."""
-        self._next()
-        sim = self.sim
-        mid = f"m{ticket}"
-        if not sim.core.holds(ticket) or sim.core.measured is None:
+        sim, mid = self.sim, f"m{ticket}"
+        start = self._planned_from(ticket)
+        if start is None:
             return ticket, _nothing(mid)
-        start = sim.core.measured[1]
         high = sim.line.session.arm.limits.shoulder_deg.high
         goal = dataclasses.replace(start, shoulder=high + overshoot)
         return ticket, linear_stream(mid, start, goal, JOINT_SPEED_DEG_S)
+
+    def _planned_from(self, ticket: int) -> JointPosition | None:
+        """The pose a plan starts from, if the ticket holds the slot when the planner takes it
+        (None: the job is refused, as the daemon's build refuses it)."""
+        self._next()
+        core = self.sim.core
+        return core.measured[1] if core.holds(ticket) and core.measured is not None else None
 
     @rule(plan=consumes(plans), late=st.booleans())
     def plan_arrives(self, plan: tuple[int, MotionStream], late: bool) -> None:
