@@ -1,18 +1,41 @@
 # The README's set-up commands: `make demo` (the main job: fake robot, daemon and TUI with the
 # paper's case 2) and `make test`; `make plan` draws case 2's plan.
 # Everything is installed into .venv from the project's own files; nothing by hand.
+#
+# .venv holds exactly requirements/all.lock (every dependency, every extra, the build backend
+# and pip itself, each at one version with its hashes): installed with --require-hashes and
+# --no-deps, so nothing is resolved anew; the project itself goes in editable, built by the
+# lock's hatchling (--no-build-isolation). requirements/check_venv.py then proves the venv
+# equals the lock. `make lock` refreshes the lock; `make test-latest` tries the newest of
+# everything in .venv-latest first (README, "Updating a dependency").
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+LOCK := requirements/all.lock
+TOOLS_LOCK := requirements/tools.lock
+LATEST := .venv-latest
+TOOLS := .venv-tools
 
-.PHONY: test lint typecheck unit plan demo bench clean
+.PHONY: test check lint typecheck unit fuzz plan demo bench lock test-latest clean
 
-$(STAMP): pyproject.toml
-	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test,plot]'
-	@touch $(STAMP)
+# (written out, not $(VENV)/..., so that `make test VENV=.venv-latest` finds the rule below)
+.venv/.installed: $(LOCK) pyproject.toml requirements/check_venv.py
+	@test -x .venv/bin/python || $(PY) -m venv .venv
+	.venv/bin/python -m pip install -q --require-hashes --no-deps -r $(LOCK)
+	.venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
+	.venv/bin/python requirements/check_venv.py --sync $(LOCK)
+	@touch $@
+
+# the newest release of everything pyproject.toml allows, resolved now (not from the lock)
+.venv-latest/.installed:
+	rm -rf $(LATEST)
+	$(PY) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install -q --upgrade pip
+	$(LATEST)/bin/python -m pip install -q --upgrade -e '.[test,plot,bench]'
+	@echo "versions that differ from $(LOCK):"
+	@$(LATEST)/bin/python requirements/check_venv.py --diff $(LOCK) || true
+	@touch $@
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -21,10 +44,9 @@ lint: $(STAMP)
 
 # The standing proof suites run last, on their own, so that their tables (faults survived,
 # fuzz counts) print in the log. `make unit TEST_WORKERS=2` runs the rest in two processes
-# (pytest-xdist: the suite mostly waits for motions at 9600 baud; 508 -> 279 s here), but not
-# by default: on two cores the other worker's CPU-bound tests can delay a daemon's control
-# loop past its overrun bound (seen once: a 126 ms late tick), and CI's verdict must not
-# depend on the draw of neighbours.
+# (pytest-xdist), but not by default: on two cores the other worker's CPU-bound tests can
+# delay a daemon's control loop past its overrun bound (seen once: a 126 ms late tick), and
+# CI's verdict must not depend on the draw of neighbours.
 TEST_WORKERS ?= 1
 PROOF_SUITES := tests/faults tests/fuzz
 PARALLEL := $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS))
@@ -38,6 +60,16 @@ unit: $(STAMP)
 
 test: lint unit
 
+# The edit loop: lint, types and the tests that start no process and open no port (planner,
+# protocol, session, supervisor, schema, TUI units: not marked `process`).
+check: lint
+	$(BIN)/python -m pytest -q -m "not process"
+
+# Every property test with the explore profile (tests/profiles.py): new random examples
+# each run, ten times the usual count, failures kept in .hypothesis/ and replayed first.
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest -q -m hypothesis
+
 plan: $(STAMP)
 	$(BIN)/labvolt plan scenes/paper_case2.toml --plot docs/paper_case2.png
 	@echo "wrote docs/paper_case2.png (the README's picture)"
@@ -47,11 +79,35 @@ demo: $(STAMP)
 	$(BIN)/labvolt demo
 
 bench: $(STAMP)
-	$(BIN)/python -m pip install -q -e '.[test,plot,bench]'
 	$(BIN)/python bench/planner.py
 	$(BIN)/python bench/link.py
 	$(BIN)/python bench/stream.py --seconds 60
 	$(BIN)/python bench/tui.py
 
+# The suite (lint included) against the newest of everything, in its own venv, made anew
+# each time: an upgrade is tried here before the lock moves.
+test-latest:
+	rm -f $(LATEST)/.installed
+	$(MAKE) $(LATEST)/.installed
+	$(MAKE) test VENV=$(LATEST) STAMP=$(LATEST)/.installed
+
+# `make lock` re-resolves every dependency at its newest; `make lock PACKAGE=NAME` (or
+# NAME==VERSION) moves that one alone, the rest kept at their locked versions. The lock is
+# for CPython 3.11 on Linux (markers are resolved here) and names no index.
+PACKAGE ?=
+COMPILE = CUSTOM_COMPILE_COMMAND="make lock" $(TOOLS)/bin/pip-compile -q --generate-hashes \
+	--allow-unsafe --strip-extras --no-emit-index-url --no-emit-find-links \
+	$(if $(PACKAGE),--upgrade-package $(PACKAGE),--upgrade)
+
+$(TOOLS)/.installed: $(TOOLS_LOCK)
+	@test -x $(TOOLS)/bin/python || $(PY) -m venv $(TOOLS)
+	$(TOOLS)/bin/python -m pip install -q --require-hashes --no-deps -r $(TOOLS_LOCK)
+	@touch $@
+
+lock: $(TOOLS)/.installed
+	$(COMPILE) --all-extras --output-file $(LOCK) pyproject.toml requirements/build.in
+	$(if $(PACKAGE),,$(COMPILE) --output-file $(TOOLS_LOCK) requirements/tools.in)
+	@echo "now: make test, then commit $(LOCK) (and $(TOOLS_LOCK))"
+
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(LATEST) $(TOOLS) .pytest_cache .mypy_cache .ruff_cache
