@@ -19,19 +19,47 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import settings
+import zenoh
 
+import tests.profiles  # noqa: F401  (hypothesis's profile, loaded before any test module)
 from daemon.journal import read_records
 from daemon.supervise_fake import fake_control, stop_process
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
 
-# Property tests draw the same examples on every run (CI's verdict is about the code, not the
-# draw); `HYPOTHESIS_PROFILE=explore make unit` draws new ones to look for more.
-settings.register_profile("ci", derandomize=True, print_blob=True)
-settings.register_profile("explore", max_examples=500)
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+def _refuse(what: str) -> Any:
+    def refused(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError(
+            f"{what} in a test not marked `process`: mark it (@pytest.mark.process) or keep "
+            "it in memory; `make check` runs the unmarked ones"
+        )
+
+    return refused
+
+
+@pytest.fixture(autouse=True)
+def _in_memory_unless_marked(request: pytest.FixtureRequest) -> Iterator[None]:
+    """A test not marked `process` starts no Python process and opens no pty and no Zenoh
+    session: each attempt fails it, so that the mark stays true (`make check` selects by it).
+    Other programs (matplotlib asks fontconfig for fonts once) are let through."""
+    if request.node.get_closest_marker("process") is not None:
+        yield
+        return
+    popen_init = subprocess.Popen.__init__
+
+    def guarded_init(self: Any, args: Any, *rest: Any, **kwargs: Any) -> None:
+        argv0 = Path(str(args if isinstance(args, str | os.PathLike) else args[0])).name
+        if argv0.startswith("python") or argv0 == "labvolt":
+            _refuse(f"starting {argv0}")()
+        popen_init(self, args, *rest, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(subprocess.Popen, "__init__", guarded_init)
+        mp.setattr(os, "openpty", _refuse("a pty"))
+        mp.setattr(zenoh, "open", _refuse("a Zenoh session"))
+        yield
 
 
 def free_port() -> int:

@@ -22,6 +22,8 @@ from daemon.wire.client import Client, NoDaemon
 from tests.conftest import REPO, Watch, runs, wait_for
 from tests.fixtures_lab import Lab, client_config, make_lab, open_client
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 CASE1_START = [22.26, -32.88, 25.56]
 CASE1_GOAL = [54.521, 20.685, 15.028]
 DENIED_FOR_OBSERVERS = ("cmd/move", "cmd/plan", "cmd/home", "cmd/reset", "cmd/stop",

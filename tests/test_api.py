@@ -15,6 +15,8 @@ from daemon.wire.client import Client
 from drivers.labvolt5250.model import ArmModel
 from tests.conftest import Rig, Watch, home, runs, wait_for
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 ARM = ArmModel()
 CASE1_GOAL = [54.521, 20.685, 15.028]
 XYZ = {"target": {"xyz_cm": CASE1_GOAL}}

@@ -7,13 +7,14 @@ from itertools import pairwise
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.integrate import quad
 
 from planner import bezier
 from planner.scene import load_scene
+from tests.profiles import fitted
 
 CASE1 = load_scene("scenes/paper_case1.toml").initial_curve()
 CASE2 = load_scene("scenes/paper_case2.toml").initial_curve()
@@ -27,6 +28,7 @@ def ctrl_points(n_min: int = 1, n_max: int = 8) -> st.SearchStrategy[np.ndarray]
     )
 
 
+@fitted(100)
 @given(st.integers(0, 12), arrays(np.float64, 7, elements=st.floats(0, 1)))
 def test_bernstein_is_a_partition_of_unity(n: int, t: np.ndarray) -> None:
     b = bezier.bernstein(n, t)
@@ -34,6 +36,7 @@ def test_bernstein_is_a_partition_of_unity(n: int, t: np.ndarray) -> None:
     assert np.allclose(b.sum(axis=1), 1.0)
 
 
+@fitted(100)
 @given(arrays(np.float64, (4, 3), elements=coords), arrays(np.float64, 9, elements=st.floats(0, 1)))
 def test_cubic_matrix_form_equals_bernstein_form(p: np.ndarray, t: np.ndarray) -> None:
     assert np.allclose(bezier.evaluate_cubic_matrix(p, t), bezier.evaluate(p, t), atol=1e-9)
@@ -44,12 +47,14 @@ def test_matrix_form_refuses_other_degrees() -> None:
         bezier.evaluate_cubic_matrix(CASE1, [0.5])
 
 
+@fitted(100)
 @given(ctrl_points())
 def test_curve_interpolates_first_and_last_control_point(p: np.ndarray) -> None:
     ends = bezier.evaluate(p, [0.0, 1.0])
     assert np.allclose(ends, p[[0, -1]], atol=1e-9)
 
 
+@fitted(100)
 @given(ctrl_points(), st.floats(0.05, 0.95))
 def test_derivative_matches_central_differences(p: np.ndarray, t: float) -> None:
     h = 1e-6
@@ -57,6 +62,7 @@ def test_derivative_matches_central_differences(p: np.ndarray, t: float) -> None
     assert np.allclose(bezier.evaluate(bezier.derivative(p), [t]), fd, atol=1e-4)
 
 
+@fitted(100)
 @given(ctrl_points(), st.floats(0.01, 0.99))
 def test_de_casteljau_halves_reproduce_the_curve(p: np.ndarray, s: float) -> None:
     left, right = bezier.split(p, s)
@@ -65,6 +71,7 @@ def test_de_casteljau_halves_reproduce_the_curve(p: np.ndarray, s: float) -> Non
     assert np.allclose(bezier.evaluate(right, u), bezier.evaluate(p, s + (1 - s) * u), atol=1e-8)
 
 
+@fitted(100)
 @given(ctrl_points())
 def test_power_basis_equals_bernstein_basis(p: np.ndarray) -> None:
     a = bezier.to_power(p)
@@ -98,7 +105,7 @@ def test_straight_line_length_is_the_distance() -> None:
     assert bezier.arc_length(p) == pytest.approx(float(np.linalg.norm(p[-1] - p[0])), abs=1e-10)
 
 
-@settings(max_examples=25, deadline=None)
+@fitted(25)
 @given(ctrl_points(2, 8))
 def test_arc_length_against_high_precision_quadrature(p: np.ndarray) -> None:
     # QUADPACK on 100 slices, so that no narrow wiggle of |P'| escapes its sampling

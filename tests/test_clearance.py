@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from planner import bezier, clearance
 from planner.scene import load_scene
+from tests.profiles import fitted
 
 SCENES = [load_scene(f"scenes/paper_case{i}.toml") for i in (1, 2)]
 
@@ -86,7 +87,7 @@ NEAR_TANGENT = (
 )
 
 
-@settings(max_examples=60, deadline=None)
+@fitted(60)
 @given(curves, arrays(np.float64, (3, 3), elements=coords))
 @example(*NEAR_TANGENT)
 def test_exact_never_above_samples_and_close_to_dense(
@@ -116,7 +117,7 @@ def test_degenerate_curves() -> None:
     assert clearance.curve_center_distances(line, np.zeros((0, 3)))[0].shape == (0,)
 
 
-@settings(max_examples=60, deadline=None)
+@fitted(60)
 @given(arrays(np.float64, (2, 3), elements=coords), arrays(np.float64, 3, elements=coords))
 def test_segment_distance_against_dense_points(seg: np.ndarray, c: np.ndarray) -> None:
     pts = seg[0] + np.linspace(0, 1, 100_001)[:, None] * (seg[1] - seg[0])
@@ -139,7 +140,7 @@ def test_capsules_against_spheres_and_table() -> None:
     assert table[0].tolist() == pytest.approx([9.0, 0.0])
 
 
-@settings(max_examples=80, deadline=None)
+@fitted(80)
 @given(curves, arrays(np.float64, (4, 3), elements=coords))
 def test_pruning_bound_never_exceeds_the_true_distance(
     ctrl: np.ndarray, centers: np.ndarray
@@ -163,7 +164,7 @@ def test_pair_distances_equal_the_full_table() -> None:
 cubics = arrays(np.float64, (4, 3), elements=coords)
 
 
-@settings(max_examples=80, deadline=None)
+@fitted(80)
 @given(cubics, arrays(np.float64, 3, elements=coords), st.floats(0, 1))
 def test_local_search_names_a_curve_point_never_below_the_exact_minimum(
     ctrl: np.ndarray, center: np.ndarray, t0: float
@@ -198,7 +199,7 @@ def test_no_pairs_give_empty_answers() -> None:
     assert d.shape == t.shape == (0,)
 
 
-@settings(max_examples=40, deadline=None)
+@fitted(40)
 @given(st.integers(1, 6), st.integers(0, 2**32 - 1))
 def test_composite_clearance_equals_the_full_table(pieces: int, seed: int) -> None:
     """Pruned by the certain bounds, the per-sphere minimum is the full table's, bit for bit."""

@@ -18,6 +18,8 @@ import pytest
 
 from tests.conftest import REPO, Rig, free_port, runs, wait_for
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 LABVOLT = [sys.executable, "-m", "daemon.cli"]
 CASE1_GOAL = ["54.521", "20.685", "15.028"]
 

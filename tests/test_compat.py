@@ -28,6 +28,8 @@ import serial
 from fake_robot.controller import ControllerSettings
 from fake_robot.server import FakeRobotServer
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 SETTINGS = ControllerSettings(
     hardhome_duration_s=0.2, max_joint_speed_deg_s=300.0, max_gripper_speed_mm_s=300.0
 )

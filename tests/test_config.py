@@ -148,6 +148,7 @@ def test_the_scene_files_table_is_the_one_table(tmp_path: Path) -> None:
         with_scene_table(other, 4.0, scene)
 
 
+@pytest.mark.process  # starts a process
 def test_a_daemon_told_two_tables_refuses_to_start(tmp_path: Path) -> None:
     scene = tmp_path / "scene.toml"
     scene.write_text((REPO / "scenes/paper_case1.toml").read_text() + "\n[table]\nz_cm = 3.0\n")

@@ -40,6 +40,8 @@ from tests.fixtures_fake_robot import (
     wait_event,
 )
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 POSE = JointPosition(base=20.0, shoulder=100.0, elbow=-10.0, wrist_pitch=-60.0, wrist_roll=5.0)
 
 

@@ -22,6 +22,8 @@ from daemon.wire.schema import MoveRequest, Target
 from drivers.labvolt5250.model import ArmModel
 from tests.conftest import REPO, Rig, Watch, free_port, home, runs, wait_for
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 ARM = ArmModel()
 CASE1_GOAL = [54.521, 20.685, 15.028]
 CASE2_GOAL = [21.62, -27.067, 20.614]

@@ -75,6 +75,7 @@ def test_loop_stats() -> None:
     assert r.tx_utilization == pytest.approx(60 * 10 / 9600 * 10, rel=0.01)
 
 
+@pytest.mark.process  # starts a process
 def test_the_driver_refuses_an_out_of_limit_setpoint_before_the_wire(tmp_path: Path) -> None:
     """The executor has no limit check of its own: the driver's stops a plan that leaves them."""
     link, record = tmp_path / "lv5250", tmp_path / "record.jsonl"

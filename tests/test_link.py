@@ -35,6 +35,8 @@ from drivers.labvolt5250.protocol import (
 )
 from tests.fixtures_fake_robot import PtyPeer
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 
 class Recorder:
     """Collects link events from the reader thread; waits for one that matches."""

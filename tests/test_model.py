@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from drivers.labvolt5250.model import (
@@ -16,6 +16,7 @@ from drivers.labvolt5250.model import (
     JointPosition,
     Unreachable,
 )
+from tests.profiles import fitted
 
 ARM = ArmModel()
 angles = st.floats(min_value=-179.0, max_value=179.0, allow_nan=False)
@@ -56,7 +57,7 @@ def test_home_is_zero_counts_and_within_limits() -> None:
     assert ARM.to_counts(home) == (0, 0, 0, 0, 0, 0)
 
 
-@settings(max_examples=300, deadline=None)
+@fitted(300)
 @given(_poses_within_limits())
 @example(build_pose(0.0, 0.0, 0.0005, -60.0))  # near full stretch, at the wrist's limit
 @example(build_pose(0.0, 81.0, 2.5, 85.0))  # at the wrist's limit, one ulp from beyond it
@@ -75,7 +76,7 @@ def test_ik_of_fk_reaches_the_point_and_keeps_limits(pose: JointPosition) -> Non
     assert any(np.allclose(sol.as_array(), pose.as_array(), atol=1e-5) for sol in solutions)
 
 
-@settings(max_examples=300, deadline=None)
+@fitted(300)
 @given(st.floats(-80, 80), st.floats(-80, 80), st.floats(-20, 110), st.floats(-180, 180))
 def test_ik_never_returns_a_pose_outside_the_limits(x: float, y: float, z: float, w: float) -> None:
     try:
@@ -120,6 +121,7 @@ def test_check_limits_names_the_joint() -> None:
         ARM.check_limits(JointPosition(math.nan, 40.0, 0.0, -30.0))
 
 
+@fitted(100)
 @given(_poses_within_limits(), st.floats(-300, 300), st.floats(0, 100))
 def test_counts_round_trip_to_within_one_count(
     pose: JointPosition, roll: float, grip: float
@@ -190,6 +192,7 @@ def test_the_lab_volt_model_is_an_arm_the_planner_can_plan_for() -> None:
     assert arm.limit_excess_deg(q)[1] == -margins[1].min() > 0
 
 
+@pytest.mark.process  # starts a process
 def test_the_planner_imports_nothing_of_a_driver() -> None:
     """planner/ plans for its own `Arm` protocol; the dependency points the other way."""
     import pkgutil

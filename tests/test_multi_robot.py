@@ -19,6 +19,8 @@ from daemon.wire.client import Client, NoDaemon
 from tests.conftest import REPO, Watch, runs, wait_for
 from tests.fixtures_lab import Lab, make_lab
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 ROBOTS = ("arm1", "arm2")
 CASE1_START = [22.26, -32.88, 25.56]
 

@@ -98,6 +98,7 @@ def test_missing_file(capsys: pytest.CaptureFixture[str]) -> None:
     assert "cannot read scene file" in capsys.readouterr().err
 
 
+@pytest.mark.process  # starts a process
 def test_console_script_end_to_end(tmp_path: Path) -> None:
     exe = Path(sys.executable).with_name("labvolt")
     ok = subprocess.run(

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.labvolt5250 import protocol as p
+from tests.profiles import fitted
 
 count = st.integers(min_value=p.COUNT_MIN, max_value=p.COUNT_MAX)
 counts6 = st.tuples(count, count, count, count, count, count)
@@ -72,6 +73,7 @@ def _case(data: bytes, upper: bool) -> bytes:
     return data.upper() if upper else data.lower()
 
 
+@fitted(100)
 @given(st.lists(commands, max_size=8), ending, st.booleans(), st.integers(1, 7))
 def test_commands_round_trip_any_ending_case_and_chunking(
     cmds: list[p.Command], end: bytes, upper: bool, chunk: int
@@ -84,6 +86,7 @@ def test_commands_round_trip_any_ending_case_and_chunking(
     assert got == cmds
 
 
+@fitted(100)
 @given(st.lists(replies, max_size=8), st.integers(1, 7))
 def test_replies_round_trip_in_chunks(replies_in: list[p.Reply], chunk: int) -> None:
     wire = b"".join(p.encode_reply(r) for r in replies_in)
@@ -95,7 +98,7 @@ def test_replies_round_trip_in_chunks(replies_in: list[p.Reply], chunk: int) -> 
     assert got == replies_in
 
 
-@settings(max_examples=300)
+@fitted(300)
 @given(st.binary(max_size=600), st.integers(1, 64))
 def test_arbitrary_bytes_never_raise_nor_make_a_position(data: bytes, chunk: int) -> None:
     parser = p.ReplyParser(max_line=64)
@@ -107,6 +110,7 @@ def test_arbitrary_bytes_never_raise_nor_make_a_position(data: bytes, chunk: int
             assert isinstance(c, p.Command | p.UnknownCommand | p.ProtocolError)
 
 
+@fitted(100)
 @given(st.binary(max_size=200))
 def test_noise_then_valid_line_resynchronises(noise: bytes) -> None:
     parser = p.ReplyParser(max_line=64)

@@ -27,6 +27,8 @@ from daemon.wire.client import Client, NoDaemon
 from drivers.labvolt5250.model import JOINTS, ArmModel
 from tests.conftest import Rig, Watch, home, make_rig, runs, wait_for
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 ARM = ArmModel()
 CFG = load_config()
 CASE1_GOAL = [54.521, 20.685, 15.028]

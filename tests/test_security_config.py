@@ -84,6 +84,7 @@ def _labvolt(*args: str, tmp: Path) -> subprocess.CompletedProcess[str]:
     )  # fmt: skip
 
 
+@pytest.mark.process  # starts a process
 def test_a_daemon_refuses_to_listen_beyond_loopback_unauthenticated(tmp_path: Path) -> None:
     out = _labvolt(
         "daemon", "--fake", "--listen", f"tcp/0.0.0.0:{free_port()}", "--journal",
@@ -93,6 +94,7 @@ def test_a_daemon_refuses_to_listen_beyond_loopback_unauthenticated(tmp_path: Pa
     assert "refusing to listen on tcp/0.0.0.0" in out.stderr and "--insecure" in out.stderr
 
 
+@pytest.mark.process  # starts a process
 def test_a_router_refuses_to_listen_beyond_loopback_unauthenticated(tmp_path: Path) -> None:
     conf = tmp_path / "open.json5"
     conf.write_text(

@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 
 from drivers.labvolt5250.errors import (
@@ -85,6 +85,7 @@ from drivers.labvolt5250.session import (
 from fake_robot.controller import ControllerSettings
 from tests.fixtures_fake_robot import FAST_CONTROLLER, FAST_DRIVER
 from tests.fixtures_session import Script, SimLine
+from tests.profiles import fitted
 
 POSE = JointPosition(base=20.0, shoulder=100.0, elbow=-10.0, wrist_pitch=-60.0, wrist_roll=5.0)
 FAR = JointPosition(-150.0, 100.0, -10.0, -60.0)  # a long move from home
@@ -885,7 +886,7 @@ REQUESTS: list[tuple[Callable[[Session, float], Write], type]] = [
 """A request of each kind of reply, and the kind of value it may complete with."""
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@fitted(300, suppress_health_check=[HealthCheck.too_slow])
 @given(
     order=st.lists(st.sampled_from(range(len(REQUESTS))), min_size=1, max_size=6),
     chunks=st.lists(NOISE, max_size=20),
@@ -958,7 +959,7 @@ class Echo:
         return out
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@fitted(150, suppress_health_check=[HealthCheck.too_slow])
 @given(
     delays=st.lists(st.one_of(st.none(), st.floats(0.0, 0.35)), min_size=1, max_size=8),
     pauses=st.lists(st.floats(0.0, 0.3), min_size=10, max_size=10),
@@ -986,6 +987,7 @@ def test_a_late_reply_is_never_a_later_requests_answer(
             assert outcome.value.counts == (sent[rid],) * 6
 
 
+@pytest.mark.process  # starts a process
 @pytest.mark.parametrize("module", ["session", "events", "errors"])
 def test_the_session_is_pure_code(module: str) -> None:
     """No clock, thread, lock, queue, port or print: time is a parameter (h11's rule)."""

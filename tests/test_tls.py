@@ -20,6 +20,8 @@ from tests.certs import make_ca, make_cert
 from tests.conftest import Watch, free_port, wait_for
 from tests.fixtures_lab import DEPLOY, LabRig, derived, endpoint, lab_rig, router
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 LOGINS = ("router", "arm1", "arm2", "alice", "olga")
 
 

@@ -25,7 +25,10 @@ import pytest
 from tests.conftest import REPO, free_port
 
 TMUX = shutil.which("tmux")
-pytestmark = pytest.mark.skipif(TMUX is None, reason="needs tmux (a real terminal)")
+pytestmark = [
+    pytest.mark.process,
+    pytest.mark.skipif(TMUX is None, reason="needs tmux (a real terminal)"),
+]
 
 
 class Tmux:

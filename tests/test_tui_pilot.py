@@ -10,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 from textual.pilot import Pilot
 from textual.widgets import Input, OptionList, ProgressBar, Static
 
@@ -19,6 +20,8 @@ from tui.app import LabvoltApp
 from tui.feed import ZenohFeed
 from tui.model import Task
 from tui.screens import DaemonsScreen, SceneScreen
+
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
 CASE2 = REPO / "scenes" / "paper_case2.toml"
 CASE2_GOAL = np.array([21.62, -27.067, 20.614])

@@ -15,6 +15,8 @@ import pytest
 
 from tests.faults.campaign import SCENARIOS, Campaign, Row, Scenario
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 
 @pytest.mark.parametrize("scenario", SCENARIOS, ids=[s.id for s in SCENARIOS])
 def test_fault(campaign: Campaign, scenario: Scenario, row: Row) -> None:

@@ -26,6 +26,7 @@ API: defaultdict[str, Tally] = defaultdict(Tally)  # by key
 SERIAL: defaultdict[str, Tally] = defaultdict(Tally)  # by parser
 RECORD_MOTIONS: list[int] = []  # RUN / HARDHOME / MOVE lines the fake robot received while fuzzed
 STALL_RETRIES: list[str] = []  # requests sent again after the fake robot itself had stalled
+MEGABYTES: defaultdict[str, list[int]] = defaultdict(list)  # sizes sent, by kind of payload
 
 
 def table() -> list[str]:
@@ -55,6 +56,12 @@ def table() -> list[str]:
                 f"({len(STALL_RETRIES)} sent again after the fake robot itself had stalled "
                 f"and the daemon rightly said link_down: {'; '.join(STALL_RETRIES)[:300]})"
             )
+        if MEGABYTES:
+            kinds = [
+                f"{kind} {len(n)} ({min(n) / 2**20:.2f}-{max(n) / 2**20:.2f} MiB)"
+                for kind, n in sorted(MEGABYTES.items())
+            ]
+            out.append(f"megabyte payloads sent: {'; '.join(kinds)}")
         out.append("")
     if SERIAL:
         out += [

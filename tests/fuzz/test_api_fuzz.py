@@ -21,6 +21,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import random
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -44,7 +45,10 @@ from daemon.wire.schema import (
     parse_request,
 )
 from tests.conftest import Rig, Watch, home, make_rig, wait_for
-from tests.fuzz.tally import API, RECORD_MOTIONS, STALL_RETRIES
+from tests.fuzz.tally import API, MEGABYTES, RECORD_MOTIONS, STALL_RETRIES
+from tests.profiles import fitted
+
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
 CFG = load_config()
 MAX_PAYLOAD = CFG.api.max_payload_bytes
@@ -79,17 +83,18 @@ TEMPLATES: dict[str, Any] = {  # one valid request per key, for mutation
 }  # fmt: skip
 SPLICE = "\x00splice\x00"  # a JSON string replaced by raw text (NaN, 1e999, deep nesting)
 
-FUZZ = settings(
-    derandomize=True,
-    database=None,
-    deadline=None,  # real I/O: the 1 s bound is asserted by the test itself
-    suppress_health_check=[
-        HealthCheck.too_slow,
-        HealthCheck.data_too_large,
-        HealthCheck.filter_too_much,
-        HealthCheck.large_base_example,
-    ],
-)
+# real I/O, one request an example: the 1 s bound is asserted by `ask` itself, and the
+# strategies are large by design (megabytes, deep nesting, hundreds of spheres)
+SLOW_AND_LARGE = [
+    HealthCheck.too_slow,
+    HealthCheck.data_too_large,
+    HealthCheck.filter_too_much,
+    HealthCheck.large_base_example,
+]
+
+
+def fuzz(max_examples: int) -> settings:
+    return fitted(max_examples, suppress_health_check=SLOW_AND_LARGE)
 
 
 # ---------------------------------------------------------------- the daemon under fuzz
@@ -292,17 +297,29 @@ def mutated(draw: st.DrawFn, key: str) -> tuple[bytes, str]:
     return dumps(replaced(template, path, bad), raw), f"{'.'.join(map(str, path)) or 'root'}"
 
 
+MEGABYTE_KINDS = ("random bytes", "a huge array", "a huge string")
+
+
+def megabyte_payload(kind: str, size: int, seed: int) -> bytes:
+    """About `size` bytes (1-2 MiB) of one kind (the string: `size // 2` two-byte UTF-8
+    characters). Random bytes come from `seed`, whole: were
+    they drawn from hypothesis byte by byte, each would be one of its choices (minutes for a
+    megabyte, and a replay that draws differently fails as flaky)."""
+    if kind == "random bytes":
+        return random.Random(seed).randbytes(size)
+    if kind == "a huge array":
+        return b'{"target": {"xyz_cm": [' + b"1.0, " * (size // 5) + b"1.0]}}"
+    return json.dumps({"obstacles": "\u00e9" * (size // 2)}, ensure_ascii=False).encode()
+
+
+sizes = st.integers(1 << 20, 2 << 20)
+seeds = st.integers(0, 2**64 - 1)
+
+
 @st.composite
 def megabyte(draw: st.DrawFn) -> bytes:
-    size = draw(st.integers(1 << 20, 2 << 20))
-    rnd = draw(st.randoms(use_true_random=False))
-    match draw(st.integers(0, 2)):
-        case 0:
-            return rnd.randbytes(size)
-        case 1:
-            return b'{"target": {"xyz_cm": [' + b"1.0, " * (size // 5) + b"1.0]}}"
-        case _:
-            return json.dumps({"obstacles": "\u00e9" * (size // 2)}).encode()
+    kind = draw(st.sampled_from(MEGABYTE_KINDS))
+    return megabyte_payload(kind, draw(sizes), draw(seeds))
 
 
 far = st.floats(150.0, 1e6)
@@ -358,32 +375,39 @@ def out_of_reach(draw: st.DrawFn) -> tuple[str, Any, frozenset[str], str]:
 # ---------------------------------------------------------------- the fuzz
 
 
-@settings(FUZZ, max_examples=60)
+@fuzz(60)
 @given(key=st.sampled_from(NOT_ESTOP), value=json_values)
 def test_random_json(fuzzed: Fuzzed, key: str, value: Any) -> None:
     send(fuzzed, key, dumps(value), "random JSON")
 
 
-@settings(FUZZ, max_examples=90)
+@fuzz(90)
 @given(data=st.data(), key=st.sampled_from(NOT_ESTOP))
 def test_one_field_wrong(fuzzed: Fuzzed, data: st.DataObject, key: str) -> None:
     payload, where = data.draw(mutated(key))
     send(fuzzed, key, payload, f"wrong at {where}")
 
 
-@settings(FUZZ, max_examples=30)
+@fuzz(30)
 @given(key=st.sampled_from(NOT_ESTOP), payload=st.binary(max_size=400))
 def test_random_bytes(fuzzed: Fuzzed, key: str, payload: bytes) -> None:
     send(fuzzed, key, payload, "random bytes")
 
 
-@settings(FUZZ, max_examples=12)
-@given(key=st.sampled_from(NOT_ESTOP), payload=megabyte())
-def test_megabyte_payloads(fuzzed: Fuzzed, key: str, payload: bytes) -> None:
-    send(fuzzed, key, payload, f"{len(payload) / (1 << 20):.1f} MiB")
+@pytest.mark.parametrize("kind", MEGABYTE_KINDS)
+@fuzz(4)
+@given(key=st.sampled_from(NOT_ESTOP), size=sizes, seed=seeds)
+def test_megabyte_payloads(fuzzed: Fuzzed, kind: str, key: str, size: int, seed: int) -> None:
+    """Each kind of 1-2 MiB payload to keys drawn among all but `cmd/estop` (the e-stop test
+    below gets them too): over api.max_payload_bytes, so `invalid_request` (`scene`, a read,
+    answers as ever)."""
+    payload = megabyte_payload(kind, size, seed)
+    assert 1 << 20 <= len(payload) <= (2 << 20) + 64
+    MEGABYTES[kind].append(len(payload))
+    send(fuzzed, key, payload, f"{kind} of {len(payload) / (1 << 20):.2f} MiB")
 
 
-@settings(FUZZ, max_examples=60)
+@fuzz(60)
 @given(case=out_of_reach())
 def test_out_of_range_and_unreachable(
     fuzzed: Fuzzed, case: tuple[str, Any, frozenset[str], str]
@@ -392,7 +416,7 @@ def test_out_of_range_and_unreachable(
     ask(fuzzed, key, json.dumps(body).encode(), expected, what)
 
 
-@settings(FUZZ, max_examples=12)
+@fuzz(12)
 @given(
     payload=st.one_of(
         json_values.map(dumps),

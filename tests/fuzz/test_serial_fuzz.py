@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 
 from drivers.labvolt5250 import protocol as p
@@ -23,14 +23,10 @@ from drivers.labvolt5250.session import Session
 from fake_robot.controller import Controller
 from tests.fixtures_fake_robot import FAST_CONTROLLER, FAST_DRIVER
 from tests.fuzz.tally import SERIAL
+from tests.profiles import fitted
 
-FUZZ = settings(
-    max_examples=300,
-    derandomize=True,
-    database=None,
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-)
+# in memory, ~4 KB an input: 300 of each take a few seconds
+FUZZ = fitted(300, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 COMMAND_LINES = (
     b"REMOTE", b"SET ESTOP 0", b"HARDHOME", b"GET POS", b"?", b"STOP", b"FREE", b"TORQUE",
