@@ -60,10 +60,11 @@ unit: $(STAMP)
 
 test: lint unit
 
-# The edit loop: lint, types and the tests that start no process and open no port (planner,
-# protocol, session, supervisor, schema, TUI units: not marked `process`).
+# The edit loop: lint, types and the in-memory tests (planner, protocol, session, supervisor,
+# schema, TUI units): those marked neither `process` (processes, ptys, Zenoh; a guard in
+# tests/conftest.py fails an unmarked test that starts one) nor `slow`.
 check: lint
-	$(BIN)/python -m pytest -q -m "not process"
+	$(BIN)/python -m pytest -q -m "not process and not slow"
 
 # Every property test with the explore profile (tests/profiles.py): new random examples
 # each run, ten times the usual count, failures kept in .hypothesis/ and replayed first.

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import multiprocessing.process
 import os
 import socket
 import subprocess
@@ -41,9 +42,10 @@ def _refuse(what: str) -> Any:
 
 @pytest.fixture(autouse=True)
 def _in_memory_unless_marked(request: pytest.FixtureRequest) -> Iterator[None]:
-    """A test not marked `process` starts no Python process and opens no pty and no Zenoh
-    session: each attempt fails it, so that the mark stays true (`make check` selects by it).
-    Other programs (matplotlib asks fontconfig for fonts once) are let through."""
+    """A test not marked `process` starts no Python process (nor a multiprocessing child)
+    and opens no pty and no Zenoh session: each attempt fails it, so that the mark stays
+    true (`make check` selects by it). Other programs (matplotlib asks fontconfig for fonts
+    once) are let through."""
     if request.node.get_closest_marker("process") is not None:
         yield
         return
@@ -57,6 +59,7 @@ def _in_memory_unless_marked(request: pytest.FixtureRequest) -> Iterator[None]:
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(subprocess.Popen, "__init__", guarded_init)
+        mp.setattr(multiprocessing.process.BaseProcess, "start", _refuse("a child process"))
         mp.setattr(os, "openpty", _refuse("a pty"))
         mp.setattr(zenoh, "open", _refuse("a Zenoh session"))
         yield

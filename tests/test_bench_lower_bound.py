@@ -16,6 +16,7 @@ def _around_one_sphere(d: float, r: float) -> float:
     return 2.0 * math.sqrt(d * d - r * r) + r * (math.pi - 2.0 * math.acos(r / d))
 
 
+@pytest.mark.slow
 def test_one_sphere_matches_the_closed_form() -> None:
     d, r = 5.0, 2.0
     sp = shortest_path([-d, 0, 0], [d, 0, 0], [[0, 0, 0]], [r], segments=40, n_sides=4)
@@ -31,6 +32,7 @@ def test_one_sphere_matches_the_closed_form() -> None:
     assert sp.straight_cm == pytest.approx(2 * d)
 
 
+@pytest.mark.slow
 def test_margin_inflates_the_sphere() -> None:
     sp = shortest_path(
         [-5, 0, 0], [5, 0, 0], [[0, 0.5, 0]], [1.5], margin_cm=0.5, segments=40, n_sides=4

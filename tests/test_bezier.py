@@ -105,6 +105,7 @@ def test_straight_line_length_is_the_distance() -> None:
     assert bezier.arc_length(p) == pytest.approx(float(np.linalg.norm(p[-1] - p[0])), abs=1e-10)
 
 
+@pytest.mark.slow
 @fitted(25)
 @given(ctrl_points(2, 8))
 def test_arc_length_against_high_precision_quadrature(p: np.ndarray) -> None:

@@ -106,6 +106,7 @@ def test_whole_session(tmp_path: Path, ending: Literal["CR", "CRLF"]) -> None:
 # ---------------------------------------------------------------- timing at 9600 baud
 
 
+@pytest.mark.wire_timing
 def test_lines_take_their_wire_time_at_9600_baud(tmp_path: Path) -> None:
     with fake_robot_driver(tmp_path, baud=9600) as (_server, drv):
         drv.remote()
@@ -158,6 +159,7 @@ def test_stuck_axis_is_following_error_in_a_waited_run(
     assert 0.3 <= time.monotonic() - t0 < 3.0
 
 
+@pytest.mark.wire_timing
 def test_estop_between_tick_and_reply_fails_the_tick(tmp_path: Path) -> None:
     # at 9600 baud the tick's ~55 bytes take ~57 ms to arrive: the button is pressed meanwhile
     with fake_robot_driver(tmp_path, baud=9600) as (server, drv):

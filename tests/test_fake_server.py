@@ -80,6 +80,7 @@ def test_whole_session_both_endings_and_cases(
         assert ask(port, cmd("launch missiles")) == [b">ERR"]
 
 
+@pytest.mark.wire_timing
 def test_line_takes_its_wire_time_at_9600(link: Path) -> None:
     with FakeRobotServer(link, baud=9600, settings=FAST) as srv, open_port(link, 2.0) as port:
         line = b"RUN 50 0 0 0 0 0 0 0 0 1 " + b"X" * 24 + b"\r"  # 50 bytes, an unknown command

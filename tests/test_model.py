@@ -57,6 +57,7 @@ def test_home_is_zero_counts_and_within_limits() -> None:
     assert ARM.to_counts(home) == (0, 0, 0, 0, 0, 0)
 
 
+@pytest.mark.slow
 @fitted(300)
 @given(_poses_within_limits())
 @example(build_pose(0.0, 0.0, 0.0005, -60.0))  # near full stretch, at the wrist's limit
@@ -76,6 +77,7 @@ def test_ik_of_fk_reaches_the_point_and_keeps_limits(pose: JointPosition) -> Non
     assert any(np.allclose(sol.as_array(), pose.as_array(), atol=1e-5) for sol in solutions)
 
 
+@pytest.mark.slow
 @fitted(300)
 @given(st.floats(-80, 80), st.floats(-80, 80), st.floats(-20, 110), st.floats(-180, 180))
 def test_ik_never_returns_a_pose_outside_the_limits(x: float, y: float, z: float, w: float) -> None:

@@ -16,6 +16,7 @@ import pytest
 from bench.unseen import dense_arm_clearance
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from planner import bezier, clearance, spline
+from planner import plan as plan_module
 from planner.plan import Plan, PlanError, curve_arm_clearance, plan_motion, plan_path
 from planner.scene import Obstacles, Scene, load_scene
 
@@ -53,6 +54,7 @@ def paper_plans() -> dict[str, object]:
     return {"case1": plan_path(CASE1, ARM, "paper"), "case2": plan_path(CASE2, ARM, "paper")}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["case1", "case2"])
 def test_paper_preset_reproduces_table3(paper_plans, case: str) -> None:  # type: ignore[no-untyped-def]
     plan = paper_plans[case]
@@ -85,6 +87,7 @@ def test_default_preset_is_nearly_the_true_shortest_path(
     assert np.allclose(plan.control_points_cm[[0, -1]], [scene.start_cm, scene.goal_cm])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene", [CASE1, CASE2], ids=["case1", "case2"])
 def test_whole_arm_plan_is_collision_free_for_every_link(scene: Scene) -> None:
     tool_only = plan_path(scene, ARM, "default", whole_arm=False)
@@ -218,6 +221,7 @@ def test_unknown_preset_is_refused() -> None:
         plan_path(CASE1, ARM, "fastest")
 
 
+@pytest.mark.slow
 def test_default_falls_back_to_a_swarm_when_no_candidate_can_be_executed(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     from planner import tool_path
 
@@ -230,6 +234,9 @@ def test_default_falls_back_to_a_swarm_when_no_candidate_can_be_executed(monkeyp
         return [solver.judge(solver.family.line(task.start, task.goal))]
 
     monkeypatch.setattr(tool_path, "candidates", stuck)
+    # the swarm's wall-clock budget would cut it at an iteration that depends on the
+    # machine's load; given time for all its iterations, what is left is the seeding
+    monkeypatch.setattr(plan_module, "FALLBACK_BUDGET_S", 600.0)
     plan = plan_path(CASE2, ARM, "default", seed=3)
     assert calls == [1]
     assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 0.0

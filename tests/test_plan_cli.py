@@ -30,6 +30,7 @@ def test_json_object_on_stdout(capsys: pytest.CaptureFixture[str]) -> None:
     assert doc["unoptimized"]["length_cm"] == pytest.approx(64.5327, abs=1e-4)
 
 
+@pytest.mark.slow
 def test_plot_writes_a_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     png = tmp_path / "case1.png"
     assert main(["plan", "scenes/paper_case1.toml", "--plot", str(png)]) == 0

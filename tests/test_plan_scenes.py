@@ -182,6 +182,7 @@ def test_the_flip_bound_is_below_every_path_through_the_far_side() -> None:
             assert np.linalg.norm(q - a) + np.linalg.norm(b - q) >= bound - 1e-9
 
 
+@pytest.mark.slow
 def test_where_every_tool_path_needs_a_link_on_another_side_the_joint_space_start_wins(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

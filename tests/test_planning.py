@@ -16,6 +16,8 @@ from daemon.planning import PlanJob, Planner
 from daemon.supervisor import Refused
 from planner.scene import Obstacles
 
+pytestmark = pytest.mark.process  # the planner's worker is a process
+
 CFG = load_config()
 ARM = CFG.arm
 HOME = ARM.home()

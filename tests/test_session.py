@@ -886,6 +886,7 @@ REQUESTS: list[tuple[Callable[[Session, float], Write], type]] = [
 """A request of each kind of reply, and the kind of value it may complete with."""
 
 
+@pytest.mark.slow
 @fitted(300, suppress_health_check=[HealthCheck.too_slow])
 @given(
     order=st.lists(st.sampled_from(range(len(REQUESTS))), min_size=1, max_size=6),
@@ -959,6 +960,7 @@ class Echo:
         return out
 
 
+@pytest.mark.slow
 @fitted(150, suppress_health_check=[HealthCheck.too_slow])
 @given(
     delays=st.lists(st.one_of(st.none(), st.floats(0.0, 0.35)), min_size=1, max_size=8),

@@ -28,6 +28,7 @@ def row_error(app: LabvoltApp, row: str) -> str:
     return str(app.screen.query_one(f"#{row} .err", Static).render())
 
 
+@pytest.mark.slow
 async def test_estop_keys_work_on_every_screen_and_in_every_input() -> None:
     app, feed = make()
     async with app.run_test(size=(120, 40)) as pilot:
@@ -81,6 +82,7 @@ async def test_every_key_is_in_the_footer_and_the_palette(size: tuple[int, int])
                 "Next joint", "Previous joint", "Scene", "Daemons", "Quit"} <= titles  # fmt: skip
 
 
+@pytest.mark.slow
 async def test_scene_form_shows_each_error_on_its_field_then_applies() -> None:
     app, _ = make()
     async with app.run_test(size=(120, 40)) as pilot:
@@ -124,6 +126,7 @@ async def test_scene_form_shows_each_error_on_its_field_then_applies() -> None:
         assert any("scene paper_case2 (edited) loaded" in line.plain for line in app.model.log)
 
 
+@pytest.mark.slow
 async def test_a_scene_file_is_chosen_from_the_list() -> None:
     app, _ = make()
     async with app.run_test(size=(80, 24)) as pilot:

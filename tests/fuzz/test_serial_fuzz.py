@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 
+import pytest
 from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 
@@ -24,6 +25,8 @@ from fake_robot.controller import Controller
 from tests.fixtures_fake_robot import FAST_CONTROLLER, FAST_DRIVER
 from tests.fuzz.tally import SERIAL
 from tests.profiles import fitted
+
+pytestmark = pytest.mark.slow  # in memory, but 900 inputs of up to ~4 KB
 
 # in memory, ~4 KB an input: 300 of each take a few seconds
 FUZZ = fitted(300, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
