@@ -53,7 +53,7 @@ PARALLEL := $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS))
 
 unit: $(STAMP)
 	@for args in "$(PARALLEL) $(PROOF_SUITES:%=--ignore=%)" "$(PROOF_SUITES)"; do \
-		echo "pytest -q $$args"; $(BIN)/python -m pytest -q $$args; rc=$$?; \
+		echo "pytest -q $$args"; $(BIN)/python -m pytest -q --durations=15 $$args; rc=$$?; \
 		if [ $$rc -eq 5 ]; then echo "no tests collected: $$args"; exit 1; fi; \
 		if [ $$rc -ne 0 ]; then exit $$rc; fi; \
 	done

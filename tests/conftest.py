@@ -28,6 +28,11 @@ from daemon.supervise_fake import fake_control, stop_process
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
+# How long a test waits for a process it started to come up (a daemon's Zenoh token, its
+# first state, a fake robot's pty, a router's listener): a set-up wait, not a claim. Loaded
+# by neighbours, this 2-core machine took over 15 s to start a daemon (it imports the
+# planner, and starts the planner's worker process, before it declares itself alive).
+STARTUP_S = 60.0
 
 
 def _refuse(what: str) -> Any:
@@ -126,7 +131,9 @@ class Rig:
              "--baud", "9600", "--scene", str(self.scene), "--record", str(self.record),
              "--control", str(self.control), *sets],
         )  # fmt: skip
-        wait_for(lambda: self.link.exists() and self.control.exists(), 10, "the fake robot's pty")
+        wait_for(
+            lambda: self.link.exists() and self.control.exists(), STARTUP_S, "the fake robot's pty"
+        )
 
     def kill_fake(self) -> None:
         """Cut the controller's power: SIGKILL, its pty and socket vanish with it."""
@@ -233,14 +240,14 @@ class Watch:
 def client(rig: Rig) -> Iterator[Client]:
     c = Client(connect=[rig.endpoint])
     try:
-        assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+        assert c.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
         yield c
     finally:
         c.close()
 
 
 def home(client: Client, watch: Watch) -> None:
-    watch.wait_mode("unhomed", 15)
+    watch.wait_mode("unhomed", STARTUP_S)
     assert client.request_json("cmd/home")["ok"]
     watch.wait_mode("idle", 15)
 

@@ -21,7 +21,7 @@ import zenoh
 
 from daemon.supervise_fake import stop_process
 from daemon.wire.client import Client
-from tests.conftest import REPO, Rig, free_port, wait_for
+from tests.conftest import REPO, STARTUP_S, Rig, free_port, wait_for
 
 DEPLOY = REPO / "deploy"
 # every login of the tests' dictionaries (the names deploy/router*.json5 give roles to)
@@ -119,7 +119,7 @@ def router(tmp: Path, name: str, config_text: str, endpoint: str, *args: str) ->
                 any(endpoint in line and "listening" in line for line in r.output)
                 or proc.poll() is not None
             ),
-            15,
+            STARTUP_S,
             f"router {name} to listen",
         )
         assert proc.poll() is None, "\n".join(r.output)
@@ -193,7 +193,7 @@ class Lab:
         at = self.router2 if user in LAB2_USERS and self.router2 is not None else self.router1
         c = open_client(client_config(self.tmp, user, at.endpoint, password), robot)
         self.clients.append(c)
-        assert c.wait_alive(15), f"{user} never saw {robot}'s daemon"
+        assert c.wait_alive(STARTUP_S), f"{user} never saw {robot}'s daemon"
         return c
 
     def config(self, user: str, password: str | None = None) -> Path:

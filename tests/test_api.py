@@ -13,7 +13,7 @@ import pytest
 
 from daemon.wire.client import Client
 from drivers.labvolt5250.model import ArmModel
-from tests.conftest import Rig, Watch, home, runs, wait_for
+from tests.conftest import STARTUP_S, Rig, Watch, home, runs, wait_for
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
@@ -39,7 +39,8 @@ def refuse(rig: Rig, client: Client, key: str, body: Any) -> str:
 
 def test_invalid_requests_and_planning_refusals(rig: Rig, client: Client) -> None:
     watch = Watch(client)
-    watch.wait_mode("unhomed", 15)  # before REMOTE is answered, the right answer is link_down
+    # before REMOTE is answered, the right answer is link_down
+    watch.wait_mode("unhomed", STARTUP_S)
     assert refuse(rig, client, "cmd/move", XYZ) == "not_homed"
     home(client, watch)
     bad = [

@@ -3,6 +3,7 @@ a real pty at 9600 baud. What the fake robot records is the ground truth."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -20,7 +21,7 @@ from daemon.supervise_fake import stop_process
 from daemon.wire.client import Client
 from daemon.wire.schema import MoveRequest, Target
 from drivers.labvolt5250.model import ArmModel
-from tests.conftest import REPO, Rig, Watch, free_port, home, runs, wait_for
+from tests.conftest import REPO, STARTUP_S, Rig, Watch, free_port, home, runs, wait_for
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
@@ -117,6 +118,17 @@ def _children(pid: int) -> list[int]:
     return [int(c) for c in path.read_text().split()] if path.exists() else []
 
 
+def _fake_child(pid: int) -> tuple[int, Path] | None:
+    """The child of `pid` that runs the fake robot and its `--link` (a child just forked,
+    not yet exec'd, still has its parent's command line: it is passed over until it has)."""
+    for child in _children(pid):
+        with contextlib.suppress(OSError):
+            cmdline = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+            if b"--link" in cmdline:
+                return child, Path(cmdline[cmdline.index(b"--link") + 1].decode())
+    return None
+
+
 def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> None:
     """`labvolt daemon --fake` as a user starts it: its child fake robot on a pty, a move to a
     paper goal seen in the child's record, and after SIGINT neither the child nor its pty's
@@ -131,14 +143,12 @@ def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> No
     )  # fmt: skip
     client = None
     try:
-        fake_pid = wait_for(lambda: _children(daemon.pid), 10, "the fake robot child")[0]
-        cmdline = Path(f"/proc/{fake_pid}/cmdline").read_bytes().split(b"\0")
-        link = Path(cmdline[cmdline.index(b"--link") + 1].decode())
-        wait_for(link.exists, 10, "the fake robot's pty link")
+        fake_pid, link = wait_for(lambda: _fake_child(daemon.pid), STARTUP_S, "the fake robot")
+        wait_for(link.exists, STARTUP_S, "the fake robot's pty link")
         client = Client(connect=[endpoint])
-        assert client.wait_alive(15), "the daemon's liveliness token never appeared"
+        assert client.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
         watch = Watch(client)
-        watch.wait_mode("unhomed", 15)
+        watch.wait_mode("unhomed", STARTUP_S)
         assert client.request_json("cmd/home")["ok"]
         watch.wait_mode("idle", 20)  # the fake's HARDHOME takes its default 3 s
         reply = client.request_json("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})

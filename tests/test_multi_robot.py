@@ -16,7 +16,7 @@ from collections.abc import Iterator
 import pytest
 
 from daemon.wire.client import Client, NoDaemon
-from tests.conftest import REPO, Watch, runs, wait_for
+from tests.conftest import REPO, STARTUP_S, Watch, runs, wait_for
 from tests.fixtures_lab import Lab, make_lab
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
@@ -35,14 +35,14 @@ def both(client: Client) -> dict[str, tuple[Client, Watch]]:
     """One session, one view (and one watch) a robot."""
     views = {r: client if r == client.robot else client.for_robot(r) for r in ROBOTS}
     for view in views.values():
-        assert view.wait_alive(15), view.robot
+        assert view.wait_alive(STARTUP_S), view.robot
     return {r: (v, Watch(v)) for r, v in views.items()}
 
 
 def test_one_client_commands_both_arms_at_once(lab: Lab) -> None:
     arms = both(lab.client("alice"))
     for view, watch in arms.values():
-        watch.wait_mode("unhomed", 15)
+        watch.wait_mode("unhomed", STARTUP_S)
         assert view.request_json("cmd/home")["ok"]  # both homing at once
     for _, watch in arms.values():
         watch.wait_mode("idle", 15)

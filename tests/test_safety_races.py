@@ -25,7 +25,7 @@ import pytest
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
 from drivers.labvolt5250.model import JOINTS, ArmModel
-from tests.conftest import Rig, Watch, home, make_rig, runs, wait_for
+from tests.conftest import STARTUP_S, Rig, Watch, home, make_rig, runs, wait_for
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
@@ -55,7 +55,7 @@ def rig_client(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple
     with make_rig(tmp_path, **kwargs) as r:
         c = Client(connect=[r.endpoint])
         try:
-            assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+            assert c.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
             yield r, c
         finally:
             c.close()
@@ -429,7 +429,7 @@ def test_8_moves_after_a_second_home_run(rig_client: tuple[Rig, Client]) -> None
 def test_9_stop_and_estop_interrupt_homing_at_once(rig_client: tuple[Rig, Client]) -> None:
     rig, client = rig_client
     watch = Watch(client)
-    watch.wait_mode("unhomed", 15)
+    watch.wait_mode("unhomed", STARTUP_S)
     assert client.request_json("cmd/home")["ok"]
     watch.wait_mode("homing", 5)
     time.sleep(1.0)

@@ -17,7 +17,7 @@ import zenoh
 
 from daemon.wire.client import Client, NoDaemon
 from tests.certs import make_ca, make_cert
-from tests.conftest import Watch, free_port, wait_for
+from tests.conftest import STARTUP_S, Watch, free_port, wait_for
 from tests.fixtures_lab import DEPLOY, LabRig, derived, endpoint, lab_rig, router
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
@@ -88,7 +88,7 @@ def test_roles_from_certificates_behind_a_mutual_tls_router(
 ) -> None:
     tmp, via, _ = tls_lab
     with Client(config_file=pki.client_config(tmp, "alice", via)) as alice:
-        assert alice.wait_alive(15)
+        assert alice.wait_alive(STARTUP_S)
         watch = Watch(alice)
         wait_for(lambda: watch.mode() not in (None, "disconnected"), 10, "the controller")
         assert alice.request_json("cmd/home")["ok"]
@@ -141,7 +141,7 @@ def test_a_daemon_taking_mutual_tls_clients_journals_the_certificates_name(
         # a Zenoh client fails at once while nothing listens yet: until the daemon does
         alice = wait_for(lambda: _try_client("arm2", config), 20, "the daemon's tls listener")
         with alice:
-            assert alice.wait_alive(15)
+            assert alice.wait_alive(STARTUP_S)
             assert alice.request_json("cmd/estop")["ok"]
 
             def estops() -> list[dict[str, object]]:

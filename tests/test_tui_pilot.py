@@ -15,7 +15,7 @@ from textual.pilot import Pilot
 from textual.widgets import Input, OptionList, ProgressBar, Static
 
 from daemon.wire.client import Client
-from tests.conftest import REPO, Rig, Watch, free_port, make_rig, runs, wait_for
+from tests.conftest import REPO, STARTUP_S, Rig, Watch, free_port, make_rig, runs, wait_for
 from tui.app import LabvoltApp
 from tui.feed import ZenohFeed
 from tui.model import Task
@@ -153,7 +153,7 @@ async def test_a_refused_request_shows_its_message(tmp_path: Path) -> None:
         app = make_app(rig, Task.load(CASE2))
         client = Client(connect=[rig.endpoint])
         try:
-            assert client.wait_alive(15)
+            assert client.wait_alive(STARTUP_S)
             async with app.run_test(size=(80, 24)) as pilot:
                 await until(pilot, lambda: app.model.mode == "unhomed", 30, "unhomed")
                 # what the daemon itself says to the same request

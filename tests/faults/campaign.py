@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
-from tests.conftest import Rig, Watch, home, make_rig, wait_for
+from tests.conftest import STARTUP_S, Rig, Watch, home, make_rig, wait_for
 from tests.test_safety_races import jumps
 
 CFG = load_config()
@@ -135,7 +135,7 @@ class Campaign:
         env = {"LABVOLT_SERIAL__HARDHOME_TIMEOUT_S": str(HARDHOME_TIMEOUT_S)}
         self.rig = self._stack.enter_context(make_rig(tmp, env=env))
         self.client = self._stack.enter_context(Client(connect=[self.rig.endpoint]))
-        assert self.client.wait_alive(15), "the daemon's liveliness token never appeared"
+        assert self.client.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
         self.watch = Watch(self.client)
         self.records = [self.rig.record]
         home(self.client, self.watch)

@@ -44,7 +44,7 @@ from daemon.wire.schema import (
     SceneMessage,
     parse_request,
 )
-from tests.conftest import Rig, Watch, home, make_rig, wait_for
+from tests.conftest import STARTUP_S, Rig, Watch, home, make_rig, wait_for
 from tests.fuzz.tally import API, MEGABYTES, RECORD_MOTIONS, STALL_RETRIES
 from tests.profiles import fitted
 
@@ -115,7 +115,7 @@ def fuzzed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzzed]:
     with make_rig(tmp_path_factory.mktemp("fuzz")) as rig:
         client = Client(connect=[rig.endpoint])
         try:
-            assert client.wait_alive(15), "the daemon's liveliness token never appeared"
+            assert client.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
             watch = Watch(client)
             home(client, watch)
             version = client.request_json("scene")["scene_version"]
