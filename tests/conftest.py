@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import multiprocessing.process
 import os
 import socket
 import subprocess
@@ -19,19 +20,54 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import settings
+import zenoh
 
+import tests.profiles  # noqa: F401  (hypothesis's profile, loaded before any test module)
 from daemon.journal import read_records
 from daemon.supervise_fake import fake_control, stop_process
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
+# How long a test waits for a process it started to come up (a daemon's Zenoh token, its
+# first state, a fake robot's pty, a router's listener): a set-up wait, not a claim. Loaded
+# by neighbours, this 2-core machine took over 15 s to start a daemon (it imports the
+# planner, and starts the planner's worker process, before it declares itself alive).
+STARTUP_S = 60.0
 
-# Property tests draw the same examples on every run (CI's verdict is about the code, not the
-# draw); `HYPOTHESIS_PROFILE=explore make unit` draws new ones to look for more.
-settings.register_profile("ci", derandomize=True, print_blob=True)
-settings.register_profile("explore", max_examples=500)
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+def _refuse(what: str) -> Any:
+    def refused(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError(
+            f"{what} in a test not marked `process`: mark it (@pytest.mark.process) or keep "
+            "it in memory; `make check` runs the unmarked ones"
+        )
+
+    return refused
+
+
+@pytest.fixture(autouse=True)
+def _in_memory_unless_marked(request: pytest.FixtureRequest) -> Iterator[None]:
+    """A test not marked `process` starts no Python process (nor a multiprocessing child)
+    and opens no pty and no Zenoh session: each attempt fails it, so that the mark stays
+    true (`make check` selects by it). Other programs (matplotlib asks fontconfig for fonts
+    once) are let through."""
+    if request.node.get_closest_marker("process") is not None:
+        yield
+        return
+    popen_init = subprocess.Popen.__init__
+
+    def guarded_init(self: Any, args: Any, *rest: Any, **kwargs: Any) -> None:
+        argv0 = Path(str(args if isinstance(args, str | os.PathLike) else args[0])).name
+        if argv0.startswith("python") or argv0 == "labvolt":
+            _refuse(f"starting {argv0}")()
+        popen_init(self, args, *rest, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(subprocess.Popen, "__init__", guarded_init)
+        mp.setattr(multiprocessing.process.BaseProcess, "start", _refuse("a child process"))
+        mp.setattr(os, "openpty", _refuse("a pty"))
+        mp.setattr(zenoh, "open", _refuse("a Zenoh session"))
+        yield
 
 
 def free_port() -> int:
@@ -95,7 +131,9 @@ class Rig:
              "--baud", "9600", "--scene", str(self.scene), "--record", str(self.record),
              "--control", str(self.control), *sets],
         )  # fmt: skip
-        wait_for(lambda: self.link.exists() and self.control.exists(), 10, "the fake robot's pty")
+        wait_for(
+            lambda: self.link.exists() and self.control.exists(), STARTUP_S, "the fake robot's pty"
+        )
 
     def kill_fake(self) -> None:
         """Cut the controller's power: SIGKILL, its pty and socket vanish with it."""
@@ -145,7 +183,7 @@ def make_rig(
 
 @contextlib.contextmanager
 def rig_with_client(
-    tmp_path: Path, alive_s: float = 30, **rig_args: Any
+    tmp_path: Path, alive_s: float = STARTUP_S, **rig_args: Any
 ) -> Iterator[tuple[Rig, Client]]:
     """make_rig(tmp_path, **rig_args) and a client of its daemon, once the daemon is alive
     (it may take `alive_s` to come up: its first planner worker starts first)."""
@@ -256,14 +294,14 @@ class Watch:
 def client(rig: Rig) -> Iterator[Client]:
     c = Client(connect=[rig.endpoint])
     try:
-        assert c.wait_alive(15), "the daemon's liveliness token never appeared"
+        assert c.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
         yield c
     finally:
         c.close()
 
 
 def home(client: Client, watch: Watch) -> None:
-    watch.wait_mode("unhomed", 15)
+    watch.wait_mode("unhomed", STARTUP_S)
     assert client.request_json("cmd/home")["ok"]
     watch.wait_mode("idle", 15)
 

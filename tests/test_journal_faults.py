@@ -23,6 +23,8 @@ from daemon.journal import read_records
 from daemon.wire.client import Client
 from tests.conftest import Rig, Watch, fill, home, rig_with_client, runs, wait_for
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 JOGS = 140
 JOG_BUDGET_S = 25.0  # the jogs that run take ~1 s each, the refused ones ms
 FREE_BYTES = 8 * 1024  # left for the journal once the filler is written

@@ -29,6 +29,8 @@ from tests.fixtures_races import (
     stop_during_replacement_plan,
 )
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 
 @pytest.fixture
 def homed(tmp_path: Path) -> Iterator[tuple[Rig, Client, Watch]]:

@@ -30,6 +30,7 @@ def test_json_object_on_stdout(capsys: pytest.CaptureFixture[str]) -> None:
     assert doc["unoptimized"]["length_cm"] == pytest.approx(64.5327, abs=1e-4)
 
 
+@pytest.mark.slow
 def test_plot_writes_a_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     png = tmp_path / "case1.png"
     assert main(["plan", "scenes/paper_case1.toml", "--plot", str(png)]) == 0
@@ -98,6 +99,7 @@ def test_missing_file(capsys: pytest.CaptureFixture[str]) -> None:
     assert "cannot read scene file" in capsys.readouterr().err
 
 
+@pytest.mark.process  # starts a process
 def test_console_script_end_to_end(tmp_path: Path) -> None:
     exe = Path(sys.executable).with_name("labvolt")
     ok = subprocess.run(

@@ -17,6 +17,8 @@ from bench.harness import Killer, kill, planner_workers
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import Rig, Watch, home, wait_for
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 PLAN = {"target": {"xyz_cm": [35.0, 20.0, 35.0]}}
 NEAR_HOME = {"target": {"xyz_cm": [30.0, 5.0, 65.0]}}  # a move of ~2.5 s from home
 TIMEOUT_S = 4.0  # every request's deadline here

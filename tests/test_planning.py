@@ -36,6 +36,8 @@ from daemon.supervisor import Refused
 from planner.plan import Plan
 from planner.scene import Obstacles
 
+pytestmark = pytest.mark.process  # the planner's worker is a process
+
 CFG = load_config()
 ARM = CFG.arm
 HOME = ARM.home()

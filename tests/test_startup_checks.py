@@ -23,6 +23,8 @@ from daemon.wire.schema import RequestError, SceneMessage, parse_request
 from planner.workspace import WORKSPACE_CM
 from tests.conftest import REPO, free_port
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 CASE1 = REPO / "scenes" / "paper_case1.toml"
 START_GOAL = "[start]\nxyz_cm = [22.26, -32.88, 25.56]\n[goal]\nxyz_cm = [54.521, 20.685, 15.028]\n"
 REFUSE_WITHIN_S = 30  # a refusal takes ~2 s; a daemon that starts instead is killed by then

@@ -10,15 +10,18 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 from textual.pilot import Pilot
 from textual.widgets import Input, OptionList, ProgressBar, Static
 
 from daemon.wire.client import Client
-from tests.conftest import REPO, Rig, Watch, free_port, make_rig, runs, wait_for
+from tests.conftest import REPO, STARTUP_S, Rig, Watch, free_port, make_rig, runs, wait_for
 from tui.app import LabvoltApp
 from tui.feed import ZenohFeed
 from tui.model import Task
 from tui.screens import DaemonsScreen, SceneScreen
+
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
 CASE2 = REPO / "scenes" / "paper_case2.toml"
 CASE2_GOAL = np.array([21.62, -27.067, 20.614])
@@ -150,7 +153,7 @@ async def test_a_refused_request_shows_its_message(tmp_path: Path) -> None:
         app = make_app(rig, Task.load(CASE2))
         client = Client(connect=[rig.endpoint])
         try:
-            assert client.wait_alive(15)
+            assert client.wait_alive(STARTUP_S)
             async with app.run_test(size=(80, 24)) as pilot:
                 await until(pilot, lambda: app.model.mode == "unhomed", 30, "unhomed")
                 # what the daemon itself says to the same request
