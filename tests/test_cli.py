@@ -1,4 +1,4 @@
-"""The command line as an operator uses it: the README's tour pasted into a shell, every exit
+"""The command line as an operator uses it: the README's tour pasted into a terminal, every exit
 status, the answer when there is no daemon, a second daemon refused, Ctrl-C during a waited
 move, and the progress lines when the output is piped. Every command runs as a process
 against a real daemon and fake robot."""
@@ -8,6 +8,8 @@ from __future__ import annotations
 import json
 import os
 import re
+import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,36 +33,67 @@ def labvolt(
     )  # fmt: skip
 
 
-@pytest.mark.timeout(300)
-def test_the_readme_tour_runs_to_the_end(tmp_path: Path) -> None:
-    """Exactly the README's block, in bash with `set -e`: every line must succeed."""
-    text = (REPO / "README.md").read_text()
-    block = re.search(r"## A tour.*?```sh\n(.*?)```", text, re.S)
-    assert block is not None, "the README has no tour block"
-    script = tmp_path / "tour.sh"
-    script.write_text("set -euo pipefail\n" + block.group(1))
-    env = {
-        **os.environ,
-        "LABVOLT_ENDPOINT": f"tcp/127.0.0.1:{free_port()}",  # not the default 7447: CI's own
-        "XDG_STATE_HOME": str(tmp_path / "state"),
-    }
+# a line of the daemon's log as structlog shows it on a terminal (anywhere in a line: a bar may
+# precede it), or as JSON
+LOG_LINE = re.compile(
+    r"\d{4}-\d\d-\d\dT[\d:.]+Z? *\[(debug|info|warning|error|critical) *\]|\"event\": "
+)
+ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
+
+
+def in_a_terminal(script: str, env: dict[str, str], timeout: float) -> tuple[int, str]:
+    """Run `script` in bash on a pseudo-terminal of 120x50, with job control as in an
+    interactive shell (`cmd &` is a background job: its own process group, not the
+    terminal's foreground one), as a person who pastes it into a fresh terminal; the exit
+    status and everything the terminal received, escape sequences removed, one line per
+    line or carriage return (what a progress bar redraws)."""
+    if shutil.which("script") is None:
+        pytest.skip("util-linux's `script` is not installed")
     proc = subprocess.Popen(
-        ["bash", str(script)], cwd=REPO, env=env, start_new_session=True,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        ["script", "-qefc", "bash -c " + shlex.quote(f"stty cols 120 rows 50\n{script}"),
+         "/dev/null"],
+        cwd=REPO, env=env, start_new_session=True,
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )  # fmt: skip
     try:
-        out, _ = proc.communicate(timeout=240)
+        raw, _ = proc.communicate(timeout=timeout)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 0, out[-3000:]
+    text = ANSI.sub("", raw.decode(errors="replace"))
+    return proc.returncode, "\n".join(re.split(r"\r\n|\r|\n", text))
+
+
+@pytest.mark.timeout(300)
+def test_the_readme_tour_runs_to_the_end_and_reads_cleanly(tmp_path: Path) -> None:
+    """Exactly the README's block, pasted into a terminal (bash with job control and
+    `set -e`): every line must succeed, and the daemon it starts in the background shows
+    its start-up block there but none of its log lines among the clients' progress bars
+    (they go to its log file)."""
+    text = (REPO / "README.md").read_text()
+    block = re.search(r"## A tour.*?```sh\n(.*?)```", text, re.S)
+    assert block is not None, "the README has no tour block"
+    state = tmp_path / "state"
+    env = {
+        **os.environ,
+        "LABVOLT_ENDPOINT": f"tcp/127.0.0.1:{free_port()}",  # not the default 7447: CI's own
+        "XDG_STATE_HOME": str(state),
+        # the tour's `labvolt` is the one of the venv these tests run in
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+    }
+    status, out = in_a_terminal("set -m -euo pipefail\n" + block.group(1), env, 240)
+    assert status == 0, out[-3000:]
     assert "homed" in out and out.count("done in") >= 4  # two moves, the gripper, the jog
     assert "emergency stop latched" in out and "reset" in out
     assert "planned by the daemon from the arm's pose" in out
+    assert "labvolt daemon: robot 'arm1'" in out and "  journal    " in out  # start-up block
+    logged = [line for line in out.splitlines() if LOG_LINE.search(line)]
+    assert not logged, logged[:5]
+    assert "daemon_started" in (state / "labvolt" / "arm1" / "daemon.log").read_text()
     # and the `kill $DAEMON` at its end left nothing behind
     time.sleep(1.0)
-    assert not list((tmp_path / "state").glob("**/*.sock"))
+    assert not list(state.glob("**/*.sock"))
     left = subprocess.run(["pgrep", "-f", env["LABVOLT_ENDPOINT"]], capture_output=True)
     assert left.returncode == 1, "a process of the tour is still running"
 

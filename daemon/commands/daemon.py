@@ -60,7 +60,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--log-level", choices=("debug", "info", "warning", "error"), help="(default info)"
     )
-    p.add_argument("-v", "--verbose", action="store_true", help="--log-level debug")
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="log to stderr too, at debug level, even in the background or piped (without "
+        "it the log goes to the terminal only while the daemon is the foreground job)",
+    )
     p.add_argument(
         "--rate",
         type=float,
@@ -133,7 +139,7 @@ def _run(args: argparse.Namespace) -> int:
         return opened
     session, seen = opened
     try:
-        configure(cfg.log_path, cfg.log_level)
+        configure(cfg.log_path, cfg.log_level, terminal=args.verbose)
         if open_to_all := seen.unauthenticated_beyond_loopback():
             import structlog
 
@@ -321,7 +327,9 @@ def _with_controller(
         port = str(fake.link)
     try:
         session, seen = opened
-        block = startup_block(cfg, port, fake is not None, len(obstacles), nice, seen)
+        block = startup_block(
+            cfg, port, fake is not None, len(obstacles), nice, seen, verbose=args.verbose
+        )
         print(block, file=sys.stderr, flush=True)
         return _serve(cfg, port, obstacles, session)
     finally:
@@ -336,9 +344,11 @@ def startup_block(
     n_obstacles: int,
     nice: str | None,
     seen: Exposure | None = None,
+    verbose: bool = False,
 ) -> str:
     """Where everything is, in a few lines a person reads once (`seen`: what the Zenoh
-    session really exposes, from its config; else the settings)."""
+    session really exposes, from its config; else the settings; `verbose`: -v, every log
+    line on stderr too)."""
     from daemon.config import link_utilization, tick_rx_bytes, tick_tx_bytes
     from daemon.realtime import realtime_problem
 
@@ -354,6 +364,9 @@ def startup_block(
     rt = realtime_problem(cfg.control.realtime_priority)
     controller = f"the fake robot on a pty at {port}" if fake else port
     scene = f", {n_obstacles} obstacles" if n_obstacles else ""
+    shown = (
+        "on stderr too (-v)" if verbose else "on the terminal in the foreground only (-v: always)"
+    )
     lines = [
         f"labvolt daemon: robot {cfg.robot!r} (keys labvolt/{cfg.robot}/...)",
         f"  zenoh      {mode}, {listen}{connect}{zconf}",
@@ -363,7 +376,7 @@ def startup_block(
         f"  realtime   {'SCHED_FIFO' if rt is None else rt}; other threads: "
         f"{f'niceness {cfg.control.process_nice}' if nice is None else nice}",
         f"  journal    {cfg.journal_path}",
-        f"  log        {cfg.log_path} ({cfg.log_level})",
+        f"  log        {cfg.log_path} ({cfg.log_level}); {shown}",
     ]
     if seen is not None:
         lines.insert(2, f"  auth       {seen.auth_words()}")
