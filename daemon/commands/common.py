@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import queue
 import sys
 import time
 from collections.abc import Sequence
@@ -117,15 +116,8 @@ def connect(args: argparse.Namespace, name: str, *, controller: bool = False) ->
     if not client.wait_alive(args.wait_daemon):
         client.close()
         no_daemon(args, name)
-    if controller:
-        modes: queue.Queue[str] = queue.Queue()
-        client.on_state(lambda s: modes.put(s.mode))
-        while (left := end - time.monotonic()) > 0:
-            try:
-                if modes.get(timeout=left) != "disconnected":
-                    break
-            except queue.Empty:
-                break
+    if controller:  # past the deadline the command goes on, and the daemon says why not
+        client.wait_ready(max(end - time.monotonic(), 0.0))
     return client
 
 

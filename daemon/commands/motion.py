@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from pydantic import BaseModel, ValidationError
 
     from daemon.commands.waiting import Bar, Outcome
+    from daemon.wire.client import Outcome as WireOutcome
     from daemon.wire.schema import Event, MoveRequest, State
 
     Judge = Callable[[Event], Outcome | None]
@@ -196,30 +197,23 @@ def run(args: argparse.Namespace) -> int:
     return outcome_line(name, outcome)
 
 
-def _ending(e: Event) -> Outcome | None:
-    """Events that end any wait with a failure."""
+def _said(ended: WireOutcome | None, done: str) -> Outcome | None:
+    """The client's outcome (daemon/wire/client.py judges the events) as an exit status and
+    a line: `done` if it is done."""
     from daemon.commands.waiting import Outcome
 
-    if e.kind == "fault":
-        return Outcome(EXIT_FAILED, f"fault ({e.details.get('code')}): {e.details.get('message')}")
-    if e.kind == "estop":
-        return Outcome(EXIT_FAILED, f"emergency stop ({e.details.get('source')})")
-    if e.kind == "disconnected":
-        return Outcome(EXIT_FAILED, f"the controller's link went down: {e.details.get('message')}")
-    return None
+    if ended is None:
+        return None
+    return Outcome(EXIT_OK, done) if ended.ok else Outcome(EXIT_FAILED, ended.message)
 
 
 def _homing(args: argparse.Namespace) -> tuple[Judge, Shows, float]:
-    from daemon.commands.waiting import Outcome
+    from daemon.wire.client import homing_outcome
 
     def judge(e: Event) -> Outcome | None:
         if args.json:
             print(e.model_dump_json(), flush=True)
-        if e.kind == "homed":
-            return Outcome(EXIT_OK, "homed")
-        if e.kind == "homing_stopped":
-            return Outcome(EXIT_FAILED, str(e.details.get("message", "homing stopped")))
-        return _ending(e)
+        return _said(homing_outcome(e), "homed")
 
     def progress(bar: Bar, e: Event | None, s: State | None) -> None:
         if e is not None and e.kind == "homing_progress":
@@ -233,7 +227,7 @@ def _homing(args: argparse.Namespace) -> tuple[Judge, Shows, float]:
 
 
 def _motion(args: argparse.Namespace, motion_id: str, duration_s: float) -> tuple[Judge, Shows]:
-    from daemon.commands.waiting import Outcome
+    from daemon.wire.client import motion_outcome
 
     t0 = time.monotonic()
 
@@ -242,11 +236,7 @@ def _motion(args: argparse.Namespace, motion_id: str, duration_s: float) -> tupl
             return None
         if args.json and e.kind.startswith("motion"):
             print(e.model_dump_json(), flush=True)
-        if e.kind == "motion_done":
-            return Outcome(EXIT_OK, f"done in {time.monotonic() - t0:.1f} s")
-        if e.kind == "motion_aborted":
-            return Outcome(EXIT_FAILED, f"aborted: {e.details.get('reason')}")
-        return _ending(e)
+        return _said(motion_outcome(e, motion_id), f"done in {time.monotonic() - t0:.1f} s")
 
     def progress(bar: Bar, e: Event | None, s: State | None) -> None:
         if s is None or s.motion is None or s.motion.id != motion_id:

@@ -1,9 +1,13 @@
 """A small typed client of the daemon, for the command line, the TUI and any Python program.
 
-Requests and replies are the wire schema's models (daemon/wire/schema.py): `move()` takes a
-MoveRequest and returns a Reply, `on_state()` delivers State. `request_json()` and
-`subscribe_json()` speak raw JSON, for tools (and tests) that must send what a model would
-refuse.
+Requests and replies are the wire schema's models (daemon/wire/schema.py). What starts
+something on the arm (`home()`, `move()`, `jog()`, `gripper()`) returns a Motion, as a ROS 2
+action client's goal handle does: the daemon's reply (`ok`, `error`, `motion_id`, `plan`),
+`wait(timeout)` for its Outcome (done, aborted and why, a fault, an e-stop, refused) and
+`cancel()` (cmd/stop). `latest_state()` is the last `state` received; `on_state()` and
+`on_events()` deliver State and Event to a callback, through a Subscription that closes
+when its `with` block ends. `request_json()` and `subscribe_json()` speak raw JSON, for
+tools (and tests) that must send what a model would refuse. docs/client.md has an example.
 
 It waits for the daemon's `alive` token before the first request (a peer that has just
 connected may not have learnt the daemon's queryables yet), attaches its timeout (the
@@ -21,16 +25,31 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 from pydantic import BaseModel
 
 from daemon.wire.keys import (
+    ALIVE,
     ALIVE_PATTERN,
+    ESTOP,
+    EVENTS,
+    GRIPPER,
+    HOME,
+    JOG,
+    MOVE,
+    PLAN,
+    RESET,
+    SCENE,
+    SET_SCENE,
+    STATE,
+    STOP,
     default_endpoint,
     make_zenoh_config,
     prefix,
@@ -38,10 +57,12 @@ from daemon.wire.keys import (
     robot_of_alive_key,
 )
 from daemon.wire.schema import (
+    ErrorInfo,
     Event,
     GripperRequest,
     JogRequest,
     MoveRequest,
+    PlanSummary,
     Reply,
     SceneMessage,
     State,
@@ -50,6 +71,257 @@ from daemon.wire.schema import (
 
 class NoDaemon(RuntimeError):
     """No daemon answered (not running, wrong endpoint or robot id)."""
+
+
+OutcomeKind = Literal["done", "aborted", "fault", "estop", "link_down", "refused", "no_daemon"]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How something started on the arm ended.
+
+    `kind`: done; aborted (a motion stopped before its end: `code` is the daemon's `stopped`,
+    `estop` or `fault`; a homing stopped or failed); fault (`code` the fault's kind, e.g.
+    following_error); estop (`code` its source); link_down (the controller's link went
+    down); refused (nothing moved: `code` the refusal's, e.g. not_homed); no_daemon (the
+    daemon went away). `message` says it in one line; `event` is the event that ended it."""
+
+    kind: OutcomeKind
+    message: str
+    code: str | None = None
+    event: Event | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.kind == "done"
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def ending_outcome(e: Event) -> Outcome | None:
+    """The events that end whatever is running: a fault, an e-stop, the link going down."""
+    d = e.details
+    if e.kind == "fault":
+        code = d.get("code")
+        return Outcome("fault", f"fault ({code}): {d.get('message')}", code, e)
+    if e.kind == "estop":
+        return Outcome("estop", f"emergency stop ({d.get('source')})", d.get("source"), e)
+    if e.kind == "disconnected":
+        return Outcome("link_down", f"the controller's link went down: {d.get('message')}", None, e)
+    return None
+
+
+def motion_outcome(e: Event, motion_id: str) -> Outcome | None:
+    """What `e` says of the end of the motion `motion_id`, or None (not its end)."""
+    if e.details.get("motion_id") not in (None, motion_id):
+        return None  # another motion's
+    if e.kind == "motion_done":
+        return Outcome("done", "done", None, e)
+    if e.kind == "motion_aborted":
+        reason, how = e.details.get("reason"), e.details.get("outcome")
+        return Outcome("aborted", f"aborted: {reason}", how, e)
+    return ending_outcome(e)
+
+
+def homing_outcome(e: Event) -> Outcome | None:
+    """What `e` says of the end of a homing, or None (not its end)."""
+    if e.kind == "homed":
+        return Outcome("done", "homed", None, e)
+    if e.kind == "homing_stopped":
+        how = "stopped" if e.details.get("stopped") else "failed"
+        return Outcome("aborted", str(e.details.get("message", "homing stopped")), how, e)
+    return ending_outcome(e)
+
+
+class Subscription:
+    """A callback's subscription; `close()` (or the end of a `with` block) undeclares it."""
+
+    def __init__(self, client: Client, subscriber: zenoh.Subscriber[Any]) -> None:
+        self._client = client
+        self._subscriber: zenoh.Subscriber[Any] | None = subscriber
+
+    def close(self) -> None:
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            self._client._forget(self)
+            sub.undeclare()  # type: ignore[no-untyped-call]
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Motion:
+    """A homing, move, jog or gripper motion as the daemon answered it (`reply`, and its
+    `ok`, `error`, `motion_id` and `plan`), with `wait()` for its end and `cancel()`.
+
+    Its events are collected from before the request was sent, so an end that arrives
+    with the reply is not missed. A refused request's outcome is `refused` at once."""
+
+    def __init__(self, client: Client, key: str) -> None:
+        self._client = client
+        self.key = key
+        self.reply = Reply(ok=False)
+        self._early: list[Event] | None = []  # events before the reply said which motion
+        self._judge: Callable[[Event], Outcome | None] | None = None
+        self._outcome: Outcome | None = None
+
+    @property
+    def ok(self) -> bool:
+        """The daemon accepted it: it has started (its first setpoint has left)."""
+        return self.reply.ok
+
+    @property
+    def error(self) -> ErrorInfo | None:
+        return self.reply.error
+
+    @property
+    def motion_id(self) -> str | None:
+        return self.reply.motion_id
+
+    @property
+    def plan(self) -> PlanSummary | None:
+        return self.reply.plan
+
+    def wait(self, timeout: float | None = None) -> Outcome:
+        """Until it has ended and the arm is at rest (at most `timeout` s: TimeoutError
+        after it); its Outcome."""
+        return self._client._feed().wait_for(self, timeout)
+
+    def done(self) -> bool:
+        """True once it has ended and the arm has come to rest (wait() then returns at once)."""
+        return self._client._feed().ended(self)
+
+    def cancel(self, timeout: float = 10.0) -> Reply:
+        """Stop it (cmd/stop: a controlled stop of whatever runs; an ended motion is left
+        alone); wait() then says how it ended (`aborted`, code `stopped`)."""
+        if self._outcome is not None:
+            return Reply(ok=True)
+        return self._client.stop(timeout)
+
+    # ---- fed by the client's _Feed, under its lock --------------------------------
+
+    def _answered(self, reply: Reply) -> None:
+        self.reply = reply
+        if not reply.ok:
+            code = reply.error.code if reply.error else None
+            words = reply.error.message if reply.error else "no reason given"
+            self._outcome = Outcome("refused", f"refused ({code}): {words}", code)
+        elif reply.motion_id is not None:
+            mid = reply.motion_id
+            self._judge = lambda e: motion_outcome(e, mid)
+        else:
+            self._judge = homing_outcome
+        early, self._early = self._early or [], None
+        for e in early:
+            self._offer(e)
+
+    def _offer(self, e: Event) -> None:
+        if self._outcome is not None:
+            return
+        if self._early is not None:
+            self._early.append(e)
+        elif self._judge is not None:
+            self._outcome = self._judge(e)
+
+    def _lost(self) -> None:
+        if self._outcome is None:
+            self._outcome = Outcome("no_daemon", "the daemon went away")
+
+
+class _Feed:
+    """The client's own subscriptions to `state`, `events` and its daemon's `alive` token,
+    declared the first time they are needed: the latest state, and every event handed to
+    the motions not yet ended."""
+
+    def __init__(self, client: Client) -> None:
+        self._cond = threading.Condition()
+        self.state: State | None = None
+        self._running: list[Motion] = []
+        self._robot = client.robot
+        self._subs = [
+            client.on_state(self._on_state),
+            client.on_events(self._on_event),
+            client.on_alive(self._on_alive),
+        ]
+
+    def _on_state(self, s: State) -> None:
+        with self._cond:
+            self.state = s
+            self._cond.notify_all()
+
+    def _on_event(self, e: Event) -> None:
+        with self._cond:
+            for m in self._running:
+                m._offer(e)
+            self._settle()
+
+    def _on_alive(self, robot: str, alive: bool) -> None:
+        if robot == self._robot and not alive:
+            with self._cond:
+                for m in self._running:
+                    m._lost()
+                self._settle()
+
+    def _settle(self) -> None:
+        self._running = [m for m in self._running if m._outcome is None]
+        self._cond.notify_all()
+
+    def _ended(self, m: Motion) -> bool:
+        """Its end is known and a `state` since says the arm has come to rest from it (a
+        motion is aborted when its stop is sent, while the arm is still `stopping`)."""
+        o, s = m._outcome, self.state
+        if o is None or o.event is None:  # not ended; or refused, or no daemon
+            return o is not None
+        if s is None or s.stamp < o.event.stamp:
+            return False
+        if m.motion_id is None:
+            return s.mode != "homing"
+        return s.mode != "stopping" and (s.motion is None or s.motion.id != m.motion_id)
+
+    def ended(self, m: Motion) -> bool:
+        with self._cond:
+            return self._ended(m)
+
+    def watch(self, m: Motion) -> None:
+        with self._cond:
+            self._running.append(m)
+
+    def forget(self, m: Motion) -> None:
+        with self._cond:
+            if m in self._running:
+                self._running.remove(m)
+
+    def answered(self, m: Motion, reply: Reply) -> None:
+        with self._cond:
+            m._answered(reply)
+            self._settle()
+
+    def wait_for(self, m: Motion, timeout: float | None) -> Outcome:
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._ended(m), timeout):
+                raise TimeoutError(f"{m.key} {m.motion_id or ''}: no outcome within {timeout} s")
+            assert m._outcome is not None
+            return m._outcome
+
+    def latest(self, timeout: float) -> State | None:
+        with self._cond:
+            self._cond.wait_for(lambda: self.state is not None, timeout)
+            return self.state
+
+    def connected(self, timeout: float) -> bool:
+        """A `state` says the daemon has reached its controller, within `timeout` s."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: self.state is not None and self.state.mode != "disconnected", timeout
+            )
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.close()
 
 
 class Client:
@@ -67,7 +339,9 @@ class Client:
         self.robot = robot
         self.prefix = prefix(robot)
         self.zid = str(self.session.zid())
-        self._subs: list[zenoh.Subscriber[Any]] = []
+        self._subs: list[Subscription] = []
+        self._lock = threading.RLock()
+        self._own_feed: _Feed | None = None
         self._sn = itertools.count(1)
         self._owns_session = True
 
@@ -78,18 +352,28 @@ class Client:
         other = copy.copy(self)
         other.robot, other.prefix = robot, prefix(robot)
         other._subs, other._owns_session = [], False
+        other._lock, other._own_feed = threading.RLock(), None
         return other
 
     def wait_alive(self, timeout: float = 5.0) -> bool:
         """True once the daemon's liveliness token is visible."""
         end = time.monotonic() + timeout
         while True:
-            replies = self.session.liveliness().get(self.prefix + "alive", timeout=0.5)
+            replies = self.session.liveliness().get(self.prefix + ALIVE, timeout=0.5)
             if any(r.ok is not None for r in replies):
                 return True
             if time.monotonic() >= end:
                 return False
             time.sleep(0.05)
+
+    def wait_ready(self, timeout: float = 10.0) -> bool:
+        """True once the daemon is there and has reached its controller (a `state` whose
+        mode is not `disconnected`): what to wait for before commanding a daemon that has
+        just started (its `alive` token comes before its serial link is up)."""
+        end = time.monotonic() + timeout
+        if not self.wait_alive(timeout):
+            return False
+        return self._feed().connected(max(end - time.monotonic(), 0.0))
 
     # ---- requests, typed ----------------------------------------------------------
 
@@ -98,45 +382,66 @@ class Client:
         payload = body.model_dump_json(exclude_none=True) if body is not None else "{}"
         return Reply.model_validate_json(self._get(key, payload, timeout))
 
-    def move(self, request: MoveRequest, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/move", request, timeout)
+    def start(self, key: str, body: BaseModel | None = None, timeout: float = 10.0) -> Motion:
+        """A request that starts something on the arm (cmd/home, cmd/move, cmd/jog,
+        cmd/gripper): its Motion, whose events are watched from before it is sent."""
+        feed = self._feed()
+        m = Motion(self, key)
+        feed.watch(m)
+        try:
+            reply = self.request(key, body, timeout)
+        except BaseException:
+            feed.forget(m)
+            raise
+        feed.answered(m, reply)
+        return m
+
+    def move(self, request: MoveRequest, timeout: float = 10.0) -> Motion:
+        return self.start(MOVE, request, timeout)
 
     def plan(self, request: MoveRequest, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/plan", request, timeout)
+        return self.request(PLAN, request, timeout)
 
-    def home(self, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/home", None, timeout)
+    def home(self, timeout: float = 10.0) -> Motion:
+        return self.start(HOME, None, timeout)
 
     def stop(self, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/stop", None, timeout)
+        return self.request(STOP, None, timeout)
 
     def estop(self, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/estop", None, timeout)
+        return self.request(ESTOP, None, timeout)
 
     def reset(self, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/reset", None, timeout)
+        return self.request(RESET, None, timeout)
 
-    def gripper(self, request: GripperRequest, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/gripper", request, timeout)
+    def gripper(self, request: GripperRequest, timeout: float = 10.0) -> Motion:
+        return self.start(GRIPPER, request, timeout)
 
-    def jog(self, request: JogRequest, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/jog", request, timeout)
+    def jog(self, request: JogRequest, timeout: float = 10.0) -> Motion:
+        return self.start(JOG, request, timeout)
 
     def scene(self, timeout: float = 10.0) -> Reply:
-        return self.request("scene", None, timeout)
+        return self.request(SCENE, None, timeout)
 
     def set_scene(self, scene: SceneMessage, timeout: float = 10.0) -> Reply:
-        return self.request("cmd/scene", scene, timeout)
+        return self.request(SET_SCENE, scene, timeout)
 
     # ---- publications, typed ------------------------------------------------------
 
-    def on_state(self, callback: Callable[[State], None]) -> None:
-        """Call `callback` (on a Zenoh thread) with every `state`."""
-        self._subscribe("state", lambda data: callback(State.model_validate_json(data)))
+    def latest_state(self, timeout: float = 1.0) -> State | None:
+        """The last `state` received (published every control tick). The first call
+        subscribes and waits up to `timeout` s for one; None if none came."""
+        return self._feed().latest(timeout)
 
-    def on_events(self, callback: Callable[[Event], None]) -> None:
-        """Call `callback` (on a Zenoh thread) with every event."""
-        self._subscribe("events", lambda data: callback(Event.model_validate_json(data)))
+    def on_state(self, callback: Callable[[State], None]) -> Subscription:
+        """Call `callback` (on a Zenoh thread) with every `state`, until the Subscription
+        is closed (or its `with` block ends, or the client closes)."""
+        return self._subscribe(STATE, lambda data: callback(State.model_validate_json(data)))
+
+    def on_events(self, callback: Callable[[Event], None]) -> Subscription:
+        """Call `callback` (on a Zenoh thread) with every event, until the Subscription is
+        closed."""
+        return self._subscribe(EVENTS, lambda data: callback(Event.model_validate_json(data)))
 
     # ---- which daemons are there -------------------------------------------------
 
@@ -149,7 +454,7 @@ class Client:
         }
         return sorted(r for r in found if r is not None)
 
-    def on_alive(self, callback: Callable[[str, bool], None]) -> None:
+    def on_alive(self, callback: Callable[[str, bool], None]) -> Subscription:
         """Call `callback(robot, alive)` (on a Zenoh thread) for every daemon's `alive` token
         that appears or vanishes on the network, and at once for those already there: how a
         client that starts first, or outlives a daemon, learns when one (re)appears."""
@@ -159,9 +464,8 @@ class Client:
             if robot is not None:
                 callback(robot, sample.kind == zenoh.SampleKind.PUT)
 
-        self._subs.append(
-            self.session.liveliness().declare_subscriber(ALIVE_PATTERN, on_sample, history=True)
-        )
+        liveliness = self.session.liveliness()
+        return self._keep(liveliness.declare_subscriber(ALIVE_PATTERN, on_sample, history=True))
 
     # ---- raw JSON -----------------------------------------------------------------
 
@@ -174,9 +478,9 @@ class Client:
         data: dict[str, Any] = json.loads(self._get(key, payload, timeout))
         return data
 
-    def subscribe_json(self, key: str, callback: Callable[[dict[str, Any]], None]) -> None:
+    def subscribe_json(self, key: str, callback: Callable[[dict[str, Any]], None]) -> Subscription:
         """Call `callback` with every `state` or `events` message as a dict."""
-        self._subscribe(key, lambda data: callback(json.loads(data)))
+        return self._subscribe(key, lambda data: callback(json.loads(data)))
 
     # ---- plumbing -----------------------------------------------------------------
 
@@ -196,16 +500,34 @@ class Client:
                 raise NoDaemon(f"{key}: error reply {r.err.payload.to_string()}")
         raise NoDaemon(f"no reply from the daemon on {self.prefix}{key}")
 
-    def _subscribe(self, key: str, deliver: Callable[[bytes], None]) -> None:
+    def _subscribe(self, key: str, deliver: Callable[[bytes], None]) -> Subscription:
         def on_sample(sample: zenoh.Sample) -> None:
             deliver(sample.payload.to_bytes())
 
-        self._subs.append(self.session.declare_subscriber(self.prefix + key, on_sample))
+        return self._keep(self.session.declare_subscriber(self.prefix + key, on_sample))
+
+    def _keep(self, subscriber: zenoh.Subscriber[Any]) -> Subscription:
+        sub = Subscription(self, subscriber)
+        with self._lock:
+            self._subs.append(sub)
+        return sub
+
+    def _forget(self, sub: Subscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+
+    def _feed(self) -> _Feed:
+        with self._lock:
+            if self._own_feed is None:
+                self._own_feed = _Feed(self)
+            return self._own_feed
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()  # type: ignore[no-untyped-call]
-        self._subs.clear()
+        with self._lock:
+            subs, self._subs, self._own_feed = list(self._subs), [], None
+        for s in subs:
+            s.close()
         if self._owns_session and not self.session.is_closed():
             self.session.close()  # type: ignore[no-untyped-call]
 

@@ -19,18 +19,22 @@ def default_endpoint() -> str:
     return os.environ.get(ENDPOINT_ENV) or "tcp/127.0.0.1:7447"
 
 
-COMMAND_KEYS = (
-    "cmd/move",
-    "cmd/plan",
-    "cmd/home",
-    "cmd/stop",
-    "cmd/estop",
-    "cmd/reset",
-    "cmd/gripper",
-    "cmd/jog",
-    "cmd/scene",
-)
-QUERY_KEYS = (*COMMAND_KEYS, "scene")
+# the keys under labvolt/<robot>/ (docs/api.md): queries, then publications and the token
+MOVE = "cmd/move"
+PLAN = "cmd/plan"
+HOME = "cmd/home"
+STOP = "cmd/stop"
+ESTOP = "cmd/estop"
+RESET = "cmd/reset"
+GRIPPER = "cmd/gripper"
+JOG = "cmd/jog"
+SET_SCENE = "cmd/scene"
+COMMAND_KEYS = (MOVE, PLAN, HOME, STOP, ESTOP, RESET, GRIPPER, JOG, SET_SCENE)
+SCENE = "scene"
+STATE = "state"
+EVENTS = "events"
+ALIVE = "alive"
+QUERY_KEYS = (*COMMAND_KEYS, SCENE)
 ALIVE_PATTERN = "labvolt/*/alive"
 """Every daemon's liveliness token: one per robot id."""
 
