@@ -40,7 +40,7 @@ test: lint unit
 
 plan: $(STAMP)
 	$(BIN)/labvolt plan scenes/paper_case2.toml --plot docs/paper_case2.png
-	@echo "wrote docs/paper_case2.png (the README's picture)"
+	@echo "wrote docs/paper_case2.png (the README's picture: the same bytes unless the plan or the drawing changed)"
 
 # quitting the TUI (q) stops the daemon and the fake robot it started
 demo: $(STAMP)

@@ -2,6 +2,18 @@
 3D and in the two views a reader needs to see where the path passes an obstacle (a top view
 alone shows it crossing a sphere that it passes above).
 
+In the two views a curve inside a sphere's disc is in front of the sphere (drawn solid over
+it, with a white edge) or behind it (dotted and faint, under it); where the optimised curve
+touches a sphere (its clearance is the plan's margin: 0 at margin 0) it is marked, so a
+curve that rides on a sphere's near side does not read as a collision. The title says what
+was planned (the tool point alone or the whole arm, and the margin) and from where (the
+scene's start), since those decide the length.
+
+The PNG is the same bytes for the same plan: matplotlib's own defaults (not the user's
+matplotlibrc), no version or date in its metadata, coordinates rounded to 1 µm so that a
+last-digit difference in the plan moves no pixel. `make plan` rewrites docs/paper_case2.png
+unchanged unless the plan or the drawing changed.
+
 matplotlib is an optional extra, imported here only, with the Agg backend (no display).
 """
 
@@ -9,18 +21,28 @@ from __future__ import annotations
 
 import itertools
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from planner import bezier
 from planner.bezier import FloatArray
 from planner.plan import Plan
 from planner.scene import Scene
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
 CUBE_CM = 2.0  # the paper's start and goal markers: 2 cm cubes
-SAMPLES = 400
+SAMPLES = 2000
 SEGMENTS_3D = 80  # the 3D curve in pieces, each depth-sorted against the spheres on its own
+CONTACT_CM = 0.01  # a curve this close to its margin around a sphere touches it
+ROUND_DECIMALS = 4  # cm: 1 µm, far below a pixel (about 0.05 cm here)
+BEHIND_STYLE: Final = ":"  # a curve behind a sphere: dotted, faint, under the disc
+BEHIND_ALPHA = 0.55
+FRONT_EDGE = 3.2  # the white edge of a curve drawn over a disc (points)
+CONTACT_COLOUR = "orange"
 
 
 class _Curve(NamedTuple):
@@ -68,14 +90,37 @@ def hidden(points_cm: FloatArray, scene: Scene, view: _View) -> np.ndarray[Any, 
     return np.asarray(np.any(inside & behind, axis=1))
 
 
+def contacts(
+    points_cm: FloatArray, scene: Scene, margin_cm: float
+) -> list[tuple[int, NDArray[np.int64]]]:
+    """Where the curve touches a sphere: for each sphere it touches (0-based), the indices of
+    the points whose clearance is within CONTACT_CM of `margin_cm` (a stretch: a shortest
+    path wraps a sphere along an arc)."""
+    if not len(scene.obstacles):
+        return []
+    c, r = scene.obstacles.centers_cm, scene.obstacles.radii_cm
+    gap = np.linalg.norm(points_cm[:, None, :] - c[None], axis=2) - r[None] - margin_cm
+    return [
+        (i, np.flatnonzero(gap[:, i] < CONTACT_CM))
+        for i in range(len(r))
+        if np.any(gap[:, i] < CONTACT_CM)
+    ]
+
+
+def what_was_planned(plan: Plan) -> str:
+    """The words every length of a scene file's plan needs: "tool point" or "whole arm", the
+    margin, and that it starts at the scene's start (not at an arm's measured pose)."""
+    return f"{plan.planned_for}, from the scene's start"
+
+
 def _curves(plan: Plan) -> list[_Curve]:
     t = np.linspace(0.0, 1.0, SAMPLES)
     out = []
     if plan.initial is not None:
         out.append(
             _Curve(
-                f"without optimisation: {plan.initial.length_cm:.2f} cm",
-                bezier.evaluate(plan.initial.control_points_cm, t),
+                f"the paper's initial curve (unoptimised): {plan.initial.length_cm:.2f} cm",
+                np.round(bezier.evaluate(plan.initial.control_points_cm, t), ROUND_DECIMALS),
                 "tab:red",
                 "--",
             )
@@ -83,7 +128,7 @@ def _curves(plan: Plan) -> list[_Curve]:
     out.append(
         _Curve(
             f"optimised ({plan.preset}): {plan.length_cm:.2f} cm",
-            plan.points_at(t),
+            np.round(plan.points_at(t), ROUND_DECIMALS),
             "tab:blue",
             "-",
         )
@@ -92,16 +137,30 @@ def _curves(plan: Plan) -> list[_Curve]:
 
 
 def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> None:
-    """Write a PNG: 3D view, top view and side view, one legend, the lengths in the title."""
+    """Write a PNG: 3D view, top view and side view, one legend, the lengths in the title;
+    the same bytes for the same plan."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    with matplotlib.rc_context(matplotlib.rcParamsDefault):
+        matplotlib.use("Agg")  # rcParamsDefault names the default backend
+        fig = _draw(scene, plan, name)
+        title = fig.get_suptitle()
+        fig.savefig(path, dpi=100, metadata={"Software": None, "Title": title})
+        plt.close(fig)
+
+
+def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Circle, Rectangle
+    from matplotlib.patheffects import Normal, Stroke
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     curves = _curves(plan)
-    fig = plt.figure(figsize=(15, 5.2), layout="constrained")
+    fig = plt.figure(figsize=(15, 5.6), layout="constrained")
     grid = fig.add_gridspec(1, 3, width_ratios=(1.5, 1, 1))
     ax3 = fig.add_subplot(grid[0], projection="3d")
     views = [(fig.add_subplot(grid[1]), TOP), (fig.add_subplot(grid[2]), SIDE)]
@@ -119,7 +178,7 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> N
         )
         for ax, view in views:
             a, b = view.axes
-            ax.add_patch(Circle((c[a], c[b]), r, color="tab:gray", alpha=0.45, zorder=2))
+            ax.add_patch(Circle((c[a], c[b]), r, color="tab:gray", alpha=0.5, zorder=2))
             ax.annotate(str(i + 1), (c[a], c[b]), ha="center", va="center", fontsize=8, zorder=4)
     for p, colour, label in (
         (scene.start_cm, "gold", "start"),
@@ -141,6 +200,7 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> N
                     zorder=5,
                 )
             )
+    edge = [Stroke(linewidth=FRONT_EDGE, foreground="white"), Normal()]
     for curve in curves:
         pts = curve.points_cm
         # in 3D, short pieces: each is sorted by depth against the spheres, so the curve is
@@ -151,9 +211,43 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> N
             ax3.plot(*seg.T, curve.style, color=curve.colour, label=None if k else curve.label)
         for ax, view in views:
             a, b = view.axes
-            ax.plot(pts[:, a], pts[:, b], curve.style, color=curve.colour, alpha=0.45, zorder=1)
-            front = np.where(hidden(pts, scene, view), np.nan, 1.0)
-            ax.plot(pts[:, a] * front, pts[:, b] * front, curve.style, color=curve.colour, zorder=3)
+            hid = hidden(pts, scene, view)
+            back = np.where(hid, 1.0, np.nan)
+            front = np.where(hid, np.nan, 1.0)
+            ax.plot(
+                pts[:, a] * back,
+                pts[:, b] * back,
+                BEHIND_STYLE,
+                color=curve.colour,
+                alpha=BEHIND_ALPHA,
+                zorder=1,
+            )
+            ax.plot(
+                pts[:, a] * front,
+                pts[:, b] * front,
+                curve.style,
+                color=curve.colour,
+                zorder=3,
+                path_effects=edge,
+            )
+    touching = contacts(curves[-1].points_cm, scene, plan.margin_cm)
+    for i, idx in touching:
+        pts = curves[-1].points_cm[idx]
+        closest = curves[-1].points_cm[idx[len(idx) // 2]]
+        ax3.plot(*pts.T, color=CONTACT_COLOUR, linewidth=4, alpha=0.8, zorder=6)
+        ax3.plot(*closest[:, None], "o", color=CONTACT_COLOUR, mec="k", ms=7, zorder=7)
+        for ax, view in views:
+            a, b = view.axes
+            ax.plot(pts[:, a], pts[:, b], color=CONTACT_COLOUR, linewidth=4, alpha=0.7, zorder=6)
+            ax.plot(closest[a], closest[b], "o", color=CONTACT_COLOUR, mec="k", ms=7, zorder=7)
+            ax.annotate(
+                f"touches {i + 1}",
+                (closest[a], closest[b]),
+                xytext=(8, -12),
+                textcoords="offset points",
+                fontsize=8,
+                zorder=7,
+            )
     side = views[1][0]
     side.axhline(scene.table_z_cm, color="saddlebrown", lw=1.5, label="table")
 
@@ -174,11 +268,17 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> N
         ax.set(xlabel=AXIS[a], ylabel=AXIS[b])
         ax.set_aspect("equal")
     handles = [h for ax in (ax3, views[0][0], side) for h in ax.get_legend_handles_labels()[0]]
-    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=9)
-    what = f"{name}: " if name else ""
-    initial = (
-        "" if plan.initial is None else f"{plan.initial.length_cm:.2f} cm without optimisation, "
+    behind = Line2D([], [], linestyle=BEHIND_STYLE, color="0.3", alpha=BEHIND_ALPHA)
+    behind.set_label("2-D views: dotted, faint = behind a sphere; solid over one = in front")
+    touch = Line2D([], [], color=CONTACT_COLOUR, linewidth=4, alpha=0.7, marker="o", mec="k")
+    touched = ", ".join(f"sphere {i + 1}" for i, _ in touching) or "none"
+    touch.set_label(f"touches a sphere: clearance {plan.margin_cm:g} cm, the margin ({touched})")
+    handles += [behind, touch]
+    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=9)
+    what = f"{name}, " if name else ""
+    initial = "" if plan.initial is None else f"{plan.initial.length_cm:.2f} cm unoptimised, "
+    fig.suptitle(
+        f"{what}{what_was_planned(plan)}: {initial}{plan.length_cm:.2f} cm optimised "
+        f"({plan.preset}); lengths of the tool point's path"
     )
-    fig.suptitle(f"{what}{initial}{plan.length_cm:.2f} cm optimised ({plan.preset})")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from daemon.cli import main
+from tests.conftest import REPO
 
 
 def test_summary_for_paper_case2(capsys: pytest.CaptureFixture[str]) -> None:
@@ -53,6 +55,67 @@ def test_the_views_hide_a_curve_only_behind_a_sphere() -> None:
     pts = np.array([above, below, behind, before, beside])
     assert hidden(pts, scene, TOP).tolist() == [False, True, False, False, False]
     assert hidden(pts, scene, SIDE).tolist() == [False, False, True, False, False]
+
+
+def _png_text(png: bytes) -> dict[str, str]:
+    """A PNG's tEXt chunks."""
+    import struct
+
+    out, i = {}, 8
+    while i < len(png):
+        (n,) = struct.unpack(">I", png[i : i + 4])
+        if png[i + 4 : i + 8] == b"tEXt":
+            key, _, value = png[i + 8 : i + 8 + n].partition(b"\0")
+            out[key.decode()] = value.decode("latin-1")
+        i += 12 + n
+    return out
+
+
+def test_make_plan_writes_the_same_bytes_as_the_committed_picture(tmp_path: Path) -> None:
+    """`make plan`'s command, twice, in fresh processes (another hash seed; a matplotlibrc
+    that changes the style): the same bytes each time, no version or date in them, and the
+    bytes of docs/paper_case2.png (else `make plan` and commit it)."""
+    rc = tmp_path / "matplotlibrc"
+    rc.write_text("lines.linewidth: 4\nfont.size: 20\nsavefig.dpi: 300\n")
+    plot = [sys.executable, "-m", "daemon.cli", "plan", "scenes/paper_case2.toml", "--plot"]
+    pngs = []
+    for k, extra in enumerate(
+        ({"PYTHONHASHSEED": "1"}, {"PYTHONHASHSEED": "2", "MATPLOTLIBRC": str(rc)})
+    ):
+        png = tmp_path / f"case2_{k}.png"
+        r = subprocess.run(
+            [*plot, str(png)],
+            capture_output=True, text=True, timeout=120, cwd=REPO, env={**os.environ, **extra},
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        pngs.append(png.read_bytes())
+    assert pngs[0] == pngs[1]
+    meta = _png_text(pngs[0])
+    assert "Software" not in meta and b"Matplotlib" not in pngs[0]
+    assert "tool point, margin 0" in meta["Title"]
+    committed = (REPO / "docs" / "paper_case2.png").read_bytes()
+    assert pngs[0] == committed, "docs/paper_case2.png is not what `make plan` draws: run it"
+
+
+def test_the_picture_marks_where_the_path_touches_a_sphere() -> None:
+    """Case 2's tool-point optimum touches sphere 1 (clearance 0 at margin 0) and no other;
+    in neither view is any of it behind a sphere: it rides on sphere 1's near side."""
+    import numpy as np
+
+    from drivers.labvolt5250.model import ArmModel
+    from planner.figure import SIDE, TOP, contacts, hidden, what_was_planned
+    from planner.plan import plan_path
+    from planner.scene import load_scene
+
+    scene = load_scene("scenes/paper_case2.toml")
+    plan = plan_path(scene, ArmModel(table_z_cm=scene.table_z_cm), None)
+    pts = plan.points_at(np.linspace(0.0, 1.0, 2000))
+    touching = contacts(pts, scene, plan.margin_cm)
+    assert [i for i, _ in touching] == [0]
+    c, r = scene.obstacles.centers_cm[0], scene.obstacles.radii_cm[0]
+    assert np.all(np.abs(np.linalg.norm(pts[touching[0][1]] - c, axis=1) - r) < 0.01)
+    assert not hidden(pts, scene, TOP).any() and not hidden(pts, scene, SIDE).any()
+    assert what_was_planned(plan) == "tool point, margin 0, from the scene's start"
 
 
 def _write(tmp_path: Path, text: str) -> str:
