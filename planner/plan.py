@@ -184,6 +184,13 @@ class Plan:
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def planned_for(self) -> str:
+        """What the plan keeps clear, in the words any of its lengths needs (a length is always
+        that of the tool point's path): "tool point, margin 0" or "whole arm, margin 1"."""
+        what = "tool point" if self.arm_clearance_cm is None else "whole arm"
+        return f"{what}, margin {self.margin_cm:g}"
+
+    @property
     def pieces_cm(self) -> FloatArray:
         """The pieces' control points, (spans, piece_degree + 1, 3)."""
         return spline.split(self.control_points_cm, self.piece_degree)

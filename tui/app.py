@@ -426,9 +426,12 @@ class LabvoltApp(App[None]):
             t.append("no plan yet: p plans, enter runs", style="grey50")
         else:
             p = m.plan.plan
-            t.append(f"{m.plan.what}\n", style="bold")
-            t.append(f"  {p.length_cm:.3f} cm  {p.duration_s:.2f} s  ")
-            t.append(f"planned in {p.plan_time_s * 1e3:.0f} ms\n")
+            # the length of the tool point's path, of a plan for the whole arm (or the tool
+            # point alone) from the arm's measured pose: not the figures of a scene file's
+            # plan from its start (README, "Case 2's length")
+            t.append(m.plan.what, style="bold")
+            t.append(f"  {p.duration_s:.2f} s  {p.plan_time_s * 1e3:.0f} ms to plan\n")
+            t.append(f"  {p.length_cm:.3f} cm {p.planned_for}, from measured pose\n")
             arm = "–" if p.arm_clearance_cm is None else f"{p.arm_clearance_cm:.3f}"
             t.append(f"  clearance tool {p.min_clearance_cm:.3f}  arm {arm} cm\n")
             unopt = m.task.unoptimised_length_cm() if m.task is not None else None
@@ -437,7 +440,7 @@ class LabvoltApp(App[None]):
                 t.append("  Table 3 ", style="bold")
                 t.append(f"unopt. {unopt:.3f} → {p.length_cm:.3f} cm {gain:+.1f}%")
             elif not m.plan.of_task:
-                t.append("  from the measured pose, not the start", style="grey50")
+                t.append("  not from the task's start: no Table 3", style="grey50")
         self._set("plan", t)
         self._set("refusal", Text(m.refusal or ""))
 

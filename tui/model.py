@@ -359,8 +359,8 @@ class Model:
             return self._line(
                 stamp,
                 f"{what}: ok{' motion ' + reply.motion_id if reply.motion_id else ''}, "
-                f"{p.length_cm:.2f} cm, {p.duration_s:.2f} s, planned in "
-                f"{p.plan_time_s * 1e3:.0f} ms",
+                f"{p.length_cm:.2f} cm ({p.planned_for}, from the measured pose), "
+                f"{p.duration_s:.2f} s, planned in {p.plan_time_s * 1e3:.0f} ms",
                 "green",
             )
         return self._line(stamp, f"{what}: ok", "green")

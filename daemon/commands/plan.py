@@ -39,11 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_connection(parser)
 
 
-def _summary(plan: object) -> str:
+def _summary(plan: object, scene_file: str) -> str:
+    from planner.figure import what_was_planned
     from planner.plan import Plan
 
     assert isinstance(plan, Plan)
-    lines = []
+    lines = [
+        f"{Path(scene_file).name}: {what_was_planned(plan)} (every length: the tool point's path)"
+    ]
     if plan.initial is not None:
         c0 = plan.initial.min_clearance_cm
         lines.append(
@@ -100,8 +103,9 @@ def _by_daemon(args: argparse.Namespace) -> int:
         p = reply.plan
         arm = "not checked" if p.arm_clearance_cm is None else f"{p.arm_clearance_cm:.4f} cm"
         print(
-            f"planned by the daemon from the arm's pose: length {p.length_cm:.4f} cm, duration "
-            f"{p.duration_s:.3f} s, {len(p.control_points_cm)} control points\n"
+            f"planned by the daemon from the arm's pose (measured), {p.planned_for}: length "
+            f"{p.length_cm:.4f} cm (the tool point's path), duration {p.duration_s:.3f} s, "
+            f"{len(p.control_points_cm)} control points\n"
             f"  tool clearance {p.min_clearance_cm:.4f} cm, whole-arm clearance {arm}\n"
             f"  planned in {p.plan_time_s * 1e3:.1f} ms (nothing moved: `labvolt move` runs it)"
         )
@@ -139,7 +143,7 @@ def _offline(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(plan.to_json()))
     else:
-        print(_summary(plan))
+        print(_summary(plan, args.scene))
         if args.plot:
             print(f"  figure written to {args.plot}")
     return 0

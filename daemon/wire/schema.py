@@ -206,6 +206,12 @@ class PlanSummary(Message):
     arm_clearance_cm: float | None
     plan_time_s: float
 
+    @property
+    def planned_for(self) -> str:
+        """ "whole arm" or "tool point": what the plan keeps clear. `length_cm` is always the
+        tool point's path, planned from the arm's measured pose."""
+        return "tool point" if self.arm_clearance_cm is None else "whole arm"
+
 
 class Reply(Message):
     """Every queryable answers with one of these: ok, or a refusal with its code."""
