@@ -86,7 +86,7 @@ def test_the_readme_tour_runs_to_the_end_and_reads_cleanly(tmp_path: Path) -> No
     assert status == 0, out[-3000:]
     assert "homed" in out and out.count("done in") >= 4  # two moves, the gripper, the jog
     assert "emergency stop latched" in out and "reset" in out
-    assert "planned by the daemon from the arm's pose" in out
+    assert "planned by the daemon from the arm's pose (measured), whole arm: length" in out
     assert "labvolt daemon: robot 'arm1'" in out and "  journal    " in out  # start-up block
     logged = [line for line in out.splitlines() if LOG_LINE.search(line)]
     assert not logged, logged[:5]

@@ -19,6 +19,8 @@ def test_summary_for_paper_case2(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     assert "unoptimized: length 53.2589 cm" in out
     assert "optimized (default" in out and "within limits: yes" in out
+    # which length this is: the tool point alone, from the scene's start
+    assert out.startswith("paper_case2.toml: tool point, margin 0, from the scene's start")
 
 
 def test_json_object_on_stdout(capsys: pytest.CaptureFixture[str]) -> None:

@@ -85,6 +85,7 @@ async def test_home_plan_and_run_paper_case2(tmp_path: Path) -> None:
                 assert values == sorted(values) and values[-1] >= 80, values
             plan = text(app, "plan")
             assert "move start → goal" in plan and "Table 3 unopt. 53.259" in plan, plan
+            assert "cm whole arm, from measured pose" in plan, plan  # which length it is
     assert not [r for r in rig.records() if "collision" in r]
 
 

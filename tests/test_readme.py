@@ -1,0 +1,52 @@
+"""The README's "first ten minutes": near the top, short, says what a scene is before the
+word is used anywhere else, and names only keys the terminal UI binds, to the actions it
+says they do."""
+
+from __future__ import annotations
+
+import re
+
+from textual.binding import Binding
+
+from tests.conftest import REPO
+from tui.app import LabvoltApp
+
+README = (REPO / "README.md").read_text()
+SAID = {  # what the section says each key does -> the app's action
+    "h": "home",
+    "p": "plan",
+    "enter": "execute",
+    "space": "estop",
+    "e": "estop",
+    "r": "reset",
+    "s": "stop",
+    "q": "quit",
+}
+
+
+def section() -> tuple[int, str]:
+    found = re.search(r"^## Your first ten minutes\n(.*?)^## ", README, re.S | re.M)
+    assert found is not None, "the README has no first-ten-minutes section"
+    return README[: found.start()].count("\n") + 1, found.group(1)
+
+
+def test_it_is_near_the_top_and_short() -> None:
+    line, text = section()
+    assert line < 30, line
+    assert len(text.strip().splitlines()) <= 40
+    assert "make demo" in text and "docs/scenes.md" in text
+
+
+def test_a_scene_is_said_before_the_word_is_used() -> None:
+    first_use = re.search(r"\bscenes?\b", README, re.I)
+    definition = README.index("A **scene** is")
+    assert first_use is not None and first_use.start() >= definition
+
+
+def test_every_key_it_names_is_bound_to_what_it_says() -> None:
+    _, text = section()
+    named = set(re.findall(r"`([a-z]+)`", text))  # `h`, `enter`: the keys it names
+    assert named == set(SAID), named
+    bound = {b.key: b.action for b in LabvoltApp.BINDINGS if isinstance(b, Binding)}
+    for key, action in SAID.items():
+        assert bound.get(key) == action, (key, bound.get(key))
