@@ -18,6 +18,8 @@ from daemon.wire.client import Client
 from daemon.wire.schema import Event, JogRequest, MoveRequest, Target
 from tests.conftest import REPO, make_rig, rig_with_client
 
+pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
+
 DOC = REPO / "docs" / "client.md"
 GOAL = (54.521, 20.685, 15.028)
 
