@@ -69,6 +69,7 @@ def test_log_lines_reach_the_terminal_only_in_the_foreground_or_with_v(tmp_path:
     ]
 
 
+@pytest.mark.process  # opens a pty
 def test_not_a_terminal_is_not_the_foreground(tmp_path: Path) -> None:
     from daemon.logging import in_foreground
 
