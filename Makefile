@@ -20,9 +20,11 @@ TOOLS := .venv-tools
 .PHONY: test check lint typecheck unit fuzz plan demo bench lock test-latest clean
 
 # (written out, not $(VENV)/..., so that `make test VENV=.venv-latest` finds the rule below)
+# --no-compile: Python compiles what is imported when it first is, not every file of scipy,
+# mypy and matplotlib ahead (an install from an empty cache here: 208 -> 78 s)
 .venv/.installed: $(LOCK) pyproject.toml requirements/check_venv.py
 	@test -x .venv/bin/python || $(PY) -m venv .venv
-	.venv/bin/python -m pip install -q --require-hashes --no-deps -r $(LOCK)
+	.venv/bin/python -m pip install -q --no-compile --require-hashes --no-deps -r $(LOCK)
 	.venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
 	.venv/bin/python requirements/check_venv.py --sync $(LOCK)
 	@touch $@
