@@ -394,10 +394,9 @@ async def test_repeated_kills_for_a_while_every_request_answered_in_time() -> No
             outcomes.append("ok" if isinstance(out, Plan) else out.code)
             await asyncio.sleep(rng.uniform(0.0, 0.2))
 
-    kills = 0
+    killed: set[int] = set()
 
     async def killer() -> None:
-        nonlocal kills
         while time.monotonic() < end:
             await asyncio.sleep(rng.uniform(0.2, 1.0))
             pid = p.worker_pid
@@ -406,12 +405,14 @@ async def test_repeated_kills_for_a_while_every_request_answered_in_time() -> No
             if rng.random() < 1 / 3:
                 hook.n = 1  # and its successor as it starts
             kill(pid)
-            kills += 1
+            killed.add(pid)
 
     try:
         await asyncio.gather(client(True), client(False), killer())
         assert len(outcomes) >= 4 and set(outcomes) <= {"ok", "fault", "busy"}, outcomes
-        assert kills >= 1 and p.failures == kills + len(hook.killed)  # each one heard, once
+        # each worker killed is one failure, heard once (the killer may hit a worker the
+        # hook has just killed: one worker, one failure)
+        assert killed and p.failures == len(killed | set(hook.killed)), (p.failures, killed)
         out = await answer(p, job(), 60)
         assert isinstance(out, Plan), out
     finally:
