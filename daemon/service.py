@@ -493,9 +493,12 @@ class Daemon:
         measured = ex.measured if ex is not None else None
         if measured is None:
             return Refused("link_down", "no measured position of the arm yet"), None
+        try:  # within its limits to the counts' resolution, and planned from within them
+            start = self.cfg.arm.measured_start(measured.position)
+        except JointLimitViolation as exc:
+            return Refused("joint_limit", f"the start pose (the arm's measured pose): {exc}"), None
         p = self.cfg.planner
         preset = options.preset or p.preset
-        start = measured.position
         job = PlanJob(
             start=start,
             goal=target(start),
@@ -740,16 +743,26 @@ class Daemon:
             measured = ex.measured
             if measured is None:
                 return self._refused(ctx, "link_down", "no measured position of the arm yet")
-            a = measured.position
+            arm = self.cfg.arm
+            try:  # the measured start within its limits to the counts' resolution
+                a = arm.measured_start(measured.position)
+            except JointLimitViolation as exc:
+                return self._refused(
+                    ctx, "joint_limit", f"the start pose (the arm's measured pose): {exc}"
+                )
             b = dataclasses.replace(
                 a,
                 wrist_roll=a.wrist_roll + roll_delta,
                 gripper_mm=a.gripper_mm if gripper_mm is None else gripper_mm,
             )
             try:
-                self.cfg.arm.check_limits(b)
+                arm.check_limits(b)
             except JointLimitViolation as exc:
                 return self._refused(ctx, "joint_limit", str(exc))
+            # the target as it lands: on a count within the limits (a full open is the last
+            # count at or below the gripper's limit, not the nearest one beyond it)
+            landed = arm.on_counts(b)
+            b = dataclasses.replace(b, wrist_roll=landed.wrist_roll, gripper_mm=landed.gripper_mm)
             ctl = self.cfg.controller
             dur = max(
                 abs(roll_delta) / self.cfg.planner.joint_speed_deg_s,

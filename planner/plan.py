@@ -1171,5 +1171,75 @@ def plan_motion(
         True,
     )
     prob.budget_s, prob.deadline = time_budget_s, deadline
+    if not isinstance(goal, tuple) and not _on_tool_paths(arm, goal, elbow_up):
+        return _joint_line(prob, start.as_array(), goal.as_array(), preset, seed, t0, scaled)
     curve = _optimise(prob, preset, seed, None, None, None, None)
     return _finish(prob, curve, preset, seed, t0, scaled, None)
+
+
+def _on_tool_paths(arm: Arm, goal: Pose, elbow_up: bool) -> bool:
+    """Whether a tool path ends at the goal's joints: the tool-point planner solves the IK
+    of its tool point and pitch on the start's elbow branch, in front of the base, which is
+    another pose when the goal's elbow is bent the other way (or it leans over the base)."""
+    q, _ = arm.ik_array(arm.fk(goal)[None], np.array([goal.wrist_pitch]), elbow_up)
+    return bool(np.allclose(q[0], goal.as_array(), atol=1e-6))
+
+
+def _joint_line(
+    prob: _Problem,
+    q0: FloatArray,
+    q1: FloatArray,
+    preset: str,
+    seed: int,
+    t_start: float,
+    limits: TimingLimits,
+) -> Plan:
+    """A joint goal no tool path reaches (`_on_tool_paths`): a straight line in the joint
+    space, within the limits all along (they are a box in the limited coordinates, which
+    are linear in the angles, and both ends are in it), the whole arm checked at the samples
+    of the timing grid like a curve's (less half the largest link-point move between them);
+    `no_path` where it comes closer than the margin to a sphere or the table. The reported
+    curve is the tool path as a polyline (degree-1 pieces); the pitch is linear."""
+    t = np.linspace(0.0, 1.0, FINAL_SAMPLES)
+    q = q0[None, :] + t[:, None] * (q1 - q0)[None, :]
+    tcp = prob.arm.fk_array(q)
+    lp = prob.arm.link_points(q)
+    step = float(np.linalg.norm(np.diff(lp, axis=0), axis=-1).max())
+    arm_clr = float(prob.arm_clearance(q).min()) - 0.5 * step
+    if arm_clr < prob.margin:
+        g = prob.goal
+        raise PlanError(
+            "no_path",
+            f"no collision-free path to the goal ({g[0]:g}, {g[1]:g}, {g[2]:g}) cm: its joints "
+            "(the elbow bent the other way than the arm's, or leaning over the base) are "
+            f"reached by a straight joint motion, which comes within {arm_clr:.2f} cm of an "
+            f"obstacle or the table (margin {prob.margin:g} cm)",
+        )
+    centers = np.concatenate([prob.centers, prob.far_centers])
+    radii = np.concatenate([prob.radii, prob.far_radii])
+    tool_step = float(np.linalg.norm(np.diff(tcp, axis=0), axis=1).max())
+    tool_clr: float | None = None
+    if centers.shape[0]:
+        gaps = np.linalg.norm(tcp[:, None, :] - centers[None, :, :], axis=2) - radii[None, :]
+        tool_clr = float(gaps.min()) - 0.5 * tool_step
+    length = float(np.linalg.norm(np.diff(tcp, axis=0), axis=1).sum())
+    points = tcp[:: (FINAL_SAMPLES - 1) // 40]
+    traj = time_parametrize(t, q, tcp, limits)
+    return Plan(
+        preset=preset,
+        seed=seed,
+        control_points_cm=points,
+        piece_degree=1,
+        spans=points.shape[0] - 1,
+        pitch_control_deg=np.array([q0[3], q1[3]]),
+        length_cm=length,
+        paper_time_s=paper_time_s(length),
+        duration_s=traj.duration_s,
+        min_clearance_cm=tool_clr,
+        arm_clearance_cm=arm_clr,
+        joint_path_ok=True,
+        plan_time_s=time.perf_counter() - t_start,
+        trajectory=traj,
+        pitch_deg=(float(q0[3]), float(q1[3])),
+        margin_cm=prob.margin,
+    )

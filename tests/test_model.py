@@ -124,15 +124,105 @@ def test_check_limits_names_the_joint() -> None:
 def test_counts_round_trip_to_within_one_count(
     pose: JointPosition, roll: float, grip: float
 ) -> None:
+    """The nearest count, or the next one inside a limit the nearest is beyond: an axis
+    limited on its own is within a count of its value; one limited relative to its parent,
+    whose count moved too, within three."""
     full = JointPosition(pose.base, pose.shoulder, pose.elbow, pose.wrist_pitch, roll, grip)
     counts = ARM.to_counts(full)
     back = ARM.from_counts(counts)
+    ARM.check_limits(back)
     assert ARM.to_counts(back) == counts
     for name in AXES:
         cal = ARM.calibration.axis(name)
         value = full.gripper_mm if name == "gripper" else getattr(full, name)
+        within = 3 if name in ("elbow", "wrist_pitch") else 1
         assert abs(getattr(back, name if name != "gripper" else "gripper_mm") - value) <= (
-            0.5 / abs(cal.counts_per_unit) + 1e-12
+            within / abs(cal.counts_per_unit) + 1e-12
+        )
+
+
+def _at_every_limit() -> list[JointPosition]:
+    """A pose at each end of each of the six axes' limits (the relative ones relative)."""
+    lim = ARM.limits
+    out = []
+    for end in ("low", "high"):
+        out += [
+            build_pose(getattr(lim.base_deg, end), 40.0, -30.0, -40.0),
+            build_pose(0.0, getattr(lim.shoulder_deg, end), -20.0, -40.0),
+            build_pose(0.0, 81.0, getattr(lim.elbow_rel_deg, end), -40.0),
+            build_pose(0.0, 81.0, 2.5, getattr(lim.wrist_pitch_rel_deg, end)),
+            JointPosition(0.0, 40.0, 10.0, -30.0, getattr(lim.wrist_roll_deg, end)),
+            JointPosition(0.0, 40.0, 10.0, -30.0, 0.0, getattr(lim.gripper_mm, end)),
+        ]
+    return out
+
+
+@pytest.mark.parametrize("pose", _at_every_limit())
+def test_a_pose_at_a_limit_becomes_counts_within_it(pose: JointPosition) -> None:
+    """The count nearest a limit can be beyond it: the counts made of a pose within its
+    limits stand for a pose within them too, at every end of every axis."""
+    ARM.check_limits(pose)
+    landed = ARM.on_counts(pose)
+    ARM.check_limits(landed)
+    assert ARM.measured_start(landed) == landed
+
+
+@given(
+    _poses_within_limits(),
+    st.floats(ARM.limits.wrist_roll_deg.low, ARM.limits.wrist_roll_deg.high),
+    st.floats(ARM.limits.gripper_mm.low, ARM.limits.gripper_mm.high),
+)
+@example(build_pose(155.0, 120.0, 125.0, 85.0), 360.0, 105.69)
+@example(build_pose(-155.0, -30.0, -125.0, -60.0), -360.0, 0.0)
+def test_counts_of_a_pose_within_its_limits_are_within_them(
+    pose: JointPosition, roll: float, grip: float
+) -> None:
+    full = JointPosition(pose.base, pose.shoulder, pose.elbow, pose.wrist_pitch, roll, grip)
+    ARM.check_limits(ARM.on_counts(full))
+
+
+def test_a_full_open_lands_on_the_last_count_within_the_limit() -> None:
+    """105.69 mm is 114990.72 counts: the nearest, 114991, reads 2.6e-4 mm beyond."""
+    opened = JointPosition(0.0, 108.0, 0.0, 0.0, 0.0, ARM.limits.gripper_mm.high)
+    assert ARM.to_counts(opened)[0] == 114990
+    assert ARM.on_counts(opened).gripper_mm <= ARM.limits.gripper_mm.high
+
+
+def test_a_pose_beyond_its_limit_keeps_its_nearest_count_for_the_check_to_refuse() -> None:
+    beyond = JointPosition(0.0, 108.0, 0.0, 0.0, 0.0, 105.7)
+    assert ARM.to_counts(beyond)[0] == round(1088 * 105.7)
+    with pytest.raises(JointLimitViolation, match="gripper_mm"):
+        ARM.check_limits(ARM.on_counts(beyond))
+
+
+def test_a_measured_start_is_judged_to_one_count() -> None:
+    """A measured pose a count beyond a limit (the arm reads what its counts say) starts a
+    motion from the limit itself; two counts beyond is refused, naming the tolerance."""
+    one_beyond = ARM.from_counts((114991, 0, 0, 0, 0, 0))
+    assert one_beyond.gripper_mm > ARM.limits.gripper_mm.high
+    start = ARM.measured_start(one_beyond)
+    assert start.gripper_mm == ARM.limits.gripper_mm.high
+    ARM.check_limits(start)
+    assert ARM.measured_start(ARM.home()) == ARM.home()  # within: unchanged
+    with pytest.raises(JointLimitViolation, match=r"more than the 0\.00092 mm one count"):
+        ARM.measured_start(ARM.from_counts((114992, 0, 0, 0, 0, 0)))
+    # the base: its limit (155 deg = 102266.7 counts) read two counts beyond
+    base_hi = ARM.calibration.base.to_counts(155.0) + 1
+    with pytest.raises(JointLimitViolation, match="base"):
+        ARM.measured_start(ARM.from_counts((0, 0, 0, 0, 0, base_hi)))
+    assert ARM.measured_start(ARM.from_counts((0, 0, 0, 0, 0, base_hi - 1))).base == 155.0
+
+
+def test_a_relative_limit_is_forgiven_a_count_of_each_axis() -> None:
+    tol = ARM.measured_tolerances()
+    res = {name: ARM.calibration.axis(name).resolution for name in AXES}
+    assert tol["elbow relative to shoulder"] == pytest.approx(res["elbow"] + res["shoulder"])
+    over = build_pose(0.0, 81.0, 2.5, 85.0 + 0.9 * tol["wrist_pitch relative to elbow"])
+    start = ARM.measured_start(over)
+    assert start.wrist_pitch - start.elbow <= 85.0
+    with pytest.raises(JointLimitViolation, match="wrist_pitch relative to elbow"):
+        ARM.measured_start(
+            build_pose(0.0, 81.0, 2.5, 85.0 + 1.1 * tol["wrist_pitch relative to elbow"])
         )
 
 
@@ -141,7 +231,8 @@ def test_documented_count_limits() -> None:
     # shoulder -30 .. 120 deg at 659.785 counts/deg from 108 deg; LABVOLT5250 quotes -91058 .. 7928
     assert ranges["shoulder"][0] == pytest.approx(-91058, abs=10)
     assert ranges["shoulder"][1] == pytest.approx(7928, abs=15)
-    assert ranges["base"] == (-102267, 102267)
+    # 155 deg is 102266.7 counts: the last count inside the limit, not the nearest beyond it
+    assert ranges["base"] == (-102266, 102266)
     assert ranges["gripper"][1] <= 115000
 
 

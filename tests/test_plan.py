@@ -183,6 +183,43 @@ def test_plan_motion_to_joint_goal_ends_at_that_pose() -> None:
     assert np.allclose(plan.trajectory.joints_at(plan.duration_s), goal.as_array(), atol=1e-6)
 
 
+@pytest.mark.parametrize(
+    "goal",
+    [
+        JointPosition(0.0, -20.0, 105.0, 60.0),  # the elbow exactly at its upper limit
+        JointPosition(0.0, 90.0, 0.0, 85.0),  # the wrist exactly at its upper limit
+        JointPosition(155.0, 90.0, 0.0, -45.0),  # the base exactly at its limit
+    ],
+)
+def test_a_joint_goal_exactly_at_a_limit_is_planned_to_that_pose(goal: JointPosition) -> None:
+    """IK of a pose at its limit comes back 1e-14 deg beyond it; that rounding must not make
+    the limit itself unplannable (the planner refused an elbow at 125 deg and took 124.9)."""
+    plan = plan_motion(ARM.home(), goal, NO_OBSTACLES, ARM)
+    end = plan.trajectory.joints_at(plan.duration_s)
+    assert np.allclose(end, goal.as_array(), atol=1e-6)
+    assert ARM.limit_excess_deg(plan.trajectory.joints).max() == 0.0
+
+
+def test_a_joint_goal_with_the_elbow_bent_the_other_way_is_reached_in_joint_space() -> None:
+    """The tool-point planner keeps the start's elbow branch: a goal bent the other way was
+    planned to its tool point and pitch on the start's branch (home to elbow 80 deg ended at
+    shoulder 65.26, elbow 5.26), an ok for a pose nobody asked for. It is reached by a
+    straight joint motion, within the limits and clear of the table, and back again."""
+    bent_up = JointPosition(0.0, 20.0, 80.0, 20.0)
+    there = plan_motion(ARM.home(), bent_up, NO_OBSTACLES, ARM)
+    assert np.allclose(there.trajectory.joints_at(there.duration_s), bent_up.as_array())
+    assert there.arm_clearance_cm is not None and there.arm_clearance_cm >= 1.0
+    assert there.piece_degree == 1 and np.allclose(there.control_points_cm[-1], ARM.fk(bent_up))
+    assert ARM.limit_excess_deg(there.trajectory.joints).max() == 0.0
+    back = plan_motion(bent_up, ARM.home(), NO_OBSTACLES, ARM)
+    assert np.allclose(back.trajectory.joints_at(back.duration_s), ARM.home().as_array())
+    # a sphere in the way of that straight motion: refused, nothing planned
+    low = Obstacles(np.array([[30.0, 0.0, 60.0]]), np.array([10.0]))
+    with pytest.raises(PlanError) as info:
+        plan_motion(ARM.home(), bent_up, low, ARM)
+    assert info.value.code == "no_path" and "straight joint motion" in info.value.message
+
+
 def test_unreachable_goal_is_named() -> None:
     with pytest.raises(PlanError) as info:
         plan_motion(ARM.home(), ([200.0, 0.0, 20.0], None), NO_OBSTACLES, ARM)

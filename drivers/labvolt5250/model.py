@@ -14,7 +14,7 @@ arm's belt drives make them; the mechanical limits of the elbow and the wrist ar
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated
 
@@ -98,6 +98,35 @@ class AxisCalibration(_Settings):
     def to_value(self, counts: int) -> float:
         return counts / self.counts_per_unit + self.value_at_zero
 
+    @property
+    def resolution(self) -> float:
+        """What one count measures (degrees, or mm for the gripper)."""
+        return 1.0 / abs(self.counts_per_unit)
+
+    def to_counts_inside(
+        self, value: float, inside: Callable[[float], bool], value_inside: bool | None = None
+    ) -> int:
+        """The count nearest `value`, unless that count's value is beyond a limit that
+        `value` itself is within (`inside(v)`: v within the limit; `value_inside`: whether
+        `value` is, when that is judged otherwise): then the nearest count within it.
+
+        A limit lies between two counts, so the count nearest a value at the limit can be
+        beyond it (105.69 mm is 114990.72 counts; 114991 reads 105.690257 mm): a target
+        rounded so would leave the arm where its measured pose breaks the limit. A value
+        beyond its limit keeps its nearest count, for the limit check to refuse.
+        """
+        n = self.to_counts(value)
+        if inside(self.to_value(n)) or not (
+            inside(value) if value_inside is None else value_inside
+        ):
+            return n
+        # a relative limit's parent was rounded too, by up to a count and a half of its own
+        for step in (1, 2, 3):
+            for c in sorted((n - step, n + step), key=lambda c: abs(self.to_value(c) - value)):
+                if inside(self.to_value(c)):
+                    return c
+        return n
+
 
 class Calibration(_Settings):
     """Encoder calibration of one arm (elemprod/lv5250); the other public arm differs by ~1 %."""
@@ -161,6 +190,14 @@ _LIMIT_ROUNDING_DEG = 1e-6
 # Names of the checked quantities, the columns of `_limit_values`.
 _LIMIT_NAMES = ("base", "shoulder", "elbow relative to shoulder", "wrist_pitch relative to elbow")
 
+# A *measured* pose is judged as a motion's start with this many counts of each axis a limit
+# involves as tolerance (`ArmModel.measured_start`): the counts are all the daemon knows of
+# where the arm is, and a limit lies between two counts, so an arm at its limit can read up
+# to a count beyond it (a controller that settles on the other count, an arm left there by a
+# version that rounded to the nearest count). Refusing it would leave the arm unable to move
+# away from where it was sent; one count is the resolution, nothing more is forgiven.
+MEASURED_LIMIT_TOLERANCE_COUNTS = 1
+
 
 class ArmModel(_Settings):
     """Everything the planner, driver and fake robot need to know about one arm."""
@@ -214,7 +251,9 @@ class ArmModel(_Settings):
         representation whose relative angles lie in (-180, 180] (the only one that can be in
         the limits, since counts are linear in the absolute angles), and a reachability mask.
         Limits are *not* applied here (use `limit_excess_deg`), so that optimisers get a
-        continuous measure of how far off they are; unreachable rows hold a finite pose.
+        continuous measure of how far off they are; unreachable rows hold a finite pose. A
+        pose within IK's rounding of a limit (`_LIMIT_ROUNDING_DEG`) is put onto it: the
+        rounding must not make a goal exactly at a limit read beyond it, and so unplannable.
         """
         p = np.asarray(xyz, dtype=float).reshape(-1, 3)
         w = np.radians(np.broadcast_to(np.asarray(pitch_deg, dtype=float), (p.shape[0],)))
@@ -235,8 +274,11 @@ class ArmModel(_Settings):
         phi = np.arctan2(zw, rw)
         s = phi + alpha if elbow_up else phi - alpha
         e = np.arctan2(zw - l1 * np.sin(s), rw - l1 * np.cos(s))
-        q = np.degrees(np.stack([base, s, e, w], axis=1))
-        return _canonical(q), reachable
+        q = _canonical(np.degrees(np.stack([base, s, e, w], axis=1)))
+        excess = self.limit_excess_deg(q)
+        for k in np.flatnonzero((excess > 0) & (excess <= _LIMIT_ROUNDING_DEG)):
+            q[k] = self._clip_to_limits(q[k])
+        return q, reachable
 
     def ik(
         self,
@@ -361,19 +403,93 @@ class ArmModel(_Settings):
                 "gripper_mm", j.gripper_mm, lim.gripper_mm.low, lim.gripper_mm.high
             )
 
+    def measured_tolerances(self) -> dict[str, float]:
+        """How far beyond each limit a measured pose may read and still start a motion
+        (`MEASURED_LIMIT_TOLERANCE_COUNTS` counts of each axis the limit involves: both
+        axes of a relative limit), in the limit's unit, by the names limits are reported by."""
+        res = {name: self.calibration.axis(name).resolution for name in AXES}
+        n = MEASURED_LIMIT_TOLERANCE_COUNTS
+        return {
+            "base": n * res["base"],
+            "shoulder": n * res["shoulder"],
+            "elbow relative to shoulder": n * (res["elbow"] + res["shoulder"]),
+            "wrist_pitch relative to elbow": n * (res["wrist_pitch"] + res["elbow"]),
+            "wrist_roll": n * res["wrist_roll"],
+            "gripper_mm": n * res["gripper"],
+        }
+
+    def measured_start(self, j: JointPosition) -> JointPosition:
+        """A measured pose as the start of a motion: itself when it is within its limits;
+        brought onto the limits it reads beyond by no more than `measured_tolerances` (the
+        resolution of its counts), so that the motion starts within them; otherwise
+        `JointLimitViolation` naming the limit and the tolerance it exceeds."""
+        try:
+            self.check_limits(j)
+            return j
+        except JointLimitViolation as exc:
+            if exc.joint == "pose":  # not finite: nothing to forgive
+                raise
+        tol = self.measured_tolerances()
+        q = j.as_array()
+        values, low, high = self._limit_values(q[None, :])
+        lim = self.limits
+        checked = [
+            *(
+                (_LIMIT_NAMES[k], float(values[0, k]), float(low[k]), float(high[k]))
+                for k in range(4)
+            ),
+            ("wrist_roll", j.wrist_roll, lim.wrist_roll_deg.low, lim.wrist_roll_deg.high),
+            ("gripper_mm", j.gripper_mm, lim.gripper_mm.low, lim.gripper_mm.high),
+        ]
+        for name, value, lo, hi in checked:
+            if value < lo - tol[name] or value > hi + tol[name]:
+                unit = "mm" if name == "gripper_mm" else "deg"
+                raise JointLimitViolation(
+                    name, value, lo, hi, f"more than the {tol[name]:.2g} {unit} one count measures"
+                )
+        return JointPosition.from_array(
+            self._clip_to_limits(q),
+            float(np.clip(j.wrist_roll, lim.wrist_roll_deg.low, lim.wrist_roll_deg.high)),
+            float(np.clip(j.gripper_mm, lim.gripper_mm.low, lim.gripper_mm.high)),
+        )
+
     # ---- calibration ------------------------------------------------------------------
 
     def to_counts(self, j: JointPosition) -> tuple[int, int, int, int, int, int]:
-        """Encoder counts in controller order (gripper, roll, pitch, elbow, shoulder, base)."""
-        cal = self.calibration
-        return (
-            cal.gripper.to_counts(j.gripper_mm),
-            cal.wrist_roll.to_counts(j.wrist_roll),
-            cal.wrist_pitch.to_counts(j.wrist_pitch),
-            cal.elbow.to_counts(j.elbow),
-            cal.shoulder.to_counts(j.shoulder),
-            cal.base.to_counts(j.base),
+        """Encoder counts in controller order (gripper, roll, pitch, elbow, shoulder, base).
+
+        Each axis's count is the nearest, rounded toward the inside where the nearest would
+        be beyond a limit the pose is within (`AxisCalibration.to_counts_inside`), the
+        relative limits judged against the parent's count: a pose within its limits always
+        becomes counts whose pose (`from_counts`) is within them too.
+        """
+        cal, lim = self.calibration, self.limits
+        base = cal.base.to_counts_inside(j.base, lim.base_deg.contains)
+        shoulder = cal.shoulder.to_counts_inside(j.shoulder, lim.shoulder_deg.contains)
+        s_at = cal.shoulder.to_value(shoulder)
+        elbow = cal.elbow.to_counts_inside(
+            j.elbow,
+            lambda v: lim.elbow_rel_deg.contains(v - s_at),
+            lim.elbow_rel_deg.contains(j.elbow - j.shoulder),
         )
+        e_at = cal.elbow.to_value(elbow)
+        pitch = cal.wrist_pitch.to_counts_inside(
+            j.wrist_pitch,
+            lambda v: lim.wrist_pitch_rel_deg.contains(v - e_at),
+            lim.wrist_pitch_rel_deg.contains(j.wrist_pitch - j.elbow),
+        )
+        return (
+            cal.gripper.to_counts_inside(j.gripper_mm, lim.gripper_mm.contains),
+            cal.wrist_roll.to_counts_inside(j.wrist_roll, lim.wrist_roll_deg.contains),
+            pitch,
+            elbow,
+            shoulder,
+            base,
+        )
+
+    def on_counts(self, j: JointPosition) -> JointPosition:
+        """The pose the counts of `j` stand for: where a commanded `j` really lands."""
+        return self.from_counts(self.to_counts(j))
 
     def from_counts(self, counts: Sequence[int]) -> JointPosition:
         """The pose that six encoder counts (controller order) stand for."""
@@ -414,8 +530,8 @@ class ArmModel(_Settings):
         ranges = self.absolute_ranges_deg()
         out: list[tuple[int, int]] = []
         for name in AXES:
-            cal = self.calibration.axis(name)
-            a, b = cal.to_counts(ranges[name].low), cal.to_counts(ranges[name].high)
+            cal, r = self.calibration.axis(name), ranges[name]
+            a, b = cal.to_counts_inside(r.low, r.contains), cal.to_counts_inside(r.high, r.contains)
             out.append((min(a, b), max(a, b)))
         return tuple(out)
 

@@ -27,8 +27,9 @@ that expects that kind of reply. Three rules keep that sound when things go wron
   whether they answer a command or arrive on their own.
 
 No setpoint outside the calibrated limits reaches the wire: every RUN passes
-`ArmModel.check_limits` (absolute and relative limits) and the per-axis count ranges, and
-no RUN, MOVE or HARDHOME leaves while the e-stop is latched, whoever calls.
+`ArmModel.check_limits` (absolute and relative limits), as a pose and as the counts it
+becomes (rounded toward the inside of a limit: `ArmModel.to_counts`), and the per-axis
+count ranges; and no RUN, MOVE or HARDHOME leaves while the e-stop is latched, whoever calls.
 
 A reply is late from its request's deadline on: one arriving at the deadline itself counts
 as lost.
@@ -309,13 +310,19 @@ class Session:
     # ---- checks (pure: nothing changes) ----------------------------------------------
 
     def check_setpoint(self, setpoint: JointPosition) -> Counts:
-        """The setpoint's counts, or SetpointRejected naming the limit it breaks."""
+        """The setpoint's counts, or SetpointRejected naming the limit it breaks: the pose,
+        and the pose its counts stand for (what the controller is really sent), are both
+        within the limits."""
         try:
             self.arm.check_limits(setpoint)
         except JointLimitViolation as exc:
             raise SetpointRejected(f"setpoint refused: {exc}") from exc
         counts = self.arm.to_counts(setpoint)
         self._check_ranges(counts)
+        try:
+            self.arm.check_limits(self.arm.from_counts(counts))
+        except JointLimitViolation as exc:
+            raise SetpointRejected(f"setpoint refused, its counts {counts}: {exc}") from exc
         return counts
 
     def check_counts(self, counts: Sequence[int]) -> Counts:
