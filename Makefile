@@ -42,9 +42,13 @@ plan: $(STAMP)
 	$(BIN)/labvolt plan scenes/paper_case2.toml --plot docs/paper_case2.png
 	@echo "wrote docs/paper_case2.png (the README's picture)"
 
-# quitting the TUI (q) stops the daemon and the fake robot it started
+# quitting the TUI (q) stops the daemon and the fake robot it started;
+# `make demo ROBOT=nc2 ENDPOINT=tcp/127.0.0.1:7450` gives its daemon another robot id and
+# endpoint (unset: $LABVOLT_ROBOT and $LABVOLT_ENDPOINT, else arm1 and tcp/127.0.0.1:7447)
+ROBOT ?=
+ENDPOINT ?=
 demo: $(STAMP)
-	$(BIN)/labvolt demo
+	$(BIN)/labvolt demo $(if $(ROBOT),--robot $(ROBOT)) $(if $(ENDPOINT),--endpoint $(ENDPOINT))
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[test,plot,bench]'

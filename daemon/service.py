@@ -678,7 +678,7 @@ class Daemon:
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
         if not self.sup.needs_reset():
-            return Reply(ok=True)  # nothing latched: no command for the controller
+            return Reply(ok=True, cleared=False)  # nothing latched: no command for the controller
         assert self._loop is not None
         fut = self._reset
         if fut is None:  # resets coalesce: one SET ESTOP 0 answers them all
@@ -695,7 +695,7 @@ class Daemon:
         if isinstance(done, ResetFailed):
             code: ErrorCode = "estop_active" if done.refused else "link_down"
             return self._refused(ctx, code, done.message)
-        return Reply(ok=True)
+        return Reply(ok=True, cleared=True)
 
     async def on_gripper(self, payload: bytes | None, ctx: RequestContext) -> Reply:
         req = self._accept(ctx, GripperRequest, payload)

@@ -98,6 +98,65 @@ def test_usage_errors_exit_2_in_the_flags_words() -> None:
     assert r.returncode == 0 and r.stdout.startswith("labvolt ")
 
 
+def test_an_unknown_flag_is_named_in_the_commands_usage() -> None:
+    """Not "one of the arguments --xyz --joints is required", not the top-level usage."""
+    r = labvolt("move", "--xzy", "22", "-32", "25")
+    assert r.returncode == 2
+    assert "unknown option --xzy (did you mean --xyz?)" in r.stderr
+    assert "usage: labvolt move" in r.stderr and "is required" not in r.stderr
+    r = labvolt("move", "--xyz", "22", "-32", "25", "--pich", "-90")
+    assert r.returncode == 2 and "usage: labvolt move" in r.stderr
+    assert "unknown option --pich (did you mean --pitch?)" in r.stderr
+    r = labvolt("jog", "wrist_roll", "--", "-10", "--robot", "nc2")
+    assert r.returncode == 2 and "usage: labvolt jog" in r.stderr
+    assert "unrecognized arguments: --robot nc2 (after `--`" in r.stderr
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["jog", "wrist_roll", "-10", "--robot", "nc2"],
+        ["jog", "--robot", "nc2", "wrist_roll", "-10"],
+        ["jog", "wrist_roll", "--robot", "nc2", "-10"],
+        ["jog", "wrist_roll", "-1e1", "--robot", "nc2"],
+        ["jog", "--no-wait", "wrist_roll", "-10.0", "--robot=nc2"],
+    ],
+)
+def test_a_negative_number_is_a_value_with_options_anywhere(argv: list[str]) -> None:
+    from daemon.cli import build_parser
+
+    args = build_parser().parse_args(argv)
+    assert (args.joint, args.delta_deg, args.robot) == ("wrist_roll", -10.0, "nc2")
+
+
+def test_labvolt_robot_is_every_commands_robot(monkeypatch: pytest.MonkeyPatch) -> None:
+    from daemon.cli import build_parser
+
+    monkeypatch.setenv("LABVOLT_ROBOT", "nc2")
+    for argv in (
+        ["state"],
+        ["jog", "base", "5"],
+        ["tui"],
+        ["demo"],
+        ["move", "--xyz", "1", "2", "3"],
+    ):
+        assert build_parser().parse_args(argv).robot == "nc2", argv
+    assert build_parser().parse_args(["state", "--robot", "arm3"]).robot == "arm3"
+    assert build_parser().parse_args(["daemon", "--fake"]).robot is None  # its config decides
+    r = labvolt("state", env={"LABVOLT_ROBOT": "two words"})
+    assert r.returncode == 2 and "'two words' is not a robot id" in r.stderr
+
+
+def test_make_demo_passes_the_robot_and_the_endpoint() -> None:
+    make = ["make", "-n", "-o", ".venv/.installed", "demo"]  # -n: said, not run
+    r = subprocess.run(
+        [*make, "ROBOT=nc2", "ENDPOINT=tcp/127.0.0.1:7450"], capture_output=True, text=True,
+        cwd=REPO,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().endswith("labvolt demo --robot nc2 --endpoint tcp/127.0.0.1:7450")
+
+
 def test_the_shell_completes_commands_and_joints(tmp_path: Path) -> None:
     """What bash asks through argcomplete (`eval "$(register-python-argcomplete labvolt)"`)."""
 
@@ -142,6 +201,11 @@ def test_exit_statuses_and_piped_progress(rig: Rig) -> None:
     assert r.returncode == 0 and " cm, pitch " in r.stdout and "Hz" in r.stdout
     r = labvolt("move", "--xyz", *CASE1_GOAL, "--no-wait", *c)  # already there: refused
     assert r.returncode in (0, 1)
+    r = labvolt("reset", *c)  # nothing latched: said so, and done
+    assert r.returncode == 0 and r.stdout.strip() == "nothing was latched: nothing to reset"
+    assert labvolt("estop", *c).returncode == 0
+    r = labvolt("reset", *c)
+    assert r.returncode == 0 and r.stdout.strip() == "reset", r.stdout
 
 
 def test_ctrl_c_during_a_waited_move_stops_the_arm(rig: Rig) -> None:
@@ -173,7 +237,7 @@ def test_a_second_daemon_is_refused_in_one_line(rig: Rig) -> None:
     env = {"XDG_STATE_HOME": str(rig.tmp / "state")}
     other = f"tcp/127.0.0.1:{free_port()}"
     r = labvolt("daemon", "--fake", "--listen", other, env=env, timeout=30)
-    assert r.returncode == 3, r.stderr
+    assert r.returncode == 4, r.stderr  # its own status: not 3, which says "no daemon"
     assert "already running" in r.stderr and "'arm1'" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     r = labvolt(

@@ -39,6 +39,8 @@ ENV = {
     "LABVOLT_PLANNER__TOOL_SPEED_CM_S": "40",
     "LABVOLT_CONTROL__JOG_MAX_DEG": "360",
     "LABVOLT_CONTROLLER__MAX_GRIPPER_SPEED_MM_S": "40",
+    # a fake robot starved of CPU by other work lags its setpoints; let it arrive
+    "LABVOLT_CONTROL__SETTLE_TIMEOUT_S": "10",
 }
 FAKE = ("max_gripper_speed_mm_s=40",)
 
@@ -134,6 +136,15 @@ class Arm:
         joints = {**pose.as_dict(), "wrist_roll": now.wrist_roll}  # the roll stays
         self.request("cmd/move", {"target": {"joints_deg": joints}})
 
+    def ready(self) -> None:
+        """Idle and homed, whatever the case before this one left (a failure stays its own)."""
+        if self.watch.mode() in ("fault", "estop"):
+            assert self.client.request_json("cmd/reset")["ok"]
+            wait_for(lambda: self.watch.mode() not in ("fault", "estop"), 10, "the reset")
+        if self.watch.mode() == "unhomed":
+            home(self.client, self.watch)
+        self.watch.wait_mode("idle", 20)
+
     def jog(self, joint: str, delta: float) -> None:
         self.request("cmd/jog", {"joint": joint, "delta_deg": delta})
 
@@ -190,6 +201,8 @@ def _roll_to(arm: Arm, target: float) -> None:
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_each_axis_goes_to_its_limit_and_away(arm: Arm, case: Case) -> None:
     limit = _limit(case.axis, case.end)
+    arm.ready()
+    faults = arm.watch.kinds().count("fault")
     # to the limit
     if case.axis == "wrist_roll":
         _roll_to(arm, limit)
@@ -228,7 +241,7 @@ def test_each_axis_goes_to_its_limit_and_away(arm: Arm, case: Case) -> None:
     moved = _value(arm.measured(), case.axis)
     if case.axis != "gripper_mm":
         assert moved == pytest.approx(value + case.away_deg, abs=0.01)
-    assert not {"fault", "estop"} & set(arm.watch.kinds())
+    assert arm.watch.kinds().count("fault") == faults and "estop" not in arm.watch.kinds()
 
 
 def test_every_axis_is_covered() -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import math
 import queue
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -18,10 +19,17 @@ if TYPE_CHECKING:
 
 EXIT_OK = 0  # done
 EXIT_FAILED = 1  # refused by the daemon, or the motion/homing failed or was aborted
-EXIT_USAGE = 2  # bad arguments (argparse's own status)
+EXIT_USAGE = 2  # bad arguments or settings (argparse's own status)
 EXIT_NO_DAEMON = 3  # no daemon answered / not connected
-EXIT_STATUSES = "exit status: 0 done, 1 refused or failed, 2 usage error, 3 no daemon"
+EXIT_ALREADY_RUNNING = 4  # `labvolt daemon`: another daemon already serves this robot
+EXIT_STATUSES = """exit status:
+  0  done
+  1  refused by the daemon, or the motion or homing failed or was aborted
+  2  usage error: bad arguments or settings (named in one line)
+  3  no daemon: none answered for this robot at the endpoint, or no connection
+  4  labvolt daemon: another daemon already serves this robot"""
 
+ROBOT_ID = re.compile(r"[A-Za-z0-9_\-]+")  # the daemon's `robot` setting's pattern
 FIND_DAEMON_S = 0.8  # a client says "no daemon" within this long (plus its start-up)
 
 
@@ -59,9 +67,30 @@ def add_connection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the daemon's messages as JSON")
 
 
+def robot_id(text: str) -> str:
+    """argparse type: a robot id, as the daemon's `robot` setting allows them."""
+    if not ROBOT_ID.fullmatch(text):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a robot id (letters, digits, '_' and '-' only)"
+        )
+    return text
+
+
+def add_robot(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    """--robot, its default $LABVOLT_ROBOT, else arm1 (`default`: the daemon's own rule)."""
+    from daemon.wire.keys import ROBOT_ENV, default_robot
+
+    p.add_argument(
+        "--robot",
+        type=robot_id,
+        default=default_robot() if default is None else default,
+        help=f"robot id: the keys labvolt/<robot>/... (default: ${ROBOT_ENV}, else arm1)",
+    )
+
+
 def add_endpoints(p: argparse.ArgumentParser) -> None:
     """--robot, --connect, --listen, --zenoh-config: which daemon, where (the TUI's too)."""
-    p.add_argument("--robot", default="arm1", help="robot id: the keys labvolt/<robot>/...")
+    add_robot(p)
     p.add_argument(
         "--connect",
         action="append",

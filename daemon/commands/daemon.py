@@ -15,7 +15,13 @@ import sys
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
-from daemon.commands.common import EXIT_NO_DAEMON, EXIT_USAGE, Formatter, epilog
+from daemon.commands.common import (
+    EXIT_ALREADY_RUNNING,
+    EXIT_USAGE,
+    Formatter,
+    epilog,
+    robot_id,
+)
 
 if TYPE_CHECKING:
     import zenoh
@@ -25,7 +31,6 @@ if TYPE_CHECKING:
     from planner.scene import Obstacles
 
 HELP = "run the daemon that owns the arm's serial link and serves it over Zenoh"
-EXIT_ALREADY_RUNNING = EXIT_NO_DAEMON  # "not connected": this one does not get the arm
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,7 +43,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--port", help="serial device of the controller, e.g. /dev/ttyUSB0")
     where.add_argument("--fake", action="store_true", help="start the fake robot (child process)")
     p.add_argument("--config", type=Path, help="TOML settings file (see labvolt.toml)")
-    p.add_argument("--robot", help="robot id: Zenoh prefix labvolt/<robot>/ (default arm1)")
+    p.add_argument(
+        "--robot",
+        type=robot_id,
+        help="robot id: Zenoh prefix labvolt/<robot>/ (default: $LABVOLT_ROBOT, else the "
+        "--config file's robot, else arm1)",
+    )
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument(

@@ -26,12 +26,12 @@ CASE2 = REPO / "scenes" / "paper_case2.toml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from daemon.commands.common import Formatter, epilog
+    from daemon.commands.common import Formatter, add_robot, epilog
     from daemon.wire.keys import default_endpoint
 
     p.formatter_class = Formatter
     p.epilog = epilog(
-        "labvolt demo            (then h homes, enter runs case 2, q quits and stops all)",
+        "labvolt demo   # then h homes, enter runs case 2, q quits and stops all",
         "labvolt demo --endpoint tcp/127.0.0.1:7450 --scene scenes/paper_case1.toml",
     )
     p.add_argument(
@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="Zenoh endpoint the demo's daemon listens on ($LABVOLT_ENDPOINT, else "
         "tcp/127.0.0.1:7447)",
     )
-    p.add_argument("--robot", default="arm1", help="robot id")
+    add_robot(p)
     p.add_argument("--scene", type=Path, default=CASE2, help="scene (the paper's case 2)")
     p.add_argument(
         "--keep", action="store_true", help="keep the daemon's journal and logs (path printed)"

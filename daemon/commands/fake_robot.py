@@ -86,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
 
     done = threading.Event()
     prio = args.realtime_priority
+    # before the pty exists: a Ctrl-C as soon as it appears must stop the server (and remove
+    # the pty's link), not leave the command as "interrupted" with its threads running
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
     try:
         settings = _settings(args.set)
         faults = parse_faults(args.faults)
@@ -116,8 +120,6 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FaultSpecError, OSError) as exc:
         print(f"labvolt fake-robot: {exc}", file=sys.stderr)
         return 2
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
     print(f"fake-robot: {args.link} ready at {args.baud} baud", file=sys.stderr, flush=True)
     try:
         done.wait()  # a signal, or the server's thread ended

@@ -45,10 +45,10 @@ EXAMPLES = {
     "move": (
         "labvolt move --xyz 54.521 20.685 15.028",
         "labvolt move --xyz 22.26 -32.88 25.56 --pitch -90 --speed-scale 0.5",
-        "labvolt move --joints 0 90 0 -90",
+        "labvolt move --joints 0 90 0 -45",
     ),
     "gripper": ("labvolt gripper open", "labvolt gripper --mm 20"),
-    "jog": ("labvolt jog base 5", "labvolt jog wrist_roll -- -10"),
+    "jog": ("labvolt jog base 5", "labvolt jog wrist_roll -10"),
 }
 JOINT_ORDER = "base shoulder elbow wrist_pitch [wrist_roll]"
 

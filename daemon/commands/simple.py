@@ -31,5 +31,6 @@ def run(args: argparse.Namespace) -> int:
     if not reply.ok:
         return refused(name, reply.error)
     if not args.json:
-        print(SAID[name])
+        nothing = name == "reset" and reply.cleared is False
+        print("nothing was latched: nothing to reset" if nothing else SAID[name])
     return EXIT_OK

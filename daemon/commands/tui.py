@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "labvolt tui",
         "labvolt tui --scene scenes/paper_case2.toml",
         "labvolt tui --robot arm2 --connect tcp/10.0.0.5:7447",
-        "labvolt tui --replay session.jsonl   (a --record file, no daemon)",
+        "labvolt tui --replay session.jsonl   # a --record file, no daemon",
     )
     add_endpoints(p)
     p.add_argument("--scene", type=Path, help="scene file to load (docs/scenes.md)")

@@ -11,6 +11,14 @@ from typing import Any
 import zenoh
 
 ENDPOINT_ENV = "LABVOLT_ENDPOINT"
+ROBOT_ENV = "LABVOLT_ROBOT"
+DEFAULT_ROBOT = "arm1"
+
+
+def default_robot() -> str:
+    """The robot a command means unless told: `$LABVOLT_ROBOT`, else arm1 (the daemon's
+    `robot` setting reads the same variable)."""
+    return os.environ.get(ROBOT_ENV) or DEFAULT_ROBOT
 
 
 def default_endpoint() -> str:

@@ -216,6 +216,9 @@ class Reply(Message):
     plan: PlanSummary | None = None
     scene: SceneMessage | None = None
     scene_version: int | None = None  # with `scene`: changes every time the scene is set
+    # with `cmd/reset`: whether it cleared a latched e-stop or fault (false: nothing was
+    # latched, nothing was sent to the controller)
+    cleared: bool | None = None
 
     @classmethod
     def refuse(cls, code: ErrorCode, message: str) -> Reply:
