@@ -4,12 +4,15 @@ key in the footer and the command palette, the scene form's validation on its fi
 
 from __future__ import annotations
 
+import time
+from typing import Any
+
 import pytest
 from textual.command import CommandPalette
 from textual.widgets import Input, OptionList, Static
 from textual.widgets._footer import FooterKey
 
-from daemon.wire.schema import Event, State
+from daemon.wire.schema import Event, Reply, State
 from tests.conftest import REPO
 from tui.app import KeysFooter, LabvoltApp
 from tui.feed import RecordedFeed, read_items
@@ -151,3 +154,105 @@ async def test_messages_that_arrive_while_the_app_shuts_down_are_dropped() -> No
     app.feed_state(state)
     app.feed_event(event)
     app._check_stale()
+
+
+def _alive(app: LabvoltApp, mode: str) -> None:
+    app.feed_alive("arm1", True, 1000.0)
+    app.feed_state(
+        State.model_validate(
+            {"seq": 1, "stamp": 1001.0, "mode": mode, "joints_deg": None, "gripper_mm": None,
+             "counts": None, "tcp_cm": None, "setpoint_deg": None, "motion": None,
+             "fault": None, "link": {"rate_hz": 10.0, "period_jitter_p99_ms": 0.1,
+                                     "tx_utilization": 0.2, "errors": 0}}
+        )
+    )  # fmt: skip
+
+
+async def test_the_first_steps_say_h_homes_until_the_arm_is_homed() -> None:
+    """Not "p plans, enter runs" to an arm that would refuse both."""
+    app, _ = make()
+    async with app.run_test(size=(120, 40)) as pilot:
+        _alive(app, "unhomed")
+        await pilot.pause()
+        said = str(app.query_one("#plan", Static).render())
+        assert "h homes first" in said and said.startswith("no plan yet"), said
+        app.feed_state(app.model.state.model_copy(update={"seq": 2, "mode": "idle"}))  # type: ignore[union-attr]
+        await pilot.pause()
+        assert str(app.query_one("#plan", Static).render()) == "no plan yet: p plans, enter runs"
+
+
+@pytest.mark.parametrize("size", [(80, 24), (120, 40)], ids=["80x24", "120x40"])
+async def test_a_notification_covers_neither_the_log_nor_the_banner(size: tuple[int, int]) -> None:
+    """A refusal's toast sits over the top view: the event log's lines stay whole, and the
+    banner, the left panel and the footer stay in sight."""
+    from textual.widgets._toast import Toast
+
+    app, _ = make()  # no daemon: the banner is up, and every request is refused
+    async with app.run_test(size=size, notifications=True) as pilot:
+        await pilot.press("h")
+        await until(pilot, lambda: len(app.screen.query(Toast)) > 0, "the refusal's toast")
+        toast = app.screen.query(Toast).first().region
+        for wid in ("#log", "#banner", "#left", "KeysFooter"):
+            other = app.query_one(wid).region
+            assert not toast.overlaps(other), (wid, toast, other)
+
+
+async def test_an_estop_refusals_toast_goes_with_the_reset() -> None:
+    """The badge reads IDLE after `r`: the estop_active toast must not say otherwise."""
+    from textual.widgets._toast import Toast
+
+    app, _ = make()
+    async with app.run_test(size=(120, 40), notifications=True) as pilot:
+        _alive(app, "estop")
+        refused = Reply.refuse("estop_active", "emergency stop is latched; send reset first")
+        app.feed_reply("move to start", refused, 1002.0)
+        await until(pilot, lambda: len(app.screen.query(Toast)) > 0, "the refusal's toast")
+        said = str(app.screen.query(Toast).first().render())
+        assert "press r to reset first" in said and "send reset" not in said, said
+        app.feed_event(Event(seq=2, stamp=1003.0, kind="reset"))
+        app.feed_state(app.model.state.model_copy(update={"seq": 3, "mode": "idle"}))  # type: ignore[union-attr]
+        await until(pilot, lambda: len(app.screen.query(Toast)) == 0, "the toast gone")
+        assert app.model.refusal is None and app.model.mode == "idle"
+
+
+async def test_the_scene_form_has_column_headers_and_judges_each_field_as_typed() -> None:
+    """Headers over the columns; a letter is kept and said on its field, at once; a start the
+    arm cannot reach is said on the start row as it is typed, and Apply refuses it."""
+    app, _ = make()
+    async with app.run_test(size=(120, 40)) as pilot:
+        await pilot.press("o")
+        screen = app.screen
+        assert isinstance(screen, SceneScreen)
+        for head, names in (("pose-head", "pitch °"), ("obstacle-head", "diameter cm")):
+            labels = [str(w.render()) for w in screen.query(f"#{head} Label")]
+            assert labels[1:] == ["x cm", "y cm", "z cm", names], labels
+        y = screen.query_one("#goal-y", Input)
+        y.focus()
+        await pilot.press("end", "a")
+        await pilot.pause()
+        assert y.value.endswith("a") and y.has_class("-invalid")  # kept, and marked
+        assert "y: a number, in cm (not '-27.067a')" in row_error(app, "goal")  # before ctrl+s
+        await pilot.press("backspace")
+        await pilot.pause()
+        assert row_error(app, "goal") == "" and not y.has_class("-invalid")
+        x = screen.query_one("#start-x", Input)
+        x.focus()
+        x.value = ""
+        await pilot.press("9", "0", "0")
+        await pilot.pause()
+        said = row_error(app, "start")
+        assert said.startswith("start: out of the arm's reach at every tool pitch"), said
+        await pilot.press("ctrl+s")
+        assert isinstance(app.screen, SceneScreen)  # not applied
+        x.value = "45.087"
+        await pilot.pause()
+        assert row_error(app, "start") == ""
+        await pilot.press("ctrl+s")
+        assert not isinstance(app.screen, SceneScreen)
+
+
+async def until(pilot: Any, ok: Any, what: str, timeout: float = 5.0) -> None:
+    end = time.monotonic() + timeout
+    while not ok():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        await pilot.pause(0.05)

@@ -17,7 +17,7 @@ from daemon.wire.client import Client
 from tests.conftest import REPO, Rig, Watch, free_port, make_rig, runs, wait_for
 from tui.app import LabvoltApp
 from tui.feed import ZenohFeed
-from tui.model import Task
+from tui.model import Task, in_keys
 from tui.screens import DaemonsScreen, SceneScreen
 
 CASE2 = REPO / "scenes" / "paper_case2.toml"
@@ -161,8 +161,11 @@ async def test_a_refused_request_shows_its_message(tmp_path: Path) -> None:
                 await pilot.press("enter")
                 await until(pilot, lambda: app.model.refusal is not None, 15, "the refusal")
                 shown = text(app, "refusal")
-                assert "refused (not_homed)" in shown and expected.error.message in shown, shown
-                assert logged(app, expected.error.message)
+                # the daemon's message, in the UI's words: the key to press, not the command
+                said = in_keys("move to start", expected.error.message)
+                assert "send home" in expected.error.message and "press h" in said
+                assert "refused (not_homed)" in shown and said in shown, shown
+                assert logged(app, said)
                 await pilot.press("right")  # jog the base: refused too, with its own message
                 await until(pilot, lambda: "jog base" in (app.model.refusal or ""), 15, "jog")
                 assert "not_homed" in text(app, "refusal")

@@ -240,3 +240,41 @@ def test_a_plans_spline_is_drawn_as_its_pieces() -> None:
     assert np.allclose(drawn[200], ctrl[3]) and np.allclose(drawn[-1], ctrl[-1])
     one_curve = curve_points(ctrl, None, 401)
     assert not np.allclose(one_curve[200], ctrl[3])
+
+
+def test_a_refusal_says_which_key_to_press_and_names_the_start() -> None:
+    """The daemon tells any client what to send; the operator is told what to press, and the
+    leg to the task's start calls its target the start (the daemon calls it the goal)."""
+    m = Model(robot="arm1", where="x", alive=True)
+    unhomed = ErrorInfo(code="not_homed", message="not homed yet; send home first")
+    m.apply_reply("move to start", Reply(ok=False, error=unhomed), 1000.0)
+    assert m.refusal == "move to start refused (not_homed): not homed yet; press h to home first"
+    far = ErrorInfo(
+        code="unreachable",
+        message="the goal (900, 0, 30) cm is out of reach at every tool pitch (...)",
+    )
+    m.apply_reply("plan to start", Reply(ok=False, error=far), 1001.0)
+    assert m.refusal is not None and "the start (900, 0, 30) cm is out of reach" in m.refusal
+    m.apply_reply("move start → goal", Reply(ok=False, error=far), 1002.0)
+    assert m.refusal is not None and "the goal (900, 0, 30)" in m.refusal
+    fault = ErrorInfo(code="fault", message="fault (limit): base switch; reset")
+    m.apply_reply("jog base +2°", Reply(ok=False, error=fault), 1003.0)
+    assert m.refusal is not None and m.refusal.endswith("base switch; press r to reset")
+    m.apply_event(event("reset"))  # what it was refused for is cleared with the latch
+    assert m.refusal is None
+    line = m.apply_reply("reset", Reply(ok=True, cleared=False), 1004.0)
+    assert line.plain.endswith("reset: nothing was latched")
+
+
+def test_a_start_or_goal_out_of_reach_is_said_with_why() -> None:
+    from drivers.labvolt5250.model import ArmModel
+    from tui.model import reach_problem
+
+    arm = ArmModel()
+    assert reach_problem(arm, (45.087, 16.498, 25.399), None) is None  # case 2's start
+    assert reach_problem(arm, (21.62, -27.067, 20.614), -90.0) is None  # case 2's goal, down
+    far = reach_problem(arm, (900.0, 0.0, 30.0), None)
+    assert far is not None and "out of the arm's reach at every tool pitch" in far
+    assert "900.0 cm from the base axis" in far
+    pitched = reach_problem(arm, (90.0, 0.0, 30.0), -90.0)
+    assert pitched is not None and "pitched at -90 deg" in pitched

@@ -42,12 +42,14 @@ from drivers.labvolt5250.model import ArmModel
 from tui.feed import Feed
 from tui.model import (
     JOINT_NAMES,
+    LATCHED_CODES,
     MODE_STYLE,
     Model,
     Run,
     Task,
     bar,
     curve_points,
+    in_keys,
     joint_ranges,
     vec3,
 )
@@ -91,6 +93,15 @@ class KeysFooter(Footer):
             self.refresh(recompose=True)
 
 
+def _first_steps(mode: str) -> str:
+    """What the plan's place says before there is a plan: what to press next."""
+    if mode == "unhomed":
+        return "no plan yet: h homes first (then p plans, enter runs)"
+    if mode == "homing":
+        return "no plan yet: homing (then p plans, enter runs)"
+    return "no plan yet: p plans, enter runs"
+
+
 class LabvoltApp(App[None]):
     """The live panel, the two views, the event log; keys in the footer and the palette."""
 
@@ -116,6 +127,11 @@ class LabvoltApp(App[None]):
     .-tall #log { height: 12; }
     .-narrow #left { width: 41; padding: 0; }
     .-short #progress-label, .-short #plan { margin-top: 0; }
+    /* notifications over the top view, below the top bar and the banner's place: never over
+       the event log (they cut its lines) nor the banner, the left panel or the footer */
+    ToastRack { dock: top; align: right top; margin: 4 0 0 0; }
+    .-short ToastRack { margin: 2 0 0 0; }
+    Toast { max-width: 45%; margin: 0 0 1 0; }
     """
     HORIZONTAL_BREAKPOINTS = [(0, "-narrow"), (100, "-wide")]  # noqa: RUF012 (Textual's)
     VERTICAL_BREAKPOINTS = [(0, "-short"), (36, "-tall")]  # noqa: RUF012
@@ -163,6 +179,7 @@ class LabvoltApp(App[None]):
         self._view_key: object = None
         self._reset_bounds = True
         self._motion_end: dict[str, asyncio.Future[str]] = {}
+        self._latched_toasts: set[str] = set()  # codes of shown refusals a reset clears
         self._ended: dict[str, str] = {}
         # e-stop timing, for the bench: from the key to ESTOP on the screen (the daemon's
         # event or reply), and to the first `state` in mode estop
@@ -254,7 +271,9 @@ class LabvoltApp(App[None]):
     # ---- the feed (called on the loop) ------------------------------------------
 
     def feed_state(self, state: State) -> None:
+        was = self.model.mode
         self.model.apply_state(state)
+        self._latch_cleared(was)
         self._last_state_at = time.monotonic()
         if state.mode == "estop" and self.estop_pressed_at is not None:
             self.estop_state_latencies_s.append(time.monotonic() - self.estop_pressed_at)
@@ -268,7 +287,9 @@ class LabvoltApp(App[None]):
             self.estop_shown_from = None
 
     def feed_event(self, event: WireEvent) -> None:
+        was = self.model.mode
         self._write_log(self.model.apply_event(event))
+        self._latch_cleared(was)
         mid = event.details.get("motion_id")
         if event.kind in ("motion_done", "motion_aborted") and isinstance(mid, str):
             outcome = "done" if event.kind == "motion_done" else "aborted"
@@ -295,11 +316,30 @@ class LabvoltApp(App[None]):
         self._refresh_all()
 
     def feed_reply(self, what: str, reply: Reply, stamp: float) -> None:
+        was = self.model.mode
         self._write_log(self.model.apply_reply(what, reply, stamp))
         if not reply.ok and reply.error is not None:
-            self.notify(reply.error.message, title=f"{what}: {reply.error.code}", severity="error")
+            code = reply.error.code
+            self.notify(in_keys(what, reply.error.message), title=f"{what}: {code}",
+                        severity="error")  # fmt: skip
+            self._latched_toasts |= {code} & LATCHED_CODES
+        elif what == "reset":
+            self._drop_latched_toasts()
+        self._latch_cleared(was)
         self._refresh_all()
         self._note_estop_shown()
+
+    def _latch_cleared(self, was: str) -> None:
+        """Leaving e-stop or fault: what was refused for them no longer holds."""
+        if was in ("estop", "fault") and self.model.mode not in ("estop", "fault"):
+            self._drop_latched_toasts()
+
+    def _drop_latched_toasts(self) -> None:
+        """The notifications of refusals a reset clears the cause of (estop_active, fault)
+        go with it; Textual's notifications are removed together, so all of them go then."""
+        if self._latched_toasts:
+            self._latched_toasts.clear()
+            self.clear_notifications()
 
     def _write_log(self, line: Text) -> None:
         with contextlib.suppress(Exception):  # before compose, the model keeps it
@@ -423,7 +463,7 @@ class LabvoltApp(App[None]):
         m = self.model
         t = Text()
         if m.plan is None:
-            t.append("no plan yet: p plans, enter runs", style="grey50")
+            t.append(_first_steps(str(m.mode)), style="grey50")
         else:
             p = m.plan.plan
             t.append(f"{m.plan.what}\n", style="bold")
@@ -663,7 +703,9 @@ class LabvoltApp(App[None]):
     def action_scene(self) -> None:
         from tui.screens import SceneScreen
 
-        self.push_screen(SceneScreen(self.model.task, self.scene_dirs), self._scene_chosen)
+        self.push_screen(
+            SceneScreen(self.model.task, self.scene_dirs, self.arm), self._scene_chosen
+        )
 
     def _scene_chosen(self, task: Task | None) -> None:
         if task is None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -21,7 +22,7 @@ from numpy.typing import NDArray
 from rich.text import Text
 
 from daemon.wire.schema import Event, Mode, Obstacle, PlanSummary, Reply, SceneMessage, State
-from drivers.labvolt5250.model import ArmModel
+from drivers.labvolt5250.model import ArmModel, JointLimitViolation, Unreachable
 from planner import bezier, spline
 from planner.scene import Scene, load_scene, parse_scene
 
@@ -199,6 +200,57 @@ def clock(stamp: float) -> str:
     return time.strftime("%H:%M:%S", time.localtime(stamp))
 
 
+# ---------------------------------------------------------------- the daemon's words
+
+# refusals that a reset clears the cause of (the e-stop's latch, a fault)
+LATCHED_CODES = frozenset({"estop_active", "fault"})
+# what the daemon tells any client to send, as the keys this UI sends it with
+_KEYS = (
+    ("; send home first", "; press h to home first"),
+    ("; send reset first", "; press r to reset first"),
+)
+
+
+def in_keys(what: str, message: str) -> str:
+    """A refusal's message in this UI's words: the keys to press instead of the commands to
+    send, and a leg to the task's start named the start (the daemon calls every target of a
+    move its goal)."""
+    for said, key in _KEYS:
+        message = message.replace(said, key)
+    if message.endswith("; reset"):
+        message = message.removesuffix("; reset") + "; press r to reset"
+    if what.endswith("to start"):
+        message = re.sub(r"\bthe goal\b", "the start", message)
+    return message
+
+
+def reach_problem(arm: ArmModel, xyz: Sequence[float], pitch: float | None) -> str | None:
+    """Why the arm cannot put its tool point at `xyz` (at `pitch`, else at any pitch) within
+    its joint limits, or None: what the daemon would refuse a move there for, said while the
+    operator types it."""
+    p = np.asarray(xyz, dtype=float)
+    if pitch is not None:
+        try:
+            arm.ik(p, pitch)
+        except Unreachable as exc:
+            return f"out of the arm's reach with the tool pitched at {pitch:g} deg: {exc.reason}"
+        except JointLimitViolation as exc:
+            return f"only beyond a joint limit at pitch {pitch:g} deg: {exc}"
+        return None
+    grid = np.arange(-150.0, 150.5, 1.0)
+    pts = np.repeat(p[None, :], grid.size, 0)
+    for elbow_up in (True, False):
+        for over_top in (False, True):
+            q, ok = arm.ik_array(pts, grid, elbow_up, over_top)
+            if np.any(ok & (arm.limit_excess_deg(q) == 0)):
+                return None
+    r = math.hypot(p[0], p[1])
+    return (
+        f"out of the arm's reach at every tool pitch ({r:.1f} cm from the base axis, "
+        f"{p[2]:.1f} cm high)"
+    )
+
+
 # ---------------------------------------------------------------- the model
 
 
@@ -238,6 +290,7 @@ class Model:
     executed: list[Vec3] = field(default_factory=list)
     run: Run | None = None
     refusal: str | None = None
+    refusal_code: str | None = None
     # the daemon said the e-stop is latched (its `estop` event, or `ok` to cmd/estop): shown at
     # once, without waiting for the next tick's `state`; cleared by its `reset` event
     estop_latched: bool = False
@@ -322,6 +375,8 @@ class Model:
                 return self._line(ev.stamp, f"E-STOP ({d.get('source', '?')})", "bold red")
             case "reset":
                 self.estop_latched = False
+                if self.refusal_code in LATCHED_CODES:  # what it refused for is cleared
+                    self.refusal = self.refusal_code = None
                 return self._line(ev.stamp, "reset", "green")
             case "connected":
                 kept = "kept" if d.get("homing_kept") else "not kept"
@@ -335,13 +390,17 @@ class Model:
         return self._line(ev.stamp, f"{ev.kind} {d}")  # pragma: no cover - kinds are closed
 
     def apply_reply(self, what: str, reply: Reply, stamp: float) -> Text:
-        """A reply to one of this TUI's requests: a refusal is shown with its message."""
+        """A reply to one of this TUI's requests: a refusal is shown with its message, in
+        this UI's words (`in_keys`)."""
         if not reply.ok:
             err = reply.error
             code, msg = (err.code, err.message) if err is not None else ("?", "refused")
-            self.refusal = f"{what} refused ({code}): {msg}"
+            self.refusal = f"{what} refused ({code}): {in_keys(what, msg)}"
+            self.refusal_code = code
             return self._line(stamp, self.refusal, "bold red")
-        self.refusal = None
+        self.refusal = self.refusal_code = None
+        if what == "reset" and reply.cleared is False:
+            return self._line(stamp, "reset: nothing was latched", "green")
         if what == "e-stop" and not self.estop_latched:
             self.estop_latched, self.estop_stamp = True, stamp  # `ok` means latched (docs/api.md)
         if reply.plan is not None:

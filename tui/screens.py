@@ -1,14 +1,18 @@
 """Dialogs: the scene (a file, or start, goal and obstacles edited in a form) and the daemons.
 
-Every field is numeric; each is validated as it is typed (the error shows under its row),
-and the whole task is then judged by the scene file rules (planner.scene), whose one-line
-reason is shown on the row it names. E-stop keys never reach these inputs (tui.app).
+Every field is numeric, under its column's header (x, y, z in cm; the pitch in degrees or
+the diameter in cm). Each is validated as it is typed, on that field: a character that is
+no number is kept and the field marked, its row naming the field and why, and a start or
+goal the arm cannot reach within its joint limits is said on its row as soon as its three
+numbers are typed. Apply (ctrl+s) then judges the whole task by the scene file rules
+(planner.scene), whose one-line reason is shown on the row it names. E-stop keys never reach
+these inputs (tui.app).
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import ClassVar
 
@@ -17,13 +21,14 @@ from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
 from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.screen import ModalScreen
-from textual.validation import Number, ValidationResult, Validator
+from textual.validation import ValidationResult, Validator
 from textual.widgets import Button, Input, Label, OptionList, Static
 from textual.widgets.option_list import Option
 
 from daemon.wire.schema import Obstacle
+from drivers.labvolt5250.model import ArmModel
 from planner.scene import SceneError, parse_scene
-from tui.model import Task
+from tui.model import Task, reach_problem
 
 MAX_OBSTACLES = 12
 AXES = ("x", "y", "z")
@@ -36,11 +41,15 @@ def _number(value: str) -> float | None:
         return None
 
 
+def _said(value: str) -> str:
+    return f" (not {value!r})" if value.strip() else ""
+
+
 class _Finite(Validator):
     def validate(self, value: str) -> ValidationResult:
         v = _number(value)
         if v is None or v != v or v in (float("inf"), float("-inf")):
-            return self.failure("a number, in cm")
+            return self.failure(f"a number, in cm{_said(value)}")
         return self.success()
 
 
@@ -50,8 +59,39 @@ class _Pitch(Validator):
             return self.success()  # empty: the daemon chooses
         v = _number(value)
         if v is None or not -180.0 <= v <= 180.0:
-            return self.failure("pitch: empty, or degrees in [-180, 180]")
+            return self.failure(f"pitch: empty, or degrees in [-180, 180]{_said(value)}")
         return self.success()
+
+
+class _Diameter(Validator):
+    def validate(self, value: str) -> ValidationResult:
+        v = _number(value)
+        if v is None or not (1e-3 <= v < float("inf")):
+            return self.failure(f"diameter: a number > 0 cm{_said(value)}")
+        return self.success()
+
+
+Reach = Callable[[tuple[float, float, float], float | None], str | None]
+"""Why the arm cannot reach a tool point (at a pitch, or at any), or None."""
+
+
+class Head(Horizontal):
+    """The columns' names above a group of rows."""
+
+    DEFAULT_CSS = """
+    Head { height: 1; margin-top: 1; }
+    Head Label { width: 12; padding: 0 0 0 1; color: $text-muted; text-style: bold; }
+    Head Label.name { width: 10; padding: 0; }
+    """
+
+    def __init__(self, names: Iterable[str], *, id: str) -> None:
+        super().__init__(id=id)
+        self.names = list(names)
+
+    def compose(self) -> ComposeResult:
+        yield Label("", classes="name")
+        for name in self.names:
+            yield Label(name)
 
 
 def _fmt(v: float | None) -> str:
@@ -68,31 +108,34 @@ class Row(Horizontal):
     Row .err { width: 1fr; color: $error; padding: 1 0 0 1; }
     """
 
-    def __init__(self, name: str, values: Iterable[float | None], last: str, *, id: str) -> None:
+    def __init__(
+        self,
+        name: str,
+        values: Iterable[float | None],
+        last: str,
+        *,
+        id: str,
+        reach: Reach | None = None,
+    ) -> None:
         super().__init__(id=id)
         self.row_name = name
         self.values = list(values)
         self.last = last
+        self.reach = reach  # a start or a goal: the arm must reach it
 
     def compose(self) -> ComposeResult:
+        # plain text fields: a letter typed is kept and said, never dropped without a word
         yield Label(self.row_name, classes="name")
         for axis, v in zip(AXES, self.values[:3], strict=True):
-            yield Input(
-                _fmt(v),
-                placeholder=axis,
-                type="number",
-                validators=[_Finite()],
-                id=f"{self.id}-{axis}",
-            )
+            yield Input(_fmt(v), placeholder=axis, validators=[_Finite()], id=f"{self.id}-{axis}")
         if self.last == "pitch":
             yield Input(
                 _fmt(self.values[3]), placeholder="pitch°", validators=[_Pitch()],
-                id=f"{self.id}-pitch", restrict=r"[-+0-9.]*",
+                id=f"{self.id}-pitch",
             )  # fmt: skip
         else:
             yield Input(
-                _fmt(self.values[3]), placeholder="diam.", type="number",
-                validators=[Number(minimum=1e-3, failure_description="diameter: a number > 0 cm")],
+                _fmt(self.values[3]), placeholder="diam.", validators=[_Diameter()],
                 id=f"{self.id}-d",
             )  # fmt: skip
         if self.last == "d":
@@ -102,16 +145,31 @@ class Row(Horizontal):
     def error(self, message: str) -> None:
         self.query_one(".err", Static).update(message)
 
+    def error_text(self) -> str:
+        return str(self.query_one(".err", Static).render())
+
+    @on(Input.Changed)
+    def _typed(self, event: Input.Changed) -> None:
+        """As it is typed: the row says what is wrong with it now (or nothing)."""
+        event.stop()
+        _, _, err = self.read()
+        self.error(err or "")
+
     def read(self) -> tuple[tuple[float, float, float] | None, float | None, str | None]:
-        """(xyz, last value, the first field's error) from the inputs."""
+        """(xyz, last value, the first field's error, or why the arm cannot reach it)."""
         inputs = list(self.query(Input))
         for inp in inputs:
             res = inp.validate(inp.value)
             if res is not None and not res.is_valid:
                 return None, None, f"{inp.placeholder}: {res.failure_descriptions[0]}"
         x, y, z = (float(i.value) for i in inputs[:3])
-        last = inputs[3].value.strip()
-        return (x, y, z), (float(last) if last else None), None
+        last_text = inputs[3].value.strip()
+        last = float(last_text) if last_text else None
+        if self.reach is not None:
+            problem = self.reach((x, y, z), last)
+            if problem is not None:
+                return None, None, f"{self.row_name}: {problem}"
+        return (x, y, z), last, None
 
 
 class SceneScreen(ModalScreen[Task | None]):
@@ -134,9 +192,13 @@ class SceneScreen(ModalScreen[Task | None]):
         Binding("ctrl+s", "apply", "Apply"),
     ]
 
-    def __init__(self, task: Task | None, scene_dirs: Iterable[Path]) -> None:
+    def __init__(
+        self, task: Task | None, scene_dirs: Iterable[Path], arm: ArmModel | None = None
+    ) -> None:
         super().__init__()
         self.initial = task
+        model = arm or ArmModel()
+        self.reach: Reach = lambda xyz, pitch: reach_problem(model, xyz, pitch)
         self.files = sorted(
             {p.resolve() for d in scene_dirs if d.is_dir() for p in d.glob("*.toml")}
         )
@@ -150,8 +212,16 @@ class SceneScreen(ModalScreen[Task | None]):
             with VerticalScroll(id="rows"):
                 s = t.start_cm if t and t.start_cm else (None, None, None)
                 g = t.goal_cm if t and t.goal_cm else (None, None, None)
-                yield Row("start", [*s, t.start_pitch_deg if t else None], "pitch", id="start")
-                yield Row("goal", [*g, t.goal_pitch_deg if t else None], "pitch", id="goal")
+                yield Head(("x cm", "y cm", "z cm", "pitch °"), id="pose-head")
+                yield Row(
+                    "start", [*s, t.start_pitch_deg if t else None], "pitch", id="start",
+                    reach=self.reach,
+                )  # fmt: skip
+                yield Row(
+                    "goal", [*g, t.goal_pitch_deg if t else None], "pitch", id="goal",
+                    reach=self.reach,
+                )  # fmt: skip
+                yield Head(("x cm", "y cm", "z cm", "diameter cm"), id="obstacle-head")
                 for o in t.obstacles if t else ():
                     yield self._obstacle_row(o.center_cm, o.diameter_cm)
             yield Static("", id="general")
