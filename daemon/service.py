@@ -509,9 +509,12 @@ class Daemon:
         measured = ex.measured if ex is not None else None
         if measured is None:
             return Refused("link_down", "no measured position of the arm yet"), None
+        try:  # within its limits to the counts' resolution, and planned from within them
+            start = self.cfg.arm.measured_start(measured.position)
+        except JointLimitViolation as exc:
+            return Refused("joint_limit", f"the start pose (the arm's measured pose): {exc}"), None
         p = self.cfg.planner
         preset = options.preset or p.preset
-        start = measured.position
         job = PlanJob(
             start=start,
             goal=target(start),
@@ -691,7 +694,7 @@ class Daemon:
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
         if not self.sup.needs_reset():
-            return Reply(ok=True)  # nothing latched: no command for the controller
+            return Reply(ok=True, cleared=False)  # nothing latched: no command for the controller
         assert self._loop is not None
         fut = self._reset
         if fut is None:  # resets coalesce: one SET ESTOP 0 answers them all
@@ -708,7 +711,7 @@ class Daemon:
         if isinstance(done, ResetFailed):
             code: ErrorCode = "estop_active" if done.refused else "link_down"
             return self._refused(ctx, code, done.message)
-        return Reply(ok=True)
+        return Reply(ok=True, cleared=True)
 
     async def on_gripper(self, payload: bytes | None, ctx: RequestContext) -> Reply:
         req = self._accept(ctx, GripperRequest, payload)
@@ -756,16 +759,26 @@ class Daemon:
             measured = ex.measured
             if measured is None:
                 return self._refused(ctx, "link_down", "no measured position of the arm yet")
-            a = measured.position
+            arm = self.cfg.arm
+            try:  # the measured start within its limits to the counts' resolution
+                a = arm.measured_start(measured.position)
+            except JointLimitViolation as exc:
+                return self._refused(
+                    ctx, "joint_limit", f"the start pose (the arm's measured pose): {exc}"
+                )
             b = dataclasses.replace(
                 a,
                 wrist_roll=a.wrist_roll + roll_delta,
                 gripper_mm=a.gripper_mm if gripper_mm is None else gripper_mm,
             )
             try:
-                self.cfg.arm.check_limits(b)
+                arm.check_limits(b)
             except JointLimitViolation as exc:
                 return self._refused(ctx, "joint_limit", str(exc))
+            # the target as it lands: on a count within the limits (a full open is the last
+            # count at or below the gripper's limit, not the nearest one beyond it)
+            landed = arm.on_counts(b)
+            b = dataclasses.replace(b, wrist_roll=landed.wrist_roll, gripper_mm=landed.gripper_mm)
             ctl = self.cfg.controller
             dur = max(
                 abs(roll_delta) / self.cfg.planner.joint_speed_deg_s,
