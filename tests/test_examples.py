@@ -324,6 +324,7 @@ def test_every_example_is_a_valid_command(example: Example) -> None:
             raise AssertionError(f"{example}: usage error") from exc
 
 
+@pytest.mark.process  # a fake robot and a daemon
 @pytest.mark.parametrize("example", RUN, ids=str)
 def test_every_example_runs_as_written(bench: Bench, example: Example, tmp_path: Path) -> None:
     bench.ready(example)
@@ -368,6 +369,7 @@ def _serves(
     return _interrupt(proc)
 
 
+@pytest.mark.process  # a fake robot and a daemon
 def test_the_api_docs_move_payloads_run(bench: Bench) -> None:
     """docs/api.md's `cmd/move` payloads, as written: accepted, and the arm arrives."""
     for payload in payload_examples():
@@ -377,6 +379,7 @@ def test_the_api_docs_move_payloads_run(bench: Bench) -> None:
         bench.watch.wait_event("motion_done", 60, motion_id=reply["motion_id"])
 
 
+@pytest.mark.process  # a fake robot and a daemon
 def test_the_readmes_python_client_runs(bench: Bench) -> None:
     """The README's Python example, its endpoint the test daemon's: the move is accepted."""
     for body in python_examples():

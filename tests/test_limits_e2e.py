@@ -198,6 +198,7 @@ def _roll_to(arm: Arm, target: float) -> None:
         arm.jog("wrist_roll", math.copysign(min(abs(left), 360.0), left))
 
 
+@pytest.mark.process  # a fake robot and a daemon
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_each_axis_goes_to_its_limit_and_away(arm: Arm, case: Case) -> None:
     limit = _limit(case.axis, case.end)

@@ -74,6 +74,7 @@ def _png_text(png: bytes) -> dict[str, str]:
     return out
 
 
+@pytest.mark.process  # two fresh Python processes
 def test_make_plan_writes_the_same_bytes_as_the_committed_picture(tmp_path: Path) -> None:
     """`make plan`'s command, twice, in fresh processes (another hash seed; a matplotlibrc
     that changes the style): the same bytes each time, no version or date in them, and the
