@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import assert_never
 
 from daemon.config import DaemonConfig
 from daemon.loop_core import (
@@ -373,7 +374,7 @@ class Executor:
             case Refusal() | Replaced() | AlreadyStarted():
                 pass  # answers for the caller
             case _:
-                raise AssertionError(f"unknown output {out!r}")
+                assert_never(out)
 
     def _stream(self, target: JointPosition | None, speed: int) -> CoreInput:
         budget = self.core.settings.reply_budget_s

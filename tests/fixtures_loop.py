@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
+from typing import assert_never
 
 import numpy as np
 
@@ -205,7 +206,7 @@ class SimLoop:
             case Refusal() | Replaced() | AlreadyStarted():
                 pass
             case _:
-                raise AssertionError(f"unknown output {out!r}")
+                assert_never(out)
 
     def _stream(self, target: JointPosition | None, speed: int) -> CoreInput:
         try:
