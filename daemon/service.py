@@ -45,7 +45,7 @@ from daemon.journal import (
     JournalWriter,
     RecordUnwritable,
 )
-from daemon.loop_core import Replaced, Ticket, published_mode
+from daemon.loop_core import Refusal, Replaced, Ticket, published_mode
 from daemon.loop_events import (
     Connected,
     EstopSeen,
@@ -752,9 +752,9 @@ class Daemon:
         if isinstance(ex, str):
             return self._refused(ctx, "fault", ex)
         ticket = next(self._tickets)
-        taken = ex.reserve(ticket)
-        if taken is not None:
-            return self._refused(ctx, "busy", "the arm is moving")
+        taken = ex.reserve(ticket)  # (never Replaced: no replace asked)
+        if isinstance(taken, Refusal):
+            return self._refused(ctx, taken.code, taken.message)
         try:
             measured = ex.measured
             if measured is None:
