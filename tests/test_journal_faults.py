@@ -83,6 +83,13 @@ def test_a_full_disk_stops_motion_and_every_motion_that_ran_is_journalled(
     while len(replies) < JOGS and time.monotonic() < end:
         replies.append(jog_and_wait(client, watch, 3.0 * sign))
         sign = -sign if replies[-1].get("ok") else sign
+
+    def journal_fault_state() -> bool:
+        with watch.lock:
+            return bool(watch.states) and (watch.states[-1]["fault"] or {}).get("code") == "journal"
+
+    # (the refusals can all come within the tick that publishes the fault: wait for its state)
+    wait_for(journal_fault_state, 5, "a state with the journal fault")
     t_full_end = time.time()
     codes = [code(r) for r in replies]
     ran = [r["motion_id"] for r in replies if r.get("ok")]

@@ -78,7 +78,13 @@ def _png_text(png: bytes) -> dict[str, str]:
 def test_make_plan_writes_the_same_bytes_as_the_committed_picture(tmp_path: Path) -> None:
     """`make plan`'s command, twice, in fresh processes (another hash seed; a matplotlibrc
     that changes the style): the same bytes each time, no version or date in them, and the
-    bytes of docs/paper_case2.png (else `make plan` and commit it)."""
+    picture of docs/paper_case2.png (else `make plan` and commit it).
+
+    The committed picture is compared by its pixels, not its bytes: another CPU takes other
+    SIMD paths through numpy, and a last-bit difference moves a curve by a fraction of a
+    pixel (an AMD EPYC here drew 601 of 840,000 pixels other than the machine that committed
+    it). A stale picture differs far more: a changed plan moves whole curves and the title's
+    lengths."""
     rc = tmp_path / "matplotlibrc"
     rc.write_text("lines.linewidth: 4\nfont.size: 20\nsavefig.dpi: 300\n")
     plot = [sys.executable, "-m", "daemon.cli", "plan", "scenes/paper_case2.toml", "--plot"]
@@ -97,8 +103,17 @@ def test_make_plan_writes_the_same_bytes_as_the_committed_picture(tmp_path: Path
     meta = _png_text(pngs[0])
     assert "Software" not in meta and b"Matplotlib" not in pngs[0]
     assert "tool point, margin 0" in meta["Title"]
-    committed = (REPO / "docs" / "paper_case2.png").read_bytes()
-    assert pngs[0] == committed, "docs/paper_case2.png is not what `make plan` draws: run it"
+    import matplotlib.image
+    import numpy as np
+
+    committed = REPO / "docs" / "paper_case2.png"
+    stale = "docs/paper_case2.png is not what `make plan` draws: run it"
+    assert _png_text(committed.read_bytes()) == meta, stale
+    drawn = matplotlib.image.imread(tmp_path / "case2_0.png")
+    kept = matplotlib.image.imread(committed)
+    assert drawn.shape == kept.shape, stale
+    differing = int((np.abs(drawn - kept).max(axis=2) > 0.02).sum())
+    assert differing < 0.002 * drawn.shape[0] * drawn.shape[1], (stale, differing)
 
 
 def test_the_picture_marks_where_the_path_touches_a_sphere() -> None:

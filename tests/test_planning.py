@@ -411,7 +411,11 @@ async def test_repeated_kills_for_a_while_every_request_answered_in_time() -> No
         await asyncio.gather(client(True), client(False), killer())
         assert len(outcomes) >= 4 and set(outcomes) <= {"ok", "fault", "busy"}, outcomes
         # each worker killed is one failure, heard once (the killer may hit a worker the
-        # hook has just killed: one worker, one failure)
+        # hook has just killed: one worker, one failure); the last kill can land as the
+        # clients end, and is heard a moment later
+        heard_by = time.monotonic() + 5.0
+        while p.failures < len(killed | set(hook.killed)) and time.monotonic() < heard_by:
+            await asyncio.sleep(0.05)
         assert killed and p.failures == len(killed | set(hook.killed)), (p.failures, killed)
         out = await answer(p, job(), 60)
         assert isinstance(out, Plan), out

@@ -98,9 +98,19 @@ class Watcher:
             if outcome is None and not self.client.wait_alive(0.5):
                 outcome = Outcome(EXIT_NO_DAEMON, "the daemon went away")
             if outcome is not None:
-                return outcome
+                return outcome if stopping is None else self._at_rest(outcome, end)
             if time.monotonic() >= end:
                 return Outcome(EXIT_FAILED, f"no outcome within {timeout_s:g} s")
+
+    def _at_rest(self, outcome: Outcome, end: float) -> Outcome:
+        """After Ctrl-C's stop, the outcome once the arm is still: the motion's end is
+        published when its last setpoint is dropped, while the STOP may still be on its way
+        and the arm slowing down; the command returns only when the state says neither."""
+        while (s := self.state) is not None and s.mode in ("moving", "stopping"):
+            if time.monotonic() >= end:
+                return Outcome(EXIT_FAILED, f"{outcome.message}; the arm is still {s.mode}")
+            time.sleep(0.02)
+        return outcome
 
     def _next(
         self,
