@@ -44,18 +44,21 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-# The standing proof suites run last, on their own, so that their tables (faults survived,
-# fuzz counts) print in the log. `make unit TEST_WORKERS=2` runs the rest in two processes
-# (pytest-xdist), but not by default: on two cores the other worker's CPU-bound tests can
-# delay a daemon's control loop past its overrun bound (seen once: a 126 ms late tick), and
-# CI's verdict must not depend on the draw of neighbours.
-TEST_WORKERS ?= 1
+# Three runs of pytest. Most tests wait (for a daemon, a motion at the planner's speed, the
+# 9600-baud line): 719 of them took 855 s one at a time here with 310 s of CPU, so they run in
+# TEST_WORKERS processes (pytest-xdist; worksteal evens out the long ones). The tests about
+# the wire's real timing (`wire_timing`) then run alone, with no neighbour to delay a byte;
+# the standing proof suites last, on their own, so that their tables (faults survived, fuzz
+# counts) print in the log. `make unit TEST_WORKERS=1` runs everything one at a time.
+TEST_WORKERS ?= 4
 PROOF_SUITES := tests/faults tests/fuzz
-PARALLEL := $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS))
+PARALLEL := $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist worksteal)
+NOT_PROOF := $(PROOF_SUITES:%=--ignore=%)
 
 unit: $(STAMP)
-	@for args in "$(PARALLEL) $(PROOF_SUITES:%=--ignore=%)" "$(PROOF_SUITES)"; do \
-		echo "pytest -q $$args"; $(BIN)/python -m pytest -q --durations=15 $$args; rc=$$?; \
+	@for args in "$(PARALLEL) -m 'not wire_timing' $(NOT_PROOF)" "-m wire_timing $(NOT_PROOF)" \
+			"$(PROOF_SUITES)"; do \
+		echo "pytest -q $$args"; eval $(BIN)/python -m pytest -q --durations=15 $$args; rc=$$?; \
 		if [ $$rc -eq 5 ]; then echo "no tests collected: $$args"; exit 1; fi; \
 		if [ $$rc -ne 0 ]; then exit $$rc; fi; \
 	done
