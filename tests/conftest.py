@@ -9,6 +9,7 @@ import contextlib
 import json
 import multiprocessing.process
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -33,6 +34,16 @@ REPO = Path(__file__).resolve().parents[1]
 # by neighbours, this 2-core machine took over 15 s to start a daemon (it imports the
 # planner, and starts the planner's worker process, before it declares itself alive).
 STARTUP_S = 60.0
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The tests press Ctrl-C (SIGINT) on the commands they start, as a person at a terminal
+    does. A suite started in the background of a script (`make test &`, nohup, some CI
+    runners) inherits SIGINT ignored, and so would every command it starts, which then never
+    hears the Ctrl-C: the suite takes it back to the default first, as a terminal gives it to
+    a foreground job."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _refuse(what: str) -> Any:
