@@ -9,7 +9,7 @@ Meanwhile `--clients` processes (each its own Zenoh session) send `--rate` reque
 each for `--seconds`: one in ten a `cmd/plan` (to goals spread over the workspace), the rest
 `scene` gets; every request has a 2 s timeout, sent without waiting for the previous one
 (Zenoh callbacks). A separate, unloaded subscriber measures the `state` stream (arrival
-jitter, sequence gaps). Reported in one table against issue 7's targets; RSS, file
+jitter, sequence gaps). Reported in one table against the targets under load; RSS, file
 descriptors and threads of the daemon and its planner before, at the end of and after the
 load.
 

@@ -37,7 +37,7 @@ from planner.scene import Scene, load_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 CASES = ("paper_case1", "paper_case2")
-TARGET_GAP_PCT = {0.0: 0.01, 1.0: 0.1}  # issue 2: default vs the lower bound
+TARGET_GAP_PCT = {0.0: 0.01, 1.0: 0.1}  # the targets: default vs the lower bound
 TARGET_PEER_PCT = 0.01  # default vs AORRTC's 0.5 s length
 TARGET_SPEEDUP = 10.0
 TARGET_MS = 50.0

@@ -2,7 +2,7 @@
 
 Starts the fake robot and the daemon as child processes (as a user would), homes, then moves
 back and forth between the two paper goals through case 1's obstacles for `--seconds`, and
-prints one table against the targets of issue 4. Sources, so nothing is taken on trust:
+prints one table against the streaming targets. Sources, so nothing is taken on trust:
 
 * rate, period jitter p50/p99/max, overruns, link utilisation: the executor's own LoopStats
   (its last 600 ticks), journalled by the daemon when it stops;
@@ -189,7 +189,7 @@ def report(
     row("link utilisation (out)", f"{loop['tx_utilization']:.1%}", "<= 90 %",
         loop["tx_utilization"] <= 0.9)  # fmt: skip
     # a new motion's first RUN leaves at the next tick (ticks are fixed: a command never adds
-    # one), so this is up to a period; before issue 7 a command re-phased the ticks (~3 ms)
+    # one), so this is up to a period; before they were fixed a command re-phased them (~3 ms)
     period_ms = 1000.0 / rate
     row("request -> 1st RUN byte - plan time p50/max",
         f"{np.median(fs):.1f} / {fs.max():.1f} ms", "<= 1 period + 20 ms",

@@ -1,4 +1,4 @@
-"""The planner on scenes it never saw: issue 9's 40 random scenes, against OMPL and the best
+"""The planner on scenes it never saw: 40 random scenes of its own family, against OMPL and the best
 known path, in one run.
 
     .venv/bin/python bench/unseen.py              # full run (~15-20 minutes on 2 cores)
@@ -50,7 +50,7 @@ from planner.scene import Obstacles, PlannerSettings, Scene
 
 FloatArray = NDArray[np.float64]
 
-SCENE_SEED = 9  # issue 9
+SCENE_SEED = 9  # the family docs/benchmarks.md reports
 CROWDED, SCATTERED = 30, 10
 LOW, HIGH = np.array([20.0, -35.0, 12.0]), np.array([50.0, 35.0, 35.0])
 MIN_SPAN_CM = 30.0
@@ -114,7 +114,7 @@ def _scene(arm: ArmModel, rng: np.random.Generator, crowded: bool) -> Scene:
 
 
 def scenes(seed: int = SCENE_SEED, count: int = CROWDED + SCATTERED) -> list[Scene]:
-    """The benchmark's scenes: the first 3/4 crowded, the rest scattered (issue 9's family)."""
+    """The benchmark's scenes: the first 3/4 crowded, the rest scattered."""
     arm = ArmModel()
     rng = np.random.default_rng(seed)
     crowded = round(count * CROWDED / (CROWDED + SCATTERED))
@@ -362,7 +362,7 @@ def verdicts(
     arm_peers: Sequence[tuple[Method, str]],
     bound: Sequence[float],
 ) -> list[str]:
-    """Issue 9's targets, measured in this run."""
+    """The targets for unseen scenes, measured in this run."""
     out: list[str] = []
     gaps = _gaps(tool, bound)
     med, worst = _pct(gaps, 50), max(gaps, default=float("nan"))

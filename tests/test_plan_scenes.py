@@ -1,4 +1,4 @@
-"""The default preset beyond the paper's two scenes (issue 9): composite curves, the pitch as a
+"""The default preset beyond the paper's two scenes: composite curves, the pitch as a
 decision variable, the other side of crowded spheres, determinism, large scenes."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""The arm never moves from a pose it did not plan from: the ten hostile-client findings of
-issue 7, each replayed against the real daemon and the fake robot (processes, a real pty at
+"""The arm never moves from a pose it did not plan from: ten findings of a hostile
+client, each replayed against the real daemon and the fake robot (processes, a real pty at
 9600 baud, real Zenoh sessions). Every test judges the wire itself, from the fake robot's
 record: no RUN may ask an axis to move further than one tick of the planned speed from where
 the arm really is.

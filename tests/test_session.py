@@ -498,7 +498,7 @@ def test_hardhome_forgets_the_previous_setpoint() -> None:
 def test_setpoints_lost_in_a_silence_are_forgotten_no_false_following_error() -> None:
     """The daemon gives a silent controller up for lost (the link stays open): the RUNs it
     streamed meanwhile never arrived, so the next reading must not be judged against them
-    (issue 12's fault campaign found the next motion faulting `following error`)."""
+    (the fault campaign found the next motion faulting `following error`)."""
     sim = homed_line()
     sim.inject("silence:0.5s")
     for k in range(3):  # three ticks into the silence: lost, 8 degrees of shoulder

@@ -1,1 +1,1 @@
-"""The standing fault campaign (issue 12): `python -m pytest tests/faults` prints its table."""
+"""The standing fault campaign: `python -m pytest tests/faults` prints its table."""

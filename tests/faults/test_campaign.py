@@ -1,4 +1,4 @@
-"""Issue 12's fault campaign: every fault the fake robot can inject, into one running daemon.
+"""The fault campaign: every fault the fake robot can inject, into one running daemon.
 
 For each scenario (tests/faults/campaign.py: SCENARIOS), against the daemon and the fake
 robot as processes on a real pty at 9600 baud: the fault is detected and published as a typed

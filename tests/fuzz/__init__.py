@@ -1,1 +1,1 @@
-"""The standing fuzz suites (issue 12): `python -m pytest tests/fuzz` prints their counts."""
+"""The standing fuzz suites: `python -m pytest tests/fuzz` prints their counts."""

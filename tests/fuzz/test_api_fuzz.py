@@ -1,4 +1,4 @@
-"""Every `cmd/*` key and the `scene` key fuzzed with hypothesis (issue 12), against the real
+"""Every `cmd/*` key and the `scene` key fuzzed with hypothesis, against the real
 daemon and fake robot (processes, a real pty at 9600 baud, real Zenoh on loopback).
 
 What is sent: random JSON of any shape; valid requests with one field made wrong (wrong

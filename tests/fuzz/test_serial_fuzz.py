@@ -1,4 +1,4 @@
-"""The serial parsers with random bytes (issue 12): never an exception, whatever arrives.
+"""The serial parsers with random bytes: never an exception, whatever arrives.
 
 Three consumers of the wire, each fed arbitrary bytes in arbitrary chunks, mixed with lines
 that are nearly right (real commands and replies with bytes flipped, cut or doubled):
