@@ -8,14 +8,22 @@ each; bench/races.py runs fifty and prints the table.
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
-from tests.conftest import Rig, Watch, wait_for
+from drivers.labvolt5250.model import JOINTS, ArmModel
+from tests.conftest import Rig, Watch, runs, wait_for
 
+ARM = ArmModel()
+# one tick of the planner's joint speed, twice (the arm lags its setpoint by up to a tick),
+# plus a degree: a RUN asking more than this of any axis is a jump
+_CFG = load_config()
+MAX_STEP_DEG = 2 * _CFG.planner.joint_speed_deg_s * _CFG.period_s + 1.0
 CASE1_GOAL = [54.521, 20.685, 15.028]
 REPLACEMENT = [40.0, 10.0, 30.0]
 BACK = [30.0, 5.0, 65.0]  # near home: where each trial starts its first move from
@@ -26,6 +34,31 @@ def move(xyz: list[float], **options: Any) -> dict[str, Any]:
     if options:
         body["options"] = options
     return body
+
+
+def counts_series(rig: Rig) -> tuple[list[float], list[list[int]]]:
+    ts, cs = [], []
+    for r in rig.records():
+        if "counts" in r:
+            ts.append(r["t"])
+            cs.append(r["counts"])
+    return ts, cs
+
+
+def jumps(rig: Rig) -> list[str]:
+    """Every RUN asking an axis for more than MAX_STEP_DEG from where the arm was then."""
+    ts, cs = counts_series(rig)
+    out = []
+    for t, target in runs(rig):
+        i = bisect.bisect_right(ts, t) - 1
+        if i < 0:
+            continue
+        here, want = ARM.from_counts(cs[i]), ARM.from_counts(target)
+        for name in JOINTS[:4]:  # the ones that move the tool point
+            d = abs(getattr(want, name) - getattr(here, name))
+            if d > MAX_STEP_DEG:
+                out.append(f"t={t:.2f} s: RUN asks {name} for {d:.1f} deg")
+    return out
 
 
 def ask(client: Client, key: str, body: Any = None, timeout: float = 20) -> dict[str, Any]:

@@ -7,7 +7,6 @@ the arm really is.
 
 from __future__ import annotations
 
-import bisect
 import itertools
 import json
 import os
@@ -24,52 +23,16 @@ import pytest
 
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
-from drivers.labvolt5250.model import JOINTS, ArmModel
+from drivers.labvolt5250.model import JOINTS
 from tests.conftest import STARTUP_S, Rig, Watch, home, runs, wait_for
+from tests.fixtures_races import ARM, CASE1_GOAL, MAX_STEP_DEG, jumps, move
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
-ARM = ArmModel()
 CFG = load_config()
-CASE1_GOAL = [54.521, 20.685, 15.028]
 A = [30.0, -25.0, 35.0]
 B = [35.0, 20.0, 35.0]
 NEAR_HOME = [30.0, 5.0, 65.0]  # ~2.5 s from home
-# one tick of the planner's joint speed, twice (the arm lags its setpoint by up to a tick),
-# plus a degree: a RUN asking more than this of any axis is a jump
-MAX_STEP_DEG = 2 * CFG.planner.joint_speed_deg_s * CFG.period_s + 1.0
-
-
-def move(xyz: list[float], **options: Any) -> dict[str, Any]:
-    body: dict[str, Any] = {"target": {"xyz_cm": xyz}}
-    if options:
-        body["options"] = options
-    return body
-
-
-def counts_series(rig: Rig) -> tuple[list[float], list[list[int]]]:
-    ts, cs = [], []
-    for r in rig.records():
-        if "counts" in r:
-            ts.append(r["t"])
-            cs.append(r["counts"])
-    return ts, cs
-
-
-def jumps(rig: Rig) -> list[str]:
-    """Every RUN asking an axis for more than MAX_STEP_DEG from where the arm was then."""
-    ts, cs = counts_series(rig)
-    out = []
-    for t, target in runs(rig):
-        i = bisect.bisect_right(ts, t) - 1
-        if i < 0:
-            continue
-        here, want = ARM.from_counts(cs[i]), ARM.from_counts(target)
-        for name in JOINTS[:4]:  # the ones that move the tool point
-            d = abs(getattr(want, name) - getattr(here, name))
-            if d > MAX_STEP_DEG:
-                out.append(f"t={t:.2f} s: RUN asks {name} for {d:.1f} deg")
-    return out
 
 
 def sent_since(rig: Rig, t0_wall: float, prefix: str) -> list[dict[str, Any]]:

@@ -21,7 +21,7 @@ from typing import Any, Literal
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import STARTUP_S, Rig, Watch, home, make_rig, wait_for
-from tests.test_safety_races import jumps
+from tests.fixtures_races import jumps
 
 CFG = load_config()
 PERIOD_S = CFG.period_s
