@@ -45,28 +45,29 @@ def homed(tmp_path: Path) -> Iterator[tuple[Rig, Client, Watch]]:
             client.close()
 
 
+# (each moment a trial of its own, on a daemon of its own: the suite's workers share them out)
+@pytest.mark.parametrize("after_s", [1.0, 0.5, 1.5])
 def test_a_replacement_while_moving_runs_only_if_answered_ok_and_leaks_nothing(
-    homed: tuple[Rig, Client, Watch],
+    homed: tuple[Rig, Client, Watch], after_s: float
 ) -> None:
     rig, client, watch = homed
-    for after_s in (1.0, 0.5, 1.5):
-        trial = replace_while_moving(rig, client, watch, after_s)
-        assert trial.replies["move"] == "ok", trial
-        assert trial.clean, trial
+    trial = replace_while_moving(rig, client, watch, after_s)
+    assert trial.replies["move"] == "ok", trial
+    assert trial.clean, trial
     assert "protocol" not in str(watch.events)
 
 
+@pytest.mark.parametrize("stop_after_s", [0.1, 0.2, 0.3])
 def test_a_stop_during_a_replacement_s_plan_lets_nothing_move_after_its_reply(
-    homed: tuple[Rig, Client, Watch],
+    homed: tuple[Rig, Client, Watch], stop_after_s: float
 ) -> None:
     rig, client, watch = homed
     other = Client(connect=[rig.endpoint])
     try:
         assert other.wait_alive(15)
-        for stop_after_s in (0.1, 0.2, 0.3):
-            trial = stop_during_replacement_plan(rig, client, other, watch, stop_after_s)
-            assert trial.replies["stop"] == "ok", trial
-            assert trial.clean, trial
+        trial = stop_during_replacement_plan(rig, client, other, watch, stop_after_s)
+        assert trial.replies["stop"] == "ok", trial
+        assert trial.clean, trial
     finally:
         other.close()
 
