@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -215,7 +216,11 @@ def test_record_has_rx_tx_counts_and_collisions(link: Path, tmp_path: Path) -> N
     assert any(x.get("rx") == "remote" for x in lines)
     assert any(x.get("tx") == ">END" for x in lines)
     samples = [x["t"] for x in lines if "counts" in x]
-    assert len(samples) >= 5 and all(0.01 < b - a < 0.05 for a, b in itertools.pairwise(samples))
+    # 50 Hz: spaced a period apart, never in a burst; a starved process skips samples rather
+    # than catching up, so a gap may be longer, but not the typical one
+    gaps = [b - a for a, b in itertools.pairwise(samples)]
+    assert len(samples) >= 5 and min(gaps) > 0.01, gaps
+    assert 0.015 < statistics.median(gaps) < 0.03, gaps
     hits = [x["collision"] for x in lines if "collision" in x]
     assert hits and hits[-1]["obstacle"] == 0 and hits[-1]["link"] == "gripper"
     assert all(x["t"] >= 0 for x in lines)
