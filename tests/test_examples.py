@@ -304,7 +304,8 @@ def test_examples_are_found() -> None:
     reason."""
     assert len(HELP) >= 30 and len(DOCS) >= 5 and len(IN_TOUR) >= 10
     assert any("move --joints" in e.text for e in HELP)
-    assert {e.source for e in DOCS} >= {"README.md", "docs/security.md", "docs/cli.md"}
+    # (the README's command lines are its tour; the rest of its old examples live in docs/cli.md)
+    assert {e.source for e in DOCS} >= {"docs/security.md", "docs/cli.md"}
     assert len(payload_examples()) == 2 and len(python_examples()) == 1
 
 
