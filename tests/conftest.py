@@ -250,6 +250,15 @@ def rig_client(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple
         yield rc
 
 
+@pytest.fixture
+def homed(rig_client: tuple[Rig, Client]) -> tuple[Rig, Client, Watch]:
+    """A rig whose arm is homed, and a Watch of all it published from before the homing."""
+    rig, client = rig_client
+    watch = Watch(client)
+    home(client, watch)
+    return rig, client, watch
+
+
 class Watch:
     """Everything the daemon publishes, collected from a Zenoh subscriber."""
 

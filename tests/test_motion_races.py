@@ -10,13 +10,11 @@ import random
 import signal
 import threading
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
 from daemon.wire.client import Client
-from tests.conftest import Rig, Watch, home, make_rig, wait_for
+from tests.conftest import Rig, Watch, wait_for
 from tests.fixtures_races import (
     CASE1_GOAL,
     ask,
@@ -30,19 +28,6 @@ from tests.fixtures_races import (
 )
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
-
-
-@pytest.fixture
-def homed(tmp_path: Path) -> Iterator[tuple[Rig, Client, Watch]]:
-    with make_rig(tmp_path) as rig:
-        client = Client(connect=[rig.endpoint])
-        try:
-            assert client.wait_alive(30)
-            watch = Watch(client)
-            home(client, watch)
-            yield rig, client, watch
-        finally:
-            client.close()
 
 
 # (each moment a trial of its own, on a daemon of its own: the suite's workers share them out)

@@ -71,11 +71,9 @@ def code(reply: dict[str, Any]) -> str:
 
 @pytest.mark.rig_args(env={"LABVOLT_PLANNER__PAPER_TIME_BUDGET_S": "1.0"})
 def test_1_a_move_queued_behind_slow_plans_starts_from_where_the_arm_is(
-    rig_client: tuple[Rig, Client],
+    homed: tuple[Rig, Client, Watch],
 ) -> None:
-    rig, client = rig_client
-    watch = Watch(client)
-    home(client, watch)
+    rig, client, watch = homed
     slow = move(CASE1_GOAL, preset="paper")  # the swarm holds the planner for its budget
     replies: dict[str, Any] = {}
     lock = threading.Lock()
@@ -116,11 +114,9 @@ def test_1_a_move_queued_behind_slow_plans_starts_from_where_the_arm_is(
 
 
 def test_2_a_stalled_control_loop_stops_and_never_skips_ahead(
-    rig_client: tuple[Rig, Client],
+    homed: tuple[Rig, Client, Watch],
 ) -> None:
-    rig, client = rig_client
-    watch = Watch(client)
-    home(client, watch)
+    rig, client, watch = homed
     assert client.request_json("cmd/move", move(CASE1_GOAL))["ok"]
     wait_for(lambda: len(runs(rig)) >= 10, 10, "streaming")
     assert rig.daemon is not None
@@ -145,11 +141,9 @@ def test_2_a_stalled_control_loop_stops_and_never_skips_ahead(
 
 
 def test_3_the_scene_cannot_change_under_a_move_being_planned(
-    rig_client: tuple[Rig, Client],
+    homed: tuple[Rig, Client, Watch],
 ) -> None:
-    rig, client = rig_client
-    watch = Watch(client)
-    home(client, watch)
+    rig, client, watch = homed
     blocker = {"obstacles": [{"center_cm": CASE1_GOAL, "diameter_cm": 12.0}]}
     out: dict[str, Any] = {}
     t = threading.Thread(
@@ -205,11 +199,9 @@ def test_4_a_wildcard_query_runs_no_command(rig_client: tuple[Rig, Client]) -> N
 
 @pytest.mark.rig_args(env={"LABVOLT_PLANNER__PAPER_TIME_BUDGET_S": "1.0"})
 def test_5_a_flood_of_plans_is_answered_at_once_and_an_operator_still_moves(
-    rig_client: tuple[Rig, Client],
+    homed: tuple[Rig, Client, Watch],
 ) -> None:
-    rig, client = rig_client
-    watch = Watch(client)
-    home(client, watch)
+    rig, client, watch = homed
     t_sent: list[float] = []
 
     def plan(i: int) -> Callable[[], tuple[float, dict[str, Any]]]:
@@ -339,11 +331,9 @@ def test_7_a_controller_power_cycle_forces_unhomed(
 
 
 def test_7b_an_unplugged_cable_keeps_the_homing_the_counts_prove(
-    rig_client: tuple[Rig, Client],
+    homed: tuple[Rig, Client, Watch],
 ) -> None:
-    rig, client = rig_client
-    watch = Watch(client)
-    home(client, watch)
+    rig, client, watch = homed
     rig.inject("drop:1s")
     watch.wait_mode("fault", 5)
     watch.wait_event("connected", 20, homing_kept=True)
@@ -408,11 +398,9 @@ def test_9_stop_and_estop_interrupt_homing_at_once(rig_client: tuple[Rig, Client
 
 
 def test_10_bad_input_is_answered_at_once_with_the_right_code(
-    rig_client: tuple[Rig, Client],
+    homed: tuple[Rig, Client, Watch],
 ) -> None:
-    rig, client = rig_client
-    watch = Watch(client)
-    home(client, watch)
+    rig, client, _ = homed
     deep = '{"target": ' + "[" * 3000 + "]" * 3000 + "}"
 
     def timed(key: str, body: Any) -> tuple[str, str, float]:
