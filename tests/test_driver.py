@@ -32,6 +32,7 @@ from drivers.labvolt5250.driver import (
 from drivers.labvolt5250.link import LinkDownError, LinkLost, LinkSettings, LinkUp
 from drivers.labvolt5250.model import JointPosition
 from fake_robot.server import FakeRobotServer
+from tests.conftest import wait_for
 from tests.fixtures_fake_robot import (
     FAST_DRIVER,
     PtyPeer,
@@ -91,8 +92,13 @@ def test_whole_session(tmp_path: Path, ending: Literal["CR", "CRLF"]) -> None:
             reading = drv.stream(target, 60).result(0.5)
             assert isinstance(reading.counts, tuple)
         wait_event(drv, lambda e: isinstance(e, MoveDone))
-        assert abs(drv.read_position().joints.base - 25.0) < 0.01
-        assert not drv.moving
+        # (on a loaded machine a RUN can end before the next one arrives, with a >END of its
+        # own: the first >END need not be the last target's)
+        wait_for(
+            lambda: abs(drv.read_position().joints.base - 25.0) < 0.01 and not drv.moving,
+            5,
+            "the last target reached",
+        )
 
         drv.jog(5, 1, 10)
         drv.stop()

@@ -37,7 +37,7 @@ from typing import Any
 import pytest
 
 from daemon.wire.client import Client
-from tests.conftest import REPO, Rig, Watch, free_port, make_rig, wait_for
+from tests.conftest import REPO, STARTUP_S, Rig, Watch, free_port, make_rig, wait_for
 
 # An example's text (a prefix of it) -> why it is not run here.
 NOT_RUN = {
@@ -247,7 +247,7 @@ def bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bench]:
         make_rig(tmp, env=ENV) as rig,
         contextlib.closing(Client(connect=[rig.endpoint])) as client,
     ):
-        assert client.wait_alive(30), "the daemon's liveliness token never appeared"
+        assert client.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
         watch = Watch(client)
         watch.wait_mode("unhomed", 30)
         env = {
@@ -365,7 +365,7 @@ def _serves(
         wait_for(lambda: link.exists() or proc.poll() is not None, 30, f"{link}")
     else:
         with contextlib.closing(Client(connect=[env["LABVOLT_ENDPOINT"]])) as c:
-            wait_for(lambda: c.wait_alive(1) or proc.poll() is not None, 40, "its daemon")
+            wait_for(lambda: c.wait_alive(1) or proc.poll() is not None, STARTUP_S, "its daemon")
     assert proc.poll() is None, f"{example}: ended at once\n{proc.communicate()}"
     return _interrupt(proc)
 

@@ -27,7 +27,7 @@ import pytest
 
 from daemon.wire.client import Client
 from drivers.labvolt5250.model import AXES, ArmModel, JointPosition
-from tests.conftest import Rig, Watch, home, make_rig, runs, wait_for
+from tests.conftest import STARTUP_S, Rig, Watch, home, make_rig, runs, wait_for
 
 ARM = ArmModel()
 LIM = ARM.limits
@@ -156,7 +156,7 @@ def arm(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Arm]:
         make_rig(tmp, env=ENV, fake_settings=FAKE) as rig,
         contextlib.closing(Client(connect=[rig.endpoint])) as client,
     ):
-        assert client.wait_alive(30), "the daemon's liveliness token never appeared"
+        assert client.wait_alive(STARTUP_S), "the daemon's liveliness token never appeared"
         watch = Watch(client)
         reply = client.request_json("cmd/scene", {"obstacles": []})  # the table only
         assert reply["ok"], reply

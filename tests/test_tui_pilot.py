@@ -106,7 +106,7 @@ async def test_estop_key_mid_move_stops_the_arm_even_from_a_focused_input(
             await pilot.press("enter")
             await until(pilot, lambda: app.model.mode == "moving", 30, "moving")
             wait_for(lambda: len(runs(rig)) >= 5, 10, "streaming")
-            t_key = rig.records()[-1]["t"]
+            t_key = rig.state()["t"]  # the fake robot's clock now (its record lags)
             await pilot.press("space")
             await until(pilot, lambda: app.model.mode == "estop", 5, "estop")
             assert "E-STOP LATCHED" in text(app, "banner")
