@@ -13,7 +13,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from daemon.supervise_fake import stop_process
+from cli.launch import daemon_argv, fake_robot_argv, stop_process
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
@@ -178,22 +177,32 @@ def running(
     procs: list[subprocess.Popen[bytes]] = []
     try:
         fake = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(link),
-             "--baud", str(BAUD), "--scene", str(scene), "--record", str(record),
-             "--control", str(control), "--set", "hardhome_duration_s=0.5"]
-        )  # fmt: skip
+            fake_robot_argv(
+                link,
+                baud=BAUD,
+                scene=scene,
+                record=record,
+                control=control,
+                settings={"hardhome_duration_s": 0.5},
+            )
+        )
         procs.append(fake)
         if fake_cpus is not None:
             os.sched_setaffinity(fake.pid, fake_cpus)
         wait_for(lambda: link.exists() and control.exists(), 10, "the fake robot")
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         daemon = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(link),
-             "--listen", endpoint, "--journal", str(journal), "--rate", str(rate),
-             "--log-file", str(tmp / "daemon.log"), "--scene", str(scene)],
+            daemon_argv(
+                port=link,
+                listen=endpoint,
+                journal=journal,
+                rate_hz=rate,
+                log_file=tmp / "daemon.log",
+                scene=scene,
+            ),
             # its own state folder: the robot lock of a daemon the user runs is not ours
             env={**os.environ, "XDG_STATE_HOME": str(tmp / "state"), **(env or {})},
-        )  # fmt: skip
+        )
         procs.append(daemon)
         yield Running(endpoint, daemon, fake, link, control, record, journal)
     finally:

@@ -38,9 +38,9 @@ import numpy as np
 
 from bench.harness import BAUD, connect, cpu_s, home, records, rss_mb, running, wait_for
 from daemon.journal import read_records
-from daemon.supervise_fake import fake_control
 from daemon.wire.client import Client
 from drivers.labvolt5250.model import ArmModel
+from fake_robot.control import fake_control
 from planner import spline
 from planner.clearance import capsule_sphere_clearance
 from planner.scene import load_scene

@@ -23,6 +23,7 @@ if __package__ in (None, ""):
 
 import argparse
 import asyncio
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -32,6 +33,7 @@ import time
 from typing import Any
 
 from bench.harness import REPO, connect, cpu_s, home, running, wait_for
+from cli.launch import labvolt_argv
 from daemon.wire.client import Client
 
 CASE2 = REPO / "scenes" / "paper_case2.toml"
@@ -99,8 +101,8 @@ def tmux_part(endpoint: str, client: Client, seen: Seen, seconds: float, trials:
         return
     sock = Path(tempfile.mkdtemp(prefix="lv-tmux-"))  # not -L: its socket would stay
     base = [tmux, "-S", str(sock / "sock")]
-    cmd = (f"cd {REPO} && exec env -u COLUMNS -u LINES {sys.executable} -m daemon.cli tui "
-           f"--connect {endpoint} --scene {CASE2}")  # fmt: skip
+    tui = labvolt_argv("tui", "--connect", endpoint, "--scene", str(CASE2))
+    cmd = f"cd {REPO} && exec env -u COLUMNS -u LINES {shlex.join(tui)}"
     subprocess.run(
         [*base, "new-session", "-d", "-x", "120", "-y", "40", "-s", "b", cmd], check=True
     )

@@ -1,17 +1,18 @@
-"""`labvolt daemon --fake`: the fake robot as a child process on its own pty."""
+"""`labvolt daemon --fake`: the fake robot as a child process on its own pty, started by its
+command line (the daemon never imports the emulator)."""
 
 from __future__ import annotations
 
 import contextlib
-import json
-import socket
 import subprocess
-import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from cli.launch import FakeSetting, fake_robot_argv, stop_process
 
 if TYPE_CHECKING:
     from daemon.config import ControllerSection
@@ -21,18 +22,7 @@ class FakeStartError(RuntimeError):
     pass
 
 
-def stop_process(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> None:
-    """SIGTERM, then SIGKILL if it is still there after `timeout`; always reaped."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-def fake_settings(ctl: ControllerSection) -> dict[str, Any]:
+def fake_settings(ctl: ControllerSection) -> dict[str, FakeSetting]:
     """The fake robot's settings that emulate the controller the daemon assumes it has.
 
     `labvolt daemon --fake` gives these to its child, so the daemon's config stays the one
@@ -47,20 +37,6 @@ def fake_settings(ctl: ControllerSection) -> dict[str, Any]:
     }
 
 
-def fake_control(path: Path, request: dict[str, Any]) -> dict[str, Any]:
-    """One request on the fake robot's control socket (`{"inject": SPEC}`, `{"state": true}`)."""
-    with socket.socket(socket.AF_UNIX) as s:
-        s.connect(str(path))
-        s.sendall(json.dumps(request).encode() + b"\n")
-        data = b""
-        while not data.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            data += chunk
-    return dict(json.loads(data))
-
-
 @dataclass
 class FakeChild:
     proc: subprocess.Popen[bytes]
@@ -73,19 +49,19 @@ class FakeChild:
         scene: Path | None,
         record: Path | None,
         baud: int,
-        settings: dict[str, Any] | None = None,
+        settings: Mapping[str, FakeSetting] | None = None,
         timeout: float = 10.0,
     ) -> FakeChild:
         tmp = Path(tempfile.mkdtemp(prefix="labvolt-fake-"))
         link = tmp / "lv5250"
-        cmd = [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(link)]
-        cmd += ["--baud", str(baud), "--control", str(tmp / "control.sock")]
-        if scene is not None:
-            cmd += ["--scene", str(scene)]
-        if record is not None:
-            cmd += ["--record", str(record)]
-        for key, value in (settings or {}).items():
-            cmd += ["--set", f"{key}={json.dumps(value)}"]
+        cmd = fake_robot_argv(
+            link,
+            baud=baud,
+            control=tmp / "control.sock",
+            scene=scene,
+            record=record,
+            settings=settings,
+        )
         # stderr to a file, not a pipe nobody reads once started (a full pipe would block it)
         with open(tmp / "stderr.log", "wb") as err_file:
             proc = subprocess.Popen(cmd, stderr=err_file)

@@ -1,7 +1,7 @@
 # PYTHON_ARGCOMPLETE_OK  (argcomplete's marker: `labvolt` completes in bash and zsh)
 """`labvolt` command line: one console script, one small module per subcommand.
 
-Each module in `daemon.commands` exposes `HELP`, `add_arguments(parser)` and
+Each module in `cli.commands` exposes `HELP`, `add_arguments(parser)` and
 `run(args) -> int`. The modules themselves are light: they import their heavy
 dependencies (Zenoh, serial, matplotlib) inside `run`, so `labvolt plan` never
 pays for a Zenoh session and `--help` is instant.
@@ -19,16 +19,16 @@ import textwrap
 from collections.abc import Sequence
 from typing import Any
 
-# subcommand name -> module in daemon.commands (the one place to register one)
+# subcommand name -> module in cli.commands (the one place to register one)
 COMMANDS: dict[str, str] = {
     "daemon": "daemon",
     "home": "motion",
     "move": "motion",
     "gripper": "motion",
     "jog": "motion",
-    "stop": "simple",
-    "estop": "simple",
-    "reset": "simple",
+    "stop": "stop",
+    "estop": "stop",
+    "reset": "stop",
     "state": "watch",
     "events": "watch",
     "scene": "scene",
@@ -98,7 +98,7 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from daemon.commands.common import EXIT_STATUSES, Formatter
+    from cli.commands.common import EXIT_STATUSES, Formatter
 
     parser = argparse.ArgumentParser(
         prog="labvolt",
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="command", metavar="COMMAND", required=True, parser_class=Parser
     )
     for name, module_name in COMMANDS.items():
-        module = importlib.import_module(f"daemon.commands.{module_name}")
+        module = importlib.import_module(f"cli.commands.{module_name}")
         text = getattr(module, "HELP_FOR", {}).get(name, module.HELP)
         p = sub.add_parser(
             name, help=text, description=textwrap.fill(text, 80), formatter_class=Formatter
@@ -158,7 +158,3 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

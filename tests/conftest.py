@@ -12,11 +12,10 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +23,10 @@ import pytest
 import zenoh
 
 import tests.profiles  # noqa: F401  (hypothesis's profile, loaded before any test module)
+from cli.launch import FakeSetting, daemon_argv, fake_robot_argv, stop_process
 from daemon.journal import read_records
-from daemon.supervise_fake import fake_control, stop_process
 from daemon.wire.client import Client
+from fake_robot.control import fake_control
 
 REPO = Path(__file__).resolve().parents[1]
 # How long a test waits for a process it started to come up (a daemon's Zenoh token, its
@@ -111,7 +111,7 @@ class Rig:
     scene: Path
     fake: subprocess.Popen[bytes] | None = None
     daemon: subprocess.Popen[bytes] | None = None
-    fake_settings: tuple[str, ...] = ()
+    fake_settings: Mapping[str, FakeSetting] = field(default_factory=dict)
 
     def inject(self, spec: str) -> dict[str, Any]:
         return fake_control(self.control, {"inject": spec})
@@ -136,12 +136,16 @@ class Rig:
         """Start (or, after kill_fake, power up again) the fake robot at the same link."""
         if record is not None:
             self.record = record
-        sets = [a for kv in ("hardhome_duration_s=0.5", *self.fake_settings) for a in ("--set", kv)]
         self.fake = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(self.link),
-             "--baud", "9600", "--scene", str(self.scene), "--record", str(self.record),
-             "--control", str(self.control), *sets],
-        )  # fmt: skip
+            fake_robot_argv(
+                self.link,
+                baud=9600,
+                scene=self.scene,
+                record=self.record,
+                control=self.control,
+                settings={"hardhome_duration_s": 0.5, **self.fake_settings},
+            )
+        )
         wait_for(
             lambda: self.link.exists() and self.control.exists(), STARTUP_S, "the fake robot's pty"
         )
@@ -156,11 +160,15 @@ class Rig:
 
     def start_daemon(self, env: dict[str, str] | None = None) -> None:
         self.daemon = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(self.link),
-             "--listen", self.endpoint, "--journal", str(self.journal),
-             "--log-file", str(self.tmp / "daemon.log"), "--scene", str(self.scene)],
+            daemon_argv(
+                port=self.link,
+                listen=self.endpoint,
+                journal=self.journal,
+                log_file=self.tmp / "daemon.log",
+                scene=self.scene,
+            ),
             env={**os.environ, "XDG_STATE_HOME": str(self.tmp / "state"), **(env or {})},
-        )  # fmt: skip
+        )
 
     def stop(self) -> None:
         if self.daemon is not None:
@@ -174,15 +182,15 @@ def make_rig(
     tmp_path: Path,
     scene: str = "paper_case1.toml",
     env: dict[str, str] | None = None,
-    fake_settings: tuple[str, ...] = (),
+    fake_settings: Mapping[str, FakeSetting] | None = None,
     journal: Path | None = None,
 ) -> Iterator[Rig]:
-    """A fake robot (extra `--set KEY=VALUE` settings) and a daemon (extra LABVOLT_* env),
+    """A fake robot (extra controller settings) and a daemon (extra LABVOLT_* env),
     whose journal is `journal` (default: journal.jsonl in `tmp_path`)."""
     r = Rig(
         tmp_path, f"tcp/127.0.0.1:{free_port()}", tmp_path / "lv5250", tmp_path / "ctl.sock",
         tmp_path / "record.jsonl", journal or tmp_path / "journal.jsonl", REPO / "scenes" / scene,
-        fake_settings=fake_settings,
+        fake_settings=fake_settings or {},
     )  # fmt: skip
     try:
         r.start_fake()

@@ -10,7 +10,6 @@ import contextlib
 import json
 import os
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -19,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from daemon.supervise_fake import stop_process
+from cli.launch import daemon_argv, labvolt_argv, stop_process
 from daemon.wire.client import Client
 from tests.conftest import REPO, STARTUP_S, Rig, free_port, wait_for
 
@@ -89,7 +88,7 @@ class Router:
     output: list[str] = field(default_factory=list)
 
     def stop(self) -> None:
-        stop_process(self.proc, 10)  # type: ignore[arg-type]
+        stop_process(self.proc, 10)
 
 
 @contextlib.contextmanager
@@ -99,7 +98,7 @@ def router(tmp: Path, name: str, config_text: str, endpoint: str, *args: str) ->
     path = tmp / f"{name}.json5"
     path.write_text(config_text)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "daemon.cli", "router", "--config", str(path), *args],
+        labvolt_argv("router", "--config", str(path), *args),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -138,12 +137,16 @@ class LabRig(Rig):
     def start_daemon(self, env: dict[str, str] | None = None) -> None:
         assert self.zenoh_config is not None
         self.daemon = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(self.link),
-             "--robot", self.robot, "--zenoh-config", str(self.zenoh_config),
-             "--journal", str(self.journal), "--log-file", str(self.tmp / "daemon.log"),
-             "--scene", str(self.scene)],
+            daemon_argv(
+                port=self.link,
+                robot=self.robot,
+                zenoh_config=self.zenoh_config,
+                journal=self.journal,
+                log_file=self.tmp / "daemon.log",
+                scene=self.scene,
+            ),
             env={**os.environ, "XDG_STATE_HOME": str(self.tmp / "state"), **(env or {})},
-        )  # fmt: skip
+        )
 
 
 @contextlib.contextmanager

@@ -10,7 +10,6 @@ truth of what moved.
 from __future__ import annotations
 
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from cli.launch import labvolt_argv
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import REPO, Watch, runs, wait_for
 from tests.fixtures_lab import Lab, client_config, make_lab, open_client
@@ -190,7 +190,7 @@ def test_an_unknown_user_cannot_connect_nor_a_peer_see_anything(lab: Lab) -> Non
 
 def _cli(*args: str, config: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "daemon.cli", *args, "--zenoh-config", str(config)],
+        labvolt_argv(*args, "--zenoh-config", str(config)),
         capture_output=True, text=True, timeout=30, cwd=REPO,
     )  # fmt: skip
 

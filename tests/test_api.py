@@ -180,8 +180,8 @@ def test_following_error_faults_and_home_clears_it(rig: Rig, client: Client) -> 
 
 def test_each_client_subcommand_says_what_it_does(capsys: pytest.CaptureFixture[str]) -> None:
     """Its own description, its defaults, examples and the exit statuses, in --help."""
-    from daemon.cli import COMMANDS, main
-    from daemon.commands.common import EXIT_STATUSES
+    from cli.commands.common import EXIT_STATUSES
+    from cli.main import COMMANDS, main
 
     seen = set()
     for name in COMMANDS:

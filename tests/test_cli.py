@@ -18,11 +18,12 @@ from pathlib import Path
 
 import pytest
 
+from cli.launch import labvolt_argv
 from tests.conftest import REPO, Rig, free_port, runs, wait_for
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
-LABVOLT = [sys.executable, "-m", "daemon.cli"]
+LABVOLT = labvolt_argv()
 CASE1_GOAL = ["54.521", "20.685", "15.028"]
 
 
@@ -105,7 +106,7 @@ def test_no_daemon_is_said_within_2_s_with_exit_3() -> None:
     # the promise is about the wait, not the interpreter: what starting Python and importing
     # the CLI and Zenoh costs on this machine now is measured and left out
     t0 = time.monotonic()
-    subprocess.run([sys.executable, "-c", "import daemon.cli, daemon.wire.client, zenoh"],
+    subprocess.run([sys.executable, "-c", "import cli.main, daemon.wire.client, zenoh"],
                    check=True, cwd=REPO)  # fmt: skip
     start_s = time.monotonic() - t0
     for cmd in (["home"], ["move", "--xyz", *CASE1_GOAL], ["state"], ["scene", "show"]):
@@ -164,14 +165,14 @@ def test_an_unknown_flag_is_named_in_the_commands_usage() -> None:
     ],
 )
 def test_a_negative_number_is_a_value_with_options_anywhere(argv: list[str]) -> None:
-    from daemon.cli import build_parser
+    from cli.main import build_parser
 
     args = build_parser().parse_args(argv)
     assert (args.joint, args.delta_deg, args.robot) == ("wrist_roll", -10.0, "nc2")
 
 
 def test_labvolt_robot_is_every_commands_robot(monkeypatch: pytest.MonkeyPatch) -> None:
-    from daemon.cli import build_parser
+    from cli.main import build_parser
 
     monkeypatch.setenv("LABVOLT_ROBOT", "nc2")
     for argv in (

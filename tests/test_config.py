@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from cli.launch import daemon_argv
 from daemon.config import (
     ConfigError,
     DaemonConfig,
@@ -154,8 +154,7 @@ def test_a_daemon_told_two_tables_refuses_to_start(tmp_path: Path) -> None:
     scene.write_text((REPO / "scenes/paper_case1.toml").read_text() + "\n[table]\nz_cm = 3.0\n")
     config = write(tmp_path, "[arm]\ntable_z_cm = 1.0\n")
     r = subprocess.run(
-        [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--scene", str(scene),
-         "--config", str(config)],
+        daemon_argv(fake=True, scene=scene, config=config),
         capture_output=True, text=True, timeout=60, cwd=REPO,
         env={**os.environ, "XDG_STATE_HOME": str(tmp_path)},
     )  # fmt: skip

@@ -8,7 +8,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -16,8 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cli.launch import daemon_argv, stop_process
 from daemon.journal import read_records
-from daemon.supervise_fake import stop_process
 from daemon.wire.client import Client
 from daemon.wire.schema import MoveRequest, Target
 from drivers.labvolt5250.model import ArmModel
@@ -136,11 +135,16 @@ def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> No
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record = tmp_path / "record.jsonl"
     daemon = subprocess.Popen(
-        [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--listen", endpoint,
-         "--journal", str(tmp_path / "journal.jsonl"), "--log-file", str(tmp_path / "log"),
-         "--scene", str(REPO / "scenes" / "paper_case2.toml"), "--fake-record", str(record)],
+        daemon_argv(
+            fake=True,
+            listen=endpoint,
+            journal=tmp_path / "journal.jsonl",
+            log_file=tmp_path / "log",
+            scene=REPO / "scenes" / "paper_case2.toml",
+            fake_record=record,
+        ),
         env={**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")},
-    )  # fmt: skip
+    )
     client = None
     try:
         fake_pid, link = wait_for(lambda: _fake_child(daemon.pid), STARTUP_S, "the fake robot")

@@ -36,6 +36,7 @@ from typing import Any
 
 import pytest
 
+from cli.launch import labvolt_argv
 from daemon.wire.client import Client
 from tests.conftest import REPO, Rig, Watch, free_port, make_rig, wait_for
 
@@ -100,7 +101,7 @@ class Example:
 
 def help_examples() -> list[Example]:
     """The `examples:` of every subcommand's --help."""
-    from daemon.cli import build_parser
+    from cli.main import build_parser
 
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
@@ -230,7 +231,7 @@ class Bench:
 def _shim(where: Path) -> None:
     where.mkdir(parents=True, exist_ok=True)
     shim = where / "labvolt"
-    shim.write_text(f'#!/bin/sh\nexec {shlex.quote(sys.executable)} -m daemon.cli "$@"\n')
+    shim.write_text(f'#!/bin/sh\nexec {shlex.join(labvolt_argv())} "$@"\n')
     shim.chmod(0o755)
 
 
@@ -311,7 +312,7 @@ def test_examples_are_found() -> None:
 @pytest.mark.parametrize("example", EVERY + IN_TOUR, ids=str)
 def test_every_example_is_a_valid_command(example: Example) -> None:
     """Parsed by the CLI's own parser: no usage error, whether or not it is run here."""
-    from daemon.cli import build_parser
+    from cli.main import build_parser
 
     for part in example.text.split("&&"):
         words = shlex.split(part, comments=True)

@@ -236,7 +236,7 @@ def test_subprocess_with_control_channel(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "daemon.commands.fake_robot",
+            "cli.commands.fake_robot",
             "--link",
             str(link),
             "--baud",
@@ -281,7 +281,7 @@ def test_subprocess_bad_input_is_one_line(tmp_path: Path) -> None:
             [
                 sys.executable,
                 "-m",
-                "daemon.commands.fake_robot",
+                "cli.commands.fake_robot",
                 "--link",
                 str(tmp_path / "d"),
                 *extra,

@@ -42,7 +42,7 @@ ENV = {
     # a fake robot starved of CPU by other work lags its setpoints; let it arrive
     "LABVOLT_CONTROL__SETTLE_TIMEOUT_S": "10",
 }
-FAKE = ("max_gripper_speed_mm_s=40",)
+FAKE = {"max_gripper_speed_mm_s": 40}
 
 NEUTRAL = JointPosition(0.0, 90.0, 0.0, -45.0)  # upright, the forearm ahead, the tool down
 

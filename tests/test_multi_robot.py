@@ -10,11 +10,11 @@ sees and commands both arms, in the role lab 2's router gives it.
 from __future__ import annotations
 
 import subprocess
-import sys
 from collections.abc import Iterator
 
 import pytest
 
+from cli.launch import labvolt_argv
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import REPO, STARTUP_S, Watch, runs, wait_for
 from tests.fixtures_lab import Lab, make_lab
@@ -66,7 +66,7 @@ def test_one_client_commands_both_arms_at_once(lab: Lab) -> None:
 
 def _cli(lab: Lab, user: str, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "daemon.cli", *args, "--zenoh-config", str(lab.config(user))],
+        labvolt_argv(*args, "--zenoh-config", str(lab.config(user))),
         capture_output=True, text=True, timeout=30, cwd=REPO,
     )  # fmt: skip
 

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from daemon.cli import main
+from cli.launch import labvolt_argv
+from cli.main import main
 from tests.conftest import REPO
 
 
@@ -87,7 +88,7 @@ def test_make_plan_writes_the_same_bytes_as_the_committed_picture(tmp_path: Path
     lengths."""
     rc = tmp_path / "matplotlibrc"
     rc.write_text("lines.linewidth: 4\nfont.size: 20\nsavefig.dpi: 300\n")
-    plot = [sys.executable, "-m", "daemon.cli", "plan", "scenes/paper_case2.toml", "--plot"]
+    plot = labvolt_argv("plan", "scenes/paper_case2.toml", "--plot")
     pngs = []
     for k, extra in enumerate(
         ({"PYTHONHASHSEED": "1"}, {"PYTHONHASHSEED": "2", "MATPLOTLIBRC": str(rc)})

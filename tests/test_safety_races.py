@@ -411,7 +411,7 @@ def test_8_moves_after_a_second_home_run(rig_client: tuple[Rig, Client]) -> None
 # ---------------------------------------------------------------- 9. stopping a homing
 
 
-@pytest.mark.rig_args(fake_settings=("hardhome_duration_s=6",))
+@pytest.mark.rig_args(fake_settings={"hardhome_duration_s": 6})
 def test_9_stop_and_estop_interrupt_homing_at_once(rig_client: tuple[Rig, Client]) -> None:
     rig, client = rig_client
     watch = Watch(client)

@@ -7,13 +7,13 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from daemon.commands.daemon import startup_block
+from cli.commands.daemon import startup_block
+from cli.launch import labvolt_argv
 from daemon.config import load_config
 from daemon.zenoh_security import exposure, is_loopback
 from tests.conftest import REPO, free_port
@@ -78,7 +78,7 @@ def test_the_deploy_configs_load_and_say_what_they_should() -> None:
 
 def _labvolt(*args: str, tmp: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "daemon.cli", *args],
+        labvolt_argv(*args),
         capture_output=True, text=True, timeout=60, cwd=REPO,
         env={**os.environ, "XDG_STATE_HOME": str(tmp / "state")},
     )  # fmt: skip

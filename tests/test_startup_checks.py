@@ -12,13 +12,13 @@ import fcntl
 import os
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import serial
 
-from daemon.supervise_fake import FakeChild, FakeStartError
+from cli.fake_child import FakeChild, FakeStartError
+from cli.launch import labvolt_argv
 from daemon.wire.schema import RequestError, SceneMessage, parse_request
 from planner.workspace import WORKSPACE_CM
 from tests.conftest import REPO, free_port
@@ -39,7 +39,7 @@ def daemon(tmp_path: Path, *args: str, env: dict[str, str] | None = None) -> tup
     fake = ["--fake-scene", str(scene)] if "--fake" in args and "--fake-scene" not in args else []
     journal = [] if "--journal" in args else ["--journal", str(tmp_path / "j" / "journal.jsonl")]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "daemon.cli", "daemon", *args, *fake, *journal],
+        labvolt_argv("daemon", *args, *fake, *journal),
         env={
             **os.environ,
             "XDG_STATE_HOME": str(tmp_path / "state"),

@@ -1,4 +1,4 @@
-"""Where the daemon's log lines go on a terminal (daemon/logging.py): shown while the process
+"""Where the daemon's log lines go on a terminal (daemon/log_setup.py): shown while the process
 is the terminal's foreground job, not while it is a background one (`labvolt daemon &`, whose
 terminal the clients draw their progress bars on), always with `-v`; every line to the log
 file whatever the terminal. A small program on a real pseudo-terminal (util-linux `script`),
@@ -20,7 +20,7 @@ from tests.conftest import REPO
 PROGRAM = """
 import os, sys, structlog
 from pathlib import Path
-from daemon.logging import configure, in_foreground
+from daemon.log_setup import configure, in_foreground
 
 log_file = Path(sys.argv[1])
 configure(log_file, "info")
@@ -71,7 +71,7 @@ def test_log_lines_reach_the_terminal_only_in_the_foreground_or_with_v(tmp_path:
 
 @pytest.mark.process  # opens a pty
 def test_not_a_terminal_is_not_the_foreground(tmp_path: Path) -> None:
-    from daemon.logging import in_foreground
+    from daemon.log_setup import in_foreground
 
     with open(tmp_path / "f", "w") as f:
         assert not in_foreground(f)

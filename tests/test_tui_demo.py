@@ -12,9 +12,9 @@ from __future__ import annotations
 import fcntl
 import glob
 import os
+import shlex
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 
+from cli.launch import labvolt_argv
 from tests.conftest import REPO, free_port
 
 TMUX = shutil.which("tmux")
@@ -106,7 +107,7 @@ def _tree(pids: list[int]) -> list[int]:
 def demo_command(tmux: Tmux, endpoint: str) -> str:
     # COLUMNS/LINES (pytest's own) would win over the terminal's real size
     env = f"env -u COLUMNS -u LINES XDG_STATE_HOME={tmux.state}"
-    return f"cd {REPO} && {env} {sys.executable} -m daemon.cli demo --endpoint {endpoint}"
+    return f"cd {REPO} && {env} {shlex.join(labvolt_argv('demo', '--endpoint', endpoint))}"
 
 
 def start_demo(tmux: Tmux) -> tuple[str, list[int], set[Path]]:

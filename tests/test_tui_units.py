@@ -218,8 +218,8 @@ def test_estop_shows_at_once_and_only_until_the_reset() -> None:
 def test_tui_and_demo_are_subcommands(capsys: pytest.CaptureFixture[str]) -> None:
     import socket
 
-    from daemon.cli import build_parser, main
-    from daemon.commands.demo import port_in_use
+    from cli.commands.demo import port_in_use
+    from cli.main import build_parser, main
 
     args = build_parser().parse_args(["tui", "--robot", "arm2", "--replay", "x.jsonl"])
     assert args.robot == "arm2" and str(args.replay) == "x.jsonl"

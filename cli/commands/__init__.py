@@ -1,1 +1,1 @@
-"""One module per `labvolt` subcommand (see daemon/cli.py)."""
+"""One module per `labvolt` subcommand (see cli/main.py)."""

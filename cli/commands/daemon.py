@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
-from daemon.commands.common import (
+from cli.commands.common import (
     EXIT_ALREADY_RUNNING,
     EXIT_USAGE,
     Formatter,
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from daemon.config import ConfigError, load_config, with_scene_table
-    from daemon.logging import configure
+    from daemon.log_setup import configure
     from daemon.realtime import renice_this_thread
     from planner.scene import Obstacles, SceneError, TooManyObstacles, load_scene
 
@@ -319,7 +319,7 @@ def _with_controller(
     opened: tuple[zenoh.Session, Exposure],
     nice: str | None,
 ) -> int:
-    from daemon.supervise_fake import FakeChild, FakeStartError, fake_settings
+    from cli.fake_child import FakeChild, FakeStartError, fake_settings
 
     fake: FakeChild | None = None
     port = args.port

@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from cli.launch import daemon_argv
+
 if TYPE_CHECKING:
     from tui.app import LabvoltApp
 
@@ -26,7 +28,7 @@ CASE2 = REPO / "scenes" / "paper_case2.toml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from daemon.commands.common import Formatter, add_robot, epilog
+    from cli.commands.common import Formatter, add_robot, epilog
     from daemon.wire.keys import default_endpoint
 
     p.formatter_class = Formatter
@@ -57,9 +59,14 @@ def _die_with_parent() -> None:
 
 
 def start_daemon(endpoint: str, robot: str, scene: Path, tmp: Path) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--listen", endpoint,
-           "--robot", robot, "--scene", str(scene), "--journal", str(tmp / "journal.jsonl"),
-           "--log-file", str(tmp / "daemon.log")]  # fmt: skip
+    cmd = daemon_argv(
+        fake=True,
+        listen=endpoint,
+        robot=robot,
+        scene=scene,
+        journal=tmp / "journal.jsonl",
+        log_file=tmp / "daemon.log",
+    )
     with open(tmp / "daemon.out", "wb") as out:
         return subprocess.Popen(
             cmd,

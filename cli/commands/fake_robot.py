@@ -13,7 +13,7 @@ HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from daemon.commands.common import Formatter, epilog
+    from cli.commands.common import Formatter, epilog
 
     parser.formatter_class = Formatter
     parser.epilog = epilog(
@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-if __name__ == "__main__":  # `python -m daemon.commands.fake_robot`, without the other subcommands
+if __name__ == "__main__":  # `python -m cli.commands.fake_robot`, without the other subcommands
     _parser = argparse.ArgumentParser(prog="labvolt fake-robot", description=HELP)
     add_arguments(_parser)
     sys.exit(run(_parser.parse_args()))

@@ -1,5 +1,5 @@
 """`labvolt home | move | gripper | jog`: start something on the arm and, unless --no-wait,
-wait for its end with progress; the exit status says how it ended (daemon/commands/waiting.py).
+wait for its end with progress; the exit status says how it ended (cli/commands/waiting.py).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from daemon.commands.common import (
+from cli.commands.common import (
     EXIT_FAILED,
     EXIT_OK,
     EXIT_USAGE,
@@ -26,7 +26,7 @@ from daemon.commands.common import (
 if TYPE_CHECKING:
     from pydantic import BaseModel, ValidationError
 
-    from daemon.commands.waiting import Bar, Outcome
+    from cli.commands.waiting import Bar, Outcome
     from daemon.wire.client import Outcome as WireOutcome
     from daemon.wire.schema import Event, MoveRequest, State
 
@@ -160,7 +160,7 @@ def _flag_error(exc: ValidationError) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from daemon.commands.waiting import Bar, Watcher, outcome_line
+    from cli.commands.waiting import Bar, Watcher, outcome_line
 
     name = args.command
     req = _request(args)
@@ -200,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
 def _said(ended: WireOutcome | None, done: str) -> Outcome | None:
     """The client's outcome (daemon/wire/client.py judges the events) as an exit status and
     a line: `done` if it is done."""
-    from daemon.commands.waiting import Outcome
+    from cli.commands.waiting import Outcome
 
     if ended is None:
         return None

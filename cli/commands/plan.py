@@ -16,11 +16,11 @@ HELP = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from daemon.commands.common import Formatter, epilog
+    from cli.commands.common import Formatter, epilog
 
     parser.formatter_class = Formatter
-    from daemon.commands.common import add_connection
-    from daemon.commands.motion import add_target
+    from cli.commands.common import add_connection
+    from cli.commands.motion import add_target
 
     parser.epilog = epilog(
         "labvolt plan scenes/paper_case2.toml",
@@ -71,7 +71,7 @@ def _summary(plan: object, scene_file: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from daemon.commands.common import EXIT_USAGE, fail
+    from cli.commands.common import EXIT_USAGE, fail
 
     by_daemon = args.xyz is not None or args.joints is not None
     if by_daemon == (args.scene is not None):
@@ -87,8 +87,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _by_daemon(args: argparse.Namespace) -> int:
     """`cmd/plan` with the flags of `move`: the daemon's scene, the arm's measured pose."""
-    from daemon.commands.common import EXIT_OK, EXIT_USAGE, connect, fail, refused
-    from daemon.commands.motion import move_request
+    from cli.commands.common import EXIT_OK, EXIT_USAGE, connect, fail, refused
+    from cli.commands.motion import move_request
 
     req = move_request(args)
     if isinstance(req, str):

@@ -20,7 +20,7 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from daemon.commands.common import EXIT_OK, EXIT_USAGE, Formatter, epilog
+from cli.commands.common import EXIT_OK, EXIT_USAGE, Formatter, epilog
 
 if TYPE_CHECKING:
     import zenoh

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from daemon.commands.common import (
+from cli.commands.common import (
     EXIT_OK,
     EXIT_USAGE,
     Formatter,

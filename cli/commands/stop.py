@@ -1,10 +1,11 @@
-"""`labvolt stop | estop | reset`: one request, its answer; nothing to wait for."""
+"""`labvolt stop | estop | reset`: stopping the arm (controlled, or latched until reset) and
+clearing the latch; one request, its answer, nothing to wait for."""
 
 from __future__ import annotations
 
 import argparse
 
-from daemon.commands.common import EXIT_OK, Formatter, add_connection, connect, epilog, refused
+from cli.commands.common import EXIT_OK, Formatter, add_connection, connect, epilog, refused
 
 HELP = "send one command to the daemon"
 HELP_FOR = {

@@ -11,7 +11,7 @@ REPO_SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from daemon.commands.common import Formatter, add_endpoints, epilog
+    from cli.commands.common import Formatter, add_endpoints, epilog
 
     p.formatter_class = Formatter
     p.epilog = epilog(

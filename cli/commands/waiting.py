@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING
 
-from daemon.commands.common import EXIT_FAILED, EXIT_NO_DAEMON, EXIT_OK
+from cli.commands.common import EXIT_FAILED, EXIT_NO_DAEMON, EXIT_OK
 
 if TYPE_CHECKING:
     from rich.progress import Progress as RichProgress

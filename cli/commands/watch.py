@@ -11,7 +11,7 @@ import time
 from datetime import datetime
 from typing import TYPE_CHECKING
 
-from daemon.commands.common import (
+from cli.commands.common import (
     EXIT_FAILED,
     EXIT_OK,
     Formatter,
