@@ -31,11 +31,15 @@ def fake_robot_argv(
     control: Path | None = None,
     scene: Path | None = None,
     record: Path | None = None,
+    faults: str | None = None,
     settings: Mapping[str, FakeSetting] | None = None,
 ) -> list[str]:
-    """`labvolt fake-robot`: its pty's symlink at `link`, paced at `baud` (0: unpaced)."""
+    """`labvolt fake-robot`: its pty's symlink at `link`, paced at `baud` (0: unpaced);
+    `faults` in the grammar of fake_robot/faults.py."""
     argv = labvolt_argv("fake-robot", "--link", str(link), "--baud", str(baud))
-    argv += _given(("--control", control), ("--scene", scene), ("--record", record))
+    argv += _given(
+        ("--control", control), ("--scene", scene), ("--record", record), ("--faults", faults)
+    )
     for key, value in (settings or {}).items():
         argv += ["--set", f"{key}={json.dumps(value)}"]
     return argv

@@ -8,7 +8,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from cli.launch import fake_robot_argv
 from fake_robot.controller import ControllerSettings
 from fake_robot.server import FakeRobotServer
 
@@ -233,21 +233,9 @@ def test_subprocess_with_control_channel(tmp_path: Path) -> None:
     link, control = tmp_path / "dev", tmp_path / "ctl.sock"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "cli.commands.fake_robot",
-            "--link",
-            str(link),
-            "--baud",
-            "0",
-            "--control",
-            str(control),
-            "--faults",
-            "garbage@30s",
-            "--set",
-            "hardhome_duration_s=0",
-        ],
+        fake_robot_argv(
+            link, baud=0, control=control, faults="garbage@30s", settings={"hardhome_duration_s": 0}
+        ),
         stderr=subprocess.PIPE,
         env=env,
     )
@@ -276,16 +264,14 @@ def test_subprocess_with_control_channel(tmp_path: Path) -> None:
 
 
 def test_subprocess_bad_input_is_one_line(tmp_path: Path) -> None:
-    for extra in (["--faults", "drop@soon"], ["--set", "nope=1"], ["--baud", "-5"]):
+    link = tmp_path / "d"
+    for argv in (
+        fake_robot_argv(link, faults="drop@soon"),
+        fake_robot_argv(link, settings={"nope": 1}),
+        fake_robot_argv(link, baud=-5),
+    ):
         out = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "cli.commands.fake_robot",
-                "--link",
-                str(tmp_path / "d"),
-                *extra,
-            ],
+            argv,
             capture_output=True,
             text=True,
             timeout=30,

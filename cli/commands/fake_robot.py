@@ -129,9 +129,3 @@ def run(args: argparse.Namespace) -> int:
     finally:
         server.stop()
     return 0
-
-
-if __name__ == "__main__":  # `python -m cli.commands.fake_robot`, without the other subcommands
-    _parser = argparse.ArgumentParser(prog="labvolt fake-robot", description=HELP)
-    add_arguments(_parser)
-    sys.exit(run(_parser.parse_args()))
