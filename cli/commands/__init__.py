@@ -1,0 +1,1 @@
+"""One module per `labvolt` subcommand (see cli/main.py)."""

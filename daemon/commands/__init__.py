@@ -1,1 +1,0 @@
-"""One module per `labvolt` subcommand (see daemon/cli.py)."""
