@@ -30,15 +30,18 @@ import asyncio
 import json
 import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import structlog
 import zenoh
 
 from daemon.config import ApiSection
-from daemon.wire.keys import QUERY_KEYS, prefix
-from daemon.wire.schema import ErrorCode, Event, Reply, State
+from daemon.wire.api_table import ALIVE, COMMANDS, ESTOP, EVENTS, QUERIES, SCENE, STATE, Query
+from daemon.wire.events import Event
+from daemon.wire.keys import prefix
+from daemon.wire.schema import ErrorCode, Reply, State
 
 
 @dataclass(frozen=True)
@@ -87,7 +90,7 @@ class DaemonApi:
         self,
         session: zenoh.Session,
         robot: str,
-        handlers: dict[str, Handler],
+        handlers: Mapping[Query[Any], Handler],
         loop: asyncio.AbstractEventLoop,
         settings: ApiSection,
         *,
@@ -95,14 +98,14 @@ class DaemonApi:
         scene_reply: Callable[[], bytes],
         record_refusal: RefusalRecord | None = None,
     ) -> None:
-        missing = set(QUERY_KEYS) - set(handlers) - {"scene"}
+        missing = [q.key for q in COMMANDS if q not in handlers]
         if missing:
-            raise ValueError(f"no handler for {sorted(missing)}")
+            raise ValueError(f"no handler for {missing}")
         self.session = session
         self.prefix = prefix(robot)
         self.settings = settings
         self._loop = loop
-        self._handlers = handlers
+        self._handlers = dict(handlers)
         self._estop_now = estop_now
         self._scene_reply = scene_reply
         self._record_refusal = record_refusal
@@ -114,15 +117,15 @@ class DaemonApi:
         # (congestion control DROP: a peer that cannot keep up misses messages, seen as gaps
         # in `seq`); not express, which drops silently under DROP (docs/api.md)
         self._state_pub = session.declare_publisher(
-            self.prefix + "state", priority=zenoh.Priority.INTERACTIVE_HIGH
+            self.prefix + STATE.key, priority=zenoh.Priority.INTERACTIVE_HIGH
         )
         self._event_pub = session.declare_publisher(
-            self.prefix + "events", priority=zenoh.Priority.DATA_HIGH
+            self.prefix + EVENTS.key, priority=zenoh.Priority.DATA_HIGH
         )
         self._queryables = [
-            session.declare_queryable(self.prefix + key, self._callback(key)) for key in QUERY_KEYS
+            session.declare_queryable(self.prefix + q.key, self._callback(q)) for q in QUERIES
         ]
-        self._token = session.liveliness().declare_token(self.prefix + "alive")
+        self._token = session.liveliness().declare_token(self.prefix + ALIVE.key)
 
     def publish_state(self, state: State) -> None:
         """Thread-safe: Zenoh's put does not block on a slow subscriber here."""
@@ -141,12 +144,12 @@ class DaemonApi:
 
     # ------------------------------------------------------------ on Zenoh's threads
 
-    def _callback(self, key: str) -> Callable[[zenoh.Query], None]:
-        full = self.prefix + key
+    def _callback(self, q: Query[Any]) -> Callable[[zenoh.Query], None]:
+        key, full = q.key, self.prefix + q.key
 
         def on_query(query: zenoh.Query) -> None:
             try:
-                self._on_query(key, full, query)
+                self._on_query(q, full, query)
             except Exception as exc:  # never silence, whatever happened
                 log.exception("query_failed", key=key)
                 refusal = Reply.refuse("fault", f"internal error on {key}: {exc}")
@@ -155,9 +158,9 @@ class DaemonApi:
 
         return on_query
 
-    def _on_query(self, key: str, full: str, query: zenoh.Query) -> None:
-        asked = str(query.key_expr)
-        if key == "scene":
+    def _on_query(self, q: Query[Any], full: str, query: zenoh.Query) -> None:
+        key, asked = q.key, str(query.key_expr)
+        if q is SCENE:
             _answer(query, full, self._scene_reply())
             return
         if asked != full:
@@ -172,7 +175,7 @@ class DaemonApi:
             return
         size = len(query.payload) if query.payload is not None else 0
         limit = self.settings.max_payload_bytes
-        if size > limit and key != "cmd/estop":  # an e-stop is never refused: it stops first
+        if size > limit and q is not ESTOP:  # an e-stop is never refused: it stops first
             self._refuse_here(
                 key,
                 query,
@@ -181,7 +184,7 @@ class DaemonApi:
                 "(api.max_payload_bytes)",
             )
             return
-        if key == "cmd/estop":
+        if q is ESTOP:
             self._estop_now()  # before anything else, on this thread
         else:
             with self._lock:
@@ -202,9 +205,9 @@ class DaemonApi:
         ctx = self._context(key, query)
         payload = query.payload.to_bytes() if query.payload is not None else None
         try:
-            self._loop.call_soon_threadsafe(self._start, key, query, payload, ctx)
+            self._loop.call_soon_threadsafe(self._start, q, query, payload, ctx)
         except RuntimeError:  # loop closed during shutdown: still answer
-            self._done(key)
+            self._done(q)
             _answer(query, full, Reply.refuse("fault", "the daemon is stopping"))
 
     def _context(self, key: str, query: zenoh.Query) -> RequestContext:
@@ -254,32 +257,33 @@ class DaemonApi:
             error = refusal.error
             self._record_refusal(key, self._requester(query), error.code, error.message)
 
-    def _done(self, key: str) -> None:
-        if key != "cmd/estop":
+    def _done(self, q: Query[Any]) -> None:
+        if q is not ESTOP:
             with self._lock:
                 self.in_flight -= 1
 
     # ------------------------------------------------------------ on the event loop
 
     def _start(
-        self, key: str, query: zenoh.Query, payload: bytes | None, ctx: RequestContext
+        self, q: Query[Any], query: zenoh.Query, payload: bytes | None, ctx: RequestContext
     ) -> None:
-        task = self._loop.create_task(self._serve(key, query, payload, ctx))
+        task = self._loop.create_task(self._serve(q, query, payload, ctx))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
     async def _serve(
-        self, key: str, query: zenoh.Query, payload: bytes | None, ctx: RequestContext
+        self, q: Query[Any], query: zenoh.Query, payload: bytes | None, ctx: RequestContext
     ) -> None:
+        key = q.key
         try:
-            reply = await self._handlers[key](payload, ctx)
+            reply = await self._handlers[q](payload, ctx)
         except Exception as exc:  # a bug must still be answered, never silence
             log.exception("handler_failed", key=key)
             reply = Reply.refuse("fault", f"internal error while serving {key}: {exc}")
             if self._record_refusal is not None and reply.error is not None:
                 self._record_refusal(key, ctx.requester, "fault", reply.error.message)
         finally:
-            self._done(key)
+            self._done(q)
         _answer(query, self.prefix + key, reply)
 
 

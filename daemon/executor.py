@@ -87,12 +87,15 @@ from drivers.labvolt5250.driver import (
     EstopPressed,
     FollowingError,
     HomingAborted,
+    HomingStep,
     LimitHit,
+    MoveDone,
     NotHomed,
     PositionReading,
     Refused,
     Request,
     SetpointRejected,
+    Stray,
     Timeout,
 )
 from drivers.labvolt5250.driver import LinkDown as DriverLinkDown
@@ -294,8 +297,10 @@ class Executor:
             case BadLine(error=error):
                 self.stats.error()
                 inp = BadLineSeen(error.reason)
+            case MoveDone() | HomingStep() | Stray():
+                inp = None  # arrival is judged from positions
             case _:
-                inp = None  # MoveDone, HomingStep, Stray: arrival is judged from positions
+                assert_never(event)
         if inp is not None:
             with contextlib.suppress(queue.Full):  # a flood of events: the tick is behind
                 self._heard_q.put_nowait(inp)
@@ -454,6 +459,8 @@ class Executor:
                 return self._home
             case "reset":
                 return self._reset
+            case _:
+                assert_never(kind)
 
     def _reconnect(self) -> CoreInput:
         """Did the controller keep its session, then REMOTE and read the counts.

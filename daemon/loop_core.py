@@ -37,7 +37,6 @@ from dataclasses import dataclass, field
 from typing import Literal, assert_never
 
 from daemon.loop_events import (
-    AbortOutcome,
     Connected,
     EstopSeen,
     Fault,
@@ -57,6 +56,7 @@ from daemon.loop_events import (
     Synced,
 )
 from daemon.streaming import MotionStream
+from daemon.wire.events import AbortOutcome, EstopSource
 from daemon.wire.schema import ErrorCode, FaultKind, Mode
 from drivers.labvolt5250.model import JOINTS, ArmModel, JointPosition
 from drivers.labvolt5250.protocol import Counts
@@ -133,7 +133,7 @@ class Stop:
 class Estop:
     """An e-stop (the driver's latch is already set by the shell)."""
 
-    source: str
+    source: EstopSource
 
 
 @dataclass(frozen=True)
@@ -170,12 +170,15 @@ class Sent:
     """The tick's write (RUN + GET POS, or GET POS) left."""
 
 
+NotSentWhy = Literal["rejected", "estop", "unhomed", "busy"]
+
+
 @dataclass(frozen=True)
 class NotSent:
     """The tick's write did not leave: the driver's limit check (`rejected`), its e-stop latch
     (`estop`), homing state (`unhomed`) or a resynchronising / down line (`busy`)."""
 
-    why: Literal["rejected", "estop", "unhomed", "busy"]
+    why: NotSentWhy
     message: str
 
 
@@ -624,7 +627,7 @@ class LoopCore:
             self._stopping = False
             self._fault("controller", f"STOP was not acknowledged: {error}")
 
-    def _estop(self, source: str) -> None:
+    def _estop(self, source: EstopSource) -> None:
         self._estop_count += 1
         self.estop_latched = True
         self._drop_all("estop", "emergency stop requested")
@@ -784,7 +787,7 @@ class LoopCore:
             m.finished_streaming = True
             m.settle_deadline = now + self.settings.settle_timeout_s
 
-    def _not_sent(self, why: str, message: str) -> None:
+    def _not_sent(self, why: NotSentWhy, message: str) -> None:
         m = self._motion
         match why:
             case "rejected":
@@ -795,7 +798,7 @@ class LoopCore:
                 self._drop_all("estop", "emergency stop latched")
             case "unhomed":
                 self._fault("protocol", f"setpoint not sent: {message}")
-            case _:  # resynchronising, or the link event is on its way
+            case "busy":  # resynchronising, or the link event is on its way
                 if m is not None and not m.started:
                     self._motion = None
                     self._end_motion(m)
@@ -804,6 +807,8 @@ class LoopCore:
                             m.stream.motion_id, "the serial line is resynchronising; try again"
                         )
                     )
+            case _:
+                assert_never(why)
 
     # ------------------------------------------------------------ readings
 

@@ -9,9 +9,9 @@ The loop (daemon/executor.py around daemon/loop_core.py) runs on its own thread;
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 from daemon.streaming import MotionStream
+from daemon.wire.events import AbortOutcome, EstopSource
 from daemon.wire.schema import FaultKind
 from drivers.labvolt5250.protocol import Counts
 
@@ -97,9 +97,6 @@ class MotionDone:
     counts: Counts
 
 
-AbortOutcome = Literal["stopped", "estop", "fault"]
-
-
 @dataclass(frozen=True)
 class MotionAborted:
     motion_id: str
@@ -118,7 +115,7 @@ class Stopped:
 class EstopSeen:
     """An emergency stop: the controller's button (`>ESTOP`) or cmd/estop."""
 
-    source: str
+    source: EstopSource
 
 
 @dataclass(frozen=True)

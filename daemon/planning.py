@@ -41,7 +41,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from multiprocessing.connection import Connection
-from typing import Any, TypeVar
+from typing import Any, TypeVar, assert_never
 
 import structlog
 
@@ -502,8 +502,11 @@ class Planner:
                 )
             case Refused():
                 raise result
-        self.plans += 1
-        return result
+            case Plan():
+                self.plans += 1
+                return result
+            case _:
+                assert_never(result)
 
     async def _respawn(self) -> None:
         """Reap the workers that ended, count the failures among them, and start a new one,

@@ -27,14 +27,14 @@ import queue
 import threading
 import time
 import uuid
-from collections.abc import Callable
-from typing import Any, TypeVar
+from collections.abc import Awaitable, Callable
+from typing import Any, TypeVar, assert_never
 
 import structlog
 import zenoh
 from pydantic import BaseModel
 
-from daemon.api import DaemonApi, RequestContext, Requester
+from daemon.api import DaemonApi, Handler, RequestContext, Requester
 from daemon.config import DaemonConfig
 from daemon.executor import Executor, Snapshot
 from daemon.journal import (
@@ -69,12 +69,37 @@ from daemon.planning import Goal, PlanJob, Planner, PlannerDown, PlannerHealth
 from daemon.realtime import promote_current_thread
 from daemon.streaming import MotionStream
 from daemon.supervisor import Refused, Supervisor, Transition
+from daemon.wire.api_table import (
+    ESTOP,
+    GRIPPER,
+    HOME,
+    JOG,
+    MOVE,
+    PLAN,
+    RESET,
+    SET_SCENE,
+    STOP,
+    Query,
+)
+from daemon.wire.events import (
+    ConnectedDetails,
+    DisconnectedDetails,
+    EstopDetails,
+    EventDetails,
+    FaultDetails,
+    HomedDetails,
+    HomingProgressDetails,
+    HomingStoppedDetails,
+    MotionAbortedDetails,
+    MotionDoneDetails,
+    MotionStartedDetails,
+    ResetDetails,
+    event_of,
+)
 from daemon.wire.keys import make_zenoh_config
 from daemon.wire.schema import (
     EmptyRequest,
     ErrorCode,
-    Event,
-    EventKind,
     FaultInfo,
     FaultKind,
     GripperRequest,
@@ -247,6 +272,8 @@ class Daemon:
                 log.warning("journal_recovered", **dataclasses.asdict(gap))
             case RecordUnwritable(kind=kind, error=error):
                 log.error("journal_record_unwritable", kind=kind, error=error)
+            case _:
+                assert_never(event)
 
     def _planner_health(self, health: PlannerHealth) -> None:
         """The planner's word on its worker (daemon/planning.py). Down is a daemon fault, a
@@ -274,26 +301,26 @@ class Daemon:
                 if self.executor is not None and self._event_seq == 0:  # once: how it runs
                     log.info("realtime", threads=self.executor.realtime)
                 self._mode(sup.on_connected(kept))
-                self._event("connected", port=self.port, homing_kept=kept, why=why)
+                self._event(ConnectedDetails(port=self.port, homing_kept=kept, why=why))
             case Synced():
                 sup.on_synced()
             case LinkDown(message=msg):
                 t = sup.on_link_down(msg)
                 self._mode(t)
-                self._event("disconnected", message=msg)
+                self._event(DisconnectedDetails(message=msg))
                 if t is not None and t.new == "fault":  # a typed fault, like every other
                     self._fault_said("link_down", msg)
             case HomingProgress(step=step, index=i, total=total):
                 sup.on_home_progress(i, total)
-                self._event("homing_progress", step=step, index=i, total=total)
+                self._event(HomingProgressDetails(step=step, index=i, total=total))
             case Homed():
                 self._mode(sup.on_home_done())
-                self._event("homed")
+                self._event(HomedDetails())
             case HomingEnded(message=msg, stopped=stopped):
                 ended = sup.on_home_ended(msg)  # None: a fault or e-stop already said why
                 self._mode(ended)
                 safety("homing_stopped", message=msg)
-                self._event("homing_stopped", message=msg, stopped=stopped)
+                self._event(HomingStoppedDetails(message=msg, stopped=stopped))
                 if ended is not None and not stopped:
                     self._mode(sup.on_fault("home_failed", msg))
                     self._fault_said("home_failed", msg)
@@ -308,11 +335,11 @@ class Daemon:
                 self._end_motion(mid)
                 self._mode(sup.on_motion_finished())
                 safety("motion_done", motion_id=mid, counts=list(counts))
-                self._event("motion_done", motion_id=mid, counts=list(counts))
+                self._event(MotionDoneDetails(motion_id=mid, counts=counts))
             case MotionAborted(motion_id=mid, reason=reason, outcome=outcome):
                 self._end_motion(mid)
                 safety("motion_aborted", motion_id=mid, reason=reason, outcome=outcome)
-                self._event("motion_aborted", motion_id=mid, reason=reason, outcome=outcome)
+                self._event(MotionAbortedDetails(motion_id=mid, reason=reason, outcome=outcome))
             case Stopped(counts=counts):
                 self._mode(sup.on_motion_finished())
                 for fut in self._stopped:
@@ -322,22 +349,24 @@ class Daemon:
             case EstopSeen(source=source):
                 self._mode(sup.on_estop(source))
                 safety("estop", source=source)
-                self._event("estop", source=source)
+                self._event(EstopDetails(source=source))
             case Fault(kind=kind, message=msg):
                 self._mode(sup.on_fault(kind, msg))
                 self._fault_said(kind, msg)
             case ResetDone() | ResetFailed():
                 if isinstance(ev, ResetDone):
                     self._mode(sup.on_reset())
-                    self._event("reset")
+                    self._event(ResetDetails())
                 waiter, self._reset = self._reset, None
                 if waiter is not None and not waiter.done():
                     waiter.set_result(ev)
+            case _:
+                assert_never(ev)
 
     def _fault_said(self, kind: FaultKind, message: str) -> None:
         """Every fault, whatever found it: a safety record and a typed `fault` event."""
         self.journal.safety("fault", fault=kind, message=message)
-        self._event("fault", code=kind, message=message)
+        self._event(FaultDetails(code=kind, message=message))
 
     def _resolve_start(self, motion_id: str, refusal: str | None) -> None:
         """Tell the request waiting for its motion how the start went."""
@@ -402,12 +431,12 @@ class Daemon:
         )
         api.publish_state(state)
 
-    def _event(self, kind: EventKind, /, **details: Any) -> None:
+    def _event(self, details: EventDetails) -> None:
         self._event_seq += 1
-        ev = Event(seq=self._event_seq, stamp=time.time(), kind=kind, details=details)
+        ev = event_of(self._event_seq, time.time(), details)
         if self.api is not None:
             self.api.publish_event(ev)
-        log.info("event", event_kind=kind, **details)
+        log.info("event", event_kind=ev.kind, **details.model_dump(mode="json"))
 
     def _mode(self, t: Transition | None) -> None:
         if t is not None:
@@ -421,18 +450,35 @@ class Daemon:
 
     # ------------------------------------------------------------ handlers
 
-    def _handlers(self) -> dict[str, Any]:
+    def _handlers(self) -> dict[Query[Any], Handler]:
+        """Every command of daemon/wire/api_table.py, its request parsed by the model the
+        table gives it (mypy holds each handler's request type to the table's)."""
         return {
-            "cmd/move": self.on_move,
-            "cmd/plan": self.on_plan,
-            "cmd/home": self.on_home,
-            "cmd/stop": self.on_stop,
-            "cmd/estop": self.on_estop,
-            "cmd/reset": self.on_reset,
-            "cmd/gripper": self.on_gripper,
-            "cmd/jog": self.on_jog,
-            "cmd/scene": self.on_scene_set,
+            MOVE: self._parsed(MOVE, self.on_move),
+            PLAN: self._parsed(PLAN, self.on_plan),
+            HOME: self._parsed(HOME, self.on_home),
+            STOP: self._parsed(STOP, self.on_stop, stop=True),
+            ESTOP: self.on_estop,  # its payload is never parsed: an e-stop is never refused
+            RESET: self._parsed(RESET, self.on_reset),
+            GRIPPER: self._parsed(GRIPPER, self.on_gripper),
+            JOG: self._parsed(JOG, self.on_jog),
+            SET_SCENE: self._parsed(SET_SCENE, self.on_scene_set),
         }
+
+    def _parsed(
+        self,
+        q: Query[M],
+        handle: Callable[[M, RequestContext], Awaitable[Reply]],
+        *,
+        stop: bool = False,
+    ) -> Handler:
+        """A handler of raw payloads: journalled and parsed (`_accept`), then `handle`d."""
+
+        async def serve(payload: bytes | None, ctx: RequestContext) -> Reply:
+            req = self._accept(ctx, q.request, payload, stop=stop)
+            return req if isinstance(req, Reply) else await handle(req, ctx)
+
+        return serve
 
     def _accept(
         self, ctx: RequestContext, model: type[M], payload: bytes | None, *, stop: bool = False
@@ -466,16 +512,10 @@ class Daemon:
         )
         return Reply.refuse(code, message)
 
-    async def on_move(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, MoveRequest, payload)
-        if isinstance(req, Reply):
-            return req
+    async def on_move(self, req: MoveRequest, ctx: RequestContext) -> Reply:
         return await self._motion(ctx, req.options, self._target(req), replace=req.options.replace)
 
-    async def on_plan(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, MoveRequest, payload)
-        if isinstance(req, Reply):
-            return req
+    async def on_plan(self, req: MoveRequest, ctx: RequestContext) -> Reply:
         target = self._target(req)
         try:
             plan = await self.planner.plan(
@@ -647,14 +687,11 @@ class Daemon:
             code: ErrorCode = "busy" if self.sup.journal_ok else "journal_unavailable"
             return self._refused(ctx, code, f"not started: {refused}")
         self._event(
-            "motion_started", motion_id=motion_id, duration_s=stream.duration_s, key=ctx.key
+            MotionStartedDetails(motion_id=motion_id, duration_s=stream.duration_s, key=ctx.key)
         )
         return Reply(ok=True, motion_id=motion_id, plan=summary)
 
-    async def on_home(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, EmptyRequest, payload)
-        if isinstance(req, Reply):
-            return req
+    async def on_home(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
         refusal = self.sup.refuse_home()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
@@ -667,10 +704,7 @@ class Daemon:
         self._mode(self.sup.on_home_started())
         return Reply(ok=True)
 
-    async def on_stop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, EmptyRequest, payload, stop=True)
-        if isinstance(req, Reply):
-            return req
+    async def on_stop(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
         ex = self._loop_ready()
         if isinstance(ex, str):
             return self._refused(ctx, "fault", ex)
@@ -686,10 +720,7 @@ class Daemon:
         self._on_loop_event(EstopSeen("cmd/estop"))
         return Reply(ok=True)
 
-    async def on_reset(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, EmptyRequest, payload)
-        if isinstance(req, Reply):
-            return req
+    async def on_reset(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
         refusal = self.sup.refuse_reset()
         if refusal is not None:
             return self._refused(ctx, refusal.code, refusal.message)
@@ -713,18 +744,12 @@ class Daemon:
             return self._refused(ctx, code, done.message)
         return Reply(ok=True, cleared=True)
 
-    async def on_gripper(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, GripperRequest, payload)
-        if isinstance(req, Reply):
-            return req
+    async def on_gripper(self, req: GripperRequest, ctx: RequestContext) -> Reply:
         lim = self.cfg.arm.limits.gripper_mm
         mm = req.mm if req.mm is not None else (lim.high if req.action == "open" else lim.low)
         return await self._straight(ctx, gripper_mm=mm)
 
-    async def on_jog(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        req = self._accept(ctx, JogRequest, payload)
-        if isinstance(req, Reply):
-            return req
+    async def on_jog(self, req: JogRequest, ctx: RequestContext) -> Reply:
         limit = self.cfg.control.jog_max_deg
         if abs(req.delta_deg) > limit:
             return self._refused(
@@ -790,10 +815,7 @@ class Daemon:
         finally:
             ex.release(ticket)  # a no-op once its motion has started (its end frees the slot)
 
-    async def on_scene_set(self, payload: bytes | None, ctx: RequestContext) -> Reply:
-        scene = self._accept(ctx, SceneMessage, payload)
-        if isinstance(scene, Reply):
-            return scene
+    async def on_scene_set(self, scene: SceneMessage, ctx: RequestContext) -> Reply:
         limit = self.cfg.api.max_obstacles
         if len(scene.obstacles) > limit:
             return self._refused(

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from daemon.wire.client import Client
-from daemon.wire.schema import Event, JogRequest, MoveRequest, Target
+from daemon.wire.events import Event, motion_id_of
+from daemon.wire.schema import JogRequest, MoveRequest, Target
 from tests.conftest import REPO, make_rig, rig_with_client
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
@@ -99,7 +100,7 @@ def test_a_motion_handle_waits_cancels_and_says_a_refusal(tmp_path: Path) -> Non
                 "stopped",
                 "aborted: stop requested",
             ), ended
-            assert ended.event is not None and ended.event.details["motion_id"] == move.motion_id
+            assert ended.event is not None and motion_id_of(ended.event) == move.motion_id
             assert got.wait(5)
         assert sub not in c._subs  # closed by its `with` block
         n = len(seen)

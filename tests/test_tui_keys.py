@@ -12,7 +12,8 @@ from textual.command import CommandPalette
 from textual.widgets import Input, OptionList, Static
 from textual.widgets._footer import FooterKey
 
-from daemon.wire.schema import Event, Reply, State
+from daemon.wire.events import ResetEvent, parse_event
+from daemon.wire.schema import Reply, State
 from tests.conftest import REPO
 from tui.app import KeysFooter, LabvoltApp
 from tui.feed import RecordedFeed, read_items
@@ -150,7 +151,7 @@ async def test_messages_that_arrive_while_the_app_shuts_down_are_dropped() -> No
     NoMatches '#banner' from a state delivered during the Pilot's shutdown)."""
     items = read_items(REPO / "tests" / "data" / "tui_case2.jsonl")
     state = next(State.model_validate(i.data) for i in items if i.kind == "state")
-    event = next(Event.model_validate(i.data) for i in items if i.kind == "event")
+    event = next(parse_event(i.data) for i in items if i.kind == "event")
     app, _ = make()
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
@@ -212,7 +213,7 @@ async def test_an_estop_refusals_toast_goes_with_the_reset() -> None:
         await until(pilot, lambda: len(app.screen.query(Toast)) > 0, "the refusal's toast")
         said = str(app.screen.query(Toast).first().render())
         assert "press r to reset first" in said and "send reset" not in said, said
-        app.feed_event(Event(seq=2, stamp=1003.0, kind="reset"))
+        app.feed_event(ResetEvent(seq=2, stamp=1003.0))
         app.feed_state(app.model.state.model_copy(update={"seq": 3, "mode": "idle"}))  # type: ignore[union-attr]
         await until(pilot, lambda: len(app.screen.query(Toast)) == 0, "the toast gone")
         assert app.model.refusal is None and app.model.mode == "idle"

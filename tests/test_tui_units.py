@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from rich.style import Style
 
+from daemon.wire.events import EstopDetails, EstopEvent, Event, ResetEvent, parse_event
 from daemon.wire.keys import robot_of_alive_key
-from daemon.wire.schema import ErrorInfo, Event, LinkStats, MotionInfo, Reply, State
+from daemon.wire.schema import ErrorInfo, LinkStats, MotionInfo, Reply, State
 from planner.scene import SceneError
 from tests.conftest import REPO
 from tui.braille import Canvas, Frame
@@ -30,7 +31,8 @@ def state(mode: str = "idle", seq: int = 1, **kw: object) -> State:
 
 
 def event(kind: str, **details: object) -> Event:
-    return Event(seq=1, stamp=1000.0, kind=kind, details=details)  # type: ignore[arg-type]
+    """An event as it arrives: its kind and details as the wire says them."""
+    return parse_event({"seq": 1, "stamp": 1000.0, "kind": kind, "details": details})
 
 
 # ---------------------------------------------------------------- braille
@@ -202,11 +204,11 @@ def test_estop_shows_at_once_and_only_until_the_reset() -> None:
     published before the latch does not hide it; the reset (or a later state) does."""
     m = Model(robot="arm1", where="x", alive=True)
     m.apply_state(state("moving", 1))  # stamp 1001
-    m.apply_event(Event(seq=2, stamp=1001.05, kind="estop", details={"source": "cmd/estop"}))
+    m.apply_event(EstopEvent(seq=2, stamp=1001.05, details=EstopDetails(source="cmd/estop")))
     assert m.mode == "estop" and m.banner() is not None
     m.apply_state(state("moving", 1))  # sent just before the latch, arriving after it
     assert m.mode == "estop"
-    m.apply_event(Event(seq=3, stamp=1003.0, kind="reset"))
+    m.apply_event(ResetEvent(seq=3, stamp=1003.0))
     m.apply_state(state("idle", 3))
     assert m.mode == "idle" and m.banner() is None
     m.apply_reply("e-stop", Reply(ok=True), 1004.0)

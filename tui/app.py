@@ -27,6 +27,8 @@ from textual.screen import Screen
 from textual.widgets import Footer, ProgressBar, RichLog, Static
 
 from daemon.wire.client import NoDaemon
+from daemon.wire.events import EstopEvent, FaultEvent, motion_id_of
+from daemon.wire.events import Event as WireEvent
 from daemon.wire.schema import (
     EVENT_ONLY_FAULTS,
     GripperRequest,
@@ -38,7 +40,6 @@ from daemon.wire.schema import (
     State,
     Target,
 )
-from daemon.wire.schema import Event as WireEvent
 from drivers.labvolt5250.model import ArmModel
 from tui.feed import Feed
 from tui.model import (
@@ -291,15 +292,15 @@ class LabvoltApp(App[None]):
         was = self.model.mode
         self._write_log(self.model.apply_event(event))
         self._latch_cleared(was)
-        mid = event.details.get("motion_id")
-        if event.kind in ("motion_done", "motion_aborted") and isinstance(mid, str):
+        mid = motion_id_of(event)
+        if event.kind in ("motion_done", "motion_aborted") and mid is not None:
             outcome = "done" if event.kind == "motion_done" else "aborted"
             self._ended[mid] = outcome
             fut = self._motion_end.pop(mid, None)
             if fut is not None and not fut.done():
                 fut.set_result(outcome)
-        stops = event.kind == "estop" or (
-            event.kind == "fault" and event.details.get("code") not in EVENT_ONLY_FAULTS
+        stops = isinstance(event, EstopEvent) or (
+            isinstance(event, FaultEvent) and event.details.code not in EVENT_ONLY_FAULTS
         )
         if stops:
             for fut in self._motion_end.values():

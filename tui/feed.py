@@ -26,9 +26,11 @@ from typing import IO, Any, Protocol
 
 from pydantic import BaseModel
 
+from daemon.wire.api_table import ESTOP
 from daemon.wire.client import Client, NoDaemon
+from daemon.wire.events import Event, parse_event
 from daemon.wire.keys import default_endpoint
-from daemon.wire.schema import Event, Reply, State
+from daemon.wire.schema import Reply, State
 
 
 class Sink(Protocol):
@@ -156,7 +158,7 @@ class ZenohFeed:
     async def estop(self) -> Reply:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(
-            self._estop_pool, self._request, "cmd/estop", None, 2.0, "e-stop"
+            self._estop_pool, self._request, ESTOP.key, None, 2.0, "e-stop"
         )
 
     def close(self) -> None:
@@ -203,7 +205,7 @@ def deliver(sink: Sink, item: Item) -> None:
         case "state":
             sink.feed_state(State.model_validate(d))
         case "event":
-            sink.feed_event(Event.model_validate(d))
+            sink.feed_event(parse_event(d))
         case "alive":
             sink.feed_alive(str(d["robot"]), bool(d["alive"]), float(d["stamp"]))
         case "reply":
@@ -252,7 +254,7 @@ class RecordedFeed:
         return Reply.refuse("link_down", "a recording is playing: there is no daemon to ask")
 
     async def estop(self) -> Reply:
-        return await self.request("cmd/estop")
+        return await self.request(ESTOP.key)
 
     async def switch(self, robot: str) -> None:
         self.robot = robot

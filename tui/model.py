@@ -15,15 +15,28 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, assert_never
 
 import numpy as np
 from numpy.typing import NDArray
 from rich.text import Text
 
+from daemon.wire.events import (
+    ConnectedEvent,
+    DisconnectedEvent,
+    EstopEvent,
+    Event,
+    FaultEvent,
+    HomedEvent,
+    HomingProgressEvent,
+    HomingStoppedEvent,
+    MotionAbortedEvent,
+    MotionDoneEvent,
+    MotionStartedEvent,
+    ResetEvent,
+)
 from daemon.wire.schema import (
     EVENT_ONLY_FAULTS,
-    Event,
     Mode,
     Obstacle,
     PlanSummary,
@@ -345,59 +358,52 @@ class Model:
                 del self.executed[:-MAX_PATH_POINTS]
 
     def apply_event(self, ev: Event) -> Text:
-        d = ev.details
-        match ev.kind:
-            case "homing_progress":
-                total = d.get("total")
-                self.homing = Homing(int(d.get("index", 0)), total, str(d.get("step", "")))
+        match ev:
+            case HomingProgressEvent(details=d):
+                self.homing = Homing(d.index, d.total, d.step)
                 return self._line(ev.stamp, self._homing_text())
-            case "homed":
+            case HomedEvent():
                 return self._line(ev.stamp, "homed", "green")
-            case "homing_stopped":
-                why = "stopped" if d.get("stopped") else "FAILED"
-                style = "yellow" if d.get("stopped") else "bold red"
-                return self._line(ev.stamp, f"homing {why}: {d.get('message', '')}", style)
-            case "motion_started":
-                dur = d.get("duration_s")
-                dur_s = f"{dur:.1f} s" if isinstance(dur, int | float) else "?"
+            case HomingStoppedEvent(details=d):
+                why = "stopped" if d.stopped else "FAILED"
+                style = "yellow" if d.stopped else "bold red"
+                return self._line(ev.stamp, f"homing {why}: {d.message}", style)
+            case MotionStartedEvent(details=d):
                 return self._line(
-                    ev.stamp, f"motion {d.get('motion_id')} started ({dur_s}, {d.get('key', '')})"
+                    ev.stamp, f"motion {d.motion_id} started ({d.duration_s:.1f} s, {d.key})"
                 )
-            case "motion_done":
-                return self._line(ev.stamp, f"motion {d.get('motion_id')} done", "green")
-            case "motion_aborted":
-                if self.run is not None and d.get("motion_id") == self.run.motion_id:
+            case MotionDoneEvent(details=d):
+                return self._line(ev.stamp, f"motion {d.motion_id} done", "green")
+            case MotionAbortedEvent(details=d):
+                if self.run is not None and d.motion_id == self.run.motion_id:
                     self.run = None
                 return self._line(
                     ev.stamp,
-                    f"motion {d.get('motion_id')} aborted ({d.get('outcome')}): {d.get('reason')}",
+                    f"motion {d.motion_id} aborted ({d.outcome}): {d.reason}",
                     "bold yellow",
                 )
-            case "fault":
-                if d.get("code") not in EVENT_ONLY_FAULTS:  # the planner down stops nothing
+            case FaultEvent(details=d):
+                if d.code not in EVENT_ONLY_FAULTS:  # the planner down stops nothing
                     self.run = None
-                return self._line(
-                    ev.stamp, f"FAULT {d.get('code')}: {d.get('message', '')}", "bold red"
-                )
-            case "estop":
+                return self._line(ev.stamp, f"FAULT {d.code}: {d.message}", "bold red")
+            case EstopEvent(details=d):
                 self.run = None
                 self.estop_latched, self.estop_stamp = True, ev.stamp
-                return self._line(ev.stamp, f"E-STOP ({d.get('source', '?')})", "bold red")
-            case "reset":
+                return self._line(ev.stamp, f"E-STOP ({d.source})", "bold red")
+            case ResetEvent():
                 self.estop_latched = False
                 if self.refusal_code in LATCHED_CODES:  # what it refused for is cleared
                     self.refusal = self.refusal_code = None
                 return self._line(ev.stamp, "reset", "green")
-            case "connected":
-                kept = "kept" if d.get("homing_kept") else "not kept"
+            case ConnectedEvent(details=d):
+                kept = "kept" if d.homing_kept else "not kept"
                 return self._line(
-                    ev.stamp, f"controller connected on {d.get('port')} (homing {kept})", "green"
+                    ev.stamp, f"controller connected on {d.port} (homing {kept})", "green"
                 )
-            case "disconnected":
-                return self._line(
-                    ev.stamp, f"controller link lost: {d.get('message', '')}", "bold red"
-                )
-        return self._line(ev.stamp, f"{ev.kind} {d}")  # pragma: no cover - kinds are closed
+            case DisconnectedEvent(details=d):
+                return self._line(ev.stamp, f"controller link lost: {d.message}", "bold red")
+            case _:
+                assert_never(ev)
 
     def apply_reply(self, what: str, reply: Reply, stamp: float) -> Text:
         """A reply to one of this TUI's requests: a refusal is shown with its message, in

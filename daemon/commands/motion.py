@@ -28,7 +28,8 @@ if TYPE_CHECKING:
 
     from daemon.commands.waiting import Bar, Outcome
     from daemon.wire.client import Outcome as WireOutcome
-    from daemon.wire.schema import Event, MoveRequest, State
+    from daemon.wire.events import Event
+    from daemon.wire.schema import MoveRequest, State
 
     Judge = Callable[[Event], Outcome | None]
     Shows = Callable[[Bar, Event | None, State | None], None]
@@ -83,22 +84,23 @@ def _request(args: argparse.Namespace) -> tuple[str, BaseModel | None] | str:
     """The key and request for this command, or why the arguments are wrong (usage)."""
     from pydantic import ValidationError
 
+    from daemon.wire.api_table import GRIPPER, HOME, JOG, MOVE
     from daemon.wire.schema import GripperRequest, JogRequest
 
     try:
         match args.command:
             case "home":
-                return "cmd/home", None
+                return HOME.key, None
             case "move":
                 move = move_request(args)
-                return move if isinstance(move, str) else ("cmd/move", move)
+                return move if isinstance(move, str) else (MOVE.key, move)
             case "gripper":
                 if (args.action is None) == (args.mm is None):
                     return "give open, close or --mm W (one of them)"
                 body = {"action": args.action} if args.action else {"mm": args.mm}
-                return "cmd/gripper", GripperRequest.model_validate(body)
+                return GRIPPER.key, GripperRequest.model_validate(body)
             case _:
-                return "cmd/jog", JogRequest(joint=args.joint, delta_deg=args.delta_deg)
+                return JOG.key, JogRequest(joint=args.joint, delta_deg=args.delta_deg)
     except ValidationError as exc:
         return _flag_error(exc)
 
@@ -209,6 +211,7 @@ def _said(ended: WireOutcome | None, done: str) -> Outcome | None:
 
 def _homing(args: argparse.Namespace) -> tuple[Judge, Shows, float]:
     from daemon.wire.client import homing_outcome
+    from daemon.wire.events import HomingProgressEvent
 
     def judge(e: Event) -> Outcome | None:
         if args.json:
@@ -216,10 +219,9 @@ def _homing(args: argparse.Namespace) -> tuple[Judge, Shows, float]:
         return _said(homing_outcome(e), "homed")
 
     def progress(bar: Bar, e: Event | None, s: State | None) -> None:
-        if e is not None and e.kind == "homing_progress":
-            i, total = e.details.get("index", 0), e.details.get("total")
+        if isinstance(e, HomingProgressEvent):
+            i, total, step = e.details.index, e.details.total, e.details.step
             of = f" of {total}" if total else ""
-            step = str(e.details.get("step", ""))
             said = "" if step == str(i) else f" ({step})"  # the controller's own words
             bar.update(i / total if total else None, f"step {i}{of}{said}")
 
@@ -228,11 +230,12 @@ def _homing(args: argparse.Namespace) -> tuple[Judge, Shows, float]:
 
 def _motion(args: argparse.Namespace, motion_id: str, duration_s: float) -> tuple[Judge, Shows]:
     from daemon.wire.client import motion_outcome
+    from daemon.wire.events import motion_id_of
 
     t0 = time.monotonic()
 
     def judge(e: Event) -> Outcome | None:
-        if e.details.get("motion_id") not in (None, motion_id):
+        if motion_id_of(e) not in (None, motion_id):
             return None
         if args.json and e.kind.startswith("motion"):
             print(e.model_dump_json(), flush=True)

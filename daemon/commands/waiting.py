@@ -27,7 +27,8 @@ if TYPE_CHECKING:
     from rich.progress import TaskID
 
     from daemon.wire.client import Client
-    from daemon.wire.schema import Event, State
+    from daemon.wire.events import Event
+    from daemon.wire.schema import State
 
 
 @dataclass(frozen=True)

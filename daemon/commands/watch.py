@@ -24,7 +24,8 @@ from daemon.commands.common import (
 
 if TYPE_CHECKING:
     from daemon.wire.client import Client
-    from daemon.wire.schema import Event, State
+    from daemon.wire.events import Event
+    from daemon.wire.schema import State
 
 HELP = "show what the daemon publishes"
 HELP_FOR = {
@@ -144,5 +145,5 @@ def show_state(s: State, block: bool) -> str:
 
 def show_event(e: Event) -> str:
     when = datetime.fromtimestamp(e.stamp).strftime("%H:%M:%S.%f")[:-3]
-    details = " ".join(f"{k}={v}" for k, v in e.details.items())
+    details = " ".join(f"{k}={v}" for k, v in e.details.model_dump(mode="json").items())
     return f"{when} {e.kind} {details}".rstrip()

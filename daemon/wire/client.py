@@ -30,14 +30,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, assert_never
 
 import zenoh
 from pydantic import BaseModel
 
-from daemon.wire.keys import (
+from daemon.wire.api_table import (
     ALIVE,
-    ALIVE_PATTERN,
     ESTOP,
     EVENTS,
     GRIPPER,
@@ -50,6 +49,24 @@ from daemon.wire.keys import (
     SET_SCENE,
     STATE,
     STOP,
+    query,
+)
+from daemon.wire.events import (
+    ConnectedEvent,
+    DisconnectedEvent,
+    EstopEvent,
+    Event,
+    FaultEvent,
+    HomedEvent,
+    HomingProgressEvent,
+    HomingStoppedEvent,
+    MotionAbortedEvent,
+    MotionDoneEvent,
+    MotionStartedEvent,
+    ResetEvent,
+)
+from daemon.wire.keys import (
+    ALIVE_PATTERN,
     default_endpoint,
     make_zenoh_config,
     prefix,
@@ -58,7 +75,6 @@ from daemon.wire.keys import (
 )
 from daemon.wire.schema import (
     ErrorInfo,
-    Event,
     GripperRequest,
     JogRequest,
     MoveRequest,
@@ -101,37 +117,75 @@ class Outcome:
 
 def ending_outcome(e: Event) -> Outcome | None:
     """The events that end whatever is running: a fault, an e-stop, the link going down."""
-    d = e.details
-    if e.kind == "fault":
-        code = d.get("code")
-        return Outcome("fault", f"fault ({code}): {d.get('message')}", code, e)
-    if e.kind == "estop":
-        return Outcome("estop", f"emergency stop ({d.get('source')})", d.get("source"), e)
-    if e.kind == "disconnected":
-        return Outcome("link_down", f"the controller's link went down: {d.get('message')}", None, e)
-    return None
+    match e:
+        case FaultEvent(details=d):
+            return Outcome("fault", f"fault ({d.code}): {d.message}", d.code, e)
+        case EstopEvent(details=d):
+            return Outcome("estop", f"emergency stop ({d.source})", d.source, e)
+        case DisconnectedEvent(details=d):
+            return Outcome("link_down", f"the controller's link went down: {d.message}", None, e)
+        case (
+            ConnectedEvent()
+            | HomingProgressEvent()
+            | HomedEvent()
+            | HomingStoppedEvent()
+            | MotionStartedEvent()
+            | MotionDoneEvent()
+            | MotionAbortedEvent()
+            | ResetEvent()
+        ):
+            return None
+        case _:
+            assert_never(e)
 
 
 def motion_outcome(e: Event, motion_id: str) -> Outcome | None:
     """What `e` says of the end of the motion `motion_id`, or None (not its end)."""
-    if e.details.get("motion_id") not in (None, motion_id):
-        return None  # another motion's
-    if e.kind == "motion_done":
-        return Outcome("done", "done", None, e)
-    if e.kind == "motion_aborted":
-        reason, how = e.details.get("reason"), e.details.get("outcome")
-        return Outcome("aborted", f"aborted: {reason}", how, e)
-    return ending_outcome(e)
+    match e:
+        case MotionDoneEvent(details=d):
+            return Outcome("done", "done", None, e) if d.motion_id == motion_id else None
+        case MotionAbortedEvent(details=d):
+            if d.motion_id != motion_id:
+                return None  # another motion's
+            return Outcome("aborted", f"aborted: {d.reason}", d.outcome, e)
+        case MotionStartedEvent():
+            return None
+        case (
+            ConnectedEvent()
+            | DisconnectedEvent()
+            | HomingProgressEvent()
+            | HomedEvent()
+            | HomingStoppedEvent()
+            | FaultEvent()
+            | EstopEvent()
+            | ResetEvent()
+        ):
+            return ending_outcome(e)
+        case _:
+            assert_never(e)
 
 
 def homing_outcome(e: Event) -> Outcome | None:
     """What `e` says of the end of a homing, or None (not its end)."""
-    if e.kind == "homed":
-        return Outcome("done", "homed", None, e)
-    if e.kind == "homing_stopped":
-        how = "stopped" if e.details.get("stopped") else "failed"
-        return Outcome("aborted", str(e.details.get("message", "homing stopped")), how, e)
-    return ending_outcome(e)
+    match e:
+        case HomedEvent():
+            return Outcome("done", "homed", None, e)
+        case HomingStoppedEvent(details=d):
+            return Outcome("aborted", d.message, "stopped" if d.stopped else "failed", e)
+        case (
+            ConnectedEvent()
+            | DisconnectedEvent()
+            | HomingProgressEvent()
+            | MotionStartedEvent()
+            | MotionDoneEvent()
+            | MotionAbortedEvent()
+            | FaultEvent()
+            | EstopEvent()
+            | ResetEvent()
+        ):
+            return ending_outcome(e)
+        case _:
+            assert_never(e)
 
 
 class Subscription:
@@ -359,7 +413,7 @@ class Client:
         """True once the daemon's liveliness token is visible."""
         end = time.monotonic() + timeout
         while True:
-            replies = self.session.liveliness().get(self.prefix + ALIVE, timeout=0.5)
+            replies = self.session.liveliness().get(self.prefix + ALIVE.key, timeout=0.5)
             if any(r.ok is not None for r in replies):
                 return True
             if time.monotonic() >= end:
@@ -378,9 +432,13 @@ class Client:
     # ---- requests, typed ----------------------------------------------------------
 
     def request(self, key: str, body: BaseModel | None = None, timeout: float = 10.0) -> Reply:
-        """One request; the daemon's Reply (ok, or a refusal with its code)."""
+        """One request; the daemon's Reply (ok, or a refusal with its code). `body` is the
+        model daemon/wire/api_table.py gives `key` (None: an empty request)."""
+        q = query(key)
+        if body is not None and not isinstance(body, q.request):
+            raise TypeError(f"{key} takes a {q.request.__name__}, not a {type(body).__name__}")
         payload = body.model_dump_json(exclude_none=True) if body is not None else "{}"
-        return Reply.model_validate_json(self._get(key, payload, timeout))
+        return q.reply.model_validate_json(self._get(key, payload, timeout))
 
     def start(self, key: str, body: BaseModel | None = None, timeout: float = 10.0) -> Motion:
         """A request that starts something on the arm (cmd/home, cmd/move, cmd/jog,
@@ -397,34 +455,34 @@ class Client:
         return m
 
     def move(self, request: MoveRequest, timeout: float = 10.0) -> Motion:
-        return self.start(MOVE, request, timeout)
+        return self.start(MOVE.key, request, timeout)
 
     def plan(self, request: MoveRequest, timeout: float = 10.0) -> Reply:
-        return self.request(PLAN, request, timeout)
+        return self.request(PLAN.key, request, timeout)
 
     def home(self, timeout: float = 10.0) -> Motion:
-        return self.start(HOME, None, timeout)
+        return self.start(HOME.key, None, timeout)
 
     def stop(self, timeout: float = 10.0) -> Reply:
-        return self.request(STOP, None, timeout)
+        return self.request(STOP.key, None, timeout)
 
     def estop(self, timeout: float = 10.0) -> Reply:
-        return self.request(ESTOP, None, timeout)
+        return self.request(ESTOP.key, None, timeout)
 
     def reset(self, timeout: float = 10.0) -> Reply:
-        return self.request(RESET, None, timeout)
+        return self.request(RESET.key, None, timeout)
 
     def gripper(self, request: GripperRequest, timeout: float = 10.0) -> Motion:
-        return self.start(GRIPPER, request, timeout)
+        return self.start(GRIPPER.key, request, timeout)
 
     def jog(self, request: JogRequest, timeout: float = 10.0) -> Motion:
-        return self.start(JOG, request, timeout)
+        return self.start(JOG.key, request, timeout)
 
     def scene(self, timeout: float = 10.0) -> Reply:
-        return self.request(SCENE, None, timeout)
+        return self.request(SCENE.key, None, timeout)
 
     def set_scene(self, scene: SceneMessage, timeout: float = 10.0) -> Reply:
-        return self.request(SET_SCENE, scene, timeout)
+        return self.request(SET_SCENE.key, scene, timeout)
 
     # ---- publications, typed ------------------------------------------------------
 
@@ -436,12 +494,12 @@ class Client:
     def on_state(self, callback: Callable[[State], None]) -> Subscription:
         """Call `callback` (on a Zenoh thread) with every `state`, until the Subscription
         is closed (or its `with` block ends, or the client closes)."""
-        return self._subscribe(STATE, lambda data: callback(State.model_validate_json(data)))
+        return self._subscribe(STATE.key, lambda data: callback(STATE.parse(data)))
 
     def on_events(self, callback: Callable[[Event], None]) -> Subscription:
         """Call `callback` (on a Zenoh thread) with every event, until the Subscription is
         closed."""
-        return self._subscribe(EVENTS, lambda data: callback(Event.model_validate_json(data)))
+        return self._subscribe(EVENTS.key, lambda data: callback(EVENTS.parse(data)))
 
     # ---- which daemons are there -------------------------------------------------
 

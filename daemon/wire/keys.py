@@ -1,4 +1,4 @@
-"""Where the API lives on Zenoh: the key expressions, the request attachment, and a
+"""Where the API lives on Zenoh: the key prefix, the request attachment, and a
 loopback-friendly session config (shared by the daemon, its clients and the tests)."""
 
 from __future__ import annotations
@@ -27,22 +27,7 @@ def default_endpoint() -> str:
     return os.environ.get(ENDPOINT_ENV) or "tcp/127.0.0.1:7447"
 
 
-# the keys under labvolt/<robot>/ (docs/api.md): queries, then publications and the token
-MOVE = "cmd/move"
-PLAN = "cmd/plan"
-HOME = "cmd/home"
-STOP = "cmd/stop"
-ESTOP = "cmd/estop"
-RESET = "cmd/reset"
-GRIPPER = "cmd/gripper"
-JOG = "cmd/jog"
-SET_SCENE = "cmd/scene"
-COMMAND_KEYS = (MOVE, PLAN, HOME, STOP, ESTOP, RESET, GRIPPER, JOG, SET_SCENE)
-SCENE = "scene"
-STATE = "state"
-EVENTS = "events"
-ALIVE = "alive"
-QUERY_KEYS = (*COMMAND_KEYS, SCENE)
+# the keys under labvolt/<robot>/ are in daemon/wire/api_table.py
 ALIVE_PATTERN = "labvolt/*/alive"
 """Every daemon's liveliness token: one per robot id."""
 

@@ -1,4 +1,6 @@
-"""The wire contract: pydantic models of every message of the Zenoh API (docs/api.md).
+"""The wire contract: pydantic models of every message of the Zenoh API (docs/api.md); the
+`events` publication's are in daemon/wire/events.py, the table of keys in
+daemon/wire/api_table.py.
 
 Requests are strict: unknown fields are refused (a misspelt option must never be silently
 ignored), numbers must be finite, a move has exactly one kind of target. `parse_request`
@@ -14,7 +16,7 @@ daemon/wire/client.py) without the daemon's own dependencies.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -36,19 +38,6 @@ ErrorCode = Literal[
 ERROR_CODES: tuple[str, ...] = ErrorCode.__args__  # type: ignore[attr-defined]
 
 Mode = Literal["disconnected", "unhomed", "homing", "idle", "moving", "stopping", "estop", "fault"]
-EventKind = Literal[
-    "connected",
-    "disconnected",
-    "homing_progress",
-    "homed",
-    "homing_stopped",
-    "motion_started",
-    "motion_done",
-    "motion_aborted",
-    "fault",
-    "estop",
-    "reset",
-]
 FaultKind = Literal[
     "link_down",
     "protocol",
@@ -266,13 +255,6 @@ class State(Message):
     motion: MotionInfo | None
     fault: FaultInfo | None
     link: LinkStats
-
-
-class Event(Message):
-    seq: int
-    stamp: float
-    kind: EventKind
-    details: dict[str, Any] = Field(default_factory=dict)
 
 
 # ---------------------------------------------------------------- parsing

@@ -33,15 +33,10 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from daemon.config import load_config
+from daemon.wire.api_table import COMMAND_KEYS, COMMANDS, ESTOP
 from daemon.wire.client import Client
-from daemon.wire.keys import COMMAND_KEYS
 from daemon.wire.schema import (
-    EmptyRequest,
-    GripperRequest,
-    JogRequest,
-    MoveRequest,
     RequestError,
-    SceneMessage,
     parse_request,
 )
 from tests.conftest import STARTUP_S, Rig, Watch, home, make_rig, wait_for
@@ -55,16 +50,7 @@ MAX_PAYLOAD = CFG.api.max_payload_bytes
 ANSWER_WITHIN_S = 1.0
 KEYS = (*COMMAND_KEYS, "scene")
 NOT_ESTOP = tuple(k for k in KEYS if k != "cmd/estop")
-MODELS: dict[str, type[BaseModel]] = {
-    "cmd/move": MoveRequest,
-    "cmd/plan": MoveRequest,
-    "cmd/home": EmptyRequest,
-    "cmd/stop": EmptyRequest,
-    "cmd/reset": EmptyRequest,
-    "cmd/gripper": GripperRequest,
-    "cmd/jog": JogRequest,
-    "cmd/scene": SceneMessage,
-}
+MODELS: dict[str, type[BaseModel]] = {q.key: q.request for q in COMMANDS if q is not ESTOP}
 TEMPLATES: dict[str, Any] = {  # one valid request per key, for mutation
     "cmd/move": {
         "target": {"xyz_cm": [30.0, 0.0, 40.0], "pitch_deg": -90.0},
