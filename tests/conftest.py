@@ -27,6 +27,7 @@ import tests.profiles  # noqa: F401  (hypothesis's profile, loaded before any te
 from daemon.journal import read_records
 from daemon.supervise_fake import fake_control, stop_process
 from daemon.wire.client import Client
+from daemon.wire.events import MotionAbortedEvent, MotionDoneEvent, parse_event
 
 REPO = Path(__file__).resolve().parents[1]
 # How long a test waits for a process it started to come up (a daemon's Zenoh token, its
@@ -293,6 +294,15 @@ class Watch:
 
         event: dict[str, Any] = wait_for(found, timeout, f"event {kind} {details or ''}")
         return event
+
+    def motion_ended(self, motion_id: str) -> bool:
+        """The daemon has said that motion `motion_id` ended (done or aborted)."""
+        with self.lock:
+            events = [parse_event(e) for e in self.events]
+        return any(
+            isinstance(e, MotionDoneEvent | MotionAbortedEvent) and e.details.motion_id == motion_id
+            for e in events
+        )
 
     def wait_done(self, reply: dict[str, Any], timeout: float = 40) -> None:
         """Wait for the end of the motion a `cmd/move` reply started, then for `idle`."""

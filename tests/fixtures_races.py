@@ -107,16 +107,7 @@ def settle(client: Client, watch: Watch, timeout: float = 30, *replies: dict[str
     for r in replies:
         if r.get("ok") and r.get("motion_id"):
             mid = r["motion_id"]
-
-            def ended(mid: str = mid) -> bool:
-                with watch.lock:
-                    return any(
-                        e["kind"] in ("motion_done", "motion_aborted")
-                        and e.get("details", {}).get("motion_id") == mid
-                        for e in watch.events
-                    )
-
-            wait_for(ended, timeout, f"the end of motion {mid}")
+            wait_for(lambda mid=mid: watch.motion_ended(mid), timeout, f"the end of motion {mid}")
     watch.wait_mode("idle", timeout)
     time.sleep(0.3)
 

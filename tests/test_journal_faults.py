@@ -46,15 +46,7 @@ def jog_and_wait(client: Client, watch: Watch, delta: float) -> dict[str, Any]:
     reply = client.request_json("cmd/jog", {"joint": "base", "delta_deg": delta}, timeout=10)
     if reply.get("ok"):
         mid = reply["motion_id"]
-
-        def ended() -> bool:
-            with watch.lock:
-                return any(
-                    e["kind"] in OUTCOMES and e["details"].get("motion_id") == mid
-                    for e in watch.events
-                )
-
-        wait_for(ended, 10, f"the outcome of motion {mid}")
+        wait_for(lambda: watch.motion_ended(mid), 10, f"the outcome of motion {mid}")
         wait_for(lambda: watch.mode() in ("idle", "fault"), 10, "the arm at rest")
     return reply
 

@@ -71,7 +71,8 @@ SCENE = Query("scene", EmptyRequest)  # read-only, its payload unread
 SET_SCENE = Query("cmd/scene", SceneMessage)
 ALIVE = Token("alive")
 
-KEYS: tuple[Publication[Any] | Query[Any] | Token, ...] = (
+ApiKey = Publication[Any] | Query[Any] | Token
+KEYS: tuple[ApiKey, ...] = (
     STATE, EVENTS, MOVE, PLAN, HOME, STOP, ESTOP, RESET, GRIPPER, JOG, SCENE, SET_SCENE, ALIVE,
 )  # fmt: skip
 """Every key, in docs/api.md's order."""
