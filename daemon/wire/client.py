@@ -115,32 +115,19 @@ class Outcome:
         return self.message
 
 
-def ending_outcome(e: Event) -> Outcome | None:
-    """The events that end whatever is running: a fault, an e-stop, the link going down."""
-    match e:
-        case FaultEvent(details=d):
-            return Outcome("fault", f"fault ({d.code}): {d.message}", d.code, e)
-        case EstopEvent(details=d):
-            return Outcome("estop", f"emergency stop ({d.source})", d.source, e)
-        case DisconnectedEvent(details=d):
-            return Outcome("link_down", f"the controller's link went down: {d.message}", None, e)
-        case (
-            ConnectedEvent()
-            | HomingProgressEvent()
-            | HomedEvent()
-            | HomingStoppedEvent()
-            | MotionStartedEvent()
-            | MotionDoneEvent()
-            | MotionAbortedEvent()
-            | ResetEvent()
-        ):
-            return None
-        case _:
-            assert_never(e)
-
-
 def motion_outcome(e: Event, motion_id: str) -> Outcome | None:
     """What `e` says of the end of the motion `motion_id`, or None (not its end)."""
+    return _outcome(e, motion_id)
+
+
+def homing_outcome(e: Event) -> Outcome | None:
+    """What `e` says of the end of a homing, or None (not its end)."""
+    return _outcome(e, None)
+
+
+def _outcome(e: Event, motion_id: str | None) -> Outcome | None:
+    """What `e` says of the end of what runs: the motion `motion_id`, or (None) a homing. A
+    fault, an e-stop or the link going down ends either."""
     match e:
         case MotionDoneEvent(details=d):
             return Outcome("done", "done", None, e) if d.motion_id == motion_id else None
@@ -148,42 +135,20 @@ def motion_outcome(e: Event, motion_id: str) -> Outcome | None:
             if d.motion_id != motion_id:
                 return None  # another motion's
             return Outcome("aborted", f"aborted: {d.reason}", d.outcome, e)
-        case MotionStartedEvent():
-            return None
-        case (
-            ConnectedEvent()
-            | DisconnectedEvent()
-            | HomingProgressEvent()
-            | HomedEvent()
-            | HomingStoppedEvent()
-            | FaultEvent()
-            | EstopEvent()
-            | ResetEvent()
-        ):
-            return ending_outcome(e)
-        case _:
-            assert_never(e)
-
-
-def homing_outcome(e: Event) -> Outcome | None:
-    """What `e` says of the end of a homing, or None (not its end)."""
-    match e:
         case HomedEvent():
-            return Outcome("done", "homed", None, e)
+            return Outcome("done", "homed", None, e) if motion_id is None else None
         case HomingStoppedEvent(details=d):
+            if motion_id is not None:
+                return None
             return Outcome("aborted", d.message, "stopped" if d.stopped else "failed", e)
-        case (
-            ConnectedEvent()
-            | DisconnectedEvent()
-            | HomingProgressEvent()
-            | MotionStartedEvent()
-            | MotionDoneEvent()
-            | MotionAbortedEvent()
-            | FaultEvent()
-            | EstopEvent()
-            | ResetEvent()
-        ):
-            return ending_outcome(e)
+        case FaultEvent(details=d):
+            return Outcome("fault", f"fault ({d.code}): {d.message}", d.code, e)
+        case EstopEvent(details=d):
+            return Outcome("estop", f"emergency stop ({d.source})", d.source, e)
+        case DisconnectedEvent(details=d):
+            return Outcome("link_down", f"the controller's link went down: {d.message}", None, e)
+        case ConnectedEvent() | HomingProgressEvent() | MotionStartedEvent() | ResetEvent():
+            return None
         case _:
             assert_never(e)
 
