@@ -266,6 +266,7 @@ def _open_alone(cfg: DaemonConfig, insecure: bool) -> tuple[zenoh.Session, Expos
     `insecure` (docs/security.md)."""
     import zenoh
 
+    from daemon.wire.api_table import ALIVE
     from daemon.wire.keys import make_zenoh_config, prefix
     from daemon.zenoh_security import exposure
 
@@ -300,7 +301,7 @@ def _open_alone(cfg: DaemonConfig, insecure: bool) -> tuple[zenoh.Session, Expos
         else:
             print(f"labvolt daemon: Zenoh would not start: {text.splitlines()[0]}", file=sys.stderr)
         return EXIT_USAGE
-    key = prefix(cfg.robot) + "alive"
+    key = prefix(cfg.robot) + ALIVE.key
     if any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
         session.close()  # type: ignore[no-untyped-call]
         print(
