@@ -20,14 +20,14 @@ import time
 
 import serial
 
-from fake_robot.controller import ControllerSettings
+from fake_robot.controller import FakeRobotSettings
 from fake_robot.server import BITS_PER_BYTE, FakeRobotServer
 
 
 def measure(baud: int, seconds: float) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         link = Path(tmp) / "lv5250"
-        settings = ControllerSettings(hardhome_duration_s=0.0)
+        settings = FakeRobotSettings(hardhome_duration_s=0.0)
         with (
             FakeRobotServer(link, baud=baud, settings=settings) as server,
             serial.Serial(str(link), 9600, timeout=2) as port,

@@ -4,9 +4,11 @@ Precedence: explicit overrides (command-line flags) > environment > TOML file > 
 Nested values use `__` in the environment (`LABVOLT_SERIAL__BAUD=19200`).
 
 Every hardware value that nobody has confirmed on a real controller (docs/protocol.md marks
-them *assumed*) is a setting here with a comment saying so, never a constant in code. The
-arm's calibration, geometry and joint limits are the arm model's own pydantic model, embedded
-as `arm` rather than repeated field by field.
+them *assumed*) is a setting here with a comment saying so, never a constant in code. What
+the controller is assumed to do is the driver's own ControllerAssumptions (the same object
+the session and the fake robot take), embedded as `controller`; the arm's calibration,
+geometry and joint limits are the arm model's own pydantic model, embedded as `arm`: neither
+is repeated field by field.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from pydantic_settings import (
 )
 
 from daemon.wire.keys import ENDPOINT_ENV, default_endpoint
+from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
@@ -78,42 +81,6 @@ class SerialSection(LinkSettings):
             raise ConfigError("no serial port: give --port DEVICE or serial.port")
         fields = self.model_dump(include=set(LinkSettings.model_fields))
         return LinkSettings(**{**fields, "port": device})
-
-
-class ControllerSection(_Section):
-    """Controller behaviours docs/protocol.md lists as unknown: all *assumed*, all settings."""
-
-    # assumed: speed % maps linearly to joint speed, this fast at 99 %.
-    max_joint_speed_deg_s: float = Field(60.0, gt=0)
-    # assumed: a RUN received during a move replaces the target at once (newest target wins).
-    run_replaces_target: bool = True
-    # assumed: no command watchdog; an arm given an absolute target just finishes that move.
-    # Set it if your controller has one: the daemon then refuses a control period that would
-    # not feed it (a command at least twice per watchdog interval; every tick sends one).
-    watchdog_s: float | None = Field(None, gt=0)
-    # assumed: fields 2, 9 and 10 of RUN have unknown meaning and are sent as "0", "0", "1".
-    run_fixed_fields: tuple[int, int, int] = (0, 0, 1)
-    # assumed: the controller answers >ERR to a command before REMOTE.
-    err_before_remote: bool = True
-    # assumed: nobody knows whether the controller keeps its homing over a USB unplug or a
-    # power dip. "if_counts_match": kept only if the controller kept its REMOTE session (see
-    # err_before_remote) and its counts after the outage lie within homing_counts_tolerance of
-    # where the arm was and was last sent; "lost": always home again after an outage.
-    homing_after_link_loss: Literal["if_counts_match", "lost"] = "if_counts_match"
-    homing_counts_tolerance: int = Field(50, ge=0)
-    # assumed: HARDHOME sends one >STEP per axis (the emulator does); only the progress
-    # display uses it (None: unknown, progress shows steps without a total).
-    hardhome_steps: int | None = Field(6, ge=1)
-    # assumed: the gripper's speed at 99 %.
-    max_gripper_speed_mm_s: float = Field(20.0, gt=0)
-    min_speed_pct: int = Field(1, ge=1, le=99)
-    max_speed_pct: int = Field(99, ge=1, le=99)
-
-    @model_validator(mode="after")
-    def _speed_order(self) -> ControllerSection:
-        if self.min_speed_pct > self.max_speed_pct:
-            raise ValueError("min_speed_pct must not exceed max_speed_pct")
-        return self
 
 
 class ZenohSection(_Section):
@@ -254,7 +221,8 @@ class DaemonConfig(BaseSettings):
     log_file: Path | None = None  # JSON lines
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     serial: SerialSection = Field(default_factory=SerialSection)
-    controller: ControllerSection = Field(default_factory=ControllerSection)
+    # what the daemon, its driver and the fake robot assume of the controller: one model
+    controller: ControllerAssumptions = Field(default_factory=ControllerAssumptions)
     control: ControlSection = Field(default_factory=ControlSection)
     planner: PlannerSection = Field(default_factory=PlannerSection)
     zenoh: ZenohSection = Field(default_factory=ZenohSection)
@@ -279,6 +247,15 @@ class DaemonConfig(BaseSettings):
             raise ValueError(
                 f"planner.joint_speed_deg_s={self.planner.joint_speed_deg_s:g} exceeds "
                 f"controller.max_joint_speed_deg_s={top:g}: the arm could not follow the plan"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _streams_to_the_controller(self) -> DaemonConfig:
+        if self.controller.run_during_move == "refuse":
+            raise ValueError(
+                'controller.run_during_move="refuse": the daemon streams a RUN every tick while '
+                "the arm moves, which such a controller would refuse; it cannot be driven"
             )
         return self
 
@@ -334,21 +311,18 @@ class DaemonConfig(BaseSettings):
         return self.log_file or state_dir(self.robot) / "daemon.log"
 
     def driver_settings(self) -> DriverSettings:
-        """The driver's session settings, from the one place each value is configured."""
-        ctl, ser, con = self.controller, self.serial, self.control
+        """The driver's session settings: the same controller assumptions, and the timeouts
+        and tolerances from the one place each is configured."""
+        ser, con = self.serial, self.control
         return DriverSettings(
+            controller=self.controller,
             timeouts=ReplyTimeouts(
                 ack_s=ser.reply_timeout_s,
                 position_s=ser.reply_timeout_s,
                 hardhome_s=ser.hardhome_timeout_s,
             ),
-            run_replaces_target=ctl.run_replaces_target,
-            keep_home_after_link_loss=ctl.homing_after_link_loss != "lost",
-            max_joint_speed_deg_s=ctl.max_joint_speed_deg_s,
-            max_gripper_speed_mm_s=ctl.max_gripper_speed_mm_s,
             following_error_deg=con.following_error_deg,
             following_error_mm=con.following_error_mm,
-            run_reserved=ctl.run_fixed_fields,
         )
 
 
@@ -412,17 +386,32 @@ def _eol_bytes(cfg: DaemonConfig) -> int:
     return 1 if cfg.serial.line_ending == "CR" else 2
 
 
-def format_validation_error(err: ValidationError) -> str:
+def format_validation_error(err: ValidationError, model: type[BaseModel] | None = None) -> str:
     """One line naming the first bad field and the value it was given, for start-up
-    refusals."""
+    refusals; an unknown key of `model` (default: DaemonConfig) with the one it was probably
+    meant to be."""
     first = err.errors()[0]
     loc = ".".join(str(p) for p in first["loc"])
     msg = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        msg = _unknown_key(model or DaemonConfig, first["loc"])
     value = first.get("input")
     if loc and isinstance(value, (str, int, float)) and len(str(value)) <= 40:
         loc = f"{loc}={value:g}" if isinstance(value, float) else f"{loc}={value}"
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
     return f"invalid setting {loc}: {msg}{more}" if loc else f"invalid setting {msg}{more}"
+
+
+def _unknown_key(model: type[BaseModel], loc: tuple[int | str, ...]) -> str:
+    """'not a setting', with the setting of the same section a misspelt key is closest to."""
+    for part in loc[:-1]:
+        field = model.model_fields.get(str(part))
+        inner = field.annotation if field is not None else None
+        if not (isinstance(inner, type) and issubclass(inner, BaseModel)):
+            return "not a setting"
+        model = inner
+    guess = difflib.get_close_matches(str(loc[-1]), list(model.model_fields), n=1, cutoff=0.6)
+    return f"not a setting (did you mean {guess[0]}?)" if guess else "not a setting"
 
 
 def setting_variables() -> list[str]:

@@ -128,7 +128,7 @@ class Snapshot:
 
 def core_settings(cfg: DaemonConfig) -> CoreSettings:
     """The configuration's values the loop's core decides with."""
-    c, ctl = cfg.control, cfg.controller
+    c = cfg.control
     return CoreSettings(
         period_s=cfg.period_s,
         max_missed_replies=c.max_missed_replies,
@@ -136,12 +136,7 @@ def core_settings(cfg: DaemonConfig) -> CoreSettings:
         settle_timeout_s=c.settle_timeout_s,
         position_tolerance_deg=c.position_tolerance_deg,
         reply_timeout_s=cfg.serial.reply_timeout_s,
-        min_speed_pct=ctl.min_speed_pct,
-        max_speed_pct=ctl.max_speed_pct,
-        err_before_remote=ctl.err_before_remote,
-        homing_after_link_loss=ctl.homing_after_link_loss,
-        homing_counts_tolerance=ctl.homing_counts_tolerance,
-        hardhome_steps=ctl.hardhome_steps,
+        controller=cfg.controller,
     )
 
 

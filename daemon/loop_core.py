@@ -58,6 +58,7 @@ from daemon.loop_events import (
 )
 from daemon.streaming import MotionStream
 from daemon.wire.schema import ErrorCode, FaultKind, Mode
+from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.model import JOINTS, ArmModel, JointPosition
 from drivers.labvolt5250.protocol import Counts
 from drivers.labvolt5250.speed import SpeedLaw
@@ -81,12 +82,7 @@ class CoreSettings:
     settle_timeout_s: float
     position_tolerance_deg: float
     reply_timeout_s: float
-    min_speed_pct: int
-    max_speed_pct: int
-    err_before_remote: bool
-    homing_after_link_loss: Literal["if_counts_match", "lost"]
-    homing_counts_tolerance: int
-    hardhome_steps: int | None = None  # `>STEP` lines a HARDHOME sends, if known
+    controller: ControllerAssumptions = field(default_factory=ControllerAssumptions)
     stop_repeat_s: float = 1.0  # with nothing known to move, one STOP a second is enough
 
     @property
@@ -498,7 +494,8 @@ class LoopCore:
                     self._fault("protocol", f"protocol error: {reason}")
             case HomeStep(text=text):
                 self._home_steps += 1
-                self._emit(HomingProgress(text, self._home_steps, self.settings.hardhome_steps))
+                total = self.settings.controller.hardhome_steps
+                self._emit(HomingProgress(text, self._home_steps, total))
             case ConnectDone():
                 self._connect_done(inp)
             case HomeDone(error=error, stopped=stopped):
@@ -766,7 +763,7 @@ class LoopCore:
         target = m.stream.setpoint_at(t_next)
         s = self.settings
         speed = self.speed_law.speed_for(
-            start, target, s.period_s, s.min_speed_pct, s.max_speed_pct
+            start, target, s.period_s, s.controller.min_speed_pct, s.controller.max_speed_pct
         )
         return SendSetpoint(target, speed)
 
@@ -875,12 +872,12 @@ class LoopCore:
         ref = self._outage
         if ref is None:
             return False, "no homing to keep"
-        if s.homing_after_link_loss == "lost":
+        if s.controller.homing_after_link_loss == "lost":
             return False, "controller.homing_after_link_loss = 'lost'"
         if probe.session_kept is False:
             return False, "the controller lost its session (power cycle or reset): home again"
         assert probe.counts is not None
-        tol = s.homing_counts_tolerance
+        tol = s.controller.homing_counts_tolerance
         for axis, c, a, b in zip(_AXES, probe.counts, ref.measured, ref.sent, strict=True):
             if not min(a, b) - tol <= c <= max(a, b) + tol:
                 return False, (

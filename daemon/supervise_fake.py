@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from daemon.config import ControllerSection
+    from drivers.labvolt5250.assumptions import ControllerAssumptions
 
 
 class FakeStartError(RuntimeError):
@@ -30,21 +30,6 @@ def stop_process(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-
-
-def fake_settings(ctl: ControllerSection) -> dict[str, Any]:
-    """The fake robot's settings that emulate the controller the daemon assumes it has.
-
-    `labvolt daemon --fake` gives these to its child, so the daemon's config stays the one
-    place those assumed behaviours are set (a `labvolt fake-robot` started by hand can
-    still be told otherwise, to try the daemon against a controller that differs).
-    """
-    return {
-        "max_joint_speed_deg_s": ctl.max_joint_speed_deg_s,
-        "max_gripper_speed_mm_s": ctl.max_gripper_speed_mm_s,
-        "run_during_move": "replace" if ctl.run_replaces_target else "queue",
-        "require_remote": ctl.err_before_remote,
-    }
 
 
 def fake_control(path: Path, request: dict[str, Any]) -> dict[str, Any]:
@@ -73,9 +58,11 @@ class FakeChild:
         scene: Path | None,
         record: Path | None,
         baud: int,
-        settings: dict[str, Any] | None = None,
+        controller: ControllerAssumptions | None = None,
         timeout: float = 10.0,
     ) -> FakeChild:
+        """The fake robot as a child process; `controller`: what it is to emulate (the
+        daemon's own assumptions, so the two agree)."""
         tmp = Path(tempfile.mkdtemp(prefix="labvolt-fake-"))
         link = tmp / "lv5250"
         cmd = [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(link)]
@@ -84,8 +71,8 @@ class FakeChild:
             cmd += ["--scene", str(scene)]
         if record is not None:
             cmd += ["--record", str(record)]
-        for key, value in (settings or {}).items():
-            cmd += ["--set", f"{key}={json.dumps(value)}"]
+        if controller is not None:
+            cmd += ["--controller", controller.model_dump_json()]
         # stderr to a file, not a pipe nobody reads once started (a full pipe would block it)
         with open(tmp / "stderr.log", "wb") as err_file:
             proc = subprocess.Popen(cmd, stderr=err_file)

@@ -10,8 +10,9 @@ The arm is modelled physically: `true` counts are where the axes really are in t
 HARDHOME drives to the true zero and clears the offset. So before homing the reported counts are
 relative to the power-on pose, exactly why the limits "hold only after HARDHOME".
 
-Behaviours nobody has confirmed on a real controller (docs/protocol.md "assumed") are settings in
-`ControllerSettings`, with the choice made here documented next to each.
+Behaviours nobody has confirmed on a real controller (docs/protocol.md "assumed") are the
+daemon's own `ControllerAssumptions` (drivers/labvolt5250/assumptions.py), so the emulator
+behaves as the daemon assumes; `FakeRobotSettings` adds what models the arm itself.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field
 
+from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.model import AXES, ArmModel
 from drivers.labvolt5250.protocol import (
     ClearEstop,
@@ -61,28 +63,15 @@ SWITCHED_AXES = (WRIST_PITCH, ELBOW, SHOULDER, BASE)
 Counts6 = tuple[int, int, int, int, int, int]
 
 
-class ControllerSettings(BaseModel):
-    """Every behaviour of the emulated controller that is assumed rather than known."""
+class FakeRobotSettings(BaseModel):
+    """The emulated controller (`controller`: what the daemon assumes of the real one, the same
+    object) and the emulated arm: what models physics and the simulation, not the protocol."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    # Assumed: speed % maps linearly to joint speed, this fast at 99 %.
-    max_joint_speed_deg_s: float = Field(default=60.0, gt=0)
-    # Assumed: the gripper's speed at 99 %.
-    max_gripper_speed_mm_s: float = Field(default=20.0, gt=0)
-    # Assumed (docs/protocol.md): a RUN during a move replaces the target and only the last RUN
-    # ends with >END. "queue" finishes each RUN in turn (one >END each); "refuse" answers >ERR.
-    run_during_move: Literal["replace", "queue", "refuse"] = "replace"
-    # Assumed: RUN before HARDHOME moves in counts relative to the power-on pose (the real
-    # controller seems to allow it; only its limits are meaningless); "refuse" answers >ERR.
-    run_before_home: Literal["allow", "refuse"] = "allow"
-    # Assumed: how a latched e-stop refuses motion commands: with >ESTOP or with >ERR.
-    estop_refusal: Literal["estop", "err"] = "estop"
-    # Assumed: commands before REMOTE are answered >ERR; False accepts them.
-    require_remote: bool = True
-    # Simulated duration of HARDHOME (real arm: up to ~30 s) and the >STEP lines it sends.
+    controller: ControllerAssumptions = ControllerAssumptions()
+    # Simulated duration of HARDHOME (real arm: up to ~30 s).
     hardhome_duration_s: float = Field(default=3.0, ge=0)
-    hardhome_steps: tuple[str, ...] = ("1", "2", "3", "4", "5", "6")
     # The limit switches sit this far beyond the calibrated limits (degrees of overtravel).
     switch_overtravel_deg: float = Field(default=2.0, ge=0)
     # The wrist-roll centre switch reads closed within this many degrees of zero.
@@ -92,8 +81,6 @@ class ControllerSettings(BaseModel):
     # Width (mm) at which the gripper meets an object (>GRIP_OBJECT, then >GRIP_CLOSED);
     # None: nothing between the fingers, the gripper closes fully.
     grip_object_mm: float | None = None
-    # The two undecoded integers at the end of a P line.
-    position_extra: tuple[int, int] = (0, 0)
     # Collision sampling step along a motion (simulated seconds).
     collision_step_s: float = Field(default=0.005, gt=0)
 
@@ -155,17 +142,18 @@ class Controller:
 
     def __init__(
         self,
-        settings: ControllerSettings | None = None,
+        settings: FakeRobotSettings | None = None,
         arm: ArmModel | None = None,
         scene: SceneLike | None = None,
     ) -> None:
-        self.settings = settings or ControllerSettings()
+        self.settings = settings or FakeRobotSettings()
+        self.assumed = self.settings.controller
         self.arm = arm or ArmModel()
         self.scene = scene
         cal = [self.arm.calibration.axis(name) for name in AXES]
         self._counts_per_unit = np.array([abs(c.counts_per_unit) for c in cal])
-        unit_speed = [self.settings.max_gripper_speed_mm_s] + [
-            self.settings.max_joint_speed_deg_s
+        unit_speed = [self.assumed.max_gripper_speed_mm_s] + [
+            self.assumed.max_joint_speed_deg_s
         ] * 5
         self._vmax99 = self._counts_per_unit * np.array(unit_speed)
         over = self.settings.switch_overtravel_deg * self._counts_per_unit
@@ -178,7 +166,7 @@ class Controller:
         self._now = 0.0
         self._motion: _Motion | None = None
         self._queue: list[tuple[int, np.ndarray]] = []
-        self.remote = not self.settings.require_remote
+        self.remote = not self.assumed.err_before_remote
         self.homed = False
         self.estop = False
         self.torque = True
@@ -236,7 +224,7 @@ class Controller:
         if not self.remote:
             return [Err()]
         if isinstance(cmd, GetPos):
-            return [Position(self.counts, self.settings.position_extra)]
+            return [Position(self.counts, self.assumed.position_extra)]
         if isinstance(cmd, Status):
             return [StatusReport(self.limit_mask(), self.counts)]
         if isinstance(cmd, ClearEstop):
@@ -254,11 +242,11 @@ class Controller:
             return [Ok()]
         if isinstance(cmd, Shutdown):
             self._halt()
-            self.remote = not self.settings.require_remote
+            self.remote = not self.assumed.err_before_remote
             return [Ok()]
         # motion commands
         if self.estop:
-            return [EstopReply() if self.settings.estop_refusal == "estop" else Err()]
+            return [EstopReply() if self.assumed.estop_refusal == "estop" else Err()]
         if not self.torque:
             return [Err()]
         if isinstance(cmd, HardHome):
@@ -292,14 +280,14 @@ class Controller:
     def _run(self, cmd: Run) -> list[Reply]:
         if self._busy_homing():
             return [Err()]
-        if not self.homed and self.settings.run_before_home == "refuse":
+        if not self.homed and self.assumed.run_before_home == "refuse":
             return [Err()]
         target = np.array(cmd.counts, dtype=float) + self._offset
         target[GRIPPER] = min(max(target[GRIPPER], 0.0), self._gripper_open)
         active = self._motion is not None and self._motion.kind == "run"
-        if active and self.settings.run_during_move == "refuse":
+        if active and self.assumed.run_during_move == "refuse":
             return [Err()]
-        if active and self.settings.run_during_move == "queue":
+        if active and self.assumed.run_during_move == "queue":
             self._queue.append((cmd.speed, target))
             return []
         self._start_run(cmd.speed, target)
@@ -416,7 +404,7 @@ class Controller:
         """Earliest of arrival, a switch reached, a homing step, if not later than `now`."""
         candidates: list[tuple[float, str]] = [(m.t1, "arrive")]
         if m.kind == "home":
-            n = len(self.settings.hardhome_steps)
+            n = self.assumed.hardhome_steps
             if m.steps_sent < n:
                 frac = m.steps_sent / n
                 candidates.append((m.t0 + frac * (m.t1 - m.t0), "step"))
@@ -441,9 +429,8 @@ class Controller:
             self._halt()
             return [LimitReply()]
         if "step" in events:
-            text = self.settings.hardhome_steps[m.steps_sent]
             m.steps_sent += 1
-            return [Step(text)]
+            return [Step(str(m.steps_sent))]
         # arrival
         if m.kind == "home":
             self._motion = None

@@ -39,7 +39,7 @@ from drivers.labvolt5250.protocol import (
     parse_command_line,
     reply_text,
 )
-from fake_robot.controller import Controller, ControllerSettings, SceneLike
+from fake_robot.controller import Controller, FakeRobotSettings, SceneLike
 from fake_robot.faults import Fault, FaultSpecError, parse_faults
 
 BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
@@ -77,7 +77,7 @@ class FakeRobotServer:
         self,
         link_path: str | Path,
         baud: int = 9600,
-        settings: ControllerSettings | None = None,
+        settings: FakeRobotSettings | None = None,
         scene: SceneLike | None = None,
         faults: str | list[Fault] = "",
         record: str | Path | None = None,

@@ -13,20 +13,21 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
 
+from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.driver import Driver, DriverEvent, DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
-from fake_robot.controller import ControllerSettings
+from fake_robot.controller import FakeRobotSettings
 from fake_robot.server import FakeRobotServer
 
-FAST_CONTROLLER = ControllerSettings(
-    hardhome_duration_s=0.2, max_joint_speed_deg_s=200.0, max_gripper_speed_mm_s=200.0
-)
+FAST_AXES = ControllerAssumptions(max_joint_speed_deg_s=200.0, max_gripper_speed_mm_s=200.0)
+"""Fast axes, assumed by the driver and emulated by the fake robot alike."""
+
+FAST_CONTROLLER = FakeRobotSettings(controller=FAST_AXES, hardhome_duration_s=0.2)
 """Quick homing and fast axes so whole sessions take well under a second."""
 
 FAST_DRIVER = DriverSettings(
+    controller=FAST_AXES,
     timeouts=ReplyTimeouts(ack_s=0.5, position_s=0.3, hardhome_s=5.0, gripper_close_s=3.0),
-    max_joint_speed_deg_s=200.0,
-    max_gripper_speed_mm_s=200.0,
     resync_quiet_s=0.1,
 )
 
@@ -36,7 +37,7 @@ def fake_robot_driver(
     tmp_path: Path,
     *,
     baud: int = 0,
-    controller: ControllerSettings = FAST_CONTROLLER,
+    controller: FakeRobotSettings = FAST_CONTROLLER,
     settings: DriverSettings = FAST_DRIVER,
     line_ending: Literal["CR", "CRLF"] = "CR",
     faults: str = "",

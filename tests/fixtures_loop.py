@@ -56,6 +56,7 @@ from daemon.loop_core import (
 )
 from daemon.loop_events import LoopEvent
 from daemon.streaming import MotionStream
+from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.errors import (
     Busy,
     ControllerError,
@@ -91,11 +92,13 @@ SETTINGS = CoreSettings(
     settle_timeout_s=3.0,
     position_tolerance_deg=0.05,
     reply_timeout_s=0.5,
-    min_speed_pct=1,
-    max_speed_pct=99,
-    err_before_remote=True,
-    homing_after_link_loss="if_counts_match",
-    homing_counts_tolerance=50,
+    controller=ControllerAssumptions(
+        min_speed_pct=1,
+        max_speed_pct=99,
+        err_before_remote=True,
+        homing_after_link_loss="if_counts_match",
+        homing_counts_tolerance=50,
+    ),
 )
 JOINT_SPEED_DEG_S = 30.0  # the test's plans: never faster than this on any joint
 

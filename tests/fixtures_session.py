@@ -46,7 +46,7 @@ from drivers.labvolt5250.session import (
     Session,
     Write,
 )
-from fake_robot.controller import Controller, ControllerSettings
+from fake_robot.controller import Controller, FakeRobotSettings
 from fake_robot.faults import Fault, parse_faults
 from fake_robot.server import BITS_PER_BYTE
 from tests.fixtures_fake_robot import FAST_CONTROLLER, FAST_DRIVER
@@ -88,7 +88,7 @@ class SimLine:
         *,
         baud: int = 9600,
         peer: Peer | None = None,
-        controller: ControllerSettings = FAST_CONTROLLER,
+        controller: FakeRobotSettings = FAST_CONTROLLER,
         settings: DriverSettings = FAST_DRIVER,
         arm: ArmModel | None = None,
         line_ending: bytes = b"\r",

@@ -25,13 +25,15 @@ from pathlib import Path
 import pytest
 import serial
 
-from fake_robot.controller import ControllerSettings
+from drivers.labvolt5250.assumptions import ControllerAssumptions
+from fake_robot.controller import FakeRobotSettings
 from fake_robot.server import FakeRobotServer
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
-SETTINGS = ControllerSettings(
-    hardhome_duration_s=0.2, max_joint_speed_deg_s=300.0, max_gripper_speed_mm_s=300.0
+SETTINGS = FakeRobotSettings(
+    controller=ControllerAssumptions(max_joint_speed_deg_s=300.0, max_gripper_speed_mm_s=300.0),
+    hardhome_duration_s=0.2,
 )
 
 

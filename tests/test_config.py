@@ -121,14 +121,51 @@ def test_refusal_rate_matches_the_arithmetic() -> None:
 
 def test_driver_gets_the_daemons_assumed_controller_values(tmp_path: Path) -> None:
     text = (
-        "[controller]\nmax_joint_speed_deg_s = 45\nrun_replaces_target = false\n"
+        '[controller]\nmax_joint_speed_deg_s = 45\nrun_during_move = "queue"\n'
         'homing_after_link_loss = "lost"\nrun_fixed_fields = [1, 2, 3]\n'
     )
     cfg = load_config(write(tmp_path, text))
     d = cfg.driver_settings()
-    assert d.max_joint_speed_deg_s == 45 and d.run_replaces_target is False
-    assert d.keep_home_after_link_loss is False and d.run_reserved == (1, 2, 3)
+    assert d.controller is cfg.controller  # the same object, not a copy field by field
+    assert d.controller.max_joint_speed_deg_s == 45 and d.controller.run_during_move == "queue"
+    assert d.controller.homing_after_link_loss == "lost"
+    assert d.controller.run_fixed_fields == (1, 2, 3)
     assert d.following_error_deg == cfg.control.following_error_deg
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        # renamed: the old key is refused with the new one, its value translated
+        ("run_replaces_target = false", 'did you mean run_during_move = "queue"?'),
+        ("run_replaces_target = true", 'did you mean run_during_move = "replace"?'),
+        ("require_remote = false", "did you mean err_before_remote?"),
+        # misspelt: the setting it is closest to
+        ("max_joint_sped_deg_s = 45", "did you mean max_joint_speed_deg_s?"),
+        ("hardhome_step = 4", "did you mean hardhome_steps?"),
+        ("colour = 1", "controller.colour=1: not a setting"),
+    ],
+)
+def test_an_old_or_misspelt_controller_key_is_refused_saying_which(
+    tmp_path: Path, text: str, words: str
+) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config(write(tmp_path, f"[controller]\n{text}\n"))
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith("invalid setting controller")
+    assert words in msg
+
+
+def test_a_misspelt_key_of_any_section_names_the_one_meant(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"serial\.buad=9600: not a setting \(did you mean baud"):
+        load_config(write(tmp_path, "[serial]\nbuad = 9600\n"))
+    with pytest.raises(ConfigError, match=r"did you mean controller\?"):
+        load_config(write(tmp_path, "[controler]\nhardhome_steps = 6\n"))
+
+
+def test_a_controller_that_refuses_runs_while_moving_cannot_be_streamed_to() -> None:
+    with pytest.raises(ConfigError, match=r'run_during_move="refuse".*streams a RUN every tick'):
+        load_config(None, **{"controller.run_during_move": "refuse"})
 
 
 def test_a_configured_watchdog_must_be_fed_by_the_tick_rate() -> None:

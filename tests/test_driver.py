@@ -67,7 +67,7 @@ def test_whole_session(tmp_path: Path, ending: Literal["CR", "CRLF"]) -> None:
         drv.remote()
         steps: list[str] = []
         drv.hardhome(progress=steps.append)
-        assert steps == list(server.controller.settings.hardhome_steps)
+        assert steps == [str(i) for i in range(1, server.controller.assumed.hardhome_steps + 1)]
         assert drv.homed and server.state()["homed"]
 
         home = drv.read_position()

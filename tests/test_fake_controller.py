@@ -8,6 +8,7 @@ from typing import Literal
 import numpy as np
 import pytest
 
+from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from drivers.labvolt5250.protocol import (
     ClearEstop,
@@ -35,15 +36,15 @@ from drivers.labvolt5250.protocol import (
     Torque,
     UnknownCommand,
 )
-from fake_robot.controller import BASE, ELBOW, SHOULDER, Controller, ControllerSettings
+from fake_robot.controller import BASE, ELBOW, SHOULDER, Controller, FakeRobotSettings
 from fake_robot.faults import Fault, FaultSpecError, parse_faults
 from planner.scene import Obstacles, Scene
 
 ARM = ArmModel()
-FAST = ControllerSettings(hardhome_duration_s=1.0)
+FAST = FakeRobotSettings(hardhome_duration_s=1.0)
 
 
-def homed(settings: ControllerSettings = FAST, **kw: object) -> Controller:
+def homed(settings: FakeRobotSettings = FAST, **kw: object) -> Controller:
     c = Controller(settings, ARM, **kw)  # type: ignore[arg-type]
     assert c.handle(Remote(), 0.0) == [Ok()]
     c.handle(HardHome(), 0.0)
@@ -67,7 +68,7 @@ def test_unknown_and_malformed_lines_get_err() -> None:
 
 def test_hardhome_steps_then_end_and_zeroes_counts() -> None:
     power_on = (0, 100, 2000, -3000, -5000, 7000)
-    c = Controller(ControllerSettings(hardhome_duration_s=2.0, power_on_counts=power_on), ARM)
+    c = Controller(FakeRobotSettings(hardhome_duration_s=2.0, power_on_counts=power_on), ARM)
     c.handle(Remote(), 0.0)
     assert c.counts == (0,) * 6  # encoders read zero wherever the arm stood at power-on
     out = c.handle(HardHome(), 0.0)
@@ -75,7 +76,7 @@ def test_hardhome_steps_then_end_and_zeroes_counts() -> None:
     assert not c.homed
     out += c.advance(2.5)
     steps = [r for r in out if isinstance(r, Step)]
-    assert len(steps) == len(FAST.hardhome_steps)
+    assert steps == [Step(str(i)) for i in range(1, FAST.controller.hardhome_steps + 1)]
     assert out[-1] == End() and End() not in out[:-1]
     assert c.homed
     # after homing the arm is at the true zero: counts relative to it, not to power-on
@@ -119,7 +120,8 @@ def test_run_during_move_replaces_target_and_only_last_ends() -> None:
 
 
 def test_run_during_move_queue_setting_ends_each() -> None:
-    c = homed(ControllerSettings(hardhome_duration_s=1.0, run_during_move="queue"))
+    queue = ControllerAssumptions(run_during_move="queue")
+    c = homed(FakeRobotSettings(controller=queue, hardhome_duration_s=1.0))
     c.handle(Run(99, (0, 0, 0, 0, 0, 3000)), 5.0)
     c.handle(Run(99, (0, 0, 0, 0, 0, 0)), 5.01)
     assert c.advance(30.0) == [End(), End()]
@@ -131,7 +133,9 @@ def test_run_before_home_follows_setting() -> None:
     c.handle(Remote(), 0.0)
     c.handle(Run(99, (0, 0, 0, 0, 0, 1000)), 0.0)
     assert c.advance(5.0) == [End()]
-    strict = Controller(ControllerSettings(run_before_home="refuse"), ARM)
+    strict = Controller(
+        FakeRobotSettings(controller=ControllerAssumptions(run_before_home="refuse")), ARM
+    )
     strict.handle(Remote(), 0.0)
     assert strict.handle(Run(99, (0, 0, 0, 0, 0, 1000)), 0.0) == [Err()]
 
@@ -165,7 +169,7 @@ def test_jog_runs_to_switch_and_gripper_close() -> None:
 
 
 def test_gripper_closing_on_object() -> None:
-    c = homed(ControllerSettings(hardhome_duration_s=1.0, grip_object_mm=20.0))
+    c = homed(FakeRobotSettings(hardhome_duration_s=1.0, grip_object_mm=20.0))
     c.handle(Run(99, (60000, 0, 0, 0, 0, 0)), 5.0)
     c.advance(100.0)
     c.handle(Move(60, 0, -1), 100.0)
@@ -189,7 +193,8 @@ def test_estop_latch() -> None:
         ("err", Err()),
     )
     for refusal, expected in refusals:
-        c = homed(ControllerSettings(hardhome_duration_s=1.0, estop_refusal=refusal))
+        assumed = ControllerAssumptions(estop_refusal=refusal)
+        c = homed(FakeRobotSettings(controller=assumed, hardhome_duration_s=1.0))
         c.handle(Run(10, (0, 0, 0, 0, 0, 30000)), 5.0)
         assert c.press_estop(6.0) == [EstopReply()]
         frozen = c.counts

@@ -82,8 +82,8 @@ from drivers.labvolt5250.session import (
     Session,
     Write,
 )
-from fake_robot.controller import ControllerSettings
-from tests.fixtures_fake_robot import FAST_CONTROLLER, FAST_DRIVER
+from fake_robot.controller import FakeRobotSettings
+from tests.fixtures_fake_robot import FAST_AXES, FAST_CONTROLLER, FAST_DRIVER
 from tests.fixtures_session import Script, SimLine
 from tests.profiles import fitted
 
@@ -93,7 +93,7 @@ WIDE = JointPosition(-150.0, 115.0, -5.0, -60.0, -300.0, 100.0)  # 6-digit count
 
 
 def homed_line(
-    controller: ControllerSettings = FAST_CONTROLLER,
+    controller: FakeRobotSettings = FAST_CONTROLLER,
     settings: DriverSettings = FAST_DRIVER,
     faults: str = "",
 ) -> SimLine:
@@ -130,8 +130,9 @@ def test_whole_session_remote_to_shutdown(ending: bytes) -> None:
     sim.do(Remote())
     assert s.remote_ok
     sim.call(lambda now: s.hardhome(now))
-    assert sim.progress == list(FAST_CONTROLLER.hardhome_steps)
-    assert len(sim.seen(HomingStep)) == len(FAST_CONTROLLER.hardhome_steps)
+    steps = FAST_CONTROLLER.controller.hardhome_steps
+    assert sim.progress == [str(i) for i in range(1, steps + 1)]
+    assert len(sim.seen(HomingStep)) == steps
     assert s.homed and sim.controller.homed
 
     home = sim.read_position()
@@ -272,7 +273,7 @@ def test_link_drop_is_link_down_and_the_session_recovers() -> None:
     assert sim.seen(LinkUp)
     sim.do(Remote())
     assert sim.read_position().counts == sim.controller.counts
-    assert sim.session.homed  # keep_home_after_link_loss: a USB unplug keeps the counts
+    assert sim.session.homed  # "if_counts_match": the session keeps it, the daemon proves it
 
 
 def test_link_drop_fails_the_pending_request_at_once() -> None:
@@ -286,7 +287,8 @@ def test_link_drop_fails_the_pending_request_at_once() -> None:
 
 
 def test_homing_is_forgotten_with_the_link_if_so_configured() -> None:
-    sim = homed_line(settings=FAST_DRIVER.model_copy(update={"keep_home_after_link_loss": False}))
+    lost = FAST_AXES.model_copy(update={"homing_after_link_loss": "lost"})
+    sim = homed_line(settings=FAST_DRIVER.model_copy(update={"controller": lost}))
     sim.unplug()
     assert not sim.session.homed
 
@@ -637,7 +639,7 @@ def test_limit_fails_a_tick_after_its_reading() -> None:
 def slow_homing(duration_s: float) -> SimLine:
     """The default driver settings (a minute for HARDHOME) and a controller this slow; time
     goes in 50 ms steps while it homes."""
-    homing = ControllerSettings(hardhome_duration_s=duration_s)
+    homing = FakeRobotSettings(hardhome_duration_s=duration_s)
     return SimLine(controller=homing, settings=DriverSettings(), step_s=0.05)
 
 
@@ -718,7 +720,7 @@ def test_end_of_a_streamed_run_is_not_taken_for_hardhome() -> None:
 
 
 def test_every_run_ends_when_runs_do_not_replace() -> None:
-    sim = scripted(run_replaces_target=False)
+    sim = scripted(controller=FAST_AXES.model_copy(update={"run_during_move": "queue"}))
     sim.run(POSE, 50, wait=False)
     sim.run(POSE, 50, wait=False)
     sim.reply(b">END\r\n")

@@ -319,7 +319,7 @@ def _with_controller(
     opened: tuple[zenoh.Session, Exposure],
     nice: str | None,
 ) -> int:
-    from daemon.supervise_fake import FakeChild, FakeStartError, fake_settings
+    from daemon.supervise_fake import FakeChild, FakeStartError
 
     fake: FakeChild | None = None
     port = args.port
@@ -329,7 +329,7 @@ def _with_controller(
                 scene=args.fake_scene or cfg.planner.scene,
                 record=args.fake_record,
                 baud=cfg.serial.baud if args.fake_baud is None else args.fake_baud,
-                settings=fake_settings(cfg.controller),
+                controller=cfg.controller,
             )
         except FakeStartError as exc:
             print(f"labvolt daemon: {exc}", file=sys.stderr)

@@ -7,7 +7,11 @@ import json
 import signal
 import sys
 import threading
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fake_robot.controller import FakeRobotSettings
 
 HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-in for the arm)"
 
@@ -48,35 +52,68 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=30,
         help="SCHED_FIFO priority of the emulator's thread, if allowed (default 30)",
     )
+    assumed = parser.add_mutually_exclusive_group()
+    assumed.add_argument(
+        "--config",
+        type=Path,
+        help="emulate the controller a `labvolt daemon --config FILE` assumes: its [controller] "
+        "section, and LABVOLT_CONTROLLER__* variables (default: the assumptions' defaults)",
+    )
+    assumed.add_argument(
+        "--controller",
+        metavar="JSON",
+        help="the controller's assumptions as JSON (drivers/labvolt5250/assumptions.py), as "
+        "`labvolt daemon --fake` hands them to its fake robot",
+    )
     parser.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="a controller setting (fake_robot.controller.ControllerSettings), "
-        "value as JSON; repeatable",
+        help="a setting of the emulated arm (fake_robot.controller.FakeRobotSettings, e.g. "
+        "hardhome_duration_s=0.5), value as JSON; repeatable",
     )
 
 
-def _settings(pairs: list[str]) -> Any:
+def settings(args: argparse.Namespace) -> FakeRobotSettings:
+    """What to emulate: the controller the daemon assumes (from --config or --controller,
+    validated by the same model), in an arm of --set's settings."""
     from pydantic import ValidationError
 
-    from fake_robot.controller import ControllerSettings
+    from daemon.config import format_validation_error, load_config
+    from drivers.labvolt5250.assumptions import ControllerAssumptions, renamed_key
+    from fake_robot.controller import FakeRobotSettings
 
+    try:
+        if args.config is not None:
+            controller = load_config(args.config).controller
+        elif args.controller is not None:
+            controller = ControllerAssumptions.model_validate_json(args.controller)
+        else:
+            controller = ControllerAssumptions()
+    except ValidationError as exc:
+        why = format_validation_error(exc, ControllerAssumptions)
+        raise ValueError(f"--controller: {why}") from None
     values: dict[str, Any] = {}
-    for pair in pairs:
+    for pair in args.set:
         key, sep, raw = pair.partition("=")
+        key = key.strip()
         if not sep or not key:
             raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+        assumption = key in ControllerAssumptions.model_fields or renamed_key(key, raw)
+        if key == "controller" or assumption:
+            raise ValueError(
+                f"--set {key}: an assumption about the controller, not the arm: give it in the "
+                "[controller] section of --config FILE, so the daemon assumes it too"
+            )
         try:
-            values[key.strip()] = json.loads(raw)
+            values[key] = json.loads(raw)
         except ValueError:
-            values[key.strip()] = raw  # a bare word, e.g. run_during_move=queue
+            values[key] = raw  # a bare word
     try:
-        return ControllerSettings(**values)
+        return FakeRobotSettings(controller=controller, **values)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-        raise ValueError(f"--set: {problems}") from None
+        raise ValueError(f"--set: {format_validation_error(exc, FakeRobotSettings)}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     try:
-        settings = _settings(args.set)
+        emulated = settings(args)
         faults = parse_faults(args.faults)
         scene = None
         if args.scene:
@@ -101,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         server = FakeRobotServer(
             args.link,
             baud=args.baud,
-            settings=settings,
+            settings=emulated,
             scene=scene,
             faults=faults,
             record=args.record,

@@ -31,8 +31,9 @@ DEFAULT_MAX_LINE = 256
 """Longest line accepted (a `?` status line is ~23 tokens of up to ~8 characters)."""
 
 LINE_ENDINGS = (b"\r", b"\n", b"\r\n")
-RUN_RESERVED_DEFAULT = (0, 0, 1)
-"""RUN's 2nd, 9th and 10th fields: sent as the public programs send them, meaning unknown."""
+RUN_FIXED_FIELDS = (0, 0, 1)
+"""RUN's 2nd, 9th and 10th fields as the public programs send them, meaning unknown (the
+default of ControllerAssumptions.run_fixed_fields)."""
 
 Counts = tuple[int, int, int, int, int, int]
 
@@ -90,12 +91,12 @@ class Run:
 
     speed: int
     counts: Counts
-    reserved: tuple[int, int, int] = RUN_RESERVED_DEFAULT
+    fixed_fields: tuple[int, int, int] = RUN_FIXED_FIELDS
 
     def __post_init__(self) -> None:
         _check_int("RUN speed", self.speed, SPEED_MIN, SPEED_MAX)
         _check_counts("RUN counts", self.counts)
-        _check_counts("RUN reserved fields", self.reserved, 3)
+        _check_counts("RUN fixed fields", self.fixed_fields, 3)
 
 
 @dataclass(frozen=True)
@@ -154,7 +155,7 @@ def command_text(cmd: Command) -> str:
     """The command's line without its ending (uppercase), e.g. for logs and records."""
     if isinstance(cmd, Run):
         g, wr, wp, el, sh, ba = cmd.counts
-        r2, r9, r10 = cmd.reserved
+        r2, r9, r10 = cmd.fixed_fields
         return f"RUN {cmd.speed} {r2} {g} {wr} {wp} {el} {sh} {ba} {r9} {r10}"
     if isinstance(cmd, Move):
         return f"MOVE {cmd.speed} {cmd.axis} {cmd.direction}"

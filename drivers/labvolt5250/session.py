@@ -45,6 +45,7 @@ from typing import NewType, assert_never
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.errors import (
     Busy,
     ControllerError,
@@ -78,7 +79,6 @@ from drivers.labvolt5250.events import (
 )
 from drivers.labvolt5250.model import AXES, ArmModel, JointLimitViolation, JointPosition
 from drivers.labvolt5250.protocol import (
-    RUN_RESERVED_DEFAULT,
     SPEED_MAX,
     SPEED_MIN,
     ClearEstop,
@@ -134,26 +134,19 @@ class ReplyTimeouts(BaseModel):
 
 
 class DriverSettings(BaseModel):
-    """Session behaviour; the assumed controller behaviours are named as such."""
+    """Session behaviour; what it assumes of the controller is `controller`."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
+    controller: ControllerAssumptions = ControllerAssumptions()
     timeouts: ReplyTimeouts = ReplyTimeouts()
     # the line must be quiet this long after a lost/mangled reply before anything new is sent
     resync_quiet_s: float = Field(0.15, gt=0)
     resync_max_wait_s: float = Field(2.0, gt=0)
     # absolute moves only after HARDHOME in this session (the limits hold only after homing)
     require_home: bool = True
-    # assumed: a USB unplug does not lose the encoder counts, so homing survives a link loss
-    keep_home_after_link_loss: bool = True
-    # assumed (docs/protocol.md): a RUN during a move replaces the target and only the last one
-    # ends with >END; False: every RUN sends its own >END
-    run_replaces_target: bool = True
     # sure: HARDHOME sends >STEP lines before its >END; this tells its >END from a RUN's
     hardhome_end_needs_step: bool = True
-    # assumed: speed % maps linearly to joint speed, this fast at 99 % (to time a waited RUN)
-    max_joint_speed_deg_s: float = Field(60.0, gt=0)
-    max_gripper_speed_mm_s: float = Field(20.0, gt=0)
     # an axis further than this from its commanded position is a following error
     # (streaming: from the previous tick's setpoint; None disables the check)
     following_error_deg: float | None = Field(4.0, gt=0)
@@ -161,8 +154,6 @@ class DriverSettings(BaseModel):
     # gripper_open() drives here with RUN (MOVE +1 has no switch: the worm drive can jam)
     gripper_open_mm: float | None = None  # None: the arm's gripper limit
     gripper_speed: int = Field(50, ge=SPEED_MIN, le=SPEED_MAX)
-    # assumed (docs/protocol.md): RUN's fields 2, 9 and 10 have unknown meaning; sent as these
-    run_reserved: tuple[int, int, int] = RUN_RESERVED_DEFAULT
     event_queue_size: int = Field(1024, ge=1)
     # a software e-stop repeated while latched sends STOP again at most this often
     stop_repeat_s: float = Field(0.2, ge=0)
@@ -269,9 +260,8 @@ class Session:
     def __init__(self, arm: ArmModel | None = None, settings: DriverSettings | None = None):
         self.arm = arm or ArmModel()
         self.settings = settings or DriverSettings()
-        self.speed_law = SpeedLaw(
-            self.settings.max_joint_speed_deg_s, self.settings.max_gripper_speed_mm_s
-        )
+        assumed = self.settings.controller
+        self.speed_law = SpeedLaw(assumed.max_joint_speed_deg_s, assumed.max_gripper_speed_mm_s)
         self.homed = False
         self.estop_latched = False
         self.remote_ok = False
@@ -451,7 +441,7 @@ class Session:
 
         A waited RUN still moving at its deadline is judged by a GET POS the session sends
         itself: FollowingError naming the axis that did not follow, or else Timeout."""
-        cmd = Run(self._speed(speed), counts, self.settings.run_reserved)
+        cmd = Run(self._speed(speed), counts, self.settings.controller.run_fixed_fields)
         self._refuse_unhomed()
         kind, timeout = None, math.inf
         if wait:
@@ -477,7 +467,9 @@ class Session:
         if setpoint is not None:
             counts = self.check_setpoint(setpoint)
             self._refuse_unhomed()
-            commands.append(Run(self._speed(speed), counts, self.settings.run_reserved))
+            commands.append(
+                Run(self._speed(speed), counts, self.settings.controller.run_fixed_fields)
+            )
         write = self._open(
             [*commands, GetPos()],
             "RUN + GET POS" if commands else "GET POS",
@@ -536,7 +528,7 @@ class Session:
                 self._forget_motion()
                 self._desync_since = None
                 self.remote_ok = False
-                if not self.settings.keep_home_after_link_loss:
+                if self.settings.controller.homing_after_link_loss == "lost":
                     self.homed = False
                 self._outputs.append(event)
             case ProtocolError(reason=reason):
@@ -722,8 +714,16 @@ class Session:
         return Write(tuple(commands), req.id, label, req.deadline)
 
     def _count_run(self) -> None:
-        s = self.settings
-        self._runs_pending = 1 if s.run_replaces_target else self._runs_pending + 1
+        """How many `>END`s the RUNs sent so far still owe (the last one ends the motion)."""
+        match self.settings.controller.run_during_move:
+            case "replace":
+                self._runs_pending = 1
+            case "queue":
+                self._runs_pending += 1
+            case "refuse":  # one sent while moving is answered >ERR: the first one still ends
+                self._runs_pending = max(self._runs_pending, 1)
+            case never:
+                assert_never(never)
 
     def _quiet(self, now: float) -> bool:
         """Whether the line may carry a new request: not resyncing, or quiet long enough."""
