@@ -112,6 +112,7 @@ class Rig:
     fake: subprocess.Popen[bytes] | None = None
     daemon: subprocess.Popen[bytes] | None = None
     fake_settings: tuple[str, ...] = ()
+    config: Path | None = None  # a labvolt.toml both read: the daemon and the fake robot
 
     def inject(self, spec: str) -> dict[str, Any]:
         return fake_control(self.control, {"inject": spec})
@@ -140,7 +141,7 @@ class Rig:
         self.fake = subprocess.Popen(
             [sys.executable, "-m", "daemon.cli", "fake-robot", "--link", str(self.link),
              "--baud", "9600", "--scene", str(self.scene), "--record", str(self.record),
-             "--control", str(self.control), *sets],
+             "--control", str(self.control), *sets, *self._config_args()],
         )  # fmt: skip
         wait_for(
             lambda: self.link.exists() and self.control.exists(), STARTUP_S, "the fake robot's pty"
@@ -158,9 +159,13 @@ class Rig:
         self.daemon = subprocess.Popen(
             [sys.executable, "-m", "daemon.cli", "daemon", "--port", str(self.link),
              "--listen", self.endpoint, "--journal", str(self.journal),
-             "--log-file", str(self.tmp / "daemon.log"), "--scene", str(self.scene)],
+             "--log-file", str(self.tmp / "daemon.log"), "--scene", str(self.scene),
+             *self._config_args()],
             env={**os.environ, "XDG_STATE_HOME": str(self.tmp / "state"), **(env or {})},
         )  # fmt: skip
+
+    def _config_args(self) -> list[str]:
+        return [] if self.config is None else ["--config", str(self.config)]
 
     def stop(self) -> None:
         if self.daemon is not None:
@@ -176,14 +181,20 @@ def make_rig(
     env: dict[str, str] | None = None,
     fake_settings: tuple[str, ...] = (),
     journal: Path | None = None,
+    config: str = "",
 ) -> Iterator[Rig]:
-    """A fake robot (extra `--set KEY=VALUE` settings) and a daemon (extra LABVOLT_* env),
-    whose journal is `journal` (default: journal.jsonl in `tmp_path`)."""
+    """A fake robot (extra `--set KEY=VALUE` settings of the emulated arm) and a daemon
+    (extra LABVOLT_* env), whose journal is `journal` (default: journal.jsonl in `tmp_path`);
+    `config`: the text of a labvolt.toml both are started with (`--config`), so that the
+    fake robot emulates the controller the daemon assumes."""
     r = Rig(
         tmp_path, f"tcp/127.0.0.1:{free_port()}", tmp_path / "lv5250", tmp_path / "ctl.sock",
         tmp_path / "record.jsonl", journal or tmp_path / "journal.jsonl", REPO / "scenes" / scene,
         fake_settings=fake_settings,
     )  # fmt: skip
+    if config:
+        r.config = tmp_path / "labvolt.toml"
+        r.config.write_text(config, encoding="utf-8")
     try:
         r.start_fake()
         r.start_daemon(env)

@@ -130,15 +130,18 @@ def _fake_child(pid: int) -> tuple[int, Path] | None:
 
 
 def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> None:
-    """`labvolt daemon --fake` as a user starts it: its child fake robot on a pty, a move to a
-    paper goal seen in the child's record, and after SIGINT neither the child nor its pty's
-    symlink is left."""
+    """`labvolt daemon --fake` as a user starts it: its child fake robot on a pty, emulating
+    the controller of the daemon's config, a move to a paper goal seen in the child's record,
+    and after SIGINT neither the child nor its pty's symlink is left."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record = tmp_path / "record.jsonl"
+    config = tmp_path / "labvolt.toml"
+    config.write_text("[controller]\nhardhome_steps = 3\n", encoding="utf-8")  # default: 6
     daemon = subprocess.Popen(
         [sys.executable, "-m", "daemon.cli", "daemon", "--fake", "--listen", endpoint,
          "--journal", str(tmp_path / "journal.jsonl"), "--log-file", str(tmp_path / "log"),
-         "--scene", str(REPO / "scenes" / "paper_case2.toml"), "--fake-record", str(record)],
+         "--scene", str(REPO / "scenes" / "paper_case2.toml"), "--fake-record", str(record),
+         "--config", str(config)],
         env={**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")},
     )  # fmt: skip
     client = None
@@ -151,6 +154,13 @@ def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> No
         watch.wait_mode("unhomed", STARTUP_S)
         assert client.request_json("cmd/home")["ok"]
         watch.wait_mode("idle", 20)  # the fake's HARDHOME takes its default 3 s
+        # the child sent as many >STEP lines as the daemon's config says, and the daemon
+        # published them as steps of that many
+        steps = [r["tx"] for r in _records(record) if r.get("tx", "").startswith(">STEP")]
+        assert steps == [">STEP 1", ">STEP 2", ">STEP 3"]
+        with watch.lock:
+            totals = [e["total"] for e in watch.events if e["kind"] == "homing_progress"]
+        assert totals == [3, 3, 3]
         reply = client.request_json("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})
         assert reply["ok"], reply
         wait_for(lambda: "motion_done" in watch.kinds(), 40, "motion_done")

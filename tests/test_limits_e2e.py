@@ -31,18 +31,17 @@ from tests.conftest import Rig, Watch, home, make_rig, runs, wait_for
 
 ARM = ArmModel()
 LIM = ARM.limits
-# faster than the defaults, so that twelve ends take about a minute and a half; the fake
-# robot's gripper is told the same speed as the daemon's
+# faster than the defaults, so that twelve ends take about a minute and a half
 ENV = {
     "LABVOLT_PLANNER__JOINT_SPEED_DEG_S": "50",
     "LABVOLT_PLANNER__JOINT_ACCEL_DEG_S2": "150",
     "LABVOLT_PLANNER__TOOL_SPEED_CM_S": "40",
     "LABVOLT_CONTROL__JOG_MAX_DEG": "360",
-    "LABVOLT_CONTROLLER__MAX_GRIPPER_SPEED_MM_S": "40",
     # a fake robot starved of CPU by other work lags its setpoints; let it arrive
     "LABVOLT_CONTROL__SETTLE_TIMEOUT_S": "10",
 }
-FAKE = ("max_gripper_speed_mm_s=40",)
+# the gripper's speed too: in the one labvolt.toml the daemon and the fake robot both read
+CONFIG = "[controller]\nmax_gripper_speed_mm_s = 40\n"
 
 NEUTRAL = JointPosition(0.0, 90.0, 0.0, -45.0)  # upright, the forearm ahead, the tool down
 
@@ -153,7 +152,7 @@ class Arm:
 def arm(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Arm]:
     tmp: Path = tmp_path_factory.mktemp("limits")
     with (
-        make_rig(tmp, env=ENV, fake_settings=FAKE) as rig,
+        make_rig(tmp, env=ENV, config=CONFIG) as rig,
         contextlib.closing(Client(connect=[rig.endpoint])) as client,
     ):
         assert client.wait_alive(30), "the daemon's liveliness token never appeared"

@@ -731,6 +731,15 @@ def test_every_run_ends_when_runs_do_not_replace() -> None:
     assert sim.seen(MoveDone) and not sim.session.moving
 
 
+def test_the_first_run_ends_the_move_when_runs_while_moving_are_refused() -> None:
+    sim = scripted(controller=FAST_AXES.model_copy(update={"run_during_move": "refuse"}))
+    sim.run(POSE, 50, wait=False)
+    sim.run(POSE, 50, wait=False)  # answered >ERR by such a controller: it owes no >END
+    sim.reply(b">END\r\n")
+    sim.run_for(0.1)
+    assert sim.seen(MoveDone) and not sim.session.moving
+
+
 def test_end_of_the_last_run_ends_a_waited_one_when_runs_replace() -> None:
     sim = scripted()
     waited = sim.ask_for(

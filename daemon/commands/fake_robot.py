@@ -22,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = Formatter
     parser.epilog = epilog(
         "labvolt fake-robot --link /tmp/lv5250",
+        "labvolt fake-robot --link /tmp/lv5250 --config labvolt.toml   # its [controller]",
         "labvolt fake-robot --link /tmp/lv5250 --scene scenes/paper_case1.toml "
         '--record /tmp/record.jsonl --faults "garbage@2s:20,drop@5s:2s"',
     )
@@ -56,6 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     assumed.add_argument(
         "--config",
         type=Path,
+        metavar="FILE",
         help="emulate the controller a `labvolt daemon --config FILE` assumes: its [controller] "
         "section, and LABVOLT_CONTROLLER__* variables (default: the assumptions' defaults)",
     )
