@@ -32,7 +32,7 @@ from pydantic_settings import (
 )
 
 from daemon.wire.keys import ENDPOINT_ENV, default_endpoint
-from drivers.labvolt5250.assumptions import ControllerAssumptions
+from drivers.labvolt5250.assumptions import ControllerAssumptions, renamed_key
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
@@ -443,6 +443,10 @@ def check_environment(environ: Mapping[str, str] | None = None) -> None:
         names = {v.removeprefix(ENV_PREFIX): v for v in [*known, *OTHER_VARIABLES]}
         guess = difflib.get_close_matches(upper.removeprefix(ENV_PREFIX), names, n=1, cutoff=0.6)
         hint = f"did you mean {names[guess[0]]}?" if guess else "labvolt.toml lists the settings"
+        section, _, key = upper.removeprefix(ENV_PREFIX).partition("__")
+        renamed = renamed_key(key.lower(), env[var]) if section == "CONTROLLER" else None
+        if renamed is not None:
+            hint = f"did you mean {ENV_PREFIX}CONTROLLER__{renamed.key.upper()}?"
         raise ConfigError(
             f"environment variable {var}={env[var]!r} is not a setting "
             f"({ENV_PREFIX}<NAME> or {ENV_PREFIX}<SECTION>__<NAME>; {hint})"

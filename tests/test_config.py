@@ -156,6 +156,14 @@ def test_an_old_or_misspelt_controller_key_is_refused_saying_which(
     assert words in msg
 
 
+def test_a_renamed_controller_variable_names_the_one_that_replaced_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("LABVOLT_CONTROLLER__RUN_REPLACES_TARGET", "false")
+    with pytest.raises(ConfigError, match=r"did you mean LABVOLT_CONTROLLER__RUN_DURING_MOVE\?"):
+        load_config()
+
+
 def test_a_misspelt_key_of_any_section_names_the_one_meant(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"serial\.buad=9600: not a setting \(did you mean baud"):
         load_config(write(tmp_path, "[serial]\nbuad = 9600\n"))

@@ -102,7 +102,7 @@ def settings(args: argparse.Namespace) -> FakeRobotSettings:
         key = key.strip()
         if not sep or not key:
             raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
-        assumption = key in ControllerAssumptions.model_fields or renamed_key(key, raw)
+        assumption = key in ControllerAssumptions.model_fields or renamed_key(key, raw) is not None
         if key == "controller" or assumption:
             raise ValueError(
                 f"--set {key}: an assumption about the controller, not the arm: give it in the "

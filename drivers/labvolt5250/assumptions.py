@@ -9,6 +9,7 @@ confirmed on a real controller, a setting so that an owner of one can correct it
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -72,7 +73,7 @@ class ControllerAssumptions(BaseModel):
             for old, value in data.items():
                 new = renamed_key(old, value)
                 if new is not None:
-                    raise ValueError(f"{old} is no longer a setting: did you mean {new}?")
+                    raise ValueError(f"{old} is no longer a setting: did you mean {new.instead}?")
         return data
 
     @model_validator(mode="after")
@@ -82,14 +83,22 @@ class ControllerAssumptions(BaseModel):
         return self
 
 
-def renamed_key(old: object, value: object) -> str | None:
-    """What to write instead of `old = value`, if `old` is a key this model renamed."""
+@dataclass(frozen=True)
+class Renamed:
+    """A key this model renamed: the one that replaced it, and the line to write instead."""
+
+    key: str
+    instead: str  # as TOML, e.g. `run_during_move = "queue"`
+
+
+def renamed_key(old: object, value: object) -> Renamed | None:
+    """What replaced `old = value`, if `old` is a key this model renamed."""
     match old:
         case "run_replaces_target":
             flag = str(value).lower()
             new = {"true": '"replace"', "false": '"queue"'}.get(flag, '"replace" or "queue"')
-            return f"run_during_move = {new}"
+            return Renamed("run_during_move", f"run_during_move = {new}")
         case "require_remote":  # the fake robot's name
-            return "err_before_remote"
+            return Renamed("err_before_remote", "err_before_remote")
         case _:
             return None
