@@ -159,7 +159,7 @@ def test_daemon_fake_runs_its_own_fake_robot_and_cleans_up(tmp_path: Path) -> No
         steps = [r["tx"] for r in _records(record) if r.get("tx", "").startswith(">STEP")]
         assert steps == [">STEP 1", ">STEP 2", ">STEP 3"]
         with watch.lock:
-            totals = [e["total"] for e in watch.events if e["kind"] == "homing_progress"]
+            totals = [e["details"]["total"] for e in watch.events if e["kind"] == "homing_progress"]
         assert totals == [3, 3, 3]
         reply = client.request_json("cmd/move", {"target": {"xyz_cm": CASE2_GOAL}})
         assert reply["ok"], reply
