@@ -7,34 +7,18 @@ import contextlib
 import subprocess
 import tempfile
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.launch import FakeSetting, fake_robot_argv, stop_process
+from cli.launch import fake_robot_argv, stop_process
 
 if TYPE_CHECKING:
-    from daemon.config import ControllerSection
+    from drivers.labvolt5250.assumptions import ControllerAssumptions
 
 
 class FakeStartError(RuntimeError):
     pass
-
-
-def fake_settings(ctl: ControllerSection) -> dict[str, FakeSetting]:
-    """The fake robot's settings that emulate the controller the daemon assumes it has.
-
-    `labvolt daemon --fake` gives these to its child, so the daemon's config stays the one
-    place those assumed behaviours are set (a `labvolt fake-robot` started by hand can
-    still be told otherwise, to try the daemon against a controller that differs).
-    """
-    return {
-        "max_joint_speed_deg_s": ctl.max_joint_speed_deg_s,
-        "max_gripper_speed_mm_s": ctl.max_gripper_speed_mm_s,
-        "run_during_move": "replace" if ctl.run_replaces_target else "queue",
-        "require_remote": ctl.err_before_remote,
-    }
 
 
 @dataclass
@@ -49,9 +33,11 @@ class FakeChild:
         scene: Path | None,
         record: Path | None,
         baud: int,
-        settings: Mapping[str, FakeSetting] | None = None,
+        controller: ControllerAssumptions | None = None,
         timeout: float = 10.0,
     ) -> FakeChild:
+        """The fake robot as a child process; `controller`: what it is to emulate (the
+        daemon's own assumptions, so the two agree)."""
         tmp = Path(tempfile.mkdtemp(prefix="labvolt-fake-"))
         link = tmp / "lv5250"
         cmd = fake_robot_argv(
@@ -60,7 +46,7 @@ class FakeChild:
             control=tmp / "control.sock",
             scene=scene,
             record=record,
-            settings=settings,
+            controller_json=None if controller is None else controller.model_dump_json(),
         )
         # stderr to a file, not a pipe nobody reads once started (a full pipe would block it)
         with open(tmp / "stderr.log", "wb") as err_file:

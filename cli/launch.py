@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-# a controller setting of the fake robot (fake_robot.controller.ControllerSettings), by name
+# a setting of the fake robot (fake_robot.controller.FakeRobotSettings), by name
 FakeSetting = bool | int | float | str
 
 
@@ -33,12 +33,18 @@ def fake_robot_argv(
     record: Path | None = None,
     faults: str | None = None,
     settings: Mapping[str, FakeSetting] | None = None,
+    controller_json: str | None = None,
 ) -> list[str]:
     """`labvolt fake-robot`: its pty's symlink at `link`, paced at `baud` (0: unpaced);
-    `faults` in the grammar of fake_robot/faults.py."""
+    `faults` in the grammar of fake_robot/faults.py; `controller_json` the controller it
+    emulates (a ControllerAssumptions as JSON: what the daemon that starts it assumes)."""
     argv = labvolt_argv("fake-robot", "--link", str(link), "--baud", str(baud))
     argv += _given(
-        ("--control", control), ("--scene", scene), ("--record", record), ("--faults", faults)
+        ("--control", control),
+        ("--scene", scene),
+        ("--record", record),
+        ("--faults", faults),
+        ("--controller", controller_json),
     )
     for key, value in (settings or {}).items():
         argv += ["--set", f"{key}={json.dumps(value)}"]

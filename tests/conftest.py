@@ -113,6 +113,7 @@ class Rig:
     fake: subprocess.Popen[bytes] | None = None
     daemon: subprocess.Popen[bytes] | None = None
     fake_settings: Mapping[str, FakeSetting] = field(default_factory=dict)
+    config: Path | None = None  # a labvolt.toml both read: the daemon and the fake robot
 
     def inject(self, spec: str) -> dict[str, Any]:
         return fake_control(self.control, {"inject": spec})
@@ -146,6 +147,7 @@ class Rig:
                 control=self.control,
                 settings={"hardhome_duration_s": 0.5, **self.fake_settings},
             )
+            + self._config_args()
         )
         wait_for(
             lambda: self.link.exists() and self.control.exists(), STARTUP_S, "the fake robot's pty"
@@ -167,9 +169,13 @@ class Rig:
                 journal=self.journal,
                 log_file=self.tmp / "daemon.log",
                 scene=self.scene,
+                config=self.config,
             ),
             env={**os.environ, "XDG_STATE_HOME": str(self.tmp / "state"), **(env or {})},
         )
+
+    def _config_args(self) -> list[str]:
+        return [] if self.config is None else ["--config", str(self.config)]
 
     def stop(self) -> None:
         if self.daemon is not None:
@@ -185,14 +191,20 @@ def make_rig(
     env: dict[str, str] | None = None,
     fake_settings: Mapping[str, FakeSetting] | None = None,
     journal: Path | None = None,
+    config: str = "",
 ) -> Iterator[Rig]:
-    """A fake robot (extra controller settings) and a daemon (extra LABVOLT_* env),
-    whose journal is `journal` (default: journal.jsonl in `tmp_path`)."""
+    """A fake robot (extra settings of the emulated arm) and a daemon (extra LABVOLT_* env),
+    whose journal is `journal` (default: journal.jsonl in `tmp_path`); `config`: the text of
+    a labvolt.toml both are started with (`--config`), so that the fake robot emulates the
+    controller the daemon assumes."""
     r = Rig(
         tmp_path, f"tcp/127.0.0.1:{free_port()}", tmp_path / "lv5250", tmp_path / "ctl.sock",
         tmp_path / "record.jsonl", journal or tmp_path / "journal.jsonl", REPO / "scenes" / scene,
         fake_settings=fake_settings or {},
     )  # fmt: skip
+    if config:
+        r.config = tmp_path / "labvolt.toml"
+        r.config.write_text(config, encoding="utf-8")
     try:
         r.start_fake()
         r.start_daemon(env)
