@@ -76,6 +76,15 @@ def test_paper_goal_is_reached_safely(
         assert all(lo <= c <= hi for c, (lo, hi) in zip(counts, lo_hi, strict=True))
         ARM.check_limits(ARM.from_counts(counts))
     assert "motion_started" in watch.kinds()
+    # (the journal's writer thread commits a moment after the event is published)
+    wait_for(
+        lambda: (
+            ("motion_done", mid)
+            in {(r["kind"], r.get("motion_id")) for r in read_records(rig.journal)}
+        ),
+        5,
+        "motion_done in the journal",
+    )
     journal = list(read_records(rig.journal))
     kinds = {(r["kind"], r.get("motion_id")) for r in journal}
     assert ("plan", mid) in kinds and ("motion_done", mid) in kinds
