@@ -32,7 +32,9 @@ from bench.lower_bound import ShortestPath, polyline_clearance, shortest_path
 from drivers.labvolt5250.model import ArmModel
 from planner.bezier import arc_length
 from planner.clearance import curve_sphere_clearance
-from planner.plan import Plan, PlanError, curve_arm_clearance, plan_path
+from planner.plan import curve_arm_clearance, plan_path
+from planner.presets import Preset
+from planner.results import Plan, PlanError
 from planner.scene import Scene, load_scene
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -90,12 +92,12 @@ def _fmt_ms(seconds: float) -> str:
     return f"{1e3 * seconds:.1f}"
 
 
-def _plans(scene: Scene, arm: ArmModel, preset: str, runs: int, **kw: object) -> list[Plan]:
+def _plans(scene: Scene, arm: ArmModel, preset: Preset, runs: int, **kw: object) -> list[Plan]:
     """`runs` plans with seeds 0..runs-1 (the default preset ignores the seed)."""
     return [plan_path(scene, arm, preset, seed=s, **kw) for s in range(runs)]  # type: ignore[arg-type]
 
 
-def _planner_row(scene: Scene, arm: ArmModel, preset: str, runs: int, margin: float) -> Row:
+def _planner_row(scene: Scene, arm: ArmModel, preset: Preset, runs: int, margin: float) -> Row:
     try:
         plans = _plans(scene, arm, preset, runs, margin_cm=margin)
     except PlanError as err:
@@ -326,7 +328,7 @@ def bench_whole_arm(names: Sequence[str], arm: ArmModel, cfg: Config) -> list[st
         "|---|---|---:|---:|---:|---:|---:|---|---:|",
     ]
     # label, preset, whole_arm, runs
-    variants = [
+    variants: list[tuple[str, Preset, bool, int]] = [
         ("`paper`, tool point", "paper", False, cfg.paper_runs),
         ("`default`, tool point", "default", False, cfg.default_runs),
         ("`default`, whole arm", "default", True, cfg.default_runs),

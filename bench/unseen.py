@@ -45,7 +45,9 @@ from bench.lower_bound import polyline_clearance, shortest_path
 from bench.planner import load_note
 from drivers.labvolt5250.model import ArmModel, IKError
 from planner import clearance
-from planner.plan import Plan, PlanError, plan_path
+from planner.plan import plan_path
+from planner.presets import Preset
+from planner.results import Plan, PlanError
 from planner.scene import Obstacles, PlannerSettings, Scene
 
 FloatArray = NDArray[np.float64]
@@ -187,7 +189,7 @@ def run_planner(
     method: Method,
     arm: ArmModel,
     scenes_: Sequence[Scene],
-    preset: str,
+    preset: Preset,
     whole: bool,
     seeds: Sequence[int],
 ) -> list[list[Plan | None]]:

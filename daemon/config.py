@@ -33,6 +33,7 @@ from daemon.wire.keys import ENDPOINT_ENV, default_endpoint
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
+from planner.presets import Preset
 
 if TYPE_CHECKING:
     from daemon.planning import RestartSettings
@@ -129,7 +130,7 @@ class ZenohSection(_Section):
 class PlannerSection(_Section):
     """Planning defaults for `cmd/move`; the daemon always plans the whole arm."""
 
-    preset: Literal["default", "paper"] = "default"
+    preset: Preset = "default"
     margin_cm: float = Field(1.0, ge=0)  # clearance kept by every link from every obstacle
     # assumed joint limits of the time law (the controller's real profile is unknown).
     joint_speed_deg_s: float = Field(30.0, gt=0)
@@ -175,7 +176,7 @@ class PlannerSection(_Section):
             spawn_timeout_s=self.spawn_timeout_s,
         )
 
-    def budget_s(self, preset: str) -> float:
+    def budget_s(self, preset: Preset) -> float:
         return self.paper_time_budget_s if preset == "paper" else self.time_budget_s
 
     def timing_limits(self) -> TimingLimits:

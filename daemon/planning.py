@@ -47,7 +47,9 @@ import structlog
 
 from daemon.supervisor import Refused
 from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
-from planner.plan import Plan, PlanError, plan_motion
+from planner.plan import plan_motion
+from planner.presets import Preset
+from planner.results import Plan, PlanError
 from planner.scene import Obstacles
 from planner.timing import TimingLimits
 
@@ -72,7 +74,7 @@ class PlanJob:
     goal: Goal
     obstacles: Obstacles
     arm: ArmModel
-    preset: str
+    preset: Preset
     margin_cm: float
     limits: TimingLimits
     speed_scale: float

@@ -117,7 +117,7 @@ from daemon.wire.schema import (
     parse_request,
 )
 from drivers.labvolt5250.model import JointLimitViolation, JointPosition
-from planner.plan import Plan
+from planner.results import Plan
 from planner.scene import Obstacles
 
 log = structlog.get_logger("daemon")

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from planner import bezier
 from planner.bezier import FloatArray
-from planner.plan import Plan
+from planner.results import Plan
 from planner.scene import Scene
 
 if TYPE_CHECKING:

@@ -1,8 +1,8 @@
 """A collision-free joint-space path for the whole arm: RRT-Connect, then shortcuts.
 
-Why: the whole arm's sampled stage (planner.plan, step 2) starts from tool paths, which
-clear the spheres with the tool alone. Where every such path needs a link on another side
-of a sphere, SLSQP starts far from feasible; its linearised capsule and reach constraints
+Why: the whole arm's sampled stage (planner.presets.default, step 2) starts from tool paths,
+which clear the spheres with the tool alone. Where every such path needs a link on another
+side of a sphere, SLSQP starts far from feasible; its linearised capsule and reach constraints
 then send it off (seen: iterates 10^9 cm out of reach), or into a long local optimum. From
 a start that is already free for every link it only has to shorten. A sampling search in
 the joint space finds such a start whatever the spheres' layout, in tens of milliseconds,

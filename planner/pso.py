@@ -13,7 +13,7 @@ What it leaves out, and what is chosen here (`PAPER`):
   centres grown by 10 cm on every side (positions are clipped to it, and the velocity
   component that hit the wall is zeroed);
 - initialisation: uniform in the box, with particle 0 set to the paper's initial curve;
-- topology: global best; constraint handling: a penalty (see planner.plan).
+- topology: global best; constraint handling: a penalty (see planner.swarm).
 """
 
 from __future__ import annotations

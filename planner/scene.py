@@ -15,12 +15,13 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from planner.presets import Preset
 from planner.workspace import CoordinateCm, DiameterCm, LengthCm
 
 FloatArray = NDArray[np.float64]
@@ -28,7 +29,6 @@ FloatArray = NDArray[np.float64]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # a point of the workspace: three coordinates, each within the workspace bound
 Vec3 = Annotated[list[CoordinateCm], Field(min_length=3, max_length=3)]
-Preset = Literal["paper", "default"]
 
 
 class SceneError(ValueError):

@@ -16,8 +16,9 @@ import pytest
 from bench.unseen import dense_arm_clearance
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from planner import bezier, clearance, spline
-from planner import plan as plan_module
-from planner.plan import Plan, PlanError, curve_arm_clearance, plan_motion, plan_path
+from planner.plan import curve_arm_clearance, plan_motion, plan_path
+from planner.presets import default as default_preset
+from planner.results import Plan, PlanError
 from planner.scene import Obstacles, Scene, load_scene
 
 ARM = ArmModel()
@@ -255,7 +256,7 @@ def test_start_pose_outside_the_limits_is_refused() -> None:
 
 def test_unknown_preset_is_refused() -> None:
     with pytest.raises(PlanError, match="unknown preset"):
-        plan_path(CASE1, ARM, "fastest")
+        plan_path(CASE1, ARM, "fastest")  # type: ignore[arg-type]
 
 
 @pytest.mark.slow
@@ -273,7 +274,7 @@ def test_default_falls_back_to_a_swarm_when_no_candidate_can_be_executed(monkeyp
     monkeypatch.setattr(tool_path, "candidates", stuck)
     # the swarm's wall-clock budget would cut it at an iteration that depends on the
     # machine's load; given time for all its iterations, what is left is the seeding
-    monkeypatch.setattr(plan_module, "FALLBACK_BUDGET_S", 600.0)
+    monkeypatch.setattr(default_preset, "FALLBACK_BUDGET_S", 600.0)
     plan = plan_path(CASE2, ARM, "default", seed=3)
     assert calls == [1]
     assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= 0.0
@@ -286,17 +287,17 @@ def test_default_falls_back_to_a_swarm_when_no_candidate_can_be_executed(monkeyp
 def test_joint_limit_refusal_names_the_limit() -> None:
     from dataclasses import replace
 
-    import planner.plan as planning
+    from planner import problem
 
-    prob = planning._build(
+    prob = problem.build(
         ARM, CASE1.start_cm, CASE1.goal_cm, CASE1.obstacles, 0.0, 0.0, None, None, True, False
     )
-    line = planning._Curve(np.linspace(CASE1.start_cm, CASE1.goal_cm, 5)[None], prob.linear_pitch())
-    ev = planning._evaluate(prob, line)
-    assert planning._defect(prob, ev) is None
+    line = problem.Curve(np.linspace(CASE1.start_cm, CASE1.goal_cm, 5)[None], prob.linear_pitch())
+    ev = problem.evaluate(prob, line)
+    assert problem.defect(prob, ev) is None
     joints = ev.joints.copy()
     joints[200, 0] = 170.0  # one sample with the base past its 155 deg limit
-    err = planning._defect(prob, replace(ev, joints=joints, max_excess=11.0))
+    err = problem.defect(prob, replace(ev, joints=joints, max_excess=11.0))
     assert err is not None and err.code == "joint_limit"
     assert "base would be 170.00" in err.message and "155" in err.message
 

@@ -11,8 +11,9 @@ import pytest
 from bench.unseen import dense_arm_clearance, scenes
 from drivers.labvolt5250.model import ArmModel
 from planner import clearance, spline, tool_path
-from planner import plan as plan_module
-from planner.plan import PlanError, plan_motion, plan_path
+from planner.plan import plan_motion, plan_path
+from planner.presets import default as default_preset
+from planner.results import PlanError
 from planner.scene import Obstacles, PlannerSettings, Scene, load_scene
 
 ARM = ArmModel()
@@ -193,6 +194,6 @@ def test_where_every_tool_path_needs_a_link_on_another_side_the_joint_space_star
     assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 0.0
     assert dense_arm_clearance(ARM, scene, plan) >= 0.0  # brute force, no capsule code
     assert ARM.limit_excess_deg(plan.trajectory.joints).max() == 0.0
-    monkeypatch.setattr(plan_module, "_joint_start", lambda *args: None)
+    monkeypatch.setattr(default_preset, "_joint_start", lambda *args: None)
     without = plan_path(scene, ARM, "default", whole_arm=True)
     assert plan.length_cm < without.length_cm * 0.9

@@ -33,7 +33,8 @@ from daemon.planning import (
     exit_words,
 )
 from daemon.supervisor import Refused
-from planner.plan import Plan
+from planner.presets import Preset
+from planner.results import Plan
 from planner.scene import Obstacles
 
 pytestmark = pytest.mark.process  # the planner's worker is a process
@@ -45,7 +46,7 @@ GOAL = ((35.0, 20.0, 35.0), None)
 
 
 def job(
-    obstacles: Obstacles | None = None, budget: float = 2.0, preset: str = "default"
+    obstacles: Obstacles | None = None, budget: float = 2.0, preset: Preset = "default"
 ) -> PlanJob:
     return PlanJob(
         start=HOME, goal=GOAL, obstacles=obstacles or Obstacles.none(), arm=ARM, preset=preset,

@@ -152,6 +152,6 @@ def test_the_planners_codes_are_the_apis() -> None:
     import typing
 
     from daemon.wire.schema import ERROR_CODES
-    from planner.plan import PlanErrorCode
+    from planner.results import PlanErrorCode
 
     assert set(typing.get_args(PlanErrorCode)) <= set(ERROR_CODES)

@@ -589,7 +589,7 @@ class LabvoltApp(App[None]):
         preset = task.preset if task is not None else "default"
         return MoveRequest(
             target=Target(xyz_cm=target, pitch_deg=pitch),
-            options=MoveOptions(preset=preset),  # type: ignore[arg-type]
+            options=MoveOptions(preset=preset),
         )
 
     def _legs(self) -> list[tuple[str, tuple[float, float, float], float | None]] | None:

@@ -46,6 +46,7 @@ from daemon.wire.schema import (
 )
 from drivers.labvolt5250.model import ArmModel, JointLimitViolation, Unreachable
 from planner import bezier, spline
+from planner.presets import Preset
 from planner.scene import Scene, load_scene, parse_scene
 
 Vec3 = tuple[float, float, float]
@@ -93,7 +94,7 @@ class Task:
     goal_pitch_deg: float | None = None
     obstacles: tuple[Obstacle, ...] = ()
     table_z_cm: float = 0.0
-    preset: str = "default"
+    preset: Preset = "default"
     initial_cm: tuple[Vec3, ...] | None = None  # the unoptimised curve (the paper's Table 3)
 
     @classmethod

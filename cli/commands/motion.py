@@ -22,6 +22,7 @@ from cli.commands.common import (
     finite,
     refused,
 )
+from planner.presets import PRESETS
 
 if TYPE_CHECKING:
     from pydantic import BaseModel, ValidationError
@@ -117,7 +118,7 @@ def add_target(p: argparse.ArgumentParser, *, required: bool) -> None:
     p.add_argument("--speed-scale", type=finite, default=1.0, help="fraction of the planned speed")
     p.add_argument(
         "--preset",
-        choices=("default", "paper"),
+        choices=PRESETS,
         default=None,
         help="planner: default (fast, exact) or paper (the paper's swarm; seconds); "
         "unset: the scene file's or the daemon's [planner] preset",

@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _summary(plan: object, scene_file: str) -> str:
     from planner.figure import what_was_planned
-    from planner.plan import Plan
+    from planner.results import Plan
 
     assert isinstance(plan, Plan)
     lines = [
@@ -114,7 +114,8 @@ def _by_daemon(args: argparse.Namespace) -> int:
 
 def _offline(args: argparse.Namespace) -> int:
     from drivers.labvolt5250.model import ArmModel
-    from planner.plan import PlanError, plan_path
+    from planner.plan import plan_path
+    from planner.results import PlanError
     from planner.scene import SceneError, load_scene
 
     try:

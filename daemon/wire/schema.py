@@ -9,7 +9,8 @@ What the daemon publishes and replies is read leniently (unknown fields ignored)
 client keeps working against a newer daemon that says more.
 
 No import beyond pydantic (and planner/workspace.py, the workspace bound scene files share,
-which imports nothing else): any Python program can use these models (with
+and planner/presets/__init__.py, the planner's preset names, which import nothing else): any
+Python program can use these models (with
 daemon/wire/client.py) without the daemon's own dependencies.
 """
 
@@ -20,6 +21,7 @@ from typing import Annotated, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from planner.presets import Preset
 from planner.workspace import CoordinateCm, DiameterCm
 
 ErrorCode = Literal[
@@ -106,7 +108,7 @@ class Target(Strict):
 
 
 class MoveOptions(Strict):
-    preset: Literal["default", "paper"] | None = None
+    preset: Preset | None = None
     # at least 1 % of the planned speed: slower than that is not a motion but a stall
     speed_scale: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 1.0
     replace: bool = False
