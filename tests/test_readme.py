@@ -1,15 +1,18 @@
 """The README's "first ten minutes": near the top, short, says what a scene is before the
 word is used anywhere else, and names only keys the terminal UI binds, to the actions it
-says they do."""
+says they do. Its key table is the terminal UI's keys (tui/keys.py)."""
 
 from __future__ import annotations
 
 import re
 
+from textual.app import App
 from textual.binding import Binding
+from textual.keys import _character_to_key
 
 from tests.conftest import REPO
 from tui.app import LabvoltApp
+from tui.keys import KEYS, PALETTE_DESCRIPTION
 
 README = (REPO / "README.md").read_text()
 SAID = {  # what the section says each key does -> the app's action
@@ -50,3 +53,33 @@ def test_every_key_it_names_is_bound_to_what_it_says() -> None:
     bound = {b.key: b.action for b in LabvoltApp.BINDINGS if isinstance(b, Binding)}
     for key, action in SAID.items():
         assert bound.get(key) == action, (key, bound.get(key))
+
+
+def key_table() -> list[tuple[frozenset[str], str]]:
+    """The rows of the README's table headed "| key | action |", wherever it is: (the keys
+    named in the row's first cell, as Textual names them; its second cell)."""
+    lines = README.splitlines()
+    start = next(
+        i for i, line in enumerate(lines) if re.fullmatch(r"\|\s*key\s*\|\s*action\s*\|", line)
+    )
+    rows = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        keys, words = (cell.strip() for cell in line.strip("|").split("|", 1))
+        named = re.findall(r"`([^`]+)`", keys)
+        rows.append((frozenset(k if len(k) > 1 else _character_to_key(k) for k in named), words))
+    return rows
+
+
+def test_the_key_table_is_the_apps_keys() -> None:
+    """Row by row, in the footer's order: the keys bound to each action and what the README
+    says it does (consecutive actions with the same words share a row), then the palette's."""
+    rows: list[tuple[frozenset[str], str]] = []
+    for k in KEYS:
+        if rows and rows[-1][1] == k.description:
+            rows[-1] = (rows[-1][0] | set(k.keys), k.description)
+        else:
+            rows.append((frozenset(k.keys), k.description))
+    rows.append((frozenset({App.COMMAND_PALETTE_BINDING}), PALETTE_DESCRIPTION))
+    assert key_table() == rows

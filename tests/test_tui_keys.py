@@ -15,8 +15,9 @@ from textual.widgets._footer import FooterKey
 from daemon.wire.events import ResetEvent, parse_event
 from daemon.wire.schema import Reply, State
 from tests.conftest import REPO
-from tui.app import KeysFooter, LabvoltApp
+from tui.app import LabvoltApp
 from tui.feed import RecordedFeed, read_items
+from tui.footer import KeysFooter
 from tui.model import Task
 from tui.screens import DaemonsScreen, SceneScreen
 
@@ -84,6 +85,24 @@ async def test_every_key_is_in_the_footer_and_the_palette(size: tuple[int, int])
         titles = {c.title for c in app.get_system_commands(app.screen)}
         assert {"E-stop", "Home", "Plan", "Run", "Stop", "Reset", "Gripper", "Jog +", "Jog -",
                 "Next joint", "Previous joint", "Scene", "Daemons", "Quit"} <= titles  # fmt: skip
+
+
+async def test_the_palettes_commands_run_the_keys_actions() -> None:
+    """As the palette runs them: called later on the app's loop."""
+    app, feed = make()
+    async with app.run_test(size=(120, 40)) as pilot:
+        commands = {c.title: c.callback for c in app.get_system_commands(app.screen)}
+        for title, key in (("E-stop", "cmd/estop"), ("Home", "cmd/home"), ("Stop", "cmd/stop"),
+                           ("Reset", "cmd/reset"), ("Gripper", "cmd/gripper")):  # fmt: skip
+            app.call_later(commands[title])
+            await pilot.pause()
+            assert feed.requests[-1] == key, title
+        app.call_later(commands["Next joint"])
+        await pilot.pause()
+        assert app.selected == 1
+        app.call_later(commands["Jog +"])
+        await pilot.pause()
+        assert feed.requests[-1] == "cmd/jog"
 
 
 @pytest.mark.slow

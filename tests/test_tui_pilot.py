@@ -160,7 +160,9 @@ async def test_a_refused_request_shows_its_message(tmp_path: Path) -> None:
                 # what the daemon itself says to the same request
                 start = Task.load(CASE2).start_cm
                 assert start is not None
-                expected = await asyncio.to_thread(client.move, app._move(start, None))
+                expected = await asyncio.to_thread(
+                    client.move, app.runner.move_request(start, None)
+                )
                 assert not expected.ok and expected.error is not None
                 await pilot.press("enter")
                 await until(pilot, lambda: app.model.refusal is not None, 15, "the refusal")
