@@ -245,23 +245,24 @@ class LabvoltApp(App[None]):
     # ---- drawing ------------------------------------------------------------------
 
     def redraw(self) -> None:
+        """Every panel and view from the model (queries by id: Textual caches those)."""
         if not self._drawable():
             return
         m = self.model
-        self.query_one(TopBar).show(m)
+        self.query_one("#topbar", TopBar).show(m)
         self._banner()
-        self.query_one(Joints).show(m, self.selected)
-        self.query_one(ToolLine).show(m)
-        self.query_one(LinkLine).show(m)
-        self.query_one(ProgressLabel).show(m)
-        self.query_one(Progress).show(m)
-        self.query_one(PlanPanel).show(m)
-        self.query_one(Refusal).show(m)
+        self.query_one("#joints", Joints).show(m, self.selected)
+        self.query_one("#tool", ToolLine).show(m)
+        self.query_one("#link", LinkLine).show(m)
+        self.query_one("#progress-label", ProgressLabel).show(m)
+        self.query_one("#progress", Progress).show(m)
+        self.query_one("#plan", PlanPanel).show(m)
+        self.query_one("#refusal", Refusal).show(m)
         self._views()
 
     def _banner(self) -> None:
         live = self.live and self.model.alive
-        self.query_one(Banner).show(self.model, self._last_state_at if live else None)
+        self.query_one("#banner", Banner).show(self.model, self._last_state_at if live else None)
 
     def _views(self) -> None:
         m = self.model
@@ -348,7 +349,7 @@ class LabvoltApp(App[None]):
 
     def action_select_joint(self, step: int) -> None:
         self.selected = (self.selected + step) % len(JOINT_NAMES)
-        self.query_one(Joints).show(self.model, self.selected)
+        self.query_one("#joints", Joints).show(self.model, self.selected)
 
     def action_jog(self, sign: int) -> None:
         name = JOINT_NAMES[self.selected]
