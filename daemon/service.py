@@ -1,4 +1,7 @@
-"""The daemon process: wires config, journal, supervisor, planner, executor and Zenoh API.
+"""The daemon process: wires config, journal, supervisor, planner, executor and Zenoh API, and
+answers the requests. Its rooms: the state publisher (daemon/state_publisher.py), the event
+sink (daemon/event_sink.py: the journal, `events` and the log), the control loop
+(daemon/executor.py around daemon/loop_core.py).
 
 Everything that decides runs on one asyncio loop (the supervisor is only touched there);
 the executor thread and Zenoh's threads hand their events in with call_soon_threadsafe.
@@ -23,8 +26,6 @@ import asyncio
 import contextlib
 import dataclasses
 import itertools
-import queue
-import threading
 import time
 import uuid
 from collections.abc import Awaitable, Callable
@@ -36,7 +37,8 @@ from pydantic import BaseModel
 
 from daemon.api import DaemonApi, Handler, RequestContext, Requester
 from daemon.config import DaemonConfig
-from daemon.executor import Executor, Snapshot
+from daemon.event_sink import EventSink
+from daemon.executor import Executor
 from daemon.journal import (
     Journal,
     JournalEvent,
@@ -45,7 +47,7 @@ from daemon.journal import (
     JournalWriter,
     RecordUnwritable,
 )
-from daemon.loop_core import Refusal, Replaced, Ticket, published_mode
+from daemon.loop_core import Refusal, Replaced, Ticket
 from daemon.loop_events import (
     Connected,
     EstopSeen,
@@ -66,9 +68,9 @@ from daemon.loop_events import (
     Synced,
 )
 from daemon.planning import Goal, PlanJob, Planner, PlannerDown, PlannerHealth
-from daemon.realtime import promote_current_thread
+from daemon.state_publisher import StatePublisher, xyz_cm
 from daemon.streaming import MotionStream
-from daemon.supervisor import Refused, Supervisor, Transition
+from daemon.supervisor import Refused, Supervisor
 from daemon.wire.api_table import (
     ESTOP,
     GRIPPER,
@@ -85,8 +87,6 @@ from daemon.wire.events import (
     ConnectedDetails,
     DisconnectedDetails,
     EstopDetails,
-    EventDetails,
-    FaultDetails,
     HomedDetails,
     HomingProgressDetails,
     HomingStoppedDetails,
@@ -94,26 +94,19 @@ from daemon.wire.events import (
     MotionDoneDetails,
     MotionStartedDetails,
     ResetDetails,
-    event_of,
 )
 from daemon.wire.keys import make_zenoh_config
 from daemon.wire.schema import (
     EmptyRequest,
     ErrorCode,
-    FaultInfo,
-    FaultKind,
     GripperRequest,
     JogRequest,
-    JointsDeg,
-    LinkStats,
-    MotionInfo,
     MoveOptions,
     MoveRequest,
     PlanSummary,
     Reply,
     RequestError,
     SceneMessage,
-    State,
     parse_request,
 )
 from drivers.labvolt5250.model import JointLimitViolation, JointPosition
@@ -168,14 +161,8 @@ class Daemon:
         self._loop: asyncio.AbstractEventLoop | None = None
         self.api: DaemonApi | None = None
         self.executor: Executor | None = None
-        # the loop hands each tick's snapshot over here and never waits for Zenoh; one
-        # publisher thread turns them into `state` messages (a full box drops the oldest,
-        # which shows as a gap in `seq`)
-        self._snapshots: queue.Queue[Snapshot | None] = queue.Queue(16)
-        self._publisher = threading.Thread(
-            target=self._publish_states, name="labvolt-state", daemon=True
-        )
-        self._event_seq = 0
+        self.publisher = StatePublisher(cfg, self.sup, lambda: self.api)
+        self.sink = EventSink(self.journal, lambda: self.api)
         self._starting: dict[str, asyncio.Future[str | None]] = {}  # motion id -> refusal
         self._motion_id: str | None = None  # the motion streaming now
         self._tickets = itertools.count(1)  # one per motion request: its claim on the slot
@@ -199,9 +186,9 @@ class Daemon:
                 self._session = await asyncio.to_thread(zenoh.open, conf)
             for mid in self.recovered:
                 log.warning("motion_interrupted", motion_id=mid)
-            self.executor = Executor(self.cfg, self.port, self._from_executor, self._offer_state)
+            self.executor = Executor(self.cfg, self.port, self._from_executor, self.publisher.offer)
             self.executor.core.scene_version = self.scene.version
-            self._publisher.start()
+            self.publisher.start()
             self.executor.start()
             self.api = DaemonApi(
                 self._session, self.cfg.robot, self._handlers(), self._loop, self.cfg.api,
@@ -223,9 +210,7 @@ class Daemon:
             ex, self.executor = self.executor, None
             await asyncio.to_thread(ex.close)
             loop_report = dataclasses.asdict(ex.stats.report())  # the loop's own measurement
-        if self._publisher.is_alive():
-            self._offer_state(None)
-            await asyncio.to_thread(self._publisher.join, 5.0)
+        await asyncio.to_thread(self.publisher.close)
         await self.planner.close()
         if self._own_session and self._session is not None:
             await asyncio.to_thread(self._session.close)
@@ -265,8 +250,8 @@ class Daemon:
                 log.error("journal_failed", reason=reason)
                 if self.executor is not None:  # revokes a motion being planned, too
                     self.executor.stop()
-                self._mode(sup.on_journal_failed(reason))
-                self._fault_said("journal", reason)
+                self.sink.mode(sup.on_journal_failed(reason))
+                self.sink.fault("journal", reason)
             case JournalRecovered(gap=gap):
                 sup.on_journal_recovered()
                 log.warning("journal_recovered", **dataclasses.asdict(gap))
@@ -282,7 +267,7 @@ class Daemon:
         in the journal and the log."""
         if isinstance(health, PlannerDown):
             log.error("planner_down", reason=health.reason)
-            self._fault_said("planner", health.reason)
+            self.sink.fault("planner", health.reason)
         else:
             log.info("planner_up", down_s=round(health.down_s, 3))
             self.journal.safety("planner_up", down_s=round(health.down_s, 3))
@@ -298,75 +283,70 @@ class Daemon:
         sup, safety = self.sup, self.journal.safety
         match ev:
             case Connected(homing_kept=kept, why=why):
-                if self.executor is not None and self._event_seq == 0:  # once: how it runs
+                if self.executor is not None and self.sink.events_sent == 0:  # once: how it runs
                     log.info("realtime", threads=self.executor.realtime)
-                self._mode(sup.on_connected(kept))
-                self._event(ConnectedDetails(port=self.port, homing_kept=kept, why=why))
+                self.sink.mode(sup.on_connected(kept))
+                self.sink.event(ConnectedDetails(port=self.port, homing_kept=kept, why=why))
             case Synced():
                 sup.on_synced()
             case LinkDown(message=msg):
                 t = sup.on_link_down(msg)
-                self._mode(t)
-                self._event(DisconnectedDetails(message=msg))
+                self.sink.mode(t)
+                self.sink.event(DisconnectedDetails(message=msg))
                 if t is not None and t.new == "fault":  # a typed fault, like every other
-                    self._fault_said("link_down", msg)
+                    self.sink.fault("link_down", msg)
             case HomingProgress(step=step, index=i, total=total):
                 sup.on_home_progress(i, total)
-                self._event(HomingProgressDetails(step=step, index=i, total=total))
+                self.sink.event(HomingProgressDetails(step=step, index=i, total=total))
             case Homed():
-                self._mode(sup.on_home_done())
-                self._event(HomedDetails())
+                self.sink.mode(sup.on_home_done())
+                self.sink.event(HomedDetails())
             case HomingEnded(message=msg, stopped=stopped):
                 ended = sup.on_home_ended(msg)  # None: a fault or e-stop already said why
-                self._mode(ended)
+                self.sink.mode(ended)
                 safety("homing_stopped", message=msg)
-                self._event(HomingStoppedDetails(message=msg, stopped=stopped))
+                self.sink.event(HomingStoppedDetails(message=msg, stopped=stopped))
                 if ended is not None and not stopped:
-                    self._mode(sup.on_fault("home_failed", msg))
-                    self._fault_said("home_failed", msg)
+                    self.sink.mode(sup.on_fault("home_failed", msg))
+                    self.sink.fault("home_failed", msg)
             case MotionStarted(motion_id=mid):
                 self._motion_id = mid
-                self._mode(sup.on_motion_started())
+                self.sink.mode(sup.on_motion_started())
                 safety("motion_started", motion_id=mid)
                 self._resolve_start(mid, None)
             case MotionRefused(motion_id=mid, message=msg):
                 self._resolve_start(mid, msg)
             case MotionDone(motion_id=mid, counts=counts):
                 self._end_motion(mid)
-                self._mode(sup.on_motion_finished())
+                self.sink.mode(sup.on_motion_finished())
                 safety("motion_done", motion_id=mid, counts=list(counts))
-                self._event(MotionDoneDetails(motion_id=mid, counts=counts))
+                self.sink.event(MotionDoneDetails(motion_id=mid, counts=counts))
             case MotionAborted(motion_id=mid, reason=reason, outcome=outcome):
                 self._end_motion(mid)
                 safety("motion_aborted", motion_id=mid, reason=reason, outcome=outcome)
-                self._event(MotionAbortedDetails(motion_id=mid, reason=reason, outcome=outcome))
+                self.sink.event(MotionAbortedDetails(motion_id=mid, reason=reason, outcome=outcome))
             case Stopped(counts=counts):
-                self._mode(sup.on_motion_finished())
+                self.sink.mode(sup.on_motion_finished())
                 for fut in self._stopped:
                     if not fut.done():
                         fut.set_result(None)
                 self._stopped.clear()
             case EstopSeen(source=source):
-                self._mode(sup.on_estop(source))
+                self.sink.mode(sup.on_estop(source))
                 safety("estop", source=source)
-                self._event(EstopDetails(source=source))
+                self.sink.event(EstopDetails(source=source))
             case Fault(kind=kind, message=msg):
-                self._mode(sup.on_fault(kind, msg))
-                self._fault_said(kind, msg)
+                self.sink.mode(sup.on_fault(kind, msg))
+                self.sink.fault(kind, msg)
             case ResetDone() | ResetFailed():
                 if isinstance(ev, ResetDone):
-                    self._mode(sup.on_reset())
-                    self._event(ResetDetails())
+                    self.sink.mode(sup.on_reset())
+                    self.sink.event(ResetDetails())
                 waiter, self._reset = self._reset, None
                 if waiter is not None and not waiter.done():
                     waiter.set_result(ev)
             case _:
                 assert_never(ev)
-
-    def _fault_said(self, kind: FaultKind, message: str) -> None:
-        """Every fault, whatever found it: a safety record and a typed `fault` event."""
-        self.journal.safety("fault", fault=kind, message=message)
-        self._event(FaultDetails(code=kind, message=message))
 
     def _resolve_start(self, motion_id: str, refusal: str | None) -> None:
         """Tell the request waiting for its motion how the start went."""
@@ -379,69 +359,7 @@ class Daemon:
         if motion_id == self._motion_id:
             self._motion_id = None
 
-    # ------------------------------------------------------------ state and events
-
-    def _offer_state(self, snap: Snapshot | None) -> None:
-        """On the executor thread, every tick: never blocks (a full box drops the oldest)."""
-        while True:
-            try:
-                self._snapshots.put_nowait(snap)
-                return
-            except queue.Full:
-                with contextlib.suppress(queue.Empty):
-                    self._snapshots.get_nowait()
-
-    def _publish_states(self) -> None:
-        # real-time too, just below the loop: on a busy machine a normal thread waits tens of
-        # ms for a CPU, and each state would arrive that late (daemon/realtime.py)
-        prio = self.cfg.control.realtime_priority
-        promote_current_thread(None if prio is None else max(1, prio - 5))
-        while (snap := self._snapshots.get()) is not None:
-            try:
-                self._publish_state(snap)
-            except Exception:  # a bad snapshot must not end the state stream
-                log.exception("state_publish_failed")
-
-    def _publish_state(self, snap: Snapshot) -> None:
-        api = self.api
-        if api is None:
-            return
-        fault = self.sup.fault
-        pos = snap.position
-        r = snap.report
-        state = State(
-            seq=snap.tick,
-            stamp=snap.stamp,
-            mode=published_mode(self.sup.mode, snap.activity),
-            joints_deg=_joints(pos),
-            gripper_mm=pos.gripper_mm if pos else None,
-            counts=snap.counts,
-            tcp_cm=_xyz(self.cfg.arm.fk(pos)) if pos else None,
-            setpoint_deg=_joints(snap.setpoint),
-            motion=MotionInfo(id=snap.motion_id, progress=snap.progress or 0.0)
-            if snap.motion_id
-            else None,
-            fault=FaultInfo(code=fault.kind, message=fault.message) if fault else None,
-            link=LinkStats(
-                rate_hz=r.rate_hz,
-                period_jitter_p99_ms=r.jitter_p99_ms,
-                tx_utilization=r.tx_utilization,
-                errors=r.errors,
-            ),
-        )
-        api.publish_state(state)
-
-    def _event(self, details: EventDetails) -> None:
-        self._event_seq += 1
-        ev = event_of(self._event_seq, time.time(), details)
-        if self.api is not None:
-            self.api.publish_event(ev)
-        log.info("event", event_kind=ev.kind, **details.model_dump(mode="json"))
-
-    def _mode(self, t: Transition | None) -> None:
-        if t is not None:
-            self.journal.safety("mode", old=t.old, new=t.new, reason=t.reason)
-            log.info("mode", old=t.old, new=t.new, reason=t.reason)
+    # ------------------------------------------------------------ the loop
 
     def _loop_ready(self) -> Executor | str:
         """The control loop, or why there is none."""
@@ -590,7 +508,7 @@ class Daemon:
             return self._refused(ctx, taken.code, taken.message)
         try:
             if isinstance(taken, Replaced):
-                self._mode(self.sup.on_stop_requested())
+                self.sink.mode(self.sup.on_stop_requested())
                 if not await self._came_to_rest():
                     return self._refused(
                         ctx, "busy", "the running motion did not come to rest to be replaced"
@@ -686,7 +604,7 @@ class Daemon:
         if refused is not None:  # a journal failure stopped it: say that, not busy
             code: ErrorCode = "busy" if self.sup.journal_ok else "journal_unavailable"
             return self._refused(ctx, code, f"not started: {refused}")
-        self._event(
+        self.sink.event(
             MotionStartedDetails(motion_id=motion_id, duration_s=stream.duration_s, key=ctx.key)
         )
         return Reply(ok=True, motion_id=motion_id, plan=summary)
@@ -701,7 +619,7 @@ class Daemon:
         taken = ex.home()  # refused while the motion slot is held: homing clears trajectories
         if taken is not None:
             return self._refused(ctx, taken.code, taken.message)
-        self._mode(self.sup.on_home_started())
+        self.sink.mode(self.sup.on_home_started())
         return Reply(ok=True)
 
     async def on_stop(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
@@ -709,7 +627,7 @@ class Daemon:
         if isinstance(ex, str):
             return self._refused(ctx, "fault", ex)
         ex.stop()  # settled here: nothing accepted before this reply moves after it
-        self._mode(self.sup.on_stop_requested())
+        self.sink.mode(self.sup.on_stop_requested())
         return Reply(ok=True)
 
     async def on_estop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
@@ -841,23 +759,9 @@ class Daemon:
         return Reply(ok=True, scene=scene, scene_version=self.scene.version)
 
 
-def _joints(p: JointPosition | None) -> JointsDeg | None:
-    if p is None:
-        return None
-    return JointsDeg(
-        base=p.base, shoulder=p.shoulder, elbow=p.elbow, wrist_pitch=p.wrist_pitch,
-        wrist_roll=p.wrist_roll,
-    )  # fmt: skip
-
-
-def _xyz(v: Any) -> tuple[float, float, float]:
-    x, y, z = (float(c) for c in v)
-    return x, y, z
-
-
 def _summary(plan: Plan) -> PlanSummary:
     return PlanSummary(
-        control_points_cm=[_xyz(p) for p in plan.control_points_cm],
+        control_points_cm=[xyz_cm(p) for p in plan.control_points_cm],
         piece_degree=plan.piece_degree,
         length_cm=float(plan.length_cm),
         duration_s=float(plan.duration_s),
