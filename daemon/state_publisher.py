@@ -11,7 +11,8 @@ from __future__ import annotations
 import contextlib
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from typing import SupportsFloat
 
 import structlog
 
@@ -105,7 +106,7 @@ def joints_deg(p: JointPosition | None) -> JointsDeg | None:
     )  # fmt: skip
 
 
-def xyz_cm(v: object) -> tuple[float, float, float]:
+def xyz_cm(v: Iterable[SupportsFloat]) -> tuple[float, float, float]:
     """Three floats from any sequence of three numbers (a numpy array)."""
-    x, y, z = (float(c) for c in v)  # type: ignore[attr-defined]
+    x, y, z = (float(c) for c in v)
     return x, y, z

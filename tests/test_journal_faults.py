@@ -22,6 +22,7 @@ import pytest
 from daemon.journal import read_records
 from daemon.wire.client import Client
 from tests.conftest import Rig, Watch, fill, home, rig_with_client, runs, wait_for
+from tests.fixtures_races import code
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
@@ -35,10 +36,6 @@ OUTCOMES = ("motion_done", "motion_aborted", "motion_interrupted")
 def disk_rig(tmp_path: Path, small_disk: Path) -> Iterator[tuple[Rig, Client]]:
     with rig_with_client(tmp_path, journal=small_disk / "journal.jsonl") as rc:
         yield rc
-
-
-def code(reply: dict[str, Any]) -> str:
-    return "ok" if reply.get("ok") else str(reply["error"]["code"])
 
 
 def jog_and_wait(client: Client, watch: Watch, delta: float) -> dict[str, Any]:

@@ -25,7 +25,7 @@ from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
 from drivers.labvolt5250.model import JOINTS
 from tests.conftest import STARTUP_S, Rig, Watch, home, runs, wait_for
-from tests.fixtures_races import ARM, CASE1_GOAL, MAX_STEP_DEG, jumps, move
+from tests.fixtures_races import ARM, CASE1_GOAL, MAX_STEP_DEG, code, jumps, move
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
@@ -60,10 +60,6 @@ def _safe(call: Callable[[], Any]) -> Any:
         return call()
     except NoDaemon as exc:
         return {"ok": False, "error": {"code": "silence", "message": str(exc)}}
-
-
-def code(reply: dict[str, Any]) -> str:
-    return "ok" if reply.get("ok") else str(reply["error"]["code"])
 
 
 # ---------------------------------------------------------------- 1. stale start pose
