@@ -2,8 +2,12 @@
 
 `Journal.append` writes and fsyncs before it returns, so a crash loses at most the line
 being written; such a torn last line is skipped when reading and fenced off with a newline
-before the next record. A write that fails leaves nothing behind: the next one first cuts
-the file back to its last committed length. On open, every motion that has a start but no
+before the next record. Each commit first reserves the disk space it will write (Linux
+`fallocate`, the file's size kept), so a full disk refuses a commit whole: the file only
+grows, by whole lines, and a reader following it never reads bytes that are later written
+over. A write that still fails midway (an I/O error, or a filesystem that cannot reserve)
+leaves nothing behind either: the next commit first cuts the file back to its last
+committed length. On open, every motion that has a start but no
 outcome (the daemon died during it) is given an `interrupted` outcome.
 
 The daemon writes through a `JournalWriter`: one thread, two bounded queues. Safety records
@@ -24,6 +28,7 @@ commit that works writes a `journal_gap` record and then the records it kept
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import json
 import os
@@ -39,6 +44,22 @@ import structlog
 
 log = structlog.get_logger("journal")
 OUTCOME_KINDS = ("motion_done", "motion_aborted", "motion_interrupted")
+_FALLOC_FL_KEEP_SIZE = 1  # linux/falloc.h
+
+
+def _libc_fallocate() -> Callable[[int, int, int, int], int] | None:
+    """glibc's fallocate(2) (os has only posix_fallocate, which grows the file); None where
+    there is none, and then commits are not reserved."""
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).fallocate
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int64]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_fallocate = _libc_fallocate()
 
 
 class JournalMoved(OSError):
@@ -48,10 +69,11 @@ class JournalMoved(OSError):
 class Journal:
     """One file, one writer; not thread-safe (the daemon writes from a single worker).
 
-    Records are committed whole: `commit` writes its lines and fsyncs, and if anything fails
-    (a full disk, an I/O error, the file renamed or deleted meanwhile) the next commit first
-    cuts the file back to what was last committed, so a batch is on disk entirely or not at
-    all, and written again it is not written twice.
+    Records are committed whole: `commit` reserves their space, writes its lines and fsyncs.
+    A full disk fails the reservation, before anything is written. If the write or the fsync
+    fails (an I/O error, the file renamed or deleted meanwhile), the next commit first cuts
+    the file back to what was last committed, so a batch is on disk entirely or not at all,
+    and written again it is not written twice.
     """
 
     def __init__(self, path: Path | str, *, clock: Any = time.time) -> None:
@@ -63,6 +85,7 @@ class Journal:
         self._size = 0  # bytes committed
         self._dirty = False  # a commit failed after writing: cut back to _size first
         self._needs_fence = False  # the file ended in a torn line when opened
+        self._can_reserve = True  # False once the filesystem says it cannot reserve
         self._open()
         self.recovered: list[str] = self._close_open_motions()
 
@@ -92,6 +115,7 @@ class Journal:
         self._check_path()
         if self._needs_fence:  # a torn last line from before we opened: end it first
             data = b"\n" + data
+        self._reserve(len(data))
         self._dirty = True
         view = memoryview(data)
         while view:
@@ -100,6 +124,19 @@ class Journal:
         self._check_path()  # renamed or deleted while written: those lines are not on record
         self._size += len(data)
         self._dirty = self._needs_fence = False
+
+    def _reserve(self, nbytes: int) -> None:
+        """Allocate the blocks the next `nbytes` will fill, keeping the file's size: OSError
+        (ENOSPC) here, with nothing written, rather than a line torn by a full disk."""
+        if _fallocate is None or not self._can_reserve:
+            return
+        if _fallocate(self._fd, _FALLOC_FL_KEEP_SIZE, self._size, nbytes) == 0:
+            return
+        err = ctypes.get_errno()
+        if err in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+            self._can_reserve = False  # this filesystem cannot: a tear is cut back instead
+            return
+        raise OSError(err, os.strerror(err), str(self.path))
 
     def names_open_file(self) -> bool:
         """Whether the journal's path still names the file it has open."""
@@ -140,6 +177,7 @@ class Journal:
         st = os.fstat(fd)
         self._fd, self._ident, self._size = fd, (st.st_dev, st.st_ino), st.st_size
         self._dirty = False
+        self._can_reserve = _fallocate is not None
         self._needs_fence = st.st_size > 0 and os.pread(fd, 1, st.st_size - 1) != b"\n"
 
     def _check_path(self) -> None:

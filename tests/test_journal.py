@@ -166,6 +166,43 @@ def test_a_full_disk_is_said_and_nothing_kept_is_lost_once_there_is_room(
     assert gap_rec["reason"] == failed.reason and gap_rec["held"] == 41
 
 
+def test_a_reader_following_the_journal_through_a_full_disk_only_sees_it_grow(
+    small_disk: Path, no_thread_dies: list[Any]
+) -> None:
+    """A full disk refuses a commit before any of it is written, so what a reader has read
+    is never written over (were a torn tail cut back and the gap record written in its
+    place, a reader part way through the tail would join the two into one wrong record)."""
+    path = small_disk / "j.jsonl"
+    w, events = writer(path, "before")
+    seen: list[bytes] = []
+    done = threading.Event()
+
+    def follow() -> None:
+        while not done.is_set():
+            seen.append(path.read_bytes())
+            time.sleep(0.001)
+
+    reader = threading.Thread(target=follow)
+    reader.start()
+    filler = fill(small_disk)
+    for i in range(20):
+        w.safety("motion_started", motion_id=f"m{i}", pad="x" * 3000)
+        w.routine("request", n=i)
+    events.wait(JournalFailed)
+    time.sleep(0.3)  # retries
+    filler.unlink()
+    events.wait(JournalRecovered)
+    w.close()
+    w.journal.close()
+    done.set()
+    reader.join()
+    final = path.read_bytes()
+    assert len(seen) > 50 and all(final.startswith(s) for s in seen), next(
+        s[-200:] for s in seen if not final.startswith(s)
+    )
+    assert kinds(path)[:2] == ["before", "journal_gap"]
+
+
 def test_an_outage_keeps_every_safety_record_and_counts_the_routine_ones_dropped(
     small_disk: Path, no_thread_dies: list[Any]
 ) -> None:
