@@ -92,13 +92,13 @@ from drivers.labvolt5250.driver import (
     MoveDone,
     NotHomed,
     PositionReading,
-    Refused,
     Request,
     SetpointRejected,
     Stray,
     Timeout,
+    UnmatchedErr,
 )
-from drivers.labvolt5250.driver import LinkDown as DriverLinkDown
+from drivers.labvolt5250.errors import LinkDown
 from drivers.labvolt5250.link import LinkLost, LinkUp
 from drivers.labvolt5250.model import JointPosition
 from drivers.labvolt5250.protocol import Counts
@@ -287,7 +287,7 @@ class Executor:
                 inp = ControllerEstop()
             case LimitHit(text=text):
                 inp = LimitSeen(text)
-            case Refused(text=text):
+            case UnmatchedErr(text=text):
                 inp = ControllerRefused(text)
             case BadLine(error=error):
                 self.stats.error()
@@ -386,7 +386,7 @@ class Executor:
             return NotSent("estop", str(exc))
         except NotHomed as exc:
             return NotSent("unhomed", str(exc))
-        except (Busy, DriverLinkDown) as exc:
+        except (Busy, LinkDown) as exc:
             return NotSent("busy", str(exc))
         self._ticks.append(req)
         self._tick_sent += req.sent_bytes

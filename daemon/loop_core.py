@@ -43,7 +43,7 @@ from daemon.loop_events import (
     Homed,
     HomingEnded,
     HomingProgress,
-    LinkDown,
+    LinkUnavailable,
     LoopEvent,
     MotionAborted,
     MotionDone,
@@ -858,7 +858,7 @@ class LoopCore:
         if behind:
             self._out.append(SendStop(behind=True))
         self._drop_all("fault", message)
-        self._emit(LinkDown(message))
+        self._emit(LinkUnavailable(message))
 
     def _connect_done(self, done: ConnectDone) -> None:
         self._job_ended("connect")

@@ -50,7 +50,7 @@ class Synced:
 
 
 @dataclass(frozen=True)
-class LinkDown:
+class LinkUnavailable:
     message: str
 
 
@@ -140,7 +140,7 @@ class ResetFailed:
 LoopEvent = (
     Connected
     | Synced
-    | LinkDown
+    | LinkUnavailable
     | HomingProgress
     | Homed
     | HomingEnded

@@ -55,7 +55,7 @@ from daemon.loop_events import (
     Homed,
     HomingEnded,
     HomingProgress,
-    LinkDown,
+    LinkUnavailable,
     LoopEvent,
     MotionAborted,
     MotionDone,
@@ -289,7 +289,7 @@ class Daemon:
                 self.sink.event(ConnectedDetails(port=self.port, homing_kept=kept, why=why))
             case Synced():
                 sup.on_synced()
-            case LinkDown(message=msg):
+            case LinkUnavailable(message=msg):
                 t = sup.on_link_down(msg)
                 self.sink.mode(t)
                 self.sink.event(DisconnectedDetails(message=msg))

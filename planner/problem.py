@@ -156,10 +156,10 @@ class Problem:
             )
         return out
 
-    def tool_task(self, extra_cm: float) -> tool_path.Task:
+    def tool_task(self, extra_cm: float) -> tool_path.ToolPathProblem:
         """The tool-point problem: clear every sphere by margin + extra_cm."""
         box = _workspace_box(self)
-        return tool_path.Task(
+        return tool_path.ToolPathProblem(
             self.start, self.goal, self.centers, self.radii + self.margin + extra_cm, box,
             self.check_time,
         )  # fmt: skip

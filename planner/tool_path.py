@@ -56,7 +56,7 @@ BAND_CM = 1.0  # (piece, sphere) pairs certainly further than this beyond their 
 
 
 @dataclass(frozen=True)
-class Task:
+class ToolPathProblem:
     """Start, goal and the spheres, each with the clearance its centre needs (radius + what
     must stay free), a box for the de Boor points and the caller's deadline check."""
 
@@ -85,7 +85,7 @@ class Path:
 class Solver:
     """Objectives and exact sphere terms of one spline family between the task's ends."""
 
-    def __init__(self, task: Task, family: spline.Spline) -> None:
+    def __init__(self, task: ToolPathProblem, family: spline.Spline) -> None:
         self.task = task
         self.family = family
         self.rule = family.length_rule
@@ -320,7 +320,7 @@ def _free(path: Path) -> bool:
     return path.slack_cm >= 0.0
 
 
-def candidates(task: Task, polish: bool = True) -> list[Path]:
+def candidates(task: ToolPathProblem, polish: bool = True) -> list[Path]:
     """Collision-free local optima around the spheres, shortest first (see the module
     docstring); at least one (the energy answer from the straight line) unless SLSQP found
     no collision-free curve, then the least colliding one. Without `polish`, the energy
@@ -352,7 +352,7 @@ def candidates(task: Task, polish: bool = True) -> list[Path]:
     return out
 
 
-def flip(task: Task, path: Path, sphere: int, s: float, worth_cm: float) -> Path | None:
+def flip(task: ToolPathProblem, path: Path, sphere: int, s: float, worth_cm: float) -> Path | None:
     """The energy answer from `path` bumped through `sphere` at parameter s to its other
     side; None when no path on that side can be shorter than worth_cm (a certain bound), or
     SLSQP found none collision-free."""
@@ -366,7 +366,7 @@ def flip(task: Task, path: Path, sphere: int, s: float, worth_cm: float) -> Path
     return other if _free(other) else None
 
 
-def _polished(task: Task, screen: Solver, cand: Path) -> Path:
+def _polished(task: ToolPathProblem, screen: Solver, cand: Path) -> Path:
     """The length optimum near an energy answer; spans doubled while SLSQP ends infeasible."""
     spans = _spans_for(len(screen.touches(cand.deboor)[0]))
     while True:

@@ -76,7 +76,7 @@ from drivers.labvolt5250.events import (
     LinkLost,
     LinkUp,
     PositionReading,
-    Refused,
+    UnmatchedErr,
 )
 from drivers.labvolt5250.model import JointPosition
 from drivers.labvolt5250.protocol import ClearEstop, GetPos, Remote, Run
@@ -295,7 +295,7 @@ class SimLoop:
                     out.append(ControllerEstop())
                 case LimitHit(text=text):
                     out.append(LimitSeen(text))
-                case Refused(text=text):
+                case UnmatchedErr(text=text):
                     out.append(ControllerRefused(text))
                 case BadLine(error=error):
                     out.append(BadLineSeen(error.reason))

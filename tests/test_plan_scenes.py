@@ -111,11 +111,11 @@ def test_the_budget_holds_among_thousands_of_spheres_within_reach() -> None:
     assert time.perf_counter() - t0 < 1.3  # the budget, plus one optimiser step at most
 
 
-def _task(scene: Scene) -> tool_path.Task:
+def _task(scene: Scene) -> tool_path.ToolPathProblem:
     """The scene's tool-point task in a box 100 cm each way, with no deadline."""
     box = (np.full(3, -100.0), np.full(3, 100.0))
     o = scene.obstacles
-    return tool_path.Task(
+    return tool_path.ToolPathProblem(
         scene.start_cm, scene.goal_cm, o.centers_cm, o.radii_cm, box, lambda: None
     )
 
@@ -170,7 +170,7 @@ def test_the_flip_bound_is_below_every_path_through_the_far_side() -> None:
     rng = np.random.default_rng(3)
     for _ in range(20):
         a, b, c = rng.normal(0, 10, 3), rng.normal(0, 10, 3), rng.normal(0, 3, 3)
-        task = tool_path.Task(a, b, c[None], np.array([2.0]), (a, b), lambda: None)
+        task = tool_path.ToolPathProblem(a, b, c[None], np.array([2.0]), (a, b), lambda: None)
         solver = tool_path.Solver(task, spline.family(3, 4))
         tangent = rng.normal(size=3)
         tangent /= np.linalg.norm(tangent)

@@ -46,8 +46,8 @@ from drivers.labvolt5250.events import (
     LinkUp,
     MoveDone,
     PositionReading,
-    Refused,
     Stray,
+    UnmatchedErr,
 )
 from drivers.labvolt5250.model import JointPosition
 from drivers.labvolt5250.protocol import (
@@ -774,7 +774,7 @@ def test_err_answering_nothing_is_a_refused_event() -> None:
     sim = scripted()
     sim.reply(b">ERR busy\r\n")
     sim.run_for(0.02)
-    assert sim.seen(Refused) == [Refused("busy")]
+    assert sim.seen(UnmatchedErr) == [UnmatchedErr("busy")]
 
 
 def test_err_goes_to_a_just_sent_run_before_a_later_prompt_request() -> None:

@@ -15,7 +15,7 @@ from planner.scene import SceneError
 from tests.conftest import REPO
 from tui.braille import Canvas, Frame
 from tui.feed import Item, RecordedFeed, deliver, read_items
-from tui.model import Model, Run, Task, bar
+from tui.model import Model, Task, TaskRun, bar
 
 CASE2 = REPO / "scenes" / "paper_case2.toml"
 LINK = LinkStats(rate_hz=10.0, period_jitter_p99_ms=0.1, tx_utilization=0.2, errors=0)
@@ -121,7 +121,7 @@ def test_a_planner_fault_stops_no_run_and_other_faults_do() -> None:
     """The planner down is a `fault` event that stops nothing (docs/api.md): a task running
     goes on; a fault of the arm ends it."""
     m = Model(robot="arm1", where="x", alive=True)
-    m.run = Run([("to A", (30.0, 0.0, 40.0), None)], motion_id="m1")
+    m.run = TaskRun([("to A", (30.0, 0.0, 40.0), None)], motion_id="m1")
     line = m.apply_event(event("fault", code="planner", message="the planner is down: ..."))
     assert m.run is not None and "FAULT planner" in line.plain
     m.apply_event(event("fault", code="following_error", message="axis 3"))

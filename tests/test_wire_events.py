@@ -21,7 +21,7 @@ from daemon.loop_events import (
     Homed,
     HomingEnded,
     HomingProgress,
-    LinkDown,
+    LinkUnavailable,
     LoopEvent,
     MotionAborted,
     MotionDone,
@@ -166,7 +166,7 @@ def test_the_daemon_publishes_the_old_json(tmp_path: Path) -> None:
         EstopSeen("controller"),
         ResetDone(),
         Fault("following_error", "base: 2.1 deg behind"),
-        LinkDown("serial link lost"),
+        LinkUnavailable("serial link lost"),
     ]
     try:
         for ev in loop:

@@ -285,7 +285,7 @@ class Homing:
 
 
 @dataclass
-class Run:
+class TaskRun:
     """The task being run by this TUI: its legs, the current one and its motion."""
 
     legs: list[tuple[str, Vec3, float | None]]
@@ -311,7 +311,7 @@ class Model:
     homing: Homing | None = None
     plan: PlanShown | None = None
     executed: list[Vec3] = field(default_factory=list)
-    run: Run | None = None
+    run: TaskRun | None = None
     refusal: str | None = None
     refusal_code: str | None = None
     # the daemon said the e-stop is latched (its `estop` event, or `ok` to cmd/estop): shown at

@@ -25,7 +25,7 @@ from daemon.wire.schema import (
     Target,
 )
 from tui.feed import Feed
-from tui.model import Model, Run
+from tui.model import Model, TaskRun
 
 Leg = tuple[str, tuple[float, float, float], float | None]  # name, tool point, pitch
 
@@ -139,7 +139,7 @@ class TaskRunner:
         if m.run is not None:
             self._note("a run is already going: s stops it", "yellow")
             return None
-        m.run = Run(legs)
+        m.run = TaskRun(legs)
         m.executed.clear()
         return self._execute()
 

@@ -48,8 +48,8 @@ from drivers.labvolt5250.events import (
     LinkUp,
     MoveDone,
     PositionReading,
-    Refused,
     Stray,
+    UnmatchedErr,
 )
 from drivers.labvolt5250.link import LinkDownError, LinkSettings, SerialLink
 from drivers.labvolt5250.model import ArmModel, JointPosition
@@ -104,7 +104,6 @@ __all__ = [
     "NotHomed",
     "PositionReading",
     "ProtocolViolation",
-    "Refused",
     "Rejected",
     "ReplyTimeouts",
     "Request",
@@ -112,6 +111,7 @@ __all__ = [
     "SetpointRejected",
     "Stray",
     "Timeout",
+    "UnmatchedErr",
 ]
 
 EventCallback = Callable[[DriverEvent, float], None]

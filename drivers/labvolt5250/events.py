@@ -80,7 +80,7 @@ class HomingStep:
 
 
 @dataclass(frozen=True)
-class Refused:
+class UnmatchedErr:
     """An `>ERR` that answered no pending request (e.g. a refused streamed RUN)."""
 
     text: str
@@ -101,5 +101,13 @@ class Stray:
 
 
 DriverEvent = (
-    LinkUp | LinkLost | EstopPressed | LimitHit | MoveDone | HomingStep | Refused | BadLine | Stray
+    LinkUp
+    | LinkLost
+    | EstopPressed
+    | LimitHit
+    | MoveDone
+    | HomingStep
+    | UnmatchedErr
+    | BadLine
+    | Stray
 )

@@ -74,8 +74,8 @@ from drivers.labvolt5250.events import (
     LinkUp,
     MoveDone,
     PositionReading,
-    Refused,
     Stray,
+    UnmatchedErr,
 )
 from drivers.labvolt5250.model import AXES, ArmModel, JointLimitViolation, JointPosition
 from drivers.labvolt5250.protocol import (
@@ -594,7 +594,7 @@ class Session:
 
     def _refused(self, text: str, now: float) -> None:
         """`>ERR`: the oldest request still waiting for its first line, a waited RUN
-        counting as one for `ack_s` (a refused RUN answers at once); else a Refused event."""
+        counting as one for `ack_s` (a refused RUN answers at once); else an UnmatchedErr event."""
         ack_s = self.settings.timeouts.ack_s
         req = next(
             (
@@ -606,7 +606,7 @@ class Session:
             None,
         )
         if req is None:
-            self._outputs.append(Refused(text))
+            self._outputs.append(UnmatchedErr(text))
             return
         self._fail(req, ControllerError(f"{req.label} refused by the controller (>ERR)"))
         if req.streamed:  # the >ERR may have been the RUN's: the P may still come

@@ -220,7 +220,9 @@ def optimise(prob: Problem) -> Curve:
     return best if best is not None else _fallback(prob, extra)
 
 
-def _joint_start(prob: Problem, task: tool_path.Task) -> tuple[tool_path.Path, FloatArray] | None:
+def _joint_start(
+    prob: Problem, task: tool_path.ToolPathProblem
+) -> tuple[tool_path.Path, FloatArray] | None:
     """A start for the whole arm's sampled stage that is free for every link (planner.
     joint_path): the tool path of a joint-space search fitted by a spline, and the free
     pitch coefficients fitted to its wrist pitch; None if the search finds none."""
@@ -298,7 +300,9 @@ def _best_executable(
     return best, tried
 
 
-def _arm_flips(prob: Problem, task: tool_path.Task, path: tool_path.Path) -> list[tool_path.Path]:
+def _arm_flips(
+    prob: Problem, task: tool_path.ToolPathProblem, path: tool_path.Path
+) -> list[tool_path.Path]:
     """More candidates for the whole arm: where a link of the arm (at the linear pitch) goes
     through a sphere that the tool path passes, the tool path tried on its other side."""
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
