@@ -36,6 +36,7 @@ from drivers.labvolt5250.assumptions import ControllerAssumptions, renamed_key
 from drivers.labvolt5250.driver import DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
 from drivers.labvolt5250.model import ArmModel
+from planner.input_errors import first_problem
 from planner.presets import Preset
 
 if TYPE_CHECKING:
@@ -388,31 +389,19 @@ def _eol_bytes(cfg: DaemonConfig) -> int:
 
 
 def format_validation_error(err: ValidationError, model: type[BaseModel] | None = None) -> str:
-    """One line naming the first bad field and the value it was given, for start-up
-    refusals; an unknown key of `model` (default: DaemonConfig) with the one it was probably
-    meant to be."""
-    first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"])
-    msg = first["msg"].removeprefix("Value error, ")
-    if first["type"] == "extra_forbidden":
-        msg = _unknown_key(model or DaemonConfig, first["loc"])
-    value = first.get("input")
+    """One line naming the bad field and the value it was given, for start-up refusals; an
+    unknown key of `model` (default: DaemonConfig) with the one it was probably meant to be."""
+    problem = first_problem(err, model or DaemonConfig)
+    loc, msg, value = problem.path, problem.message, problem.value
+    if problem.kind == "extra_forbidden":
+        msg = f"not a setting (did you mean {problem.guess}?)" if problem.guess else "not a setting"
     if loc and isinstance(value, (str, int, float)) and len(str(value)) <= 40:
         loc = f"{loc}={value:g}" if isinstance(value, float) else f"{loc}={value}"
-    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"invalid setting {loc}: {msg}{more}" if loc else f"invalid setting {msg}{more}"
-
-
-def _unknown_key(model: type[BaseModel], loc: tuple[int | str, ...]) -> str:
-    """'not a setting', with the setting of the same section a misspelt key is closest to."""
-    for part in loc[:-1]:
-        field = model.model_fields.get(str(part))
-        inner = field.annotation if field is not None else None
-        if not (isinstance(inner, type) and issubclass(inner, BaseModel)):
-            return "not a setting"
-        model = inner
-    guess = difflib.get_close_matches(str(loc[-1]), list(model.model_fields), n=1, cutoff=0.6)
-    return f"not a setting (did you mean {guess[0]}?)" if guess else "not a setting"
+    return (
+        f"invalid setting {loc}: {msg}{problem.more}"
+        if loc
+        else f"invalid setting {msg}{problem.more}"
+    )
 
 
 def setting_variables() -> list[str]:

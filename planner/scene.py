@@ -9,18 +9,18 @@ is checked by the planner.
 
 from __future__ import annotations
 
-import difflib
 import math
 import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, get_args
+from typing import Annotated, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from planner.input_errors import first_problem
 from planner.presets import Preset
 from planner.workspace import CoordinateCm, DiameterCm, LengthCm
 
@@ -205,25 +205,20 @@ class Scene:
 def _describe(err: ValidationError) -> str:
     """One line naming the key a person wrote: obstacles counted from 1 (as every other
     message counts them), an unknown key with the key it was probably meant to be."""
-    errors = err.errors()
-    # a misspelt key shows twice: unknown ('centre_cm') and missing ('center_cm'); say the first
-    unknown = [e for e in errors if e["type"] == "extra_forbidden"]
-    e = unknown[0] if unknown else errors[0]
-    loc = tuple(e["loc"])
+    problem = first_problem(err, _SceneFile)
+    loc, kind = problem.loc, problem.kind
     where = _where(loc)
-    kind = e["type"]
     if kind == "missing":
         return f"{where}missing key '{loc[-1]}'"
     if kind == "extra_forbidden":
-        known = _keys_at(loc[:-1])
-        guess = difflib.get_close_matches(str(loc[-1]), known, n=1, cutoff=0.6)
-        hint = f" (did you mean '{guess[0]}'?)" if guess else f" (known: {', '.join(known)})"
+        guess, known = problem.guess, problem.known
+        hint = f" (did you mean '{guess}'?)" if guess else f" (known: {', '.join(known)})"
         return f"{where}unknown key '{loc[-1]}'{hint}"
     inner = loc[2:] if where.startswith("obstacle") else loc[1:] if where else loc
     name = ".".join(str(p) for p in inner if not isinstance(p, int)) or "scene"
     if kind == "finite_number":
-        return f"{where}'{name}' must be a finite number, got {e.get('input')!r}"
-    return f"{where}'{name}': {e['msg']} (got {e.get('input')!r})"
+        return f"{where}'{name}' must be a finite number, got {problem.value!r}"
+    return f"{where}'{name}': {problem.message} (got {problem.value!r})"
 
 
 def _where(loc: tuple[Any, ...]) -> str:
@@ -233,30 +228,6 @@ def _where(loc: tuple[Any, ...]) -> str:
     if len(loc) >= 2 and isinstance(loc[0], str) and not isinstance(loc[1], int):
         return f"[{loc[0]}] "
     return ""
-
-
-def _keys_at(loc: tuple[Any, ...]) -> list[str]:
-    """The keys a scene file may have where `loc` points (its table's fields)."""
-    model: type[BaseModel] = _SceneFile
-    for part in loc:
-        if isinstance(part, int):
-            continue
-        field = model.model_fields.get(str(part))
-        inner = _model_of(field.annotation) if field is not None else None
-        if inner is None:
-            return []
-        model = inner
-    return list(model.model_fields)
-
-
-def _model_of(annotation: Any) -> type[BaseModel] | None:
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return annotation
-    for arg in get_args(annotation):
-        found = _model_of(arg)
-        if found is not None:
-            return found
-    return None
 
 
 def parse_scene(data: dict[str, Any], max_obstacles: int | None = None) -> Scene:

@@ -22,6 +22,7 @@ from cli.commands.common import (
     finite,
     refused,
 )
+from planner.input_errors import first_problem
 from planner.presets import PRESETS
 
 if TYPE_CHECKING:
@@ -157,9 +158,9 @@ def move_request(args: argparse.Namespace) -> MoveRequest | str:
 
 def _flag_error(exc: ValidationError) -> str:
     """A pydantic error in the words of the flag the user typed."""
-    first = exc.errors()[0]
-    flag = _FLAGS.get(str(first["loc"][-1]), str(first["loc"][-1]))
-    return f"{flag}: {first['msg'].removeprefix('Value error, ')}"
+    problem = first_problem(exc)
+    name = str(problem.loc[-1]) if problem.loc else "the request"
+    return f"{_FLAGS.get(name, name)}: {problem.message}"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -21,6 +21,7 @@ from typing import Annotated, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from planner.input_errors import first_problem
 from planner.presets import Preset
 from planner.workspace import CoordinateCm, DiameterCm
 
@@ -287,11 +288,10 @@ def parse_request(model: type[M], payload: bytes | str | None) -> M:
 
 
 def describe(err: ValidationError) -> str:
-    """One line naming the first bad field, e.g. `options.speed_scale: ...`."""
-    first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"])
-    msg = first["msg"].removeprefix("Value error, ")
-    match first["type"]:
+    """One line naming the bad field, e.g. `options.speed_scale: ...`."""
+    problem = first_problem(err)
+    loc, msg = problem.path, problem.message
+    match problem.kind:
         case "extra_forbidden":
             msg = "unknown field"
         case "model_type" if not loc:
