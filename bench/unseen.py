@@ -180,7 +180,7 @@ def executable_polyline(arm: ArmModel, points: FloatArray) -> bool:
     pts = np.vstack([p + lam * d for p, d, lam in zip(points, seg, steps, strict=False)])
     pts = np.vstack([pts, points[-1:]])
     grid = np.arange(-180.0, 180.0, 1.0)
-    q, ok = arm.ik_array(np.repeat(pts, grid.size, 0), np.tile(grid, pts.shape[0]), True)
+    q, ok = arm.ik_array(np.repeat(pts, grid.size, 0), np.tile(grid, pts.shape[0]), elbow_up=True)
     good = (ok & (arm.limit_excess_deg(q) == 0)).reshape(pts.shape[0], grid.size)
     return bool(good.any(axis=1).all())
 
@@ -190,6 +190,7 @@ def run_planner(
     arm: ArmModel,
     scenes_: Sequence[Scene],
     preset: Preset,
+    *,
     whole: bool,
     seeds: Sequence[int],
 ) -> list[list[Plan | None]]:
@@ -305,7 +306,7 @@ def run_arm_peer(
             method.lengths.append([float("nan")] * runs)
             continue
         q = [
-            arm.ik_array(x[None], np.array([w]), True)[0][0]
+            arm.ik_array(x[None], np.array([w]), elbow_up=True)[0][0]
             for x, w in ((scene.start_cm, ref.pitch_deg[0]), (scene.goal_cm, ref.pitch_deg[1]))
         ]
         lengths = []
@@ -473,13 +474,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     whole = Method("`default`, whole arm")
     paper = Method("`paper`")
     print(f"{len(family)} scenes (scene seed {args.scene_seed})", file=sys.stderr, flush=True)
-    step("default", lambda: run_planner(tool, arm, family, "default", False, tool_seeds))
+    step(
+        "default", lambda: run_planner(tool, arm, family, "default", whole=False, seeds=tool_seeds)
+    )
     arm_plans: list[list[Plan | None]] = []
     step(
         "default, whole arm",
-        lambda: arm_plans.extend(run_planner(whole, arm, family, "default", True, arm_seeds)),
+        lambda: arm_plans.extend(
+            run_planner(whole, arm, family, "default", whole=True, seeds=arm_seeds)
+        ),
     )
-    step("paper", lambda: run_planner(paper, arm, family, "paper", False, (0,)))
+    step("paper", lambda: run_planner(paper, arm, family, "paper", whole=False, seeds=(0,)))
     peers: list[tuple[Method, str]] = []
     arm_peers: list[tuple[Method, str]] = []
     if ompl:

@@ -230,7 +230,7 @@ def plan_motion(
     except JointLimitViolation as err:
         raise PlanError("joint_limit", f"the start pose (the arm's measured pose): {err}") from None
     start_xyz = arm.fk(start)
-    q_up, _ = arm.ik_array(start_xyz[None], np.array([start.wrist_pitch]), True)
+    q_up, _ = arm.ik_array(start_xyz[None], np.array([start.wrist_pitch]), elbow_up=True)
     elbow_up = bool(np.allclose(q_up[0, 1:3], [start.shoulder, start.elbow], atol=1e-6))
     if not isinstance(goal, tuple):
         try:

@@ -131,14 +131,14 @@ class Solver:
         """Clearance slack of every (piece, sphere) pair and its Jacobian, for SLSQP's
         iterations: each pair's nearest point is searched from the last iterate's (see
         `_terms`)."""
-        return self._terms(x, True)
+        return self._terms(x, warm=True)
 
     def exact_terms(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """`sphere_terms` from every root of every pair: for the restoring step, whose answer
         must be free."""
-        return self._terms(x, False)
+        return self._terms(x, warm=False)
 
-    def _terms(self, x: FloatArray, warm: bool) -> tuple[FloatArray, FloatArray]:
+    def _terms(self, x: FloatArray, *, warm: bool) -> tuple[FloatArray, FloatArray]:
         """Pairs that a certain bound puts more than BAND_CM beyond their need (the piece lies
         in the ball around its control points' mean that holds them all) keep that bound
         as their value and a zero gradient: they cannot be active, and the roots of their
@@ -180,7 +180,7 @@ class Solver:
             self._cache = (key, warm, values.ravel(), jac.reshape(k_count * s_count, -1))
         return self._cache[2], self._cache[3]
 
-    def solve(self, deboor: FloatArray, energy: bool, maxiter: int) -> Path:
+    def solve(self, deboor: FloatArray, *, energy: bool, maxiter: int) -> Path:
         x0 = deboor[1:-1].ravel()
         if not self.task.centers.shape[0]:
             x = x0
@@ -329,7 +329,7 @@ def candidates(task: ToolPathProblem, polish: bool = True) -> list[Path]:
     line = screen.judge(screen.family.line(task.start, task.goal))
     if _free(line):
         return [line]
-    first = screen.solve(line.deboor, True, SCREEN_ITERATIONS)
+    first = screen.solve(line.deboor, energy=True, maxiter=SCREEN_ITERATIONS)
     hit, s, _ = screen.touches(first.deboor)
     found = [first]
     for sphere, where in zip(hit, s, strict=True):
@@ -362,7 +362,7 @@ def flip(task: ToolPathProblem, path: Path, sphere: int, s: float, worth_cm: flo
     if solver.flip_bound(sphere, tangent, normal) >= worth_cm:
         return None
     start = solver.flipped(path.deboor, s, sphere, tangent, normal)
-    other = solver.solve(start, True, FLIP_ITERATIONS)
+    other = solver.solve(start, energy=True, maxiter=FLIP_ITERATIONS)
     return other if _free(other) else None
 
 
@@ -373,8 +373,8 @@ def _polished(task: ToolPathProblem, screen: Solver, cand: Path) -> Path:
         solver = Solver(task, spline.family(DEGREE, spans))
         start = _refined(cand, spans)
         if PRE_ENERGY:
-            start = solver.solve(start, True, SCREEN_ITERATIONS).deboor
-        polished = solver.solve(start, False, POLISH_ITERATIONS)
+            start = solver.solve(start, energy=True, maxiter=SCREEN_ITERATIONS).deboor
+        polished = solver.solve(start, energy=False, maxiter=POLISH_ITERATIONS)
         if _free(polished):
             return polished if polished.length_cm < cand.length_cm else cand
         if spans * 2 > MAX_SPANS:

@@ -90,6 +90,7 @@ def _executable(
     prob: Problem,
     path: tool_path.Path,
     extra_cm: float,
+    *,
     move_curve: bool,
     pitch_free: FloatArray | None = None,
 ) -> Curve:
@@ -213,7 +214,10 @@ def optimise(prob: Problem) -> Curve:
             start = _joint_start(prob, task)
             if start is not None:
                 fit = Curve(start[0].pieces, _pitch_control(prob, start[1]))
-                for curve in (_executable(prob, start[0], extra, True, start[1]), fit):
+                for curve in (
+                    _executable(prob, start[0], extra, move_curve=True, pitch_free=start[1]),
+                    fit,
+                ):
                     ev = evaluate(prob, curve)
                     if defect(prob, ev) is None and ev.length < length:
                         best, length = curve, ev.length
@@ -293,7 +297,7 @@ def _best_executable(
             # (an estimate above the tool path's length: its samples already fail)
             if estimate <= path.length_cm and defect(prob, evaluate(prob, curve)) is None:
                 break
-            curve = _executable(prob, path, extra, move_curve)
+            curve = _executable(prob, path, extra, move_curve=move_curve)
         ev = evaluate(prob, curve)
         if defect(prob, ev) is None and ev.length < to_beat:
             best, to_beat = curve, ev.length
@@ -345,7 +349,7 @@ def _fallback(prob: Problem, extra: float) -> Curve:
         stop=lambda: time.perf_counter() > until,
     )
     solver = tool_path.Solver(prob.tool_task(extra), family)
-    curve = _executable(prob, solver.judge(found), extra, True)
+    curve = _executable(prob, solver.judge(found), extra, move_curve=True)
     linear = Curve(family.pieces(found), prob.linear_pitch())
     valid = [c for c in (curve, linear) if defect(prob, evaluate(prob, c)) is None]
     return min(valid, key=lambda c: evaluate(prob, c).length) if valid else curve
