@@ -146,8 +146,8 @@ def plan_path(
         margin,
         scene.start_pitch_deg,
         scene.goal_pitch_deg,
-        True,
-        whole,
+        elbow_up=True,
+        whole_arm=whole,
     )
     prob.budget_s, prob.deadline = time_budget_s, deadline
     init = scene.initial_curve()
@@ -189,7 +189,7 @@ def curve_arm_clearance(
     (default: one Bézier curve) and a plan its pitch (default: the linear rule)."""
     prob = build(
         arm, scene.start_cm, scene.goal_cm, scene.obstacles, scene.table_z_cm, margin_cm,
-        scene.start_pitch_deg, scene.goal_pitch_deg, True, True,
+        scene.start_pitch_deg, scene.goal_pitch_deg, elbow_up=True, whole_arm=True,
     )  # fmt: skip
     prob.exact_failures = True
     points = np.asarray(control_points_cm, dtype=float)
@@ -217,10 +217,12 @@ def plan_motion(
     speed_scale: float = 1.0,
     seed: int = 0,
     time_budget_s: float | None = None,
+    held_radius_cm: float = 0.0,
 ) -> Plan:
     """Plan from a measured pose to a goal pose or (xyz_cm, pitch_deg | None): the daemon's call.
 
-    The whole arm is always checked. The start's elbow branch is kept along the path. With
+    The whole arm is always checked, and an object the gripper holds with it (`held_radius_cm`:
+    see problem.build). The start's elbow branch is kept along the path. With
     `time_budget_s`, PlanError("no_path") once that much time has gone without a plan.
     """
     t0 = time.perf_counter()
@@ -259,8 +261,9 @@ def plan_motion(
         margin_cm,
         float(start.wrist_pitch),
         goal_pitch,
-        elbow_up,
-        True,
+        elbow_up=elbow_up,
+        whole_arm=True,
+        held_radius_cm=held_radius_cm,
     )
     prob.budget_s, prob.deadline = time_budget_s, deadline
     if not isinstance(goal, tuple) and not _on_tool_paths(arm, goal, elbow_up):

@@ -61,6 +61,7 @@ class Problem:
     pitch1: float
     elbow_up: bool
     whole_arm: bool
+    gripper_cm: float  # the tool's capsule radius: the gripper's, grown to what it holds
     # Curves already judged (the pipeline judges its answer, then reports it).
     evaluations: dict[bytes, Evaluation] = field(default_factory=dict, repr=False)
     exact_failures: bool = False  # refine the whole-arm clearance of failing curves too
@@ -80,7 +81,7 @@ class Problem:
 
     def link_radii(self) -> FloatArray:
         r = self.arm.radii
-        return np.array([r.upper_arm_cm, r.forearm_cm, r.gripper_cm])
+        return np.array([r.upper_arm_cm, r.forearm_cm, self.gripper_cm])
 
     def linear_pitch(self) -> FloatArray:
         """The pitch rule without freedom: linear from the start pitch to the goal pitch."""
@@ -323,11 +324,22 @@ def build(
     margin: float,
     pitch0: float | None,
     pitch1: float | None,
+    *,
     elbow_up: bool,
     whole_arm: bool,
+    held_radius_cm: float = 0.0,
 ) -> Problem:
+    """The planning problem, its start and goal judged first. A held object is an envelope
+    about the tool point (`held_radius_cm`, the radius of a sphere that holds it): the
+    gripper's capsule grows to it, so every check that keeps the gripper clear of the
+    spheres and the table keeps the object clear too."""
     if margin < 0 or not np.isfinite(margin):
         raise PlanError("invalid_request", f"margin_cm must be a finite number >= 0, got {margin}")
+    if held_radius_cm < 0 or not np.isfinite(held_radius_cm):
+        raise PlanError(
+            "invalid_request", f"held_radius_cm must be a finite number >= 0, got {held_radius_cm}"
+        )
+    gripper_cm = max(arm.radii.gripper_cm, held_radius_cm)
     centers, radii = obstacles.centers_cm, obstacles.radii_cm
     for name, p in (("start", start), ("goal", goal)):
         i = obstacles.containing(p, margin)
@@ -344,11 +356,11 @@ def build(
     p1 = _check_endpoint(arm, "goal", goal, pitch1, elbow_up)
     # the goal's own problem with the table, named before any search (after its reach): its
     # tool point must clear the table by the margin (and, for the whole arm, the gripper)
-    need = margin + (arm.radii.gripper_cm if whole_arm else 0.0)
+    need = margin + (gripper_cm if whole_arm else 0.0)
     gap = float(goal[2]) - table_z
     if gap < need:
         where = "below" if gap < 0 else f"only {gap:.2f} cm above"
-        grip = f" + the gripper's radius {arm.radii.gripper_cm:g} cm" if whole_arm else ""
+        grip = f" + the gripper's radius {gripper_cm:g} cm" if whole_arm else ""
         raise PlanError(
             "collision",
             f"the goal's tool point is at z = {goal[2]:.2f} cm, {where} the table plane "
@@ -359,12 +371,12 @@ def build(
     # than that plus the thickest link and the margin can touch nothing.
     g, r = arm.geometry, arm.radii
     reach = g.upper_arm_cm + g.forearm_cm + g.tool_cm + abs(g.radial_offset_cm)
-    reach += max(r.upper_arm_cm, r.forearm_cm, r.gripper_cm) + margin
+    reach += max(r.upper_arm_cm, r.forearm_cm, gripper_cm) + margin
     shoulder = np.array([0.0, 0.0, g.shoulder_height_cm])
     near = np.linalg.norm(centers - shoulder, axis=1) - radii <= reach
     return Problem(
         arm, start, goal, centers[near], radii[near], np.flatnonzero(near), centers[~near],
-        radii[~near], table_z, margin, p0, p1, elbow_up, whole_arm,
+        radii[~near], table_z, margin, p0, p1, elbow_up, whole_arm, gripper_cm,
     )  # fmt: skip
 
 

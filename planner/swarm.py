@@ -22,7 +22,7 @@ def _swarm_cost(prob: Problem, family: spline.Spline) -> pso.Cost:
     t = np.linspace(0.0, 1.0, OPT_SAMPLES)
     basis = family.basis(t)
     pitch = pitch_at(prob.linear_pitch(), t)
-    lr_tool = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
+    lr_tool = prob.gripper_cm if prob.whole_arm else 0.0
     buffer_deg = prob.limit_buffer()
     ends = np.array([prob.start, prob.goal])
 

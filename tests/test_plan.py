@@ -181,6 +181,27 @@ def test_plan_motion_from_home_keeps_the_whole_arm_clear() -> None:
     assert slow.duration_s > 1.9 * plan.duration_s
 
 
+def test_a_held_object_is_kept_clear_with_the_gripper() -> None:
+    """An object in the gripper grows the gripper's capsule: the tool point then keeps the
+    object's radius from every sphere, and a goal that would put it into the table is named."""
+    home, held = ARM.home(), 8.0  # far beyond the gripper's own 2 cm: the bare path would not do
+    plan = plan_motion(
+        home, (CASE2.goal_cm, None), CASE2.obstacles, ARM, margin_cm=1.0, held_radius_cm=held
+    )
+    assert plan.min_clearance_cm is not None and plan.min_clearance_cm >= held + 1.0 - 1e-6
+    assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm >= 1.0  # grown capsule
+    bare = plan_motion(home, (CASE2.goal_cm, None), CASE2.obstacles, ARM, margin_cm=1.0)
+    assert bare.min_clearance_cm is not None and bare.min_clearance_cm < held + 1.0
+    low_goal = (
+        np.array([35.0, 0.0, 4.0]),
+        None,
+    )  # 4 cm above the table: room for 2 + 1, not 3.5 + 1
+    assert plan_motion(home, low_goal, NO_OBSTACLES, ARM, margin_cm=1.0).length_cm > 0
+    with pytest.raises(PlanError, match=r"the gripper's radius 8 cm") as err:
+        plan_motion(home, low_goal, NO_OBSTACLES, ARM, margin_cm=1.0, held_radius_cm=held)
+    assert err.value.code == "collision"
+
+
 def test_plan_motion_to_joint_goal_ends_at_that_pose() -> None:
     goal = JointPosition(base=20.0, shoulder=40.0, elbow=-40.0, wrist_pitch=-90.0)
     plan = plan_motion(ARM.home(), goal, NO_OBSTACLES, ARM)
@@ -290,7 +311,16 @@ def test_joint_limit_refusal_names_the_limit() -> None:
     from planner import problem
 
     prob = problem.build(
-        ARM, CASE1.start_cm, CASE1.goal_cm, CASE1.obstacles, 0.0, 0.0, None, None, True, False
+        ARM,
+        CASE1.start_cm,
+        CASE1.goal_cm,
+        CASE1.obstacles,
+        0.0,
+        0.0,
+        None,
+        None,
+        elbow_up=True,
+        whole_arm=False,
     )
     line = problem.Curve(np.linspace(CASE1.start_cm, CASE1.goal_cm, 5)[None], prob.linear_pitch())
     ev = problem.evaluate(prob, line)

@@ -187,7 +187,7 @@ def _chain(
 
 
 def optimise(prob: Problem) -> Curve:
-    extra = prob.arm.radii.gripper_cm if prob.whole_arm else 0.0
+    extra = prob.gripper_cm if prob.whole_arm else 0.0
     # With the whole arm the sampled stage optimises the length itself: it starts from the
     # energy answers, and moving the pitch alone seldom clears a link.
     task = prob.tool_task(extra)
