@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.labvolt5250.model import JointPosition
+from drivers.labvolt5250.model import TOOL_JOINTS, JointPosition
 from planner.timing import Trajectory
 
 
@@ -127,4 +127,4 @@ def next_deadline(deadline: float, now: float, period: float) -> tuple[float, bo
 
 
 def _joints4(p: JointPosition) -> dict[str, float]:
-    return {"base": p.base, "shoulder": p.shoulder, "elbow": p.elbow, "wrist_pitch": p.wrist_pitch}
+    return {name: getattr(p, name) for name in TOOL_JOINTS}

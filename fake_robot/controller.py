@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.labvolt5250.assumptions import ControllerAssumptions
-from drivers.labvolt5250.model import AXES, ArmModel
+from drivers.labvolt5250.model import AXES, TOOL_JOINTS, ArmModel
 from drivers.labvolt5250.protocol import (
     ClearEstop,
     Command,
@@ -478,12 +478,9 @@ class Controller:
         cal = self.arm.calibration
         q = np.column_stack(
             [
-                true_counts[:, BASE] / cal.base.counts_per_unit + cal.base.value_at_zero,
-                true_counts[:, SHOULDER] / cal.shoulder.counts_per_unit
-                + cal.shoulder.value_at_zero,
-                true_counts[:, ELBOW] / cal.elbow.counts_per_unit + cal.elbow.value_at_zero,
-                true_counts[:, WRIST_PITCH] / cal.wrist_pitch.counts_per_unit
-                + cal.wrist_pitch.value_at_zero,
+                true_counts[:, AXES.index(name)] / cal.axis(name).counts_per_unit
+                + cal.axis(name).value_at_zero
+                for name in TOOL_JOINTS
             ]
         )
         pts = self.arm.link_points(q)  # (N, 4, 3)

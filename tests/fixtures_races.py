@@ -16,7 +16,7 @@ from typing import Any
 
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
-from drivers.labvolt5250.model import JOINTS, ArmModel
+from drivers.labvolt5250.model import TOOL_JOINTS, ArmModel
 from tests.conftest import Rig, Watch, runs, wait_for
 
 ARM = ArmModel()
@@ -54,7 +54,7 @@ def jumps(rig: Rig) -> list[str]:
         if i < 0:
             continue
         here, want = ARM.from_counts(cs[i]), ARM.from_counts(target)
-        for name in JOINTS[:4]:  # the ones that move the tool point
+        for name in TOOL_JOINTS:
             d = abs(getattr(want, name) - getattr(here, name))
             if d > MAX_STEP_DEG:
                 out.append(f"t={t:.2f} s: RUN asks {name} for {d:.1f} deg")

@@ -60,12 +60,11 @@ from daemon.loop_events import (
     Synced,
 )
 from daemon.streaming import MotionStream
-from drivers.labvolt5250.model import JointLimitViolation, JointPosition
+from drivers.labvolt5250.model import TOOL_JOINTS, JointLimitViolation, JointPosition
 from tests.fixtures_loop import JOINT_SPEED_DEG_S, PERIOD_S, SimLoop, linear_stream
 
 START_TIMEOUT_S = 1.0
 START_TOLERANCE = 0.5
-JOINTS4 = ("base", "shoulder", "elbow", "wrist_pitch")
 
 
 class LoopMachine(RuleBasedStateMachine):
@@ -111,7 +110,7 @@ class LoopMachine(RuleBasedStateMachine):
     @rule(
         target=plans,
         ticket=consumes(tickets),
-        joint=st.sampled_from([*JOINTS4, "wrist_roll", "gripper_mm"]),
+        joint=st.sampled_from([*TOOL_JOINTS, "wrist_roll", "gripper_mm"]),
         delta=st.floats(-25, 25),
     )
     def plan_begins(self, ticket: int, joint: str, delta: float) -> tuple[int, MotionStream]:
@@ -136,7 +135,7 @@ class LoopMachine(RuleBasedStateMachine):
     @rule(
         target=plans,
         replace=st.booleans(),
-        joint=st.sampled_from(JOINTS4),
+        joint=st.sampled_from(TOOL_JOINTS),
         delta=st.floats(-20, 20),
     )
     def request_move(self, replace: bool, joint: str, delta: float) -> tuple[int, MotionStream]:
@@ -300,7 +299,7 @@ class LoopMachine(RuleBasedStateMachine):
         step = JOINT_SPEED_DEG_S * PERIOD_S * 1.001 + 1e-9
         for targets in by_motion.values():
             for a, b in itertools.pairwise(targets):
-                assert max(abs(getattr(a, n) - getattr(b, n)) for n in JOINTS4) <= step
+                assert max(abs(getattr(a, n) - getattr(b, n)) for n in TOOL_JOINTS) <= step
 
     _checked_wire = 0
     _checked_speed = 0

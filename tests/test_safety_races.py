@@ -23,7 +23,7 @@ import pytest
 
 from daemon.config import load_config
 from daemon.wire.client import Client, NoDaemon
-from drivers.labvolt5250.model import JOINTS
+from drivers.labvolt5250.model import TOOL_JOINTS
 from tests.conftest import STARTUP_S, Rig, Watch, home, runs, wait_for
 from tests.fixtures_races import ARM, CASE1_GOAL, MAX_STEP_DEG, code, jumps, move
 
@@ -125,7 +125,7 @@ def test_2_a_stalled_control_loop_stops_and_never_skips_ahead(
     sent = [c for _, c in runs(rig)]
     steps = [
         max(abs(getattr(ARM.from_counts(b), n) - getattr(ARM.from_counts(a), n))
-            for n in JOINTS[:4])
+            for n in TOOL_JOINTS)
         for a, b in itertools.pairwise(sent)
     ]  # fmt: skip
     assert max(steps) <= MAX_STEP_DEG, f"a RUN skipped ahead by {max(steps):.1f} deg"

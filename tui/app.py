@@ -31,12 +31,11 @@ from textual.widgets import RichLog
 from daemon.wire.client import NoDaemon
 from daemon.wire.events import Event as WireEvent
 from daemon.wire.schema import GripperRequest, JogRequest, Reply, State
-from drivers.labvolt5250.model import ArmModel
+from drivers.labvolt5250.model import JOINTS, ArmModel
 from tui.feed import Feed
 from tui.footer import KeysFooter
 from tui.keys import JOG_STEP_DEG, KEYS, bindings
 from tui.model import (
-    JOINT_NAMES,
     LATCHED_CODES,
     Model,
     Task,
@@ -348,11 +347,11 @@ class LabvoltApp(App[None]):
         )
 
     def action_select_joint(self, step: int) -> None:
-        self.selected = (self.selected + step) % len(JOINT_NAMES)
+        self.selected = (self.selected + step) % len(JOINTS)
         self.query_one("#joints", Joints).show(self.model, self.selected)
 
     def action_jog(self, sign: int) -> None:
-        name = JOINT_NAMES[self.selected]
+        name = JOINTS[self.selected]
         delta = JOG_STEP_DEG * (1 if sign > 0 else -1)
         body = JogRequest(joint=name, delta_deg=delta)  # type: ignore[arg-type]
         self.run_worker(self.ask(f"jog {name} {delta:+g}°", "cmd/jog", body), group="cmd")

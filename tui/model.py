@@ -50,7 +50,6 @@ from planner.presets import Preset
 from planner.scene import Scene, load_scene, parse_scene
 
 Vec3 = tuple[float, float, float]
-JOINT_NAMES: tuple[str, ...] = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
 MOVING_MODES: frozenset[str] = frozenset({"moving", "stopping"})
 AT_START_CM = 0.5  # the arm within this of the task's start: the main leg can run from there
 # the first control point of a plan this close to the task's start: a plan of the task itself

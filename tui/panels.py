@@ -9,7 +9,8 @@ import time
 from rich.text import Text
 from textual.widgets import ProgressBar, Static
 
-from tui.model import JOINT_NAMES, MODE_STYLE, JointRange, Model, bar
+from drivers.labvolt5250.joints import JOINTS
+from tui.model import MODE_STYLE, JointRange, Model, bar
 
 STALE_S = 1.5  # no state for this long while the daemon is alive: said on the banner
 
@@ -72,7 +73,7 @@ class Joints(Panel):
         j = st.joints_deg if st is not None else None
         t = Text()
         bar_w = max(self.size.width - 23, 5)
-        for i, name in enumerate(JOINT_NAMES):
+        for i, name in enumerate(JOINTS):
             sel = i == selected
             t.append("▶ " if sel else "  ", style="bold cyan")
             t.append(f"{name:<11}", style="bold" if sel else "")

@@ -62,6 +62,8 @@ EVENT_ONLY_FAULTS: frozenset[str] = frozenset({"planner"})
 """Fault codes published as `fault` events that stop nothing: a motion running goes on."""
 
 JointName = Literal["base", "shoulder", "elbow", "wrist_pitch", "wrist_roll"]
+"""The joints (drivers/labvolt5250/joints.py JOINTS), spelt out because a type checker reads
+a Literal only as written; tests/test_schema.py holds the two equal."""
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]

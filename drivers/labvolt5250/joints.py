@@ -7,3 +7,5 @@ from __future__ import annotations
 AXES: tuple[str, ...] = ("gripper", "wrist_roll", "wrist_pitch", "elbow", "shoulder", "base")
 # The five joints in the order people name them (base outwards).
 JOINTS: tuple[str, ...] = ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
+# The four that move the tool point (the planner's joints; the roll only turns the tool).
+TOOL_JOINTS: tuple[str, ...] = JOINTS[:4]

@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 # re-exported: the model is where most code looks for them
 from drivers.labvolt5250.joints import AXES as AXES
 from drivers.labvolt5250.joints import JOINTS as JOINTS
+from drivers.labvolt5250.joints import TOOL_JOINTS as TOOL_JOINTS
 
 # how this model fails: the planner's own words (planner/arm.py), re-exported for drivers
 from planner.arm import IKError as IKError

@@ -77,7 +77,7 @@ from drivers.labvolt5250.events import (
     Stray,
     UnmatchedErr,
 )
-from drivers.labvolt5250.model import AXES, ArmModel, JointLimitViolation, JointPosition
+from drivers.labvolt5250.model import AXES, JOINTS, ArmModel, JointLimitViolation, JointPosition
 from drivers.labvolt5250.protocol import (
     SPEED_MAX,
     SPEED_MIN,
@@ -343,7 +343,7 @@ class Session:
         """A FollowingError naming the worst axis beyond its tolerance, if any."""
         s = self.settings
         worst: tuple[float, str, float] | None = None
-        for name in ("base", "shoulder", "elbow", "wrist_pitch", "wrist_roll", "gripper_mm"):
+        for name in (*JOINTS, "gripper_mm"):
             tol = s.following_error_mm if name == "gripper_mm" else s.following_error_deg
             if tol is None:
                 continue
