@@ -26,35 +26,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field
 
+from drivers.labvolt5250 import protocol as p
 from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.model import AXES, TOOL_JOINTS, ArmModel
-from drivers.labvolt5250.protocol import (
-    ClearEstop,
-    Command,
-    End,
-    Err,
-    EstopReply,
-    Free,
-    GetPos,
-    GripClosed,
-    GripObject,
-    HardHome,
-    LimitReply,
-    Move,
-    Ok,
-    Position,
-    ProtocolError,
-    Remote,
-    Reply,
-    Run,
-    Shutdown,
-    Status,
-    StatusReport,
-    Step,
-    Stop,
-    Torque,
-    UnknownCommand,
-)
 
 GRIPPER, WRIST_ROLL, WRIST_PITCH, ELBOW, SHOULDER, BASE = range(6)
 SWITCHED_AXES = (WRIST_PITCH, ELBOW, SHOULDER, BASE)
@@ -209,49 +183,51 @@ class Controller:
 
     # ---- commands ---------------------------------------------------------------------
 
-    def handle(self, cmd: Command | UnknownCommand | ProtocolError, now: float) -> list[Reply]:
+    def handle(
+        self, cmd: p.Command | p.UnknownCommand | p.ProtocolError, now: float
+    ) -> list[p.Reply]:
         """Answer one received command at simulated time `now` (async lines first)."""
         out = self.advance(now)
         out += self._answer(cmd)
         return out
 
-    def _answer(self, cmd: Command | UnknownCommand | ProtocolError) -> list[Reply]:
-        if isinstance(cmd, UnknownCommand | ProtocolError):
-            return [Err()]
-        if isinstance(cmd, Remote):
+    def _answer(self, cmd: p.Command | p.UnknownCommand | p.ProtocolError) -> list[p.Reply]:
+        if isinstance(cmd, p.UnknownCommand | p.ProtocolError):
+            return [p.Err()]
+        if isinstance(cmd, p.Remote):
             self.remote = True
-            return [Ok()]
+            return [p.Ok()]
         if not self.remote:
-            return [Err()]
-        if isinstance(cmd, GetPos):
-            return [Position(self.counts, self.assumed.position_extra)]
-        if isinstance(cmd, Status):
-            return [StatusReport(self.limit_mask(), self.counts)]
-        if isinstance(cmd, ClearEstop):
+            return [p.Err()]
+        if isinstance(cmd, p.GetPos):
+            return [p.Position(self.counts, self.assumed.position_extra)]
+        if isinstance(cmd, p.Status):
+            return [p.StatusReport(self.limit_mask(), self.counts)]
+        if isinstance(cmd, p.ClearEstop):
             self.estop = False
-            return [Ok()]
-        if isinstance(cmd, Stop):
+            return [p.Ok()]
+        if isinstance(cmd, p.Stop):
             self._halt()
-            return [Ok()]
-        if isinstance(cmd, Free):
+            return [p.Ok()]
+        if isinstance(cmd, p.Free):
             self._halt()
             self.torque = False
-            return [Ok()]
-        if isinstance(cmd, Torque):
+            return [p.Ok()]
+        if isinstance(cmd, p.Torque):
             self.torque = True
-            return [Ok()]
-        if isinstance(cmd, Shutdown):
+            return [p.Ok()]
+        if isinstance(cmd, p.Shutdown):
             self._halt()
             self.remote = not self.assumed.err_before_remote
-            return [Ok()]
+            return [p.Ok()]
         # motion commands
         if self.estop:
-            return [EstopReply() if self.assumed.estop_refusal == "estop" else Err()]
+            return [p.EstopReply() if self.assumed.estop_refusal == "estop" else p.Err()]
         if not self.torque:
-            return [Err()]
-        if isinstance(cmd, HardHome):
+            return [p.Err()]
+        if isinstance(cmd, p.HardHome):
             return self._start_home()
-        if isinstance(cmd, Run):
+        if isinstance(cmd, p.Run):
             return self._run(cmd)
         return self._jog(cmd)
 
@@ -262,9 +238,9 @@ class Controller:
     def _busy_homing(self) -> bool:
         return self._motion is not None and self._motion.kind == "home"
 
-    def _start_home(self) -> list[Reply]:
+    def _start_home(self) -> list[p.Reply]:
         if self._busy_homing():
-            return [Err()]
+            return [p.Err()]
         self._halt()
         duration = self.settings.hardhome_duration_s
         target = np.zeros(6)
@@ -277,16 +253,16 @@ class Controller:
         self.homed = False
         return self.advance(self._now)
 
-    def _run(self, cmd: Run) -> list[Reply]:
+    def _run(self, cmd: p.Run) -> list[p.Reply]:
         if self._busy_homing():
-            return [Err()]
+            return [p.Err()]
         if not self.homed and self.assumed.run_before_home == "refuse":
-            return [Err()]
+            return [p.Err()]
         target = np.array(cmd.counts, dtype=float) + self._offset
         target[GRIPPER] = min(max(target[GRIPPER], 0.0), self._gripper_open)
         active = self._motion is not None and self._motion.kind == "run"
         if active and self.assumed.run_during_move == "refuse":
-            return [Err()]
+            return [p.Err()]
         if active and self.assumed.run_during_move == "queue":
             self._queue.append((cmd.speed, target))
             return []
@@ -303,9 +279,9 @@ class Controller:
             "run", self._now, self._now + duration, self._true.copy(), target, velocity, speed
         )
 
-    def _jog(self, cmd: Move) -> list[Reply]:
+    def _jog(self, cmd: p.Move) -> list[p.Reply]:
         if self._busy_homing():
-            return [Err()]
+            return [p.Err()]
         self._halt()
         velocity = np.zeros(6)
         if cmd.axis not in self.stuck:
@@ -331,7 +307,7 @@ class Controller:
             cmd.axis,
             cmd.direction,
         )
-        return [Ok(), *self.advance(self._now)]
+        return [p.Ok(), *self.advance(self._now)]
 
     def _gripper_close_target(self) -> float:
         mm = self.settings.grip_object_mm
@@ -341,24 +317,24 @@ class Controller:
 
     # ---- faults (the server's injection API) ------------------------------------------
 
-    def press_estop(self, now: float) -> list[Reply]:
+    def press_estop(self, now: float) -> list[p.Reply]:
         """The red button: motion stops at once, >ESTOP is sent, the latch holds."""
         out = self.advance(now)
         self._halt()
         self.estop = True
-        return [*out, EstopReply()]
+        return [*out, p.EstopReply()]
 
-    def trip_limit(self, axis: int, now: float) -> list[Reply]:
+    def trip_limit(self, axis: int, now: float) -> list[p.Reply]:
         """A switch closes (or a collision pushes the arm onto one): motion stops, >LIMIT."""
         out = self.advance(now)
         self._halt()
         self.tripped.add(axis)
-        return [*out, LimitReply()]
+        return [*out, p.LimitReply()]
 
     def release_limit(self, axis: int) -> None:
         self.tripped.discard(axis)
 
-    def set_stuck(self, axis: int, stuck: bool, now: float) -> list[Reply]:
+    def set_stuck(self, axis: int, stuck: bool, now: float) -> list[p.Reply]:
         """A stuck axis stops following; its move never arrives, so no >END until released."""
         out = self.advance(now)
         if stuck:
@@ -375,11 +351,11 @@ class Controller:
 
     # ---- time -------------------------------------------------------------------------
 
-    def advance(self, now: float) -> list[Reply]:
+    def advance(self, now: float) -> list[p.Reply]:
         """Run the axes up to `now`; returns the lines the controller sends on its own."""
         if now < self._now:
             now = self._now  # simulated time never runs backwards
-        out: list[Reply] = []
+        out: list[p.Reply] = []
         while True:
             m = self._motion
             if m is None:
@@ -424,13 +400,13 @@ class Controller:
             return now, []
         return t, [kind for tc, kind in candidates if tc == t]
 
-    def _fire(self, m: _Motion, events: list[str]) -> list[Reply]:
+    def _fire(self, m: _Motion, events: list[str]) -> list[p.Reply]:
         if "limit" in events:
             self._halt()
-            return [LimitReply()]
+            return [p.LimitReply()]
         if "step" in events:
             m.steps_sent += 1
-            return [Step(str(m.steps_sent))]
+            return [p.Step(str(m.steps_sent))]
         # arrival
         if m.kind == "home":
             self._motion = None
@@ -438,13 +414,13 @@ class Controller:
             self._true = m.target.copy()
             self.homed = True
             self.tripped.clear()
-            return [End()]
+            return [p.End()]
         if m.kind == "jog":
             self._motion = None
             if m.jog_axis == GRIPPER and m.jog_dir < 0:
                 if self.settings.grip_object_mm is not None:
-                    return [GripObject(), GripClosed()]
-                return [GripClosed()]
+                    return [p.GripObject(), p.GripClosed()]
+                return [p.GripClosed()]
             return []  # fully open: the real gripper says nothing (lv5250 notes)
         if self.stuck and any(self._true[a] != m.target[a] for a in self.stuck):
             m.t1 = math.inf  # stalled: hold the others, never arrive while stuck
@@ -455,7 +431,7 @@ class Controller:
         if self._queue:
             speed, target = self._queue.pop(0)
             self._start_run(speed, target)
-        return [End()]
+        return [p.End()]
 
     # ---- collisions -------------------------------------------------------------------
 

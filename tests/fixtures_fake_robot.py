@@ -47,15 +47,24 @@ def fake_robot_driver(
     link = LinkSettings(
         port=str(path), line_ending=line_ending, reconnect_initial_s=0.05, reconnect_max_s=0.2
     )
-    with FakeRobotServer(path, baud=baud, settings=controller, faults=faults) as server:
-        driver = Driver(link, settings=settings)
-        try:
-            driver.start(wait_s=2.0)
-            yield server, driver
-        finally:
-            driver.close()
+    with (
+        FakeRobotServer(path, baud=baud, settings=controller, faults=faults) as server,
+        started_driver(link, settings) as driver,
+    ):
+        yield server, driver
     assert server.error is None, server.error
     assert not path.exists()
+
+
+@contextmanager
+def started_driver(link: LinkSettings, settings: DriverSettings) -> Iterator[Driver]:
+    """A driver on `link`, connected within two seconds; closed on exit."""
+    driver = Driver(link, settings=settings)
+    try:
+        driver.start(wait_s=2.0)
+        yield driver
+    finally:
+        driver.close()
 
 
 def wait_event(

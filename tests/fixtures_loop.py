@@ -56,19 +56,8 @@ from daemon.loop_core import (
 )
 from daemon.loop_events import LoopEvent
 from daemon.streaming import MotionStream
+from drivers.labvolt5250 import errors
 from drivers.labvolt5250.assumptions import ControllerAssumptions
-from drivers.labvolt5250.errors import (
-    Busy,
-    ControllerError,
-    DriverError,
-    EstopActive,
-    FollowingError,
-    HomingAborted,
-    LinkDown,
-    NotHomed,
-    SetpointRejected,
-    Timeout,
-)
 from drivers.labvolt5250.events import (
     BadLine,
     EstopPressed,
@@ -214,13 +203,13 @@ class SimLoop:
     def _stream(self, target: JointPosition | None, speed: int) -> CoreInput:
         try:
             rid = self.line.stream(target, speed, timeout=SETTINGS.reply_budget_s)
-        except SetpointRejected as exc:
+        except errors.SetpointRejected as exc:
             return NotSent("rejected", str(exc))
-        except EstopActive as exc:
+        except errors.EstopActive as exc:
             return NotSent("estop", str(exc))
-        except NotHomed as exc:
+        except errors.NotHomed as exc:
             return NotSent("unhomed", str(exc))
-        except (Busy, LinkDown) as exc:
+        except (errors.Busy, errors.LinkDown) as exc:
             return NotSent("busy", str(exc))
         self._ticks.append((rid, self.now, self.now + SETTINGS.reply_budget_s))
         if target is not None:
@@ -239,7 +228,7 @@ class SimLoop:
     def _send_stop(self, *, answer: bool) -> None:
         try:
             rid = self.line.open(lambda now: self.line.session.stop(now), blocking=False)
-        except DriverError as exc:
+        except errors.DriverError as exc:
             if answer:
                 self.step(StopAnswered(self.now, str(exc)))
             return
@@ -266,10 +255,10 @@ class SimLoop:
                 r = outcome.value
                 assert isinstance(r, PositionReading)
                 out.append(ReadingIn(r.counts, r.joints, r.t, sent_at))
-            elif isinstance(outcome.error, FollowingError):
+            elif isinstance(outcome.error, errors.FollowingError):
                 r = outcome.error.reading
                 out.append(ReadingIn(r.counts, r.joints, r.t, sent_at, str(outcome.error)))
-            elif isinstance(outcome.error, Timeout):
+            elif isinstance(outcome.error, errors.Timeout):
                 out.append(ReadingLost())
             else:
                 out.append(ReadingFailed())
@@ -328,10 +317,10 @@ class SimLoop:
                         build = job.send(outcome)
                 try:
                     new = self.line.open(build, blocking=False)
-                except Busy:
+                except errors.Busy:
                     self._jobs[0] = (kind, job, build, None)
                     return
-                except DriverError as exc:  # the link is down: the request never left
+                except errors.DriverError as exc:  # the link is down: the request never left
                     self._jobs[0] = (kind, job, None, None)
                     build = job.send(Failed(RequestId(-1), exc))
                     self._jobs[0] = (kind, job, build, None)
@@ -348,7 +337,7 @@ class SimLoop:
         kept: bool | None = True
         got = yield lambda now: s.request(GetPos(), now)
         if isinstance(got, Failed):
-            if not isinstance(got.error, ControllerError):
+            if not isinstance(got.error, errors.ControllerError):
                 return ConnectDone(None, error=str(got.error))
             kept = False
         got = yield lambda now: s.request(Remote(), now)
@@ -366,7 +355,7 @@ class SimLoop:
             got = yield lambda now: s.stop(now)
         got = yield lambda now: s.hardhome(now)
         if isinstance(got, Failed):
-            stopped = isinstance(got.error, HomingAborted | EstopActive)
+            stopped = isinstance(got.error, errors.HomingAborted | errors.EstopActive)
             return HomeDone(str(got.error), stopped)
         return HomeDone()
 
@@ -374,7 +363,7 @@ class SimLoop:
         s = self.line.session
         got = yield lambda now: s.request(ClearEstop(), now)
         if isinstance(got, Failed):
-            refused = isinstance(got.error, ControllerError)
+            refused = isinstance(got.error, errors.ControllerError)
             return ResetJobDone(str(got.error), refused, s.estop_latched)
         return ResetJobDone(None, False, s.estop_latched)
 

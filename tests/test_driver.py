@@ -38,6 +38,7 @@ from tests.fixtures_fake_robot import (
     PtyPeer,
     drain_events,
     fake_robot_driver,
+    started_driver,
     wait_event,
 )
 
@@ -187,12 +188,10 @@ def scripted(tmp_path: Path) -> Iterator[tuple[PtyPeer, Driver]]:
     peer = PtyPeer(tmp_path / "tty")
     link = LinkSettings(port=str(peer.path), presence_check_s=0.05)
     settings = FAST_DRIVER.model_copy(update={"require_home": False})
-    drv = Driver(link, settings=settings)
     try:
-        drv.start(wait_s=2.0)
-        yield peer, drv
+        with started_driver(link, settings) as drv:
+            yield peer, drv
     finally:
-        drv.close()
         peer.close()
 
 

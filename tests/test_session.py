@@ -22,58 +22,9 @@ import pytest
 from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 
-from drivers.labvolt5250.errors import (
-    Busy,
-    ControllerError,
-    EstopActive,
-    FollowingError,
-    HomingAborted,
-    LimitTripped,
-    LinkDown,
-    NotHomed,
-    ProtocolViolation,
-    Rejected,
-    SetpointRejected,
-    Timeout,
-)
-from drivers.labvolt5250.events import (
-    BadLine,
-    EstopPressed,
-    GripResult,
-    HomingStep,
-    LimitHit,
-    LinkLost,
-    LinkUp,
-    MoveDone,
-    PositionReading,
-    Stray,
-    UnmatchedErr,
-)
+from drivers.labvolt5250 import errors, events
+from drivers.labvolt5250 import protocol as p
 from drivers.labvolt5250.model import JointPosition
-from drivers.labvolt5250.protocol import (
-    ClearEstop,
-    Command,
-    End,
-    Free,
-    GetPos,
-    GripClosed,
-    HardHome,
-    Move,
-    Ok,
-    Position,
-    ProtocolError,
-    Remote,
-    Reply,
-    ReplyParser,
-    Run,
-    Shutdown,
-    Status,
-    StatusReport,
-    Stop,
-    Torque,
-    UnknownCommand,
-    encode_reply,
-)
 from drivers.labvolt5250.session import (
     Completed,
     DriverSettings,
@@ -115,9 +66,9 @@ def close_to(a: JointPosition, b: JointPosition, tol: float = 0.01) -> bool:
     return all(abs(getattr(a, n) - getattr(b, n)) <= tol for n in a.__dataclass_fields__)
 
 
-def runs_on_wire(sim: SimLine, since: int = 0) -> list[Command]:
+def runs_on_wire(sim: SimLine, since: int = 0) -> list[p.Command]:
     """Motion commands that reached the controller after its `since`-th line."""
-    return [c for _, c in sim.received[since:] if isinstance(c, Run | Move | HardHome)]
+    return [c for _, c in sim.received[since:] if isinstance(c, p.Run | p.Move | p.HardHome)]
 
 
 # ---------------------------------------------------------------- the whole session
@@ -127,12 +78,12 @@ def runs_on_wire(sim: SimLine, since: int = 0) -> list[Command]:
 def test_whole_session_remote_to_shutdown(ending: bytes) -> None:
     sim = SimLine(line_ending=ending)
     s = sim.session
-    sim.do(Remote())
+    sim.do(p.Remote())
     assert s.remote_ok
     sim.call(lambda now: s.hardhome(now))
     steps = FAST_CONTROLLER.controller.hardhome_steps
     assert sim.progress == [str(i) for i in range(1, steps + 1)]
-    assert len(sim.seen(HomingStep)) == steps
+    assert len(sim.seen(events.HomingStep)) == steps
     assert s.homed and sim.controller.homed
 
     home = sim.read_position()
@@ -145,7 +96,7 @@ def test_whole_session_remote_to_shutdown(ending: bytes) -> None:
     assert got.counts == sim.controller.counts == s.arm.to_counts(POSE)
 
     grip = sim.call(lambda now: s.gripper_close(None, now))
-    assert grip == GripResult(on_object=False)
+    assert grip == events.GripResult(on_object=False)
     sim.run(replace(sim.read_position().joints, gripper_mm=30.0), s.settings.gripper_speed)
     assert abs(sim.read_position().joints.gripper_mm - 30.0) < 0.01
 
@@ -153,31 +104,31 @@ def test_whole_session_remote_to_shutdown(ending: bytes) -> None:
     for k in range(1, 6):
         target = JointPosition(20.0 + k, 100.0, -10.0, -60.0, 5.0, 30.0)
         reading = sim.wait(sim.stream(target, 60), 0.5)
-        assert isinstance(reading, PositionReading)
+        assert isinstance(reading, events.PositionReading)
         sim.run_for(0.1)  # the loop's period
-    sim.run_until(sim.now + 2.0, lambda: bool(sim.seen(MoveDone)))
-    assert sim.seen(MoveDone) and not s.moving
+    sim.run_until(sim.now + 2.0, lambda: bool(sim.seen(events.MoveDone)))
+    assert sim.seen(events.MoveDone) and not s.moving
     assert abs(sim.read_position().joints.base - 25.0) < 0.01
 
     sim.call(lambda now: s.jog(5, 1, 10, now))
     sim.call(s.stop)
-    status = sim.do(Status())
-    assert isinstance(status, StatusReport) and status.counts == sim.controller.counts
-    sim.do(Free())
-    sim.do(Torque())
-    sim.do(Shutdown())
+    status = sim.do(p.Status())
+    assert isinstance(status, p.StatusReport) and status.counts == sim.controller.counts
+    sim.do(p.Free())
+    sim.do(p.Torque())
+    sim.do(p.Shutdown())
     assert not s.remote_ok and not sim.controller.remote
     # every line the session wrote ended as asked, and the controller understood every one
     assert sim.sent.count(ending) == len(sim.received)
-    assert not any(isinstance(c, UnknownCommand | ProtocolError) for _, c in sim.received)
-    assert not sim.seen(Stray) and not sim.seen(BadLine)
+    assert not any(isinstance(c, p.UnknownCommand | p.ProtocolError) for _, c in sim.received)
+    assert not sim.seen(events.Stray) and not sim.seen(events.BadLine)
 
 
 def test_command_before_remote_is_controller_error() -> None:
     sim = SimLine()
-    with pytest.raises(ControllerError, match="GET POS"):
+    with pytest.raises(errors.ControllerError, match="GET POS"):
         sim.read_position()
-    sim.do(Remote())
+    sim.do(p.Remote())
     assert sim.read_position().counts == (0, 0, 0, 0, 0, 0)
 
 
@@ -187,8 +138,8 @@ def test_a_tick_takes_its_wire_time_both_ways() -> None:
     request = sim.stream(WIDE, 99)
     tick_bytes = len(sim.sent) - before
     reading = sim.wait(request, 1.0)
-    assert isinstance(reading, PositionReading)
-    reply_bytes = len(encode_reply(Position(reading.counts, reading.extra)))
+    assert isinstance(reading, events.PositionReading)
+    reply_bytes = len(p.encode_reply(p.Position(reading.counts, reading.extra)))
     assert tick_bytes >= 50
     # the P line is complete at its CR, once the tick's last byte is in and the P is out
     wire_s = (tick_bytes + reply_bytes - 1) * sim.byte_s
@@ -213,12 +164,12 @@ def test_a_tick_takes_its_wire_time_both_ways() -> None:
 def test_out_of_limit_setpoints_never_reach_the_wire(pose: JointPosition) -> None:
     sim = homed_line()
     s, sent = sim.session, bytes(sim.sent)
-    with pytest.raises(SetpointRejected):
+    with pytest.raises(errors.SetpointRejected):
         sim.run(pose, 50)
-    with pytest.raises(SetpointRejected):
+    with pytest.raises(errors.SetpointRejected):
         sim.stream(pose, 50)
     # the session itself refuses unchecked joint targets behind valid counts too
-    with pytest.raises(SetpointRejected):
+    with pytest.raises(errors.SetpointRejected):
         s.stream(pose, 50, sim.now, timeout_s=None)
     sim.run_for(0.1)
     assert bytes(sim.sent) == sent and not s.moving
@@ -228,20 +179,20 @@ def test_raw_counts_are_checked_too() -> None:
     sim = homed_line()
     s, sent = sim.session, bytes(sim.sent)
     _lo, hi = s.arm.count_ranges()[5]
-    with pytest.raises(SetpointRejected, match="base"):
+    with pytest.raises(errors.SetpointRejected, match="base"):
         s.check_counts((0, 0, 0, 0, 0, hi + 1))
     # each count in its own range, but the elbow breaks its limit relative to the shoulder
     sh_lo = s.arm.count_ranges()[4][0]
     el_hi = s.arm.to_counts(JointPosition(0.0, -30.0, 100.0, 100.0))[3]
-    with pytest.raises(SetpointRejected, match="relative"):
+    with pytest.raises(errors.SetpointRejected, match="relative"):
         s.check_counts((0, 0, 0, el_hi, sh_lo, 0))
-    with pytest.raises(SetpointRejected):
+    with pytest.raises(errors.SetpointRejected):
         s.check_counts((0, 0, 0, 0, 0))
-    with pytest.raises(Rejected, match="speed"):
+    with pytest.raises(errors.Rejected, match="speed"):
         sim.run(POSE, 100)
-    with pytest.raises(Rejected):
+    with pytest.raises(errors.Rejected):
         sim.call(lambda now: s.jog(6, 1, 50, now))
-    with pytest.raises(Rejected, match="jam"):
+    with pytest.raises(errors.Rejected, match="jam"):
         sim.call(lambda now: s.jog(0, 1, 50, now))
     sim.run_for(0.1)
     assert bytes(sim.sent) == sent
@@ -249,11 +200,11 @@ def test_raw_counts_are_checked_too() -> None:
 
 def test_absolute_moves_need_homing() -> None:
     sim = SimLine()
-    sim.do(Remote())
+    sim.do(p.Remote())
     sent = bytes(sim.sent)
-    with pytest.raises(NotHomed):
+    with pytest.raises(errors.NotHomed):
         sim.run(POSE, 50)
-    with pytest.raises(NotHomed):
+    with pytest.raises(errors.NotHomed):
         sim.stream(POSE, 50)
     assert bytes(sim.sent) == sent
 
@@ -264,14 +215,14 @@ def test_absolute_moves_need_homing() -> None:
 def test_link_drop_is_link_down_and_the_session_recovers() -> None:
     sim = homed_line(faults="drop:0.5s")
     sim.run_for(0.01)
-    assert sim.seen(LinkLost) and not sim.session.remote_ok
+    assert sim.seen(events.LinkLost) and not sim.session.remote_ok
     t0 = sim.now
-    with pytest.raises(LinkDown):
+    with pytest.raises(errors.LinkDown):
         sim.read_position()
     assert sim.now == t0  # refused at once, not after its timeout
-    sim.run_until(sim.now + 1.0, lambda: bool(sim.seen(LinkUp)))
-    assert sim.seen(LinkUp)
-    sim.do(Remote())
+    sim.run_until(sim.now + 1.0, lambda: bool(sim.seen(events.LinkUp)))
+    assert sim.seen(events.LinkUp)
+    sim.do(p.Remote())
     assert sim.read_position().counts == sim.controller.counts
     assert sim.session.homed  # "if_counts_match": the session keeps it, the daemon proves it
 
@@ -281,7 +232,7 @@ def test_link_drop_fails_the_pending_request_at_once() -> None:
     t0 = sim.now
     request = sim.stream(None, 50, timeout=1.5)
     sim.inject("drop@0.2s:0.3s")
-    with pytest.raises(LinkDown, match="link lost"):
+    with pytest.raises(errors.LinkDown, match="link lost"):
         sim.wait(request)
     assert sim.now == pytest.approx(t0 + 0.2)
 
@@ -296,7 +247,7 @@ def test_homing_is_forgotten_with_the_link_if_so_configured() -> None:
 def test_a_write_to_a_dead_link_registers_nothing() -> None:
     sim = homed_line()
     sim.link_up = False  # the port died before its LinkLost arrived
-    with pytest.raises(LinkDown):
+    with pytest.raises(errors.LinkDown):
         sim.read_position()
     assert sim.session.next_deadline() == math.inf
 
@@ -308,10 +259,10 @@ def test_garbage_is_protocol_violation_then_recovers() -> None:
     sim = homed_line(faults="silence:0.4s")
     request = sim.stream(None, 50, timeout=1.0)  # lost in the silence
     sim.inject("garbage:20")
-    with pytest.raises(ProtocolViolation):
+    with pytest.raises(errors.ProtocolViolation):
         sim.wait(request)
-    assert sim.seen(BadLine)
-    with pytest.raises(Busy):  # a tick never waits for the quiet line
+    assert sim.seen(events.BadLine)
+    with pytest.raises(errors.Busy):  # a tick never waits for the quiet line
         sim.stream(None, 50)
     sim.run_for(0.4)
     assert sim.read_position().counts == sim.controller.counts
@@ -320,7 +271,7 @@ def test_garbage_is_protocol_violation_then_recovers() -> None:
 def test_silence_is_timeout_within_the_budget_then_recovers() -> None:
     sim = homed_line(faults="silence:0.6s")
     t0 = sim.now
-    with pytest.raises(Timeout):
+    with pytest.raises(errors.Timeout):
         sim.wait(sim.stream(None, 50), 0.1)  # a tick's budget
     assert sim.now - t0 == pytest.approx(0.1)
     sim.run_for(0.6)
@@ -339,12 +290,12 @@ def test_late_reply_is_never_taken_for_a_later_one() -> None:
     sim.read_position()
     sim.run(POSE, 99)
     sim.inject("delay:0.5s:0.45s")  # replies sent in the next 0.45 s arrive 0.5 s late
-    with pytest.raises(Timeout):
+    with pytest.raises(errors.Timeout):
         sim.read_position()  # 0.3 s timeout: its P (at POSE) comes 0.2 s after
     before = sim.session.last_reading
     target = JointPosition(0.0, 100.0, -10.0, -60.0, 5.0)
     sim.run(target, 99)  # waits for quiet first, so the late P is discarded
-    (late,) = [e.reply for e in sim.seen(Stray) if isinstance(e.reply, Position)]
+    (late,) = [e.reply for e in sim.seen(events.Stray) if isinstance(e.reply, p.Position)]
     assert late.counts == sim.session.arm.to_counts(POSE)
     assert sim.session.last_reading is before  # a stray P is not even the last reading
     assert close_to(sim.read_position().joints, target)
@@ -352,7 +303,7 @@ def test_late_reply_is_never_taken_for_a_later_one() -> None:
 
 def test_dropped_reply_is_timeout_then_recovers() -> None:
     sim = homed_line(faults="dropreply")
-    with pytest.raises(Timeout):
+    with pytest.raises(errors.Timeout):
         sim.read_position()
     for _ in range(3):
         assert sim.read_position().counts == sim.controller.counts
@@ -360,16 +311,16 @@ def test_dropped_reply_is_timeout_then_recovers() -> None:
 
 def test_a_lost_reply_shifts_answers_forward_never_back() -> None:
     sim = homed_line(faults="dropreply")
-    first = sim.ask(GetPos())
+    first = sim.ask(p.GetPos())
     sim.run_for(0.001)
     t_second = sim.now
-    second = sim.ask(GetPos())
-    status = sim.ask(Status())
+    second = sim.ask(p.GetPos())
+    status = sim.ask(p.Status())
     # the first P was lost: the second's (fresher) answers the first, the status its own
     reading = sim.wait(first, 0.3)
-    assert isinstance(reading, PositionReading) and reading.t > t_second
-    assert isinstance(sim.wait(status), StatusReport)
-    with pytest.raises(Timeout, match="GET POS: no reply"):
+    assert isinstance(reading, events.PositionReading) and reading.t > t_second
+    assert isinstance(sim.wait(status), p.StatusReport)
+    with pytest.raises(errors.Timeout, match="GET POS: no reply"):
         sim.wait(second)
     assert sim.session.resyncing
 
@@ -377,13 +328,13 @@ def test_a_lost_reply_shifts_answers_forward_never_back() -> None:
 def test_a_reply_at_the_deadline_is_late_and_one_byte_before_is_in_time() -> None:
     for early, completes in ((0.0, False), (1e-9, True)):
         sim = scripted()
-        request = sim.ask(GetPos())
+        request = sim.ask(p.GetPos())
         deadline = sim.session.next_deadline()
         # the P line's CR (its end) lands exactly at (or just before) the deadline
         sim.reply(b"P 1 2 3 4 5 6 0 0\r\n", last_at=deadline - early + sim.byte_s)
         sim.run_until(deadline + 0.01)
         assert isinstance(sim.outcomes[request], Completed) is completes
-        assert bool(sim.seen(Stray)) is not completes
+        assert bool(sim.seen(events.Stray)) is not completes
 
 
 # ---------------------------------------------------------------- resync
@@ -397,7 +348,7 @@ def test_resync_waits_for_a_quiet_line_while_noise_keeps_arriving() -> None:
     assert sim.session.resyncing
     for k in range(10):  # noise without a line ending every 50 ms: never quiet for 0.1 s
         sim.at(0.05 * k, lambda: sim.reply(b"\x80"))
-    request = sim.ask(GetPos())
+    request = sim.ask(p.GetPos())
     last_noise = 0.01 + 0.05 * 9 + sim.byte_s
     assert sim.now >= last_noise + quiet
     assert sim.now < last_noise + quiet + 0.02  # and not much later
@@ -410,18 +361,18 @@ def test_resync_gives_up_when_the_line_never_goes_quiet() -> None:
     for k in range(100):
         sim.at(0.03 * k, lambda: sim.reply(b"\x80"))
     sim.run_for(0.01)
-    with pytest.raises(ProtocolViolation, match="quiet"):
-        sim.do(GetPos())
+    with pytest.raises(errors.ProtocolViolation, match="quiet"):
+        sim.do(p.GetPos())
     assert not sim.received  # nothing was sent into the noise
 
 
 def test_a_line_received_counts_as_noise_for_the_quiet_window() -> None:
     s = Session(settings=FAST_DRIVER)  # no line: the session alone, fed by hand
-    s.receive(ProtocolError("noise", b"\xff"), 0.0)
-    s.receive(Ok(), 0.05)  # discarded, and the line was not quiet then
-    with pytest.raises(Busy):
-        s.request(GetPos(), 0.05 + 0.9 * FAST_DRIVER.resync_quiet_s)
-    assert s.request(GetPos(), 0.05 + FAST_DRIVER.resync_quiet_s).request is not None
+    s.receive(p.ProtocolError("noise", b"\xff"), 0.0)
+    s.receive(p.Ok(), 0.05)  # discarded, and the line was not quiet then
+    with pytest.raises(errors.Busy):
+        s.request(p.GetPos(), 0.05 + 0.9 * FAST_DRIVER.resync_quiet_s)
+    assert s.request(p.GetPos(), 0.05 + FAST_DRIVER.resync_quiet_s).request is not None
 
 
 def test_stop_goes_out_raw_while_resyncing() -> None:
@@ -430,8 +381,8 @@ def test_stop_goes_out_raw_while_resyncing() -> None:
     sim.run_for(0.01)
     assert sim.open(sim.session.stop) is None  # no >OK can be matched now
     sim.run_for(0.05)
-    assert isinstance(sim.received[-1][1], Stop)
-    assert any(isinstance(e.reply, Ok) for e in sim.seen(Stray))
+    assert isinstance(sim.received[-1][1], p.Stop)
+    assert any(isinstance(e.reply, p.Ok) for e in sim.seen(events.Stray))
 
 
 # ---------------------------------------------------------------- following error
@@ -442,7 +393,7 @@ def test_stuck_axis_is_following_error_in_a_waited_run() -> None:
     sim.read_position()
     sim.inject("stuck:base")
     t0 = sim.now
-    with pytest.raises(FollowingError) as info:
+    with pytest.raises(errors.FollowingError) as info:
         sim.run(POSE, 99)
     assert info.value.axis == "base"
     assert info.value.error == pytest.approx(20.0, abs=0.1)
@@ -450,14 +401,14 @@ def test_stuck_axis_is_following_error_in_a_waited_run() -> None:
     expected = sim.session.speed_law.run_time_s(sim.session.arm.home(), POSE, 99)
     t = sim.session.settings.timeouts
     assert sim.now - t0 == pytest.approx(expected * t.run_slack + t.run_margin_s, abs=0.05)
-    assert isinstance(sim.received[-1][1], GetPos)  # the session asked where the arm was
+    assert isinstance(sim.received[-1][1], p.GetPos)  # the session asked where the arm was
 
 
 def test_a_late_run_that_arrived_is_timeout_not_following_error() -> None:
     sim = homed_line()
     sim.read_position()
     sim.inject("dropreply")  # its >END is lost: the arm is there, the RUN never says so
-    with pytest.raises(Timeout, match="RUN"):
+    with pytest.raises(errors.Timeout, match="RUN"):
         sim.run(POSE, 99)
     assert close_to(sim.read_position().joints, POSE)
 
@@ -465,20 +416,20 @@ def test_a_late_run_that_arrived_is_timeout_not_following_error() -> None:
 def test_a_run_still_moving_at_its_deadline_is_following_error() -> None:
     sim = homed_line()
     sim.read_position()
-    with pytest.raises(FollowingError, match="did not end in time"):
+    with pytest.raises(errors.FollowingError, match="did not end in time"):
         sim.run(POSE, 99, timeout=0.05)  # far too short: the GET POS finds it on its way
-    sim.run_until(sim.now + 1.0, lambda: bool(sim.seen(MoveDone)))  # and it does arrive
+    sim.run_until(sim.now + 1.0, lambda: bool(sim.seen(events.MoveDone)))  # and it does arrive
     assert close_to(sim.read_position().joints, POSE)
 
 
 def test_stuck_axis_is_following_error_while_streaming() -> None:
     sim = homed_line(faults="stuck:shoulder")
-    err: FollowingError | None = None
+    err: errors.FollowingError | None = None
     for k in range(20):
         target = JointPosition(0.0, 108.0 - 2.0 * k, 0.0, 0.0)
         try:
             sim.wait(sim.stream(target, 99), 0.5)
-        except FollowingError as exc:
+        except errors.FollowingError as exc:
             err = exc
             break
         sim.run_for(0.02)
@@ -490,11 +441,11 @@ def test_stuck_axis_is_following_error_while_streaming() -> None:
 def test_hardhome_forgets_the_previous_setpoint() -> None:
     sim = homed_line()
     sim.wait(sim.stream(POSE, 99), 0.5)
-    sim.run_until(sim.now + 2.0, lambda: bool(sim.seen(MoveDone)))
+    sim.run_until(sim.now + 2.0, lambda: bool(sim.seen(events.MoveDone)))
     sim.call(lambda now: sim.session.hardhome(now))
     # the arm is back at home, 20 degrees from the last setpoint: no following error
     reading = sim.wait(sim.stream(None, 50), 0.5)
-    assert isinstance(reading, PositionReading) and reading.counts == (0,) * 6
+    assert isinstance(reading, events.PositionReading) and reading.counts == (0,) * 6
 
 
 def test_setpoints_lost_in_a_silence_are_forgotten_no_false_following_error() -> None:
@@ -504,13 +455,13 @@ def test_setpoints_lost_in_a_silence_are_forgotten_no_false_following_error() ->
     sim = homed_line()
     sim.inject("silence:0.5s")
     for k in range(3):  # three ticks into the silence: lost, 8 degrees of shoulder
-        with contextlib.suppress(Timeout, Busy):
+        with contextlib.suppress(errors.Timeout, errors.Busy):
             sim.wait(sim.stream(JointPosition(0.0, 108.0 - 2.0 * (k + 1), 0.0, 0.0), 99), 0.1)
     sim.session.forget_motion()
     sim.run_for(0.7)
     assert not sim.session.moving
     reading = sim.wait(sim.stream(None, 50), 0.5)  # the arm never left home: no error
-    assert isinstance(reading, PositionReading) and reading.counts == (0,) * 6
+    assert isinstance(reading, events.PositionReading) and reading.counts == (0,) * 6
 
 
 # ---------------------------------------------------------------- e-stop and limits
@@ -521,22 +472,22 @@ def test_estop_during_move_fails_it_and_latches() -> None:
     s = sim.session
     sim.inject("estop@0.1s")
     t0 = sim.now
-    with pytest.raises(EstopActive):
+    with pytest.raises(errors.EstopActive):
         sim.run(FAR, 10)  # a long, slow move
     assert sim.now - t0 == pytest.approx(0.1 + len(b">ESTOP\r\n") * sim.byte_s, abs=0.003)
-    assert sim.seen(EstopPressed) and s.estop_latched and not s.moving
+    assert sim.seen(events.EstopPressed) and s.estop_latched and not s.moving
     since = len(sim.received)
-    with pytest.raises(EstopActive):
+    with pytest.raises(errors.EstopActive):
         sim.run(POSE, 50)
-    with pytest.raises(EstopActive):
+    with pytest.raises(errors.EstopActive):
         sim.stream(POSE, 50)
-    with pytest.raises(EstopActive):
+    with pytest.raises(errors.EstopActive):
         sim.call(lambda now: s.jog(5, 1, 50, now))
-    with pytest.raises(EstopActive):
+    with pytest.raises(errors.EstopActive):
         sim.call(lambda now: s.hardhome(now))
     assert len(sim.received) == since
     here = sim.read_position()  # reading is still allowed
-    sim.do(ClearEstop())
+    sim.do(p.ClearEstop())
     assert not s.estop_latched
     sim.run(here.joints, 50)
     sim.run(POSE, 99)
@@ -546,10 +497,11 @@ def test_estop_during_move_fails_it_and_latches() -> None:
 def test_estop_while_idle_is_an_event_and_fails_the_next_tick() -> None:
     sim = homed_line(faults="estop")
     sim.run_for(0.02)
-    assert sim.seen(EstopPressed) and sim.session.estop_latched
-    with pytest.raises(EstopActive):
+    assert sim.seen(events.EstopPressed) and sim.session.estop_latched
+    with pytest.raises(errors.EstopActive):
         sim.stream(POSE, 50)
-    assert isinstance(sim.wait(sim.stream(None, 50), 0.5), PositionReading)  # reading is fine
+    reading = sim.wait(sim.stream(None, 50), 0.5)
+    assert isinstance(reading, events.PositionReading)  # reading is fine
 
 
 def test_estop_between_tick_and_reply_fails_the_tick() -> None:
@@ -557,10 +509,10 @@ def test_estop_between_tick_and_reply_fails_the_tick() -> None:
     sim = homed_line()
     request = sim.stream(WIDE, 50)
     sim.inject("estop@0.01s")
-    with pytest.raises(EstopActive):
+    with pytest.raises(errors.EstopActive):
         sim.wait(request, 1.0)
     assert sim.session.estop_latched
-    assert any(isinstance(c, GetPos) for _, c in sim.received[-2:])  # its P did come
+    assert any(isinstance(c, p.GetPos) for _, c in sim.received[-2:])  # its P did come
 
 
 def test_software_estop_wins_against_motion_and_repeats_stop_sparingly() -> None:
@@ -577,7 +529,7 @@ def test_software_estop_wins_against_motion_and_repeats_stop_sparingly() -> None
         lambda now: s.gripper_close(None, now),
         lambda now: s.hardhome(now),
     ):
-        with pytest.raises(EstopActive):
+        with pytest.raises(errors.EstopActive):
             sim.open(build)
     assert runs_on_wire(sim, since) == []
     assert not s.latch_estop(sim.now)  # again within stop_repeat_s: no second STOP
@@ -589,11 +541,11 @@ def test_software_estop_during_a_reset_is_not_cleared_by_its_ok() -> None:
     sim = homed_line()
     s = sim.session
     s.latch_estop(sim.now)
-    reset = sim.ask(ClearEstop())
+    reset = sim.ask(p.ClearEstop())
     s.latch_estop(sim.now + 0.001)  # pressed again while SET ESTOP 0 is on its way
     sim.wait(reset)
     assert s.estop_latched
-    sim.do(ClearEstop())
+    sim.do(p.ClearEstop())
     assert not s.estop_latched
 
 
@@ -601,10 +553,10 @@ def test_err_to_set_estop_0_keeps_the_latch() -> None:
     sim = SimLine(peer=Script())
     s = sim.session
     s.latch_estop(0.0)
-    reset = sim.ask(ClearEstop())
+    reset = sim.ask(p.ClearEstop())
     sim.run_for(0.02)
     sim.reply(b">ERR\r\n")  # the button is still pressed
-    with pytest.raises(ControllerError, match="SET ESTOP 0 refused"):
+    with pytest.raises(errors.ControllerError, match="SET ESTOP 0 refused"):
         sim.wait(reset)
     assert s.estop_latched and not s.resyncing
 
@@ -612,16 +564,16 @@ def test_err_to_set_estop_0_keeps_the_latch() -> None:
 def test_tripped_limit_during_move() -> None:
     sim = homed_line()
     sim.inject("limit@0.1s:base")
-    with pytest.raises(LimitTripped, match=">LIMIT"):
+    with pytest.raises(errors.LimitTripped, match=">LIMIT"):
         sim.run(FAR, 10)
-    assert sim.seen(LimitHit) and not sim.session.moving
+    assert sim.seen(events.LimitHit) and not sim.session.moving
 
 
 def test_jog_to_switch_reports_limit_event() -> None:
     sim = homed_line()
     sim.call(lambda now: sim.session.jog(5, 1, 99, now))  # towards the +155 switch, 200 deg/s
-    sim.run_until(sim.now + 3.0, lambda: bool(sim.seen(LimitHit)))
-    assert sim.seen(LimitHit)
+    sim.run_until(sim.now + 3.0, lambda: bool(sim.seen(events.LimitHit)))
+    assert sim.seen(events.LimitHit)
     assert sim.read_position().joints.base > 155.0
 
 
@@ -629,7 +581,7 @@ def test_limit_fails_a_tick_after_its_reading() -> None:
     sim = homed_line()
     request = sim.stream(WIDE, 50)
     sim.inject("limit@0.01s:base")
-    with pytest.raises(LimitTripped):
+    with pytest.raises(errors.LimitTripped):
         sim.wait(request, 1.0)
 
 
@@ -648,7 +600,7 @@ def test_hardhome_refused_while_a_run_is_moving() -> None:
     s = sim.session
     sim.run(FAR, 10, wait=False)
     assert s.moving
-    with pytest.raises(Busy):
+    with pytest.raises(errors.Busy):
         sim.call(lambda now: s.hardhome(now))
     sim.call(s.stop)
     sim.call(lambda now: s.hardhome(now))
@@ -657,9 +609,9 @@ def test_hardhome_refused_while_a_run_is_moving() -> None:
 
 def test_hardhome_times_out_after_a_minute() -> None:
     sim = slow_homing(600.0)
-    sim.do(Remote())
+    sim.do(p.Remote())
     t0 = sim.now
-    with pytest.raises(Timeout, match="HARDHOME"):
+    with pytest.raises(errors.Timeout, match="HARDHOME"):
         sim.call(lambda now: sim.session.hardhome(now))
     assert sim.now - t0 == pytest.approx(DriverSettings().timeouts.hardhome_s, abs=0.01)
     assert not sim.session.homed and sim.progress  # it did step, it never ended
@@ -668,27 +620,27 @@ def test_hardhome_times_out_after_a_minute() -> None:
 def test_stop_ends_hardhome_at_once_unhomed() -> None:
     sim = slow_homing(30.0)
     s = sim.session
-    sim.do(Remote())
+    sim.do(p.Remote())
     home = sim.ask_for(lambda now: s.hardhome(now))
     sim.run_for(6.0)
     assert sim.progress and home not in sim.outcomes
     sim.call(s.stop)
-    with pytest.raises(HomingAborted):
+    with pytest.raises(errors.HomingAborted):
         sim.result(home)
     assert sim.now < 6.1 and not s.homed
     sim.run_for(40.0)  # the controller never ends it either
-    assert not [e for e in sim.seen(Stray) if isinstance(e.reply, End)]
+    assert not [e for e in sim.seen(events.Stray) if isinstance(e.reply, p.End)]
 
 
 def test_software_estop_ends_hardhome_at_once() -> None:
     sim = slow_homing(30.0)
     s = sim.session
-    sim.do(Remote())
+    sim.do(p.Remote())
     home = sim.ask_for(lambda now: s.hardhome(now))
     sim.run_for(2.0)
     assert s.latch_estop(sim.now)
     sim.call(s.stop)
-    with pytest.raises(HomingAborted):
+    with pytest.raises(errors.HomingAborted):
         sim.result(home)
 
 
@@ -699,7 +651,7 @@ def test_gripper_close_on_an_object() -> None:
     sim = homed_line(controller=FAST_CONTROLLER.model_copy(update={"grip_object_mm": 20.0}))
     s = sim.session
     sim.run(replace(sim.read_position().joints, gripper_mm=60.0), 99)
-    assert sim.call(lambda now: s.gripper_close(None, now)) == GripResult(on_object=True)
+    assert sim.call(lambda now: s.gripper_close(None, now)) == events.GripResult(on_object=True)
 
 
 # ---------------------------------------------------------------- matching rules, scripted line
@@ -709,11 +661,11 @@ def test_end_of_a_streamed_run_is_not_taken_for_hardhome() -> None:
     sim = scripted()
     home = sim.ask_for(lambda now: sim.session.hardhome(now))
     sim.run_for(0.02)
-    assert isinstance(sim.received[-1][1], HardHome)
+    assert isinstance(sim.received[-1][1], p.HardHome)
     sim.reply(b">END\r\n")  # a late >END of an earlier RUN: no >STEP yet, so not homing's
     sim.run_for(0.1)
     assert home not in sim.outcomes
-    assert any(isinstance(e.reply, End) for e in sim.seen(Stray))
+    assert any(isinstance(e.reply, p.End) for e in sim.seen(events.Stray))
     sim.reply(b">STEP 1\r\n>END\r\n")
     assert sim.wait(home, 1.0) is None
     assert sim.session.homed and sim.progress == ["1"]
@@ -725,10 +677,10 @@ def test_every_run_ends_when_runs_do_not_replace() -> None:
     sim.run(POSE, 50, wait=False)
     sim.reply(b">END\r\n")
     sim.run_for(0.1)
-    assert sim.session.moving and not sim.seen(MoveDone)
+    assert sim.session.moving and not sim.seen(events.MoveDone)
     sim.reply(b">END\r\n")
     sim.run_for(0.1)
-    assert sim.seen(MoveDone) and not sim.session.moving
+    assert sim.seen(events.MoveDone) and not sim.session.moving
 
 
 def test_the_first_run_ends_the_move_when_runs_while_moving_are_refused() -> None:
@@ -737,7 +689,7 @@ def test_the_first_run_ends_the_move_when_runs_while_moving_are_refused() -> Non
     sim.run(POSE, 50, wait=False)  # answered >ERR by such a controller: it owes no >END
     sim.reply(b">END\r\n")
     sim.run_for(0.1)
-    assert sim.seen(MoveDone) and not sim.session.moving
+    assert sim.seen(events.MoveDone) and not sim.session.moving
 
 
 def test_end_of_the_last_run_ends_a_waited_one_when_runs_replace() -> None:
@@ -748,7 +700,7 @@ def test_end_of_the_last_run_ends_a_waited_one_when_runs_replace() -> None:
     sim.run(POSE, 60, wait=False)  # replaces the target: only its >END comes
     sim.reply(b">END\r\n")
     assert sim.wait(waited, 1.0) is None
-    assert sim.seen(MoveDone)
+    assert sim.seen(events.MoveDone)
 
 
 def test_err_after_a_streamed_run_fails_the_tick_and_resyncs() -> None:
@@ -756,25 +708,26 @@ def test_err_after_a_streamed_run_fails_the_tick_and_resyncs() -> None:
     request = sim.stream(POSE, 50)
     sim.run_for(0.07)
     sim.reply(b">ERR\r\nP 1 2 3 4 5 6 0 0\r\n")  # the RUN refused, then the GET POS answer
-    with pytest.raises(ControllerError):
+    with pytest.raises(errors.ControllerError):
         sim.wait(request, 1.0)
-    with pytest.raises(Busy):  # a tick never waits for the line to go quiet
+    with pytest.raises(errors.Busy):  # a tick never waits for the line to go quiet
         sim.stream(None, 50)
     sim.run_for(0.15)
-    reading = sim.ask(GetPos())
+    reading = sim.ask(p.GetPos())
     sim.run_for(0.01)
-    assert isinstance(sim.received[-1][1], GetPos)
+    assert isinstance(sim.received[-1][1], p.GetPos)
     sim.reply(b"P 7 7 7 7 7 7 0 0\r\n")
     got = sim.wait(reading, 1.0)
-    assert isinstance(got, PositionReading) and got.counts == (7,) * 6
-    assert any(isinstance(e.reply, Position) for e in sim.seen(Stray))  # the late P: discarded
+    assert isinstance(got, events.PositionReading) and got.counts == (7,) * 6
+    # the late P: discarded
+    assert any(isinstance(e.reply, p.Position) for e in sim.seen(events.Stray))
 
 
 def test_err_answering_nothing_is_a_refused_event() -> None:
     sim = scripted()
     sim.reply(b">ERR busy\r\n")
     sim.run_for(0.02)
-    assert sim.seen(UnmatchedErr) == [UnmatchedErr("busy")]
+    assert sim.seen(events.UnmatchedErr) == [events.UnmatchedErr("busy")]
 
 
 def test_err_goes_to_a_just_sent_run_before_a_later_prompt_request() -> None:
@@ -782,21 +735,21 @@ def test_err_goes_to_a_just_sent_run_before_a_later_prompt_request() -> None:
     run = sim.ask_for(
         lambda now: sim.session.run(sim.session.arm.to_counts(POSE), POSE, 50, now, timeout_s=5)
     )
-    pos = sim.ask(GetPos())  # on the wire right after
+    pos = sim.ask(p.GetPos())  # on the wire right after
     sim.run_for(0.05)
     sim.reply(b">ERR\r\nP 1 1 1 1 1 1 0 0\r\n")
-    with pytest.raises(ControllerError, match="RUN"):
+    with pytest.raises(errors.ControllerError, match="RUN"):
         sim.wait(run)
     got = sim.wait(pos, 1.0)
-    assert isinstance(got, PositionReading) and got.counts == (1,) * 6
+    assert isinstance(got, events.PositionReading) and got.counts == (1,) * 6
 
 
 def test_mangled_position_line_is_never_a_position() -> None:
     sim = scripted()
-    request = sim.ask(GetPos())
+    request = sim.ask(p.GetPos())
     sim.run_for(0.01)
     sim.reply(b"P 1 2 3 4 5\r\n")  # a P line with fields lost on the wire
-    with pytest.raises(ProtocolViolation):
+    with pytest.raises(errors.ProtocolViolation):
         sim.wait(request, 1.0)
     assert sim.session.last_reading is None
 
@@ -806,40 +759,40 @@ def test_an_ok_while_resyncing_never_acks_a_gripper_close() -> None:
     grip = sim.ask_for(lambda now: sim.session.gripper_close(None, now))
     sim.reply(b"\xff\r\n>OK\r\n")  # noise, then an >OK that may be anybody's
     sim.run_for(0.02)
-    assert any(isinstance(e.reply, Ok) for e in sim.seen(Stray))
+    assert any(isinstance(e.reply, p.Ok) for e in sim.seen(events.Stray))
     sim.reply(b">ERR\r\n")  # so the close was refused after all: it must fail
-    with pytest.raises(ControllerError, match="gripper close"):
+    with pytest.raises(errors.ControllerError, match="gripper close"):
         sim.wait(grip, 1.0)
 
 
 def test_grip_waits_past_its_ok_for_grip_closed() -> None:
     sim = scripted()
     grip = sim.ask_for(lambda now: sim.session.gripper_close(None, now))
-    ack = sim.ask(Torque())
+    ack = sim.ask(p.Torque())
     sim.reply(b">OK\r\n>OK\r\n")
     sim.run_for(0.05)
     assert ack is not None and sim.wait(ack) is None and grip not in sim.outcomes
     sim.reply(b">GRIP_OBJECT\r\n>GRIP_CLOSED\r\n")
-    assert sim.wait(grip, 1.0) == GripResult(on_object=True)
+    assert sim.wait(grip, 1.0) == events.GripResult(on_object=True)
     sim.reply(b">GRIP_CLOSED\r\n")
     sim.run_for(0.05)
-    assert any(isinstance(e.reply, GripClosed) for e in sim.seen(Stray))
+    assert any(isinstance(e.reply, p.GripClosed) for e in sim.seen(events.Stray))
 
 
 # ---------------------------------------------------------------- bytes at every boundary
 
 
-STATUS_LINE = encode_reply(StatusReport(5, (1, 2, 3, 4, 5, 6)))
+STATUS_LINE = p.encode_reply(p.StatusReport(5, (1, 2, 3, 4, 5, 6)))
 STREAM = b">OK\r\nP 1 -2 3 4 5 6 0 0\r\n" + STATUS_LINE
 
 
 def fresh() -> tuple[Session, list[RequestId]]:
     s = Session(settings=FAST_DRIVER.model_copy(update={"require_home": False}))
-    ids = [s.request(cmd, 0.0).request for cmd in (Torque(), GetPos(), Status())]
+    ids = [s.request(cmd, 0.0).request for cmd in (p.Torque(), p.GetPos(), p.Status())]
     return s, [i for i in ids if i is not None]
 
 
-def feed(s: Session, parser: ReplyParser, data: bytes, t: float) -> None:
+def feed(s: Session, parser: p.ReplyParser, data: bytes, t: float) -> None:
     for event in parser.feed(data):
         s.receive(event, t)
 
@@ -857,14 +810,14 @@ def outcomes(s: Session) -> list[tuple[RequestId, object]]:
 
 def test_replies_split_at_every_byte_boundary() -> None:
     whole, _ = fresh()
-    feed(whole, ReplyParser(), STREAM, 0.01)
+    feed(whole, p.ReplyParser(), STREAM, 0.01)
     expected = outcomes(whole)
-    assert [type(v) for _, v in expected] == [type(None), PositionReading, StatusReport]
+    assert [type(v) for _, v in expected] == [type(None), events.PositionReading, p.StatusReport]
     splits = [[STREAM[:cut], STREAM[cut:]] for cut in range(1, len(STREAM))]
     splits.append([bytes([b]) for b in STREAM])  # at every boundary at once
     for pieces in splits:
         s, _ = fresh()
-        parser = ReplyParser()
+        parser = p.ReplyParser()
         for piece in pieces:
             feed(s, parser, piece, 0.01)
         assert outcomes(s) == expected, pieces
@@ -888,11 +841,11 @@ REPLY_LINES = st.sampled_from(
 )
 NOISE = st.one_of(REPLY_LINES, st.binary(max_size=12))
 REQUESTS: list[tuple[Callable[[Session, float], Write], type]] = [
-    (lambda s, now: s.request(Torque(), now), type(None)),
-    (lambda s, now: s.request(GetPos(), now), PositionReading),
-    (lambda s, now: s.request(Status(), now), StatusReport),
+    (lambda s, now: s.request(p.Torque(), now), type(None)),
+    (lambda s, now: s.request(p.GetPos(), now), events.PositionReading),
+    (lambda s, now: s.request(p.Status(), now), p.StatusReport),
     (lambda s, now: s.hardhome(now), type(None)),
-    (lambda s, now: s.gripper_close(None, now), GripResult),
+    (lambda s, now: s.gripper_close(None, now), events.GripResult),
 ]
 """A request of each kind of reply, and the kind of value it may complete with."""
 
@@ -917,7 +870,7 @@ def test_arbitrary_bytes_never_complete_the_wrong_request(
         write = build(s, now)
         assert write.request is not None
         kinds[write.request] = kind
-    parser = ReplyParser()
+    parser = p.ReplyParser()
     decided: dict[RequestId, object] = {}
     for chunk, gap in zip(chunks, gaps, strict=False):
         now += gap
@@ -949,23 +902,23 @@ class Echo:
     def __init__(self, delays: list[float | None]) -> None:
         self._delays = delays
         self._k = 0
-        self._due: list[tuple[float, Reply]] = []
+        self._due: list[tuple[float, p.Reply]] = []
 
     @property
     def moving(self) -> bool:
         return bool(self._due)
 
-    def handle(self, cmd: object, now: float) -> list[Reply]:
-        if not isinstance(cmd, GetPos):
-            return [Ok()]
+    def handle(self, cmd: object, now: float) -> list[p.Reply]:
+        if not isinstance(cmd, p.GetPos):
+            return [p.Ok()]
         self._k += 1
         delay = self._delays[(self._k - 1) % len(self._delays)]
         if delay is not None:
             after = self._due[-1][0] if self._due else now
-            self._due.append((max(now + delay, after), Position((self._k,) * 6)))
+            self._due.append((max(now + delay, after), p.Position((self._k,) * 6)))
         return []
 
-    def advance(self, now: float) -> list[Reply]:
+    def advance(self, now: float) -> list[p.Reply]:
         out = [r for t, r in self._due if t <= now]
         self._due = [(t, r) for t, r in self._due if t > now]
         return out
@@ -988,15 +941,15 @@ def test_a_late_reply_is_never_a_later_requests_answer(
     sent: dict[RequestId, int] = {}
     for pause in pauses:
         sim.run_for(pause)
-        rid = sim.ask(GetPos())
+        rid = sim.ask(p.GetPos())
         sent[rid] = len(sent) + 1
-        with contextlib.suppress(Timeout):
+        with contextlib.suppress(errors.Timeout):
             sim.wait(rid)
     sim.run_for(2.0)
     assert len(sim.outcomes) == len(sent)
     for rid, outcome in sim.outcomes.items():
         if isinstance(outcome, Completed):
-            assert isinstance(outcome.value, PositionReading)
+            assert isinstance(outcome.value, events.PositionReading)
             assert outcome.value.counts == (sent[rid],) * 6
 
 

@@ -45,74 +45,14 @@ from typing import NewType, assert_never
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from drivers.labvolt5250 import errors, events
+from drivers.labvolt5250 import protocol as p
 from drivers.labvolt5250.assumptions import ControllerAssumptions
-from drivers.labvolt5250.errors import (
-    Busy,
-    ControllerError,
-    DriverError,
-    EstopActive,
-    FollowingError,
-    HomingAborted,
-    LimitTripped,
-    LinkDown,
-    NotHomed,
-    ProtocolViolation,
-    Rejected,
-    Resyncing,
-    SetpointRejected,
-    Timeout,
-)
-from drivers.labvolt5250.events import (
-    BadLine,
-    DriverEvent,
-    EstopPressed,
-    GripResult,
-    HomingStep,
-    LimitHit,
-    LinkEvent,
-    LinkLost,
-    LinkUp,
-    MoveDone,
-    PositionReading,
-    Stray,
-    UnmatchedErr,
-)
 from drivers.labvolt5250.model import AXES, JOINTS, ArmModel, JointLimitViolation, JointPosition
-from drivers.labvolt5250.protocol import (
-    SPEED_MAX,
-    SPEED_MIN,
-    ClearEstop,
-    Command,
-    Counts,
-    End,
-    Err,
-    EstopReply,
-    Free,
-    GetPos,
-    GripClosed,
-    GripObject,
-    HardHome,
-    LimitReply,
-    Move,
-    Ok,
-    Position,
-    ProtocolError,
-    Remote,
-    Reply,
-    Run,
-    Shutdown,
-    Status,
-    StatusReport,
-    Step,
-    Stop,
-    Torque,
-    command_text,
-    reply_text,
-)
 from drivers.labvolt5250.speed import SpeedLaw
 
 GRIPPER_AXIS = AXES.index("gripper")
-MOTION_COMMANDS = (Run, Move, HardHome)
+MOTION_COMMANDS = (p.Run, p.Move, p.HardHome)
 """What an e-stop latch holds back (STOP, GET POS and SET ESTOP 0 still go out)."""
 
 # --------------------------------------------------------------------------- settings
@@ -153,7 +93,7 @@ class DriverSettings(BaseModel):
     following_error_mm: float | None = Field(5.0, gt=0)
     # gripper_open() drives here with RUN (MOVE +1 has no switch: the worm drive can jam)
     gripper_open_mm: float | None = None  # None: the arm's gripper limit
-    gripper_speed: int = Field(50, ge=SPEED_MIN, le=SPEED_MAX)
+    gripper_speed: int = Field(50, ge=p.SPEED_MIN, le=p.SPEED_MAX)
     event_queue_size: int = Field(1024, ge=1)
     # a software e-stop repeated while latched sends STOP again at most this often
     stop_repeat_s: float = Field(0.2, ge=0)
@@ -164,10 +104,10 @@ class DriverSettings(BaseModel):
 RequestId = NewType("RequestId", int)
 """Names one request from its Write to its outcome."""
 
-Result = PositionReading | StatusReport | GripResult | None
+Result = events.PositionReading | p.StatusReport | events.GripResult | None
 """What a request completes with: a reading, a status, a grip, or nothing (an `>OK`, an `>END`)."""
 
-PlainCommand = Remote | ClearEstop | Free | Torque | Shutdown | GetPos | Status
+PlainCommand = p.Remote | p.ClearEstop | p.Free | p.Torque | p.Shutdown | p.GetPos | p.Status
 """Commands answered at once by one line, with no motion and nothing to check first."""
 
 
@@ -178,7 +118,7 @@ class Write:
     `request` is the request they open (None: no reply is awaited); `deadline` is when that
     request is late (infinite without one)."""
 
-    commands: tuple[Command, ...]
+    commands: tuple[p.Command, ...]
     request: RequestId | None
     label: str
     deadline: float
@@ -197,7 +137,7 @@ class Failed:
     """The `request` failed: `error` is what its caller gets raised."""
 
     request: RequestId
-    error: DriverError
+    error: errors.DriverError
 
 
 @dataclass(frozen=True)
@@ -208,7 +148,7 @@ class Progress:
     text: str
 
 
-Output = Write | Completed | Failed | Progress | DriverEvent
+Output = Write | Completed | Failed | Progress | events.DriverEvent
 """What `take_outputs` hands the shell: write, decide a request, report progress, publish."""
 
 
@@ -237,7 +177,7 @@ class _Pending:
     id: RequestId
     label: str
     kind: _Kind
-    command: Command  # the command whose reply this awaits (GET POS for a tick)
+    command: p.Command  # the command whose reply this awaits (GET POS for a tick)
     deadline: float
     sent_at: float
     motion: bool = False  # fails at once on >ESTOP / >LIMIT
@@ -247,7 +187,7 @@ class _Pending:
     acked: bool = False
     on_object: bool = False
     clears_latch: bool = True  # SET ESTOP 0: False once a software e-stop came after it
-    async_error: DriverError | None = None
+    async_error: errors.DriverError | None = None
 
 
 # --------------------------------------------------------------------------- the session
@@ -265,7 +205,7 @@ class Session:
         self.homed = False
         self.estop_latched = False
         self.remote_ok = False
-        self.last_reading: PositionReading | None = None
+        self.last_reading: events.PositionReading | None = None
         self._ranges = self.arm.count_ranges()
         self._outstanding: list[_Pending] = []
         self._outputs: list[Output] = []
@@ -299,47 +239,36 @@ class Session:
 
     # ---- checks (pure: nothing changes) ----------------------------------------------
 
-    def check_setpoint(self, setpoint: JointPosition) -> Counts:
+    def check_setpoint(self, setpoint: JointPosition) -> p.Counts:
         """The setpoint's counts, or SetpointRejected naming the limit it breaks: the pose,
         and the pose its counts stand for (what the controller is really sent), are both
         within the limits."""
         try:
             self.arm.check_limits(setpoint)
         except JointLimitViolation as exc:
-            raise SetpointRejected(f"setpoint refused: {exc}") from exc
+            raise errors.SetpointRejected(f"setpoint refused: {exc}") from exc
         counts = self.arm.to_counts(setpoint)
-        self._check_ranges(counts)
-        try:
-            self.arm.check_limits(self.arm.from_counts(counts))
-        except JointLimitViolation as exc:
-            raise SetpointRejected(f"setpoint refused, its counts {counts}: {exc}") from exc
-        return counts
+        return self._pose_checked(counts, f"setpoint refused, its counts {counts}")
 
-    def check_counts(self, counts: Sequence[int]) -> Counts:
+    def check_counts(self, counts: Sequence[int]) -> p.Counts:
         """Raw counts (controller order) checked like a setpoint, relative limits included."""
         if len(counts) != len(AXES) or not all(
             isinstance(c, int) and not isinstance(c, bool) for c in counts
         ):
-            raise SetpointRejected(f"expected {len(AXES)} integer counts, got {counts!r}")
+            raise errors.SetpointRejected(f"expected {len(AXES)} integer counts, got {counts!r}")
         g, wr, wp, el, sh, ba = counts
-        checked = (g, wr, wp, el, sh, ba)
-        self._check_ranges(checked)
-        try:
-            self.arm.check_limits(self.arm.from_counts(checked))
-        except JointLimitViolation as exc:
-            raise SetpointRejected(f"counts refused: {exc}") from exc
-        return checked
+        return self._pose_checked((g, wr, wp, el, sh, ba), "counts refused")
 
     def check_run(self, speed: int) -> None:
         """Whether a RUN at `speed` may go now (speed, homing, e-stop latch), or why not."""
         self._speed(speed)
         self._refuse_unhomed()
         if self.estop_latched:
-            raise EstopActive(_LATCHED)
+            raise errors.EstopActive(_LATCHED)
 
     def following_error(
-        self, reading: PositionReading, target: JointPosition, why: str
-    ) -> FollowingError | None:
+        self, reading: events.PositionReading, target: JointPosition, why: str
+    ) -> errors.FollowingError | None:
         """A FollowingError naming the worst axis beyond its tolerance, if any."""
         s = self.settings
         worst: tuple[float, str, float] | None = None
@@ -354,7 +283,7 @@ class Session:
             return None
         _, name, err = worst
         unit = "mm" if name == "gripper_mm" else "deg"
-        return FollowingError(f"{why}: {name} is {err:.2f} {unit} off", name, err, reading)
+        return errors.FollowingError(f"{why}: {name} is {err:.2f} {unit} off", name, err, reading)
 
     # ---- requests ------------------------------------------------------------------
 
@@ -362,13 +291,13 @@ class Session:
         """REMOTE, SET ESTOP 0, FREE, TORQUE, SHUTDOWN (answered `>OK`), GET POS (`P`), `?`."""
         t = self.settings.timeouts
         match cmd:
-            case GetPos():
+            case p.GetPos():
                 kind, timeout = _Kind.POSITION, t.position_s
-            case Status():
+            case p.Status():
                 kind, timeout = _Kind.STATUS, t.position_s
             case _:
                 kind, timeout = _Kind.ACK, t.ack_s
-        return self._open([cmd], command_text(cmd), kind, timeout, now)
+        return self._open([cmd], p.command_text(cmd), kind, timeout, now)
 
     def stop(self, now: float) -> Write:
         """STOP now, whatever is pending: its `>OK` is awaited (while the line resynchronises
@@ -376,12 +305,12 @@ class Session:
 
         A HARDHOME in progress ends here, unhomed: HomingAborted now rather than the homing
         timeout (up to a minute) for an `>END` that never comes."""
-        aborted = HomingAborted("HARDHOME stopped before it ended: not homed")
+        aborted = errors.HomingAborted("HARDHOME stopped before it ended: not homed")
         for req in self._of_kind(_Kind.HOME):
             self._fail(req, aborted)
         self._forget_motion()
         timeout = self.settings.timeouts.ack_s
-        return self._open([Stop()], "STOP", _Kind.ACK, timeout, now, raw_if_resyncing=True)
+        return self._open([p.Stop()], "STOP", _Kind.ACK, timeout, now, raw_if_resyncing=True)
 
     def latch_estop(self, now: float) -> bool:
         """An e-stop from software: no RUN, MOVE or HARDHOME leaves from now on until a SET
@@ -390,7 +319,7 @@ class Session:
         again = self.estop_latched
         self.estop_latched = True
         for req in self._outstanding:
-            if isinstance(req.command, ClearEstop):
+            if isinstance(req.command, p.ClearEstop):
                 req.clears_latch = False
         if again and now - self._estop_stop_at < self.settings.stop_repeat_s:
             return False
@@ -402,9 +331,9 @@ class Session:
         axes, so nothing measured or commanded before, the following-error reference
         included, still holds); each `>STEP` is a Progress, the `>END` homes."""
         if self._runs_pending:
-            raise Busy("a RUN is still moving; stop() before HARDHOME")
+            raise errors.Busy("a RUN is still moving; stop() before HARDHOME")
         timeout = timeout_s or self.settings.timeouts.hardhome_s
-        write = self._open([HardHome()], "HARDHOME", _Kind.HOME, timeout, now, motion=True)
+        write = self._open([p.HardHome()], "HARDHOME", _Kind.HOME, timeout, now, motion=True)
         self.homed = False
         self._forget_motion()
         return write
@@ -413,7 +342,7 @@ class Session:
         """MOVE: jog one axis until a switch or STOP; done at its >OK (>LIMIT: an event)."""
         cmd = self._move(speed, axis, direction)
         if axis == GRIPPER_AXIS and direction > 0:
-            raise Rejected(
+            raise errors.Rejected(
                 "opening the gripper by jogging can jam its worm drive; use gripper_open"
             )
         return self._open([cmd], "MOVE", _Kind.ACK, self.settings.timeouts.ack_s, now, motion=True)
@@ -429,7 +358,7 @@ class Session:
 
     def run(
         self,
-        counts: Counts,
+        counts: p.Counts,
         target: JointPosition,
         speed: int,
         now: float,
@@ -441,7 +370,7 @@ class Session:
 
         A waited RUN still moving at its deadline is judged by a GET POS the session sends
         itself: FollowingError naming the axis that did not follow, or else Timeout."""
-        cmd = Run(self._speed(speed), counts, self.settings.controller.run_fixed_fields)
+        cmd = p.Run(self._speed(speed), counts, self.settings.controller.run_fixed_fields)
         self._refuse_unhomed()
         kind, timeout = None, math.inf
         if wait:
@@ -463,15 +392,15 @@ class Session:
         reply (its `>END` is a MoveDone event); the reading is checked against the previous
         tick's setpoint (FollowingError) and fails with EstopActive / LimitTripped if such a
         line arrived before it."""
-        commands: list[Command] = []
+        commands: list[p.Command] = []
         if setpoint is not None:
             counts = self.check_setpoint(setpoint)
             self._refuse_unhomed()
             commands.append(
-                Run(self._speed(speed), counts, self.settings.controller.run_fixed_fields)
+                p.Run(self._speed(speed), counts, self.settings.controller.run_fixed_fields)
             )
         write = self._open(
-            [*commands, GetPos()],
+            [*commands, p.GetPos()],
             "RUN + GET POS" if commands else "GET POS",
             _Kind.POSITION,
             timeout_s or self.settings.timeouts.position_s,
@@ -493,7 +422,7 @@ class Session:
         for req in [r for r in self._outstanding if r.id == request]:
             self._late(req, now)
 
-    def fail_all(self, error: DriverError) -> None:
+    def fail_all(self, error: errors.DriverError) -> None:
         """Every outstanding request fails with `error` (the driver closes)."""
         for req in list(self._outstanding):
             self._fail(req, error)
@@ -516,79 +445,85 @@ class Session:
                 else:
                     self._late(req, now)
 
-    def receive(self, event: LinkEvent, now: float) -> None:
+    def receive(self, event: events.LinkEvent, now: float) -> None:
         """One event from the link at `now` (replies already late are expired first)."""
         self.expire(now)
         match event:
-            case LinkUp():
+            case events.LinkUp():
                 self._desync_since = None
                 self._outputs.append(event)
-            case LinkLost(reason=reason):
-                self.fail_all(LinkDown(f"link lost: {reason}"))
+            case events.LinkLost(reason=reason):
+                self.fail_all(errors.LinkDown(f"link lost: {reason}"))
                 self._forget_motion()
                 self._desync_since = None
                 self.remote_ok = False
                 if self.settings.controller.homing_after_link_loss == "lost":
                     self.homed = False
                 self._outputs.append(event)
-            case ProtocolError(reason=reason):
+            case p.ProtocolError(reason=reason):
                 self.heard(now)
-                self._desync(now, ProtocolViolation(f"bad line from the controller: {reason}"))
-                self._outputs.append(BadLine(event))
+                self._desync(
+                    now, errors.ProtocolViolation(f"bad line from the controller: {reason}")
+                )
+                self._outputs.append(events.BadLine(event))
             case _:
                 self.heard(now)
                 self._reply(event, now)
 
-    def _reply(self, reply: Reply, now: float) -> None:
+    def _reply(self, reply: p.Reply, now: float) -> None:
         match reply:
-            case EstopReply():
+            case p.EstopReply():
                 self.estop_latched = True
-                self._async_fault(EstopActive("emergency stop (>ESTOP)"))
-                self._outputs.append(EstopPressed())
-            case LimitReply(text=text):
-                self._async_fault(LimitTripped(f"limit switch tripped ({reply_text(reply)})"))
-                self._outputs.append(LimitHit(text))
-            case Err(text=text):
+                self._async_fault(errors.EstopActive("emergency stop (>ESTOP)"))
+                self._outputs.append(events.EstopPressed())
+            case p.LimitReply(text=text):
+                self._async_fault(
+                    errors.LimitTripped(f"limit switch tripped ({p.reply_text(reply)})")
+                )
+                self._outputs.append(events.LimitHit(text))
+            case p.Err(text=text):
                 self._refused(text, now)
-            case Ok() | Position() | StatusReport() if self._desync_since is not None:
+            case p.Ok() | p.Position() | p.StatusReport() if self._desync_since is not None:
                 # every prompt request failed with the desync and none is sent until the line
                 # is quiet: only a gripper close's >OK may still be due, and a late one must
                 # not stand in for it
-                self._outputs.append(Stray(reply))
-            case Ok():
+                self._outputs.append(events.Stray(reply))
+            case p.Ok():
                 self._ok(reply)
-            case Position(counts=counts, extra=extra):
+            case p.Position(counts=counts, extra=extra):
                 req = self._oldest([_Kind.POSITION])
                 if req is None:  # of unknown age: not even the last reading
-                    self._outputs.append(Stray(reply))
+                    self._outputs.append(events.Stray(reply))
                 else:
-                    reading = PositionReading(counts, extra, self.arm.from_counts(counts), now)
+                    reading = events.PositionReading(
+                        counts, extra, self.arm.from_counts(counts), now
+                    )
                     self.last_reading = reading
                     self._position(req, reading)
-            case StatusReport():
+            case p.StatusReport():
                 req = self._oldest([_Kind.STATUS])
                 if req is None:
-                    self._outputs.append(Stray(reply))
+                    self._outputs.append(events.Stray(reply))
                 else:
                     self._complete(req, reply)
-            case Step(text=text):
+            case p.Step(text=text):
                 req = self._oldest([_Kind.HOME], unacked=False)
                 if req is not None:
                     req.acked = True
                     self._outputs.append(Progress(req.id, text))
-                self._outputs.append(HomingStep(text))
-            case End():
+                self._outputs.append(events.HomingStep(text))
+            case p.End():
                 self._end(reply)
-            case GripObject():
+            case p.GripObject():
                 req = self._oldest([_Kind.GRIP], unacked=False)
                 if req is not None:
                     req.on_object = True
-            case GripClosed():
+            case p.GripClosed():
                 req = self._oldest([_Kind.GRIP], unacked=False)
                 if req is None:
-                    self._outputs.append(Stray(reply))
+                    self._outputs.append(events.Stray(reply))
                 else:
-                    self._complete(req, GripResult(req.on_object))
+                    self._complete(req, events.GripResult(req.on_object))
             case _:
                 assert_never(reply)
 
@@ -606,46 +541,46 @@ class Session:
             None,
         )
         if req is None:
-            self._outputs.append(UnmatchedErr(text))
+            self._outputs.append(events.UnmatchedErr(text))
             return
-        self._fail(req, ControllerError(f"{req.label} refused by the controller (>ERR)"))
+        self._fail(req, errors.ControllerError(f"{req.label} refused by the controller (>ERR)"))
         if req.streamed:  # the >ERR may have been the RUN's: the P may still come
-            self._desync(now, ControllerError(f"{req.label}: >ERR, resynchronising"))
+            self._desync(now, errors.ControllerError(f"{req.label}: >ERR, resynchronising"))
 
-    def _ok(self, reply: Ok) -> None:
+    def _ok(self, reply: p.Ok) -> None:
         req = self._oldest([_Kind.ACK, _Kind.GRIP])
         if req is None:
-            self._outputs.append(Stray(reply))
+            self._outputs.append(events.Stray(reply))
             return
         if req.kind is _Kind.GRIP:
             req.acked = True
             return
         match req.command:
-            case Remote():
+            case p.Remote():
                 self.remote_ok = True
-            case ClearEstop() if req.clears_latch:
+            case p.ClearEstop() if req.clears_latch:
                 self.estop_latched = False
-            case Shutdown():
+            case p.Shutdown():
                 self.remote_ok = False
         self._complete(req, None)
 
-    def _end(self, reply: End) -> None:
+    def _end(self, reply: p.End) -> None:
         home = self._oldest([_Kind.HOME], unacked=False)
         if home is not None and (home.acked or not self.settings.hardhome_end_needs_step):
             self._complete(home, None)
             self.homed = True
             return
         if self._runs_pending == 0:
-            self._outputs.append(Stray(reply))
+            self._outputs.append(events.Stray(reply))
             return
         self._runs_pending -= 1
         if self._runs_pending:
             return
         for req in self._of_kind(_Kind.RUN_END):
             self._complete(req, None)
-        self._outputs.append(MoveDone())
+        self._outputs.append(events.MoveDone())
 
-    def _position(self, req: _Pending, reading: PositionReading) -> None:
+    def _position(self, req: _Pending, reading: events.PositionReading) -> None:
         if req.async_error is not None:
             self._fail(req, req.async_error)
             return
@@ -656,11 +591,11 @@ class Session:
                 self._fail(req, error)
                 return
         if req.overdue_run:
-            self._fail(req, Timeout(f"RUN: {_LATE}"))
+            self._fail(req, errors.Timeout(f"RUN: {_LATE}"))
             return
         self._complete(req, reading)
 
-    def _async_fault(self, error: DriverError) -> None:
+    def _async_fault(self, error: errors.DriverError) -> None:
         """>ESTOP / >LIMIT: motion fails now; a tick fails once its P has arrived."""
         self._forget_motion()
         for req in list(self._outstanding):
@@ -673,7 +608,7 @@ class Session:
 
     def _open(
         self,
-        commands: list[Command],
+        commands: list[p.Command],
         label: str,
         kind: _Kind | None,
         timeout_s: float,
@@ -691,10 +626,12 @@ class Session:
         resynchronises: Resyncing, or (`raw_if_resyncing`) the commands with no reply awaited.
         """
         if self.estop_latched and any(isinstance(c, MOTION_COMMANDS) for c in commands):
-            raise EstopActive(_LATCHED)
+            raise errors.EstopActive(_LATCHED)
         if not self._quiet(now):
             if not raw_if_resyncing:
-                raise Resyncing("resynchronising the serial line after a lost or mangled reply")
+                raise errors.Resyncing(
+                    "resynchronising the serial line after a lost or mangled reply"
+                )
             kind = None
         if kind is None:
             return Write(tuple(commands), None, label, math.inf)
@@ -740,28 +677,28 @@ class Session:
         now); the answer fails it with FollowingError or Timeout (see _position)."""
         self._outstanding.remove(req)
         if not self._quiet(now):
-            self._outputs.append(Failed(req.id, Timeout(f"{req.label}: {_LATE}")))
+            self._outputs.append(Failed(req.id, errors.Timeout(f"{req.label}: {_LATE}")))
             return
         position_s = self.settings.timeouts.position_s
         judge = _Pending(
             req.id,
             "GET POS after a late RUN",
             _Kind.POSITION,
-            GetPos(),
+            p.GetPos(),
             now + position_s,
             now,
             expect=req.expect,
             overdue_run=True,
         )
         self._outstanding.append(judge)
-        self._outputs.append(Write((GetPos(),), None, judge.label, judge.deadline))
+        self._outputs.append(Write((p.GetPos(),), None, judge.label, judge.deadline))
 
     def _late(self, req: _Pending, now: float) -> None:
-        self._fail(req, Timeout(f"{req.label}: {_LATE}"))
+        self._fail(req, errors.Timeout(f"{req.label}: {_LATE}"))
         if req.kind in PROMPT_KINDS:
-            self._desync(now, Timeout(f"{req.label}: abandoned, resynchronising"))
+            self._desync(now, errors.Timeout(f"{req.label}: abandoned, resynchronising"))
 
-    def _desync(self, now: float, error: DriverError) -> None:
+    def _desync(self, now: float, error: errors.DriverError) -> None:
         """Fail every prompt request; discard replies until the line is quiet."""
         self._desync_since = now
         for req in list(self._outstanding):
@@ -793,11 +730,11 @@ class Session:
         self._outstanding.remove(req)
         self._outputs.append(Completed(req.id, value))
 
-    def _fail(self, req: _Pending, error: DriverError) -> None:
+    def _fail(self, req: _Pending, error: errors.DriverError) -> None:
         self._outstanding.remove(req)
         self._outputs.append(Failed(req.id, error))
 
-    def _expected_run_s(self, counts: Counts, speed: int) -> float:
+    def _expected_run_s(self, counts: p.Counts, speed: int) -> float:
         if self.last_reading is None:
             return self.settings.timeouts.hardhome_s
         target = self.arm.from_counts(counts)
@@ -805,24 +742,36 @@ class Session:
 
     def _speed(self, speed: int) -> int:
         if isinstance(speed, bool) or not isinstance(speed, int):
-            raise Rejected(f"speed must be an integer percent, got {speed!r}")
-        if not SPEED_MIN <= speed <= SPEED_MAX:
-            raise Rejected(f"speed must be in {SPEED_MIN}..{SPEED_MAX} %, got {speed}")
+            raise errors.Rejected(f"speed must be an integer percent, got {speed!r}")
+        if not p.SPEED_MIN <= speed <= p.SPEED_MAX:
+            raise errors.Rejected(f"speed must be in {p.SPEED_MIN}..{p.SPEED_MAX} %, got {speed}")
         return speed
 
-    def _move(self, speed: int, axis: int, direction: int) -> Move:
+    def _move(self, speed: int, axis: int, direction: int) -> p.Move:
         try:
-            return Move(self._speed(speed), axis, direction)
+            return p.Move(self._speed(speed), axis, direction)
         except ValueError as exc:
-            raise Rejected(str(exc)) from exc
+            raise errors.Rejected(str(exc)) from exc
 
-    def _check_ranges(self, counts: Counts) -> None:
+    def _pose_checked(self, counts: p.Counts, refused: str) -> p.Counts:
+        """`counts` if within the axes' ranges and the pose they stand for within the limits
+        (relative ones included), else SetpointRejected: `refused`, then the limit."""
+        self._check_ranges(counts)
+        try:
+            self.arm.check_limits(self.arm.from_counts(counts))
+        except JointLimitViolation as exc:
+            raise errors.SetpointRejected(f"{refused}: {exc}") from exc
+        return counts
+
+    def _check_ranges(self, counts: p.Counts) -> None:
         for name, c, (lo, hi) in zip(AXES, counts, self._ranges, strict=True):
             if not lo <= c <= hi:
-                raise SetpointRejected(
+                raise errors.SetpointRejected(
                     f"setpoint refused: {name} at {c} counts is outside [{lo}, {hi}]"
                 )
 
     def _refuse_unhomed(self) -> None:
         if self.settings.require_home and not self.homed:
-            raise NotHomed("absolute moves need HARDHOME first (the limits hold only after it)")
+            raise errors.NotHomed(
+                "absolute moves need HARDHOME first (the limits hold only after it)"
+            )
