@@ -18,7 +18,6 @@ from typing import IO, TYPE_CHECKING
 from cli.commands.common import (
     EXIT_ALREADY_RUNNING,
     EXIT_USAGE,
-    Formatter,
     epilog,
     robot_id,
 )
@@ -34,7 +33,6 @@ HELP = "run the daemon that owns the arm's serial link and serves it over Zenoh"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = Formatter
     p.epilog = epilog(
         "labvolt daemon --fake --scene scenes/paper_case1.toml   # an emulated arm",
         "labvolt daemon --port /dev/ttyUSB0 --config labvolt.toml",

@@ -28,10 +28,9 @@ CASE2 = REPO / "scenes" / "paper_case2.toml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cli.commands.common import Formatter, add_robot, epilog
+    from cli.commands.common import add_robot, epilog
     from daemon.wire.keys import default_endpoint
 
-    p.formatter_class = Formatter
     p.epilog = epilog(
         "labvolt demo   # then h homes, enter runs case 2, q quits and stops all",
         "labvolt demo --endpoint tcp/127.0.0.1:7450 --scene scenes/paper_case1.toml",

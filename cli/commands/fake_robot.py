@@ -17,9 +17,8 @@ HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from cli.commands.common import Formatter, epilog
+    from cli.commands.common import epilog
 
-    parser.formatter_class = Formatter
     parser.epilog = epilog(
         "labvolt fake-robot --link /tmp/lv5250",
         "labvolt fake-robot --link /tmp/lv5250 --config labvolt.toml   # its [controller]",

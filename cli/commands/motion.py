@@ -14,7 +14,6 @@ from cli.commands.common import (
     EXIT_FAILED,
     EXIT_OK,
     EXIT_USAGE,
-    Formatter,
     add_connection,
     connect,
     epilog,
@@ -59,7 +58,6 @@ JOINT_ORDER = "base shoulder elbow wrist_pitch [wrist_roll]"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     name = p.prog.split()[-1]
-    p.formatter_class = Formatter
     p.epilog = epilog(*EXAMPLES[name])
     if name == "move":
         add_target(p, required=True)

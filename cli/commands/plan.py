@@ -16,10 +16,7 @@ HELP = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from cli.commands.common import Formatter, epilog
-
-    parser.formatter_class = Formatter
-    from cli.commands.common import add_connection
+    from cli.commands.common import add_connection, epilog
     from cli.commands.motion import add_target
 
     parser.epilog = epilog(

@@ -20,7 +20,7 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.commands.common import EXIT_OK, EXIT_USAGE, Formatter, epilog
+from cli.commands.common import EXIT_OK, EXIT_USAGE, epilog
 
 if TYPE_CHECKING:
     import zenoh
@@ -32,7 +32,6 @@ ACL_LOG_TARGET = "zenoh::net::routing::interceptor::access_control=trace"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = Formatter
     p.epilog = epilog(
         "labvolt router --config deploy/router.json5",
         "labvolt router --config deploy/router.json5 --acl-log   # Zenoh's own ACL decisions",

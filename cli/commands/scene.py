@@ -5,37 +5,29 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cli.commands.common import (
-    EXIT_OK,
-    EXIT_USAGE,
-    Formatter,
-    add_connection,
-    connect,
-    epilog,
-    fail,
-    refused,
-)
+from cli.commands import common
 
 HELP = "show, set (from a scene file) or clear the daemon's obstacles"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = Formatter
-    p.epilog = epilog(
+    p.epilog = common.epilog(
         "labvolt scene show",
         "labvolt scene set scenes/paper_case2.toml   # its obstacles (start and goal unused)",
         "labvolt scene clear",
     )
     p.add_argument("action", choices=("show", "set", "clear"), help="what to do")
     p.add_argument("file", nargs="?", type=Path, help="with set: a scene file (docs/scenes.md)")
-    add_connection(p)
+    common.add_connection(p)
 
 
 def run(args: argparse.Namespace) -> int:
     from daemon.wire.schema import SceneMessage
 
     if (args.action == "set") != (args.file is not None):
-        return fail("scene", "give a scene FILE with set, and only with set", EXIT_USAGE)
+        return common.fail(
+            "scene", "give a scene FILE with set, and only with set", common.EXIT_USAGE
+        )
     request = SceneMessage(obstacles=())
     if args.action == "set":
         from planner.scene import SceneError, load_scene
@@ -43,9 +35,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             scene = load_scene(args.file)
         except SceneError as exc:
-            return fail("scene", str(exc), EXIT_USAGE)
+            return common.fail("scene", str(exc), common.EXIT_USAGE)
         request = SceneMessage.of_arrays(scene.obstacles.centers_cm, scene.obstacles.diameters_cm)
-    with connect(args, "scene") as client:
+    with common.connect(args, "scene") as client:
         if args.action == "show":
             reply = client.scene(timeout=args.timeout)
         else:
@@ -53,10 +45,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(reply.model_dump_json(exclude_none=True))
     if not reply.ok:
-        return refused("scene", reply.error)
+        return common.refused("scene", reply.error)
     if not args.json:
         print(show_scene(reply.scene, reply.scene_version))
-    return EXIT_OK
+    return common.EXIT_OK
 
 
 def show_scene(scene: object, version: int | None) -> str:

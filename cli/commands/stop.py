@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from cli.commands.common import EXIT_OK, Formatter, add_connection, connect, epilog, refused
+from cli.commands.common import EXIT_OK, add_connection, connect, epilog, refused
 
 HELP = "send one command to the daemon"
 HELP_FOR = {
@@ -18,7 +18,6 @@ SAID = {"stop": "stopped", "estop": "emergency stop latched", "reset": "reset"}
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     name = p.prog.split()[-1]
-    p.formatter_class = Formatter
     p.epilog = epilog(f"labvolt {name}", f"labvolt {name} --robot arm2 --connect tcp/10.0.0.5:7447")
     add_connection(p)
 

@@ -11,9 +11,8 @@ REPO_SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cli.commands.common import Formatter, add_endpoints, epilog
+    from cli.commands.common import add_endpoints, epilog
 
-    p.formatter_class = Formatter
     p.epilog = epilog(
         "labvolt tui",
         "labvolt tui --scene scenes/paper_case2.toml",

@@ -15,7 +15,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING
@@ -37,6 +37,23 @@ class Outcome:
     message: str
 
 
+if TYPE_CHECKING:
+    Judge = Callable[[Event], Outcome | None]
+    """An event's outcome for the command waiting, or None: not over yet."""
+    ShowProgress = Callable[[Event | None, State | None], None]
+
+
+@contextlib.contextmanager
+def _ctrl_c_as_flag() -> Iterator[threading.Event]:
+    """Inside, Ctrl-C sets the flag yielded instead of raising KeyboardInterrupt."""
+    interrupted = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class Watcher:
     """A daemon's events (queued) and its latest state."""
 
@@ -54,29 +71,19 @@ class Watcher:
     def _state(self, s: State) -> None:
         self.state = s
 
-    def wait(
-        self,
-        judge: Callable[[Event], Outcome | None],
-        progress: Callable[[Event | None, State | None], None],
-        timeout_s: float,
-        name: str,
-    ) -> Outcome:
+    def wait(self, judge: Judge, progress: ShowProgress, timeout_s: float, name: str) -> Outcome:
         """Until `judge` gives an outcome; Ctrl-C sends cmd/stop and waits for the end.
 
         Ctrl-C sets a flag rather than raising KeyboardInterrupt: raised wherever the main
         thread happens to be, it can land in a Zenoh callback that runs there, and Zenoh
         swallows a callback's exception (the move then ran to its end, Ctrl-C unheard)."""
-        interrupted = threading.Event()
-        previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
-        try:
+        with _ctrl_c_as_flag() as interrupted:
             return self._wait(judge, progress, timeout_s, name, interrupted)
-        finally:
-            signal.signal(signal.SIGINT, previous)
 
     def _wait(
         self,
-        judge: Callable[[Event], Outcome | None],
-        progress: Callable[[Event | None, State | None], None],
+        judge: Judge,
+        progress: ShowProgress,
         timeout_s: float,
         name: str,
         interrupted: threading.Event,

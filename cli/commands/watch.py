@@ -14,7 +14,6 @@ from typing import TYPE_CHECKING
 from cli.commands.common import (
     EXIT_FAILED,
     EXIT_OK,
-    Formatter,
     add_connection,
     epilog,
     no_daemon,
@@ -38,7 +37,6 @@ HELP_FOR = {
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     name = p.prog.split()[-1]
-    p.formatter_class = Formatter
     p.epilog = epilog(
         f"labvolt {name}", f"labvolt {name} --follow", *(("labvolt state --follow --rate 2",)
                                                         if name == "state" else ())
