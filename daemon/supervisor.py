@@ -67,14 +67,10 @@ class Supervisor:
 
     def refuse_motion(self) -> Refused | None:
         """Why a move/jog/gripper request may not start now (None: it may)."""
-        if not self.journal_ok:
-            return self._journal_refusal()
-        if self.estop_latched:
-            return Refused("estop_active", "emergency stop is latched; send reset first")
-        if not self.link_up:
-            return Refused("link_down", "the controller's serial link is down")
+        if (refused := self._refuse_arm_command()) is not None:
+            return refused
         if self.mode == "fault" and self.fault is not None:
-            return Refused("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
+            return _fault_refusal(self.fault)
         if self.mode == "homing":
             done, total = self.homing_step
             of = f" of {total}" if total else ""
@@ -99,16 +95,12 @@ class Supervisor:
         return self.refuse_motion()
 
     def refuse_home(self) -> Refused | None:
-        if not self.journal_ok:
-            return self._journal_refusal()
-        if self.estop_latched:
-            return Refused("estop_active", "emergency stop is latched; send reset first")
-        if not self.link_up:
-            return Refused("link_down", "the controller's serial link is down")
+        if (refused := self._refuse_arm_command()) is not None:
+            return refused
         if self.mode in ("moving", "stopping", "homing"):
             return Refused("busy", f"the arm is {self.mode}")
         if self.mode == "fault" and self.fault is not None and not self._fault_cleared_by_home():
-            return Refused("fault", f"fault ({self.fault.kind}): {self.fault.message}; reset")
+            return _fault_refusal(self.fault)
         return None
 
     def refuse_reset(self) -> Refused | None:
@@ -248,6 +240,17 @@ class Supervisor:
             return None
         return self._go("fault", f"{fault.kind}: {fault.message}")
 
+    def _refuse_arm_command(self) -> Refused | None:
+        """What refuses every command that moves the arm, first: no journal to record it, the
+        e-stop latched, no link to send it on."""
+        if not self.journal_ok:
+            return self._journal_refusal()
+        if self.estop_latched:
+            return Refused("estop_active", "emergency stop is latched; send reset first")
+        if not self.link_up:
+            return Refused("link_down", "the controller's serial link is down")
+        return None
+
     def _journal_refusal(self) -> Refused:
         return Refused(
             "journal_unavailable",
@@ -266,3 +269,7 @@ class Supervisor:
         t = Transition(self.mode, new, reason)
         self.mode = new
         return t
+
+
+def _fault_refusal(fault: Fault) -> Refused:
+    return Refused("fault", f"fault ({fault.kind}): {fault.message}; reset")
