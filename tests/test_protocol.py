@@ -73,6 +73,11 @@ def _case(data: bytes, upper: bool) -> bytes:
     return data.upper() if upper else data.lower()
 
 
+def _pieces(data: bytes, size: int) -> list[bytes]:
+    """`data` as reads of `size` bytes give it (the last one shorter)."""
+    return [data[i : i + size] for i in range(0, len(data), size)]
+
+
 @fitted(100)
 @given(st.lists(commands, max_size=8), ending, st.booleans(), st.integers(1, 7))
 def test_commands_round_trip_any_ending_case_and_chunking(
@@ -80,10 +85,7 @@ def test_commands_round_trip_any_ending_case_and_chunking(
 ) -> None:
     wire = b"".join(_case(p.encode_command(c, line_ending=end), upper) for c in cmds)
     parser = p.CommandParser()
-    got: list[object] = []
-    for i in range(0, len(wire), chunk):
-        got += parser.feed(wire[i : i + chunk])
-    assert got == cmds
+    assert [c for piece in _pieces(wire, chunk) for c in parser.feed(piece)] == cmds
 
 
 @fitted(100)
@@ -92,10 +94,7 @@ def test_replies_round_trip_in_chunks(replies_in: list[p.Reply], chunk: int) -> 
     wire = b"".join(p.encode_reply(r) for r in replies_in)
     assert wire.count(b"\r\n") == len(replies_in)
     parser = p.ReplyParser()
-    got: list[object] = []
-    for i in range(0, len(wire), chunk):
-        got += parser.feed(wire[i : i + chunk])
-    assert got == replies_in
+    assert [r for piece in _pieces(wire, chunk) for r in parser.feed(piece)] == replies_in
 
 
 @fitted(300)
@@ -103,10 +102,10 @@ def test_replies_round_trip_in_chunks(replies_in: list[p.Reply], chunk: int) -> 
 def test_arbitrary_bytes_never_raise_nor_make_a_position(data: bytes, chunk: int) -> None:
     parser = p.ReplyParser(max_line=64)
     cparser = p.CommandParser(max_line=64)
-    for i in range(0, len(data), chunk):
-        for event in parser.feed(data[i : i + chunk]):
+    for piece in _pieces(data, chunk):
+        for event in parser.feed(piece):
             assert not isinstance(event, p.Position | p.StatusReport)
-        for c in cparser.feed(data[i : i + chunk]):
+        for c in cparser.feed(piece):
             assert isinstance(c, p.Command | p.UnknownCommand | p.ProtocolError)
 
 

@@ -21,20 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.text import Text
 
-from daemon.wire.events import (
-    ConnectedEvent,
-    DisconnectedEvent,
-    EstopEvent,
-    Event,
-    FaultEvent,
-    HomedEvent,
-    HomingProgressEvent,
-    HomingStoppedEvent,
-    MotionAbortedEvent,
-    MotionDoneEvent,
-    MotionStartedEvent,
-    ResetEvent,
-)
+from daemon.wire import events
 from daemon.wire.schema import (
     EVENT_ONLY_FAULTS,
     Mode,
@@ -357,24 +344,24 @@ class Model:
                 self.executed.append(p)
                 del self.executed[:-MAX_PATH_POINTS]
 
-    def apply_event(self, ev: Event) -> Text:
+    def apply_event(self, ev: events.Event) -> Text:
         match ev:
-            case HomingProgressEvent(details=d):
+            case events.HomingProgressEvent(details=d):
                 self.homing = Homing(d.index, d.total, d.step)
                 return self._line(ev.stamp, self._homing_text())
-            case HomedEvent():
+            case events.HomedEvent():
                 return self._line(ev.stamp, "homed", "green")
-            case HomingStoppedEvent(details=d):
+            case events.HomingStoppedEvent(details=d):
                 why = "stopped" if d.stopped else "FAILED"
                 style = "yellow" if d.stopped else "bold red"
                 return self._line(ev.stamp, f"homing {why}: {d.message}", style)
-            case MotionStartedEvent(details=d):
+            case events.MotionStartedEvent(details=d):
                 return self._line(
                     ev.stamp, f"motion {d.motion_id} started ({d.duration_s:.1f} s, {d.key})"
                 )
-            case MotionDoneEvent(details=d):
+            case events.MotionDoneEvent(details=d):
                 return self._line(ev.stamp, f"motion {d.motion_id} done", "green")
-            case MotionAbortedEvent(details=d):
+            case events.MotionAbortedEvent(details=d):
                 if self.run is not None and d.motion_id == self.run.motion_id:
                     self.run = None
                 return self._line(
@@ -382,25 +369,25 @@ class Model:
                     f"motion {d.motion_id} aborted ({d.outcome}): {d.reason}",
                     "bold yellow",
                 )
-            case FaultEvent(details=d):
+            case events.FaultEvent(details=d):
                 if d.code not in EVENT_ONLY_FAULTS:  # the planner down stops nothing
                     self.run = None
                 return self._line(ev.stamp, f"FAULT {d.code}: {d.message}", "bold red")
-            case EstopEvent(details=d):
+            case events.EstopEvent(details=d):
                 self.run = None
                 self.estop_latched, self.estop_stamp = True, ev.stamp
                 return self._line(ev.stamp, f"E-STOP ({d.source})", "bold red")
-            case ResetEvent():
+            case events.ResetEvent():
                 self.estop_latched = False
                 if self.refusal_code in LATCHED_CODES:  # what it refused for is cleared
                     self.refusal = self.refusal_code = None
                 return self._line(ev.stamp, "reset", "green")
-            case ConnectedEvent(details=d):
+            case events.ConnectedEvent(details=d):
                 kept = "kept" if d.homing_kept else "not kept"
                 return self._line(
                     ev.stamp, f"controller connected on {d.port} (homing {kept})", "green"
                 )
-            case DisconnectedEvent(details=d):
+            case events.DisconnectedEvent(details=d):
                 return self._line(ev.stamp, f"controller link lost: {d.message}", "bold red")
             case _:
                 assert_never(ev)
