@@ -16,8 +16,18 @@ from typing import Literal
 from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.driver import Driver, DriverEvent, DriverSettings, ReplyTimeouts
 from drivers.labvolt5250.link import LinkSettings
+from drivers.labvolt5250.model import JointPosition
 from fake_robot.controller import FakeRobotSettings
 from fake_robot.server import FakeRobotServer
+
+POSE = JointPosition(base=20.0, shoulder=100.0, elbow=-10.0, wrist_pitch=-60.0, wrist_roll=5.0)
+"""A pose well inside every limit, every joint away from zero."""
+
+
+def close_to(a: JointPosition, b: JointPosition, tol: float = 0.01) -> bool:
+    """Every joint (and the gripper) of `a` within `tol` of `b`'s."""
+    return all(abs(getattr(a, n) - getattr(b, n)) <= tol for n in a.__dataclass_fields__)
+
 
 FAST_AXES = ControllerAssumptions(max_joint_speed_deg_s=200.0, max_gripper_speed_mm_s=200.0)
 """Fast axes, assumed by the driver and emulated by the fake robot alike."""

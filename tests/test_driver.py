@@ -35,7 +35,9 @@ from fake_robot.server import FakeRobotServer
 from tests.conftest import wait_for
 from tests.fixtures_fake_robot import (
     FAST_DRIVER,
+    POSE,
     PtyPeer,
+    close_to,
     drain_events,
     fake_robot_driver,
     started_driver,
@@ -43,8 +45,6 @@ from tests.fixtures_fake_robot import (
 )
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
-
-POSE = JointPosition(base=20.0, shoulder=100.0, elbow=-10.0, wrist_pitch=-60.0, wrist_roll=5.0)
 
 
 @pytest.fixture
@@ -54,10 +54,6 @@ def session(tmp_path: Path) -> Iterator[tuple[FakeRobotServer, Driver]]:
         driver.remote()
         driver.hardhome()
         yield server, driver
-
-
-def close_to(a: JointPosition, b: JointPosition, tol: float = 0.01) -> bool:
-    return all(abs(getattr(a, n) - getattr(b, n)) <= tol for n in a.__dataclass_fields__)
 
 
 # ---------------------------------------------------------------- whole session

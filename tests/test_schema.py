@@ -24,11 +24,11 @@ from daemon.wire.schema import (
     SceneMessage,
     parse_request,
 )
-from drivers.labvolt5250.model import JOINTS as JOINT_NAMES
+from drivers.labvolt5250.joints import JOINTS
 from planner.scene import Obstacles
 
-XYZ = {"target": {"xyz_cm": [21.62, -27.067, 20.614], "pitch_deg": -90}}
-JOINTS = {
+XYZ_MOVE = {"target": {"xyz_cm": [21.62, -27.067, 20.614], "pitch_deg": -90}}
+JOINTS_MOVE = {
     "target": {
         "joints_deg": {"base": 0, "shoulder": 90, "elbow": 0, "wrist_pitch": -90, "wrist_roll": 0}
     }
@@ -36,11 +36,11 @@ JOINTS = {
 
 
 def test_design_examples_parse() -> None:
-    m = parse_request(MoveRequest, json.dumps({**XYZ, "options": {"speed_scale": 0.5}}))
+    m = parse_request(MoveRequest, json.dumps({**XYZ_MOVE, "options": {"speed_scale": 0.5}}))
     assert m.target.xyz_cm == (21.62, -27.067, 20.614)
     assert m.target.pitch_deg == -90
     assert m.options.speed_scale == 0.5 and m.options.replace is False
-    j = parse_request(MoveRequest, json.dumps(JOINTS).encode())
+    j = parse_request(MoveRequest, json.dumps(JOINTS_MOVE).encode())
     assert j.target.joints_deg is not None and j.target.joints_deg.shoulder == 90
 
 
@@ -78,7 +78,7 @@ def test_bad_moves_are_refused_naming_the_problem(payload: str, needle: str) -> 
 
 
 def test_both_targets_at_once_is_refused() -> None:
-    both = {"target": {**XYZ["target"], **JOINTS["target"]}}
+    both = {"target": {**XYZ_MOVE["target"], **JOINTS_MOVE["target"]}}
     with pytest.raises(RequestError, match="exactly one"):
         parse_request(MoveRequest, json.dumps(both))
 
@@ -144,8 +144,8 @@ def test_valid_moves_round_trip(xyz: tuple[float, float, float], scale: float) -
 
 def test_one_joint_vocabulary() -> None:
     """The wire's joint names are the arm model's, in its order."""
-    assert get_args(JointName) == JOINT_NAMES
-    assert tuple(JointsDeg.model_fields) == JOINT_NAMES
+    assert get_args(JointName) == JOINTS
+    assert tuple(JointsDeg.model_fields) == JOINTS
 
 
 def test_the_planners_codes_are_the_apis() -> None:

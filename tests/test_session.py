@@ -34,11 +34,10 @@ from drivers.labvolt5250.session import (
     Write,
 )
 from fake_robot.controller import FakeRobotSettings
-from tests.fixtures_fake_robot import FAST_AXES, FAST_CONTROLLER, FAST_DRIVER
+from tests.fixtures_fake_robot import FAST_AXES, FAST_CONTROLLER, FAST_DRIVER, POSE, close_to
 from tests.fixtures_session import Script, SimLine
 from tests.profiles import fitted
 
-POSE = JointPosition(base=20.0, shoulder=100.0, elbow=-10.0, wrist_pitch=-60.0, wrist_roll=5.0)
 FAR = JointPosition(-150.0, 100.0, -10.0, -60.0)  # a long move from home
 WIDE = JointPosition(-150.0, 115.0, -5.0, -60.0, -300.0, 100.0)  # 6-digit counts: a long line
 
@@ -60,10 +59,6 @@ def scripted(**update: object) -> SimLine:
     return SimLine(
         peer=Script(), settings=FAST_DRIVER.model_copy(update={"require_home": False, **update})
     )
-
-
-def close_to(a: JointPosition, b: JointPosition, tol: float = 0.01) -> bool:
-    return all(abs(getattr(a, n) - getattr(b, n)) <= tol for n in a.__dataclass_fields__)
 
 
 def runs_on_wire(sim: SimLine, since: int = 0) -> list[p.Command]:
@@ -504,14 +499,20 @@ def test_estop_while_idle_is_an_event_and_fails_the_next_tick() -> None:
     assert isinstance(reading, events.PositionReading)  # reading is fine
 
 
-def test_estop_between_tick_and_reply_fails_the_tick() -> None:
-    # at 9600 baud the tick's ~55 bytes take ~57 ms to arrive: the button is pressed meanwhile
+@pytest.mark.parametrize(
+    ("fault", "error"),
+    [("estop@0.01s", errors.EstopActive), ("limit@0.01s:base", errors.LimitTripped)],
+)
+def test_estop_or_limit_between_tick_and_reply_fails_the_tick(
+    fault: str, error: type[errors.DriverError]
+) -> None:
+    # at 9600 baud the tick's ~55 bytes take ~57 ms to arrive: the line comes meanwhile
     sim = homed_line()
     request = sim.stream(WIDE, 50)
-    sim.inject("estop@0.01s")
-    with pytest.raises(errors.EstopActive):
+    sim.inject(fault)
+    with pytest.raises(error):
         sim.wait(request, 1.0)
-    assert sim.session.estop_latched
+    assert sim.session.estop_latched == (error is errors.EstopActive)
     assert any(isinstance(c, p.GetPos) for _, c in sim.received[-2:])  # its P did come
 
 
@@ -575,14 +576,6 @@ def test_jog_to_switch_reports_limit_event() -> None:
     sim.run_until(sim.now + 3.0, lambda: bool(sim.seen(events.LimitHit)))
     assert sim.seen(events.LimitHit)
     assert sim.read_position().joints.base > 155.0
-
-
-def test_limit_fails_a_tick_after_its_reading() -> None:
-    sim = homed_line()
-    request = sim.stream(WIDE, 50)
-    sim.inject("limit@0.01s:base")
-    with pytest.raises(errors.LimitTripped):
-        sim.wait(request, 1.0)
 
 
 # ---------------------------------------------------------------- homing
