@@ -588,6 +588,15 @@ def slow_homing(duration_s: float) -> SimLine:
     return SimLine(controller=homing, settings=DriverSettings(), step_s=0.05)
 
 
+def homing_for(elapsed_s: float) -> tuple[SimLine, RequestId]:
+    """A 30-second HARDHOME (the request) that has run `elapsed_s`."""
+    sim = slow_homing(30.0)
+    sim.do(p.Remote())
+    home = sim.ask_for(lambda now: sim.session.hardhome(now))
+    sim.run_for(elapsed_s)
+    return sim, home
+
+
 def test_hardhome_refused_while_a_run_is_moving() -> None:
     sim = homed_line()
     s = sim.session
@@ -611,11 +620,8 @@ def test_hardhome_times_out_after_a_minute() -> None:
 
 
 def test_stop_ends_hardhome_at_once_unhomed() -> None:
-    sim = slow_homing(30.0)
+    sim, home = homing_for(6.0)
     s = sim.session
-    sim.do(p.Remote())
-    home = sim.ask_for(lambda now: s.hardhome(now))
-    sim.run_for(6.0)
     assert sim.progress and home not in sim.outcomes
     sim.call(s.stop)
     with pytest.raises(errors.HomingAborted):
@@ -626,11 +632,8 @@ def test_stop_ends_hardhome_at_once_unhomed() -> None:
 
 
 def test_software_estop_ends_hardhome_at_once() -> None:
-    sim = slow_homing(30.0)
+    sim, home = homing_for(2.0)
     s = sim.session
-    sim.do(p.Remote())
-    home = sim.ask_for(lambda now: s.hardhome(now))
-    sim.run_for(2.0)
     assert s.latch_estop(sim.now)
     sim.call(s.stop)
     with pytest.raises(errors.HomingAborted):
