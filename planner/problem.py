@@ -177,10 +177,12 @@ def _workspace_box(prob: Problem) -> tuple[FloatArray, FloatArray]:
     return lo, hi
 
 
-def _check_endpoint(
+def endpoint_pitch(
     arm: Arm, name: str, xyz: FloatArray, pitch: float | None, elbow_up: bool
 ) -> float:
-    """The pitch to use at an endpoint, or PlanError naming why there is none."""
+    """The pitch the planner uses at an endpoint (the given one, else the reachable one
+    nearest PREFERRED_PITCH_DEG with room around it), or PlanError naming why there is none;
+    the daemon's task check (daemon/task_check.py) asks it of every target."""
     where = f"the {name} ({xyz[0]:g}, {xyz[1]:g}, {xyz[2]:g}) cm"
     if pitch is not None:
         try:
@@ -340,8 +342,8 @@ def build(
                 f"the {name} ({p[0]:g}, {p[1]:g}, {p[2]:g}) cm is {how} obstacle {i + 1} "
                 f"(centre ({c[0]:g}, {c[1]:g}, {c[2]:g}) cm, diameter {2 * rad:g} cm)",
             )
-    p0 = _check_endpoint(arm, "start", start, pitch0, elbow_up)
-    p1 = _check_endpoint(arm, "goal", goal, pitch1, elbow_up)
+    p0 = endpoint_pitch(arm, "start", start, pitch0, elbow_up)
+    p1 = endpoint_pitch(arm, "goal", goal, pitch1, elbow_up)
     # the goal's own problem with the table, named before any search (after its reach): its
     # tool point must clear the table by the margin (and, for the whole arm, the gripper)
     need = margin + (arm.radii.gripper_cm if whole_arm else 0.0)
