@@ -205,7 +205,7 @@ def _judge_approach(
     )
     end = arm.fk_array(q[None, :])[0]
     start = end - approach_cm * axis
-    where = f"the approach point {_cm(start)}, {approach_cm:g} cm back along the tool axis"
+    where = f"the approach point {_cm(start)} ({approach_cm:g} cm back along the tool axis)"
     n = max(2, math.ceil(approach_cm / APPROACH_STEP_CM)) + 1
     points = start[None, :] + np.linspace(0.0, 1.0, n)[:, None] * (end - start)[None, :]
     poses = _segment_poses(arm, points, float(q[3]), q, elbow_up)
@@ -216,7 +216,9 @@ def _judge_approach(
             raise _Refused("unreachable", f"{where} is out of reach {err.reason}") from None
         except JointLimitViolation as err:
             raise _Refused("joint_limit", f"{where}: {err}") from None
-        raise _Refused("unreachable", f"the straight approach from {where} leaves the arm's reach")
+        raise _Refused(
+            "unreachable", f"the straight approach from {_cm(start)} leaves the arm's reach"
+        )
     excess = arm.limit_excess_deg(poses)
     if excess.max() > 0:
         k = int(np.flatnonzero(excess > 0)[0])
@@ -225,7 +227,9 @@ def _judge_approach(
             arm.raise_for_limits(poses[k])
         except JointLimitViolation as err:
             raise _Refused("joint_limit", f"{at}: {err}") from None
-    _judge_clearance(arm, poses, obstacles, margin_cm, f"on the straight approach from {where}")
+    _judge_clearance(
+        arm, poses, obstacles, margin_cm, f"on the straight approach from {_cm(start)}"
+    )
     if target.joints_deg is not None:
         pose = JointPosition.from_array(poses[0], target.joints_deg.wrist_roll)
         return Target(joints_deg=JointsDeg.model_validate(pose.as_dict()))
