@@ -32,7 +32,7 @@ from daemon.wire.task import (
     StepNumber,
     Task,
     WaitStep,
-    step_label,
+    step_where,
 )
 from drivers.labvolt5250.model import ArmModel, JointLimitViolation, JointPosition, Unreachable
 from planner.clearance import capsule_plane_clearance, capsule_sphere_clearance
@@ -57,9 +57,8 @@ class TaskProblem:
     message: str
 
     def __str__(self) -> str:
-        line = f" (line {self.line})" if self.line is not None else ""
         point = f", point '{self.point}'" if self.point is not None else ""
-        return f"step {step_label(self.step)}{line}{point}: {self.message}"
+        return f"{step_where(self.step, self.line)}{point}: {self.message}"
 
 
 @dataclass(frozen=True)
@@ -144,8 +143,8 @@ def _judge_gripper(arm: ArmModel, setting: float | str) -> None:
     """An opening in mm within the gripper's limits ('open' and 'close' are the driver's)."""
     lim = arm.limits.gripper_mm
     if isinstance(setting, float) and not lim.contains(setting):
-        mm = setting
-        raise _Refused("joint_limit", str(JointLimitViolation("gripper_mm", mm, lim.low, lim.high)))
+        why = JointLimitViolation("gripper_mm", setting, lim.low, lim.high)
+        raise _Refused("joint_limit", str(why))
 
 
 def _judge_move(
@@ -208,8 +207,8 @@ def _judge_approach(
     where = f"the approach point {_cm(start)} ({approach_cm:g} cm back along the tool axis)"
     n = max(2, math.ceil(approach_cm / APPROACH_STEP_CM)) + 1
     points = start[None, :] + np.linspace(0.0, 1.0, n)[:, None] * (end - start)[None, :]
-    poses = _segment_poses(arm, points, float(q[3]), q, elbow_up)
-    if poses is None:
+    poses, reached = _segment_poses(arm, points, float(q[3]), q, elbow_up)
+    if not reached[0]:
         try:
             arm.ik(start, float(q[3]))
         except Unreachable as err:
@@ -217,7 +216,13 @@ def _judge_approach(
         except JointLimitViolation as err:
             raise _Refused("joint_limit", f"{where}: {err}") from None
         raise _Refused(
-            "unreachable", f"the straight approach from {_cm(start)} leaves the arm's reach"
+            "unreachable", f"{where} is out of reach with the arm posed as at the target"
+        )
+    if not reached.all():
+        out = _cm(points[int(np.flatnonzero(~reached)[0])])
+        raise _Refused(
+            "unreachable",
+            f"the straight approach from {_cm(start)} leaves the arm's reach at {out}",
         )
     excess = arm.limit_excess_deg(poses)
     if excess.max() > 0:
@@ -238,14 +243,15 @@ def _judge_approach(
 
 def _segment_poses(
     arm: ArmModel, points: FloatArray, pitch_deg: float, q_end: FloatArray, elbow_up: bool
-) -> FloatArray | None:
-    """The poses along the segment on the IK branch that ends at the target's pose (None:
-    some point is out of reach)."""
-    for over_top in (False, True):
-        poses, ok = arm.ik_array(points, np.full(points.shape[0], pitch_deg), elbow_up, over_top)
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """The poses along the segment on the IK branch of the target's pose (the one that ends
+    there: leaning over the base or not), and which of them reach their point."""
+    pitches = np.full(points.shape[0], pitch_deg)
+    branches = [arm.ik_array(points, pitches, elbow_up, over_top) for over_top in (False, True)]
+    for poses, reached in branches:
         if np.allclose(poses[-1], q_end, atol=1e-6):
-            return poses if bool(ok.all()) else None
-    return None
+            return poses, reached
+    return branches[0]
 
 
 def _judge_clearance(

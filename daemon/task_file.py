@@ -26,7 +26,7 @@ from daemon.wire.task import (
     StepNumber,
     Task,
     did_you_mean,
-    step_label,
+    step_where,
 )
 from planner.scene import SceneError, load_scene
 
@@ -113,13 +113,12 @@ def _steps(
 
 def _step(raw: Any, number: StepNumber, lines: dict[StepNumber, int]) -> BaseModel:
     line = lines.get(number)
-    where = f"step {step_label(number)}"
+    where = step_where(number, line)
     if line is None:
         raise TaskFileError(
             f"{where}: write each step as a [[steps]] table ([[steps.steps]] in a repeat), not "
             "an inline array: errors name a step by its table's line"
         )
-    where += f" (line {line})"
     if not isinstance(raw, dict):
         raise TaskFileError(f"{where}: a step is a table, got {raw!r}")
     for key in raw:

@@ -23,7 +23,7 @@ from daemon.wire.task import (
     Step,
     StepNumber,
     WaitStep,
-    step_label,
+    step_where,
 )
 
 
@@ -36,9 +36,8 @@ class _Leg:
     @property
     def where(self) -> str:
         """`step 3.2 (line 14), round 2`: for progress and refusals."""
-        line = f" (line {self.line})" if self.line is not None else ""
         rounds = f", round {'.'.join(str(r) for r in self.rounds)}" if self.rounds else ""
-        return f"step {step_label(self.step)}{line}{rounds}"
+        return f"{step_where(self.step, self.line)}{rounds}"
 
 
 @dataclass(frozen=True, kw_only=True)

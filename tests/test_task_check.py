@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from daemon.config import load_config
@@ -209,3 +211,17 @@ def test_the_legs_come_out_in_order_with_approach_retreat_and_repeats() -> None:
     ]
     assert legs[1].where == "step 2.1 (line 12), round 1"
     assert legs[0].line == 8 and legs[-1].line == 23
+
+
+def test_the_docs_tasks_check_clean_and_show_the_example_file() -> None:
+    text = (REPO / "docs" / "tasks.md").read_text()
+    blocks = re.findall(r"```toml\n(.*?)```", text, re.DOTALL)
+    tasks = [parse_task(block, REPO / "scenes") for block in blocks]
+    for task in tasks:
+        assert isinstance(check_task(task, ARM, task_obstacles(task), MARGIN_CM, {}), CheckedTask)
+
+    def unlined(task: Task) -> str:
+        return re.sub(r',?"line":\d+', "", task.model_dump_json())
+
+    example = load_task(REPO / "scenes" / "pick_place_case1.toml")
+    assert unlined(tasks[-1]) == unlined(example)

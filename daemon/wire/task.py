@@ -37,9 +37,11 @@ StepNumber = tuple[int, ...]
 PointName = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")]
 
 
-def step_label(number: StepNumber) -> str:
-    """`3.2` for (3, 2): how operators number nested steps."""
-    return ".".join(str(n) for n in number)
+def step_where(number: StepNumber, line: int | None) -> str:
+    """`step 3.2 (line 14)`, or `step 3.2` for a step that came without a file: how every
+    message names a step (operators number nested steps so)."""
+    at = f" (line {line})" if line is not None else ""
+    return f"step {'.'.join(str(n) for n in number)}{at}"
 
 
 def did_you_mean(word: str, known: Iterable[str]) -> str:
@@ -64,9 +66,7 @@ class _Step(Strict):
 
     @property
     def where(self) -> str:
-        """`step 3.2 (line 14)`, or `step 3.2` for a step that came without a file."""
-        line = f" (line {self.line})" if self.line is not None else ""
-        return f"step {step_label(self._number)}{line}"
+        return step_where(self._number, self.line)
 
 
 class HomeStep(_Step):
