@@ -48,10 +48,9 @@ def load_task(path: str | Path, taught: Collection[str] = ()) -> Task:
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise TaskFileError(f"cannot read task file {p}: {err.strerror or err}") from None
-    except UnicodeDecodeError:
-        raise TaskFileError(f"task file {p} is not UTF-8 text") from None
+    except (OSError, UnicodeDecodeError) as err:
+        why = err.strerror if isinstance(err, OSError) else "not UTF-8 text"
+        raise TaskFileError(f"cannot read task file {p}: {why or err}") from None
     try:
         return parse_task(text, p.parent, taught)
     except TaskFileError as err:
