@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from daemon.task_file import TaskFileError, load_task, parse_task, step_lines
 from daemon.wire.schema import Target
@@ -264,3 +265,24 @@ def test_the_file_is_named_in_every_refusal(tmp_path: Path) -> None:
         load_task(path)
     with pytest.raises(TaskFileError, match="cannot read task file"):
         load_task(tmp_path / "none.toml")
+
+
+# ---------------------------------------------------------------- the wire
+
+
+def test_a_program_sends_a_task_as_strictly_as_any_request() -> None:
+    for bad, says in [
+        ('[{"wait_s": 1, "foo": 2}]', "extra_forbidden"),
+        ('[{"wait_s": "1"}]', "float_type"),
+        ('[{"move": "a", "home": true}]', "step_action"),
+        ("[]", "too_short"),
+    ]:
+        with pytest.raises(ValidationError) as err:
+            Task.model_validate_json('{"name": "x", "steps": ' + bad + "}")
+        assert err.value.errors()[0]["type"] == says
+
+
+def test_a_step_placed_twice_is_numbered_at_each_place() -> None:
+    wait = WaitStep(wait_s=1.0)
+    task = Task(name="x", steps=(wait, RepeatStep(repeat=2, steps=(wait,)), wait))
+    assert [s.where for s in task.walk()] == ["step 1", "step 2", "step 2.1", "step 3"]

@@ -13,7 +13,8 @@ step 3, shown `step 3.2`. Messages name a step so (`Step.where`).
 A task is bounded where it is validated, before anything expands it: its repeats may not
 make it more than MAX_TASK_STEPS steps (`repeat = 1000000000` is refused at once).
 
-Like schema.py, it imports nothing beyond pydantic and the wire's own models.
+Like schema.py, it imports nothing beyond pydantic, the schema and the workspace bound:
+any program can build and send a task.
 """
 
 from __future__ import annotations
