@@ -20,6 +20,7 @@ matplotlib is an optional extra, imported here only, with the Agg backend (no di
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
@@ -32,7 +33,11 @@ from planner.results import Plan
 from planner.scene import Scene
 
 if TYPE_CHECKING:
+    from matplotlib.artist import Artist
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from matplotlib.gridspec import SubplotSpec
+    from mpl_toolkits.mplot3d.axes3d import Axes3D
 
 CUBE_CM = 2.0  # the paper's start and goal markers: 2 cm cubes
 SAMPLES = 2000
@@ -139,6 +144,32 @@ def _curves(plan: Plan) -> list[_Curve]:
 def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> None:
     """Write a PNG: 3D view, top view and side view, one legend, the lengths in the title;
     the same bytes for the same plan."""
+    _save(lambda: _draw(scene, plan, name), path)
+
+
+def save_execution_figure(
+    scene: Scene,
+    planned_cm: FloatArray,
+    executed_cm: FloatArray,
+    joints: Joints,
+    path: str | Path,
+    title: str,
+) -> None:
+    """Write a PNG of a motion as planned and as executed: both tool paths among the
+    spheres in the three views of `save_figure`, and the joint angles over time."""
+    _save(lambda: _draw_execution(scene, planned_cm, executed_cm, joints, title), path)
+
+
+class Joints(NamedTuple):
+    """Joint angles over a motion, as planned (the setpoints) and as measured."""
+
+    t_s: FloatArray  # (N,)
+    names: tuple[str, ...]
+    planned_deg: FloatArray  # (N, len(names))
+    measured_deg: FloatArray
+
+
+def _save(draw: Callable[[], Figure], path: str | Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -146,25 +177,26 @@ def save_figure(scene: Scene, plan: Plan, path: str | Path, name: str = "") -> N
 
     with matplotlib.rc_context(matplotlib.rcParamsDefault):
         matplotlib.use("Agg")  # rcParamsDefault names the default backend
-        fig = _draw(scene, plan, name)
+        fig = draw()
         title = fig.get_suptitle()
         fig.savefig(path, dpi=100, metadata={"Software": None, "Title": title})
         plt.close(fig)
 
 
-def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
-    import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
+_Views = tuple["Axes3D", list[tuple["Axes", _View]]]
+
+
+def _views(fig: Figure, cells: Sequence[SubplotSpec]) -> _Views:
+    ax3 = fig.add_subplot(cells[0], projection="3d")
+    return ax3, [(fig.add_subplot(cells[1]), TOP), (fig.add_subplot(cells[2]), SIDE)]
+
+
+def _draw_scene(views: _Views, scene: Scene) -> None:
+    """The spheres, numbered, and the start and goal cubes."""
     from matplotlib.patches import Circle, Rectangle
-    from matplotlib.patheffects import Normal, Stroke
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    curves = _curves(plan)
-    fig = plt.figure(figsize=(15, 5.6), layout="constrained")
-    grid = fig.add_gridspec(1, 3, width_ratios=(1.5, 1, 1))
-    ax3 = fig.add_subplot(grid[0], projection="3d")
-    views = [(fig.add_subplot(grid[1]), TOP), (fig.add_subplot(grid[2]), SIDE)]
-
+    ax3, flat = views
     u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
     obstacles = scene.obstacles
     for i, (c, r) in enumerate(zip(obstacles.centers_cm, obstacles.radii_cm, strict=True)):
@@ -176,7 +208,7 @@ def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
             alpha=0.35,
             linewidth=0,
         )
-        for ax, view in views:
+        for ax, view in flat:
             a, b = view.axes
             ax.add_patch(Circle((c[a], c[b]), r, color="tab:gray", alpha=0.5, zorder=2))
             ax.annotate(str(i + 1), (c[a], c[b]), ha="center", va="center", fontsize=8, zorder=4)
@@ -187,7 +219,7 @@ def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
         ax3.add_collection3d(
             Poly3DCollection(_cube_faces(p, CUBE_CM), facecolor=colour, edgecolor="k")
         )
-        for ax, view in views:
+        for ax, view in flat:
             a, b = view.axes
             ax.add_patch(
                 Rectangle(
@@ -200,16 +232,23 @@ def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
                     zorder=5,
                 )
             )
+
+
+def _draw_curves(views: _Views, scene: Scene, curves: Sequence[_Curve]) -> None:
+    """Each curve in 3D, and in the two views solid in front of a sphere, dotted behind."""
+    from matplotlib.patheffects import Normal, Stroke
+
+    ax3, flat = views
     edge = [Stroke(linewidth=FRONT_EDGE, foreground="white"), Normal()]
     for curve in curves:
         pts = curve.points_cm
         # in 3D, short pieces: each is sorted by depth against the spheres, so the curve is
         # drawn in front of a sphere only where it is in front
-        cuts = np.linspace(0, len(pts) - 1, SEGMENTS_3D + 1).astype(int)
+        cuts = np.linspace(0, len(pts) - 1, min(SEGMENTS_3D, len(pts) - 1) + 1).astype(int)
         for k, (i, j) in enumerate(itertools.pairwise(cuts)):
             seg = pts[i : j + 1]
             ax3.plot(*seg.T, curve.style, color=curve.colour, label=None if k else curve.label)
-        for ax, view in views:
+        for ax, view in flat:
             a, b = view.axes
             hid = hidden(pts, scene, view)
             back = np.where(hid, 1.0, np.nan)
@@ -230,25 +269,12 @@ def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
                 zorder=3,
                 path_effects=edge,
             )
-    touching = contacts(curves[-1].points_cm, scene, plan.margin_cm)
-    for i, idx in touching:
-        pts = curves[-1].points_cm[idx]
-        closest = curves[-1].points_cm[idx[len(idx) // 2]]
-        ax3.plot(*pts.T, color=CONTACT_COLOUR, linewidth=4, alpha=0.8, zorder=6)
-        ax3.plot(*closest[:, None], "o", color=CONTACT_COLOUR, mec="k", ms=7, zorder=7)
-        for ax, view in views:
-            a, b = view.axes
-            ax.plot(pts[:, a], pts[:, b], color=CONTACT_COLOUR, linewidth=4, alpha=0.7, zorder=6)
-            ax.plot(closest[a], closest[b], "o", color=CONTACT_COLOUR, mec="k", ms=7, zorder=7)
-            ax.annotate(
-                f"touches {i + 1}",
-                (closest[a], closest[b]),
-                xytext=(8, -12),
-                textcoords="offset points",
-                fontsize=8,
-                zorder=7,
-            )
-    side = views[1][0]
+
+
+def _finish_views(views: _Views, scene: Scene, curves: Sequence[_Curve]) -> None:
+    """The table in the side view, one scale on every axis, titles and labels."""
+    ax3, flat = views
+    side = flat[1][0]
     side.axhline(scene.table_z_cm, color="saddlebrown", lw=1.5, label="table")
 
     # equal scale on all axes, so that spheres look like spheres ("to scale")
@@ -262,18 +288,59 @@ def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
     ax3.set_box_aspect(tuple(hi - lo), zoom=1.15)
     lo[2] = min(lo[2], scene.table_z_cm - 1.0)  # the side view shows the table
     ax3.set(xlabel=AXIS[0], ylabel=AXIS[1], zlabel=AXIS[2], title="3D")
-    for ax, view in views:
+    for ax, view in flat:
         a, b = view.axes
         ax.set(xlim=(lo[a], hi[a]), ylim=(lo[b], hi[b]), title=view.title)
         ax.set(xlabel=AXIS[a], ylabel=AXIS[b])
         ax.set_aspect("equal")
-    handles = [h for ax in (ax3, views[0][0], side) for h in ax.get_legend_handles_labels()[0]]
+
+
+def _legend_handles(views: _Views) -> list[Artist]:
+    """Every labelled artist of the views, and the key to the dotted "behind" style."""
+    from matplotlib.lines import Line2D
+
+    ax3, flat = views
+    handles = [h for ax in (ax3, flat[0][0], flat[1][0]) for h in ax.get_legend_handles_labels()[0]]
     behind = Line2D([], [], linestyle=BEHIND_STYLE, color="0.3", alpha=BEHIND_ALPHA)
     behind.set_label("2-D views: dotted, faint = behind a sphere; solid over one = in front")
+    return [*handles, behind]
+
+
+def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    curves = _curves(plan)
+    fig = plt.figure(figsize=(15, 5.6), layout="constrained")
+    grid = fig.add_gridspec(1, 3, width_ratios=(1.5, 1, 1))
+    views = _views(fig, [grid[0], grid[1], grid[2]])
+    ax3, flat = views
+    _draw_scene(views, scene)
+    _draw_curves(views, scene, curves)
+    touching = contacts(curves[-1].points_cm, scene, plan.margin_cm)
+    for i, idx in touching:
+        pts = curves[-1].points_cm[idx]
+        closest = curves[-1].points_cm[idx[len(idx) // 2]]
+        ax3.plot(*pts.T, color=CONTACT_COLOUR, linewidth=4, alpha=0.8, zorder=6)
+        ax3.plot(*closest[:, None], "o", color=CONTACT_COLOUR, mec="k", ms=7, zorder=7)
+        for ax, view in flat:
+            a, b = view.axes
+            ax.plot(pts[:, a], pts[:, b], color=CONTACT_COLOUR, linewidth=4, alpha=0.7, zorder=6)
+            ax.plot(closest[a], closest[b], "o", color=CONTACT_COLOUR, mec="k", ms=7, zorder=7)
+            ax.annotate(
+                f"touches {i + 1}",
+                (closest[a], closest[b]),
+                xytext=(8, -12),
+                textcoords="offset points",
+                fontsize=8,
+                zorder=7,
+            )
+    _finish_views(views, scene, curves)
+    handles = _legend_handles(views)
     touch = Line2D([], [], color=CONTACT_COLOUR, linewidth=4, alpha=0.7, marker="o", mec="k")
     touched = ", ".join(f"sphere {i + 1}" for i, _ in touching) or "none"
     touch.set_label(f"touches a sphere: clearance {plan.margin_cm:g} cm, the margin ({touched})")
-    handles += [behind, touch]
+    handles += [touch]
     fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=9)
     what = f"{name}, " if name else ""
     initial = "" if plan.initial is None else f"{plan.initial.length_cm:.2f} cm unoptimised, "
@@ -281,4 +348,35 @@ def _draw(scene: Scene, plan: Plan, name: str) -> Figure:
         f"{what}{what_was_planned(plan)}: {initial}{plan.length_cm:.2f} cm optimised "
         f"({plan.preset}); lengths of the tool point's path"
     )
+    return fig
+
+
+def _draw_execution(
+    scene: Scene, planned_cm: FloatArray, executed_cm: FloatArray, joints: Joints, title: str
+) -> Figure:
+    import matplotlib.pyplot as plt
+
+    curves = [
+        _Curve(
+            "planned (the setpoints sent)", np.round(planned_cm, ROUND_DECIMALS), "tab:blue", "--"
+        ),
+        _Curve("executed (measured)", np.round(executed_cm, ROUND_DECIMALS), "tab:red", "-"),
+    ]
+    fig = plt.figure(figsize=(15, 10), layout="constrained")
+    grid = fig.add_gridspec(2, 3, width_ratios=(1.5, 1, 1), height_ratios=(1.4, 1))
+    views = _views(fig, [grid[0, 0], grid[0, 1], grid[0, 2]])
+    _draw_scene(views, scene)
+    _draw_curves(views, scene, curves)
+    _finish_views(views, scene, curves)
+    fig.legend(handles=_legend_handles(views), loc="outside lower center", ncol=4, fontsize=9)
+    ax = fig.add_subplot(grid[1, :])
+    for k, name in enumerate(joints.names):
+        colour = f"C{k}"
+        ax.plot(joints.t_s, joints.planned_deg[:, k], "--", color=colour, label=f"{name} planned")
+        ax.plot(joints.t_s, joints.measured_deg[:, k], "-", color=colour, label=f"{name} measured")
+    ax.set(xlabel="time from the motion's start (s)", ylabel="joint angle (deg)")
+    ax.set_title("joint angles: planned (the setpoints sent, dashed) and measured (solid)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8)
+    fig.suptitle(title)
     return fig
