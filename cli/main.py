@@ -33,6 +33,7 @@ COMMANDS: dict[str, str] = {
     "events": "watch",
     "scene": "scene",
     "plan": "plan",
+    "report": "report",
     "fake-robot": "fake_robot",
     "router": "router",
     "tui": "tui",

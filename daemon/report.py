@@ -28,7 +28,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon.journal_motions import NO_OBSTACLES_CM, Counts, Motion, Outcome
+from daemon.wire.schema import PlanSummary
 from drivers.labvolt5250.model import ArmModel
+from planner import spline
 
 FloatArray = NDArray[np.float64]
 RunningOutcome = Outcome | None  # None: no outcome journalled yet
@@ -108,6 +110,14 @@ def trace(motion: Motion, arm: ArmModel) -> Trace:
         sent_cm=arm.fk_array(sent),
         measured_cm=arm.fk_array(path),
     )
+
+
+def planned_curve_cm(plan: PlanSummary, samples: int = 2001) -> FloatArray:
+    """The plan's tool path: its control points as the spline they are (api.md: piece k is
+    points[k*d : k*d + d + 1]; no piece_degree, one Bezier curve of them all)."""
+    points = np.asarray(plan.control_points_cm, dtype=float)
+    pieces = spline.split(points, plan.piece_degree or len(points) - 1)
+    return spline.evaluate(pieces, np.linspace(0.0, 1.0, samples))
 
 
 def path_length_cm(points_cm: FloatArray) -> float:

@@ -358,7 +358,7 @@ def _draw_execution(
 
     curves = [
         _Curve(
-            "planned (the setpoints sent)", np.round(planned_cm, ROUND_DECIMALS), "tab:blue", "--"
+            "planned (the plan's curve)", np.round(planned_cm, ROUND_DECIMALS), "tab:blue", "--"
         ),
         _Curve("executed (measured)", np.round(executed_cm, ROUND_DECIMALS), "tab:red", "-"),
     ]

@@ -51,6 +51,8 @@ NOT_RUN = {
     "behind that router (tests/test_access.py)",
     "labvolt tui": "the full-screen terminal UI: tests/test_tui_pilot.py runs it under Pilot",
     "labvolt demo": "the full-screen demo: tests/test_tui_demo.py runs it in tmux",
+    "labvolt report": "reads a journal of motions with their ticks: tests/test_report.py "
+    "writes such journals and runs it on them",
 }
 NOT_RUN_ANYWHERE = {
     "--connect tcp/10.0.0.5:7447": "a daemon on another machine of the lab's network",
