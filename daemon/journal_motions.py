@@ -2,8 +2,8 @@
 start, its control ticks and its outcome, and the task runs' steps; from the records alone,
 so a report needs no daemon.
 
-Scene versions start at 1 again with every daemon start, so a plan's scene is the one of
-its version last recorded before it since its daemon started (`daemon_started`). Records of
+Scene versions start at 1 again with every daemon start (which journals its scene as version
+1), so a plan's scene is the one of its version last recorded before it. Records of
 the kinds read here that are not what the daemon writes fail loudly (`JournalFormatError`):
 a report from half its records would read as a report of all of them. Fields the daemon
 adds later are ignored.
@@ -197,8 +197,6 @@ def motions_of(records: Iterable[Mapping[str, Any]]) -> JournalMotions:
         if kind == "plan" and "motion_id" not in rec:
             continue
         match kind:
-            case "daemon_started":
-                scenes.clear()
             case "scene":
                 s = _parse(_SceneEntry, rec)
                 centers = [o.center_cm for o in s.obstacles]

@@ -83,7 +83,15 @@ class Trace:
     sent_deg: FloatArray  # (N, 4) base, shoulder, elbow, wrist_pitch (absolute)
     measured_deg: FloatArray  # (N, 4)
     sent_cm: FloatArray  # (N, 3) tool points
-    measured_cm: FloatArray  # (N, 3), then the pose it came to rest at, if journalled
+    measured_cm: FloatArray  # (N, 3)
+    rest_cm: FloatArray | None  # (3,) where it came to rest (`motion_done`), if it did
+
+    @property
+    def executed_cm(self) -> FloatArray:
+        """The tool point's path: the measured ticks, then where the arm came to rest."""
+        if self.rest_cm is None:
+            return self.measured_cm
+        return np.vstack([self.measured_cm, self.rest_cm])
 
 
 def _joints_deg(arm: ArmModel, counts: Sequence[Counts]) -> FloatArray:
@@ -102,13 +110,13 @@ def trace(motion: Motion, arm: ArmModel) -> Trace:
     sent = _joints_deg(arm, [t.sent for t in motion.ticks])
     measured = _joints_deg(arm, [t.measured for t in motion.ticks])
     rest = motion.outcome.counts if motion.outcome is not None else None
-    path = measured if rest is None else np.vstack([measured, _joints_deg(arm, [rest])])
     return Trace(
         t_s=np.array([t.t_s for t in motion.ticks]) - motion.started_t_s,
         sent_deg=sent,
         measured_deg=measured,
         sent_cm=arm.fk_array(sent),
-        measured_cm=arm.fk_array(path),
+        measured_cm=arm.fk_array(measured),
+        rest_cm=None if rest is None else arm.fk_array(_joints_deg(arm, [rest]))[0],
     )
 
 
@@ -154,11 +162,11 @@ def report_motion(motion: Motion, arm: ArmModel) -> MotionReport:
             plan.length_cm, plan.duration_s, None if no_obstacles else plan.min_clearance_cm
         ),
         executed=Executed(
-            length_cm=path_length_cm(tr.measured_cm),
+            length_cm=path_length_cm(tr.executed_cm),
             duration_s=_duration_s(motion),
-            min_clearance_cm=_clearance_cm(motion, tr.measured_cm),
+            min_clearance_cm=_clearance_cm(motion, tr.executed_cm),
             max_following_error_mm=float(
-                10.0 * np.linalg.norm(tr.sent_cm - tr.measured_cm[: len(tr.sent_cm)], axis=1).max()
+                10.0 * np.linalg.norm(tr.sent_cm - tr.measured_cm, axis=1).max()
             ),
         ),
     )

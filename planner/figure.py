@@ -9,6 +9,9 @@ curve that rides on a sphere's near side does not read as a collision. The title
 was planned (the tool point alone or the whole arm, and the margin) and from where (the
 scene's start), since those decide the length.
 
+The same views draw a motion as executed beside its plan (`save_execution_figure`, for
+`labvolt report --plot`), above its joint angles over time.
+
 The PNG is the same bytes for the same plan: matplotlib's own defaults (not the user's
 matplotlibrc), no version or date in its metadata, coordinates rounded to 1 µm so that a
 last-digit difference in the plan moves no pixel. `make plan` rewrites docs/paper_case2.png
@@ -161,7 +164,7 @@ def save_execution_figure(
 
 
 class Joints(NamedTuple):
-    """Joint angles over a motion, as planned (the setpoints) and as measured."""
+    """Joint angles over a motion, as planned (the setpoints sent) and as measured."""
 
     t_s: FloatArray  # (N,)
     names: tuple[str, ...]
@@ -356,11 +359,11 @@ def _draw_execution(
 ) -> Figure:
     import matplotlib.pyplot as plt
 
-    curves = [
+    curves = [  # the planned one dashed over the executed, which it mostly covers
+        _Curve("executed (measured)", np.round(executed_cm, ROUND_DECIMALS), "tab:red", "-"),
         _Curve(
             "planned (the plan's curve)", np.round(planned_cm, ROUND_DECIMALS), "tab:blue", "--"
         ),
-        _Curve("executed (measured)", np.round(executed_cm, ROUND_DECIMALS), "tab:red", "-"),
     ]
     fig = plt.figure(figsize=(15, 10), layout="constrained")
     grid = fig.add_gridspec(2, 3, width_ratios=(1.5, 1, 1), height_ratios=(1.4, 1))

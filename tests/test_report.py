@@ -71,6 +71,7 @@ class Writer:
         ticks: bool = True,
         settle_s: float = 0.3,
         pitch_deg: tuple[float, float] = (PITCH_DEG, PITCH_DEG),
+        outcome: str = "motion_done",
     ) -> None:
         pts = np.asarray(points_cm, dtype=float)
         ctrl = np.asarray(pts[[0, -1]] if control_points_cm is None else control_points_cm, float)
@@ -91,7 +92,11 @@ class Writer:
             self.journal.append("motion_tick", motion_id=motion_id, sent=c, measured=measured)
         self.clock.now = start + (len(pts) - 1) * DT_S + settle_s
         rest = [a + b for a, b in zip(counts[-1], offset_counts, strict=True)]
-        self.journal.append("motion_done", motion_id=motion_id, counts=rest)
+        if outcome == "motion_done":
+            self.journal.append(outcome, motion_id=motion_id, counts=rest)
+        else:
+            self.clock.now += 3600.0  # an interruption is journalled at the next start
+            self.journal.append(outcome, motion_id=motion_id, reason="daemon stopped")
         self.clock.now += 1.0
 
 
@@ -170,6 +175,16 @@ def test_clearance_is_the_surface_distance_to_the_plans_scene(
     }
     assert docs["near"]["executed"]["min_clearance_cm"] == pytest.approx(7.0, abs=0.005)
     assert docs["below"]["executed"]["min_clearance_cm"] == pytest.approx(4.0, abs=0.005)
+
+
+def test_an_interrupted_motion_ends_at_its_last_tick(
+    writer: Writer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    writer.motion("cut", line(21), outcome="motion_interrupted")
+    [doc] = report_json(capsys, "--journal", str(writer.path))
+    assert doc["outcome"] == "interrupted"
+    assert doc["executed"]["duration_s"] == pytest.approx(2.0)  # 20 ticks, no settling
+    assert doc["executed"]["length_cm"] == pytest.approx(20.0, abs=0.01)  # no rest pose
 
 
 def test_no_obstacles_no_clearance(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

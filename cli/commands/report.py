@@ -243,7 +243,7 @@ def _plot(motion: Motion, report: MotionReport, arm: ArmModel, target: str) -> i
 
         joints = Joints(tr.t_s, ("base", "shoulder", "elbow", "wrist_pitch"), tr.sent_deg,
                         tr.measured_deg)  # fmt: skip
-        save_execution_figure(drawn, planned_curve_cm(plan), tr.measured_cm, joints, target, title)
+        save_execution_figure(drawn, planned_curve_cm(plan), tr.executed_cm, joints, target, title)
     except ImportError:
         return fail(NAME, "--plot needs matplotlib (pip install labvolt[plot])", EXIT_USAGE)
     except (OSError, ValueError) as err:
@@ -297,8 +297,8 @@ def _table4_text(rows: Sequence[Row]) -> str:
     lines = [
         "The paper's Table 4 (what its arm executed) with its Table 3 (what it planned), and "
         "ours from the journal",
-        f"{'':<16}{'total time taken (s)':>{2 * w}}{'total distance (cm)':>{2 * w}}"
-        f"{'planned distance (cm)':>{2 * w}}{'executed / planned':>{2 * w}}",
+        f"{'':<16}{'total time taken (s)':^{2 * w}}{'total distance (cm)':^{2 * w}}"
+        f"{'planned distance (cm)':^{2 * w}}{'executed / planned':^{2 * w}}",
         f"{'case':<8}{'source':<8}" + f"{'without PSO':>{w}}{'with PSO':>{w}}" * 4,
     ]
     notes = []
