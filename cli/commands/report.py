@@ -115,12 +115,17 @@ def run(args: argparse.Namespace) -> int:
         )
     try:
         journal = motions_of(read_records(path))
+    except JournalFormatError as exc:
+        return fail(NAME, f"{path}: {exc}")
+    except OSError as exc:
+        return fail(NAME, f"cannot read {path}: {exc.strerror or exc}", EXIT_USAGE)
+    try:
         if args.table4:
             return _table4(args, journal, cfg.arm)
         if args.task:
             return _run_report(args, journal, cfg.arm)
         return _one_motion(args, journal, cfg.arm, path)
-    except (JournalFormatError, ReportError) as exc:
+    except ReportError as exc:
         return fail(NAME, f"{path}: {exc}")
 
 
@@ -257,7 +262,7 @@ def _plot(motion: Motion, report: MotionReport, arm: ArmModel, target: str) -> i
 def _table4(args: argparse.Namespace, journal: JournalMotions, arm: ArmModel) -> int:
     from cli.commands.demo import REPO
     from daemon.paper_table4 import CASES, table4
-    from planner.scene import load_scene
+    from planner.scene import SceneError, load_scene
 
     labels = dict(args.label or [])
     unknown = [mid for mid in labels if journal.by_id(mid) is None]
@@ -265,7 +270,10 @@ def _table4(args: argparse.Namespace, journal: JournalMotions, arm: ArmModel) ->
         return fail(
             NAME, f"--label names no motion of the journal: {', '.join(unknown)}", EXIT_USAGE
         )
-    scenes = {case: load_scene(REPO / "scenes" / f"paper_{case}.toml") for case in CASES}
+    try:
+        scenes = {case: load_scene(REPO / "scenes" / f"paper_{case}.toml") for case in CASES}
+    except SceneError as exc:
+        return fail(NAME, f"the paper's scene files: {exc}", EXIT_USAGE)
     rows = table4(journal.motions, scenes, arm, labels)
     if args.json:
         for row in rows:
