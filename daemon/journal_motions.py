@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from daemon.wire.schema import Finite, PlanSummary
+from planner.input_errors import first_problem
 from planner.scene import Obstacles
 
 Counts = tuple[int, int, int, int, int, int]  # controller order (drivers/labvolt5250/joints.py)
@@ -178,11 +179,10 @@ def _parse(model: type[E], rec: Mapping[str, Any]) -> E:
     try:
         return model.model_validate(rec)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "the record"
+        problem = first_problem(exc)
         raise JournalFormatError(
             f"the journal's {rec.get('kind')!r} record at t={rec.get('t')} is not as the daemon "
-            f"writes it: {where}: {first['msg']}"
+            f"writes it: {problem.path or 'the record'}: {problem.message}"
         ) from None
 
 

@@ -30,9 +30,8 @@ NAME = "report"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cli.commands.common import Formatter, epilog, robot_id
+    from cli.commands.common import epilog, robot_id
 
-    p.formatter_class = Formatter
     p.epilog = epilog(
         "labvolt report                     # the last motion of this robot's journal",
         "labvolt report --journal journal.jsonl --motion 4d64c202c0ef --plot motion.png",
