@@ -1,4 +1,5 @@
-"""Scenes: start, goal, spherical obstacles and the table plane, read from TOML.
+"""Scenes: start, goal, spherical obstacles, the table plane and the objects to handle, read
+from TOML.
 
 Validation is strict because a scene file is user input that ends up moving an arm: unknown
 keys (a misspelt `margin_cm` must not be silently ignored), wrong types, NaN or infinite
@@ -22,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from planner.input_errors import first_problem
 from planner.presets import Preset
-from planner.workspace import CoordinateCm, DiameterCm, LengthCm
+from planner.workspace import CoordinateCm, DiameterCm, LengthCm, SizeCm
 
 FloatArray = NDArray[np.float64]
 
@@ -97,6 +98,14 @@ class _Obstacle(_Strict):
     _f = field_validator("center_cm", "diameter_cm", mode="before")(lambda cls, v: _floatify(v))
 
 
+class _Object(_Strict):
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+    center_cm: Vec3
+    size_cm: SizeCm = 2.0
+
+    _f = field_validator("center_cm", "size_cm", mode="before")(lambda cls, v: _floatify(v))
+
+
 class _Table(_Strict):
     z_cm: CoordinateCm = 0.0
 
@@ -113,6 +122,7 @@ class _SceneFile(_Strict):
     start: _Pose
     goal: _Pose
     obstacles: list[_Obstacle] = []
+    objects: list[_Object] = []
     table: _Table = _Table()
     initial: _Initial | None = None
     planner: PlannerSettings = PlannerSettings()
@@ -182,6 +192,23 @@ class Obstacles:
 
 
 @dataclass(frozen=True)
+class SceneObject:
+    """A cube to be handled (the paper's tasks move 2 cm cubes), standing where the file puts
+    it, axis-aligned. Not an obstacle: the gripper must reach it, so the planner ignores it;
+    the fake robot grips it, carries it and records where it ends."""
+
+    name: str
+    center_cm: tuple[float, float, float]
+    size_cm: float = 2.0  # the cube's edge
+
+    def __post_init__(self) -> None:
+        if not (all(math.isfinite(x) for x in self.center_cm) and math.isfinite(self.size_cm)):
+            raise SceneError(f"object {self.name!r}: not a finite position and size")
+        if self.size_cm <= 0:
+            raise SceneError(f"object {self.name!r}: size_cm must be > 0, got {self.size_cm}")
+
+
+@dataclass(frozen=True)
 class Scene:
     """A planning task. `initial_control_points_cm` is the unoptimised curve (paper's rule:
     start, obstacle centres, goal) when the file does not give one."""
@@ -194,6 +221,7 @@ class Scene:
     initial_control_points_cm: FloatArray | None = None
     start_pitch_deg: float | None = None
     goal_pitch_deg: float | None = None
+    objects: tuple[SceneObject, ...] = ()
 
     def initial_curve(self) -> FloatArray:
         """The paper's initial curve: the obstacle centres as inner control points."""
@@ -214,7 +242,7 @@ def _describe(err: ValidationError) -> str:
         guess, known = problem.guess, problem.known
         hint = f" (did you mean '{guess}'?)" if guess else f" (known: {', '.join(known)})"
         return f"{where}unknown key '{loc[-1]}'{hint}"
-    inner = loc[2:] if where.startswith("obstacle") else loc[1:] if where else loc
+    inner = loc[2:] if where.startswith(("obstacle", "object")) else loc[1:] if where else loc
     name = ".".join(str(p) for p in inner if not isinstance(p, int)) or "scene"
     if kind == "finite_number":
         return f"{where}'{name}' must be a finite number, got {problem.value!r}"
@@ -222,9 +250,10 @@ def _describe(err: ValidationError) -> str:
 
 
 def _where(loc: tuple[Any, ...]) -> str:
-    """'obstacle 2: ' for a key of the second [[obstacles]] table, '' at the top level."""
-    if len(loc) >= 2 and loc[0] == "obstacles" and isinstance(loc[1], int):
-        return f"obstacle {loc[1] + 1}: "
+    """'obstacle 2: ' for a key of the second [[obstacles]] table ('object 2: ' of
+    [[objects]]), '' at the top level."""
+    if len(loc) >= 2 and loc[0] in ("obstacles", "objects") and isinstance(loc[1], int):
+        return f"{str(loc[0])[:-1]} {loc[1] + 1}: "
     if len(loc) >= 2 and isinstance(loc[0], str) and not isinstance(loc[1], int):
         return f"[{loc[0]}] "
     return ""
@@ -260,6 +289,7 @@ def parse_scene(data: dict[str, Any], max_obstacles: int | None = None) -> Scene
             raise SceneError(
                 f"{name} {p.round(3).tolist()} is below the table (z = {raw.table.z_cm:g})"
             )
+    objects = _objects(raw.objects, obstacles, raw.table.z_cm)
     initial = None
     if raw.initial is not None:
         initial = np.array(raw.initial.control_points_cm, dtype=float)
@@ -274,7 +304,32 @@ def parse_scene(data: dict[str, Any], max_obstacles: int | None = None) -> Scene
         initial_control_points_cm=initial,
         start_pitch_deg=raw.start.pitch_deg,
         goal_pitch_deg=raw.goal.pitch_deg,
+        objects=objects,
     )
+
+
+def _objects(
+    raw: list[_Object], obstacles: Obstacles, table_z_cm: float
+) -> tuple[SceneObject, ...]:
+    """The objects, each named once, none inside an obstacle or reaching below the table."""
+    out: list[SceneObject] = []
+    for i, o in enumerate(raw):
+        where = f"object {i + 1} ({o.name!r})"
+        taken = next((k for k, other in enumerate(out) if other.name == o.name), None)
+        if taken is not None:
+            raise SceneError(f"{where}: 'name' is already object {taken + 1}'s")
+        c = np.array(o.center_cm)
+        j = obstacles.containing(c)
+        if j is not None:
+            raise SceneError(f"{where}: centre {c.round(3).tolist()} is inside obstacle {j + 1}")
+        if c[2] - o.size_cm / 2 < table_z_cm:
+            raise SceneError(
+                f"{where}: reaches below the table (z = {table_z_cm:g}): its centre is "
+                f"{c[2]:g}, its half edge {o.size_cm / 2:g} cm"
+            )
+        x, y, z = o.center_cm
+        out.append(SceneObject(o.name, (x, y, z), o.size_cm))
+    return tuple(out)
 
 
 def load_scene(path: str | Path, max_obstacles: int | None = None) -> Scene:

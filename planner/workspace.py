@@ -20,4 +20,5 @@ WORKSPACE_CM = 1000.0
 
 CoordinateCm = Annotated[float, Field(ge=-WORKSPACE_CM, le=WORKSPACE_CM, allow_inf_nan=False)]
 DiameterCm = Annotated[float, Field(gt=0.0, le=2 * WORKSPACE_CM, allow_inf_nan=False)]
+SizeCm = DiameterCm  # an object's size (a cube's edge): bounded as a diameter
 LengthCm = Annotated[float, Field(ge=0.0, le=WORKSPACE_CM, allow_inf_nan=False)]
