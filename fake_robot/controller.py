@@ -2,7 +2,8 @@
 
 No clock, thread or port here (the server owns those): `handle(cmd, now)` answers one command,
 `advance(now)` runs the axes up to `now` and returns the asynchronous lines (`>END`, `>LIMIT`,
-`>STEP`, `>GRIP_CLOSED`). Time is in seconds of simulated time; it must never go backwards.
+`>STEP`, `>GRIP_OBJECT`, `>GRIP_CLOSED`). Time is in seconds of simulated time; it must never go
+backwards.
 
 The arm is modelled physically: `true` counts are where the axes really are in the homed frame
 (the frame of the calibration and of the limit switches), and the encoders report
@@ -13,6 +14,9 @@ relative to the power-on pose, exactly why the limits "hold only after HARDHOME"
 Behaviours nobody has confirmed on a real controller (docs/protocol.md "assumed") are the
 daemon's own `ControllerAssumptions` (drivers/labvolt5250/assumptions.py), so the emulator
 behaves as the daemon assumes; `FakeRobotSettings` adds what models the arm itself.
+
+A scene's objects (cubes, `fake_robot/objects.py`) are gripped when the gripper closes with one
+between its fingers: it stops at the cube's width and carries it until it opens again.
 """
 
 from __future__ import annotations
@@ -28,7 +32,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.labvolt5250 import protocol as p
 from drivers.labvolt5250.assumptions import ControllerAssumptions
-from drivers.labvolt5250.model import AXES, TOOL_JOINTS, ArmModel
+from drivers.labvolt5250.model import AXES, ArmModel
+from fake_robot import contact
+from fake_robot.objects import Cube, Cubes, ObjectEvent, ObjectLike, ObjectState
+from fake_robot.tool_frame import joint_angles_deg, tool_axes
 
 GRIPPER, WRIST_ROLL, WRIST_PITCH, ELBOW, SHOULDER, BASE = range(6)
 SWITCHED_AXES = (WRIST_PITCH, ELBOW, SHOULDER, BASE)
@@ -57,6 +64,13 @@ class FakeRobotSettings(BaseModel):
     grip_object_mm: float | None = None
     # Collision sampling step along a motion (simulated seconds).
     collision_step_s: float = Field(default=0.005, gt=0)
+    # ASSUMED: a scene's cube lies between the fingers (a closing gripper grips it) when the
+    # tool point is within this distance of its centre; None: half the cube's edge.
+    grasp_tolerance_cm: float | None = Field(default=None, gt=0)
+    # ASSUMED: the last this much of the gripper (to the tool point) is its fingers, open
+    # around a cube they may grip: while the gripper is wider than a standing cube, only the
+    # rest (the palm) can knock it.
+    finger_length_cm: float = Field(default=4.0, ge=0)
 
 
 class ObstaclesLike(Protocol):
@@ -73,26 +87,36 @@ class SceneLike(Protocol):
     def obstacles(self) -> ObstaclesLike: ...
     @property
     def table_z_cm(self) -> float: ...
+    @property
+    def objects(self) -> Sequence[ObjectLike]: ...
 
 
 LINKS = ("upper_arm", "forearm", "gripper")
+HELD_OBJECT = "held_object"
+"""The `link` of a collision of the object the gripper holds (`held` names it)."""
 
 
 @dataclass(frozen=True)
 class CollisionEvent:
-    """One sampled moment at which a link penetrates an obstacle (index) or the table (None)."""
+    """One sampled moment at which a link penetrates an obstacle (index) or the table (None),
+    or a standing object (`knocked` names it; it does not move). The object the gripper holds
+    collides as the link HELD_OBJECT, with `held` its name."""
 
     t: float
     link: str
     obstacle: int | None
     depth_cm: float
+    held: str | None = None
+    knocked: str | None = None
 
     def as_dict(self) -> dict[str, object]:
-        return {
-            "link": self.link,
-            "obstacle": "table" if self.obstacle is None else self.obstacle,
-            "depth_cm": round(self.depth_cm, 4),
-        }
+        held = {} if self.held is None else {"held": self.held}
+        hit: dict[str, object] = (
+            {"knocked": self.knocked}
+            if self.knocked is not None
+            else {"obstacle": "table" if self.obstacle is None else self.obstacle}
+        )
+        return {"link": self.link, **held, **hit, "depth_cm": round(self.depth_cm, 4)}
 
 
 @dataclass
@@ -148,6 +172,7 @@ class Controller:
         self.tripped: set[int] = set()
         self.collisions: list[CollisionEvent] = []
         self._last_collision_t = -math.inf
+        self._cubes = Cubes(scene.objects if scene is not None else ())
 
     # ---- observation ------------------------------------------------------------------
 
@@ -164,6 +189,16 @@ class Controller:
     @property
     def moving(self) -> bool:
         return self._motion is not None
+
+    @property
+    def object_events(self) -> list[ObjectEvent]:
+        """Every change of an object's state so far (`placed` at t = 0 first)."""
+        return self._cubes.events
+
+    def objects(self) -> list[ObjectState]:
+        """Where each object of the scene is now."""
+        tool_cm, axes = self._tool(self._true)
+        return self._cubes.now(self._now, tool_cm, axes)
 
     def limit_mask(self) -> int:
         """Bit n: axis n's switch closed (bit 1: the wrist-roll centre switch)."""
@@ -270,6 +305,9 @@ class Controller:
         return self.advance(self._now)
 
     def _start_run(self, speed: int, target: np.ndarray) -> None:
+        if self._cubes.held is not None:  # the fingers stop at the cube: never closing further
+            target = target.copy()
+            target[GRIPPER] = max(target[GRIPPER], self._true[GRIPPER])
         delta = target - self._true
         delta[list(self.stuck)] = 0.0
         vmax = self._vmax99 * speed / 99.0
@@ -310,6 +348,8 @@ class Controller:
         return [p.Ok(), *self.advance(self._now)]
 
     def _gripper_close_target(self) -> float:
+        if self._cubes.held is not None:
+            return float(self._true[GRIPPER])
         mm = self.settings.grip_object_mm
         if mm is None:
             return 0.0
@@ -361,13 +401,21 @@ class Controller:
             if m is None:
                 self._now = now
                 return out
+            if self._cubes.held is not None and m.velocity[GRIPPER] > 0:
+                self._release()  # the fingers open beyond the cube: at once
             t_event, events = self._next_event(m, now)
+            grasp = self._next_grasp(m, t_event)
+            if grasp is not None:
+                t_event = grasp[0]
             self._sample_collisions(m, self._now, t_event)
             self._true = self._position_at(m, t_event)
             self._now = t_event
-            if not events:
+            if grasp is not None:
+                out += self._grasp(m, grasp[1])
+            elif not events:
                 return out
-            out += self._fire(m, events)
+            else:
+                out += self._fire(m, events)
 
     def _position_at(self, m: _Motion, t: float) -> np.ndarray:
         if m.kind == "run" and t >= m.t1:
@@ -418,7 +466,7 @@ class Controller:
         if m.kind == "jog":
             self._motion = None
             if m.jog_axis == GRIPPER and m.jog_dir < 0:
-                if self.settings.grip_object_mm is not None:
+                if self.settings.grip_object_mm is not None or self._cubes.held is not None:
                     return [p.GripObject(), p.GripClosed()]
                 return [p.GripClosed()]
             return []  # fully open: the real gripper says nothing (lv5250 notes)
@@ -432,6 +480,61 @@ class Controller:
             speed, target = self._queue.pop(0)
             self._start_run(speed, target)
         return [p.End()]
+
+    # ---- objects ----------------------------------------------------------------------
+
+    def _tool(self, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The tool point (3,) and axes (3, 3) at one pose of true counts."""
+        angles = joint_angles_deg(self.arm.calibration, true)
+        return self.arm.link_points(angles[:, :4])[0, 3], tool_axes(angles)[0]
+
+    def _width_counts(self, cube: Cube) -> float:
+        return float(self.arm.calibration.gripper.to_counts(cube.width_mm))
+
+    def _next_grasp(self, m: _Motion, until: float) -> tuple[float, Cube] | None:
+        """The first cube the closing fingers meet by `until` with the cube between them (the
+        tool point within the grasp tolerance of its centre, judged at that moment)."""
+        v = m.velocity[GRIPPER]
+        if v >= 0 or self._cubes.held is not None:
+            return None
+        first: tuple[float, Cube] | None = None
+        for cube in self._cubes.standing:
+            width = self._width_counts(cube)
+            if width > self._true[GRIPPER] or width > self._gripper_open:
+                continue  # the fingers are already narrower than the cube
+            t = self._now + (width - self._true[GRIPPER]) / v
+            if t > min(until, m.t1) or (first is not None and t >= first[0]):
+                continue
+            tool_cm, _ = self._tool(self._position_at(m, t))
+            tolerance = self.settings.grasp_tolerance_cm or cube.half_cm
+            if float(np.linalg.norm(tool_cm - cube.center_cm)) <= tolerance:
+                first = (t, cube)
+        return first
+
+    def _grasp(self, m: _Motion, cube: Cube) -> list[p.Reply]:
+        """The fingers meet the cube: they stop at its width and it moves with the tool. A jog
+        (`MOVE s 0 -1`) ends there; a RUN goes on, the gripper held at the cube (ASSUMED: its
+        other axes arrive and it ends with >END, as if the gripper had arrived too)."""
+        self._true[GRIPPER] = self._width_counts(cube)
+        tool_cm, axes = self._tool(self._true)
+        self._cubes.grasp(cube, self._now, tool_cm, axes)
+        if m.kind == "jog":
+            self._motion = None
+            return [p.GripObject(), p.GripClosed()]
+        m.start, m.t0 = self._true.copy(), self._now
+        m.velocity[GRIPPER] = 0.0
+        m.target[GRIPPER] = self._true[GRIPPER]
+        return []
+
+    def _release(self) -> None:
+        tool_cm, axes = self._tool(self._true)
+        table_z = float(self.scene.table_z_cm) if self.scene is not None else -math.inf
+        self._cubes.release(self._now, tool_cm, axes, table_z)
+
+    def held_sample(self) -> ObjectEvent | None:
+        """The held object's centre now, as a `held` record line (None: nothing held)."""
+        held = next((o for o in self.objects() if o.held), None)
+        return None if held is None else ObjectEvent(self._now, held.name, "held", held.center_cm)
 
     # ---- collisions -------------------------------------------------------------------
 
@@ -451,15 +554,8 @@ class Controller:
     def check_collisions(self, times: Sequence[float], true_counts: np.ndarray) -> None:
         """Record every penetration of the arm's capsules at the given poses (true counts)."""
         assert self.scene is not None
-        cal = self.arm.calibration
-        q = np.column_stack(
-            [
-                true_counts[:, AXES.index(name)] / cal.axis(name).counts_per_unit
-                + cal.axis(name).value_at_zero
-                for name in TOOL_JOINTS
-            ]
-        )
-        pts = self.arm.link_points(q)  # (N, 4, 3)
+        angles = joint_angles_deg(self.arm.calibration, true_counts)
+        pts = self.arm.link_points(angles[:, :4])  # (N, 4, 3)
         radii = self.arm.radii
         link_r = (radii.upper_arm_cm, radii.forearm_cm, radii.gripper_cm)
         table_z = float(self.scene.table_z_cm)
@@ -472,17 +568,57 @@ class Controller:
             centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
             radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
             for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
-                d = _segment_point_distance(a, b, c)
+                d = contact.segment_point_distance(a, b, c)
                 depth = link_r[li] + float(r) - d
                 for n in np.nonzero(depth > 0)[0]:
                     found.append(CollisionEvent(times[int(n)], name, oi, float(depth[n])))
+        found += self._object_collisions(times, true_counts, angles, pts)
         self.collisions += sorted(found, key=lambda e: e.t)
 
-
-def _segment_point_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    ab = b - a
-    denom = np.einsum("ij,ij->i", ab, ab)
-    t = np.where(denom > 0, np.einsum("ij,ij->i", c - a, ab) / np.where(denom > 0, denom, 1), 0)
-    closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
-    dist: np.ndarray = np.linalg.norm(closest - c, axis=1)
-    return dist
+    def _object_collisions(
+        self, times: Sequence[float], true_counts: np.ndarray, angles: np.ndarray, pts: np.ndarray
+    ) -> list[CollisionEvent]:
+        """The held cube against the obstacles and the table, the links against the standing
+        cubes (the gripper's fingers only once closed narrower than the cube)."""
+        assert self.scene is not None
+        found: list[CollisionEvent] = []
+        held = self._cubes.held
+        centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
+        radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
+        if held is not None:
+            at, axes = self._cubes.held_poses(held, pts[:, 3, :], tool_axes(angles))
+            depths: list[tuple[int | None, np.ndarray]] = [
+                (None, float(self.scene.table_z_cm) - contact.lowest_z(at, axes, held.half_cm))
+            ]
+            for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
+                depths.append((oi, contact.sphere_depth(at, axes, held.half_cm, c, float(r))))
+            for hit, depth in depths:
+                for n in np.nonzero(depth > 0)[0]:
+                    found.append(
+                        CollisionEvent(
+                            times[int(n)], HELD_OBJECT, hit, float(depth[n]), held=held.name
+                        )
+                    )
+        radii = self.arm.radii
+        link_r = (radii.upper_arm_cm, radii.forearm_cm, radii.gripper_cm)
+        wrist, tip = pts[:, 2, :], pts[:, 3, :]
+        length = np.linalg.norm(tip - wrist, axis=1, keepdims=True)
+        keep = np.clip(1.0 - self.settings.finger_length_cm / np.maximum(length, 1e-9), 0.0, 1.0)
+        palm = wrist + keep * (tip - wrist)
+        for cube in self._cubes.standing:
+            # (half a count's slack: the fingers meet it at a sample's float rounding)
+            fingers_around = true_counts[:, GRIPPER] >= self._width_counts(cube) - 0.5
+            for li, name in enumerate(LINKS):
+                a, b = pts[:, li, :], pts[:, li + 1, :]
+                if name == "gripper":
+                    b = np.where(fingers_around[:, None], palm, b)
+                depth = contact.capsule_depth(
+                    a, b, link_r[li], cube.center_cm, cube.axes, cube.half_cm
+                )
+                for n in np.nonzero(depth > 0)[0]:
+                    found.append(
+                        CollisionEvent(
+                            times[int(n)], name, None, float(depth[n]), knocked=cube.name
+                        )
+                    )
+        return found

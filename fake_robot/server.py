@@ -127,6 +127,7 @@ class FakeRobotServer:
         self._record: _RecordWriter | None = None
         self._next_sample = 0.0
         self._collisions_logged = 0
+        self._object_events_logged = 0
         self._control: socket.socket | None = None
         self._clients: dict[int, tuple[socket.socket, bytearray]] = {}
         self.error: BaseException | None = None
@@ -230,6 +231,10 @@ class FakeRobotServer:
                 "stuck": sorted(c.stuck),
                 "limit_mask": c.limit_mask(),
                 "collisions": len(c.collisions),
+                "objects": [
+                    {"name": o.name, "center_cm": list(o.center_cm), "held": o.held}
+                    for o in c.objects()
+                ],
                 "lines_rx": self.lines_rx,
                 "lines_tx": self.lines_tx,
             }
@@ -571,8 +576,15 @@ class FakeRobotServer:
         for e in coll[self._collisions_logged :]:
             self._record.put(json.dumps({"t": round(e.t, 4), "collision": e.as_dict()}))
         self._collisions_logged = len(coll)
+        changes = self.controller.object_events
+        for o in changes[self._object_events_logged :]:
+            self._record.put(json.dumps({"t": round(o.t, 4), "object": o.as_dict()}))
+        self._object_events_logged = len(changes)
         if now >= self._next_sample:
             self._log(now, counts=list(self.controller.counts))
+            held = self.controller.held_sample()
+            if held is not None:
+                self._log(now, object=held.as_dict())
             self._next_sample += RECORD_PERIOD_S
             if self._next_sample <= now:  # fell behind (a stalled machine): skip, don't burst
                 self._next_sample = now + RECORD_PERIOD_S
