@@ -8,7 +8,8 @@ bytes and time. One thread runs one `select` loop that
 * advances the controller's simulated time from the wall clock (t = seconds since start);
 * writes replies one byte-time apart, on absolute deadlines (sleeping a fixed time per byte
   loses ~9 % of the rate here, deadlines lose ~0.1 %: measured on this project's machine);
-* fires the scheduled and injected faults, writes the record and serves the control socket.
+* fires the scheduled and injected faults, writes the record (its lines: docs/cli.md "The
+  record") and serves the control socket.
 
 `baud=0` turns pacing off (fast tests).
 """

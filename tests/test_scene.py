@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner.scene import Obstacles, Scene, SceneError, load_scene, parse_scene
+from planner.scene import Obstacles, Scene, SceneError, SceneObject, load_scene, parse_scene
 
 GOOD = """
 [start]
@@ -138,3 +138,46 @@ def test_obstacles_and_scene_built_in_code() -> None:
     assert both.radii_cm.tolist() == [2.0, 2.0] and both.containing([0.0, 0.0, 10.0]) == 1
     assert both == Obstacles.of_diameters(both.centers_cm.copy(), [4.0, 4.0])
     assert both != s.obstacles
+
+
+CUBE = "[[objects]]\nname = 'cube'\ncenter_cm = [40, 0, 1]\n"
+
+
+def test_objects_are_cubes_the_planner_does_not_avoid(tmp_path: Path) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(GOOD + CUBE + "[[objects]]\nname = 'big'\ncenter_cm = [30, 5, 4]\nsize_cm = 8\n")
+    s = load_scene(f)
+    assert s.objects == (
+        SceneObject("cube", (40.0, 0.0, 1.0), 2.0),
+        SceneObject("big", (30.0, 5.0, 4.0), 8.0),
+    )
+    assert len(s.obstacles) == 1  # not obstacles
+    assert load_scene_text(tmp_path, GOOD).objects == ()
+
+
+def load_scene_text(tmp_path: Path, text: str) -> Scene:
+    f = tmp_path / "t.toml"
+    f.write_text(text)
+    return load_scene(f)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        (GOOD + CUBE.replace("name = 'cube'\n", ""), "object 1: missing key 'name'"),
+        (GOOD + CUBE.replace("center_cm", "centre_cm"), "object 1: unknown key 'centre_cm' (did"),
+        (GOOD + CUBE + "size_cm = 0\n", "object 1: 'size_cm'"),
+        (GOOD + CUBE + "size_cm = nan\n", "object 1: 'size_cm' must be a finite number"),
+        (GOOD + CUBE.replace("[40, 0, 1]", "[40, 0, 1e6]"), "object 1: 'center_cm'"),
+        (GOOD + CUBE.replace("[40, 0, 1]", "[40, 0]"), "object 1: 'center_cm'"),
+        (GOOD + CUBE.replace("'cube'", "''"), "object 1: 'name'"),
+        (GOOD + CUBE.replace("'cube'", "3"), "object 1: 'name'"),
+        (GOOD + CUBE + CUBE, "object 2 ('cube'): 'name' is already object 1's"),
+        (GOOD + CUBE.replace("[40, 0, 1]", "[40, 0, 0.5]"), "object 1 ('cube'): reaches below"),
+        (GOOD + CUBE.replace("[40, 0, 1]", "[38.17, -23.75, 27.15]"), "inside obstacle 1"),
+    ],
+)
+def test_bad_objects_give_one_line_naming_the_key(tmp_path: Path, text: str, needle: str) -> None:
+    with pytest.raises(SceneError) as info:
+        load_scene_text(tmp_path, text)
+    assert needle in str(info.value) and "\n" not in str(info.value)

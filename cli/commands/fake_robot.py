@@ -38,10 +38,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(grammar in fake_robot/faults.py)",
     )
     parser.add_argument(
-        "--scene", help="scene TOML: record collisions of the arm with its obstacles"
+        "--scene",
+        help="scene TOML: record collisions of the arm with its obstacles; its objects (cubes) "
+        "can be gripped",
     )
     parser.add_argument(
-        "--record", help="write a JSON-lines record (rx, tx, counts at 50 Hz, collisions)"
+        "--record",
+        help="write a JSON-lines record (rx, tx, counts at 50 Hz, collisions, objects; "
+        "docs/cli.md)",
     )
     parser.add_argument(
         "--control", help="UNIX socket for run-time faults and state (one JSON object a line)"
