@@ -16,6 +16,10 @@ import math
 
 import numpy as np
 
+TOUCH_CM = 1e-9
+"""A depth up to this is touching, not a collision: a carried cube set on the table reads
++-1e-15 cm deep, the rounding of its pose through the tool frame."""
+
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _SEARCH_STEPS = 44  # 0.618^44: 6e-10 of a segment
 

@@ -559,52 +559,63 @@ class Controller:
         radii = self.arm.radii
         link_r = (radii.upper_arm_cm, radii.forearm_cm, radii.gripper_cm)
         table_z = float(self.scene.table_z_cm)
+        centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
+        radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
         found: list[CollisionEvent] = []
         for li, name in enumerate(LINKS):
             a, b = pts[:, li, :], pts[:, li + 1, :]
             depth_table = table_z - (np.minimum(a[:, 2], b[:, 2]) - link_r[li])
             for n in np.nonzero(depth_table > 0)[0]:
                 found.append(CollisionEvent(times[int(n)], name, None, float(depth_table[n])))
-            centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
-            radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
             for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
                 d = contact.segment_point_distance(a, b, c)
                 depth = link_r[li] + float(r) - d
                 for n in np.nonzero(depth > 0)[0]:
                     found.append(CollisionEvent(times[int(n)], name, oi, float(depth[n])))
-        found += self._object_collisions(times, true_counts, angles, pts)
-        self.collisions += sorted(found, key=lambda e: e.t)
-
-    def _object_collisions(
-        self, times: Sequence[float], true_counts: np.ndarray, angles: np.ndarray, pts: np.ndarray
-    ) -> list[CollisionEvent]:
-        """The held cube against the obstacles and the table, the links against the standing
-        cubes (the gripper's fingers only once closed narrower than the cube)."""
-        assert self.scene is not None
-        found: list[CollisionEvent] = []
         held = self._cubes.held
-        centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
-        radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
         if held is not None:
             at, axes = self._cubes.held_poses(held, pts[:, 3, :], tool_axes(angles))
-            depths: list[tuple[int | None, np.ndarray]] = [
-                (None, float(self.scene.table_z_cm) - contact.lowest_z(at, axes, held.half_cm))
-            ]
-            for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
-                depths.append((oi, contact.sphere_depth(at, axes, held.half_cm, c, float(r))))
-            for hit, depth in depths:
-                for n in np.nonzero(depth > 0)[0]:
-                    found.append(
-                        CollisionEvent(
-                            times[int(n)], HELD_OBJECT, hit, float(depth[n]), held=held.name
-                        )
-                    )
-        radii = self.arm.radii
-        link_r = (radii.upper_arm_cm, radii.forearm_cm, radii.gripper_cm)
+            found += self._held_collisions(times, held, at, axes, centers, radii_cm)
+        found += self._knocks(times, true_counts, pts, link_r)
+        self.collisions += sorted(found, key=lambda e: e.t)
+
+    def _held_collisions(
+        self,
+        times: Sequence[float],
+        held: Cube,
+        at: np.ndarray,
+        axes: np.ndarray,
+        centers: np.ndarray,
+        radii_cm: np.ndarray,
+    ) -> list[CollisionEvent]:
+        """The held cube (at its poses `at`, `axes`) against the table and the spheres."""
+        assert self.scene is not None
+        half = held.half_cm
+        depths: list[tuple[int | None, np.ndarray]] = [
+            (None, float(self.scene.table_z_cm) - contact.lowest_z(at, axes, half))
+        ]
+        for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
+            depths.append((oi, contact.sphere_depth(at, axes, half, c, float(r))))
+        return [
+            CollisionEvent(times[int(n)], HELD_OBJECT, hit, float(depth[n]), held=held.name)
+            for hit, depth in depths
+            for n in np.nonzero(depth > contact.TOUCH_CM)[0]
+        ]
+
+    def _knocks(
+        self,
+        times: Sequence[float],
+        true_counts: np.ndarray,
+        pts: np.ndarray,
+        link_r: tuple[float, float, float],
+    ) -> list[CollisionEvent]:
+        """The links against the standing cubes; while the gripper is wider than a cube, its
+        last `finger_length_cm` (the open fingers) pass around it."""
         wrist, tip = pts[:, 2, :], pts[:, 3, :]
         length = np.linalg.norm(tip - wrist, axis=1, keepdims=True)
         keep = np.clip(1.0 - self.settings.finger_length_cm / np.maximum(length, 1e-9), 0.0, 1.0)
         palm = wrist + keep * (tip - wrist)
+        found: list[CollisionEvent] = []
         for cube in self._cubes.standing:
             # (half a count's slack: the fingers meet it at a sample's float rounding)
             fingers_around = true_counts[:, GRIPPER] >= self._width_counts(cube) - 0.5
@@ -615,10 +626,8 @@ class Controller:
                 depth = contact.capsule_depth(
                     a, b, link_r[li], cube.center_cm, cube.axes, cube.half_cm
                 )
-                for n in np.nonzero(depth > 0)[0]:
-                    found.append(
-                        CollisionEvent(
-                            times[int(n)], name, None, float(depth[n]), knocked=cube.name
-                        )
-                    )
+                found += [
+                    CollisionEvent(times[int(n)], name, None, float(depth[n]), knocked=cube.name)
+                    for n in np.nonzero(depth > contact.TOUCH_CM)[0]
+                ]
         return found
