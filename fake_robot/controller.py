@@ -611,6 +611,8 @@ class Controller:
     ) -> list[CollisionEvent]:
         """The links against the standing cubes; while the gripper is wider than a cube, its
         last `finger_length_cm` (the open fingers) pass around it."""
+        if not self._cubes.standing:
+            return []
         wrist, tip = pts[:, 2, :], pts[:, 3, :]
         length = np.linalg.norm(tip - wrist, axis=1, keepdims=True)
         keep = np.clip(1.0 - self.settings.finger_length_cm / np.maximum(length, 1e-9), 0.0, 1.0)
