@@ -148,12 +148,16 @@ def test_the_held_cube_keeps_its_pose_in_the_tool_frame() -> None:
     assert obj.held and c.counts[0] == WIDTH_COUNTS
 
 
-def test_opening_releases_the_cube_and_sets_it_down_on_the_table() -> None:
+@pytest.mark.parametrize("opening", ["move", "run"])
+def test_opening_releases_the_cube_and_sets_it_down_on_the_table(opening: str) -> None:
     c, t = gripped(scene=scene(SceneObject("cube", tuple(CUBE))))
     high = np.array([30.0, 10.0, 12.0])
     t = go(c, at(high, 0), t)
-    assert c.handle(Move(60, 0, 1), t) == [Ok()]
-    assert c.advance(t + 10.0) == []  # fully open: the real gripper says nothing
+    if opening == "move":
+        assert c.handle(Move(60, 0, 1), t) == [Ok()]
+        assert c.advance(t + 10.0) == []  # fully open: the real gripper says nothing
+    else:  # a RUN to a wider gripper, the arm moving on: released where the fingers opened
+        go(c, at(high + UP_10, 30), t)
     events = c.object_events
     assert [e.change for e in events] == ["placed", "grasped", "released", "set_down"]
     released, down = events[2], events[3]
