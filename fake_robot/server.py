@@ -8,7 +8,8 @@ bytes and time. One thread runs one `select` loop that
 * advances the controller's simulated time from the wall clock (t = seconds since start);
 * writes replies one byte-time apart, on absolute deadlines (sleeping a fixed time per byte
   loses ~9 % of the rate here, deadlines lose ~0.1 %: measured on this project's machine);
-* fires the scheduled and injected faults, writes the record and serves the control socket.
+* fires the scheduled and injected faults, writes the record (its lines: docs/cli.md "The
+  record") and serves the control socket.
 
 `baud=0` turns pacing off (fast tests).
 """
@@ -127,6 +128,7 @@ class FakeRobotServer:
         self._record: _RecordWriter | None = None
         self._next_sample = 0.0
         self._collisions_logged = 0
+        self._object_events_logged = 0
         self._control: socket.socket | None = None
         self._clients: dict[int, tuple[socket.socket, bytearray]] = {}
         self.error: BaseException | None = None
@@ -230,6 +232,10 @@ class FakeRobotServer:
                 "stuck": sorted(c.stuck),
                 "limit_mask": c.limit_mask(),
                 "collisions": len(c.collisions),
+                "objects": [
+                    {"name": o.name, "center_cm": list(o.center_cm), "held": o.held}
+                    for o in c.objects()
+                ],
                 "lines_rx": self.lines_rx,
                 "lines_tx": self.lines_tx,
             }
@@ -571,8 +577,15 @@ class FakeRobotServer:
         for e in coll[self._collisions_logged :]:
             self._record.put(json.dumps({"t": round(e.t, 4), "collision": e.as_dict()}))
         self._collisions_logged = len(coll)
+        changes = self.controller.object_events
+        for o in changes[self._object_events_logged :]:
+            self._record.put(json.dumps({"t": round(o.t, 4), "object": o.as_dict()}))
+        self._object_events_logged = len(changes)
         if now >= self._next_sample:
             self._log(now, counts=list(self.controller.counts))
+            held = self.controller.held_sample()
+            if held is not None:
+                self._log(now, object=held.as_dict())
             self._next_sample += RECORD_PERIOD_S
             if self._next_sample <= now:  # fell behind (a stalled machine): skip, don't burst
                 self._next_sample = now + RECORD_PERIOD_S
