@@ -218,11 +218,14 @@ def plan_motion(
     seed: int = 0,
     time_budget_s: float | None = None,
     held_radius_cm: float = 0.0,
+    straight: bool = False,
 ) -> Plan:
     """Plan from a measured pose to a goal pose or (xyz_cm, pitch_deg | None): the daemon's call.
 
     The whole arm is always checked, and an object the gripper holds with it (`held_radius_cm`:
-    see problem.build). The start's elbow branch is kept along the path. With
+    see problem.build). `straight`: the tool point goes along the straight segment to the
+    goal (a task's approach and retreat, along the tool axis), with the same checks and time
+    law, or PlanError if that segment is not free; nothing is searched. The start's elbow branch is kept along the path. With
     `time_budget_s`, PlanError("no_path") once that much time has gone without a plan.
     """
     t0 = time.perf_counter()
@@ -266,6 +269,9 @@ def plan_motion(
         held_radius_cm=held_radius_cm,
     )
     prob.budget_s, prob.deadline = time_budget_s, deadline
+    if straight:
+        line = Curve(np.array([[start_xyz, goal_xyz]]), prob.linear_pitch())
+        return _finish(prob, line, preset, seed, t0, scaled, None)
     if not isinstance(goal, tuple) and not _on_tool_paths(arm, goal, elbow_up):
         return _joint_line(prob, start.as_array(), goal.as_array(), preset, seed, t0, scaled)
     curve = _optimise(prob, preset, seed, None, None, None, None)

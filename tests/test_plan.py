@@ -202,6 +202,21 @@ def test_a_held_object_is_kept_clear_with_the_gripper() -> None:
     assert err.value.code == "collision"
 
 
+def test_a_straight_motion_follows_its_segment_or_is_refused() -> None:
+    """A task's approach: the tool point along the straight segment, with the same checks."""
+    above = ARM.ik(np.array([30.0, 0.0, 40.0]), -90.0)[0]
+    down = (np.array([30.0, 0.0, 34.0]), -90.0)
+    plan = plan_motion(above, down, NO_OBSTACLES, ARM, straight=True)
+    traj = plan.trajectory
+    tcp = np.array([traj.tcp_at(t) for t in np.linspace(0, traj.duration_s, 50)])
+    assert np.allclose(tcp[:, :2], [30.0, 0.0], atol=1e-6) and np.all(np.diff(tcp[:, 2]) <= 1e-9)
+    assert abs(plan.length_cm - 6.0) < 1e-6 and plan.pitch_deg == (-90.0, -90.0)
+    in_the_way = Obstacles.of_diameters([[30.0, 0.0, 37.0]], [2.0])
+    with pytest.raises(PlanError) as err:  # a search would go round it: a straight one cannot
+        plan_motion(above, down, in_the_way, ARM, straight=True)
+    assert err.value.code in ("no_path", "collision")
+
+
 def test_plan_motion_to_joint_goal_ends_at_that_pose() -> None:
     goal = JointPosition(base=20.0, shoulder=40.0, elbow=-40.0, wrist_pitch=-90.0)
     plan = plan_motion(ARM.home(), goal, NO_OBSTACLES, ARM)
