@@ -225,8 +225,9 @@ def plan_motion(
     The whole arm is always checked, and an object the gripper holds with it (`held_radius_cm`:
     see problem.build). `straight`: the tool point goes along the straight segment to the
     goal (a task's approach and retreat, along the tool axis), with the same checks and time
-    law, or PlanError if that segment is not free; nothing is searched. The start's elbow branch is kept along the path. With
-    `time_budget_s`, PlanError("no_path") once that much time has gone without a plan.
+    law, or PlanError if that segment is not free; nothing is searched. The start's elbow
+    branch is kept along the path. With `time_budget_s`, PlanError("no_path") once that much
+    time has gone without a plan.
     """
     t0 = time.perf_counter()
     deadline = _deadline(t0, time_budget_s)
