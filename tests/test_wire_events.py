@@ -43,6 +43,8 @@ from daemon.wire.events import (
     MotionDoneDetails,
     MotionStartedDetails,
     ResetDetails,
+    TaskEndedDetails,
+    TaskStepDetails,
     event_of,
     motion_id_of,
     parse_event,
@@ -107,6 +109,35 @@ PINNED: list[tuple[EventDetails, str]] = [
         '{"seq":11,"stamp":1797331061.4093053,"kind":"estop","details":{"source":"controller"}}',
     ),
     (ResetDetails(), '{"seq":12,"stamp":1797331061.4093053,"kind":"reset","details":{}}'),
+    (
+        TaskStepDetails(
+            run_id="r1",
+            index=2,
+            of=9,
+            step="3.2",
+            line=14,
+            action="move",
+            outcome="done",
+            motion_id=MID,
+        ),
+        '{"seq":13,"stamp":1797331061.4093053,"kind":"task_step","details":{"run_id":"r1",'
+        '"index":2,"of":9,"step":"3.2","line":14,"action":"move","outcome":"done",'
+        '"motion_id":"613c42c7f1fd","reason":null}}',
+    ),
+    (
+        TaskEndedDetails(
+            run_id="r1",
+            name="pick",
+            outcome="aborted",
+            legs_done=2,
+            of=9,
+            step="4",
+            reason="stopped by cmd/stop",
+        ),
+        '{"seq":14,"stamp":1797331061.4093053,"kind":"task_ended","details":{"run_id":"r1",'
+        '"name":"pick","outcome":"aborted","legs_done":2,"of":9,"step":"4",'
+        '"reason":"stopped by cmd/stop"}}',
+    ),
 ]
 
 
@@ -233,6 +264,7 @@ def test_which_motion_an_event_is_about() -> None:
         "motion_started",
         "motion_done",
         "motion_aborted",
+        "task_step",  # a move's or a gripper's leg names its motion
     }
     assert {v for v in ids.values() if v is not None} == {MID}
 

@@ -298,6 +298,7 @@ class Model:
     plan: PlanShown | None = None
     executed: list[Vec3] = field(default_factory=list)
     run: TaskRun | None = None
+    task_step: events.TaskStepDetails | None = None  # the leg a daemon-run task is at
     refusal: str | None = None
     refusal_code: str | None = None
     # the daemon said the e-stop is latched (its `estop` event, or `ok` to cmd/estop): shown at
@@ -389,6 +390,26 @@ class Model:
                 )
             case events.DisconnectedEvent(details=d):
                 return self._line(ev.stamp, f"controller link lost: {d.message}", "bold red")
+            case events.TaskStepEvent(details=d):
+                self.task_step = d
+                where = f"step {d.step}" + (f" (line {d.line})" if d.line is not None else "")
+                text = f"task leg {d.index}/{d.of} {d.action}, {where}: {d.outcome}"
+                if d.reason:
+                    text += f": {d.reason}"
+                style = (
+                    "bold yellow"
+                    if d.outcome == "aborted"
+                    else "green"
+                    if d.outcome == "done"
+                    else ""
+                )
+                return self._line(ev.stamp, text, style)
+            case events.TaskEndedEvent(details=d):
+                self.task_step = None
+                if d.outcome == "done":
+                    return self._line(ev.stamp, f"task {d.name} done ({d.of} legs)", "green")
+                why = f"at step {d.step}: {d.reason}"
+                return self._line(ev.stamp, f"task {d.name} aborted {why}", "bold yellow")
             case _:
                 assert_never(ev)
 

@@ -64,6 +64,8 @@ from daemon.wire.events import (
     MotionDoneEvent,
     MotionStartedEvent,
     ResetEvent,
+    TaskEndedEvent,
+    TaskStepEvent,
 )
 from daemon.wire.keys import (
     ALIVE_PATTERN,
@@ -147,8 +149,15 @@ def _outcome(e: Event, motion_id: str | None) -> Outcome | None:
             return Outcome("estop", f"emergency stop ({d.source})", d.source, e)
         case DisconnectedEvent(details=d):
             return Outcome("link_down", f"the controller's link went down: {d.message}", None, e)
-        case ConnectedEvent() | HomingProgressEvent() | MotionStartedEvent() | ResetEvent():
-            return None
+        case (
+            ConnectedEvent()
+            | HomingProgressEvent()
+            | MotionStartedEvent()
+            | ResetEvent()
+            | TaskStepEvent()
+            | TaskEndedEvent()
+        ):
+            return None  # a task's motions end with their own events
         case _:
             assert_never(e)
 

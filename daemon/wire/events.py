@@ -23,6 +23,8 @@ AbortOutcome = Literal["stopped", "estop", "fault"]
 """How a motion that did not arrive ended (`motion_aborted`'s `outcome`)."""
 EstopSource = Literal["controller", "cmd/estop"]
 """Who stopped the arm: the controller's button (`>ESTOP`) or a client's `cmd/estop`."""
+TaskAction = Literal["home", "move", "gripper", "wait"]
+"""What one leg of a task does (docs/tasks.md)."""
 
 
 # ---------------------------------------------------------------- details, one per kind
@@ -83,6 +85,32 @@ class ResetDetails(Message):
     pass
 
 
+class TaskStepDetails(Message):
+    """A leg of a task began (`started`), arrived (`done`) or ended it (`aborted`)."""
+
+    run_id: str
+    index: int  # 1-based, among the task's `of` legs
+    of: int
+    step: str  # the task file's step number: "3", "3.2" inside a repeat
+    line: int | None  # its line in the task file, null when the task came as JSON
+    action: TaskAction
+    outcome: Literal["started", "done", "aborted"]
+    motion_id: str | None = None  # a move's or a gripper's motion
+    reason: str | None = None  # with `aborted`
+
+
+class TaskEndedDetails(Message):
+    """A task ended: every leg done, or aborted at `step` for `reason`."""
+
+    run_id: str
+    name: str
+    outcome: Literal["done", "aborted"]
+    legs_done: int
+    of: int
+    step: str | None = None
+    reason: str | None = None
+
+
 EventDetails = (
     ConnectedDetails
     | DisconnectedDetails
@@ -95,6 +123,8 @@ EventDetails = (
     | FaultDetails
     | EstopDetails
     | ResetDetails
+    | TaskStepDetails
+    | TaskEndedDetails
 )
 
 
@@ -161,6 +191,16 @@ class ResetEvent(_Envelope):
     details: ResetDetails = ResetDetails()
 
 
+class TaskStepEvent(_Envelope):
+    kind: Literal["task_step"] = "task_step"
+    details: TaskStepDetails
+
+
+class TaskEndedEvent(_Envelope):
+    kind: Literal["task_ended"] = "task_ended"
+    details: TaskEndedDetails
+
+
 Event = Annotated[
     ConnectedEvent
     | DisconnectedEvent
@@ -172,7 +212,9 @@ Event = Annotated[
     | MotionAbortedEvent
     | FaultEvent
     | EstopEvent
-    | ResetEvent,
+    | ResetEvent
+    | TaskStepEvent
+    | TaskEndedEvent,
     Field(discriminator="kind"),
 ]
 EVENT: TypeAdapter[Event] = TypeAdapter(Event)
@@ -215,6 +257,10 @@ def event_of(seq: int, stamp: float, details: EventDetails) -> Event:
             return EstopEvent(seq=seq, stamp=stamp, details=details)
         case ResetDetails():
             return ResetEvent(seq=seq, stamp=stamp, details=details)
+        case TaskStepDetails():
+            return TaskStepEvent(seq=seq, stamp=stamp, details=details)
+        case TaskEndedDetails():
+            return TaskEndedEvent(seq=seq, stamp=stamp, details=details)
         case _:
             assert_never(details)
 
@@ -228,6 +274,8 @@ def motion_id_of(e: Event) -> str | None:
             | MotionAbortedEvent(details=d)
         ):
             return d.motion_id
+        case TaskStepEvent(details=d):
+            return d.motion_id
         case (
             ConnectedEvent()
             | DisconnectedEvent()
@@ -237,6 +285,7 @@ def motion_id_of(e: Event) -> str | None:
             | FaultEvent()
             | EstopEvent()
             | ResetEvent()
+            | TaskEndedEvent()
         ):
             return None
         case _:
