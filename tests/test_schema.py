@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from daemon.service import SceneState
+from daemon.motions import SceneState
 from daemon.wire.schema import (
     ERROR_CODES,
     EmptyRequest,

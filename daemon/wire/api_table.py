@@ -2,7 +2,7 @@
 client sends it and the model that comes back.
 
 The client (daemon/wire/client.py) asks through it, the daemon declares its queryables and
-parses every request by it (daemon/api.py, daemon/service.py), and docs/api.md's key table is
+parses every request by it (daemon/api.py, daemon/handlers.py), and docs/api.md's key table is
 held equal to it (tests/test_api_table.py): a key, or a key's model, changes here or nowhere.
 No import beyond pydantic and the wire's models.
 """

@@ -1,0 +1,235 @@
+"""The daemon's request handlers: each parses its request, asks the supervisor, hands the work
+to the motions (daemon/motions.py) or the control loop, and replies.
+
+No request is accepted that the journal cannot record, and every refusal is journalled with
+who asked (daemon/refusals.py). A request answered with an error never moves the arm.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+from collections.abc import Awaitable, Callable
+from typing import Any, TypeVar
+
+from pydantic import BaseModel
+
+from daemon.api import Handler, RequestContext
+from daemon.config import DaemonConfig
+from daemon.event_sink import EventSink
+from daemon.executor import Executor
+from daemon.journal import JournalWriter
+from daemon.loop_events import EstopSeen, LoopEvent, ResetDone, ResetFailed
+from daemon.motions import Motions, SceneState, goal_of
+from daemon.planning import Goal
+from daemon.refusals import refused
+from daemon.supervisor import Supervisor
+from daemon.wire import api_table
+from daemon.wire.schema import (
+    EmptyRequest,
+    ErrorCode,
+    GripperRequest,
+    JogRequest,
+    MoveOptions,
+    MoveRequest,
+    Reply,
+    RequestError,
+    SceneMessage,
+    parse_request,
+)
+from drivers.labvolt5250.model import JointPosition
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class Handlers:
+    """One handler per command of daemon/wire/api_table.py, served on the daemon's loop."""
+
+    def __init__(
+        self,
+        cfg: DaemonConfig,
+        sup: Supervisor,
+        journal: JournalWriter,
+        sink: EventSink,
+        motions: Motions,
+        loop_ready: Callable[[], Executor | str],
+        on_loop_event: Callable[[LoopEvent], None],
+    ) -> None:
+        self.cfg = cfg
+        self.sup = sup
+        self.journal = journal
+        self.sink = sink
+        self.motions = motions
+        self._loop_ready = loop_ready
+        self._on_loop_event = on_loop_event
+        self._reset: asyncio.Future[ResetDone | ResetFailed] | None = None
+
+    # ------------------------------------------------------------ the table
+
+    def table(self) -> dict[api_table.Query[Any], Handler]:
+        """Every command of daemon/wire/api_table.py, its request parsed by the model the
+        table gives it (mypy holds each handler's request type to the table's)."""
+        return {
+            api_table.MOVE: self._parsed(api_table.MOVE, self.on_move),
+            api_table.PLAN: self._parsed(api_table.PLAN, self.on_plan),
+            api_table.HOME: self._parsed(api_table.HOME, self.on_home),
+            api_table.STOP: self._parsed(api_table.STOP, self.on_stop, stop=True),
+            # the e-stop's payload is never parsed: an e-stop is never refused
+            api_table.ESTOP: self.on_estop,
+            api_table.RESET: self._parsed(api_table.RESET, self.on_reset),
+            api_table.GRIPPER: self._parsed(api_table.GRIPPER, self.on_gripper),
+            api_table.JOG: self._parsed(api_table.JOG, self.on_jog),
+            api_table.SET_SCENE: self._parsed(api_table.SET_SCENE, self.on_scene_set),
+        }
+
+    def _parsed(
+        self,
+        q: api_table.Query[M],
+        handle: Callable[[M, RequestContext], Awaitable[Reply]],
+        *,
+        stop: bool = False,
+    ) -> Handler:
+        """A handler of raw payloads: journalled and parsed (`_accept`), then `handle`d."""
+
+        async def serve(payload: bytes | None, ctx: RequestContext) -> Reply:
+            req = self._accept(ctx, q.request, payload, stop=stop)
+            return req if isinstance(req, Reply) else await handle(req, ctx)
+
+        return serve
+
+    def _accept(
+        self, ctx: RequestContext, model: type[M], payload: bytes | None, *, stop: bool = False
+    ) -> M | Reply:
+        """Journal the request and parse it: the request, or the refusal to send back.
+
+        No request is accepted that the journal cannot record: when its writer falls behind,
+        requests are refused `busy` (back-pressure) instead of queueing records without end.
+        A `stop` is never refused for that: it moves nothing, and it must always work.
+        """
+        if not stop and not self.journal.accepting():
+            return Reply.refuse("busy", "the journal is behind; try again")
+        text = payload.decode("utf-8", "replace")[:2000] if payload else ""
+        self.journal.routine("request", key=ctx.key, requester=ctx.requester.record(), payload=text)
+        try:
+            return parse_request(model, payload)
+        except RequestError as exc:
+            return self._refused(ctx, "invalid_request", str(exc))
+
+    def _refused(self, ctx: RequestContext, code: ErrorCode, message: str) -> Reply:
+        return refused(self.journal, ctx, code, message)
+
+    # ------------------------------------------------------------ motions
+
+    async def on_move(self, req: MoveRequest, ctx: RequestContext) -> Reply:
+        return await self.motions.move(ctx, req.options, goal_of(req), replace=req.options.replace)
+
+    async def on_plan(self, req: MoveRequest, ctx: RequestContext) -> Reply:
+        return await self.motions.what_if(ctx, req.options, goal_of(req))
+
+    async def on_gripper(self, req: GripperRequest, ctx: RequestContext) -> Reply:
+        lim = self.cfg.arm.limits.gripper_mm
+        mm = req.mm if req.mm is not None else (lim.high if req.action == "open" else lim.low)
+        return await self.motions.tool_fixed(ctx, gripper_mm=mm)
+
+    async def on_jog(self, req: JogRequest, ctx: RequestContext) -> Reply:
+        limit = self.cfg.control.jog_max_deg
+        if abs(req.delta_deg) > limit:
+            return self._refused(
+                ctx,
+                "invalid_request",
+                f"delta_deg {req.delta_deg:g} deg exceeds control.jog_max_deg = {limit:g} deg",
+            )
+        if req.joint == "wrist_roll":
+            return await self.motions.tool_fixed(ctx, roll_delta_deg=req.delta_deg)
+        joint, delta = req.joint, req.delta_deg
+
+        def goal(start: JointPosition) -> Goal:
+            return dataclasses.replace(start, **{joint: getattr(start, joint) + delta})
+
+        return await self.motions.move(ctx, MoveOptions(), goal)
+
+    # ------------------------------------------------------------ the loop's own commands
+
+    async def on_home(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
+        refusal = self.sup.refuse_home()
+        if refusal is not None:
+            return self._refused(ctx, refusal.code, refusal.message)
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        taken = ex.home()  # refused while the motion slot is held: homing clears trajectories
+        if taken is not None:
+            return self._refused(ctx, taken.code, taken.message)
+        self.sink.mode(self.sup.on_home_started())
+        return Reply(ok=True)
+
+    async def on_stop(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        ex.stop()  # settled here: nothing accepted before this reply moves after it
+        self.sink.mode(self.sup.on_stop_requested())
+        return Reply(ok=True)
+
+    async def on_estop(self, payload: bytes | None, ctx: RequestContext) -> Reply:
+        # the api already latched the e-stop in the executor, on Zenoh's thread; an e-stop
+        # is never refused for its payload: stop first, complain never
+        text = payload[:800].decode("utf-8", "replace")[:200] if payload else ""
+        self.journal.safety("request", key=ctx.key, requester=ctx.requester.record(), payload=text)
+        self._on_loop_event(EstopSeen("cmd/estop"))
+        return Reply(ok=True)
+
+    async def on_reset(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
+        refusal = self.sup.refuse_reset()
+        if refusal is not None:
+            return self._refused(ctx, refusal.code, refusal.message)
+        if not self.sup.needs_reset():
+            return Reply(ok=True, cleared=False)  # nothing latched: no command for the controller
+        fut = self._reset
+        if fut is None:  # resets coalesce: one SET ESTOP 0 answers them all
+            ex = self._loop_ready()
+            if isinstance(ex, str):
+                return self._refused(ctx, "fault", ex)
+            fut = self._reset = asyncio.get_running_loop().create_future()
+            ex.reset()
+        timeout = self.cfg.serial.reply_timeout_s * 2 + self.cfg.period_s * 4
+        try:
+            done = await asyncio.wait_for(asyncio.shield(fut), timeout)
+        except TimeoutError:
+            return self._refused(ctx, "link_down", "the controller did not answer SET ESTOP 0")
+        if isinstance(done, ResetFailed):
+            code: ErrorCode = "estop_active" if done.refused else "link_down"
+            return self._refused(ctx, code, done.message)
+        return Reply(ok=True, cleared=True)
+
+    def on_reset_answered(self, done: ResetDone | ResetFailed) -> None:
+        """The loop's answer to SET ESTOP 0: every reset waiting for it gets it."""
+        waiter, self._reset = self._reset, None
+        if waiter is not None and not waiter.done():
+            waiter.set_result(done)
+
+    async def on_scene_set(self, scene: SceneMessage, ctx: RequestContext) -> Reply:
+        limit = self.cfg.api.max_obstacles
+        if len(scene.obstacles) > limit:
+            return self._refused(
+                ctx,
+                "invalid_request",
+                f"the scene has {len(scene.obstacles)} obstacles; at most {limit} "
+                "(api.max_obstacles)",
+            )
+        refusal = self.sup.refuse_scene_change()
+        if refusal is not None:
+            return self._refused(ctx, refusal.code, refusal.message)
+        ex = self._loop_ready()
+        if isinstance(ex, str):
+            return self._refused(ctx, "fault", ex)
+        version = self.motions.scene.version + 1
+        taken = ex.change_scene(version)  # refused while the slot is held
+        if taken is not None:
+            return self._refused(ctx, taken.code, taken.message)
+        self.motions.scene = SceneState.of_message(version, scene)
+        self.journal.safety(
+            "scene", requester=ctx.requester.record(), version=version,
+            obstacles=[o.model_dump() for o in scene.obstacles],
+        )  # fmt: skip
+        return Reply(ok=True, scene=scene, scene_version=version)
