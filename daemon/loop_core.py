@@ -59,7 +59,8 @@ from daemon.streaming import MotionStream
 from daemon.wire.events import AbortOutcome, EstopSource
 from daemon.wire.schema import ErrorCode, FaultKind, Mode
 from drivers.labvolt5250.assumptions import ControllerAssumptions
-from drivers.labvolt5250.model import JOINTS, ArmModel, JointPosition
+from drivers.labvolt5250.joints import AXES, JOINTS
+from drivers.labvolt5250.model import ArmModel, JointPosition
 from drivers.labvolt5250.protocol import Counts
 from drivers.labvolt5250.speed import SpeedLaw
 
@@ -68,8 +69,6 @@ Ticket = int
 
 JobKind = Literal["connect", "home", "reset"]
 Activity = Literal["moving", "stopping", "homing"]
-
-_AXES = ("gripper", "wrist_roll", "wrist_pitch", "elbow", "shoulder", "base")  # counts' order
 
 
 @dataclass(frozen=True)
@@ -883,7 +882,7 @@ class LoopCore:
             return False, "the controller lost its session (power cycle or reset): home again"
         assert probe.counts is not None
         tol = s.controller.homing_counts_tolerance
-        for axis, c, a, b in zip(_AXES, probe.counts, ref.measured, ref.sent, strict=True):
+        for axis, c, a, b in zip(AXES, probe.counts, ref.measured, ref.sent, strict=True):
             if not min(a, b) - tol <= c <= max(a, b) + tol:
                 return False, (
                     f"the {axis} counts jumped to {c} (were {a}, last sent {b}): the controller "
