@@ -29,77 +29,21 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import assert_never
 
+from daemon import loop_core
 from daemon.config import DaemonConfig
-from daemon.loop_core import (
-    Activity,
-    AlreadyStarted,
-    BadLineSeen,
-    ConnectDone,
-    ControllerEstop,
-    ControllerRefused,
-    CoreInput,
-    CoreOutput,
-    CoreSettings,
-    Emit,
-    Estop,
-    ForgetMotion,
-    HomeDone,
-    HomeRequest,
-    HomeStep,
-    JobKind,
-    LimitSeen,
-    LinkLostSeen,
-    LinkUpSeen,
-    LoopCore,
-    NotSent,
-    ReadingFailed,
-    ReadingIn,
-    ReadingLost,
-    Refusal,
-    Release,
-    Replaced,
-    Reserve,
-    ResetJobDone,
-    ResetRequest,
-    RunJob,
-    SceneChange,
-    SendSetpoint,
-    SendStop,
-    Sent,
-    SetHomed,
-    Start,
-    Stop,
-    StopAnswered,
-    Tick,
-    Ticket,
-)
+from daemon.loop_core import CoreInput, CoreOutput, JobKind, LoopCore, Ticket
 from daemon.loop_events import Fault, LoopEvent, StartMotion
 from daemon.realtime import promote_current_thread
 from daemon.streaming import LoopReport, LoopStats, next_deadline
 from drivers.labvolt5250.driver import (
     BadLine,
-    Busy,
     ControllerError,
     Driver,
     DriverError,
     DriverEvent,
-    EstopActive,
-    EstopPressed,
-    FollowingError,
-    HomingAborted,
-    HomingStep,
-    LimitHit,
-    MoveDone,
-    NotHomed,
     PositionReading,
     Request,
-    SetpointRejected,
-    Stray,
-    Timeout,
-    UnmatchedErr,
 )
-from drivers.labvolt5250.errors import LinkDown
-from drivers.labvolt5250.link import LinkLost, LinkUp
 from drivers.labvolt5250.model import JointPosition
 from drivers.labvolt5250.protocol import Counts
 
@@ -124,15 +68,15 @@ class Snapshot:
     setpoint: JointPosition | None
     motion_id: str | None
     progress: float | None
-    activity: Activity | None  # what the loop is doing to the arm: the published mode
+    activity: loop_core.Activity | None  # what the loop is doing to the arm: the published mode
     report: LoopReport
     link_up: bool
 
 
-def core_settings(cfg: DaemonConfig) -> CoreSettings:
+def core_settings(cfg: DaemonConfig) -> loop_core.CoreSettings:
     """The configuration's values the loop's core decides with."""
     c = cfg.control
-    return CoreSettings(
+    return loop_core.CoreSettings(
         period_s=cfg.period_s,
         max_missed_replies=c.max_missed_replies,
         max_late_periods=c.max_late_periods,
@@ -226,11 +170,13 @@ class Executor:
 
     # ------------------------------------------------------------ the daemon's requests
 
-    def reserve(self, ticket: Ticket, *, replace: bool = False) -> Refusal | Replaced | None:
+    def reserve(
+        self, ticket: Ticket, *, replace: bool = False
+    ) -> loop_core.Refusal | loop_core.Replaced | None:
         """Take the motion slot (None), take it over from the running motion (Replaced: it is
         being stopped), or the refusal."""
-        for out in self._step(Reserve(ticket, replace)):
-            if isinstance(out, Refusal | Replaced):
+        for out in self._step(loop_core.Reserve(ticket, replace)):
+            if isinstance(out, loop_core.Refusal | loop_core.Replaced):
                 return out
         return None
 
@@ -240,35 +186,35 @@ class Executor:
 
     def release(self, ticket: Ticket) -> str | None:
         """Give the slot back; the motion's id if it had already started (it keeps the slot)."""
-        for out in self._step(Release(ticket)):
-            if isinstance(out, AlreadyStarted):
+        for out in self._step(loop_core.Release(ticket)):
+            if isinstance(out, loop_core.AlreadyStarted):
                 return out.motion_id
         return None
 
     def start_motion(self, ticket: Ticket, cmd: StartMotion) -> None:
         """Start at the next tick if the ticket still holds the slot (the outcome is an event:
         MotionStarted or MotionRefused)."""
-        self._step(Start(ticket, cmd))
+        self._step(loop_core.Start(ticket, cmd))
 
     def stop(self) -> None:
         """Controlled stop: settled when this returns (see the module docstring)."""
-        self._step(Stop(controller_moving=self.driver.moving))
+        self._step(loop_core.Stop(controller_moving=self.driver.moving))
 
-    def home(self) -> Refusal | None:
-        return _refusal(self._step(HomeRequest()))
+    def home(self) -> loop_core.Refusal | None:
+        return _refusal(self._step(loop_core.HomeRequest()))
 
     def reset(self) -> None:
-        self._step(ResetRequest())
+        self._step(loop_core.ResetRequest())
 
-    def change_scene(self, version: int) -> Refusal | None:
-        return _refusal(self._step(SceneChange(version)))
+    def change_scene(self, version: int) -> loop_core.Refusal | None:
+        return _refusal(self._step(loop_core.SceneChange(version)))
 
     def estop(self) -> None:
         """Latch now, from any thread: no RUN, MOVE or HARDHOME leaves after this returns, STOP
         is on its way, and every trajectory is dropped. The driver is latched before the lock
         is taken, so an e-stop never waits for a tick."""
         self.driver.latch_estop()
-        self._step(Estop("cmd/estop"))
+        self._step(loop_core.Estop("cmd/estop"))
 
     def activity(self) -> str | None:
         with self._lock:
@@ -278,27 +224,11 @@ class Executor:
 
     def _heard(self, event: DriverEvent, _t: float) -> None:
         """Driver events arrive on the serial reader thread; the tick applies them."""
-        match event:
-            case LinkUp():
-                inp: CoreInput | None = LinkUpSeen()
-            case LinkLost(reason=reason):
-                inp = LinkLostSeen(reason)
-            case EstopPressed():
-                inp = ControllerEstop()
-            case LimitHit(text=text):
-                inp = LimitSeen(text)
-            case UnmatchedErr(text=text):
-                inp = ControllerRefused(text)
-            case BadLine(error=error):
-                self.stats.error()
-                inp = BadLineSeen(error.reason)
-            case MoveDone() | HomingStep() | Stray():
-                inp = None  # arrival is judged from positions
-            case _:
-                assert_never(event)
-        if inp is not None:
+        if isinstance(event, BadLine):
+            self.stats.error()
+        if loop_core.heeds(event):
             with contextlib.suppress(queue.Full):  # a flood of events: the tick is behind
-                self._heard_q.put_nowait(inp)
+                self._heard_q.put_nowait(event)
 
     # ------------------------------------------------------------ the loop
 
@@ -332,14 +262,14 @@ class Executor:
                     except queue.Empty:
                         break
                     self._step_locked(inp)
-            self._step_locked(Tick(late_s, self.driver.connected))
+            self._step_locked(loop_core.Tick(late_s, self.driver.connected))
             snap = self._snapshot()
         self._on_tick(snap)
 
     def _bug(self, exc: Exception) -> None:
         """A bug in a tick: drop every trajectory, STOP, and report it as a fault."""
         with contextlib.suppress(Exception), self._lock:
-            self._step_locked(Stop())
+            self._step_locked(loop_core.Stop())
         with contextlib.suppress(DriverError):
             self.driver.send_stop()
         self._on_event(Fault("protocol", f"executor error: {exc!r}"))
@@ -358,20 +288,20 @@ class Executor:
 
     def _perform(self, out: CoreOutput) -> None:
         match out:
-            case SendSetpoint(target=target, speed=speed):
+            case loop_core.SendSetpoint(target=target, speed=speed):
                 self._step_locked(self._stream(target, speed))
-            case SendStop(answer=answer, behind=behind):
-                self._send_stop(answer, behind)
-            case ForgetMotion():
+            case loop_core.SendStop(answer=answer):
+                self._send_stop(answer)
+            case loop_core.ForgetMotion():
                 self._ticks.clear()
                 self.driver.forget_motion()
-            case RunJob(kind=kind):
+            case loop_core.RunJob(kind=kind):
                 self._worker.submit(kind, self._job(kind))
-            case SetHomed(homed=homed):
+            case loop_core.SetHomed(homed=homed):
                 self.driver.homed = homed
-            case Emit(event=event):
+            case loop_core.Emit(event=event):
                 self._on_event(event)
-            case Refusal() | Replaced() | AlreadyStarted():
+            case loop_core.Refusal() | loop_core.Replaced() | loop_core.AlreadyStarted():
                 pass  # answers for the caller
             case _:
                 assert_never(out)
@@ -380,29 +310,23 @@ class Executor:
         budget = self.core.settings.reply_budget_s
         try:
             req = self.driver.stream(target, speed, timeout=budget)
-        except SetpointRejected as exc:  # the driver's limit check: nothing was sent
-            return NotSent("rejected", str(exc))
-        except EstopActive as exc:
-            return NotSent("estop", str(exc))
-        except NotHomed as exc:
-            return NotSent("unhomed", str(exc))
-        except (Busy, LinkDown) as exc:
-            return NotSent("busy", str(exc))
+        except loop_core.NOT_SENT as exc:  # its limit check, its latch, a busy line: not sent
+            return loop_core.not_sent(exc)
         self._ticks.append(req)
         self._tick_sent += req.sent_bytes
-        return Sent()
+        return loop_core.Sent()
 
-    def _send_stop(self, answer: bool, behind: bool) -> None:
+    def _send_stop(self, answer: bool) -> None:
         try:
             req = self.driver.send_stop()
         except DriverError as exc:
             if answer:
-                self._step_locked(StopAnswered(time.monotonic(), str(exc)))
+                self._step_locked(loop_core.StopAnswered(time.monotonic(), str(exc)))
             return
-        if not answer or behind:
+        if not answer:
             return
         if req is None:  # sent raw while resynchronising: at rest from now on
-            self._step_locked(StopAnswered(time.monotonic()))
+            self._step_locked(loop_core.StopAnswered(time.monotonic()))
         else:
             self._stop_req = req
 
@@ -414,9 +338,9 @@ class Executor:
         try:
             req.result(0)
         except DriverError as exc:
-            self._step_locked(StopAnswered(req.sent_at, str(exc)))
+            self._step_locked(loop_core.StopAnswered(req.sent_at, str(exc)))
             return
-        self._step_locked(StopAnswered(req.sent_at))
+        self._step_locked(loop_core.StopAnswered(req.sent_at))
 
     def _collect_readings(self, now: float) -> list[CoreInput]:
         pending: list[Request[PositionReading]] = []
@@ -426,23 +350,15 @@ class Executor:
                 pending.append(req)
                 continue
             try:
-                reading = req.result(0)  # done, or overdue: abandoned as a Timeout
-            except FollowingError as exc:
-                out.append(self._reading(exc.reading, req.sent_at, str(exc)))
-                continue
-            except Timeout:
-                out.append(ReadingLost())
-                continue
-            except DriverError:
-                out.append(ReadingFailed())
-                continue
-            out.append(self._reading(reading, req.sent_at, None))
+                got: PositionReading | DriverError = req.result(0)  # overdue: a Timeout
+            except DriverError as exc:
+                got = exc
+            inp = loop_core.reading_of(got, req.sent_at)
+            if isinstance(inp, loop_core.ReadingIn):
+                self.measured = Measured(inp.counts, inp.position, inp.t)
+            out.append(inp)
         self._ticks = pending
         return out
-
-    def _reading(self, r: PositionReading, sent_at: float, error: str | None) -> ReadingIn:
-        self.measured = Measured(r.counts, r.joints, r.t)
-        return ReadingIn(r.counts, r.joints, r.t, sent_at, error)
 
     # ------------------------------------------------------------ jobs (worker thread)
 
@@ -475,8 +391,8 @@ class Executor:
             self.driver.remote()
             reading = self.driver.read_position()
         except DriverError as exc:
-            return ConnectDone(None, error=str(exc))
-        return ConnectDone(reading.counts, kept)
+            return loop_core.ConnectDone(None, error=str(exc))
+        return loop_core.ConnectDone(reading.counts, kept)
 
     def _home(self) -> CoreInput:
         try:
@@ -484,22 +400,20 @@ class Executor:
                 self.driver.stop()  # HARDHOME is refused while a RUN is still moving
             self.driver.hardhome(self._home_step)
         except DriverError as exc:
-            return HomeDone(str(exc), stopped=isinstance(exc, HomingAborted | EstopActive))
-        return HomeDone()
+            return loop_core.home_done(exc)
+        return loop_core.home_done(None)
 
     def _home_step(self, text: str) -> None:
         """On the serial reader thread: one `>STEP` line (applied at the next tick)."""
         with contextlib.suppress(queue.Full):
-            self._heard_q.put_nowait(HomeStep(text))
+            self._heard_q.put_nowait(loop_core.HomeStep(text))
 
     def _reset(self) -> CoreInput:
         try:
             self.driver.clear_estop()
-        except ControllerError as exc:
-            return ResetJobDone(str(exc), refused=True, still_latched=self.driver.estop_latched)
         except DriverError as exc:
-            return ResetJobDone(str(exc), refused=False, still_latched=self.driver.estop_latched)
-        return ResetJobDone(None, refused=False, still_latched=self.driver.estop_latched)
+            return loop_core.reset_done(exc, self.driver.estop_latched)
+        return loop_core.reset_done(None, self.driver.estop_latched)
 
     # ------------------------------------------------------------ output
 
@@ -520,8 +434,8 @@ class Executor:
         )
 
 
-def _refusal(outs: list[CoreOutput]) -> Refusal | None:
-    return next((o for o in outs if isinstance(o, Refusal)), None)
+def _refusal(outs: list[CoreOutput]) -> loop_core.Refusal | None:
+    return next((o for o in outs if isinstance(o, loop_core.Refusal)), None)
 
 
 def _sleep_until(deadline: float, spin: bool) -> None:

@@ -59,6 +59,31 @@ from daemon.streaming import MotionStream
 from daemon.wire.events import AbortOutcome, EstopSource
 from daemon.wire.schema import ErrorCode, FaultKind, Mode
 from drivers.labvolt5250.assumptions import ControllerAssumptions
+from drivers.labvolt5250.errors import (
+    Busy,
+    ControllerError,
+    DriverError,
+    EstopActive,
+    FollowingError,
+    HomingAborted,
+    LinkDown,
+    NotHomed,
+    SetpointRejected,
+    Timeout,
+)
+from drivers.labvolt5250.events import (
+    BadLine,
+    DriverEvent,
+    EstopPressed,
+    HomingStep,
+    LimitHit,
+    LinkLost,
+    LinkUp,
+    MoveDone,
+    PositionReading,
+    Stray,
+    UnmatchedErr,
+)
 from drivers.labvolt5250.joints import AXES, JOINTS
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from drivers.labvolt5250.protocol import Counts
@@ -208,38 +233,6 @@ class StopAnswered:
 
 
 @dataclass(frozen=True)
-class LinkUpSeen:
-    """The serial port opened (again)."""
-
-
-@dataclass(frozen=True)
-class LinkLostSeen:
-    reason: str
-
-
-@dataclass(frozen=True)
-class ControllerEstop:
-    """`>ESTOP` from the controller's button."""
-
-
-@dataclass(frozen=True)
-class LimitSeen:
-    text: str
-
-
-@dataclass(frozen=True)
-class ControllerRefused:
-    """`>ERR` to a command."""
-
-    text: str
-
-
-@dataclass(frozen=True)
-class BadLineSeen:
-    reason: str
-
-
-@dataclass(frozen=True)
 class HomeStep:
     """One `>STEP` line of HARDHOME."""
 
@@ -277,9 +270,61 @@ class ResetJobDone:
 CoreInput = (
     Reserve | Release | Start | Stop | Estop | HomeRequest | ResetRequest | SceneChange
     | Tick | Sent | NotSent | ReadingIn | ReadingLost | ReadingFailed | StopAnswered
-    | LinkUpSeen | LinkLostSeen | ControllerEstop | LimitSeen | ControllerRefused | BadLineSeen
-    | HomeStep | ConnectDone | HomeDone | ResetJobDone
+    | DriverEvent | HomeStep | ConnectDone | HomeDone | ResetJobDone
 )  # fmt: skip
+"""What the core is told. The driver's events (drivers/labvolt5250/events.py) come as they
+are: the link going up or down, `>ESTOP`, `>LIMIT`, an unanswered `>ERR`, a bad line."""
+
+NOT_SENT = (SetpointRejected, EstopActive, NotHomed, Busy, LinkDown)
+"""The driver's refusals of a tick's write (nothing left): the shell hands each over as
+`not_sent(error)`."""
+
+
+def not_sent(error: DriverError) -> NotSent:
+    """Why the tick's write did not leave, in the core's words (one of NOT_SENT)."""
+    match error:
+        case SetpointRejected():
+            why: NotSentWhy = "rejected"
+        case EstopActive():
+            why = "estop"
+        case NotHomed():
+            why = "unhomed"
+        case _:  # Busy, LinkDown: resynchronising, or the link event is on its way
+            why = "busy"
+    return NotSent(why, str(error))
+
+
+def reading_of(
+    outcome: PositionReading | DriverError, sent_at: float
+) -> ReadingIn | ReadingLost | ReadingFailed:
+    """A tick's GET POS, answered or not, as the core takes it: a reading (with the driver's
+    following error, if it judged one), lost (no answer within the reply budget), or failed
+    for a reason a driver event already reports."""
+    match outcome:
+        case PositionReading(counts=counts, joints=joints, t=t):
+            return ReadingIn(counts, joints, t, sent_at)
+        case FollowingError(reading=r):
+            return ReadingIn(r.counts, r.joints, r.t, sent_at, str(outcome))
+        case Timeout():
+            return ReadingLost()
+        case _:
+            return ReadingFailed()
+
+
+def home_done(error: DriverError | None) -> HomeDone:
+    """HARDHOME's outcome: a HomingAborted or an e-stop ended it on purpose (`stopped`)."""
+    if error is None:
+        return HomeDone()
+    return HomeDone(str(error), stopped=isinstance(error, HomingAborted | EstopActive))
+
+
+def reset_done(error: DriverError | None, still_latched: bool) -> ResetJobDone:
+    """SET ESTOP 0's outcome: `>ERR` (a ControllerError) means the button is still pressed."""
+    if error is None:
+        return ResetJobDone(None, refused=False, still_latched=still_latched)
+    return ResetJobDone(
+        str(error), refused=isinstance(error, ControllerError), still_latched=still_latched
+    )
 
 
 # ---------------------------------------------------------------- outputs
@@ -477,23 +522,25 @@ class LoopCore:
                 pass  # the driver's event says why; the tick only lost its reading
             case StopAnswered(sent_at=at, error=error):
                 self._stop_answered(at, error)
-            case LinkUpSeen():
+            case LinkUp():
                 self.connected = False
                 self._next_connect = 0.0
-            case LinkLostSeen(reason=reason):
+            case LinkLost(reason=reason):
                 self._lost(f"link lost: {reason}", now, behind=False)
-            case ControllerEstop():
+            case EstopPressed():
                 self._estop_count += 1
                 self.estop_latched = True
                 self._drop_all("estop", "emergency stop on the controller")
                 self._emit(EstopSeen("controller"))
-            case LimitSeen(text=text):
+            case LimitHit(text=text):
                 self._fault("limit", f"a limit switch tripped (>LIMIT {text})".strip())
-            case ControllerRefused(text=text):
+            case UnmatchedErr(text=text):
                 self._fault("controller", f"the controller refused a command (>ERR {text})")
-            case BadLineSeen(reason=reason):
+            case BadLine(error=error):
                 if self._motion is not None:
-                    self._fault("protocol", f"protocol error: {reason}")
+                    self._fault("protocol", f"protocol error: {error.reason}")
+            case MoveDone() | HomingStep() | Stray():
+                pass  # never sent: see heeds()
             case HomeStep(text=text):
                 self._home_steps += 1
                 total = self.settings.controller.hardhome_steps
@@ -900,6 +947,14 @@ class LoopCore:
 
     def _emit(self, event: LoopEvent) -> None:
         self._out.append(Emit(event))
+
+
+def heeds(event: DriverEvent) -> bool:
+    """Whether the core acts on a driver event. Asked on the serial reader thread, so that
+    what it ignores never takes a place in the shell's bounded queue: arrival is judged from
+    positions (not `>END`), homing's progress comes with its request (HomeStep), and a stray
+    reply says nothing."""
+    return not isinstance(event, MoveDone | HomingStep | Stray)
 
 
 def published_mode(supervised: Mode, activity: Activity | None) -> Mode:

@@ -20,31 +20,20 @@ from typing import assert_never
 import numpy as np
 
 from daemon.loop_core import (
+    NOT_SENT,
     AlreadyStarted,
-    BadLineSeen,
     ConnectDone,
-    ControllerEstop,
-    ControllerRefused,
     CoreInput,
     CoreOutput,
     CoreSettings,
     Emit,
     Estop,
     ForgetMotion,
-    HomeDone,
     HomeStep,
     JobKind,
-    LimitSeen,
-    LinkLostSeen,
-    LinkUpSeen,
     LoopCore,
-    NotSent,
-    ReadingFailed,
-    ReadingIn,
-    ReadingLost,
     Refusal,
     Replaced,
-    ResetJobDone,
     RunJob,
     SendSetpoint,
     SendStop,
@@ -52,21 +41,18 @@ from daemon.loop_core import (
     SetHomed,
     StopAnswered,
     Tick,
+    heeds,
+    home_done,
+    not_sent,
     published_mode,
+    reading_of,
+    reset_done,
 )
 from daemon.loop_events import LoopEvent
 from daemon.streaming import MotionStream
 from drivers.labvolt5250 import errors
 from drivers.labvolt5250.assumptions import ControllerAssumptions
-from drivers.labvolt5250.events import (
-    BadLine,
-    EstopPressed,
-    LimitHit,
-    LinkLost,
-    LinkUp,
-    PositionReading,
-    UnmatchedErr,
-)
+from drivers.labvolt5250.events import PositionReading
 from drivers.labvolt5250.model import JointPosition
 from drivers.labvolt5250.protocol import ClearEstop, GetPos, Remote, Run
 from drivers.labvolt5250.session import Completed, Failed, RequestId, Write
@@ -184,8 +170,8 @@ class SimLoop:
         match out:
             case SendSetpoint(target=target, speed=speed):
                 self.step(self._stream(target, speed))
-            case SendStop(answer=answer, behind=behind):
-                self._send_stop(answer=answer and not behind)
+            case SendStop(answer=answer):
+                self._send_stop(answer=answer)
             case ForgetMotion():
                 self._ticks.clear()
                 self.line.session.forget_motion()
@@ -203,14 +189,8 @@ class SimLoop:
     def _stream(self, target: JointPosition | None, speed: int) -> CoreInput:
         try:
             rid = self.line.stream(target, speed, timeout=SETTINGS.reply_budget_s)
-        except errors.SetpointRejected as exc:
-            return NotSent("rejected", str(exc))
-        except errors.EstopActive as exc:
-            return NotSent("estop", str(exc))
-        except errors.NotHomed as exc:
-            return NotSent("unhomed", str(exc))
-        except (errors.Busy, errors.LinkDown) as exc:
-            return NotSent("busy", str(exc))
+        except NOT_SENT as exc:
+            return not_sent(exc)
         self._ticks.append((rid, self.now, self.now + SETTINGS.reply_budget_s))
         if target is not None:
             self.runs.append(
@@ -252,16 +232,10 @@ class SimLoop:
                 line._settle()
             outcome = line.outcomes[rid]
             if isinstance(outcome, Completed):
-                r = outcome.value
-                assert isinstance(r, PositionReading)
-                out.append(ReadingIn(r.counts, r.joints, r.t, sent_at))
-            elif isinstance(outcome.error, errors.FollowingError):
-                r = outcome.error.reading
-                out.append(ReadingIn(r.counts, r.joints, r.t, sent_at, str(outcome.error)))
-            elif isinstance(outcome.error, errors.Timeout):
-                out.append(ReadingLost())
+                assert isinstance(outcome.value, PositionReading)
+                out.append(reading_of(outcome.value, sent_at))
             else:
-                out.append(ReadingFailed())
+                out.append(reading_of(outcome.error, sent_at))
         self._ticks = keep
         if self._stop is not None:
             rid, sent_at = self._stop
@@ -273,21 +247,7 @@ class SimLoop:
         return out
 
     def _heard(self) -> list[CoreInput]:
-        out: list[CoreInput] = []
-        for _, event in self.line.events[self._seen_events :]:
-            match event:
-                case LinkUp():
-                    out.append(LinkUpSeen())
-                case LinkLost(reason=reason):
-                    out.append(LinkLostSeen(reason))
-                case EstopPressed():
-                    out.append(ControllerEstop())
-                case LimitHit(text=text):
-                    out.append(LimitSeen(text))
-                case UnmatchedErr(text=text):
-                    out.append(ControllerRefused(text))
-                case BadLine(error=error):
-                    out.append(BadLineSeen(error.reason))
+        out: list[CoreInput] = [e for _, e in self.line.events[self._seen_events :] if heeds(e)]
         self._seen_events = len(self.line.events)
         for text in self.line.progress[self._seen_progress :]:
             out.append(HomeStep(text))
@@ -354,18 +314,12 @@ class SimLoop:
         if s.moving:
             got = yield lambda now: s.stop(now)
         got = yield lambda now: s.hardhome(now)
-        if isinstance(got, Failed):
-            stopped = isinstance(got.error, errors.HomingAborted | errors.EstopActive)
-            return HomeDone(str(got.error), stopped)
-        return HomeDone()
+        return home_done(got.error if isinstance(got, Failed) else None)
 
     def _reset(self) -> Job:
         s = self.line.session
         got = yield lambda now: s.request(ClearEstop(), now)
-        if isinstance(got, Failed):
-            refused = isinstance(got.error, errors.ControllerError)
-            return ResetJobDone(str(got.error), refused, s.estop_latched)
-        return ResetJobDone(None, False, s.estop_latched)
+        return reset_done(got.error if isinstance(got, Failed) else None, s.estop_latched)
 
     # ------------------------------------------------------------ looking
 
