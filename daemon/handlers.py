@@ -2,28 +2,23 @@
 to the motions (daemon/motions.py) or the control loop, and replies.
 
 No request is accepted that the journal cannot record, and every refusal is journalled with
-who asked (daemon/refusals.py). A request answered with an error never moves the arm.
+who asked (daemon/rooms.py). A request answered with an error never moves the arm.
 """
 
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
 
 from daemon.api import Handler, RequestContext
-from daemon.config import DaemonConfig
-from daemon.event_sink import EventSink
-from daemon.executor import Executor
-from daemon.journal import JournalWriter
 from daemon.loop_events import EstopSeen, LoopEvent, ResetDone, ResetFailed
 from daemon.motions import Motions, SceneState, goal_of
 from daemon.planning import Goal
-from daemon.refusals import refused
-from daemon.supervisor import Supervisor
+from daemon.rooms import Room
 from daemon.wire import api_table
 from daemon.wire.schema import (
     EmptyRequest,
@@ -42,27 +37,13 @@ from drivers.labvolt5250.model import JointPosition
 M = TypeVar("M", bound=BaseModel)
 
 
-class Handlers:
+@dataclass(eq=False)
+class Handlers(Room):
     """One handler per command of daemon/wire/api_table.py, served on the daemon's loop."""
 
-    def __init__(
-        self,
-        cfg: DaemonConfig,
-        sup: Supervisor,
-        journal: JournalWriter,
-        sink: EventSink,
-        motions: Motions,
-        loop_ready: Callable[[], Executor | str],
-        on_loop_event: Callable[[LoopEvent], None],
-    ) -> None:
-        self.cfg = cfg
-        self.sup = sup
-        self.journal = journal
-        self.sink = sink
-        self.motions = motions
-        self._loop_ready = loop_ready
-        self._on_loop_event = on_loop_event
-        self._reset: asyncio.Future[ResetDone | ResetFailed] | None = None
+    motions: Motions
+    on_loop_event: Callable[[LoopEvent], None]
+    _reset: asyncio.Future[ResetDone | ResetFailed] | None = field(init=False, default=None)
 
     # ------------------------------------------------------------ the table
 
@@ -113,10 +94,7 @@ class Handlers:
         try:
             return parse_request(model, payload)
         except RequestError as exc:
-            return self._refused(ctx, "invalid_request", str(exc))
-
-    def _refused(self, ctx: RequestContext, code: ErrorCode, message: str) -> Reply:
-        return refused(self.journal, ctx, code, message)
+            return self.refused(ctx, "invalid_request", str(exc))
 
     # ------------------------------------------------------------ motions
 
@@ -134,7 +112,7 @@ class Handlers:
     async def on_jog(self, req: JogRequest, ctx: RequestContext) -> Reply:
         limit = self.cfg.control.jog_max_deg
         if abs(req.delta_deg) > limit:
-            return self._refused(
+            return self.refused(
                 ctx,
                 "invalid_request",
                 f"delta_deg {req.delta_deg:g} deg exceeds control.jog_max_deg = {limit:g} deg",
@@ -144,7 +122,7 @@ class Handlers:
         joint, delta = req.joint, req.delta_deg
 
         def goal(start: JointPosition) -> Goal:
-            return dataclasses.replace(start, **{joint: getattr(start, joint) + delta})
+            return replace(start, **{joint: getattr(start, joint) + delta})
 
         return await self.motions.move(ctx, MoveOptions(), goal)
 
@@ -153,20 +131,20 @@ class Handlers:
     async def on_home(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
         refusal = self.sup.refuse_home()
         if refusal is not None:
-            return self._refused(ctx, refusal.code, refusal.message)
-        ex = self._loop_ready()
+            return self.refused(ctx, refusal.code, refusal.message)
+        ex = self.loop_ready()
         if isinstance(ex, str):
-            return self._refused(ctx, "fault", ex)
+            return self.refused(ctx, "fault", ex)
         taken = ex.home()  # refused while the motion slot is held: homing clears trajectories
         if taken is not None:
-            return self._refused(ctx, taken.code, taken.message)
+            return self.refused(ctx, taken.code, taken.message)
         self.sink.mode(self.sup.on_home_started())
         return Reply(ok=True)
 
     async def on_stop(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
-        ex = self._loop_ready()
+        ex = self.loop_ready()
         if isinstance(ex, str):
-            return self._refused(ctx, "fault", ex)
+            return self.refused(ctx, "fault", ex)
         ex.stop()  # settled here: nothing accepted before this reply moves after it
         self.sink.mode(self.sup.on_stop_requested())
         return Reply(ok=True)
@@ -176,30 +154,30 @@ class Handlers:
         # is never refused for its payload: stop first, complain never
         text = payload[:800].decode("utf-8", "replace")[:200] if payload else ""
         self.journal.safety("request", key=ctx.key, requester=ctx.requester.record(), payload=text)
-        self._on_loop_event(EstopSeen("cmd/estop"))
+        self.on_loop_event(EstopSeen("cmd/estop"))
         return Reply(ok=True)
 
     async def on_reset(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
         refusal = self.sup.refuse_reset()
         if refusal is not None:
-            return self._refused(ctx, refusal.code, refusal.message)
+            return self.refused(ctx, refusal.code, refusal.message)
         if not self.sup.needs_reset():
             return Reply(ok=True, cleared=False)  # nothing latched: no command for the controller
         fut = self._reset
         if fut is None:  # resets coalesce: one SET ESTOP 0 answers them all
-            ex = self._loop_ready()
+            ex = self.loop_ready()
             if isinstance(ex, str):
-                return self._refused(ctx, "fault", ex)
+                return self.refused(ctx, "fault", ex)
             fut = self._reset = asyncio.get_running_loop().create_future()
             ex.reset()
         timeout = self.cfg.serial.reply_timeout_s * 2 + self.cfg.period_s * 4
         try:
             done = await asyncio.wait_for(asyncio.shield(fut), timeout)
         except TimeoutError:
-            return self._refused(ctx, "link_down", "the controller did not answer SET ESTOP 0")
+            return self.refused(ctx, "link_down", "the controller did not answer SET ESTOP 0")
         if isinstance(done, ResetFailed):
             code: ErrorCode = "estop_active" if done.refused else "link_down"
-            return self._refused(ctx, code, done.message)
+            return self.refused(ctx, code, done.message)
         return Reply(ok=True, cleared=True)
 
     def on_reset_answered(self, done: ResetDone | ResetFailed) -> None:
@@ -211,7 +189,7 @@ class Handlers:
     async def on_scene_set(self, scene: SceneMessage, ctx: RequestContext) -> Reply:
         limit = self.cfg.api.max_obstacles
         if len(scene.obstacles) > limit:
-            return self._refused(
+            return self.refused(
                 ctx,
                 "invalid_request",
                 f"the scene has {len(scene.obstacles)} obstacles; at most {limit} "
@@ -219,14 +197,14 @@ class Handlers:
             )
         refusal = self.sup.refuse_scene_change()
         if refusal is not None:
-            return self._refused(ctx, refusal.code, refusal.message)
-        ex = self._loop_ready()
+            return self.refused(ctx, refusal.code, refusal.message)
+        ex = self.loop_ready()
         if isinstance(ex, str):
-            return self._refused(ctx, "fault", ex)
+            return self.refused(ctx, "fault", ex)
         version = self.motions.scene.version + 1
         taken = ex.change_scene(version)  # refused while the slot is held
         if taken is not None:
-            return self._refused(ctx, taken.code, taken.message)
+            return self.refused(ctx, taken.code, taken.message)
         self.motions.scene = SceneState.of_message(version, scene)
         self.journal.safety(
             "scene", requester=ctx.requester.record(), version=version,

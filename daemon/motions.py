@@ -17,24 +17,22 @@ can reserve once and run each step under its own ticket (`plan_and_start`,
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import itertools
 import time
 import uuid
-from collections.abc import Callable
+from asyncio import Future
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
 
 from daemon.api import RequestContext
-from daemon.config import DaemonConfig
-from daemon.event_sink import EventSink
 from daemon.executor import Executor
-from daemon.journal import JournalWriter
 from daemon.loop_core import Refusal, Replaced, Ticket
 from daemon.loop_events import StartMotion
 from daemon.planning import Goal, PlanJob, Planner
-from daemon.refusals import refused
+from daemon.rooms import Room
 from daemon.state_publisher import xyz_cm
 from daemon.streaming import MotionStream
-from daemon.supervisor import Refused, Supervisor
+from daemon.supervisor import Refused
 from daemon.wire.events import MotionStartedDetails
 from daemon.wire.schema import ErrorCode, MoveOptions, MoveRequest, PlanSummary, Reply, SceneMessage
 from drivers.labvolt5250.model import JointLimitViolation, JointPosition
@@ -45,7 +43,7 @@ GoalOf = Callable[[JointPosition], Goal]
 """A motion's goal, given the pose its plan starts from."""
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclass(frozen=True)
 class SceneState:
     """The obstacles the daemon plans in, one immutable version at a time."""
 
@@ -64,7 +62,7 @@ class SceneState:
         return cls(version, obstacles, Reply(ok=True, scene=msg, scene_version=version).to_json())
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclass(frozen=True)
 class Slot:
     """The motion slot, held by `ticket` in `executor`'s loop until released or its motion
     ends."""
@@ -86,29 +84,16 @@ def goal_of(req: MoveRequest) -> GoalOf:
     return lambda start: (xyz, t.pitch_deg)
 
 
-class Motions:
+@dataclass(eq=False)
+class Motions(Room):
     """Reserve, plan, start and replace motions; the scene they are planned in."""
 
-    def __init__(
-        self,
-        cfg: DaemonConfig,
-        sup: Supervisor,
-        journal: JournalWriter,
-        sink: EventSink,
-        planner: Planner,
-        loop_ready: Callable[[], Executor | str],
-        obstacles: Obstacles,
-    ) -> None:
-        self.cfg = cfg
-        self.sup = sup
-        self.journal = journal
-        self.sink = sink
-        self.planner = planner
-        self._loop_ready = loop_ready
-        self.scene = SceneState.of(1, obstacles)  # replaced whole by cmd/set_scene
-        self._tickets = itertools.count(1)  # one per motion request: its claim on the slot
-        self._starting: dict[str, asyncio.Future[str | None]] = {}  # motion id -> refusal
-        self._stopped: list[asyncio.Future[None]] = []
+    planner: Planner
+    scene: SceneState  # replaced whole by cmd/set_scene
+    # one ticket per motion request: its claim on the slot
+    _tickets: Iterator[Ticket] = field(init=False, default_factory=lambda: itertools.count(1))
+    _starting: dict[str, Future[str | None]] = field(init=False, default_factory=dict)
+    _stopped: list[Future[None]] = field(init=False, default_factory=list)  # awaiting rest
 
     # ------------------------------------------------------------ one-step jobs
 
@@ -147,7 +132,7 @@ class Motions:
                 deadline=ctx.deadline,
             )
         except Refused as r:
-            return refused(self.journal, ctx, r.code, r.message)
+            return self.refused(ctx, r.code, r.message)
         summary = _summary(plan)
         self.journal.routine("plan", key=ctx.key, **summary.model_dump())
         return Reply(ok=True, plan=summary)
@@ -160,14 +145,14 @@ class Motions:
         replace = replace and self.sup.mode == "moving"
         refusal = self.sup.refuse_replace() if replace else self.sup.refuse_motion()
         if refusal is not None:
-            return refused(self.journal, ctx, refusal.code, refusal.message)
-        ex = self._loop_ready()
+            return self.refused(ctx, refusal.code, refusal.message)
+        ex = self.loop_ready()
         if isinstance(ex, str):
-            return refused(self.journal, ctx, "fault", ex)
+            return self.refused(ctx, "fault", ex)
         slot = Slot(ex, next(self._tickets))
         taken = ex.reserve(slot.ticket, replace=replace)
         if isinstance(taken, Refusal):
-            return refused(self.journal, ctx, taken.code, taken.message)
+            return self.refused(ctx, taken.code, taken.message)
         if isinstance(taken, Replaced):
             self.sink.mode(self.sup.on_stop_requested())
             at_rest = False
@@ -177,10 +162,9 @@ class Motions:
                 if not at_rest:  # (cancelled too: the slot is never left held)
                     self.release(slot)
             if not at_rest:
-                return refused(
-                    self.journal, ctx, "busy",
-                    "the running motion did not come to rest to be replaced",
-                )  # fmt: skip
+                return self.refused(
+                    ctx, "busy", "the running motion did not come to rest to be replaced"
+                )
         return slot
 
     def release(self, slot: Slot) -> None:
@@ -189,7 +173,7 @@ class Motions:
 
     async def _came_to_rest(self) -> bool:
         """Wait until the stopped motion is at rest (False: not within settle_timeout_s)."""
-        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        fut: Future[None] = asyncio.get_running_loop().create_future()
         self._stopped.append(fut)
         try:
             await asyncio.wait_for(fut, self.cfg.control.settle_timeout_s)
@@ -222,7 +206,7 @@ class Motions:
         try:
             plan = await self.planner.plan(build, urgent=True, deadline=ctx.deadline)
         except Refused as r:
-            return refused(self.journal, ctx, r.code, r.message)
+            return self.refused(ctx, r.code, r.message)
         start = start_pose[0]
         end = plan.trajectory.joints_at(plan.trajectory.duration_s)
         target = goal(start)
@@ -250,15 +234,15 @@ class Motions:
         ex = slot.executor
         measured = ex.measured
         if measured is None:
-            return refused(self.journal, ctx, "link_down", "no measured position of the arm yet")
+            return self.refused(ctx, "link_down", "no measured position of the arm yet")
         arm = self.cfg.arm
         try:  # the measured start within its limits to the counts' resolution
             a = arm.measured_start(measured.position)
         except JointLimitViolation as exc:
-            return refused(
-                self.journal, ctx, "joint_limit", f"the start pose (the arm's measured pose): {exc}"
+            return self.refused(
+                ctx, "joint_limit", f"the start pose (the arm's measured pose): {exc}"
             )
-        b = dataclasses.replace(
+        b = replace(
             a,
             wrist_roll=a.wrist_roll + roll_delta_deg,
             gripper_mm=a.gripper_mm if gripper_mm is None else gripper_mm,
@@ -266,11 +250,11 @@ class Motions:
         try:
             arm.check_limits(b)
         except JointLimitViolation as exc:
-            return refused(self.journal, ctx, "joint_limit", str(exc))
+            return self.refused(ctx, "joint_limit", str(exc))
         # the target as it lands: on a count within the limits (a full open is the last
         # count at or below the gripper's limit, not the nearest one beyond it)
         landed = arm.on_counts(b)
-        b = dataclasses.replace(b, wrist_roll=landed.wrist_roll, gripper_mm=landed.gripper_mm)
+        b = replace(b, wrist_roll=landed.wrist_roll, gripper_mm=landed.gripper_mm)
         ctl = self.cfg.controller
         dur = max(
             abs(roll_delta_deg) / self.cfg.planner.joint_speed_deg_s,
@@ -284,7 +268,7 @@ class Motions:
         self, options: MoveOptions, goal: GoalOf, scene: SceneState
     ) -> tuple[PlanJob | Refused, JointPosition | None]:
         """The plan job from the pose measured now (called when the planner takes it)."""
-        ex = self._loop_ready()
+        ex = self.loop_ready()
         measured = ex.measured if isinstance(ex, Executor) else None
         if measured is None:
             return Refused("link_down", "no measured position of the arm yet"), None
@@ -319,23 +303,21 @@ class Motions:
         if it moves, an error only if it never will."""
         ex, motion_id = slot.executor, stream.motion_id
         if ctx.left_s() <= 0:
-            return refused(
-                self.journal, ctx, "busy",
-                "the request's deadline passed before the motion could start",
-            )  # fmt: skip
+            return self.refused(
+                ctx, "busy", "the request's deadline passed before the motion could start"
+            )
         refusal = self.sup.refuse_motion()
         if refusal is not None:
-            return refused(self.journal, ctx, refusal.code, refusal.message)
+            return self.refused(ctx, refusal.code, refusal.message)
         c = self.cfg.control
         if stream.duration_s > c.max_motion_s:
-            return refused(
-                self.journal,
+            return self.refused(
                 ctx,
                 "invalid_request",
                 f"the motion would take {stream.duration_s:.0f} s, longer than "
                 f"control.max_motion_s = {c.max_motion_s:g} s; raise speed_scale",
             )
-        fut: asyncio.Future[str | None] = asyncio.get_running_loop().create_future()
+        fut: Future[str | None] = asyncio.get_running_loop().create_future()
         self._starting[motion_id] = fut
         ex.start_motion(
             slot.ticket,
@@ -353,7 +335,7 @@ class Motions:
             self._starting.pop(motion_id, None)
         if refusal_text is not None:  # a journal failure stopped it: say that, not busy
             code: ErrorCode = "busy" if self.sup.journal_ok else "journal_unavailable"
-            return refused(self.journal, ctx, code, f"not started: {refusal_text}")
+            return self.refused(ctx, code, f"not started: {refusal_text}")
         self.sink.event(
             MotionStartedDetails(motion_id=motion_id, duration_s=stream.duration_s, key=ctx.key)
         )

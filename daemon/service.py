@@ -45,9 +45,9 @@ from daemon.journal import (
     JournalWriter,
     RecordUnwritable,
 )
-from daemon.motions import Motions
+from daemon.motions import Motions, SceneState
 from daemon.planning import Planner, PlannerDown, PlannerHealth
-from daemon.refusals import record_refusal
+from daemon.rooms import record_refusal
 from daemon.state_publisher import StatePublisher
 from daemon.supervisor import Supervisor
 from daemon.wire import events as wire
@@ -83,12 +83,12 @@ class Daemon:
         self.executor: Executor | None = None
         self.publisher = StatePublisher(cfg, self.sup, lambda: self.api)
         self.sink = EventSink(self.journal, lambda: self.api)
+        scene = SceneState.of(1, obstacles or Obstacles.none())
         self.motions = Motions(
-            cfg, self.sup, self.journal, self.sink, self.planner, self._loop_ready,
-            obstacles or Obstacles.none(),
-        )  # fmt: skip
+            cfg, self.sup, self.journal, self.sink, self._loop_ready, self.planner, scene
+        )
         self.handlers = Handlers(
-            cfg, self.sup, self.journal, self.sink, self.motions, self._loop_ready,
+            cfg, self.sup, self.journal, self.sink, self._loop_ready, self.motions,
             self._on_loop_event,
         )  # fmt: skip
 
