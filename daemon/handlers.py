@@ -129,12 +129,9 @@ class Handlers(Room):
     # ------------------------------------------------------------ the loop's own commands
 
     async def on_home(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
-        refusal = self.sup.refuse_home()
-        if refusal is not None:
-            return self.refused(ctx, refusal.code, refusal.message)
-        ex = self.loop_ready()
-        if isinstance(ex, str):
-            return self.refused(ctx, "fault", ex)
+        ex = self.loop_for(ctx, self.sup.refuse_home())
+        if isinstance(ex, Reply):
+            return ex
         taken = ex.home()  # refused while the motion slot is held: homing clears trajectories
         if taken is not None:
             return self.refused(ctx, taken.code, taken.message)
@@ -142,9 +139,9 @@ class Handlers(Room):
         return Reply(ok=True)
 
     async def on_stop(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
-        ex = self.loop_ready()
-        if isinstance(ex, str):
-            return self.refused(ctx, "fault", ex)
+        ex = self.loop_for(ctx)
+        if isinstance(ex, Reply):
+            return ex
         ex.stop()  # settled here: nothing accepted before this reply moves after it
         self.sink.mode(self.sup.on_stop_requested())
         return Reply(ok=True)
@@ -165,9 +162,9 @@ class Handlers(Room):
             return Reply(ok=True, cleared=False)  # nothing latched: no command for the controller
         fut = self._reset
         if fut is None:  # resets coalesce: one SET ESTOP 0 answers them all
-            ex = self.loop_ready()
-            if isinstance(ex, str):
-                return self.refused(ctx, "fault", ex)
+            ex = self.loop_for(ctx)
+            if isinstance(ex, Reply):
+                return ex
             fut = self._reset = asyncio.get_running_loop().create_future()
             ex.reset()
         timeout = self.cfg.serial.reply_timeout_s * 2 + self.cfg.period_s * 4
@@ -195,12 +192,9 @@ class Handlers(Room):
                 f"the scene has {len(scene.obstacles)} obstacles; at most {limit} "
                 "(api.max_obstacles)",
             )
-        refusal = self.sup.refuse_scene_change()
-        if refusal is not None:
-            return self.refused(ctx, refusal.code, refusal.message)
-        ex = self.loop_ready()
-        if isinstance(ex, str):
-            return self.refused(ctx, "fault", ex)
+        ex = self.loop_for(ctx, self.sup.refuse_scene_change())
+        if isinstance(ex, Reply):
+            return ex
         version = self.motions.scene.version + 1
         taken = ex.change_scene(version)  # refused while the slot is held
         if taken is not None:

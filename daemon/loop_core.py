@@ -36,54 +36,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, assert_never
 
-from daemon.loop_events import (
-    Connected,
-    EstopSeen,
-    Fault,
-    Homed,
-    HomingEnded,
-    HomingProgress,
-    LinkUnavailable,
-    LoopEvent,
-    MotionAborted,
-    MotionDone,
-    MotionRefused,
-    MotionStarted,
-    ResetDone,
-    ResetFailed,
-    StartMotion,
-    Stopped,
-    Synced,
-)
+from daemon import loop_events
 from daemon.streaming import MotionStream
 from daemon.wire.events import AbortOutcome, EstopSource
 from daemon.wire.schema import ErrorCode, FaultKind, Mode
+from drivers.labvolt5250 import errors
+from drivers.labvolt5250 import events as driver
 from drivers.labvolt5250.assumptions import ControllerAssumptions
-from drivers.labvolt5250.errors import (
-    Busy,
-    ControllerError,
-    DriverError,
-    EstopActive,
-    FollowingError,
-    HomingAborted,
-    LinkDown,
-    NotHomed,
-    SetpointRejected,
-    Timeout,
-)
-from drivers.labvolt5250.events import (
-    BadLine,
-    DriverEvent,
-    EstopPressed,
-    HomingStep,
-    LimitHit,
-    LinkLost,
-    LinkUp,
-    MoveDone,
-    PositionReading,
-    Stray,
-    UnmatchedErr,
-)
 from drivers.labvolt5250.joints import AXES, JOINTS
 from drivers.labvolt5250.model import ArmModel, JointPosition
 from drivers.labvolt5250.protocol import Counts
@@ -139,7 +98,7 @@ class Start:
     """Start `motion` at the next tick if `ticket` still holds the slot then."""
 
     ticket: Ticket
-    motion: StartMotion
+    motion: loop_events.StartMotion
 
 
 @dataclass(frozen=True)
@@ -270,24 +229,26 @@ class ResetJobDone:
 CoreInput = (
     Reserve | Release | Start | Stop | Estop | HomeRequest | ResetRequest | SceneChange
     | Tick | Sent | NotSent | ReadingIn | ReadingLost | ReadingFailed | StopAnswered
-    | DriverEvent | HomeStep | ConnectDone | HomeDone | ResetJobDone
+    | driver.DriverEvent | HomeStep | ConnectDone | HomeDone | ResetJobDone
 )  # fmt: skip
 """What the core is told. The driver's events (drivers/labvolt5250/events.py) come as they
 are: the link going up or down, `>ESTOP`, `>LIMIT`, an unanswered `>ERR`, a bad line."""
 
-NOT_SENT = (SetpointRejected, EstopActive, NotHomed, Busy, LinkDown)
+NOT_SENT = (
+    errors.SetpointRejected, errors.EstopActive, errors.NotHomed, errors.Busy, errors.LinkDown
+)  # fmt: skip
 """The driver's refusals of a tick's write (nothing left): the shell hands each over as
 `not_sent(error)`."""
 
 
-def not_sent(error: DriverError) -> NotSent:
+def not_sent(error: errors.DriverError) -> NotSent:
     """Why the tick's write did not leave, in the core's words (one of NOT_SENT)."""
     match error:
-        case SetpointRejected():
+        case errors.SetpointRejected():
             why: NotSentWhy = "rejected"
-        case EstopActive():
+        case errors.EstopActive():
             why = "estop"
-        case NotHomed():
+        case errors.NotHomed():
             why = "unhomed"
         case _:  # Busy, LinkDown: resynchronising, or the link event is on its way
             why = "busy"
@@ -295,35 +256,37 @@ def not_sent(error: DriverError) -> NotSent:
 
 
 def reading_of(
-    outcome: PositionReading | DriverError, sent_at: float
+    outcome: driver.PositionReading | errors.DriverError, sent_at: float
 ) -> ReadingIn | ReadingLost | ReadingFailed:
     """A tick's GET POS, answered or not, as the core takes it: a reading (with the driver's
     following error, if it judged one), lost (no answer within the reply budget), or failed
     for a reason a driver event already reports."""
     match outcome:
-        case PositionReading(counts=counts, joints=joints, t=t):
+        case driver.PositionReading(counts=counts, joints=joints, t=t):
             return ReadingIn(counts, joints, t, sent_at)
-        case FollowingError(reading=r):
+        case errors.FollowingError(reading=r):
             return ReadingIn(r.counts, r.joints, r.t, sent_at, str(outcome))
-        case Timeout():
+        case errors.Timeout():
             return ReadingLost()
         case _:
             return ReadingFailed()
 
 
-def home_done(error: DriverError | None) -> HomeDone:
+def home_done(error: errors.DriverError | None) -> HomeDone:
     """HARDHOME's outcome: a HomingAborted or an e-stop ended it on purpose (`stopped`)."""
     if error is None:
         return HomeDone()
-    return HomeDone(str(error), stopped=isinstance(error, HomingAborted | EstopActive))
+    return HomeDone(
+        str(error), stopped=isinstance(error, errors.HomingAborted | errors.EstopActive)
+    )
 
 
-def reset_done(error: DriverError | None, still_latched: bool) -> ResetJobDone:
+def reset_done(error: errors.DriverError | None, still_latched: bool) -> ResetJobDone:
     """SET ESTOP 0's outcome: `>ERR` (a ControllerError) means the button is still pressed."""
     if error is None:
         return ResetJobDone(None, refused=False, still_latched=still_latched)
     return ResetJobDone(
-        str(error), refused=isinstance(error, ControllerError), still_latched=still_latched
+        str(error), refused=isinstance(error, errors.ControllerError), still_latched=still_latched
     )
 
 
@@ -369,7 +332,7 @@ class SetHomed:
 
 @dataclass(frozen=True)
 class Emit:
-    event: LoopEvent
+    event: loop_events.LoopEvent
 
 
 @dataclass(frozen=True)
@@ -429,7 +392,7 @@ class LoopCore:
     scene_version: int = 1
     # the slot
     holder: Ticket | None = None
-    _pending: tuple[Ticket, StartMotion] | None = None
+    _pending: tuple[Ticket, loop_events.StartMotion] | None = None
     _motion: _Motion | None = None
     # the wire
     connected: bool = False  # REMOTE answered since the port last opened
@@ -443,7 +406,7 @@ class LoopCore:
     _stop_acked_at: float | None = None  # readings sent after this are at rest
     _last_stop_at: float = -1e9
     _sync_wanted: bool = False
-    _after_sync: list[LoopEvent] = field(default_factory=list)
+    _after_sync: list[loop_events.LoopEvent] = field(default_factory=list)
     _outage: _Outage | None = None
     _next_connect: float = 0.0
     _missed: int = 0
@@ -522,29 +485,29 @@ class LoopCore:
                 pass  # the driver's event says why; the tick only lost its reading
             case StopAnswered(sent_at=at, error=error):
                 self._stop_answered(at, error)
-            case LinkUp():
+            case driver.LinkUp():
                 self.connected = False
                 self._next_connect = 0.0
-            case LinkLost(reason=reason):
+            case driver.LinkLost(reason=reason):
                 self._lost(f"link lost: {reason}", now, behind=False)
-            case EstopPressed():
+            case driver.EstopPressed():
                 self._estop_count += 1
                 self.estop_latched = True
                 self._drop_all("estop", "emergency stop on the controller")
-                self._emit(EstopSeen("controller"))
-            case LimitHit(text=text):
+                self._emit(loop_events.EstopSeen("controller"))
+            case driver.LimitHit(text=text):
                 self._fault("limit", f"a limit switch tripped (>LIMIT {text})".strip())
-            case UnmatchedErr(text=text):
+            case driver.UnmatchedErr(text=text):
                 self._fault("controller", f"the controller refused a command (>ERR {text})")
-            case BadLine(error=error):
+            case driver.BadLine(error=error):
                 if self._motion is not None:
                     self._fault("protocol", f"protocol error: {error.reason}")
-            case MoveDone() | HomingStep() | Stray():
+            case driver.MoveDone() | driver.HomingStep() | driver.Stray():
                 pass  # never sent: see heeds()
             case HomeStep(text=text):
                 self._home_steps += 1
                 total = self.settings.controller.hardhome_steps
-                self._emit(HomingProgress(text, self._home_steps, total))
+                self._emit(loop_events.HomingProgress(text, self._home_steps, total))
             case ConnectDone():
                 self._connect_done(inp)
             case HomeDone(error=error, stopped=stopped):
@@ -574,7 +537,9 @@ class LoopCore:
             assert m is not None
             self.holder = ticket  # taken over: the old motion's end releases nothing now
             self._motion = None
-            self._emit(MotionAborted(m.stream.motion_id, "replaced by a new motion", "stopped"))
+            self._emit(
+                loop_events.MotionAborted(m.stream.motion_id, "replaced by a new motion", "stopped")
+            )
             self._send_stop(now)
             self._out.append(Replaced(m.stream.motion_id))
             return
@@ -602,17 +567,21 @@ class LoopCore:
         p = self._pending
         if p is not None and p[0] == ticket:
             self._pending = None
-            self._emit(MotionRefused(p[1].stream.motion_id, "its request ended before it started"))
+            self._emit(
+                loop_events.MotionRefused(
+                    p[1].stream.motion_id, "its request ended before it started"
+                )
+            )
         if self.holder == ticket:
             self.holder = None
 
-    def _start(self, ticket: Ticket, cmd: StartMotion) -> None:
+    def _start(self, ticket: Ticket, cmd: loop_events.StartMotion) -> None:
         mid = cmd.stream.motion_id
         if self.holder != ticket:
             why = "a stop, an e-stop or a replacement came while it was planned: not run"
-            self._emit(MotionRefused(mid, why))
+            self._emit(loop_events.MotionRefused(mid, why))
         elif self._pending is not None or self._motion is not None:
-            self._emit(MotionRefused(mid, "another motion waits"))
+            self._emit(loop_events.MotionRefused(mid, "another motion waits"))
         else:
             self._pending = (ticket, cmd)
 
@@ -635,13 +604,13 @@ class LoopCore:
         self.holder = None
         p, self._pending = self._pending, None
         if p is not None:
-            self._emit(MotionRefused(p[1].stream.motion_id, f"{outcome}: {reason}"))
+            self._emit(loop_events.MotionRefused(p[1].stream.motion_id, f"{outcome}: {reason}"))
         m, self._motion = self._motion, None
         if m is not None:
             if m.started:
-                self._emit(MotionAborted(m.stream.motion_id, reason, outcome))
+                self._emit(loop_events.MotionAborted(m.stream.motion_id, reason, outcome))
             else:
-                self._emit(MotionRefused(m.stream.motion_id, f"{outcome}: {reason}"))
+                self._emit(loop_events.MotionRefused(m.stream.motion_id, f"{outcome}: {reason}"))
 
     # ------------------------------------------------------------ stop, e-stop, home, reset
 
@@ -699,9 +668,9 @@ class LoopCore:
         if error is None:
             self.setpoint = None
             self._sync_wanted = True
-            self._after_sync.append(Homed())
+            self._after_sync.append(loop_events.Homed())
         else:
-            self._emit(HomingEnded(f"homing ended unhomed: {error}", stopped))
+            self._emit(loop_events.HomingEnded(f"homing ended unhomed: {error}", stopped))
 
     def _reset(self) -> None:
         self._reset_from = self._estop_count
@@ -716,11 +685,11 @@ class LoopCore:
                 )
             else:
                 msg = f"SET ESTOP 0 failed: {done.error}"
-            self._emit(ResetFailed(msg, refused=done.refused))
+            self._emit(loop_events.ResetFailed(msg, refused=done.refused))
             return
         if done.still_latched or self._estop_count != self._reset_from:
             self._emit(
-                ResetFailed(
+                loop_events.ResetFailed(
                     "another emergency stop came while the reset ran: it stays latched; "
                     "reset again",
                     refused=True,
@@ -729,7 +698,7 @@ class LoopCore:
             return
         self.estop_latched = False
         self._sync_wanted = True
-        self._after_sync.append(ResetDone())
+        self._after_sync.append(loop_events.ResetDone())
 
     def _submit(self, kind: JobKind) -> None:
         if kind in self._jobs:
@@ -768,11 +737,13 @@ class LoopCore:
         ticket, cmd = p
         why = self._start_problem(ticket, cmd, now)
         if why is not None:
-            self._emit(MotionRefused(cmd.stream.motion_id, why))
+            self._emit(loop_events.MotionRefused(cmd.stream.motion_id, why))
             return
         self._motion = _Motion(ticket, cmd.stream)
 
-    def _start_problem(self, ticket: Ticket, cmd: StartMotion, now: float) -> str | None:
+    def _start_problem(
+        self, ticket: Ticket, cmd: loop_events.StartMotion, now: float
+    ) -> str | None:
         """Why `cmd` may not start at this tick (None: it may)."""
         if self.estop_latched:
             return "the emergency stop is latched"
@@ -825,7 +796,7 @@ class LoopCore:
         self.setpoint = m.stream.setpoint_at(m.t_s)
         if not m.started:
             m.started = True
-            self._emit(MotionStarted(m.stream.motion_id))
+            self._emit(loop_events.MotionStarted(m.stream.motion_id))
         if m.t_s >= m.stream.duration_s:
             m.finished_streaming = True
             m.settle_deadline = now + self.settings.settle_timeout_s
@@ -846,7 +817,7 @@ class LoopCore:
                     self._motion = None
                     self._end_motion(m)
                     self._emit(
-                        MotionRefused(
+                        loop_events.MotionRefused(
                             m.stream.motion_id, "the serial line is resynchronising; try again"
                         )
                     )
@@ -866,17 +837,17 @@ class LoopCore:
             for event in self._after_sync:  # homed / reset count only once re-synced
                 self._emit(event)
             self._after_sync.clear()
-            self._emit(Synced(r.counts))
+            self._emit(loop_events.Synced(r.counts))
         m = self._motion
         if m is not None and m.finished_streaming and self._arrived(r.position, m.stream.goal):
             self._motion = None
             self._end_motion(m)
-            self._emit(MotionDone(m.stream.motion_id, r.counts))
+            self._emit(loop_events.MotionDone(m.stream.motion_id, r.counts))
         acked = self._stop_acked_at
         if self._stopping and acked is not None and r.sent_at > acked:
             self._stopping, self._stop_acked_at = False, None
             self.setpoint = r.position
-            self._emit(Stopped(r.counts))
+            self._emit(loop_events.Stopped(r.counts))
 
     def _arrived(self, pos: JointPosition, goal: JointPosition) -> bool:
         tol = self.settings.position_tolerance_deg
@@ -904,7 +875,7 @@ class LoopCore:
         if behind:
             self._out.append(SendStop(behind=True))
         self._drop_all("fault", message)
-        self._emit(LinkUnavailable(message))
+        self._emit(loop_events.LinkUnavailable(message))
 
     def _connect_done(self, done: ConnectDone) -> None:
         self._job_ended("connect")
@@ -915,7 +886,7 @@ class LoopCore:
         self._outage = None
         self.connected = True
         self._sync_wanted = True
-        self._emit(Connected(kept, why))
+        self._emit(loop_events.Connected(kept, why))
 
     def _homing_kept(self, probe: ConnectDone) -> tuple[bool, str]:
         """Whether the homing survived the outage: only if the counts prove it."""
@@ -943,18 +914,18 @@ class LoopCore:
         """Stop at once: no RUN from this tick on, STOP on the wire, a typed fault reported."""
         self._drop_all("fault", message)
         self._out.append(SendStop())
-        self._emit(Fault(kind, message))
+        self._emit(loop_events.Fault(kind, message))
 
-    def _emit(self, event: LoopEvent) -> None:
+    def _emit(self, event: loop_events.LoopEvent) -> None:
         self._out.append(Emit(event))
 
 
-def heeds(event: DriverEvent) -> bool:
+def heeds(event: driver.DriverEvent) -> bool:
     """Whether the core acts on a driver event. Asked on the serial reader thread, so that
     what it ignores never takes a place in the shell's bounded queue: arrival is judged from
     positions (not `>END`), homing's progress comes with its request (HomeStep), and a stray
     reply says nothing."""
-    return not isinstance(event, MoveDone | HomingStep | Stray)
+    return not isinstance(event, driver.MoveDone | driver.HomingStep | driver.Stray)
 
 
 def published_mode(supervised: Mode, activity: Activity | None) -> Mode:

@@ -143,12 +143,9 @@ class Motions(Room):
         """Take the slot with a new ticket, or the refusal. `replace`: take it over from the
         running motion, which is stopped, and wait for the arm to come to rest."""
         replace = replace and self.sup.mode == "moving"
-        refusal = self.sup.refuse_replace() if replace else self.sup.refuse_motion()
-        if refusal is not None:
-            return self.refused(ctx, refusal.code, refusal.message)
-        ex = self.loop_ready()
-        if isinstance(ex, str):
-            return self.refused(ctx, "fault", ex)
+        ex = self.loop_for(ctx, self.sup.refuse_replace() if replace else self.sup.refuse_motion())
+        if isinstance(ex, Reply):
+            return ex
         slot = Slot(ex, next(self._tickets))
         taken = ex.reserve(slot.ticket, replace=replace)
         if isinstance(taken, Refusal):

@@ -13,7 +13,7 @@ from daemon.config import DaemonConfig
 from daemon.event_sink import EventSink
 from daemon.executor import Executor
 from daemon.journal import JournalWriter
-from daemon.supervisor import Supervisor
+from daemon.supervisor import Refused, Supervisor
 from daemon.wire.schema import ErrorCode, Reply
 
 
@@ -38,3 +38,11 @@ class Room:
         """The refusal of the request `ctx`, journalled: the reply to send back."""
         record_refusal(self.journal, ctx.key, ctx.requester, code, message)
         return Reply.refuse(code, message)
+
+    def loop_for(self, ctx: RequestContext, refusal: Refused | None = None) -> Executor | Reply:
+        """The control loop to serve `ctx` with, or the reply refusing it: the supervisor's
+        `refusal` first, then the loop not running."""
+        if refusal is not None:
+            return self.refused(ctx, refusal.code, refusal.message)
+        ex = self.loop_ready()
+        return self.refused(ctx, "fault", ex) if isinstance(ex, str) else ex

@@ -26,28 +26,16 @@ from daemon.loop_core import (
 )
 from daemon.loop_events import EstopSeen, Fault
 from drivers.labvolt5250 import errors
-from drivers.labvolt5250.events import (
-    BadLine,
-    DriverEvent,
-    EstopPressed,
-    HomingStep,
-    LimitHit,
-    LinkLost,
-    LinkUp,
-    MoveDone,
-    PositionReading,
-    Stray,
-    UnmatchedErr,
-)
+from drivers.labvolt5250 import events as driver
 from drivers.labvolt5250.protocol import Ok, ProtocolError
 from tests.fixtures_loop import SimLoop
 
 COUNTS = (10, 20, 30, 40, 50, 60)
 
 
-def _reading() -> PositionReading:
+def _reading() -> driver.PositionReading:
     sim = SimLoop()
-    return PositionReading(COUNTS, (0, 0), sim.line.session.arm.from_counts(COUNTS), 4.5)
+    return driver.PositionReading(COUNTS, (0, 0), sim.line.session.arm.from_counts(COUNTS), 4.5)
 
 
 @pytest.mark.parametrize(
@@ -95,18 +83,20 @@ def test_a_reset_refused_by_the_controller_is_told_from_one_unanswered() -> None
 @pytest.mark.parametrize(
     ("event", "heeded"),
     [
-        (LinkUp("/dev/pty1"), True),
-        (LinkLost("gone"), True),
-        (EstopPressed(), True),
-        (LimitHit("2"), True),
-        (UnmatchedErr("RUN"), True),
-        (BadLine(ProtocolError("not a reply", b"?x")), True),
-        (MoveDone(), False),  # arrival is judged from positions
-        (HomingStep("1"), False),  # its progress comes with the HARDHOME request
-        (Stray(Ok()), False),
+        (driver.LinkUp("/dev/pty1"), True),
+        (driver.LinkLost("gone"), True),
+        (driver.EstopPressed(), True),
+        (driver.LimitHit("2"), True),
+        (driver.UnmatchedErr("RUN"), True),
+        (driver.BadLine(ProtocolError("not a reply", b"?x")), True),
+        (driver.MoveDone(), False),  # arrival is judged from positions
+        (driver.HomingStep("1"), False),  # its progress comes with the HARDHOME request
+        (driver.Stray(Ok()), False),
     ],
 )
-def test_the_core_says_which_driver_events_it_acts_on(event: DriverEvent, heeded: bool) -> None:
+def test_the_core_says_which_driver_events_it_acts_on(
+    event: driver.DriverEvent, heeded: bool
+) -> None:
     assert heeds(event) is heeded
     if not heeded:  # one that reaches the core anyway changes nothing
         assert SimLoop().core.step(event, 0.0) == []
@@ -114,10 +104,11 @@ def test_the_core_says_which_driver_events_it_acts_on(event: DriverEvent, heeded
 
 def test_the_driver_s_events_go_to_the_core_as_they_are() -> None:
     core = SimLoop().core
-    assert core.step(LimitHit("2"), 1.0) == [
+    assert core.step(driver.LimitHit("2"), 1.0) == [
         SendStop(),
         Emit(Fault("limit", "a limit switch tripped (>LIMIT 2)")),
     ]
-    assert core.step(EstopPressed(), 1.0) == [Emit(EstopSeen("controller"))]
+    assert core.step(driver.EstopPressed(), 1.0) == [Emit(EstopSeen("controller"))]
     assert core.estop_latched
-    assert core.step(BadLine(ProtocolError("not a reply", b"?x")), 1.0) == []  # nothing moves
+    bad = driver.BadLine(ProtocolError("not a reply", b"?x"))
+    assert core.step(bad, 1.0) == []  # with nothing moving, a bad line stops nothing
