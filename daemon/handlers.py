@@ -112,11 +112,8 @@ class Handlers(Room):
     async def on_jog(self, req: JogRequest, ctx: RequestContext) -> Reply:
         limit = self.cfg.control.jog_max_deg
         if abs(req.delta_deg) > limit:
-            return self.refused(
-                ctx,
-                "invalid_request",
-                f"delta_deg {req.delta_deg:g} deg exceeds control.jog_max_deg = {limit:g} deg",
-            )
+            why = f"delta_deg {req.delta_deg:g} deg exceeds control.jog_max_deg = {limit:g} deg"
+            return self.refused(ctx, "invalid_request", why)
         if req.joint == "wrist_roll":
             return await self.motions.tool_fixed(ctx, roll_delta_deg=req.delta_deg)
         joint, delta = req.joint, req.delta_deg
@@ -184,14 +181,10 @@ class Handlers(Room):
             waiter.set_result(done)
 
     async def on_scene_set(self, scene: SceneMessage, ctx: RequestContext) -> Reply:
-        limit = self.cfg.api.max_obstacles
-        if len(scene.obstacles) > limit:
-            return self.refused(
-                ctx,
-                "invalid_request",
-                f"the scene has {len(scene.obstacles)} obstacles; at most {limit} "
-                "(api.max_obstacles)",
-            )
+        limit, n = self.cfg.api.max_obstacles, len(scene.obstacles)
+        if n > limit:
+            why = f"the scene has {n} obstacles; at most {limit} (api.max_obstacles)"
+            return self.refused(ctx, "invalid_request", why)
         ex = self.loop_for(ctx, self.sup.refuse_scene_change())
         if isinstance(ex, Reply):
             return ex
