@@ -9,9 +9,11 @@ its first RUN would leave. The caller is answered `ok` only once that first RUN 
 refused (nothing moved) otherwise. A stop revokes the ticket of a motion still being
 planned, so it never starts.
 
-The steps take a `Slot` already held, so that something running several motions as one job
-can reserve once and run each step under its own ticket (`plan_and_start`,
-`start_tool_fixed`); `move` and `tool_fixed` are the one-step jobs a request runs.
+The steps take a `Slot` already held (`plan_and_start`, `start_tool_fixed`), and `move` and
+`tool_fixed` are the one-step jobs a request runs: reserve, one step, release. A job of
+several motions calls the steps under one reservation; for it to hold the slot between them,
+the loop's core must keep the slot for the ticket when a step's motion ends (today that end
+frees it, so the next step finds its ticket revoked and is refused, nothing moved).
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ the plan starts only at a tick where that ticket, the measured pose and the scen
 the ones it was planned with, and the request is answered `ok` only once the first RUN has
 left: a request answered with an error never moves the arm. A stop revokes the ticket of a
 motion still being planned, so it never starts. A request whose client has stopped waiting
-(its deadline) is dropped, not run late (daemon/api.py).
+(its deadline) is dropped, not run late.
 """
 
 from __future__ import annotations
