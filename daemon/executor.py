@@ -171,11 +171,11 @@ class Executor:
     # ------------------------------------------------------------ the daemon's requests
 
     def reserve(
-        self, ticket: Ticket, *, replace: bool = False
+        self, ticket: Ticket, *, replace: bool = False, keep: bool = False
     ) -> loop_core.Refusal | loop_core.Replaced | None:
         """Take the motion slot (None), take it over from the running motion (Replaced: it is
-        being stopped), or the refusal."""
-        for out in self._step(loop_core.Reserve(ticket, replace)):
+        being stopped), or the refusal. `keep`: held across its motions' ends (a task)."""
+        for out in self._step(loop_core.Reserve(ticket, replace, keep)):
             if isinstance(out, loop_core.Refusal | loop_core.Replaced):
                 return out
         return None
@@ -200,14 +200,16 @@ class Executor:
         """Controlled stop: settled when this returns (see the module docstring)."""
         self._step(loop_core.Stop(controller_moving=self.driver.moving))
 
-    def home(self) -> loop_core.Refusal | None:
-        return _refusal(self._step(loop_core.HomeRequest()))
+    def home(self, ticket: Ticket | None = None) -> loop_core.Refusal | None:
+        """HARDHOME; `ticket`: by the slot's holder (a task's step), else only while free."""
+        return _refusal(self._step(loop_core.HomeRequest(ticket)))
 
     def reset(self) -> None:
         self._step(loop_core.ResetRequest())
 
-    def change_scene(self, version: int) -> loop_core.Refusal | None:
-        return _refusal(self._step(loop_core.SceneChange(version)))
+    def change_scene(self, version: int, ticket: Ticket | None = None) -> loop_core.Refusal | None:
+        """The scene `version` (`ticket`: by the slot's holder, while nothing moves)."""
+        return _refusal(self._step(loop_core.SceneChange(version, ticket)))
 
     def estop(self) -> None:
         """Latch now, from any thread: no RUN, MOVE or HARDHOME leaves after this returns, STOP

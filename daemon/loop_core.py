@@ -79,10 +79,14 @@ class CoreSettings:
 
 @dataclass(frozen=True)
 class Reserve:
-    """Take the slot for `ticket`; `replace`: take it over from the running motion."""
+    """Take the slot for `ticket`; `replace`: take it over from the running motion. `keep`:
+    the end of one of its motions does not free it (a task of several motions holds it from
+    its first to its last, so nothing else moves in between); only Release or a revocation
+    (a stop, an e-stop, a fault, the link lost) does."""
 
     ticket: Ticket
     replace: bool = False
+    keep: bool = False
 
 
 @dataclass(frozen=True)
@@ -117,7 +121,9 @@ class Estop:
 
 @dataclass(frozen=True)
 class HomeRequest:
-    """HARDHOME."""
+    """HARDHOME; by `ticket`, the holder's (a task's step) while it keeps the slot."""
+
+    ticket: Ticket | None = None
 
 
 @dataclass(frozen=True)
@@ -127,9 +133,11 @@ class ResetRequest:
 
 @dataclass(frozen=True)
 class SceneChange:
-    """The daemon's scene becomes `version` (refused while the slot is held)."""
+    """The daemon's scene becomes `version` (refused while the slot is held, but by its
+    holder `ticket` while nothing moves: a task sets its own scene under its claim)."""
 
     version: int
+    ticket: Ticket | None = None
 
 
 # ---------------------------------------------------------------- inputs: the wire and the jobs
@@ -392,6 +400,7 @@ class LoopCore:
     scene_version: int = 1
     # the slot
     holder: Ticket | None = None
+    _kept: Ticket | None = None  # a holder that keeps the slot across its motions' ends
     _pending: tuple[Ticket, loop_events.StartMotion] | None = None
     _motion: _Motion | None = None
     # the wire
@@ -455,8 +464,10 @@ class LoopCore:
         """Apply one input at time `now` (monotonic s); what to do about it, in order."""
         self._out = []
         match inp:
-            case Reserve(ticket=t, replace=replace):
+            case Reserve(ticket=t, replace=replace, keep=keep):
                 self._reserve(t, replace, now)
+                if keep and self.holder == t:
+                    self._kept = t
             case Release(ticket=t):
                 self._release(t)
             case Start(ticket=t, motion=cmd):
@@ -465,12 +476,12 @@ class LoopCore:
                 self._stop(now, moving)
             case Estop(source=source):
                 self._estop(source)
-            case HomeRequest():
-                self._home()
+            case HomeRequest(ticket=t):
+                self._home(t)
             case ResetRequest():
                 self._reset()
-            case SceneChange(version=v):
-                self._scene(v)
+            case SceneChange(version=v, ticket=t):
+                self._scene(v, t)
             case Tick(late_s=late, link_up=up):
                 self._tick(now, late, up)
             case Sent():
@@ -529,6 +540,9 @@ class LoopCore:
             return
         m = self._motion
         if self.holder is not None:
+            if self._kept == self.holder:  # a task's: only a stop ends it, never a replacement
+                self._out.append(Refusal("busy", "a task is running: stop it first"))
+                return
             replaceable = replace and m is not None and m.started and m.ticket == self.holder
             if not replaceable:
                 busy = "the arm is moving" if m is not None else "another motion is being planned"
@@ -574,6 +588,8 @@ class LoopCore:
             )
         if self.holder == ticket:
             self.holder = None
+        if self._kept == ticket:
+            self._kept = None
 
     def _start(self, ticket: Ticket, cmd: loop_events.StartMotion) -> None:
         mid = cmd.stream.motion_id
@@ -585,8 +601,9 @@ class LoopCore:
         else:
             self._pending = (ticket, cmd)
 
-    def _scene(self, version: int) -> None:
-        if self.holder is not None or self._motion is not None or self._stopping:
+    def _scene(self, version: int, ticket: Ticket | None) -> None:
+        claimed = self.holder is not None and self.holder != ticket
+        if claimed or self._motion is not None or self._pending is not None or self._stopping:
             word = "moving" if self._motion is not None else "about to move"
             self._out.append(
                 Refusal("busy", f"the arm is {word}: the scene changes only while idle")
@@ -595,13 +612,14 @@ class LoopCore:
         self.scene_version = version
 
     def _end_motion(self, m: _Motion) -> None:
-        """The motion is over: its ticket's slot is free (unless a replacement holds it)."""
-        if self.holder == m.ticket:
+        """The motion is over: its ticket's slot is free (unless a replacement holds it, or
+        its ticket keeps it for the next motion of its task)."""
+        if self.holder == m.ticket and self._kept != m.ticket:
             self.holder = None
 
     def _drop_all(self, outcome: AbortOutcome, reason: str) -> None:
         """Revoke the slot and end every trajectory without another setpoint."""
-        self.holder = None
+        self.holder = self._kept = None
         p, self._pending = self._pending, None
         if p is not None:
             self._emit(loop_events.MotionRefused(p[1].stream.motion_id, f"{outcome}: {reason}"))
@@ -644,15 +662,16 @@ class LoopCore:
         self.estop_latched = True
         self._drop_all("estop", "emergency stop requested")
 
-    def _home(self) -> None:
+    def _home(self, ticket: Ticket | None) -> None:
         if self.estop_latched:
             self._out.append(Refusal("estop_active", "emergency stop is latched; reset first"))
             return
         if not self.connected:
             self._out.append(Refusal("link_down", "the controller's serial link is down"))
             return
+        claimed = self.holder is not None and not (ticket is not None and self.holder == ticket)
         busy = (
-            self.holder is not None or self._motion is not None or self._pending is not None
+            claimed or self._motion is not None or self._pending is not None
             or self._stopping or "home" in self._jobs
         )  # fmt: skip
         if busy:

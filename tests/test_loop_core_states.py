@@ -457,3 +457,42 @@ def test_one_motion_at_a_time_from_acceptance_to_its_end(replace: bool) -> None:
     assert m.sim.answer(SceneChange(9)) is not None
     m.sim.until(lambda: bool(m.sim.seen(MotionDone)))
     assert m.sim.core.holder is None and m.sim.answer(SceneChange(9)) is None
+
+
+def test_a_task_keeps_the_slot_from_its_first_motion_to_its_last() -> None:
+    """A kept ticket's motions end without freeing the slot: nobody's move, home or scene
+    change slips in between its steps; its own home and scene change are allowed; a
+    replacement is refused; a stop revokes it; its Release frees it."""
+    m = homed()
+    task = 700
+    assert m.sim.answer(Reserve(task, keep=True)) is None
+    plan(m, task, "base", 10.0)
+    m.sim.until(lambda: bool(m.sim.seen(MotionDone)))
+    assert m.sim.core.holder == task  # the motion ended: still the task's
+    for other in (Reserve(701), Reserve(702, replace=True), HomeRequest(), SceneChange(9)):
+        r = m.sim.answer(other)
+        assert isinstance(r, Refusal) and r.code == "busy", (other, r)
+    assert m.sim.answer(SceneChange(9, task)) is None and m.sim.core.scene_version == 9
+    plan(m, task, "base", -10.0)  # the next step, under the same claim
+    m.ticks(2)
+    r = m.sim.answer(Reserve(703, replace=True))
+    assert isinstance(r, Refusal) and "task" in r.message  # never replaced under a task
+    m.sim.until(lambda: len(m.sim.seen(MotionDone)) == 2)
+    assert m.sim.answer(HomeRequest(task)) is None  # its own homing step
+    m.sim.until(lambda: m.sim.core.activity is None and "home" not in m.sim.core.jobs)
+    assert m.sim.core.holder == task
+    m.sim.answer(Release(task))
+    assert m.sim.core.holder is None
+    m.sim.until(lambda: m.sim.answer(Reserve(704)) is None)  # once re-synced after homing
+
+
+def test_a_stop_ends_a_task_s_claim() -> None:
+    m = homed()
+    assert m.sim.answer(Reserve(800, keep=True)) is None
+    plan(m, 800, "shoulder", -10.0)
+    m.ticks(3)
+    m.sim.step(Stop())
+    assert m.sim.core.holder is None
+    m.sim.until(lambda: m.sim.core.activity is None)
+    assert not m.sim.core.holds(800)  # the task's next step finds its claim gone
+    assert m.sim.answer(Reserve(801)) is None  # and the slot is anyone's
