@@ -309,6 +309,12 @@ class DaemonConfig(BaseSettings):
         return self.journal or state_dir(self.robot) / "journal.jsonl"
 
     @property
+    def points_path(self) -> Path:
+        """The taught points, beside the journal (daemon/points.py)."""
+        j = self.journal_path
+        return j.with_name(f"{j.stem}.points.json")
+
+    @property
     def log_path(self) -> Path:
         return self.log_file or state_dir(self.robot) / "daemon.log"
 

@@ -8,6 +8,7 @@ who asked (daemon/rooms.py). A request answered with an error never moves the ar
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
@@ -18,20 +19,26 @@ from daemon.api import Handler, RequestContext
 from daemon.loop_events import EstopSeen, LoopEvent, ResetDone, ResetFailed
 from daemon.motions import Motions, SceneState, goal_of
 from daemon.planning import Goal
+from daemon.points import PointsFile, PointsFileError
 from daemon.rooms import Room
+from daemon.task_runner import TaskRunner
 from daemon.wire import api_table
+from daemon.wire.points import ForgetRequest, PointsReply, TaughtPoint, TeachRequest
 from daemon.wire.schema import (
     EmptyRequest,
     ErrorCode,
     GripperRequest,
     JogRequest,
+    JointsDeg,
     MoveOptions,
     MoveRequest,
     Reply,
     RequestError,
     SceneMessage,
+    Target,
     parse_request,
 )
+from daemon.wire.task import Task, did_you_mean
 from drivers.labvolt5250.model import JointPosition
 
 M = TypeVar("M", bound=BaseModel)
@@ -43,6 +50,8 @@ class Handlers(Room):
 
     motions: Motions
     on_loop_event: Callable[[LoopEvent], None]
+    points: PointsFile
+    tasks: TaskRunner
     _reset: asyncio.Future[ResetDone | ResetFailed] | None = field(init=False, default=None)
 
     # ------------------------------------------------------------ the table
@@ -61,6 +70,10 @@ class Handlers(Room):
             api_table.GRIPPER: self._parsed(api_table.GRIPPER, self.on_gripper),
             api_table.JOG: self._parsed(api_table.JOG, self.on_jog),
             api_table.SET_SCENE: self._parsed(api_table.SET_SCENE, self.on_scene_set),
+            api_table.TEACH: self._parsed(api_table.TEACH, self.on_teach),
+            api_table.POINTS: self._parsed(api_table.POINTS, self.on_points),
+            api_table.FORGET: self._parsed(api_table.FORGET, self.on_forget),
+            api_table.TASK: self._parsed(api_table.TASK, self.on_task),
         }
 
     def _parsed(
@@ -99,10 +112,35 @@ class Handlers(Room):
     # ------------------------------------------------------------ motions
 
     async def on_move(self, req: MoveRequest, ctx: RequestContext) -> Reply:
-        return await self.motions.move(ctx, req.options, goal_of(req), replace=req.options.replace)
+        resolved = self._taught_target(req, ctx)
+        if isinstance(resolved, Reply):
+            return resolved
+        reply = await self.motions.move(
+            ctx, req.options, goal_of(resolved), replace=req.options.replace
+        )
+        return _naming_the_point(req, reply)
 
     async def on_plan(self, req: MoveRequest, ctx: RequestContext) -> Reply:
-        return await self.motions.what_if(ctx, req.options, goal_of(req))
+        resolved = self._taught_target(req, ctx)
+        if isinstance(resolved, Reply):
+            return resolved
+        return _naming_the_point(
+            req, await self.motions.what_if(ctx, req.options, goal_of(resolved))
+        )
+
+    def _taught_target(self, req: MoveRequest, ctx: RequestContext) -> MoveRequest | Reply:
+        """A move to a taught point is a move to its joints (the gripper stays as it is)."""
+        name = req.target.point
+        if name is None:
+            return req
+        point = self.points.get(name)
+        if point is None:
+            known = [p.name for p in self.points.all()]
+            hint = did_you_mean(name, known) or (
+                f" (taught: {', '.join(known)})" if known else " (none is taught yet)"
+            )
+            return self.refused(ctx, "invalid_request", f"no taught point '{name}'{hint}")
+        return req.model_copy(update={"target": Target(joints_deg=point.joints_deg)})
 
     async def on_gripper(self, req: GripperRequest, ctx: RequestContext) -> Reply:
         lim = self.cfg.arm.limits.gripper_mm
@@ -180,6 +218,51 @@ class Handlers(Room):
         if waiter is not None and not waiter.done():
             waiter.set_result(done)
 
+    # ------------------------------------------------------------ taught points and tasks
+
+    async def on_teach(self, req: TeachRequest, ctx: RequestContext) -> Reply:
+        ex = self.loop_for(ctx, self.sup.refuse_motion())  # homed, still, nothing latched
+        if isinstance(ex, Reply):
+            return ex
+        measured = ex.measured
+        if measured is None:
+            return self.refused(ctx, "link_down", "no measured position of the arm yet")
+        pose = measured.position
+        xyz = self.cfg.arm.fk(pose)
+        point = TaughtPoint(
+            name=req.name,
+            joints_deg=JointsDeg.model_validate(pose.as_dict()),
+            gripper_mm=pose.gripper_mm,
+            xyz_cm=(float(xyz[0]), float(xyz[1]), float(xyz[2])),
+            pitch_deg=pose.wrist_pitch,
+            taught_at=time.time(),
+        )
+        try:
+            self.points.teach(point)
+        except PointsFileError as exc:
+            return self.refused(ctx, "invalid_request", str(exc))
+        self.journal.safety("point_taught", requester=ctx.requester.record(), **point.model_dump())
+        return PointsReply(ok=True, point=point)
+
+    async def on_points(self, _req: EmptyRequest, ctx: RequestContext) -> Reply:
+        return PointsReply(ok=True, points=self.points.all())
+
+    async def on_forget(self, req: ForgetRequest, ctx: RequestContext) -> Reply:
+        try:
+            point = self.points.forget(req.name)
+        except PointsFileError as exc:
+            return self.refused(ctx, "invalid_request", str(exc))
+        if point is None:
+            return self.refused(ctx, "invalid_request", f"no taught point '{req.name}'")
+        self.journal.safety("point_forgotten", requester=ctx.requester.record(), name=req.name)
+        return PointsReply(ok=True, point=point)
+
+    async def on_task(self, task: Task, ctx: RequestContext) -> Reply:
+        ex = self.loop_for(ctx, self.sup.refuse_motion())
+        if isinstance(ex, Reply):
+            return ex
+        return await self.tasks.start(task, ctx)
+
     async def on_scene_set(self, scene: SceneMessage, ctx: RequestContext) -> Reply:
         limit, n = self.cfg.api.max_obstacles, len(scene.obstacles)
         if n > limit:
@@ -195,6 +278,15 @@ class Handlers(Room):
         self.motions.scene = SceneState.of_message(version, scene)
         self.journal.safety(
             "scene", requester=ctx.requester.record(), version=version,
-            obstacles=[o.model_dump() for o in scene.obstacles],
+            table_z_cm=self.cfg.arm.table_z_cm, obstacles=[o.model_dump() for o in scene.obstacles],
         )  # fmt: skip
         return Reply(ok=True, scene=scene, scene_version=version)
+
+
+def _naming_the_point(req: MoveRequest, reply: Reply) -> Reply:
+    """A refused move to a taught point says which point (its pose may no longer be
+    reachable or free in the scene as it is now)."""
+    name = req.target.point
+    if name is None or reply.ok or reply.error is None:
+        return reply
+    return Reply.refuse(reply.error.code, f"point '{name}': {reply.error.message}")

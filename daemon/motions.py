@@ -96,6 +96,10 @@ class Motions(Room):
     _tickets: Iterator[Ticket] = field(init=False, default_factory=lambda: itertools.count(1))
     _starting: dict[str, Future[str | None]] = field(init=False, default_factory=dict)
     _stopped: list[Future[None]] = field(init=False, default_factory=list)  # awaiting rest
+    # how a motion ends (None: it arrived; else why not): for who waits, and the last few
+    # ends nobody waited for yet
+    _ends: dict[str, Future[str | None]] = field(init=False, default_factory=dict)
+    _outcomes: dict[str, str | None] = field(init=False, default_factory=dict)
 
     # ------------------------------------------------------------ one-step jobs
 
@@ -141,15 +145,18 @@ class Motions(Room):
 
     # ------------------------------------------------------------ the slot
 
-    async def reserve(self, ctx: RequestContext, *, replace: bool = False) -> Slot | Reply:
+    async def reserve(
+        self, ctx: RequestContext, *, replace: bool = False, keep: bool = False
+    ) -> Slot | Reply:
         """Take the slot with a new ticket, or the refusal. `replace`: take it over from the
-        running motion, which is stopped, and wait for the arm to come to rest."""
+        running motion, which is stopped, and wait for the arm to come to rest. `keep`: held
+        across its motions' ends until released (a task's)."""
         replace = replace and self.sup.mode == "moving"
         ex = self.loop_for(ctx, self.sup.refuse_replace() if replace else self.sup.refuse_motion())
         if isinstance(ex, Reply):
             return ex
         slot = Slot(ex, next(self._tickets))
-        taken = ex.reserve(slot.ticket, replace=replace)
+        taken = ex.reserve(slot.ticket, replace=replace, keep=keep)
         if isinstance(taken, Refusal):
             return self.refused(ctx, taken.code, taken.message)
         if isinstance(taken, Replaced):
@@ -183,10 +190,16 @@ class Motions(Room):
     # ------------------------------------------------------------ steps under a held slot
 
     async def plan_and_start(
-        self, ctx: RequestContext, slot: Slot, options: MoveOptions, goal: GoalOf
+        self,
+        ctx: RequestContext,
+        slot: Slot,
+        options: MoveOptions,
+        goal: GoalOf,
+        *,
+        straight: bool = False,
     ) -> Reply:
         """Plan from the pose measured when the planner takes the job, then start (`ok` once
-        its first RUN has left)."""
+        its first RUN has left). `straight`: along the straight segment, unsearched."""
         ex = slot.executor
         scene = self.scene
         start_pose: list[JointPosition] = []
@@ -197,7 +210,7 @@ class Motions(Room):
             problem = self.sup.refuse_motion()
             if problem is not None:
                 return Refused(problem.code, problem.message)
-            job, start = self._job(options, goal, scene)
+            job, start = self._job(options, goal, scene, straight=straight)
             if start is not None:
                 start_pose.append(start)
             return job
@@ -264,7 +277,7 @@ class Motions(Room):
         return await self._start(ctx, slot, stream, self.scene.version, None)
 
     def _job(
-        self, options: MoveOptions, goal: GoalOf, scene: SceneState
+        self, options: MoveOptions, goal: GoalOf, scene: SceneState, *, straight: bool = False
     ) -> tuple[PlanJob | Refused, JointPosition | None]:
         """The plan job from the pose measured now (called when the planner takes it)."""
         ex = self.loop_ready()
@@ -287,6 +300,7 @@ class Motions(Room):
             limits=p.timing_limits(),
             speed_scale=options.speed_scale,
             time_budget_s=p.budget_s(preset),
+            straight=straight,
         )
         return job, start
 
@@ -347,6 +361,27 @@ class Motions(Room):
         fut = self._starting.pop(motion_id, None)
         if fut is not None and not fut.done():
             fut.set_result(refusal)
+
+    def ended(self, motion_id: str) -> Future[str | None]:
+        """How the motion `motion_id` ends: None when it arrived, else why it did not (it
+        may have ended already: the last few ends nobody asked for are kept)."""
+        fut: Future[str | None] = asyncio.get_running_loop().create_future()
+        if motion_id in self._outcomes:
+            fut.set_result(self._outcomes.pop(motion_id))
+        else:
+            self._ends[motion_id] = fut
+        return fut
+
+    def on_motion_ended(self, motion_id: str, why: str | None) -> None:
+        """The loop's word that a motion arrived (None) or was aborted (why)."""
+        fut = self._ends.pop(motion_id, None)
+        if fut is not None:
+            if not fut.done():
+                fut.set_result(why)
+            return
+        self._outcomes[motion_id] = why
+        while len(self._outcomes) > 32:
+            del self._outcomes[next(iter(self._outcomes))]
 
     def on_at_rest(self) -> None:
         """A requested stop came to rest: wake every replacement waiting for it."""

@@ -47,11 +47,14 @@ from daemon.journal import (
 )
 from daemon.motions import Motions, SceneState
 from daemon.planning import Planner, PlannerDown, PlannerHealth
+from daemon.points import PointsFile
 from daemon.rooms import record_refusal
 from daemon.state_publisher import StatePublisher
 from daemon.supervisor import Supervisor
+from daemon.task_runner import TaskRunner
 from daemon.wire import events as wire
 from daemon.wire.keys import make_zenoh_config
+from daemon.wire.schema import SceneMessage
 from planner.scene import Obstacles
 
 log = structlog.get_logger("daemon")
@@ -81,16 +84,16 @@ class Daemon:
         self._loop: asyncio.AbstractEventLoop | None = None
         self.api: DaemonApi | None = None
         self.executor: Executor | None = None
-        self.publisher = StatePublisher(cfg, self.sup, lambda: self.api)
+        self.publisher = StatePublisher(cfg, self.sup, lambda: self.api, self.journal)
         self.sink = EventSink(self.journal, lambda: self.api)
         scene = SceneState.of(1, obstacles or Obstacles.none())
         self.motions = Motions(
             cfg, self.sup, self.journal, self.sink, self._loop_ready, self.planner, scene
         )
-        self.handlers = Handlers(
-            cfg, self.sup, self.journal, self.sink, self._loop_ready, self.motions,
-            self._on_loop_event,
-        )  # fmt: skip
+        room = (cfg, self.sup, self.journal, self.sink, self._loop_ready)
+        points = PointsFile(cfg.points_path)  # PointsFileError: refused at start, file kept
+        self.tasks = TaskRunner(*room, self.motions, points)
+        self.handlers = Handlers(*room, self.motions, self._on_loop_event, points, self.tasks)
 
     # ------------------------------------------------------------ life cycle
 
@@ -119,6 +122,12 @@ class Daemon:
                 record_refusal=functools.partial(record_refusal, self.journal),
             )  # fmt: skip
             self.journal.safety("daemon_started", port=self.port, robot=self.cfg.robot)
+            scene = self.motions.scene  # the scene it starts with: a report reads plans in it
+            self.journal.safety(
+                "scene", version=scene.version, table_z_cm=self.cfg.arm.table_z_cm,
+                obstacles=[o.model_dump() for o in SceneMessage.of_arrays(
+                    scene.obstacles.centers_cm, scene.obstacles.diameters_cm).obstacles],
+            )  # fmt: skip
             log.info("daemon_started", port=self.port, robot=self.cfg.robot)
             await stop.wait()
         finally:
@@ -126,6 +135,7 @@ class Daemon:
 
     async def close(self) -> None:
         loop_report: dict[str, Any] | None = None
+        await self.tasks.close()  # a running task ends, told and journalled
         api, self.api = self.api, None  # no more state from the loop from here on
         if api is not None:
             api.close()
@@ -225,11 +235,13 @@ class Daemon:
             case loop_events.Homed():
                 sink.mode(sup.on_home_done())
                 sink.event(wire.HomedDetails())
+                self.tasks.on_homing_ended(None)
             case loop_events.HomingEnded(message=msg, stopped=stopped):
                 ended = sup.on_home_ended(msg)  # None: a fault or e-stop already said why
                 sink.mode(ended)
                 safety("homing_stopped", message=msg)
                 sink.event(wire.HomingStoppedDetails(message=msg, stopped=stopped))
+                self.tasks.on_homing_ended(msg)
                 if ended is not None and not stopped:
                     sink.mode(sup.on_fault("home_failed", msg))
                     sink.fault("home_failed", msg)
@@ -244,9 +256,11 @@ class Daemon:
                 sink.mode(sup.on_motion_finished())
                 safety("motion_done", motion_id=mid, counts=list(counts))
                 sink.event(wire.MotionDoneDetails(motion_id=mid, counts=counts))
+                self.motions.on_motion_ended(mid, None)
             case loop_events.MotionAborted(motion_id=mid, reason=reason, outcome=outcome):
                 safety("motion_aborted", motion_id=mid, reason=reason, outcome=outcome)
                 sink.event(wire.MotionAbortedDetails(motion_id=mid, reason=reason, outcome=outcome))
+                self.motions.on_motion_ended(mid, f"{outcome}: {reason}")
             case loop_events.Stopped():
                 sink.mode(sup.on_motion_finished())
                 self.motions.on_at_rest()

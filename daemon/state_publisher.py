@@ -1,4 +1,6 @@
-"""`state` at every control tick, published from a thread of its own.
+"""`state` at every control tick, published from a thread of its own; and, while a motion
+streams, the tick's setpoint and measured counts on record (`motion_tick`: what the arm did,
+known after the fact whatever a client saw; `labvolt report` reads them).
 
 The control loop hands each tick's snapshot over and never waits for Zenoh: the box holds 16
 and a full one drops the oldest, which a client sees as a gap in `seq`. The thread runs
@@ -19,6 +21,7 @@ import structlog
 from daemon.api import DaemonApi
 from daemon.config import DaemonConfig
 from daemon.executor import Snapshot
+from daemon.journal import JournalWriter
 from daemon.loop_core import published_mode
 from daemon.realtime import promote_current_thread
 from daemon.supervisor import Supervisor
@@ -31,10 +34,15 @@ BOX_SIZE = 16
 
 class StatePublisher:
     def __init__(
-        self, cfg: DaemonConfig, sup: Supervisor, api: Callable[[], DaemonApi | None]
+        self,
+        cfg: DaemonConfig,
+        sup: Supervisor,
+        api: Callable[[], DaemonApi | None],
+        journal: JournalWriter,
     ) -> None:
         self.cfg = cfg
         self.sup = sup
+        self.journal = journal
         self._api = api  # None until the daemon's API is up, and again once it closes
         self._snapshots: queue.Queue[Snapshot | None] = queue.Queue(BOX_SIZE)
         self._thread = threading.Thread(target=self._run, name="labvolt-state", daemon=True)
@@ -68,6 +76,12 @@ class StatePublisher:
                 log.exception("state_publish_failed")
 
     def _publish(self, snap: Snapshot) -> None:
+        if snap.motion_id is not None and snap.counts is not None and snap.setpoint is not None:
+            # the writer's bounded routine queue: never blocks this thread
+            self.journal.routine(
+                "motion_tick", motion_id=snap.motion_id,
+                sent=list(self.cfg.arm.to_counts(snap.setpoint)), measured=list(snap.counts),
+            )  # fmt: skip
         api = self._api()
         if api is None:
             return

@@ -100,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from daemon.config import ConfigError, load_config, with_scene_table
     from daemon.log_setup import configure
+    from daemon.points import PointsFile, PointsFileError
     from daemon.realtime import renice_this_thread
     from planner.scene import Obstacles, SceneError, TooManyObstacles, load_scene
 
@@ -130,10 +131,11 @@ def _run(args: argparse.Namespace) -> int:
         if args.fake and args.fake_scene:  # the fake robot's own: refused here, not by it
             load_scene(args.fake_scene, most)
         check_start(args, cfg)
+        PointsFile(cfg.points_path)  # a points file it cannot read: refused, never overwritten
     except TooManyObstacles as exc:
         print(f"labvolt daemon: {exc} (api.max_obstacles)", file=sys.stderr)
         return EXIT_USAGE
-    except (ConfigError, SceneError) as exc:
+    except (ConfigError, SceneError, PointsFileError) as exc:
         print(f"labvolt daemon: {exc}", file=sys.stderr)
         return EXIT_USAGE
     lock = _robot_lock(cfg)

@@ -15,6 +15,7 @@ from typing import Any, Generic, TypeVar
 from pydantic import BaseModel, TypeAdapter
 
 from daemon.wire.events import EVENT, Event
+from daemon.wire.points import ForgetRequest, PointsReply, TeachRequest
 from daemon.wire.schema import (
     EmptyRequest,
     GripperRequest,
@@ -24,6 +25,7 @@ from daemon.wire.schema import (
     SceneMessage,
     State,
 )
+from daemon.wire.task import Task
 
 Req = TypeVar("Req", bound=BaseModel)
 T = TypeVar("T")
@@ -69,11 +71,16 @@ GRIPPER = Query("cmd/gripper", GripperRequest)
 JOG = Query("cmd/jog", JogRequest)
 SCENE = Query("scene", EmptyRequest)  # read-only, its payload unread
 SET_SCENE = Query("cmd/scene", SceneMessage)
+TEACH = Query("cmd/teach", TeachRequest, PointsReply)
+POINTS = Query("cmd/points", EmptyRequest, PointsReply)
+FORGET = Query("cmd/forget", ForgetRequest, PointsReply)
+TASK = Query("cmd/task", Task)
 ALIVE = Token("alive")
 
 ApiKey = Publication[Any] | Query[Any] | Token
 KEYS: tuple[ApiKey, ...] = (
-    STATE, EVENTS, MOVE, PLAN, HOME, STOP, ESTOP, RESET, GRIPPER, JOG, SCENE, SET_SCENE, ALIVE,
+    STATE, EVENTS, MOVE, PLAN, HOME, STOP, ESTOP, RESET, GRIPPER, JOG, SCENE, SET_SCENE,
+    TEACH, POINTS, FORGET, TASK, ALIVE,
 )  # fmt: skip
 """Every key, in docs/api.md's order."""
 QUERIES: tuple[Query[Any], ...] = tuple(k for k in KEYS if isinstance(k, Query))

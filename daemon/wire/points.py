@@ -6,14 +6,8 @@ task can move there by name."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from daemon.wire.schema import Finite, JointsDeg, Message, PointName, Reply, Strict, Vec3
 
-from pydantic import Field
-
-from daemon.wire.schema import Finite, JointsDeg, Message, Reply, Strict, Vec3
-
-# a name a person types on a command line and in a task file: no spaces, no quoting
-PointName = Annotated[str, Field(min_length=1, max_length=40, pattern=r"^[A-Za-z0-9_.-]+$")]
 MAX_POINTS = 1000  # a lab's whole set of programs; a bound so the file stays small
 
 

@@ -67,6 +67,9 @@ a Literal only as written; tests/test_schema.py holds the two equal."""
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
+# a point's name (taught, or a task's), as a person types it on a command line and in a task
+# file: a letter or _ first, so that no number reads as a name
+PointName = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")]
 
 
 class Strict(BaseModel):
@@ -95,16 +98,19 @@ class JointsDeg(Strict):
 
 
 class Target(Strict):
-    """Either a tool point (`xyz_cm`, optional `pitch_deg`) or joint angles, never both."""
+    """A tool point (`xyz_cm`, optional `pitch_deg`), joint angles, or a taught `point`'s
+    name (its joints): exactly one."""
 
     xyz_cm: Vec3 | None = None
     pitch_deg: Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)] | None = None
     joints_deg: JointsDeg | None = None
+    point: PointName | None = None
 
     @model_validator(mode="after")
     def _one_kind(self) -> Target:
-        if (self.xyz_cm is None) == (self.joints_deg is None):
-            raise ValueError("give exactly one of target.xyz_cm or target.joints_deg")
+        given = [v for v in (self.xyz_cm, self.joints_deg, self.point) if v is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of target.xyz_cm, target.joints_deg or target.point")
         if self.pitch_deg is not None and self.xyz_cm is None:
             raise ValueError("target.pitch_deg only goes with target.xyz_cm")
         return self
@@ -224,6 +230,7 @@ class Reply(Message):
     # with `cmd/reset`: whether it cleared a latched e-stop or fault (false: nothing was
     # latched, nothing was sent to the controller)
     cleared: bool | None = None
+    run_id: str | None = None  # with `cmd/task`: the run its `task_step` events name
 
     @classmethod
     def refuse(cls, code: ErrorCode, message: str) -> Reply:

@@ -25,7 +25,7 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import ConfigDict, Discriminator, Field, PrivateAttr, Tag, model_validator
 
-from daemon.wire.schema import Obstacle, Strict, Target
+from daemon.wire.schema import Obstacle, PointName, Strict, Target
 from planner.workspace import WORKSPACE_CM, CoordinateCm
 
 MAX_TASK_STEPS = 10_000
@@ -34,8 +34,6 @@ MAX_WAIT_S = 3600.0  # a longer wait in a task is a typing mistake, not a plan
 
 StepNumber = tuple[int, ...]
 """A step's place, 1-based, outermost first: (3, 2) is step 2 of the repeat at step 3."""
-
-PointName = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")]
 
 
 def step_where(number: StepNumber, line: int | None) -> str:

@@ -1,0 +1,172 @@
+"""Taught points and tasks against the real daemon and the fake robot on a pty: a point is
+taught and moved to by name; a task is judged whole before anything moves, runs every leg
+under one claim of the motion slot (nobody's move slips in between), and a stop ends it at
+once, aborted at its leg, the arm still."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from daemon.task_file import load_task
+from daemon.wire.client import Client
+from tests.conftest import REPO, Rig, Watch, wait_for
+
+pytestmark = pytest.mark.process
+
+
+def task_json(text: str, tmp_path: Path) -> dict[str, Any]:
+    path = tmp_path / "task.toml"
+    path.write_text(text)
+    return json.loads(load_task(path, taught=("here",)).model_dump_json())
+
+
+def steps_of(watch: Watch, run_id: str) -> list[dict[str, Any]]:
+    with watch.lock:
+        return [
+            e["details"]
+            for e in watch.events
+            if e["kind"] == "task_step" and e["details"]["run_id"] == run_id
+        ]
+
+
+def test_a_point_is_taught_listed_moved_to_and_forgotten(
+    homed: tuple[Rig, Client, Watch],
+) -> None:
+    rig, client, watch = homed
+    taught = client.request_json("cmd/teach", {"name": "here"})
+    assert taught["ok"] and taught["point"]["name"] == "here", taught
+    assert rig.tmp.joinpath("journal.points.json").exists()
+    away = client.request_json("cmd/jog", {"joint": "base", "delta_deg": 8.0})
+    watch.wait_done(away)
+    back = client.request_json("cmd/move", {"target": {"point": "here"}})
+    watch.wait_done(back)
+    st = watch.states[-1]
+    assert abs(st["joints_deg"]["base"] - taught["point"]["joints_deg"]["base"]) < 0.2, st
+    listed = client.request_json("cmd/points")
+    assert [p["name"] for p in listed["points"]] == ["here"]
+    missing = client.request_json("cmd/move", {"target": {"point": "hre"}})
+    assert missing["error"]["code"] == "invalid_request"
+    assert "no taught point 'hre'" in missing["error"]["message"], missing
+    assert "here" in missing["error"]["message"]  # did you mean
+    assert client.request_json("cmd/forget", {"name": "here"})["ok"]
+    assert client.request_json("cmd/points")["points"] == []
+    assert any(r["kind"] == "point_taught" for r in rig.journal_records())
+
+
+TASK = """
+name = "shuttle"
+scene = "{scenes}/paper_case1.toml"
+
+[points.a]
+xyz_cm = [30.0, 0.0, 40.0]
+pitch_deg = -90
+
+[points.b]
+xyz_cm = [30.0, 12.0, 36.0]
+pitch_deg = -90
+
+[[steps]]
+gripper = 30
+
+[[steps]]
+repeat = 2
+
+[[steps.steps]]
+move = "a"
+
+[[steps.steps]]
+move = "b"
+approach_cm = 4
+
+[[steps]]
+wait_s = 0.3
+
+[[steps]]
+move = "here"
+"""
+
+
+def test_a_task_runs_every_leg_under_one_claim(
+    homed: tuple[Rig, Client, Watch], tmp_path: Path
+) -> None:
+    rig, client, watch = homed
+    assert client.request_json("cmd/teach", {"name": "here"})["ok"]
+    task = task_json(TASK.format(scenes=REPO / "scenes"), tmp_path)
+    reply = client.request_json("cmd/task", task, timeout=30)
+    assert reply["ok"], reply
+    run = reply["run_id"]
+    # between two legs, nobody else's move, homing or scene change gets in
+    wait_for(lambda: len(steps_of(watch, run)) >= 3, 30, "the first legs")
+    for key, body in (
+        ("cmd/jog", {"joint": "base", "delta_deg": 2.0}),
+        ("cmd/home", {}),
+        ("cmd/scene", {"obstacles": []}),
+        ("cmd/task", task),
+    ):
+        refused = client.request_json(key, body)
+        assert refused["error"]["code"] == "busy", (key, refused)
+    ended = watch.wait_event("task_ended", 120, run_id=run)["details"]
+    assert ended["outcome"] == "done" and ended["legs_done"] == ended["of"], ended
+    legs = [s for s in steps_of(watch, run) if s["outcome"] == "done"]
+    # gripper; (a, b via its approach: approach, in) twice with the retreat before a; the
+    # wait; the retreat out of b before the last move; the move to the taught point
+    assert [s["action"] for s in legs] == (
+        ["gripper"] + ["move"] * 3 + ["move"] * 4 + ["wait", "move", "move"]
+    ), legs
+    assert [s["step"] for s in legs][:5] == ["1", "2.1", "2.2", "2.2", "2.2"]
+    assert all(s["line"] is not None for s in legs)
+    kinds = [r["kind"] for r in rig.journal_records()]
+    assert "task_started" in kinds and "task_ended" in kinds and "motion_tick" in kinds
+    watch.wait_mode("idle", 5)
+    assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 2.0})["ok"]
+
+
+def test_a_bad_task_is_refused_before_anything_moves(
+    homed: tuple[Rig, Client, Watch], tmp_path: Path
+) -> None:
+    rig, client, _watch = homed
+    bad = task_json(
+        TASK.format(scenes=REPO / "scenes").replace("[30.0, 12.0, 36.0]", "[90.0, 80.0, 36.0]"),
+        tmp_path,
+    )
+    n_runs = len(rig.records())
+    reply = client.request_json("cmd/task", bad)
+    assert reply["error"]["code"] == "unreachable", reply
+    assert (
+        "step 2.2 (line" in reply["error"]["message"] and "point 'b'" in reply["error"]["message"]
+    )
+    assert not any(r.get("rx", "").startswith("RUN") for r in rig.records()[n_runs:])
+
+
+def test_a_stop_ends_a_task_at_its_leg_and_the_arm_is_still(
+    homed: tuple[Rig, Client, Watch], tmp_path: Path
+) -> None:
+    rig, client, watch = homed
+    assert client.request_json("cmd/teach", {"name": "here"})["ok"]
+    reply = client.request_json(
+        "cmd/task", task_json(TASK.format(scenes=REPO / "scenes"), tmp_path)
+    )
+    run = reply["run_id"]
+    wait_for(
+        lambda: any(
+            s["action"] == "move" and s["outcome"] == "started" for s in steps_of(watch, run)
+        ),
+        30,
+        "a move leg under way",
+    )
+    wait_for(lambda: watch.mode() == "moving", 10, "moving")
+    assert client.request_json("cmd/stop")["ok"]
+    ended = watch.wait_event("task_ended", 15, run_id=run)["details"]
+    assert ended["outcome"] == "aborted" and ended["legs_done"] < ended["of"], ended
+    assert "stop" in ended["reason"], ended
+    aborted = [s for s in steps_of(watch, run) if s["outcome"] == "aborted"]
+    assert len(aborted) == 1 and aborted[0]["step"] == ended["step"], aborted
+    watch.wait_mode("idle", 10)
+    counts = rig.state()["counts"]
+    wait_for(lambda: True, 0.5, "a moment")  # the arm stays where it stopped
+    assert rig.state()["counts"] == counts
+    assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 2.0})["ok"]  # free
