@@ -6,11 +6,13 @@ once, aborted at its leg, the arm still."""
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from cli.launch import labvolt_argv
 from daemon.task_file import load_task
 from daemon.wire.client import Client
 from tests.conftest import REPO, Rig, Watch, wait_for
@@ -21,7 +23,8 @@ pytestmark = pytest.mark.process
 def task_json(text: str, tmp_path: Path) -> dict[str, Any]:
     path = tmp_path / "task.toml"
     path.write_text(text)
-    return json.loads(load_task(path, taught=("here",)).model_dump_json())
+    task: dict[str, Any] = json.loads(load_task(path, taught=("here",)).model_dump_json())
+    return task
 
 
 def steps_of(watch: Watch, run_id: str) -> list[dict[str, Any]]:
@@ -170,3 +173,32 @@ def test_a_stop_ends_a_task_at_its_leg_and_the_arm_is_still(
     wait_for(lambda: True, 0.5, "a moment")  # the arm stays where it stopped
     assert rig.state()["counts"] == counts
     assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 2.0})["ok"]  # free
+
+
+def test_the_command_line_teaches_and_runs_a_task(
+    homed: tuple[Rig, Client, Watch], tmp_path: Path
+) -> None:
+    """`labvolt teach`, `labvolt points`, `labvolt task FILE --json` (a JSON line a leg, then
+    the end) and a bad file refused before anything is sent, with its step and line."""
+    rig, _client, _watch = homed
+    at = ["--connect", rig.endpoint]
+
+    def labvolt(*args: str) -> subprocess.CompletedProcess[str]:
+        argv = [*labvolt_argv(*args), *at]
+        return subprocess.run(argv, capture_output=True, text=True, timeout=180, cwd=REPO)
+
+    taught = labvolt("teach", "here")
+    assert taught.returncode == 0 and taught.stdout.startswith("here: tool ("), taught
+    assert labvolt("points").stdout.splitlines()[0].startswith("here: ")
+    assert labvolt("teach", "9lives").returncode == 2  # not a name: a usage error
+    path = tmp_path / "shuttle.toml"
+    path.write_text(TASK.format(scenes=REPO / "scenes"))
+    ran = labvolt("task", str(path), "--json")
+    assert ran.returncode == 0, ran.stderr
+    lines = [json.loads(line) for line in ran.stdout.splitlines()]
+    assert lines[-1]["kind"] == "task_ended" and lines[-1]["details"]["outcome"] == "done"
+    legs = [x for x in lines[:-1] if x["outcome"] == "done"]
+    assert len(legs) == lines[-1]["details"]["of"] == 11, lines
+    path.write_text(TASK.format(scenes=REPO / "scenes").replace("wait_s = 0.3", "wiat_s = 0.3"))
+    bad = labvolt("task", str(path))
+    assert bad.returncode == 2 and "step 3 (line" in bad.stderr and "wait_s" in bad.stderr, bad
