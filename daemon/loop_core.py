@@ -33,7 +33,7 @@ Safety rules kept here:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, assert_never
 
 from daemon import loop_events
@@ -50,6 +50,11 @@ from drivers.labvolt5250.speed import SpeedLaw
 
 Ticket = int
 """One motion request's claim on the slot (the daemon numbers them)."""
+
+# A closing gripper this far behind its setpoint has met an object. The setpoint closes by
+# (max_gripper_speed_mm_s / 2) x period = 1 mm a tick; the driver's check, one tick behind
+# and tripping at following_error_mm (5 mm), then sees at most 2 + 1 + 1 mm.
+GRIP_LAG_MM = 2.0
 
 JobKind = Literal["connect", "home", "reset"]
 Activity = Literal["moving", "stopping", "homing"]
@@ -382,6 +387,8 @@ class _Motion:
     started: bool = False  # its first RUN has left
     finished_streaming: bool = False
     settle_deadline: float = 0.0
+    grip: bool = False  # a closing gripper, which may stop on an object
+    hold: JointPosition | None = None  # it did: the pose to hold instead of the goal
 
 
 @dataclass
@@ -758,7 +765,7 @@ class LoopCore:
         if why is not None:
             self._emit(loop_events.MotionRefused(cmd.stream.motion_id, why))
             return
-        self._motion = _Motion(ticket, cmd.stream)
+        self._motion = _Motion(ticket, cmd.stream, grip=cmd.grip)
 
     def _start_problem(
         self, ticket: Ticket, cmd: loop_events.StartMotion, now: float
@@ -793,6 +800,8 @@ class LoopCore:
         m = self._motion
         if m is None or self.estop_latched:
             return SendSetpoint(None, 0)
+        if m.hold is not None and not m.finished_streaming:  # gripped: one RUN to hold there
+            return SendSetpoint(m.hold, self.settings.controller.min_speed_pct)
         if m.finished_streaming:
             if now > m.settle_deadline:
                 self._fault("following_error", "the arm did not settle at the goal")
@@ -810,6 +819,11 @@ class LoopCore:
         """The tick's write left: only a setpoint that left moves the trajectory clock on."""
         m = self._motion
         if m is None or m.finished_streaming or self.estop_latched:
+            return
+        if m.hold is not None:  # the hold's RUN left: settle there, the motion's goal now
+            self.setpoint = m.hold
+            m.finished_streaming = True
+            m.settle_deadline = now + self.settings.settle_timeout_s
             return
         m.t_s = min(m.t_s + self.settings.period_s, m.stream.duration_s)
         self.setpoint = m.stream.setpoint_at(m.t_s)
@@ -858,7 +872,15 @@ class LoopCore:
             self._after_sync.clear()
             self._emit(loop_events.Synced(r.counts))
         m = self._motion
-        if m is not None and m.finished_streaming and self._arrived(r.position, m.stream.goal):
+        if m is not None and m.grip and m.hold is None and m.started:
+            self._grip_check(m, r)
+        goal = m.hold if m is not None and m.hold is not None else m.stream.goal if m else None
+        if (
+            m is not None
+            and goal is not None
+            and m.finished_streaming
+            and self._arrived(r.position, goal)
+        ):
             self._motion = None
             self._end_motion(m)
             self._emit(loop_events.MotionDone(m.stream.motion_id, r.counts))
@@ -867,6 +889,21 @@ class LoopCore:
             self._stopping, self._stop_acked_at = False, None
             self.setpoint = r.position
             self._emit(loop_events.Stopped(r.counts))
+
+    def _grip_check(self, m: _Motion, r: ReadingIn) -> None:
+        """A closing gripper that lags GRIP_LAG_MM behind its setpoint has met an object:
+        it holds there (one RUN at the measured width) instead of closing on into a
+        following error. The lag is judged against this tick's setpoint, one step ahead of
+        the driver's check (the previous tick's), which trips at following_error_mm."""
+        sp = self.setpoint
+        if sp is None:
+            return
+        width = r.position.gripper_mm
+        if width - sp.gripper_mm < GRIP_LAG_MM or width - m.stream.goal.gripper_mm < GRIP_LAG_MM:
+            return
+        m.hold = replace(sp, gripper_mm=width)
+        m.finished_streaming = False
+        self._emit(loop_events.Gripped(m.stream.motion_id, width))
 
     def _arrived(self, pos: JointPosition, goal: JointPosition) -> bool:
         tol = self.settings.position_tolerance_deg

@@ -28,6 +28,7 @@ class StartMotion:
     scene_version: int
     not_after: float
     start_tolerance_deg: float
+    grip: bool = False  # a gripper closing: it may stop on an object (see Gripped)
 
 
 # ---------------------------------------------------------------- loop -> daemon
@@ -98,6 +99,15 @@ class MotionDone:
 
 
 @dataclass(frozen=True)
+class Gripped:
+    """A closing gripper stopped short of its goal, on an object `width_mm` wide: the
+    motion ends there (MotionDone follows), holding it."""
+
+    motion_id: str
+    width_mm: float
+
+
+@dataclass(frozen=True)
 class MotionAborted:
     motion_id: str
     reason: str
@@ -147,6 +157,7 @@ LoopEvent = (
     | MotionStarted
     | MotionRefused
     | MotionDone
+    | Gripped
     | MotionAborted
     | Stopped
     | EstopSeen

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import math
 import time
 import uuid
 from asyncio import Future
@@ -92,6 +93,9 @@ class Motions(Room):
 
     planner: Planner
     scene: SceneState  # replaced whole by cmd/set_scene
+    # what the gripper holds, by the width it stopped at when it closed (None: nothing);
+    # kept clear of the obstacles and the table by every plan while held
+    held_mm: float | None = field(init=False, default=None)
     # one ticket per motion request: its claim on the slot
     _tickets: Iterator[Ticket] = field(init=False, default_factory=lambda: itertools.count(1))
     _starting: dict[str, Future[str | None]] = field(init=False, default_factory=dict)
@@ -274,7 +278,10 @@ class Motions(Room):
             self.cfg.period_s,
         )
         stream = MotionStream.straight(uuid.uuid4().hex[:12], a, b, dur)
-        return await self._start(ctx, slot, stream, self.scene.version, None)
+        closing = b.gripper_mm < a.gripper_mm
+        if b.gripper_mm > a.gripper_mm:
+            self.held_mm = None  # the fingers open: whatever they held is let go
+        return await self._start(ctx, slot, stream, self.scene.version, None, grip=closing)
 
     def _job(
         self, options: MoveOptions, goal: GoalOf, scene: SceneState, *, straight: bool = False
@@ -301,6 +308,7 @@ class Motions(Room):
             speed_scale=options.speed_scale,
             time_budget_s=p.budget_s(preset),
             straight=straight,
+            held_radius_cm=0.0 if self.held_mm is None else held_radius_cm(self.held_mm),
         )
         return job, start
 
@@ -311,6 +319,8 @@ class Motions(Room):
         stream: MotionStream,
         scene_version: int,
         summary: PlanSummary | None,
+        *,
+        grip: bool = False,
     ) -> Reply:
         """Hand a planned motion to the loop and answer once its first RUN has left: `ok` only
         if it moves, an error only if it never will."""
@@ -335,7 +345,7 @@ class Motions(Room):
         ex.start_motion(
             slot.ticket,
             StartMotion(stream, scene_version, time.monotonic() + c.start_timeout_s,
-                        c.start_tolerance_deg),
+                        c.start_tolerance_deg, grip),
         )  # fmt: skip
         try:
             refusal_text = await asyncio.wait_for(asyncio.shield(fut), c.start_timeout_s + 1.0)
@@ -401,3 +411,9 @@ def _summary(plan: Plan) -> PlanSummary:
         arm_clearance_cm=None if plan.arm_clearance_cm is None else float(plan.arm_clearance_cm),
         plan_time_s=float(plan.plan_time_s),
     )
+
+
+def held_radius_cm(width_mm: float) -> float:
+    """The sphere about the tool point that holds a cube gripped at `width_mm` (its edge):
+    its half-diagonal. ASSUMED: what the gripper holds is a cube centred between the fingers."""
+    return width_mm / 10.0 * math.sqrt(3.0) / 2.0

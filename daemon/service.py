@@ -257,6 +257,9 @@ class Daemon:
                 safety("motion_done", motion_id=mid, counts=list(counts))
                 sink.event(wire.MotionDoneDetails(motion_id=mid, counts=counts))
                 self.motions.on_motion_ended(mid, None)
+            case loop_events.Gripped(motion_id=mid, width_mm=width):
+                safety("gripped", motion_id=mid, width_mm=round(width, 3))
+                self.motions.held_mm = width
             case loop_events.MotionAborted(motion_id=mid, reason=reason, outcome=outcome):
                 safety("motion_aborted", motion_id=mid, reason=reason, outcome=outcome)
                 sink.event(wire.MotionAbortedDetails(motion_id=mid, reason=reason, outcome=outcome))

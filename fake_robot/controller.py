@@ -71,6 +71,10 @@ class FakeRobotSettings(BaseModel):
     # around a cube they may grip: while the gripper is wider than a standing cube, only the
     # rest (the palm) can knock it.
     finger_length_cm: float = Field(default=4.0, ge=0)
+    # What a cube does when the fingers open: stay where it was let go (False: it stands on
+    # whatever held it there, as the paper's cubes stand at its start and goal points), or
+    # fall straight onto the table below (True). The emulator is not a physics engine.
+    released_objects_fall: bool = False
 
 
 class ObstaclesLike(Protocol):
@@ -529,7 +533,8 @@ class Controller:
     def _release(self) -> None:
         tool_cm, axes = self._tool(self._true)
         table_z = float(self.scene.table_z_cm) if self.scene is not None else -math.inf
-        self._cubes.release(self._now, tool_cm, axes, table_z)
+        fall_to = table_z if self.settings.released_objects_fall else None
+        self._cubes.release(self._now, tool_cm, axes, fall_to)
 
     def held_sample(self) -> ObjectEvent | None:
         """The held object's centre now, as a `held` record line (None: nothing held)."""

@@ -135,14 +135,17 @@ class Cubes:
         return centers, axes
 
     def release(
-        self, t: float, tool_cm: np.ndarray, tool_axes: np.ndarray, table_z_cm: float
+        self, t: float, tool_cm: np.ndarray, tool_axes: np.ndarray, table_z_cm: float | None
     ) -> None:
-        """The fingers open: the held cube stays where it is, or is set down on the table."""
+        """The fingers open: the held cube stays where it is, or (`table_z_cm` given) is set
+        down on the table below."""
         cube = self.held
         assert cube is not None
         centers, axes = self.held_poses(cube, tool_cm[None, :], tool_axes[None, :, :])
         cube.grip, cube.center_cm, cube.axes = None, centers[0], axes[0]
         self.events.append(ObjectEvent(t, cube.name, "released", _xyz(cube.center_cm)))
+        if table_z_cm is None:
+            return
         drop = float(lowest_z(centers, axes, cube.half_cm)[0]) - table_z_cm
         if drop > 0:
             cube.center_cm = cube.center_cm - np.array([0.0, 0.0, drop])

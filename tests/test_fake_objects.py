@@ -149,8 +149,24 @@ def test_the_held_cube_keeps_its_pose_in_the_tool_frame() -> None:
 
 
 @pytest.mark.parametrize("opening", ["move", "run"])
-def test_opening_releases_the_cube_and_sets_it_down_on_the_table(opening: str) -> None:
+def test_opening_releases_the_cube_where_it_is(opening: str) -> None:
     c, t = gripped(scene=scene(SceneObject("cube", tuple(CUBE))))
+    high = np.array([30.0, 10.0, 12.0])
+    t = go(c, at(high, 0), t)
+    if opening == "move":
+        assert c.handle(Move(60, 0, 1), t) == [Ok()]
+        c.advance(t + 10.0)
+    else:
+        go(c, at(high + UP_10, 30), t)
+    assert [e.change for e in c.object_events] == ["placed", "grasped", "released"]
+    (obj,) = c.objects()
+    assert not obj.held and np.allclose(obj.center_cm, high, atol=1e-3)
+
+
+@pytest.mark.parametrize("opening", ["move", "run"])
+def test_opening_sets_the_cube_down_on_the_table_if_released_objects_fall(opening: str) -> None:
+    falling = FAST.model_copy(update={"released_objects_fall": True})
+    c, t = gripped(falling, scene=scene(SceneObject("cube", tuple(CUBE))))
     high = np.array([30.0, 10.0, 12.0])
     t = go(c, at(high, 0), t)
     if opening == "move":
@@ -238,7 +254,7 @@ def test_over_a_pty_a_client_grips_moves_and_releases_a_cube(tmp_path: Path) -> 
         FakeRobotServer(
             link,
             baud=0,
-            settings=FAST_CONTROLLER,
+            settings=FAST_CONTROLLER.model_copy(update={"released_objects_fall": True}),
             scene=scene(SceneObject("cube", tuple(CUBE))),
             record=record,
         ) as server,
