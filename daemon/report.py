@@ -165,11 +165,18 @@ def report_motion(motion: Motion, arm: ArmModel) -> MotionReport:
             length_cm=path_length_cm(tr.executed_cm),
             duration_s=_duration_s(motion),
             min_clearance_cm=_clearance_cm(motion, tr.executed_cm),
-            max_following_error_mm=float(
-                10.0 * np.linalg.norm(tr.sent_cm - tr.measured_cm, axis=1).max()
-            ),
+            max_following_error_mm=_following_error_mm(tr),
         ),
     )
+
+
+def _following_error_mm(tr: Trace) -> float:
+    """The worst tool-point distance between where the arm was measured at a tick and the
+    setpoint it was to have reached by then: the tick before's (a tick's reading is taken as
+    its own RUN leaves, so it says how far the previous one got)."""
+    if len(tr.sent_cm) < 2:
+        return 0.0
+    return float(10.0 * np.linalg.norm(tr.sent_cm[:-1] - tr.measured_cm[1:], axis=1).max())
 
 
 def _least(values: Sequence[float | None]) -> float | None:

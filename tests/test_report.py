@@ -88,7 +88,10 @@ class Writer:
         start = self.clock.now
         for k, c in enumerate(counts if ticks else []):
             self.clock.now = start + k * DT_S
-            measured = [a + b for a, b in zip(c, offset_counts, strict=True)]
+            # the arm as the daemon reads it: a tick's reading is where the setpoint of the
+            # tick before took it (taken as the tick's own RUN leaves)
+            reached = counts[max(k - 1, 0)]
+            measured = [a + b for a, b in zip(reached, offset_counts, strict=True)]
             self.journal.append("motion_tick", motion_id=motion_id, sent=c, measured=measured)
         self.clock.now = start + (len(pts) - 1) * DT_S + settle_s
         rest = [a + b for a, b in zip(counts[-1], offset_counts, strict=True)]
@@ -149,11 +152,13 @@ def test_following_error_of_a_known_offset(
     writer: Writer, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The base read 660 counts behind its setpoint: the tool point is off by the chord of
-    that turn at its radius (largest at the far end of the line)."""
-    writer.motion("lag", line(21), offset_counts=(0, 0, 0, 0, 0, 660))
+    that turn at its radius (largest at the far end of the line: the last tick's reading is
+    where the tick before's setpoint took it)."""
+    pts = line(21)
+    writer.motion("lag", pts, offset_counts=(0, 0, 0, 0, 0, 660))
     [doc] = report_json(capsys, "--journal", str(writer.path), "--motion", "lag")
     turn = math.radians(660 / ARM.calibration.base.counts_per_unit)
-    radius = math.hypot(GOAL_CM[0], GOAL_CM[1])
+    radius = math.hypot(pts[-2][0], pts[-2][1])
     want_mm = 10 * 2 * radius * math.sin(turn / 2)
     assert doc["executed"]["max_following_error_mm"] == pytest.approx(want_mm, abs=0.01)
 
@@ -184,7 +189,8 @@ def test_an_interrupted_motion_ends_at_its_last_tick(
     [doc] = report_json(capsys, "--journal", str(writer.path))
     assert doc["outcome"] == "interrupted"
     assert doc["executed"]["duration_s"] == pytest.approx(2.0)  # 20 ticks, no settling
-    assert doc["executed"]["length_cm"] == pytest.approx(20.0, abs=0.01)  # no rest pose
+    # no rest pose: the path ends at the last reading, one tick (1 cm) short of the end
+    assert doc["executed"]["length_cm"] == pytest.approx(19.0, abs=0.01)
 
 
 def test_no_obstacles_no_clearance(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
