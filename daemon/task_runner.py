@@ -20,17 +20,21 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Literal, assert_never
 
+import numpy as np
+
 from daemon.api import RequestContext, Requester
+from daemon.executor import Measured
 from daemon.motions import Motions, SceneState, Slot, goal_of
 from daemon.points import PointsFile
 from daemon.rooms import Room
 from daemon.task_check import TaskProblems, check_task, task_obstacles
 from daemon.task_legs import Gripper, Home, Leg, Move, Wait, task_legs
 from daemon.wire.events import TaskAction, TaskEndedDetails, TaskStepDetails
-from daemon.wire.schema import MoveOptions, MoveRequest, Reply
+from daemon.wire.schema import MoveOptions, MoveRequest, Reply, Target
 from daemon.wire.task import Task
 from drivers.labvolt5250.model import JointPosition
 
+AT_TARGET_CM = 0.01  # a move leg's target this close to the tool point: already there
 WAIT_POLL_S = 0.05  # a wait leg looks this often whether its task was stopped
 MAX_PROBLEMS_SAID = 5  # a refusal lists this many of a task's problems, then counts the rest
 
@@ -149,6 +153,8 @@ class TaskRunner(Room):
                 self.sink.mode(self.sup.on_home_started())
                 return await self._homing, None
             case Move(target=target, straight=straight):
+                if self._already_at(target, ex.measured):  # a program that starts where it ends
+                    return None, None
                 goal = goal_of(MoveRequest(target=target))
                 reply = await self.motions.plan_and_start(
                     ctx, slot, MoveOptions(), goal, straight=straight
@@ -170,6 +176,20 @@ class TaskRunner(Room):
                 return None, None
             case _:
                 assert_never(leg)
+
+    def _already_at(self, target: Target, measured: Measured | None) -> bool:
+        """Whether the arm is at `target` already (a move there would be refused as no move)."""
+        if measured is None:
+            return False
+        pose, tol = measured.position, self.cfg.control.position_tolerance_deg
+        if target.joints_deg is not None:
+            want = target.joints_deg.model_dump()
+            return all(abs(getattr(pose, n) - v) <= tol for n, v in want.items())
+        if target.xyz_cm is None:
+            return False
+        off_cm = float(np.linalg.norm(self.cfg.arm.fk(pose) - np.asarray(target.xyz_cm)))
+        pitch_ok = target.pitch_deg is None or abs(pose.wrist_pitch - target.pitch_deg) <= tol
+        return off_cm < AT_TARGET_CM and pitch_ok
 
     async def _arrival(self, reply: Reply) -> tuple[str | None, str | None]:
         if not reply.ok or reply.motion_id is None:

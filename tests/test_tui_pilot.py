@@ -259,3 +259,45 @@ async def test_several_daemons_are_listed_and_switchable(tmp_path: Path) -> None
                 assert watch1.mode() == "unhomed", "the key went to the other arm"
         finally:
             watch_client.close()
+
+
+async def test_t_teaches_the_pose_and_a_daemon_task_shows_its_leg(tmp_path: Path) -> None:
+    """t, a bad name (refused on its field, nothing sent), a good one: the daemon stores the
+    measured pose; a task the daemon runs shows its leg in the progress line."""
+    with make_rig(tmp_path, "paper_case2.toml") as rig:
+        app = make_app(rig, Task.load(CASE2))
+        client = Client(connect=[rig.endpoint])
+        try:
+            assert client.wait_alive(STARTUP_S)
+            async with app.run_test(size=(120, 40)) as pilot:
+                await home(pilot, app)
+                await pilot.press("t")
+                await until(pilot, lambda: bool(app.screen.query("#name")), 5, "the dialog")
+                app.screen.query_one("#name", Input).value = "9bad"
+                await pilot.press("enter")
+                await until(
+                    pilot,
+                    lambda: "not a name" in str(app.screen.query_one("#why", Static).render()),
+                    5,
+                    "why",
+                )
+                app.screen.query_one("#name", Input).value = "rest"
+                await pilot.press("enter")
+                await until(pilot, lambda: logged(app, "taught rest"), 15, "taught")
+                listed = await asyncio.to_thread(client.request, "cmd/points")
+                assert [p.name for p in listed.points or []] == ["rest"]  # type: ignore[attr-defined]
+                task = {
+                    "name": "nod",
+                    "steps": [{"gripper": 30.0}, {"wait_s": 1.0}, {"move": "rest"}],
+                }
+                reply = await asyncio.to_thread(client.request_json, "cmd/task", task)
+                assert reply["ok"], reply
+                await until(
+                    pilot,
+                    lambda: "task leg 2/3 wait" in text(app, "progress-label"),
+                    20,
+                    "the wait leg",
+                )
+                await until(pilot, lambda: logged(app, "task nod done"), 30, "the task's end")
+        finally:
+            client.close()

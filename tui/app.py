@@ -368,6 +368,20 @@ class LabvoltApp(App[None]):
 
     # ---- dialogs ----------------------------------------------------------------------
 
+    def action_teach(self) -> None:
+        from tui.screens import TeachScreen
+
+        self.push_screen(TeachScreen(), self._teach_named)
+
+    def _teach_named(self, name: str | None) -> None:
+        if name is None:
+            return
+        from daemon.wire.points import TeachRequest
+
+        self.run_worker(
+            self.ask(f"teach {name}", "cmd/teach", TeachRequest(name=name)), group="cmd"
+        )
+
     def action_scene(self) -> None:
         from tui.screens import SceneScreen
 

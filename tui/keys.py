@@ -51,6 +51,9 @@ KEYS: tuple[Key, ...] = (
     Key(("right", "right_square_bracket"), "jog(1)", "Jog+",
         f"jog the selected joint by {JOG_STEP_DEG:g}°",
         ("Jog +", "Jog the selected joint up (] or right)"), shown=False),
+    Key(("t",), "teach", "Teach", "teach the arm's pose as it is now under a name you type "
+        "(a move or a task can then go there)",
+        ("Teach", "Store the arm's pose under a name (t)")),
     Key(("o",), "scene", "Scene",
         "the scene: a file from the list, or start, goal and obstacles edited in a form under "
         "its columns' headers (each field judged as it is typed, its error shown on its field; "

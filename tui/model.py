@@ -423,6 +423,11 @@ class Model:
             self.refusal_code = code
             return self._line(stamp, self.refusal, "bold red")
         self.refusal = self.refusal_code = None
+        point = getattr(reply, "point", None)  # cmd/teach's PointsReply
+        if what.startswith("teach") and point is not None:
+            x, y, z = point.xyz_cm
+            where = f"tool ({x:.2f}, {y:.2f}, {z:.2f}) cm, pitch {point.pitch_deg:.1f}"
+            return self._line(stamp, f"taught {point.name}: {where}", "green")
         if what == "reset" and reply.cleared is False:
             return self._line(stamp, "reset: nothing was latched", "green")
         if what == "e-stop" and not self.estop_latched:
@@ -476,12 +481,16 @@ class Model:
             return self._homing_text(), frac
         if st is not None and st.mode == "homing":
             return "homing…", 0.0
+        ts = self.task_step  # a task the daemon runs (cmd/task): its leg, moving or not
+        task = f"task leg {ts.index}/{ts.of} {ts.action} (step {ts.step}) " if ts else ""
         if st is not None and st.motion is not None:
             leg = ""
             if self.run is not None and self.run.motion_id == st.motion.id:
                 name = self.run.legs[self.run.index][0]
                 leg = f" leg {self.run.index + 1}/{len(self.run.legs)} {name}"
-            return f"motion {st.motion.id}{leg}", st.motion.progress
+            return f"{task}motion {st.motion.id}{leg}", st.motion.progress
+        if ts is not None:
+            return task.rstrip(), ts.index / ts.of
         return "", None
 
     def banner(self) -> tuple[str, str] | None:

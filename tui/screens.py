@@ -378,3 +378,39 @@ class DaemonsScreen(ModalScreen[str | None]):
 
     def action_cancel(self) -> None:
         self.dismiss(None)
+
+
+class TeachScreen(ModalScreen[str | None]):
+    """The name to teach the arm's pose under: judged as it is typed (a point's name)."""
+
+    DEFAULT_CSS = """
+    TeachScreen { align: center middle; }
+    #dialog {
+        width: 60; height: auto;
+        border: round $accent; padding: 0 1; background: $surface;
+    }
+    """
+    BINDINGS: ClassVar[list[BindingType]] = [Binding("escape", "cancel", "Cancel")]
+
+    def compose(self) -> ComposeResult:
+        with Vertical(id="dialog"):
+            yield Label("[b]Teach[/b] the arm's pose as it is now (enter stores, escape not)")
+            yield Input(placeholder="a name: pick, place_1 …", id="name")
+            yield Label("", id="why")
+
+    @on(Input.Submitted, "#name")
+    def _named(self, event: Input.Submitted) -> None:
+        from pydantic import ValidationError
+
+        from daemon.wire.points import TeachRequest
+
+        try:
+            TeachRequest(name=event.value.strip())
+        except ValidationError:
+            why = "a letter or _ first, then letters, digits, _ . - (at most 64)"
+            self.query_one("#why", Label).update(f"[red]not a name:[/red] {why}")
+            return
+        self.dismiss(event.value.strip())
+
+    def action_cancel(self) -> None:
+        self.dismiss(None)
