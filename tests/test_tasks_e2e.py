@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from pathlib import Path
 from typing import Any
 
@@ -145,8 +146,17 @@ def test_a_bad_task_is_refused_before_anything_moves(
     assert not any(r.get("rx", "").startswith("RUN") for r in rig.records()[n_runs:])
 
 
-def test_a_stop_ends_a_task_at_its_leg_and_the_arm_is_still(
-    homed: tuple[Rig, Client, Watch], tmp_path: Path
+# how each stops the arm mid-task, what the task's end then says, and the mode it leaves
+ENDINGS = {
+    "stop": ("stop", "idle"),
+    "estop": ("estop", "estop"),
+    "fault": ("fault", "fault"),  # the fake robot's base stops following: a following error
+}
+
+
+@pytest.mark.parametrize("ending", sorted(ENDINGS))
+def test_a_task_ended_mid_leg_is_aborted_at_it_and_the_arm_is_still(
+    homed: tuple[Rig, Client, Watch], tmp_path: Path, ending: str
 ) -> None:
     rig, client, watch = homed
     assert client.request_json("cmd/teach", {"name": "here"})["ok"]
@@ -162,17 +172,26 @@ def test_a_stop_ends_a_task_at_its_leg_and_the_arm_is_still(
         "a move leg under way",
     )
     wait_for(lambda: watch.mode() == "moving", 10, "moving")
-    assert client.request_json("cmd/stop")["ok"]
-    ended = watch.wait_event("task_ended", 15, run_id=run)["details"]
+    match ending:
+        case "stop":
+            assert client.request_json("cmd/stop")["ok"]
+        case "estop":
+            assert client.request_json("cmd/estop")["ok"]
+        case _:
+            rig.inject("stuck:base")
+    said, mode = ENDINGS[ending]
+    ended = watch.wait_event("task_ended", 20, run_id=run)["details"]
     assert ended["outcome"] == "aborted" and ended["legs_done"] < ended["of"], ended
-    assert "stop" in ended["reason"], ended
+    assert said in ended["reason"], ended
     aborted = [s for s in steps_of(watch, run) if s["outcome"] == "aborted"]
     assert len(aborted) == 1 and aborted[0]["step"] == ended["step"], aborted
-    watch.wait_mode("idle", 10)
+    watch.wait_mode(mode, 10)
+    wait_for(lambda: rig.state()["moving"] is False, 10, "the fake robot at rest")
     counts = rig.state()["counts"]
-    wait_for(lambda: True, 0.5, "a moment")  # the arm stays where it stopped
+    time.sleep(0.5)  # and it stays there: no leg of the task moves after its end
     assert rig.state()["counts"] == counts
-    assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 2.0})["ok"]  # free
+    if ending == "stop":
+        assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 2.0})["ok"]
 
 
 def test_the_command_line_teaches_and_runs_a_task(
