@@ -291,3 +291,23 @@ def test_a_start_or_goal_out_of_reach_is_said_with_why() -> None:
     assert "900.0 cm from the base axis" in far
     pitched = reach_problem(arm, (90.0, 0.0, 30.0), -90.0)
     assert pitched is not None and "pitched at -90 deg" in pitched
+
+
+def test_after_a_motion_the_tui_says_what_it_executed_against_its_plan() -> None:
+    """As `labvolt report` does, from what `state` told: the tool points' path, its time, the
+    plan of this TUI's own move, and the clearance to the scene's spheres."""
+    m = Model("arm1", "tcp/x", task=Task.load(REPO / "scenes" / "paper_case1.toml"))
+    plan = {
+        "control_points_cm": [[30.0, 0.0, 40.0], [40.0, 0.0, 40.0]], "length_cm": 10.0,
+        "duration_s": 2.0, "min_clearance_cm": 5.0, "arm_clearance_cm": 4.0, "plan_time_s": 0.01,
+    }  # fmt: skip
+    m.apply_reply("move", Reply.model_validate({"ok": True, "motion_id": "m1", "plan": plan}), 999)
+    for k in range(11):  # 1 cm a tick along x
+        motion = MotionInfo(id="m1", progress=k / 10)
+        m.apply_state(state("moving", seq=k + 1, tcp_cm=(30.0 + k, 0.0, 40.0), motion=motion))
+    details = {"motion_id": "m1", "counts": [0] * 6}
+    done = parse_event({"seq": 2, "stamp": 1012.0, "kind": "motion_done", "details": details})
+    line = m.apply_event(done).plain  # the first state's stamp is 1001: 11 s later
+    assert "motion m1 done: executed 10.00 cm in 11.00 s (planned 10.00 cm, 2.00 s)" in line, line
+    assert "clearance" in line
+    assert m.traced is None and "m1" not in m.plans

@@ -297,6 +297,10 @@ class Model:
     homing: Homing | None = None
     plan: PlanShown | None = None
     executed: list[Vec3] = field(default_factory=list)
+    # the motion streaming now, as `state` tells it: its id, first stamp and tool points
+    # (what the TUI says after it of executed against planned, as `labvolt report` does)
+    traced: tuple[str, float, list[Vec3]] | None = None
+    plans: dict[str, PlanSummary] = field(default_factory=dict)  # this TUI's motions' plans
     run: TaskRun | None = None
     task_step: events.TaskStepDetails | None = None  # the leg a daemon-run task is at
     refusal: str | None = None
@@ -344,6 +348,10 @@ class Model:
             if not self.executed or self.executed[-1] != p:
                 self.executed.append(p)
                 del self.executed[:-MAX_PATH_POINTS]
+        if st.motion is not None and st.tcp_cm is not None:
+            if self.traced is None or self.traced[0] != st.motion.id:
+                self.traced = (st.motion.id, st.stamp, [])
+            self.traced[2].append(vec3(st.tcp_cm))
 
     def apply_event(self, ev: events.Event) -> Text:
         match ev:
@@ -361,7 +369,7 @@ class Model:
                     ev.stamp, f"motion {d.motion_id} started ({d.duration_s:.1f} s, {d.key})"
                 )
             case events.MotionDoneEvent(details=d):
-                return self._line(ev.stamp, f"motion {d.motion_id} done", "green")
+                return self._line(ev.stamp, self._done_text(d.motion_id, ev.stamp), "green")
             case events.MotionAbortedEvent(details=d):
                 if self.run is not None and d.motion_id == self.run.motion_id:
                     self.run = None
@@ -413,6 +421,27 @@ class Model:
             case _:
                 assert_never(ev)
 
+    def _done_text(self, motion_id: str, stamp: float) -> str:
+        """`motion X done`, and what it executed (from `state`'s tool points) against what was
+        planned (this TUI's own motions), with the tool point's clearance to the scene."""
+        said = f"motion {motion_id} done"
+        tr, self.traced = self.traced, None
+        if tr is None or tr[0] != motion_id or len(tr[2]) < 2:
+            return said
+        pts = np.array(tr[2])
+        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        said += f": executed {length:.2f} cm in {stamp - tr[1]:.2f} s"
+        plan = self.plans.pop(motion_id, None)
+        if plan is not None:
+            said += f" (planned {plan.length_cm:.2f} cm, {plan.duration_s:.2f} s)"
+        obstacles = self.task.obstacles if self.task is not None else ()
+        if obstacles:
+            c = np.array([o.center_cm for o in obstacles])
+            r = np.array([o.diameter_cm / 2 for o in obstacles])
+            gap = float((np.linalg.norm(pts[:, None, :] - c[None], axis=2) - r[None]).min())
+            said += f", clearance {gap:.2f} cm"
+        return said
+
     def apply_reply(self, what: str, reply: Reply, stamp: float) -> Text:
         """A reply to one of this TUI's requests: a refusal is shown with its message, in
         this UI's words (`in_keys`)."""
@@ -432,6 +461,10 @@ class Model:
             return self._line(stamp, "reset: nothing was latched", "green")
         if what == "e-stop" and not self.estop_latched:
             self.estop_latched, self.estop_stamp = True, stamp  # `ok` means latched (docs/api.md)
+        if reply.plan is not None and reply.motion_id is not None:
+            self.plans[reply.motion_id] = reply.plan
+            while len(self.plans) > 16:
+                del self.plans[next(iter(self.plans))]
         if reply.plan is not None:
             start = reply.plan.control_points_cm[0]
             task = self.task
