@@ -308,6 +308,7 @@ class Motions(Room):
             speed_scale=options.speed_scale,
             time_budget_s=p.budget_s(preset),
             straight=straight,
+            optimise=options.optimise,
             held_radius_cm=0.0 if self.held_mm is None else held_radius_cm(self.held_mm),
         )
         return job, start

@@ -81,6 +81,7 @@ class PlanJob:
     time_budget_s: float
     held_radius_cm: float = 0.0  # what the gripper holds, as a sphere about the tool point
     straight: bool = False  # along the straight segment to the goal (an approach), unsearched
+    optimise: bool = True  # False: the paper's unoptimised curve, judged like any plan
 
 
 # ---------------------------------------------------------------- the plan (worker side)
@@ -94,7 +95,7 @@ def plan_job(job: PlanJob) -> Plan:
             job.start, job.goal, job.obstacles, job.arm, preset=job.preset,
             margin_cm=job.margin_cm, limits=job.limits, speed_scale=job.speed_scale,
             time_budget_s=job.time_budget_s, held_radius_cm=job.held_radius_cm,
-            straight=job.straight,
+            straight=job.straight, optimise=job.optimise,
         )  # fmt: skip
     except JointLimitViolation as exc:  # the model's own refusals, should one slip through
         raise PlanError("joint_limit", str(exc)) from None

@@ -219,13 +219,16 @@ def plan_motion(
     time_budget_s: float | None = None,
     held_radius_cm: float = 0.0,
     straight: bool = False,
+    optimise: bool = True,
 ) -> Plan:
     """Plan from a measured pose to a goal pose or (xyz_cm, pitch_deg | None): the daemon's call.
 
     The whole arm is always checked, and an object the gripper holds with it (`held_radius_cm`:
     see problem.build). `straight`: the tool point goes along the straight segment to the
     goal (a task's approach and retreat, along the tool axis), with the same checks and time
-    law, or PlanError if that segment is not free; nothing is searched. The start's elbow
+    law, or PlanError if that segment is not free; nothing is searched. `optimise` False: the
+    paper's unoptimised curve instead (one Bézier curve of the start, the obstacles' centres
+    in order and the goal), judged like any plan and refused where it is not safe. The start's elbow
     branch is kept along the path. With `time_budget_s`, PlanError("no_path") once that much
     time has gone without a plan.
     """
@@ -273,6 +276,21 @@ def plan_motion(
     if straight:
         line = Curve(np.array([[start_xyz, goal_xyz]]), prob.linear_pitch())
         return _finish(prob, line, preset, seed, t0, scaled, None)
+    if not optimise:
+        points = np.vstack([start_xyz, obstacles.centers_cm, goal_xyz])
+        if points.shape[0] - 1 > paper.MAX_PAPER_DEGREE:
+            raise PlanError(
+                "invalid_request",
+                f"the unoptimised curve has one control point a sphere: at most "
+                f"{paper.MAX_PAPER_DEGREE - 1} spheres, the scene has {len(obstacles)}",
+            )
+        initial = Curve(points[None], prob.linear_pitch())
+        try:
+            return _finish(prob, initial, preset, seed, t0, scaled, None)
+        except PlanError as err:
+            raise PlanError(
+                err.code, f"the unoptimised curve (start, spheres' centres, goal): {err}"
+            ) from None
     if not isinstance(goal, tuple) and not _on_tool_paths(arm, goal, elbow_up):
         return _joint_line(prob, start.as_array(), goal.as_array(), preset, seed, t0, scaled)
     curve = _optimise(prob, preset, seed, None, None, None, None)

@@ -217,6 +217,24 @@ def test_a_straight_motion_follows_its_segment_or_is_refused() -> None:
     assert err.value.code in ("no_path", "collision")
 
 
+def test_the_unoptimised_curve_is_judged_like_any_plan() -> None:
+    """The paper's initial curve (start, the spheres' centres, goal): run as it is where it
+    is safe, refused where the whole arm would pass through a sphere (the paper's cases)."""
+    start = ARM.ik(CASE1.start_cm, -90.0)[0]
+    with pytest.raises(PlanError, match=r"the unoptimised curve .*arm clearance -1\.") as err:
+        plan_motion(
+            start, (CASE1.goal_cm, None), CASE1.obstacles, ARM, margin_cm=0.0, optimise=False
+        )
+    assert err.value.code == "no_path"
+    a, b = CASE1.start_cm, CASE1.goal_cm
+    side = np.cross(b - a, [0.0, 0.0, 1.0])
+    c = (a + b) / 2 + 8.0 * side / np.linalg.norm(side)  # 8 cm off the line, beside it
+    aside = Obstacles.of_diameters([c], [2.0])  # the curve bends half way to it: 3 cm clear
+    plan = plan_motion(start, (b, None), aside, ARM, margin_cm=0.0, optimise=False)
+    assert plan.piece_degree == 2 and np.allclose(plan.control_points_cm[1], c)
+    assert plan.arm_clearance_cm is not None and plan.arm_clearance_cm > 0
+
+
 def test_plan_motion_to_joint_goal_ends_at_that_pose() -> None:
     goal = JointPosition(base=20.0, shoulder=40.0, elbow=-40.0, wrist_pitch=-90.0)
     plan = plan_motion(ARM.home(), goal, NO_OBSTACLES, ARM)

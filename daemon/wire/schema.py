@@ -121,6 +121,9 @@ class MoveOptions(Strict):
     # at least 1 % of the planned speed: slower than that is not a motion but a stall
     speed_scale: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 1.0
     replace: bool = False
+    # false: no search, the paper's unoptimised curve (one Bézier curve of the start, the
+    # obstacles' centres in order and the goal), judged like any plan: refused if not safe
+    optimise: bool = True
 
 
 class MoveRequest(Strict):
