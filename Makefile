@@ -17,7 +17,7 @@ TOOLS_LOCK := requirements/tools.lock
 LATEST := .venv-latest
 TOOLS := .venv-tools
 
-.PHONY: test check lint typecheck unit fuzz plan demo bench lock test-latest clean
+.PHONY: test check lint typecheck unit fuzz plan demo bench table4 lock test-latest clean
 
 # (written out, not $(VENV)/..., so that `make test VENV=.venv-latest` finds the rule below)
 # --no-compile: Python compiles what is imported when it first is, not every file of scipy,
@@ -93,6 +93,11 @@ bench: $(STAMP)
 	$(BIN)/python bench/link.py
 	$(BIN)/python bench/stream.py --seconds 60
 	$(BIN)/python bench/tui.py
+
+# The paper's Table 4: both cases executed on the fake robot, without and with the
+# optimisation, and the paper's row beside ours (labvolt report --table4)
+table4: $(STAMP)
+	$(BIN)/python bench/table4.py
 
 # The suite (lint included) against the newest of everything, in its own venv, made anew
 # each time: an upgrade is tried here before the lock moves.
