@@ -66,7 +66,7 @@ ENV = {  # the test's daemon: quicker than the defaults (nothing here is about s
     "LABVOLT_PLANNER__TOOL_SPEED_CM_S": "25",
     "LABVOLT_CONTROL__SETTLE_TIMEOUT_S": "10",
 }
-MOVES = ("move", "jog", "gripper")
+MOVES = ("move", "jog", "gripper", "teach", "task")
 SERVERS = ("daemon", "fake-robot")
 
 

@@ -17,10 +17,13 @@ HELP_FOR = {
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     name = p.prog.split()[-1]
-    if name == "points":
-        p.epilog = epilog("labvolt points", "labvolt points --json")
-    else:
-        p.epilog = epilog(f"labvolt {name} pick", f"labvolt {name} place --robot arm2")
+    examples = {
+        "points": ("labvolt points", "labvolt points --json"),
+        "teach": ("labvolt teach pick", "labvolt teach place --json"),
+        "forget": ("labvolt teach spare && labvolt forget spare",),
+    }
+    p.epilog = epilog(*examples[name])
+    if name != "points":
         p.add_argument("name", help="the point's name: letters, digits, _ . - (a letter first)")
     add_connection(p)
 

@@ -31,7 +31,7 @@ HELP = "run a task file (pick and place, taught points) in the daemon and follow
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.epilog = epilog(
         "labvolt task scenes/pick_place_case1.toml",
-        "labvolt task my_task.toml --json   # one JSON line a leg, then the task's end",
+        "labvolt task scenes/pick_place_case1.toml --json   # a JSON line a leg, then its end",
     )
     p.add_argument("file", type=Path, help="a task file (docs/tasks.md)")
     p.add_argument(
