@@ -51,10 +51,12 @@ from drivers.labvolt5250.speed import SpeedLaw
 Ticket = int
 """One motion request's claim on the slot (the daemon numbers them)."""
 
-# A closing gripper this far behind its setpoint has met an object. The setpoint closes by
-# (max_gripper_speed_mm_s / 2) x period = 1 mm a tick; the driver's check, one tick behind
-# and tripping at following_error_mm (5 mm), then sees at most 2 + 1 + 1 mm.
+# A closing gripper that has stopped (two readings within GRIP_STILL_MM) this far behind its
+# setpoint has met an object. The setpoint closes by (max_gripper_speed_mm_s / 2) x period
+# = 1 mm a tick; the driver's check, one tick behind and tripping at following_error_mm
+# (5 mm), then sees at most 2 + 1 mm.
 GRIP_LAG_MM = 2.0
+GRIP_STILL_MM = 0.05
 
 JobKind = Literal["connect", "home", "reset"]
 Activity = Literal["moving", "stopping", "homing"]
@@ -389,6 +391,7 @@ class _Motion:
     settle_deadline: float = 0.0
     grip: bool = False  # a closing gripper, which may stop on an object
     hold: JointPosition | None = None  # it did: the pose to hold instead of the goal
+    last_width_mm: float | None = None  # the gripper's previous reading, while gripping
 
 
 @dataclass
@@ -891,14 +894,16 @@ class LoopCore:
             self._emit(loop_events.Stopped(r.counts))
 
     def _grip_check(self, m: _Motion, r: ReadingIn) -> None:
-        """A closing gripper that lags GRIP_LAG_MM behind its setpoint has met an object:
-        it holds there (one RUN at the measured width) instead of closing on into a
+        """A closing gripper that has stopped GRIP_LAG_MM behind its setpoint has met an
+        object: it holds there (one RUN at the measured width) instead of closing on into a
         following error. The lag is judged against this tick's setpoint, one step ahead of
-        the driver's check (the previous tick's), which trips at following_error_mm."""
+        the driver's check (the previous tick's), which trips at following_error_mm; a
+        gripper still closing, however far behind, has met nothing."""
         sp = self.setpoint
-        if sp is None:
-            return
-        width = r.position.gripper_mm
+        width, last = r.position.gripper_mm, m.last_width_mm
+        m.last_width_mm = width
+        if sp is None or last is None or abs(width - last) > GRIP_STILL_MM:
+            return  # still closing (or its first reading): nothing met yet
         if width - sp.gripper_mm < GRIP_LAG_MM or width - m.stream.goal.gripper_mm < GRIP_LAG_MM:
             return
         m.hold = replace(sp, gripper_mm=width)

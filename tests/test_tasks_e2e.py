@@ -123,8 +123,8 @@ def test_a_task_runs_every_leg_under_one_claim(
     ), legs
     assert [s["step"] for s in legs][:5] == ["1", "2.1", "2.2", "2.2", "2.2"]
     assert all(s["line"] is not None for s in legs)
-    kinds = [r["kind"] for r in rig.journal_records()]
-    assert "task_started" in kinds and "task_ended" in kinds and "motion_tick" in kinds
+    on_record = {"task_started", "task_ended", "motion_tick"}  # once the writer has them
+    wait_for(lambda: on_record <= {r["kind"] for r in rig.journal_records()}, 5, "the records")
     watch.wait_mode("idle", 5)
     assert client.request_json("cmd/jog", {"joint": "base", "delta_deg": 2.0})["ok"]
 

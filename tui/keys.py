@@ -53,7 +53,8 @@ KEYS: tuple[Key, ...] = (
         ("Jog +", "Jog the selected joint up (] or right)"), shown=False),
     Key(("t",), "teach", "Teach", "teach the arm's pose as it is now under a name you type "
         "(a move or a task can then go there)",
-        ("Teach", "Store the arm's pose under a name (t)")),
+        ("Teach", "Store the arm's pose under a name (t)"),
+        shown=False),  # not in the footer: it is full at 80 columns
     Key(("o",), "scene", "Scene",
         "the scene: a file from the list, or start, goal and obstacles edited in a form under "
         "its columns' headers (each field judged as it is typed, its error shown on its field; "
