@@ -241,18 +241,7 @@ def plan_motion(
     start_xyz = arm.fk(start)
     q_up, _ = arm.ik_array(start_xyz[None], np.array([start.wrist_pitch]), elbow_up=True)
     elbow_up = bool(np.allclose(q_up[0, 1:3], [start.shoulder, start.elbow], atol=1e-6))
-    if not isinstance(goal, tuple):
-        try:
-            arm.check_limits(goal)
-        except JointLimitViolation as err:
-            raise PlanError("joint_limit", f"the goal pose: {err}") from None
-        goal_xyz = arm.fk(goal)
-        goal_pitch: float | None = float(goal.wrist_pitch)
-    else:
-        goal_xyz = np.asarray(goal[0], dtype=float).reshape(3)
-        goal_pitch = None if goal[1] is None else float(goal[1])
-    if not np.all(np.isfinite(goal_xyz)):
-        raise PlanError("invalid_request", "the goal is not a finite point")
+    goal_xyz, goal_pitch = _goal_point(arm, goal)
     try:
         scaled = limits.scaled(speed_scale)
     except ValueError as err:
@@ -273,28 +262,60 @@ def plan_motion(
         held_radius_cm=held_radius_cm,
     )
     prob.budget_s, prob.deadline = time_budget_s, deadline
-    if straight:
-        line = Curve(np.array([[start_xyz, goal_xyz]]), prob.linear_pitch())
-        return _finish(prob, line, preset, seed, t0, scaled, None)
-    if not optimise:
-        points = np.vstack([start_xyz, obstacles.centers_cm, goal_xyz])
-        if points.shape[0] - 1 > paper.MAX_PAPER_DEGREE:
-            raise PlanError(
-                "invalid_request",
-                f"the unoptimised curve has one control point a sphere: at most "
-                f"{paper.MAX_PAPER_DEGREE - 1} spheres, the scene has {len(obstacles)}",
-            )
-        initial = Curve(points[None], prob.linear_pitch())
-        try:
-            return _finish(prob, initial, preset, seed, t0, scaled, None)
-        except PlanError as err:
-            raise PlanError(
-                err.code, f"the unoptimised curve (start, spheres' centres, goal): {err}"
-            ) from None
+    if straight or not optimise:
+        return _unsearched(prob, obstacles, preset, seed, t0, scaled, straight=straight)
     if not isinstance(goal, tuple) and not _on_tool_paths(arm, goal, elbow_up):
         return _joint_line(prob, start.as_array(), goal.as_array(), preset, seed, t0, scaled)
     curve = _optimise(prob, preset, seed, None, None, None, None)
     return _finish(prob, curve, preset, seed, t0, scaled, None)
+
+
+def _goal_point(
+    arm: Arm, goal: Pose | tuple[ArrayLike, float | None]
+) -> tuple[FloatArray, float | None]:
+    """The goal's tool point and pitch (None: the planner's choice); a goal pose within its
+    joint limits."""
+    if not isinstance(goal, tuple):
+        try:
+            arm.check_limits(goal)
+        except JointLimitViolation as err:
+            raise PlanError("joint_limit", f"the goal pose: {err}") from None
+        return arm.fk(goal), float(goal.wrist_pitch)
+    xyz = np.asarray(goal[0], dtype=float).reshape(3)
+    if not np.all(np.isfinite(xyz)):
+        raise PlanError("invalid_request", "the goal is not a finite point")
+    return xyz, None if goal[1] is None else float(goal[1])
+
+
+def _unsearched(
+    prob: Problem,
+    obstacles: Obstacles,
+    preset: Preset,
+    seed: int,
+    t0: float,
+    limits: TimingLimits,
+    *,
+    straight: bool,
+) -> Plan:
+    """A curve given, not searched for, judged and timed like any plan: the straight segment
+    to the goal, or the paper's unoptimised curve (the start, the spheres' centres, the goal)."""
+    if straight:
+        line = Curve(np.array([[prob.start, prob.goal]]), prob.linear_pitch())
+        return _finish(prob, line, preset, seed, t0, limits, None)
+    points = np.vstack([prob.start, obstacles.centers_cm, prob.goal])
+    if points.shape[0] - 1 > paper.MAX_PAPER_DEGREE:
+        raise PlanError(
+            "invalid_request",
+            f"the unoptimised curve has one control point a sphere: at most "
+            f"{paper.MAX_PAPER_DEGREE - 1} spheres, the scene has {len(obstacles)}",
+        )
+    try:
+        return _finish(
+            prob, Curve(points[None], prob.linear_pitch()), preset, seed, t0, limits, None
+        )
+    except PlanError as err:
+        why = f"the unoptimised curve (start, spheres' centres, goal): {err}"
+        raise PlanError(err.code, why) from None
 
 
 def _on_tool_paths(arm: Arm, goal: Pose, elbow_up: bool) -> bool:

@@ -5,6 +5,7 @@ robot records is the ground truth for "the arm stopped"."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -15,6 +16,7 @@ from textual.pilot import Pilot
 from textual.widgets import Input, OptionList, ProgressBar, Static
 
 from daemon.wire.client import Client
+from daemon.wire.points import PointsReply
 from tests.conftest import REPO, STARTUP_S, Rig, Watch, free_port, make_rig, runs, wait_for
 from tui.app import LabvoltApp
 from tui.feed import ZenohFeed
@@ -264,40 +266,33 @@ async def test_several_daemons_are_listed_and_switchable(tmp_path: Path) -> None
 async def test_t_teaches_the_pose_and_a_daemon_task_shows_its_leg(tmp_path: Path) -> None:
     """t, a bad name (refused on its field, nothing sent), a good one: the daemon stores the
     measured pose; a task the daemon runs shows its leg in the progress line."""
-    with make_rig(tmp_path, "paper_case2.toml") as rig:
+    with (
+        make_rig(tmp_path, "paper_case2.toml") as rig,
+        contextlib.closing(Client(connect=[rig.endpoint])) as client,
+    ):
         app = make_app(rig, Task.load(CASE2))
-        client = Client(connect=[rig.endpoint])
-        try:
-            assert client.wait_alive(STARTUP_S)
-            async with app.run_test(size=(120, 40)) as pilot:
-                await home(pilot, app)
-                await pilot.press("t")
-                await until(pilot, lambda: bool(app.screen.query("#name")), 5, "the dialog")
-                app.screen.query_one("#name", Input).value = "9bad"
-                await pilot.press("enter")
-                await until(
-                    pilot,
-                    lambda: "not a name" in str(app.screen.query_one("#why", Static).render()),
-                    5,
-                    "why",
-                )
-                app.screen.query_one("#name", Input).value = "rest"
-                await pilot.press("enter")
-                await until(pilot, lambda: logged(app, "taught rest"), 15, "taught")
-                listed = await asyncio.to_thread(client.request, "cmd/points")
-                assert [p.name for p in listed.points or []] == ["rest"]  # type: ignore[attr-defined]
-                task = {
-                    "name": "nod",
-                    "steps": [{"gripper": 30.0}, {"wait_s": 1.0}, {"move": "rest"}],
-                }
-                reply = await asyncio.to_thread(client.request_json, "cmd/task", task)
-                assert reply["ok"], reply
-                await until(
-                    pilot,
-                    lambda: "task leg 2/3 wait" in text(app, "progress-label"),
-                    20,
-                    "the wait leg",
-                )
-                await until(pilot, lambda: logged(app, "task nod done"), 30, "the task's end")
-        finally:
-            client.close()
+        assert client.wait_alive(STARTUP_S)
+        async with app.run_test(size=(120, 40)) as pilot:
+            await home(pilot, app)
+            await pilot.press("t")
+            await until(pilot, lambda: bool(app.screen.query("#name")), 5, "the dialog")
+            app.screen.query_one("#name", Input).value = "9bad"
+            await pilot.press("enter")
+
+            def why() -> str:
+                return str(app.screen.query_one("#why", Static).render())
+
+            await until(pilot, lambda: "not a name" in why(), 5, "why not")
+            app.screen.query_one("#name", Input).value = "rest"
+            await pilot.press("enter")
+            await until(pilot, lambda: logged(app, "taught rest"), 15, "taught")
+            listed = await asyncio.to_thread(client.request, "cmd/points")
+            assert isinstance(listed, PointsReply) and listed.points is not None
+            assert [p.name for p in listed.points] == ["rest"]
+            task = {"name": "nod", "steps": [{"gripper": 30.0}, {"wait_s": 1.0}, {"move": "rest"}]}
+            reply = await asyncio.to_thread(client.request_json, "cmd/task", task)
+            assert reply["ok"], reply
+            await until(
+                pilot, lambda: "task leg 2/3 wait" in text(app, "progress-label"), 20, "the leg"
+            )
+            await until(pilot, lambda: logged(app, "task nod done"), 30, "the task's end")

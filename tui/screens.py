@@ -403,12 +403,12 @@ class TeachScreen(ModalScreen[str | None]):
         from pydantic import ValidationError
 
         from daemon.wire.points import TeachRequest
+        from daemon.wire.schema import POINT_NAME_RULE
 
         try:
             TeachRequest(name=event.value.strip())
         except ValidationError:
-            why = "a letter or _ first, then letters, digits, _ . - (at most 64)"
-            self.query_one("#why", Label).update(f"[red]not a name:[/red] {why}")
+            self.query_one("#why", Label).update(f"[red]not a name:[/red] {POINT_NAME_RULE}")
             return
         self.dismiss(event.value.strip())
 

@@ -14,7 +14,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
 if TYPE_CHECKING:
+    from pydantic import BaseModel
+
     from daemon.wire.client import Client
+    from daemon.wire.schema import Reply
 
 EXIT_OK = 0  # done
 EXIT_FAILED = 1  # refused by the daemon, or the motion/homing failed or was aborted
@@ -174,6 +177,18 @@ def finite(text: str) -> float:
 def fail(name: str, message: str, status: int = EXIT_FAILED) -> int:
     print(f"labvolt {name}: {message}", file=sys.stderr)
     return status
+
+
+def ask(
+    args: argparse.Namespace, name: str, key: str, body: BaseModel | None = None
+) -> tuple[Reply, int | None]:
+    """One request and its reply (printed as JSON with --json); the exit status when the
+    daemon refused it, else None."""
+    with connect(args, name) as client:
+        reply = client.request(key, body, timeout=args.timeout)
+    if args.json:
+        print(reply.model_dump_json(exclude_none=True))
+    return reply, None if reply.ok else refused(name, reply.error)
 
 
 def refused(name: str, error: object) -> int:

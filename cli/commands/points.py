@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from cli.commands.common import EXIT_OK, EXIT_USAGE, add_connection, connect, epilog, fail, refused
+from cli.commands.common import EXIT_OK, EXIT_USAGE, add_connection, ask, epilog, fail
 
 HELP = "the taught points"
 HELP_FOR = {
@@ -32,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from daemon.wire.points import ForgetRequest, PointsReply, TeachRequest
+    from daemon.wire.schema import POINT_NAME_RULE
 
     name = args.command
     try:
@@ -39,14 +40,10 @@ def run(args: argparse.Namespace) -> int:
     except KeyError:
         body = None  # `points`: nothing to send
     except ValidationError:
-        why = "a letter or _ first, then letters, digits, _ . - (at most 64)"
-        return fail(name, f"not a point name: {args.name!r} ({why})", EXIT_USAGE)
-    with connect(args, name) as client:
-        reply = client.request(f"cmd/{name}", body, timeout=args.timeout)
-    if args.json:
-        print(reply.model_dump_json(exclude_none=True))
-    if not reply.ok:
-        return refused(name, reply.error)
+        return fail(name, f"not a point name: {args.name!r} ({POINT_NAME_RULE})", EXIT_USAGE)
+    reply, status = ask(args, name, f"cmd/{name}", body)
+    if status is not None:
+        return status
     assert isinstance(reply, PointsReply)
     if not args.json:
         shown = (reply.points or []) if name == "points" else [reply.point] if reply.point else []

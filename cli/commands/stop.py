@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from cli.commands.common import EXIT_OK, add_connection, connect, epilog, refused
+from cli.commands.common import EXIT_OK, add_connection, ask, epilog
 
 HELP = "send one command to the daemon"
 HELP_FOR = {
@@ -24,12 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     name = args.command
-    with connect(args, name) as client:
-        reply = client.request(f"cmd/{name}", None, timeout=args.timeout)
-    if args.json:
-        print(reply.model_dump_json(exclude_none=True))
-    if not reply.ok:
-        return refused(name, reply.error)
+    reply, status = ask(args, name, f"cmd/{name}")
+    if status is not None:
+        return status
     if not args.json:
         nothing = name == "reset" and reply.cleared is False
         print("nothing was latched: nothing to reset" if nothing else SAID[name])

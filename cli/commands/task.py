@@ -10,16 +10,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.commands.common import (
-    EXIT_FAILED,
-    EXIT_OK,
-    EXIT_USAGE,
-    add_connection,
-    connect,
-    epilog,
-    fail,
-    refused,
-)
+from cli.commands import common
 
 if TYPE_CHECKING:
     from cli.commands.waiting import Outcome
@@ -29,7 +20,7 @@ HELP = "run a task file (pick and place, taught points) in the daemon and follow
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.epilog = epilog(
+    p.epilog = common.epilog(
         "labvolt task scenes/pick_place_case1.toml",
         "labvolt task scenes/pick_place_case1.toml --json   # a JSON line a leg, then its end",
     )
@@ -37,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--wait-timeout", type=float, default=3600.0, help="seconds to follow the task at most"
     )
-    add_connection(p)
+    common.add_connection(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,19 +37,19 @@ def run(args: argparse.Namespace) -> int:
     from daemon.wire.events import TaskEndedEvent, TaskStepEvent
     from daemon.wire.points import PointsReply
 
-    with connect(args, "task", controller=True) as client:
+    with common.connect(args, "task", controller=True) as client:
         listed = client.request("cmd/points", None, timeout=args.timeout)
         taught = [p.name for p in listed.points or []] if isinstance(listed, PointsReply) else []
         try:
             task = load_task(args.file, taught)
         except TaskFileError as exc:
-            return fail("task", str(exc), EXIT_USAGE)
+            return common.fail("task", str(exc), common.EXIT_USAGE)
         watcher = Watcher(client)  # before the request: no leg can slip past
         reply = client.request("cmd/task", task, timeout=args.timeout)
         if not reply.ok or reply.run_id is None:
             if args.json:
                 print(reply.model_dump_json(exclude_none=True), flush=True)
-            return refused("task", reply.error)
+            return common.refused("task", reply.error)
         run_id = reply.run_id
 
         def judge(e: Event) -> Outcome | None:
@@ -69,11 +60,11 @@ def run(args: argparse.Namespace) -> int:
                     if args.json:
                         print(e.model_dump_json(), flush=True)
                     if d.outcome == "done":
-                        return Outcome(EXIT_OK, f"task {d.name}: done ({d.of} legs)")
+                        return Outcome(common.EXIT_OK, f"task {d.name}: done ({d.of} legs)")
                     why = (
                         f"aborted at step {d.step} ({d.legs_done} of {d.of} legs done): {d.reason}"
                     )
-                    return Outcome(EXIT_FAILED, f"task {d.name}: {why}")
+                    return Outcome(common.EXIT_FAILED, f"task {d.name}: {why}")
                 case _:
                     pass
             return None

@@ -70,6 +70,7 @@ Vec3 = tuple[Finite, Finite, Finite]
 # a point's name (taught, or a task's), as a person types it on a command line and in a task
 # file: a letter or _ first, so that no number reads as a name
 PointName = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")]
+POINT_NAME_RULE = "a letter or _ first, then letters, digits, _ . - (at most 64)"
 
 
 class Strict(BaseModel):
