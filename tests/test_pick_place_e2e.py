@@ -51,6 +51,18 @@ def test_the_cube_is_picked_carried_through_the_spheres_and_placed(tmp_path: Pat
     for m in moves:  # executed as planned: the arm follows the streamed setpoints
         planned, executed = m["planned"], m["executed"]
         assert abs(executed["length_cm"] - planned["length_cm"]) < 0.01 * planned["length_cm"], m
-    print("pick and place: cube error", round(error_mm, 3), "mm")
+    # the held cube's clearance from its 50 Hz samples: centre to each sphere's surface, less
+    # its half-diagonal (a bound: the cube's nearest point is no nearer)
+    held = np.array([o["center_cm"] for o in objects if o["change"] == "held"])
+    scene = [r for r in journal if r["kind"] == "scene"][-1]["obstacles"]
+    c = np.array([o["center_cm"] for o in scene])
+    r = np.array([o["diameter_cm"] / 2 for o in scene])
+    cube_gap = float((np.linalg.norm(held[:, None] - c[None], axis=2) - r).min()) - np.sqrt(3)
+    assert cube_gap > 0, cube_gap
+    arm_gap = min(p["arm_clearance_cm"] for p in journal if p["kind"] == "plan")
+    print(
+        f"pick and place: cube error {error_mm:.3f} mm, cube clearance >= {cube_gap:.2f} cm, "
+        f"arm clearance (planned, whole arm) {arm_gap:.2f} cm"
+    )
     for x in lines:
         print(json.dumps(x))

@@ -56,6 +56,16 @@ def test_a_point_is_taught_listed_moved_to_and_forgotten(
     assert missing["error"]["code"] == "invalid_request"
     assert "no taught point 'hre'" in missing["error"]["message"], missing
     assert "here" in missing["error"]["message"]  # did you mean
+    # a sphere where the point's tool point is: the point is refused when used, by its name
+    x, y, z = taught["point"]["xyz_cm"]
+    blocked = {"obstacles": [{"center_cm": [x, y, z], "diameter_cm": 4.0}]}
+    joints = {**taught["point"]["joints_deg"]}
+    joints["base"] += 30.0  # well clear of the sphere about to be placed there
+    watch.wait_done(client.request_json("cmd/move", {"target": {"joints_deg": joints}}))
+    assert client.request_json("cmd/scene", blocked)["ok"]
+    refused = client.request_json("cmd/move", {"target": {"point": "here"}})
+    assert refused["error"]["code"] in ("collision", "no_path"), refused
+    assert refused["error"]["message"].startswith("point 'here': "), refused
     assert client.request_json("cmd/forget", {"name": "here"})["ok"]
     assert client.request_json("cmd/points")["points"] == []
     assert any(r["kind"] == "point_taught" for r in rig.journal_records())
