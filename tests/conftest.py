@@ -35,6 +35,13 @@ REPO = Path(__file__).resolve().parents[1]
 # by neighbours, this 2-core machine took over 15 s to start a daemon (it imports the
 # planner, and starts the planner's worker process, before it declares itself alive).
 STARTUP_S = 60.0
+# a daemon whose plans move quicker than the defaults, for tests that are about what moves
+# and in which order, not about the time law (the fake robot's axes still keep up)
+QUICK_MOTIONS = {
+    "LABVOLT_PLANNER__JOINT_SPEED_DEG_S": "45",
+    "LABVOLT_PLANNER__JOINT_ACCEL_DEG_S2": "120",
+    "LABVOLT_PLANNER__TOOL_SPEED_CM_S": "25",
+}
 
 
 def pytest_configure(config: pytest.Config) -> None:

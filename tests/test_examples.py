@@ -38,7 +38,16 @@ import pytest
 
 from cli.launch import labvolt_argv
 from daemon.wire.client import Client
-from tests.conftest import REPO, STARTUP_S, Rig, Watch, free_port, make_rig, wait_for
+from tests.conftest import (
+    QUICK_MOTIONS,
+    REPO,
+    STARTUP_S,
+    Rig,
+    Watch,
+    free_port,
+    make_rig,
+    wait_for,
+)
 
 # An example's text (a prefix of it) -> why it is not run here.
 NOT_RUN = {
@@ -53,6 +62,9 @@ NOT_RUN = {
     "labvolt demo": "the full-screen demo: tests/test_tui_demo.py runs it in tmux",
     "labvolt report": "reads a journal of motions with their ticks: tests/test_report.py "
     "writes such journals and runs it on them",
+    "labvolt task ": "runs the pick-and-place example, half a minute each: "
+    "tests/test_tasks_e2e.py runs `labvolt task FILE --json`, tests/test_pick_place_e2e.py "
+    "the example",
 }
 NOT_RUN_ANYWHERE = {
     "--connect tcp/10.0.0.5:7447": "a daemon on another machine of the lab's network",
@@ -60,12 +72,7 @@ NOT_RUN_ANYWHERE = {
 # The README's tour (its ```sh block) is one script: tests/test_cli.py runs it in bash.
 TOUR = "## A tour"
 
-ENV = {  # the test's daemon: quicker than the defaults (nothing here is about speed)
-    "LABVOLT_PLANNER__JOINT_SPEED_DEG_S": "45",
-    "LABVOLT_PLANNER__JOINT_ACCEL_DEG_S2": "120",
-    "LABVOLT_PLANNER__TOOL_SPEED_CM_S": "25",
-    "LABVOLT_CONTROL__SETTLE_TIMEOUT_S": "10",
-}
+ENV = {**QUICK_MOTIONS, "LABVOLT_CONTROL__SETTLE_TIMEOUT_S": "10"}  # nothing here is about speed
 MOVES = ("move", "jog", "gripper", "teach", "task")
 SERVERS = ("daemon", "fake-robot")
 

@@ -14,14 +14,17 @@ import pytest
 
 from cli.launch import labvolt_argv
 from daemon.task_file import load_task
-from tests.conftest import REPO, Watch, home, rig_with_client
+from tests.conftest import QUICK_MOTIONS, REPO, Watch, home, rig_with_client
 
 pytestmark = pytest.mark.process
 GOAL = np.array([54.521, 20.685, 15.028])  # case 1's goal: the place point
 
 
 def test_the_cube_is_picked_carried_through_the_spheres_and_placed(tmp_path: Path) -> None:
-    with rig_with_client(tmp_path, scene="paper_case1_cube.toml") as (rig, client):
+    with rig_with_client(tmp_path, scene="paper_case1_cube.toml", env=QUICK_MOTIONS) as (
+        rig,
+        client,
+    ):
         watch = Watch(client)
         home(client, watch)
         task = load_task(REPO / "scenes" / "pick_place_case1.toml")

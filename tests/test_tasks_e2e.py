@@ -16,9 +16,9 @@ import pytest
 from cli.launch import labvolt_argv
 from daemon.task_file import load_task
 from daemon.wire.client import Client
-from tests.conftest import REPO, Rig, Watch, wait_for
+from tests.conftest import QUICK_MOTIONS, REPO, Rig, Watch, wait_for
 
-pytestmark = pytest.mark.process
+pytestmark = [pytest.mark.process, pytest.mark.rig_args(env=QUICK_MOTIONS)]
 
 
 def task_json(text: str, tmp_path: Path) -> dict[str, Any]:

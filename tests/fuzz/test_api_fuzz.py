@@ -65,6 +65,12 @@ TEMPLATES: dict[str, Any] = {  # one valid request per key, for mutation
     "cmd/gripper": {"mm": 20.0},
     "cmd/jog": {"joint": "base", "delta_deg": 2.0},
     "cmd/scene": {"obstacles": [{"center_cm": [30.0, 0.0, 30.0], "diameter_cm": 5.0}]},
+    "cmd/teach": {"name": "fuzz"},
+    "cmd/points": {},
+    "cmd/forget": {"name": "fuzz"},
+    "cmd/task": {"name": "fuzz", "points": {"p": {"xyz_cm": [30.0, 0.0, 40.0]}},
+                 "steps": [{"move": "p", "approach_cm": 3.0}, {"repeat": 2,
+                            "steps": [{"gripper": "open"}, {"wait_s": 0.5}]}]},
     "scene": {},
 }  # fmt: skip
 SPLICE = "\x00splice\x00"  # a JSON string replaced by raw text (NaN, 1e999, deep nesting)
