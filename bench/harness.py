@@ -109,19 +109,31 @@ class Killer:
         self._thread.join(5)
 
 
+def own_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of the process alone; 0 once it is gone."""
+    with contextlib.suppress(OSError):
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / TICK
+    return 0.0
+
+
 def cpu_s(pid: int) -> float:
     """CPU seconds (user + system) of the process and its descendants alive now."""
-    total = 0.0
-    for p in family(pid):
-        with contextlib.suppress(OSError):
-            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / TICK
-    return total
+    return sum(own_cpu_s(p) for p in family(pid))
 
 
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def pss_mb(pid: int) -> float:
+    """Proportional set size: each shared page counted once across the processes that map
+    it (daemons and planner workers share the interpreter's and the libraries' pages)."""
+    for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+        if line.startswith("Pss:"):
             return int(line.split()[1]) / 1024
     return float("nan")
 

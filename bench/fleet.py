@@ -1,0 +1,418 @@
+"""A lab of N arms behind one router: what each arm costs, at rest and moving, as N grows.
+
+For each N of `--arms` in turn: N fake robots at 9600 baud and N daemons (robots arm1..armN,
+each a Zenoh client of one `labvolt router` on loopback), one observer session following
+every arm's `state` and `events`, one operator session commanding them. It homes every arm,
+measures `--rest-seconds` at rest, then moves all arms at once back and forth between the
+paper goals through case 1's obstacles (whole-arm plans, as bench/stream.py) and measures
+`--seconds` of it. Sources:
+
+* CPU: /proc/<pid>/stat of each arm's daemon, its planner worker and its fake robot (and of
+  the router), the difference over the window, in % of one core;
+* memory: VmRSS (/proc/<pid>/status) and Pss (/proc/<pid>/smaps_rollup) at the moving
+  window's end (bench/fleet_stats.py says which is which);
+* rate, seq gaps, publish-stamp jitter: the `state` messages' `seq` and `stamp`; arrival
+  jitter: the observer's monotonic clock at each (same process as the operator);
+* faults: `fault` events, and arms that ended in mode `fault`.
+
+Everything it starts it stops, on Ctrl-C, SIGTERM or an error too.
+
+    .venv/bin/python bench/fleet.py [--arms 1,2,4,8,16] [--seconds 30] [--rest-seconds 10]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    # `python bench/fleet.py` puts bench/ first on sys.path, where bench/planner.py would
+    # shadow the `planner` package: put the project root there instead.
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+from bench.fleet_stats import ArmCost, Sample, Timing, mean_cost, slope, timing
+from bench.harness import BAUD, free_port, own_cpu_s, planner_workers, pss_mb, rss_mb
+from cli.launch import daemon_argv, fake_robot_argv, labvolt_argv
+from daemon.wire.client import Client
+
+REPO = Path(__file__).resolve().parents[1]
+SCENE = REPO / "scenes" / "paper_case1.toml"
+GOALS = ([54.521, 20.685, 15.028], [21.62, -27.067, 20.614])
+STARTUP_S = 180.0  # sixteen daemons importing and spawning their workers on two cores
+LOOPBACK_ONLY = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+
+
+def client_config(router: str) -> str:
+    """A Zenoh client of the router: how daemons and clients sit behind one (PITFALLS.md)."""
+    return json.dumps(
+        {"mode": "client", "connect": {"endpoints": [router]}, "scouting": LOOPBACK_ONLY}
+    )
+
+
+def router_config(router: str) -> str:
+    return json.dumps(
+        {"mode": "router", "listen": {"endpoints": [router]}, "scouting": LOOPBACK_ONLY}
+    )
+
+
+def stop_all(procs: list[subprocess.Popen[Any]], timeout_s: float = 15.0) -> None:
+    """SIGTERM to all at once, then SIGKILL to whoever is left after `timeout_s`; all reaped."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    end = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@contextlib.contextmanager
+def lab_router(tmp: Path) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    """`labvolt router` on a free loopback port, until it says it listens there."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = tmp / "router.json5"
+    conf.write_text(router_config(endpoint))
+    proc = subprocess.Popen(
+        labvolt_argv("router", "--config", str(conf)), stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "listening" in line and endpoint in line:
+                break
+        else:
+            raise SystemExit("bench: the router never listened")
+        yield proc, endpoint
+    finally:
+        stop_all([proc])
+
+
+@dataclass
+class Arm:
+    robot: str
+    fake: subprocess.Popen[bytes]
+    daemon: subprocess.Popen[bytes]
+
+
+@contextlib.contextmanager
+def lab_arms(tmp: Path, n: int, router: str, record: bool) -> Iterator[list[Arm]]:
+    """N fake robots, then N daemons on them behind the router; the daemons stopped first."""
+    fakes: list[subprocess.Popen[bytes]] = []
+    daemons: list[subprocess.Popen[bytes]] = []
+    conf = tmp / "daemon.json5"
+    conf.write_text(client_config(router))
+    try:
+        for k in range(1, n + 1):
+            d = tmp / f"arm{k}"
+            d.mkdir()
+            argv = fake_robot_argv(
+                d / "lv5250",
+                baud=BAUD,
+                scene=SCENE,
+                record=d / "record.jsonl" if record else None,
+                settings={"hardhome_duration_s": 0.5},
+            )
+            fakes.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL))
+        for k, fake in enumerate(fakes, 1):
+            link = tmp / f"arm{k}" / "lv5250"
+            end = time.monotonic() + STARTUP_S
+            while not link.exists():
+                if fake.poll() is not None or time.monotonic() > end:
+                    raise SystemExit(f"bench: fake robot arm{k} never came up")
+                time.sleep(0.05)
+            argv = daemon_argv(
+                port=link,
+                robot=f"arm{k}",
+                zenoh_config=conf,
+                journal=link.parent / "journal.jsonl",
+                log_file=link.parent / "daemon.log",
+                scene=SCENE,
+            )
+            # its own state folder: the robot lock of a daemon the user runs is not ours
+            env = {**os.environ, "XDG_STATE_HOME": str(link.parent / "state")}
+            daemons.append(subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL))
+        yield [Arm(f"arm{k}", f, d) for k, (f, d) in enumerate(zip(fakes, daemons, strict=True), 1)]
+    finally:
+        stop_all(daemons)
+        stop_all(fakes)
+
+
+@dataclass
+class Watched:
+    samples: list[Sample] = field(default_factory=list)
+    mode: str | None = None
+    done: set[str] = field(default_factory=set)
+    faults: int = 0
+
+
+class Observer:
+    """Every arm's `state` and `events` on one session of its own."""
+
+    def __init__(self, router: str, robots: list[str], conf: Path) -> None:
+        conf.write_text(client_config(router))
+        self.client = Client(robots[0], config_file=conf)
+        self.lock = threading.Lock()
+        self.arms = {r: Watched() for r in robots}
+        for r in robots:
+            c = self.client.for_robot(r)
+            c.subscribe_json("state", partial(self._state, r))
+            c.subscribe_json("events", partial(self._event, r))
+
+    def _state(self, robot: str, s: dict[str, Any]) -> None:
+        arrival = time.monotonic()
+        with self.lock:
+            w = self.arms[robot]
+            w.samples.append(Sample(s["seq"], s["stamp"], arrival))
+            w.mode = s["mode"]
+
+    def _event(self, robot: str, e: dict[str, Any]) -> None:
+        with self.lock:
+            w = self.arms[robot]
+            if e["kind"] in ("motion_done", "motion_aborted"):
+                w.done.add(e["details"].get("motion_id", ""))
+            if e["kind"] == "fault":
+                w.faults += 1
+
+    def modes(self) -> list[str | None]:
+        with self.lock:
+            return [w.mode for w in self.arms.values()]
+
+    def window(self, t0: float, t1: float) -> list[list[Sample]]:
+        with self.lock:
+            return [[s for s in w.samples if t0 <= s.arrival_s <= t1] for w in self.arms.values()]
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def wait_modes(observer: Observer, want: str, timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    while any(m != want for m in observer.modes()):
+        if time.monotonic() > end:
+            raise SystemExit(f"bench: not every arm reached {want}: {observer.modes()}")
+        time.sleep(0.05)
+
+
+class Mover(threading.Thread):
+    """One arm back and forth between the goals until `stop`; counts the moves it finished."""
+
+    def __init__(
+        self, client: Client, watched: Watched, lock: threading.Lock, stop: threading.Event
+    ) -> None:
+        super().__init__(daemon=True, name=f"mover-{client.robot}")
+        self.client, self.watched, self.lock, self.stop = client, watched, lock, stop
+        self.moves = self.refused = 0
+
+    def run(self) -> None:
+        k = 0
+        while not self.stop.is_set():
+            reply = self.client.request_json(
+                "cmd/move", {"target": {"xyz_cm": GOALS[k % 2]}}, timeout=30
+            )
+            if not reply.get("ok"):
+                self.refused += 1
+                self.stop.wait(0.5)
+                continue
+            mid = reply["motion_id"]
+            end = time.monotonic() + 60
+            while time.monotonic() < end and not self.stop.is_set():
+                with self.lock:
+                    if mid in self.watched.done and self.watched.mode == "idle":
+                        break
+                time.sleep(0.02)
+            self.moves += 1
+            k += 1
+
+
+@dataclass(frozen=True)
+class Window:
+    """CPU seconds of every process at one moment."""
+
+    t_s: float
+    arms: list[tuple[float, float, float]]  # daemon, its workers, fake robot
+    router_s: float
+    bench_s: float
+
+
+def snapshot(arms: list[Arm], router: subprocess.Popen[str]) -> Window:
+    per_arm = [
+        (
+            own_cpu_s(a.daemon.pid),
+            sum(own_cpu_s(w) for w in planner_workers(a.daemon.pid)),
+            own_cpu_s(a.fake.pid),
+        )
+        for a in arms
+    ]
+    return Window(time.monotonic(), per_arm, own_cpu_s(router.pid), time.process_time())
+
+
+def costs(a: Window, b: Window, arms: list[Arm] | None = None) -> list[ArmCost]:
+    """Per arm over [a, b], as CPU seconds per second; with `arms`, its memory now."""
+    wall = b.t_s - a.t_s
+    out = []
+    for k, (x, y) in enumerate(zip(a.arms, b.arms, strict=True)):
+        d, w, f = ((yi - xi) / wall for xi, yi in zip(x, y, strict=True))
+        mem: dict[str, float] = {}
+        if arms is not None:
+            arm = arms[k]
+            workers = planner_workers(arm.daemon.pid)
+            pids = [arm.daemon.pid, arm.fake.pid, *workers]
+            mem = {
+                "daemon_rss_mib": rss_mb(arm.daemon.pid),
+                "worker_rss_mib": sum(rss_mb(p) for p in workers),
+                "fake_rss_mib": rss_mb(arm.fake.pid),
+                "pss_mib": sum(pss_mb(p) for p in pids),
+            }
+        out.append(ArmCost(d, w, f, **mem))
+    return out
+
+
+@dataclass(frozen=True)
+class Result:
+    n: int
+    timing: Timing
+    rest: ArmCost
+    moving: ArmCost
+    rest_total: float  # CPU of all arms together, share of one core
+    moving_total: float
+    router_rest: float
+    router_moving: float
+    bench_moving: float
+    moves: int
+    refused: int
+    faults: int
+
+
+def run_n(
+    tmp: Path, n: int, router: tuple[subprocess.Popen[str], str], args: argparse.Namespace
+) -> Result:
+    proc, endpoint = router
+    robots = [f"arm{k}" for k in range(1, n + 1)]
+    with lab_arms(tmp, n, endpoint, args.record) as arms:
+        observer = Observer(endpoint, robots, tmp / "observer.json5")
+        operator = Client(robots[0], config_file=tmp / "observer.json5")
+        try:
+            wait_modes(observer, "unhomed", STARTUP_S)
+            for r in robots:
+                if not operator.for_robot(r).request_json("cmd/home")["ok"]:
+                    raise SystemExit(f"bench: {r} refused cmd/home")
+            wait_modes(observer, "idle", 60)
+            time.sleep(1.0)
+            a = snapshot(arms, proc)
+            time.sleep(args.rest_seconds)
+            b = snapshot(arms, proc)
+            rest = costs(a, b)
+            stop = threading.Event()
+            movers = [
+                Mover(operator.for_robot(r), observer.arms[r], observer.lock, stop) for r in robots
+            ]
+            for m in movers:
+                m.start()
+            time.sleep(2.0)  # every arm's first plan and start
+            c = snapshot(arms, proc)
+            time.sleep(args.seconds)
+            d = snapshot(arms, proc)
+            moving = costs(c, d, arms)
+            stop.set()
+            for m in movers:
+                m.join(60)
+            faults = sum(w.faults for w in observer.arms.values())
+            faults += sum(m == "fault" for m in observer.modes())
+            t = timing(observer.window(c.t_s, d.t_s), d.t_s - c.t_s, 1.0 / args.rate)
+        finally:
+            operator.close()
+            observer.close()
+    rest_wall, moving_wall = b.t_s - a.t_s, d.t_s - c.t_s
+    return Result(
+        n, t, mean_cost(rest), mean_cost(moving),
+        sum(x.cpu_s for x in rest), sum(x.cpu_s for x in moving),
+        (b.router_s - a.router_s) / rest_wall, (d.router_s - c.router_s) / moving_wall,
+        (d.bench_s - c.bench_s) / moving_wall,
+        sum(m.moves for m in movers), sum(m.refused for m in movers), faults,
+    )  # fmt: skip
+
+
+def print_tables(results: list[Result], args: argparse.Namespace) -> None:
+    print(f"\nbench/fleet.py: {args.seconds:g} s moving, {args.rest_seconds:g} s at rest, "
+          f"{args.rate:g} Hz, {BAUD} baud, record {'on' if args.record else 'off'}\n")  # fmt: skip
+    print("| arms | state Hz min / mean | seq gaps | stamp jitter p99 | arrival jitter p99 "
+          "| moves (refused) | faults | router CPU rest / moving | bench CPU |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in results:
+        t = r.timing
+        print(f"| {r.n} | {t.rate_hz_min:.2f} / {t.rate_hz_mean:.2f} | {t.seq_gaps} "
+              f"| {t.stamp_jitter_p99_ms:.2f} ms | {t.arrival_jitter_p99_ms:.2f} ms "
+              f"| {r.moves} ({r.refused}) | {r.faults} "
+              f"| {r.router_rest:.1%} / {r.router_moving:.1%} "
+              f"| {r.bench_moving:.1%} |")  # fmt: skip
+    print("\nper arm (mean): CPU in % of one core; daemon / planner worker / fake robot = total\n")
+    print("| arms | CPU moving | CPU at rest | RSS MiB daemon / worker / fake = total | PSS MiB |")
+    print("|---:|---|---|---|---:|")
+    for r in results:
+        m, s = r.moving, r.rest
+        print(f"| {r.n} | {m.daemon_cpu_s:.1%} / {m.worker_cpu_s:.1%} / {m.fake_cpu_s:.1%} "
+              f"= **{m.cpu_s:.1%}** | {s.daemon_cpu_s:.1%} / {s.worker_cpu_s:.1%} / "
+              f"{s.fake_cpu_s:.1%} = **{s.cpu_s:.1%}** | {m.daemon_rss_mib:.0f} / "
+              f"{m.worker_rss_mib:.0f} / {m.fake_rss_mib:.0f} = {m.rss_mib:.0f} "
+              f"| {m.pss_mib:.0f} |")  # fmt: skip
+    ns = [r.n for r in results]
+    moving = slope(ns, [r.moving_total for r in results])
+    rest = slope(ns, [r.rest_total for r in results])
+    router = slope(ns, [r.router_moving for r in results])
+    print(f"\nslope (least squares over N): moving {moving:.2%} of a core per added arm, "
+          f"at rest {rest:.2%}; the router, moving, {router:.2%} per added arm")  # fmt: skip
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--arms", default="1,2,4,8,16", help="the lab sizes, in turn (default 1,2,4,8,16)"
+    )
+    p.add_argument("--seconds", type=float, default=30.0, help="moving window (default 30)")
+    p.add_argument("--rest-seconds", type=float, default=10.0, help="rest window (default 10)")
+    p.add_argument(
+        "--rate", type=float, default=10.0, help="the daemons' control rate (default 10)"
+    )
+    p.add_argument(
+        "--no-record", dest="record", action="store_false", help="fake robots without their record"
+    )
+    args = p.parse_args()
+    sizes = [int(x) for x in args.arms.split(",")]
+    # SIGTERM unwinds like Ctrl-C, so every `finally` stops what it started
+    signal.signal(signal.SIGTERM, _interrupt)
+    results = []
+    with (
+        tempfile.TemporaryDirectory(prefix="labvolt-fleet-") as tmp,
+        lab_router(Path(tmp)) as router,
+    ):
+        for n in sizes:
+            d = Path(tmp) / f"n{n}"
+            d.mkdir()
+            results.append(run_n(d, n, router, args))
+            print(f"bench: {n} arm(s) done", file=sys.stderr, flush=True)
+    print_tables(results, args)
+
+
+if __name__ == "__main__":
+    main()
