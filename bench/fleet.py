@@ -39,6 +39,7 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import partial
@@ -159,7 +160,7 @@ class Watched:
     samples: list[Sample] = field(default_factory=list)
     mode: str | None = None
     done: set[str] = field(default_factory=set)
-    faults: int = 0
+    faults: Counter[str] = field(default_factory=Counter)  # by code
 
 
 class Observer:
@@ -188,7 +189,7 @@ class Observer:
             if e["kind"] in ("motion_done", "motion_aborted"):
                 w.done.add(e["details"].get("motion_id", ""))
             if e["kind"] == "fault":
-                w.faults += 1
+                w.faults[e["details"]["code"]] += 1
 
     def modes(self) -> list[str | None]:
         with self.lock:
@@ -218,16 +219,20 @@ class Mover(threading.Thread):
     ) -> None:
         super().__init__(daemon=True, name=f"mover-{client.robot}")
         self.client, self.watched, self.lock, self.stop = client, watched, lock, stop
-        self.moves = self.refused = 0
+        self.moves = 0
+        self.refused: Counter[str] = Counter()  # by the daemon's code, or the client's error
 
     def run(self) -> None:
         k = 0
         while not self.stop.is_set():
-            reply = self.client.request_json(
-                "cmd/move", {"target": {"xyz_cm": GOALS[k % 2]}}, timeout=30
-            )
+            try:
+                reply = self.client.request_json(
+                    "cmd/move", {"target": {"xyz_cm": GOALS[k % 2]}}, timeout=30
+                )
+            except Exception as exc:  # an overloaded lab: counted, and the arm tried again
+                reply = {"ok": False, "error": {"code": type(exc).__name__}}
             if not reply.get("ok"):
-                self.refused += 1
+                self.refused[str((reply.get("error") or {}).get("code"))] += 1
                 self.stop.wait(0.5)
                 continue
             mid = reply["motion_id"]
@@ -296,8 +301,8 @@ class Result:
     router_moving: float
     bench_moving: float
     moves: int
-    refused: int
-    faults: int
+    refused: Counter[str]
+    faults: Counter[str]
 
 
 def run_n(
@@ -333,8 +338,8 @@ def run_n(
             stop.set()
             for m in movers:
                 m.join(60)
-            faults = sum(w.faults for w in observer.arms.values())
-            faults += sum(m == "fault" for m in observer.modes())
+            faults = sum((w.faults for w in observer.arms.values()), Counter[str]())
+            faults["ended in fault"] = sum(m == "fault" for m in observer.modes())
             t = timing(observer.window(c.t_s, d.t_s), d.t_s - c.t_s, 1.0 / args.rate)
         finally:
             operator.close()
@@ -345,8 +350,14 @@ def run_n(
         sum(x.cpu_s for x in rest), sum(x.cpu_s for x in moving),
         (b.router_s - a.router_s) / rest_wall, (d.router_s - c.router_s) / moving_wall,
         (d.bench_s - c.bench_s) / moving_wall,
-        sum(m.moves for m in movers), sum(m.refused for m in movers), faults,
+        sum(m.moves for m in movers), sum((m.refused for m in movers), Counter[str]()), faults,
     )  # fmt: skip
+
+
+def _counts(c: Counter[str]) -> str:
+    """`3: busy 2, Timeout 1`, or 0."""
+    total = sum(c.values())
+    return f"{total}: " + ", ".join(f"{k} {n}" for k, n in c.most_common() if n) if total else "0"
 
 
 def print_tables(results: list[Result], args: argparse.Namespace) -> None:
@@ -359,7 +370,7 @@ def print_tables(results: list[Result], args: argparse.Namespace) -> None:
         t = r.timing
         print(f"| {r.n} | {t.rate_hz_min:.2f} / {t.rate_hz_mean:.2f} | {t.seq_gaps} "
               f"| {t.stamp_jitter_p99_ms:.2f} ms | {t.arrival_jitter_p99_ms:.2f} ms "
-              f"| {r.moves} ({r.refused}) | {r.faults} "
+              f"| {r.moves} ({_counts(r.refused)}) | {_counts(r.faults)} "
               f"| {r.router_rest:.1%} / {r.router_moving:.1%} "
               f"| {r.bench_moving:.1%} |")  # fmt: skip
     print("\nper arm (mean): CPU in % of one core; daemon / planner worker / fake robot = total\n")
@@ -406,12 +417,15 @@ def main() -> None:
         tempfile.TemporaryDirectory(prefix="labvolt-fleet-") as tmp,
         lab_router(Path(tmp)) as router,
     ):
-        for n in sizes:
-            d = Path(tmp) / f"n{n}"
-            d.mkdir()
-            results.append(run_n(d, n, router, args))
-            print(f"bench: {n} arm(s) done", file=sys.stderr, flush=True)
-    print_tables(results, args)
+        try:
+            for n in sizes:
+                d = Path(tmp) / f"n{n}"
+                d.mkdir()
+                results.append(run_n(d, n, router, args))
+                print(f"bench: {n} arm(s) done", file=sys.stderr, flush=True)
+        finally:  # what was measured, even when a larger lab failed
+            if results:
+                print_tables(results, args)
 
 
 if __name__ == "__main__":

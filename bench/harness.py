@@ -122,20 +122,24 @@ def cpu_s(pid: int) -> float:
     return sum(own_cpu_s(p) for p in family(pid))
 
 
+def _proc_mib(path: str, field: str) -> float:
+    """A field of /proc/<pid>/status or smaps_rollup in MiB; 0 for a process gone meanwhile
+    (a planner worker restarted between listing and reading)."""
+    with contextlib.suppress(OSError):
+        for line in Path(path).read_text().splitlines():
+            if line.startswith(field):
+                return int(line.split()[1]) / 1024
+    return 0.0
+
+
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    return _proc_mib(f"/proc/{pid}/status", "VmRSS:")
 
 
 def pss_mb(pid: int) -> float:
     """Proportional set size: each shared page counted once across the processes that map
     it (daemons and planner workers share the interpreter's and the libraries' pages)."""
-    for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-        if line.startswith("Pss:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    return _proc_mib(f"/proc/{pid}/smaps_rollup", "Pss:")
 
 
 def open_fds(pid: int) -> int:
