@@ -417,6 +417,19 @@ class Controller:
             else:
                 out += self._fire(m, events)
 
+    def next_event_s(self) -> float:
+        """When `advance` next has a line to send or a state to change on its own (an arrival,
+        a switch, a homing step, a grasp): until then it may be left alone, nothing is lost.
+        inf: nothing happens until a command (at rest, or jogging in the free)."""
+        m = self._motion
+        if m is None:
+            return math.inf
+        if self._cubes.held is not None and m.velocity[GRIPPER] > 0:
+            return self._now  # the fingers open beyond the held cube: at once
+        t, _ = self._next_event(m, math.inf)
+        grasp = self._next_grasp(m, t)
+        return t if grasp is None else grasp[0]
+
     def _position_at(self, m: _Motion, t: float) -> np.ndarray:
         if m.kind == "run" and t >= m.t1:
             pos = m.target.copy()

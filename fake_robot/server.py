@@ -8,6 +8,9 @@ bytes and time. One thread runs one `select` loop that
 * advances the controller's simulated time from the wall clock (t = seconds since start);
 * writes replies one byte-time apart, on absolute deadlines (sleeping a fixed time per byte
   loses ~9 % of the rate here, deadlines lose ~0.1 %: measured on this project's machine);
+* wakes only when something is due: a reply byte, the received byte that completes a line
+  (the bytes before it only fill the parser's buffer), the controller's next event (an
+  arrival, a switch, a homing step), a fault, a record sample; not on a fixed tick;
 * fires the scheduled and injected faults, writes the record (its lines: docs/cli.md "The
   record") and serves the control socket.
 
@@ -46,7 +49,6 @@ from fake_robot.faults import Fault, FaultSpecError, parse_faults
 BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
 RECORD_PERIOD_S = 0.02  # counts in the record at 50 Hz
 IDLE_WAKE_S = 0.05
-MOVING_WAKE_S = 0.002
 
 
 @dataclass
@@ -115,6 +117,9 @@ class FakeRobotServer:
         self._framer = LineFramer()
         self._rx: list[tuple[float, int]] = []  # (delivery time, byte) waiting for the parser
         self._rx_clock = 0.0
+        self._rx_due = math.inf  # when the parser next has a whole line (or an overlong one)
+        self._event_due = math.inf  # the controller's next event of its own (next_event_s)
+        self._due = 0.0  # anything but a reply byte (_next_due): the first turn is a full one
         self._tx = bytearray()
         self._tx_clock = 0.0
         self._tx_blocked = False
@@ -134,6 +139,7 @@ class FakeRobotServer:
         self.error: BaseException | None = None
         self.lines_rx = 0
         self.lines_tx = 0
+        self.wakes = 0  # turns of the pacing loop: its own overhead, for tests and benchmarks
 
     # ---- life cycle -------------------------------------------------------------------
 
@@ -267,6 +273,7 @@ class FakeRobotServer:
         os.replace(tmp, self.link_path)
         self._framer = LineFramer()
         self._rx.clear()
+        self._rx_due = math.inf
         self._tx.clear()
         self._tx_blocked = False
         self._pending.clear()
@@ -342,6 +349,8 @@ class FakeRobotServer:
             with self._lock:
                 self._fire_timers(self.now())  # "at once" faults show in this answer's state
         if req.get("state"):
+            with self._lock:  # the counts as of now, not as of the last event
+                self._advance(self.now())
             out["state"] = self.state()
         return out
 
@@ -375,7 +384,11 @@ class FakeRobotServer:
         want_write = self._tx and (self._tx_blocked or self.byte_time == 0)
         wfds = [self._master] if self._master >= 0 and want_write else []
         ready, _writable, _ = select.select(fds, wfds, [], self._timeout())
+        self.wakes += 1
         now = self.now()
+        if not ready and now < self._due:
+            self._write_tx(now)  # a reply byte's time, and nothing else's: the common wake
+            return
         if self._wake_r in ready:
             with contextlib.suppress(BlockingIOError):
                 os.read(self._wake_r, 4096)
@@ -388,25 +401,37 @@ class FakeRobotServer:
         with self._lock:
             self._fire_timers(now)
             self._deliver_rx(now)
-            self._emit(self.controller.advance(now), now)
+            if now >= self._event_due or (self._record is not None and now >= self._next_sample):
+                self._advance(now)
             self._release_pending(now)
             self._record_tick(now)
+            self._due = self._next_due(now)
         self._write_tx(now)
 
+    def _advance(self, now: float) -> None:
+        """Run the controller up to `now` and send what it says on its own. Between its events
+        nothing is due, so a wake for a byte alone leaves it (and its numpy) be."""
+        self._emit(self.controller.advance(now), now)
+        self._event_due = self.controller.next_event_s()
+
+    def _next_due(self, now: float) -> float:
+        """The next moment anything but a reply byte is due. It changes only in a full turn of
+        the loop (what could change it from outside, an injection or a control request, makes
+        one), so the wakes between only write bytes."""
+        due = min(now + IDLE_WAKE_S, self._rx_due, self._event_due)
+        if self._pending:
+            due = min(due, min(p.release for p in self._pending))
+        if self._timers:
+            due = min(due, self._timers[0].t)
+        if self._record is not None:
+            due = min(due, self._next_sample)
+        return due
+
     def _timeout(self) -> float:
-        now = self.now()
-        wake = now + (MOVING_WAKE_S if self.controller.moving else IDLE_WAKE_S)
-        if self._rx:
-            wake = min(wake, self._rx[0][0])
+        wake = self._due
         if self._tx and not self._tx_blocked:
             wake = min(wake, self._tx_clock + self.byte_time)
-        if self._pending:
-            wake = min(wake, min(p.release for p in self._pending))
-        if self._timers:
-            wake = min(wake, self._timers[0].t)
-        if self._record is not None:
-            wake = min(wake, self._next_sample)
-        return max(0.0, wake - now)
+        return max(0.0, wake - self.now())
 
     def _read_pty(self, now: float) -> None:
         try:
@@ -424,8 +449,11 @@ class FakeRobotServer:
         for b in data:
             self._rx_clock += self.byte_time
             self._rx.append((self._rx_clock, b))
+        self._update_rx_due()
 
     def _deliver_rx(self, now: float) -> None:
+        if now < self._rx_due:
+            return  # the bytes due by now complete no line: the parser would only buffer them
         n = 0
         while n < len(self._rx) and self._rx[n][0] <= now:
             n += 1
@@ -433,6 +461,11 @@ class FakeRobotServer:
             data = bytes(b for _, b in self._rx[:n])
             del self._rx[:n]
             self._feed(data, now)
+        self._update_rx_due()
+
+    def _update_rx_due(self) -> None:
+        k = self._framer.bytes_until_output(bytes(b for _, b in self._rx))
+        self._rx_due = math.inf if k is None else self._rx[k - 1][0]
 
     def _feed(self, data: bytes, now: float) -> None:
         for item in self._framer.feed(data):
@@ -444,6 +477,7 @@ class FakeRobotServer:
                 self._log(now, rx=item.decode("ascii", "backslashreplace"))
             self.lines_rx += 1
             self._emit(self.controller.handle(cmd, now), now)
+            self._event_due = self.controller.next_event_s()
 
     def _emit(self, replies: list[Reply], now: float) -> None:
         for reply in replies:
@@ -516,6 +550,7 @@ class FakeRobotServer:
         while self._timers and self._timers[0].t <= now:
             timed = self._timers.pop(0)
             self._apply(timed, now)
+            self._event_due = self.controller.next_event_s()
 
     def _apply(self, timed: _Timed, now: float) -> None:
         f, ctl = timed.fault, self.controller

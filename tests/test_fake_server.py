@@ -194,6 +194,22 @@ def test_estop_limit_and_stuck_axis(server: FakeRobotServer, link: Path) -> None
         assert server.state()["stuck"] == [5]
 
 
+@pytest.mark.wire_timing
+def test_moving_it_wakes_only_when_something_is_due(link: Path) -> None:
+    """No fixed tick while the arm moves: a RUN of about a second with nothing else on the
+    line costs its reply's bytes, the arrival and the idle wakes, not hundreds of turns."""
+    with FakeRobotServer(link, baud=9600, settings=FAST) as srv, open_port(link, 5.0) as port:
+        port.write(b"REMOTE\r")
+        assert port.readline() == b">OK\r\n"
+        port.write(b"RUN 20 0 0 0 0 0 0 30000 0 1\r")
+        wakes, t = srv.wakes, time.monotonic()
+        assert port.readline() == b">END\r\n"
+        elapsed, wakes = time.monotonic() - t, srv.wakes - wakes
+        assert srv.error is None
+    assert elapsed > 0.5
+    assert wakes <= 30 * elapsed + 40, (wakes, elapsed)  # idle wakes at 20 Hz, 6 bytes, the line
+
+
 def test_record_has_rx_tx_counts_and_collisions(link: Path, tmp_path: Path) -> None:
     from drivers.labvolt5250.model import ArmModel, JointPosition
     from planner.scene import Obstacles, Scene

@@ -118,6 +118,29 @@ def test_noise_then_valid_line_resynchronises(noise: bytes) -> None:
     assert events[-1] == p.Position((1, 2, 3, 4, 5, 6), (7, 8))
 
 
+@fitted(300)
+@given(
+    st.lists(st.sampled_from([b"\r", b"\n", b" ", b"\t", b"a", b"GET POS"]), max_size=30),
+    st.lists(st.sampled_from([b"\r", b"\n", b" ", b"a", b"xy"]), max_size=12),
+    st.integers(4, 16),
+)
+def test_bytes_until_output_is_where_feeding_first_yields(
+    before: list[bytes], data: list[bytes], max_line: int
+) -> None:
+    """What the paced fake robot waits for: the first byte whose feeding yields a line or an
+    error, from any state the framer can be in (mid-line, discarding an overlong line)."""
+    wire = b"".join(data)
+    yields = [bool(_fed(max_line, before).feed(wire[:k])) for k in range(1, len(wire) + 1)]
+    first = yields.index(True) + 1 if any(yields) else None
+    assert _fed(max_line, before).bytes_until_output(wire) == first
+
+
+def _fed(max_line: int, before: list[bytes]) -> p.LineFramer:
+    framer = p.LineFramer(max_line)
+    framer.feed(b"".join(before))
+    return framer
+
+
 @pytest.mark.parametrize(
     "line",
     [

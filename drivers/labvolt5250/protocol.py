@@ -345,6 +345,8 @@ def encode_reply(reply: Reply) -> bytes:
 # --------------------------------------------------------------------------- framing
 
 _TERMINATOR = re.compile(rb"[\r\n]")
+_TERMINATOR_BYTES = frozenset(b"\r\n")
+_BLANK_BYTES = frozenset(b" \t")
 _INT = re.compile(r"[+-]?[0-9]{1,10}")
 
 
@@ -387,6 +389,24 @@ class LineFramer:
             pos = m.end()
         self._take(data[pos:], out, terminated=False)
         return out
+
+    def bytes_until_output(self, data: bytes) -> int | None:
+        """How many bytes of `data` `feed` must take before it yields anything (a line or a
+        ProtocolError), None if all of them yield nothing; changes nothing. A paced reader
+        waits for that byte alone: the bytes before it only fill the buffer."""
+        size, discarding = len(self._buf), self._discarding
+        content = bool(self._buf.strip(b" \t"))
+        for i, byte in enumerate(data):
+            if byte in _TERMINATOR_BYTES:
+                if content and not discarding:
+                    return i + 1
+                size, content, discarding = 0, False, False
+            elif not discarding:
+                size += 1
+                content = content or byte not in _BLANK_BYTES
+                if size > self.max_line:
+                    return i + 1
+        return None
 
     def _take(self, chunk: bytes, out: list[bytes | ProtocolError], *, terminated: bool) -> None:
         if self._discarding:
