@@ -47,7 +47,7 @@ import structlog
 
 from daemon.supervisor import Refused
 from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
-from planner.plan import plan_motion
+from planner.plan import load_solvers, plan_motion
 from planner.presets import Preset
 from planner.results import Plan, PlanError
 from planner.scene import Obstacles
@@ -102,6 +102,7 @@ def plan_job(job: PlanJob) -> Plan:
 
 def _worker_main(conn: Connection) -> None:
     """The worker process: jobs in, Plans or Refused out, until the pipe closes."""
+    load_solvers()
     conn.send("ready")
     while True:
         try:

@@ -37,6 +37,14 @@ _BLAS = ThreadpoolController()
 _Entry = TypeVar("_Entry", bound=Callable[..., Any])
 
 
+def load_solvers() -> None:
+    """Import scipy's solvers now; the planner's modules otherwise load them at the first
+    plan (so a process that only reads plans never does). A planner worker calls this before
+    it says it is ready: no plan's time budget pays for the import."""
+    import scipy.interpolate
+    import scipy.optimize  # noqa: F401
+
+
 def _one_blas_thread(entry: _Entry) -> _Entry:
     """The public entry points run with one BLAS thread (see _BLAS)."""
 

@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize as sp_minimize
 
 FloatArray = NDArray[np.float64]
 Objective = Callable[[FloatArray], tuple[float, FloatArray]]
@@ -67,6 +66,10 @@ def minimize(
                 "jac": lambda z, f=f: f(at(z))[1] @ scale,
             }
         )
+    # here, not at the top: the daemon's own process imports this module but never plans,
+    # and scipy.optimize is the heaviest of its imports (its planner worker loads it)
+    from scipy.optimize import minimize as sp_minimize
+
     res = sp_minimize(
         obj,
         np.zeros(ref.size),

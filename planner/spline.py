@@ -16,12 +16,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.interpolate import BSpline
 
 from planner import bezier
+
+if TYPE_CHECKING:
+    from scipy.interpolate import BSpline
 
 FloatArray = NDArray[np.float64]
 
@@ -75,13 +78,13 @@ class Spline:
         ss = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, 1.0)
         if self.spans == 1:  # one Bezier curve: its own basis, to the last bit
             return bezier.bernstein(self.degree, ss)
-        out: FloatArray = BSpline(self.knots, np.eye(self.size), self.degree)(ss)
+        out: FloatArray = _bspline()(self.knots, np.eye(self.size), self.degree)(ss)
         return out
 
     def derivative_basis(self, s: ArrayLike) -> FloatArray:
         """d/ds of `basis` (the curve's tangent in the global parameter), (M, m)."""
         ss = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, 1.0)
-        out: FloatArray = BSpline(self.knots, np.eye(self.size), self.degree)(ss, nu=1)
+        out: FloatArray = _bspline()(self.knots, np.eye(self.size), self.degree)(ss, nu=1)
         return out
 
     def fit(self, points: FloatArray, s: FloatArray) -> FloatArray:
@@ -94,6 +97,15 @@ class Spline:
         return out
 
 
+def _bspline() -> type[BSpline]:
+    """scipy's BSpline, imported on first use: the daemon's own process (which reads plans
+    but never makes one) then never loads scipy; its planner worker does."""
+    from scipy.interpolate import BSpline as bspline
+
+    found: type[BSpline] = bspline  # scipy is untyped: named here once
+    return found
+
+
 @lru_cache(maxsize=64)
 def family(degree: int, spans: int, mult: int = 1) -> Spline:
     """The maps of K = spans pieces of degree d with interior knots of multiplicity mult."""
@@ -102,7 +114,7 @@ def family(degree: int, spans: int, mult: int = 1) -> Spline:
     inner = np.repeat(np.arange(1, spans) / spans, mult)
     knots = np.concatenate([np.zeros(degree + 1), inner, np.ones(degree + 1)])
     m = knots.size - degree - 1
-    basis = BSpline(knots, np.eye(m), degree)
+    basis = _bspline()(knots, np.eye(m), degree)
     local = np.linspace(0.0, 1.0, degree + 1)
     inv = np.linalg.inv(bezier.bernstein(degree, local))
     rows = [inv @ basis((k + local) / spans) for k in range(spans)]

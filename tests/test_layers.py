@@ -7,7 +7,11 @@ TYPE_CHECKING too."""
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 from tests.conftest import REPO
 
@@ -47,3 +51,16 @@ def test_every_package_is_placed() -> None:
     """A new top-level package gets its line in MAY_IMPORT (else it is not checked)."""
     packages = {p.parent.name for p in REPO.glob("*/__init__.py")}
     assert packages - {"tests", "bench"} == set(MAY_IMPORT)
+
+
+@pytest.mark.process  # a fresh interpreter: what a daemon's imports load
+def test_the_daemons_own_process_leaves_scipy_to_its_planner_worker() -> None:
+    """scipy is about half of a planner worker's memory (~50 MiB); the daemon's own process
+    reads plans but never makes one, so it never loads it (planner/spline.py, slsqp.py)."""
+    code = (
+        "import sys, cli.commands.daemon, daemon.service, daemon.api, daemon.executor\n"
+        "print(sorted(m for m in sys.modules if m.partition('.')[0] == 'scipy'))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
