@@ -30,6 +30,7 @@ import socket
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +49,7 @@ from fake_robot.faults import Fault, FaultSpecError, parse_faults
 
 BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
 RECORD_PERIOD_S = 0.02  # counts in the record at 50 Hz
+RECORD_FLUSH_S = 0.02  # the record's lines reach its file this often
 IDLE_WAKE_S = 0.05
 
 
@@ -630,21 +632,24 @@ class _RecordWriter:
     """The record's own thread: the pacing loop hands it lines and never waits for the disk
     (a real controller does not stall while its host's disk is busy: on this machine a
     write() to a file sometimes blocked for 100-300 ms while other processes fsync'd).
-    Each batch is flushed, so live readers see the record within milliseconds."""
+    It writes what was handed over every RECORD_FLUSH_S, flushed, so live readers see the
+    record within tens of milliseconds; a hand-over wakes nobody (a wake-up per line, with
+    the GIL handed back and forth each time, cost the pacing loop more than the lines)."""
 
     def __init__(self, path: Path, thread_setup: Callable[[str], object] | None) -> None:
         self._file: IO[str] = path.open("w", encoding="utf-8")
         self._thread_setup = thread_setup
-        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._lines: deque[str] = deque()  # appended by one thread, taken by this one
+        self._closing = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fake-robot-record", daemon=True)
         self._thread.start()
 
     def put(self, line: str) -> None:
-        self._lines.put(line)
+        self._lines.append(line)
 
     def close(self) -> None:
         """Write everything handed over, then close."""
-        self._lines.put(None)
+        self._closing.set()
         self._thread.join(timeout=10)
         self._file.close()
 
@@ -652,12 +657,13 @@ class _RecordWriter:
         if self._thread_setup is not None:
             self._thread_setup("record")
         while True:
-            batch = [self._lines.get()]
-            with contextlib.suppress(queue.Empty):
-                while len(batch) < 1000:
-                    batch.append(self._lines.get_nowait())
-            done = None in batch
-            self._file.write("".join(f"{line}\n" for line in batch if line is not None))
-            self._file.flush()
-            if done:
+            closing = self._closing.wait(RECORD_FLUSH_S)
+            batch = []
+            with contextlib.suppress(IndexError):
+                while True:
+                    batch.append(self._lines.popleft())
+            if batch:
+                self._file.write("".join(f"{line}\n" for line in batch))
+                self._file.flush()
+            if closing:
                 return
