@@ -45,78 +45,20 @@ from typing import Any, TypeVar, assert_never
 
 import structlog
 
+from daemon.plan_worker import Goal as Goal  # the daemon's names for them: service.py, tests
+from daemon.plan_worker import PlanJob as PlanJob
+from daemon.plan_worker import WorkerRefusal, worker_main
 from daemon.supervisor import Refused
-from drivers.labvolt5250.model import ArmModel, IKError, JointLimitViolation, JointPosition
-from planner.plan import load_solvers, plan_motion
-from planner.presets import Preset
-from planner.results import Plan, PlanError
-from planner.scene import Obstacles
-from planner.timing import TimingLimits
+from planner.results import Plan
 
 log = structlog.get_logger("daemon.planning")
 T = TypeVar("T")
-
-Goal = JointPosition | tuple[tuple[float, float, float], float | None]
-"""A pose, or a tool point with an optional pitch (deg)."""
 
 MIN_PLAN_S = 0.1  # a job with less time than this to plan before its deadline is not started
 REPLY_MARGIN_S = 0.15  # a plan ends this long before its deadline, so its answer arrives in time
 # whatever the worker does, a request stops waiting this long before its deadline (a plan's
 # own answer, even from a killed plan, comes REPLY_MARGIN_S before it)
 GUARD_MARGIN_S = REPLY_MARGIN_S / 2
-
-
-@dataclass(frozen=True)
-class PlanJob:
-    """Everything one plan needs: plain values, picklable for the worker process."""
-
-    start: JointPosition
-    goal: Goal
-    obstacles: Obstacles
-    arm: ArmModel
-    preset: Preset
-    margin_cm: float
-    limits: TimingLimits
-    speed_scale: float
-    time_budget_s: float
-    held_radius_cm: float = 0.0  # what the gripper holds, as a sphere about the tool point
-
-
-# ---------------------------------------------------------------- the plan (worker side)
-
-
-def plan_job(job: PlanJob) -> Plan:
-    """The planner's one entry point does the whole judgement (reach, joint limits, table,
-    obstacles, then the search within the budget) and names what is wrong; the daemon wires."""
-    try:
-        return plan_motion(
-            job.start, job.goal, job.obstacles, job.arm, preset=job.preset,
-            margin_cm=job.margin_cm, limits=job.limits, speed_scale=job.speed_scale,
-            time_budget_s=job.time_budget_s, held_radius_cm=job.held_radius_cm,
-        )  # fmt: skip
-    except JointLimitViolation as exc:  # the model's own refusals, should one slip through
-        raise PlanError("joint_limit", str(exc)) from None
-    except IKError as exc:
-        raise PlanError("unreachable", str(exc)) from None
-
-
-def _worker_main(conn: Connection) -> None:
-    """The worker process: jobs in, Plans or Refused out, until the pipe closes."""
-    load_solvers()
-    conn.send("ready")
-    while True:
-        try:
-            job = conn.recv()
-        except (EOFError, OSError):
-            return
-        result: Plan | Refused
-        try:
-            result = plan_job(job)
-        except PlanError as exc:
-            result = Refused(exc.code, exc.message)
-        except Exception as exc:  # a planner bug is a refusal with its name, never silence
-            result = Refused("fault", f"planner error: {exc!r}")
-        conn.send(result)
 
 
 # ---------------------------------------------------------------- restarts (pure)
@@ -256,7 +198,9 @@ class _Worker:
             self.conn.send(job)
             if not self.conn.poll(timeout_s):
                 return _Overran()
-            result: Plan | Refused = self.conn.recv()
+            result: Plan | WorkerRefusal = self.conn.recv()
+            if isinstance(result, WorkerRefusal):
+                return Refused(result.code, result.message)
             return result
         except (EOFError, OSError):  # the process is gone (BrokenPipeError is an OSError)
             return _Died(exit_words(self._wait(1.0)))
@@ -600,7 +544,7 @@ class Planner:
         """In the planner's thread: a new worker process, once it says it is ready."""
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(
-            target=_worker_main, args=(child,), name="labvolt-planner", daemon=True
+            target=worker_main, args=(child,), name="labvolt-planner", daemon=True
         )
         # small matrices: one BLAS thread each (more only contend for the same two cores)
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
