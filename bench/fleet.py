@@ -46,7 +46,7 @@ from functools import partial
 from typing import Any
 
 from bench.fleet_stats import ArmCost, Sample, Timing, mean_cost, slope, timing
-from bench.harness import BAUD, free_port, own_cpu_s, planner_workers, pss_mb, rss_mb
+from bench.harness import BAUD, family, free_port, own_cpu_s, planner_workers, pss_mb, rss_mb
 from cli.launch import daemon_argv, fake_robot_argv, labvolt_argv
 from daemon.wire.client import Client
 
@@ -256,15 +256,18 @@ class Window:
     bench_s: float
 
 
+def daemon_side(daemon_pid: int) -> tuple[list[int], list[int]]:
+    """The daemon's own processes (it and multiprocessing's resource tracker), its workers."""
+    workers = planner_workers(daemon_pid)
+    return [p for p in family(daemon_pid) if p not in workers], sorted(workers)
+
+
 def snapshot(arms: list[Arm], router: subprocess.Popen[str]) -> Window:
-    per_arm = [
-        (
-            own_cpu_s(a.daemon.pid),
-            sum(own_cpu_s(w) for w in planner_workers(a.daemon.pid)),
-            own_cpu_s(a.fake.pid),
-        )
-        for a in arms
-    ]
+    per_arm = []
+    for a in arms:
+        own, workers = daemon_side(a.daemon.pid)
+        cpu = [sum(own_cpu_s(p) for p in pids) for pids in (own, workers, [a.fake.pid])]
+        per_arm.append((cpu[0], cpu[1], cpu[2]))
     return Window(time.monotonic(), per_arm, own_cpu_s(router.pid), time.process_time())
 
 
@@ -276,15 +279,11 @@ def costs(a: Window, b: Window, arms: list[Arm] | None = None) -> list[ArmCost]:
         d, w, f = ((yi - xi) / wall for xi, yi in zip(x, y, strict=True))
         mem: dict[str, float] = {}
         if arms is not None:
-            arm = arms[k]
-            workers = planner_workers(arm.daemon.pid)
-            pids = [arm.daemon.pid, arm.fake.pid, *workers]
-            mem = {
-                "daemon_rss_mib": rss_mb(arm.daemon.pid),
-                "worker_rss_mib": sum(rss_mb(p) for p in workers),
-                "fake_rss_mib": rss_mb(arm.fake.pid),
-                "pss_mib": sum(pss_mb(p) for p in pids),
-            }
+            own, workers = daemon_side(arms[k].daemon.pid)
+            fake = [arms[k].fake.pid]
+            for name, pids in (("daemon", own), ("worker", workers), ("fake", fake)):
+                mem[f"{name}_rss_mib"] = sum(rss_mb(p) for p in pids)
+                mem[f"{name}_pss_mib"] = sum(pss_mb(p) for p in pids)
         out.append(ArmCost(d, w, f, **mem))
     return out
 
@@ -373,16 +372,18 @@ def print_tables(results: list[Result], args: argparse.Namespace) -> None:
               f"| {r.moves} ({_counts(r.refused)}) | {_counts(r.faults)} "
               f"| {r.router_rest:.1%} / {r.router_moving:.1%} "
               f"| {r.bench_moving:.1%} |")  # fmt: skip
-    print("\nper arm (mean): CPU in % of one core; daemon / planner worker / fake robot = total\n")
-    print("| arms | CPU moving | CPU at rest | RSS MiB daemon / worker / fake = total | PSS MiB |")
-    print("|---:|---|---|---|---:|")
+    print("\nper arm (mean): CPU in % of one core, daemon (with its resource tracker) / planner "
+          "worker / fake robot = total; memory in MiB, the same three = total\n")  # fmt: skip
+    print("| arms | CPU moving | CPU at rest | RSS | PSS |")
+    print("|---:|---|---|---|---|")
     for r in results:
         m, s = r.moving, r.rest
         print(f"| {r.n} | {m.daemon_cpu_s:.1%} / {m.worker_cpu_s:.1%} / {m.fake_cpu_s:.1%} "
               f"= **{m.cpu_s:.1%}** | {s.daemon_cpu_s:.1%} / {s.worker_cpu_s:.1%} / "
               f"{s.fake_cpu_s:.1%} = **{s.cpu_s:.1%}** | {m.daemon_rss_mib:.0f} / "
               f"{m.worker_rss_mib:.0f} / {m.fake_rss_mib:.0f} = {m.rss_mib:.0f} "
-              f"| {m.pss_mib:.0f} |")  # fmt: skip
+              f"| {m.daemon_pss_mib:.0f} / {m.worker_pss_mib:.0f} / {m.fake_pss_mib:.0f} "
+              f"= **{m.pss_mib:.0f}** |")  # fmt: skip
     ns = [r.n for r in results]
     moving = slope(ns, [r.moving_total for r in results])
     rest = slope(ns, [r.rest_total for r in results])

@@ -34,7 +34,9 @@ class ArmCost:
     daemon_rss_mib: float = 0.0
     worker_rss_mib: float = 0.0
     fake_rss_mib: float = 0.0
-    pss_mib: float = 0.0
+    daemon_pss_mib: float = 0.0
+    worker_pss_mib: float = 0.0
+    fake_pss_mib: float = 0.0
 
     @property
     def cpu_s(self) -> float:
@@ -43,6 +45,10 @@ class ArmCost:
     @property
     def rss_mib(self) -> float:
         return self.daemon_rss_mib + self.worker_rss_mib + self.fake_rss_mib
+
+    @property
+    def pss_mib(self) -> float:
+        return self.daemon_pss_mib + self.worker_pss_mib + self.fake_pss_mib
 
 
 @dataclass(frozen=True)
