@@ -34,6 +34,20 @@ def segment_point_distance(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.nd
     return dist
 
 
+def segments_points_distance(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The distances (N, M) from segments a-b (N, 3) to points (M, 3): column j is
+    `segment_point_distance(a, b, points[j])`, the same operations element by element (so
+    the same bits: a test holds them equal), in one pass instead of one a point."""
+    ab = b - a
+    denom = np.einsum("ij,ij->i", ab, ab)[:, None]
+    ac = points[None, :, :] - a[:, None, :]
+    along = np.einsum("nmk,nmk->nm", ac, np.broadcast_to(ab[:, None, :], ac.shape))
+    t = np.where(denom > 0, along / np.where(denom > 0, denom, 1), 0)
+    closest = a[:, None, :] + np.clip(t, 0.0, 1.0)[:, :, None] * ab[:, None, :]
+    dist: np.ndarray = np.linalg.norm(closest - points[None, :, :], axis=2)
+    return dist
+
+
 def signed_distance(local_cm: np.ndarray, half_cm: float) -> np.ndarray:
     """Signed distance of points (..., 3), given in the box's own frame, to its surface."""
     q = np.abs(local_cm) - half_cm

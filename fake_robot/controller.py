@@ -574,15 +574,20 @@ class Controller:
         table_z = float(self.scene.table_z_cm)
         centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
         radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
+        if len(centers) != len(radii_cm):
+            raise ValueError(f"{len(centers)} obstacle centres but {len(radii_cm)} radii")
         found: list[CollisionEvent] = []
+        # every link's distance to every sphere at once: (N, link, sphere)
+        dist = contact.segments_points_distance(
+            pts[:, :-1, :].reshape(-1, 3), pts[:, 1:, :].reshape(-1, 3), centers
+        ).reshape(len(times), len(LINKS), len(centers))
         for li, name in enumerate(LINKS):
             a, b = pts[:, li, :], pts[:, li + 1, :]
             depth_table = table_z - (np.minimum(a[:, 2], b[:, 2]) - link_r[li])
             for n in np.nonzero(depth_table > 0)[0]:
                 found.append(CollisionEvent(times[int(n)], name, None, float(depth_table[n])))
-            for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
-                d = contact.segment_point_distance(a, b, c)
-                depth = link_r[li] + float(r) - d
+            for oi, r in enumerate(radii_cm):
+                depth = link_r[li] + float(r) - dist[:, li, oi]
                 for n in np.nonzero(depth > 0)[0]:
                     found.append(CollisionEvent(times[int(n)], name, oi, float(depth[n])))
         held = self._cubes.held

@@ -11,6 +11,7 @@ import pytest
 from drivers.labvolt5250 import protocol as p
 from drivers.labvolt5250.assumptions import ControllerAssumptions
 from drivers.labvolt5250.model import ArmModel, JointPosition
+from fake_robot import contact
 from fake_robot.controller import BASE, ELBOW, SHOULDER, Controller, FakeRobotSettings
 from fake_robot.faults import Fault, FaultSpecError, parse_faults
 from planner.scene import Obstacles, Scene
@@ -70,6 +71,23 @@ def test_run_arrives_together_linear_in_counts() -> None:
     assert c.advance(10.0 + duration * 0.99) == []
     assert c.advance(10.0 + duration * 1.01) == [p.End()]
     assert c.counts == target
+
+
+def test_next_event_is_when_advance_next_says_something() -> None:
+    """What the paced server sleeps until: nothing between now and it, the line at it."""
+    c = homed()
+    assert c.next_event_s() == math.inf  # at rest: nothing until a command
+    c.handle(p.Run(50, (0, 0, -5000, 4000, -20000, 30000)), 10.0)
+    due = c.next_event_s()
+    assert 10.0 < due < math.inf
+    assert c.advance(10.0 + (due - 10.0) * 0.5) == []
+    assert c.next_event_s() == due  # advancing part of the way does not move it
+    assert c.advance(math.nextafter(due, 0.0)) == []
+    assert c.advance(due) == [p.End()]
+    assert c.next_event_s() == math.inf
+    assert c.handle(p.HardHome(), 20.0) == [p.Step("1")]  # the first step at once
+    steps = FAST.controller.hardhome_steps
+    assert c.next_event_s() == pytest.approx(20.0 + FAST.hardhome_duration_s / steps)
 
 
 def test_speed_scales_duration() -> None:
@@ -280,3 +298,20 @@ def test_fault_spec_grammar() -> None:
     for bad in ("fly@1s", "silence@1s", "stuck:knee", "garbage@x", "estop:1", "garbage:0"):
         with pytest.raises(FaultSpecError):
             parse_faults(bad)
+
+
+def test_all_spheres_at_once_give_the_same_bits_as_one_at_a_time() -> None:
+    """The collision check's batched distance is the per-point one, bit for bit, so the
+    record's collisions did not change when it was batched (degenerate segments too)."""
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        n, m = int(rng.integers(1, 30)), int(rng.integers(0, 6))
+        scale = 10 ** rng.uniform(-2, 2)
+        a = rng.normal(size=(n, 3)) * scale * 10
+        b = a + rng.normal(size=(n, 3)) * scale
+        if trial % 5 == 0:
+            b[: n // 2] = a[: n // 2]
+        points = rng.normal(size=(m, 3)) * scale * 10
+        one_by_one = [contact.segment_point_distance(a, b, c) for c in points]
+        want = np.column_stack(one_by_one) if m else np.zeros((n, 0))
+        assert np.array_equal(contact.segments_points_distance(a, b, points), want)
