@@ -546,6 +546,8 @@ class Controller:
 
     def held_sample(self) -> ObjectEvent | None:
         """The held object's centre now, as a `held` record line (None: nothing held)."""
+        if self._cubes.held is None:
+            return None  # (without the tool's pose: the record asks 50 times a second)
         held = next((o for o in self.objects() if o.held), None)
         return None if held is None else ObjectEvent(self._now, held.name, "held", held.center_cm)
 
