@@ -297,7 +297,12 @@ class Model:
     homing: Homing | None = None
     plan: PlanShown | None = None
     executed: list[Vec3] = field(default_factory=list)
+    # the motion streaming now, as `state` tells it: its id, first stamp and tool points
+    # (what the TUI says after it of executed against planned, as `labvolt report` does)
+    traced: tuple[str, float, list[Vec3]] | None = None
+    plans: dict[str, PlanSummary] = field(default_factory=dict)  # this TUI's motions' plans
     run: TaskRun | None = None
+    task_step: events.TaskStepDetails | None = None  # the leg a daemon-run task is at
     refusal: str | None = None
     refusal_code: str | None = None
     # the daemon said the e-stop is latched (its `estop` event, or `ok` to cmd/estop): shown at
@@ -343,6 +348,10 @@ class Model:
             if not self.executed or self.executed[-1] != p:
                 self.executed.append(p)
                 del self.executed[:-MAX_PATH_POINTS]
+        if st.motion is not None and st.tcp_cm is not None:
+            if self.traced is None or self.traced[0] != st.motion.id:
+                self.traced = (st.motion.id, st.stamp, [])
+            self.traced[2].append(vec3(st.tcp_cm))
 
     def apply_event(self, ev: events.Event) -> Text:
         match ev:
@@ -360,7 +369,7 @@ class Model:
                     ev.stamp, f"motion {d.motion_id} started ({d.duration_s:.1f} s, {d.key})"
                 )
             case events.MotionDoneEvent(details=d):
-                return self._line(ev.stamp, f"motion {d.motion_id} done", "green")
+                return self._line(ev.stamp, self._done_text(d.motion_id, ev.stamp), "green")
             case events.MotionAbortedEvent(details=d):
                 if self.run is not None and d.motion_id == self.run.motion_id:
                     self.run = None
@@ -389,8 +398,49 @@ class Model:
                 )
             case events.DisconnectedEvent(details=d):
                 return self._line(ev.stamp, f"controller link lost: {d.message}", "bold red")
+            case events.TaskStepEvent(details=d):
+                self.task_step = d
+                where = f"step {d.step}" + (f" (line {d.line})" if d.line is not None else "")
+                text = f"task leg {d.index}/{d.of} {d.action}, {where}: {d.outcome}"
+                if d.reason:
+                    text += f": {d.reason}"
+                style = (
+                    "bold yellow"
+                    if d.outcome == "aborted"
+                    else "green"
+                    if d.outcome == "done"
+                    else ""
+                )
+                return self._line(ev.stamp, text, style)
+            case events.TaskEndedEvent(details=d):
+                self.task_step = None
+                if d.outcome == "done":
+                    return self._line(ev.stamp, f"task {d.name} done ({d.of} legs)", "green")
+                why = f"at step {d.step}: {d.reason}"
+                return self._line(ev.stamp, f"task {d.name} aborted {why}", "bold yellow")
             case _:
                 assert_never(ev)
+
+    def _done_text(self, motion_id: str, stamp: float) -> str:
+        """`motion X done`, and what it executed (from `state`'s tool points) against what was
+        planned (this TUI's own motions), with the tool point's clearance to the scene."""
+        said = f"motion {motion_id} done"
+        tr, self.traced = self.traced, None
+        if tr is None or tr[0] != motion_id or len(tr[2]) < 2:
+            return said
+        pts = np.array(tr[2])
+        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        said += f": executed {length:.2f} cm in {stamp - tr[1]:.2f} s"
+        plan = self.plans.pop(motion_id, None)
+        if plan is not None:
+            said += f" (planned {plan.length_cm:.2f} cm, {plan.duration_s:.2f} s)"
+        obstacles = self.task.obstacles if self.task is not None else ()
+        if obstacles:
+            c = np.array([o.center_cm for o in obstacles])
+            r = np.array([o.diameter_cm / 2 for o in obstacles])
+            gap = float((np.linalg.norm(pts[:, None, :] - c[None], axis=2) - r[None]).min())
+            said += f", clearance {gap:.2f} cm"
+        return said
 
     def apply_reply(self, what: str, reply: Reply, stamp: float) -> Text:
         """A reply to one of this TUI's requests: a refusal is shown with its message, in
@@ -402,10 +452,19 @@ class Model:
             self.refusal_code = code
             return self._line(stamp, self.refusal, "bold red")
         self.refusal = self.refusal_code = None
+        point = getattr(reply, "point", None)  # cmd/teach's PointsReply
+        if what.startswith("teach") and point is not None:
+            x, y, z = point.xyz_cm
+            where = f"tool ({x:.2f}, {y:.2f}, {z:.2f}) cm, pitch {point.pitch_deg:.1f}"
+            return self._line(stamp, f"taught {point.name}: {where}", "green")
         if what == "reset" and reply.cleared is False:
             return self._line(stamp, "reset: nothing was latched", "green")
         if what == "e-stop" and not self.estop_latched:
             self.estop_latched, self.estop_stamp = True, stamp  # `ok` means latched (docs/api.md)
+        if reply.plan is not None and reply.motion_id is not None:
+            self.plans[reply.motion_id] = reply.plan
+            while len(self.plans) > 16:
+                del self.plans[next(iter(self.plans))]
         if reply.plan is not None:
             start = reply.plan.control_points_cm[0]
             task = self.task
@@ -455,12 +514,16 @@ class Model:
             return self._homing_text(), frac
         if st is not None and st.mode == "homing":
             return "homing…", 0.0
+        ts = self.task_step  # a task the daemon runs (cmd/task): its leg, moving or not
+        task = f"task leg {ts.index}/{ts.of} {ts.action} (step {ts.step}) " if ts else ""
         if st is not None and st.motion is not None:
             leg = ""
             if self.run is not None and self.run.motion_id == st.motion.id:
                 name = self.run.legs[self.run.index][0]
                 leg = f" leg {self.run.index + 1}/{len(self.run.legs)} {name}"
-            return f"motion {st.motion.id}{leg}", st.motion.progress
+            return f"{task}motion {st.motion.id}{leg}", st.motion.progress
+        if ts is not None:
+            return task.rstrip(), ts.index / ts.of
         return "", None
 
     def banner(self) -> tuple[str, str] | None:
