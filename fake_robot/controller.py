@@ -421,6 +421,19 @@ class Controller:
             else:
                 out += self._fire(m, events)
 
+    def next_event_s(self) -> float:
+        """When `advance` next has a line to send or a state to change on its own (an arrival,
+        a switch, a homing step, a grasp): until then it may be left alone, nothing is lost.
+        inf: nothing happens until a command (at rest, or jogging in the free)."""
+        m = self._motion
+        if m is None:
+            return math.inf
+        if self._cubes.held is not None and m.velocity[GRIPPER] > 0:
+            return self._now  # the fingers open beyond the held cube: at once
+        t, _ = self._next_event(m, math.inf)
+        grasp = self._next_grasp(m, t)
+        return t if grasp is None else grasp[0]
+
     def _position_at(self, m: _Motion, t: float) -> np.ndarray:
         if m.kind == "run" and t >= m.t1:
             pos = m.target.copy()
@@ -538,6 +551,8 @@ class Controller:
 
     def held_sample(self) -> ObjectEvent | None:
         """The held object's centre now, as a `held` record line (None: nothing held)."""
+        if self._cubes.held is None:
+            return None  # (without the tool's pose: the record asks 50 times a second)
         held = next((o for o in self.objects() if o.held), None)
         return None if held is None else ObjectEvent(self._now, held.name, "held", held.center_cm)
 
@@ -566,15 +581,20 @@ class Controller:
         table_z = float(self.scene.table_z_cm)
         centers = np.asarray(self.scene.obstacles.centers_cm, dtype=float).reshape(-1, 3)
         radii_cm = np.asarray(self.scene.obstacles.radii_cm, dtype=float).reshape(-1)
+        if len(centers) != len(radii_cm):
+            raise ValueError(f"{len(centers)} obstacle centres but {len(radii_cm)} radii")
         found: list[CollisionEvent] = []
+        # every link's distance to every sphere at once: (N, link, sphere)
+        dist = contact.segments_points_distance(
+            pts[:, :-1, :].reshape(-1, 3), pts[:, 1:, :].reshape(-1, 3), centers
+        ).reshape(len(times), len(LINKS), len(centers))
         for li, name in enumerate(LINKS):
             a, b = pts[:, li, :], pts[:, li + 1, :]
             depth_table = table_z - (np.minimum(a[:, 2], b[:, 2]) - link_r[li])
             for n in np.nonzero(depth_table > 0)[0]:
                 found.append(CollisionEvent(times[int(n)], name, None, float(depth_table[n])))
-            for oi, (c, r) in enumerate(zip(centers, radii_cm, strict=True)):
-                d = contact.segment_point_distance(a, b, c)
-                depth = link_r[li] + float(r) - d
+            for oi, r in enumerate(radii_cm):
+                depth = link_r[li] + float(r) - dist[:, li, oi]
                 for n in np.nonzero(depth > 0)[0]:
                     found.append(CollisionEvent(times[int(n)], name, oi, float(depth[n])))
         held = self._cubes.held
