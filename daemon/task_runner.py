@@ -66,7 +66,10 @@ class TaskRunner(Room):
             return self.refused(ctx, "invalid_request", why)
         taught = {p.name: _pose(p.joints_deg.model_dump(), p.gripper_mm) for p in self.points.all()}
         obstacles = task_obstacles(task)
-        checked = check_task(task, self.cfg.arm, obstacles, self.cfg.planner.margin_cm, taught)
+        # off the daemon's loop: judging a long task takes a while, and a stop must not wait
+        checked = await asyncio.to_thread(
+            check_task, task, self.cfg.arm, obstacles, self.cfg.planner.margin_cm, taught
+        )
         if isinstance(checked, TaskProblems):
             said = "; ".join(str(p) for p in checked.problems[:MAX_PROBLEMS_SAID])
             more = len(checked.problems) - MAX_PROBLEMS_SAID
