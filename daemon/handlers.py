@@ -38,7 +38,7 @@ from daemon.wire.schema import (
     Target,
     parse_request,
 )
-from daemon.wire.task import Task, did_you_mean
+from daemon.wire.task import HomeStep, Task, did_you_mean
 from drivers.labvolt5250.model import JointPosition
 
 M = TypeVar("M", bound=BaseModel)
@@ -258,7 +258,8 @@ class Handlers(Room):
         return PointsReply(ok=True, point=point)
 
     async def on_task(self, task: Task, ctx: RequestContext) -> Reply:
-        ex = self.loop_for(ctx, self.sup.refuse_motion())
+        homes_first = isinstance(task.steps[0], HomeStep)  # it may start on an unhomed arm
+        ex = self.loop_for(ctx, self.sup.refuse_home() if homes_first else self.sup.refuse_motion())
         if isinstance(ex, Reply):
             return ex
         return await self.tasks.start(task, ctx)

@@ -150,13 +150,23 @@ class Motions(Room):
     # ------------------------------------------------------------ the slot
 
     async def reserve(
-        self, ctx: RequestContext, *, replace: bool = False, keep: bool = False
+        self,
+        ctx: RequestContext,
+        *,
+        replace: bool = False,
+        keep: bool = False,
+        homes_first: bool = False,
     ) -> Slot | Reply:
         """Take the slot with a new ticket, or the refusal. `replace`: take it over from the
         running motion, which is stopped, and wait for the arm to come to rest. `keep`: held
-        across its motions' ends until released (a task's)."""
+        across its motions' ends until released (a task's); `homes_first`: its first step
+        homes the arm, so an unhomed arm may be reserved (as `cmd/home` may)."""
         replace = replace and self.sup.mode == "moving"
-        ex = self.loop_for(ctx, self.sup.refuse_replace() if replace else self.sup.refuse_motion())
+        if replace:
+            refusal = self.sup.refuse_replace()
+        else:
+            refusal = self.sup.refuse_home() if homes_first else self.sup.refuse_motion()
+        ex = self.loop_for(ctx, refusal)
         if isinstance(ex, Reply):
             return ex
         slot = Slot(ex, next(self._tickets))

@@ -76,7 +76,8 @@ class TaskRunner(Room):
             said += f" (and {more} more)" if more > 0 else ""
             return self.refused(ctx, checked.problems[0].code, f"task {task.name!r}: {said}")
         legs = task_legs(checked)
-        slot = await self.motions.reserve(ctx, keep=True)
+        homes_first = isinstance(legs[0], Home)
+        slot = await self.motions.reserve(ctx, keep=True, homes_first=homes_first)
         if isinstance(slot, Reply):
             return slot
         version = self.motions.scene.version + 1

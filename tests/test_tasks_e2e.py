@@ -231,3 +231,23 @@ def test_the_command_line_teaches_and_runs_a_task(
     path.write_text(TASK.format(scenes=REPO / "scenes").replace("wait_s = 0.3", "wiat_s = 0.3"))
     bad = labvolt("task", str(path))
     assert bad.returncode == 2 and "step 3 (line" in bad.stderr and "wait_s" in bad.stderr, bad
+
+
+def test_a_task_that_homes_first_runs_on_an_unhomed_arm(
+    rig_client: tuple[Rig, Client],
+) -> None:
+    _rig, client = rig_client
+    watch = Watch(client)
+    watch.wait_mode("unhomed", 60)
+    moves = {"name": "m", "steps": [{"move": {"xyz_cm": [30.0, 0.0, 40.0]}}]}
+    refused = client.request_json("cmd/task", moves)
+    assert refused["error"]["code"] == "not_homed", refused
+    homes = {"name": "h", "steps": [{"home": True}, {"move": {"xyz_cm": [30.0, 0.0, 40.0]}}]}
+    reply = client.request_json("cmd/task", homes)
+    assert reply["ok"], reply
+    ended = watch.wait_event("task_ended", 60, run_id=reply["run_id"])["details"]
+    assert ended["outcome"] == "done", ended
+    assert [s["action"] for s in steps_of(watch, reply["run_id"]) if s["outcome"] == "done"] == [
+        "home",
+        "move",
+    ]
