@@ -30,10 +30,6 @@ FloatArray = NDArray[np.float64]
 DEFAULT_LIMITS = TimingLimits()
 
 
-# Planning runs with one BLAS thread: SLSQP's small dense LAPACK steps were 10x slower with
-# OpenBLAS's threads on a busy 2-core machine (0.9 ms a step instead of 0.07). threadpoolctl
-# sets the loaded BLAS libraries' thread count for the call and restores it after.
-_BLAS = ThreadpoolController()
 _Entry = TypeVar("_Entry", bound=Callable[..., Any])
 
 
@@ -45,12 +41,23 @@ def load_solvers() -> None:
     import scipy.optimize  # noqa: F401
 
 
+@functools.cache
+def _blas() -> ThreadpoolController:
+    """Planning runs with one BLAS thread: SLSQP's small dense LAPACK steps were 10x slower
+    with OpenBLAS's threads on a busy 2-core machine (0.9 ms a step instead of 0.07), and a
+    threaded reduction sums in another order (a plan not bit for bit the same). threadpoolctl
+    sets the thread count of the BLAS libraries loaded when it is made, so it is made once
+    scipy's solvers (and their own BLAS) are loaded, at the first plan."""
+    load_solvers()
+    return ThreadpoolController()
+
+
 def _one_blas_thread(entry: _Entry) -> _Entry:
-    """The public entry points run with one BLAS thread (see _BLAS)."""
+    """The public entry points run with one BLAS thread (see _blas)."""
 
     @functools.wraps(entry)
     def run(*args: Any, **kwargs: Any) -> Any:
-        with _BLAS.limit(limits=1, user_api="blas"):
+        with _blas().limit(limits=1, user_api="blas"):
             return entry(*args, **kwargs)
 
     return cast(_Entry, run)

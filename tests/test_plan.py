@@ -461,3 +461,36 @@ def test_length_hessian_matches_differences_of_the_gradient() -> None:
             diff = (rule.gradient(plus)[1][1:-1] - rule.gradient(minus)[1][1:-1]).ravel() / (2 * h)
             assert np.allclose(diff, hess[:, i], atol=1e-5)
         assert np.allclose(hess, hess.T)
+
+
+_PROBE = """
+import sys
+import planner.plan as pp
+from threadpoolctl import threadpool_info
+assert "scipy" not in sys.modules  # the planner imports scipy at its first plan, not before
+seen = []
+
+@pp._one_blas_thread
+def probe():
+    import scipy.optimize  # as a plan's first SLSQP step loads it
+    seen.extend(lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas")
+
+probe()
+print(sorted(set(seen)))
+"""
+
+
+@pytest.mark.process
+def test_every_blas_a_plan_uses_runs_one_thread_scipys_too() -> None:
+    """scipy loads at the first plan, with a BLAS of its own: a plan is limited to one BLAS
+    thread in all of them (a threaded one on two busy cores made plans twice as slow, and
+    sums in another order: not bit for bit the same plan)."""
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE], capture_output=True, text=True, cwd=REPO, check=True
+    )
+    assert out.stdout.strip() == "[1]", out.stdout + out.stderr
