@@ -226,8 +226,9 @@ def test_the_command_line_teaches_and_runs_a_task(
     assert ran.returncode == 0, ran.stderr
     lines = [json.loads(line) for line in ran.stdout.splitlines()]
     assert lines[-1]["kind"] == "task_ended" and lines[-1]["details"]["outcome"] == "done"
-    legs = [x for x in lines[:-1] if x["outcome"] == "done"]
-    assert len(legs) == lines[-1]["details"]["of"] == 11, lines
+    legs = lines[:-1]  # a line a leg, as it ended
+    assert [x["outcome"] for x in legs] == ["done"] * 11 == ["done"] * lines[-1]["details"]["of"]
+    assert [x["index"] for x in legs] == list(range(1, 12)), legs
     path.write_text(TASK.format(scenes=REPO / "scenes").replace("wait_s = 0.3", "wiat_s = 0.3"))
     bad = labvolt("task", str(path))
     assert bad.returncode == 2 and "step 3 (line" in bad.stderr and "wait_s" in bad.stderr, bad

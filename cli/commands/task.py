@@ -81,12 +81,12 @@ def _show_step(e: Event, as_json: bool) -> None:
     from daemon.wire.events import TaskStepEvent
 
     assert isinstance(e, TaskStepEvent)
-    if as_json:
-        print(json.dumps(e.details.model_dump(mode="json")), flush=True)
-        return
     d = e.details
     if d.outcome == "started":
         return  # said when it ends: one line a leg
+    if as_json:
+        print(json.dumps(d.model_dump(mode="json")), flush=True)
+        return
     where = f"step {d.step}" + (f" (line {d.line})" if d.line is not None else "")
     why = f": {d.reason}" if d.reason else ""
     print(f"  leg {d.index}/{d.of} {d.action:7} {where}: {d.outcome}{why}", flush=True)
