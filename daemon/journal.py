@@ -128,8 +128,8 @@ class Journal:
     def _reserve(self, nbytes: int) -> None:
         """Allocate the blocks the next `nbytes` will fill, keeping the file's size: OSError
         (ENOSPC) here, with nothing written, rather than a line torn by a full disk."""
-        if _fallocate is None or not self._can_reserve:
-            return
+        if _fallocate is None or not self._can_reserve or nbytes <= 0:
+            return  # (fallocate refuses a length of 0 with EINVAL: never a reason to stop)
         if _fallocate(self._fd, _FALLOC_FL_KEEP_SIZE, self._size, nbytes) == 0:
             return
         err = ctypes.get_errno()
