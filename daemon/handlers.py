@@ -17,7 +17,7 @@ from pydantic import BaseModel
 
 from daemon.api import Handler, RequestContext
 from daemon.loop_events import EstopSeen, LoopEvent, ResetDone, ResetFailed
-from daemon.motions import Motions, SceneState, goal_of
+from daemon.motions import Motions, goal_of, gripper_width_mm, obstacles_of
 from daemon.planning import Goal
 from daemon.points import PointsFile, PointsFileError
 from daemon.rooms import Room
@@ -38,7 +38,7 @@ from daemon.wire.schema import (
     Target,
     parse_request,
 )
-from daemon.wire.task import HomeStep, Task, did_you_mean
+from daemon.wire.task import Task, did_you_mean
 from drivers.labvolt5250.model import JointPosition
 
 M = TypeVar("M", bound=BaseModel)
@@ -143,9 +143,7 @@ class Handlers(Room):
         return req.model_copy(update={"target": Target(joints_deg=point.joints_deg)})
 
     async def on_gripper(self, req: GripperRequest, ctx: RequestContext) -> Reply:
-        lim = self.cfg.arm.limits.gripper_mm
-        mm = req.mm if req.mm is not None else (lim.high if req.action == "open" else lim.low)
-        return await self.motions.tool_fixed(ctx, gripper_mm=mm)
+        return await self.motions.tool_fixed(ctx, gripper_mm=gripper_width_mm(self.cfg, req))
 
     async def on_jog(self, req: JogRequest, ctx: RequestContext) -> Reply:
         limit = self.cfg.control.jog_max_deg
@@ -258,10 +256,6 @@ class Handlers(Room):
         return PointsReply(ok=True, point=point)
 
     async def on_task(self, task: Task, ctx: RequestContext) -> Reply:
-        homes_first = isinstance(task.steps[0], HomeStep)  # it may start on an unhomed arm
-        ex = self.loop_for(ctx, self.sup.refuse_home() if homes_first else self.sup.refuse_motion())
-        if isinstance(ex, Reply):
-            return ex
         return await self.tasks.start(task, ctx)
 
     async def on_scene_set(self, scene: SceneMessage, ctx: RequestContext) -> Reply:
@@ -272,16 +266,10 @@ class Handlers(Room):
         ex = self.loop_for(ctx, self.sup.refuse_scene_change())
         if isinstance(ex, Reply):
             return ex
-        version = self.motions.scene.version + 1
-        taken = ex.change_scene(version)  # refused while the slot is held
+        taken = self.motions.set_scene(ex, obstacles_of(scene), ctx.requester)
         if taken is not None:
             return self.refused(ctx, taken.code, taken.message)
-        self.motions.scene = SceneState.of_message(version, scene)
-        self.journal.safety(
-            "scene", requester=ctx.requester.record(), version=version,
-            table_z_cm=self.cfg.arm.table_z_cm, obstacles=[o.model_dump() for o in scene.obstacles],
-        )  # fmt: skip
-        return Reply(ok=True, scene=scene, scene_version=version)
+        return Reply(ok=True, scene=scene, scene_version=self.motions.scene.version)
 
 
 def _naming_the_point(req: MoveRequest, reply: Reply) -> Reply:

@@ -393,6 +393,11 @@ class _Motion:
     hold: JointPosition | None = None  # it did: the pose to hold instead of the goal
     last_width_mm: float | None = None  # the gripper's previous reading, while gripping
 
+    @property
+    def goal(self) -> JointPosition:
+        """Where it ends: the stream's goal, or where the gripper met an object."""
+        return self.hold if self.hold is not None else self.stream.goal
+
 
 @dataclass
 class _Outage:
@@ -475,9 +480,7 @@ class LoopCore:
         self._out = []
         match inp:
             case Reserve(ticket=t, replace=replace, keep=keep):
-                self._reserve(t, replace, now)
-                if keep and self.holder == t:
-                    self._kept = t
+                self._reserve(t, replace, keep, now)
             case Release(ticket=t):
                 self._release(t)
             case Start(ticket=t, motion=cmd):
@@ -543,7 +546,7 @@ class LoopCore:
 
     # ------------------------------------------------------------ the slot
 
-    def _reserve(self, ticket: Ticket, replace: bool, now: float) -> None:
+    def _reserve(self, ticket: Ticket, replace: bool, keep: bool, now: float) -> None:
         problem = self._reserve_problem()
         if problem is not None:
             self._out.append(problem)
@@ -571,6 +574,7 @@ class LoopCore:
             self._out.append(Refusal("busy", "the arm is stopping"))
             return
         self.holder = ticket
+        self._kept = ticket if keep else None
 
     def _reserve_problem(self) -> Refusal | None:
         if self.estop_latched:
@@ -877,13 +881,7 @@ class LoopCore:
         m = self._motion
         if m is not None and m.grip and m.hold is None and m.started:
             self._grip_check(m, r)
-        goal = m.hold if m is not None and m.hold is not None else m.stream.goal if m else None
-        if (
-            m is not None
-            and goal is not None
-            and m.finished_streaming
-            and self._arrived(r.position, goal)
-        ):
+        if m is not None and m.finished_streaming and self._arrived(r.position, m.goal):
             self._motion = None
             self._end_motion(m)
             self._emit(loop_events.MotionDone(m.stream.motion_id, r.counts))

@@ -27,7 +27,8 @@ from asyncio import Future
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
-from daemon.api import RequestContext
+from daemon.api import RequestContext, Requester
+from daemon.config import DaemonConfig
 from daemon.executor import Executor
 from daemon.loop_core import Refusal, Replaced, Ticket
 from daemon.loop_events import StartMotion
@@ -37,7 +38,15 @@ from daemon.state_publisher import xyz_cm
 from daemon.streaming import MotionStream
 from daemon.supervisor import Refused
 from daemon.wire.events import MotionStartedDetails
-from daemon.wire.schema import ErrorCode, MoveOptions, MoveRequest, PlanSummary, Reply, SceneMessage
+from daemon.wire.schema import (
+    ErrorCode,
+    GripperRequest,
+    MoveOptions,
+    MoveRequest,
+    PlanSummary,
+    Reply,
+    SceneMessage,
+)
 from drivers.labvolt5250.model import JointLimitViolation, JointPosition
 from planner.results import Plan
 from planner.scene import Obstacles
@@ -52,17 +61,18 @@ class SceneState:
 
     version: int
     obstacles: Obstacles
+    message: SceneMessage  # the same obstacles as the wire and the journal give them
     reply: bytes  # the `scene` query's answer, serialised once per version
 
     @classmethod
     def of_message(cls, version: int, msg: SceneMessage) -> SceneState:
-        """The wire's obstacles as the planner's (the one place the two forms meet)."""
-        return cls.of(version, Obstacles.of_diameters(*msg.arrays()))
+        return cls.of(version, obstacles_of(msg))
 
     @classmethod
     def of(cls, version: int, obstacles: Obstacles) -> SceneState:
         msg = SceneMessage.of_arrays(obstacles.centers_cm, obstacles.diameters_cm)
-        return cls(version, obstacles, Reply(ok=True, scene=msg, scene_version=version).to_json())
+        reply = Reply(ok=True, scene=msg, scene_version=version).to_json()
+        return cls(version, obstacles, msg, reply)
 
 
 @dataclass(frozen=True)
@@ -72,6 +82,11 @@ class Slot:
 
     executor: Executor
     ticket: Ticket
+
+
+def obstacles_of(msg: SceneMessage) -> Obstacles:
+    """The wire's obstacles as the planner's (the one place the two forms meet)."""
+    return Obstacles.of_diameters(*msg.arrays())
 
 
 def goal_of(req: MoveRequest) -> GoalOf:
@@ -186,6 +201,31 @@ class Motions(Room):
                     ctx, "busy", "the running motion did not come to rest to be replaced"
                 )
         return slot
+
+    def set_scene(
+        self,
+        ex: Executor,
+        obstacles: Obstacles,
+        requester: Requester,
+        ticket: Ticket | None = None,
+    ) -> Refusal | None:
+        """A new scene version, with the loop's consent (refused while something moves or
+        the slot is held, but by its holder `ticket`), and on record."""
+        version = self.scene.version + 1
+        taken = ex.change_scene(version, ticket)
+        if taken is not None:
+            return taken
+        self.scene = SceneState.of(version, obstacles)
+        self.record_scene(requester)
+        return None
+
+    def record_scene(self, requester: Requester | None = None) -> None:
+        """The scene as the journal keeps it (`labvolt report` reads a plan in its scene)."""
+        self.journal.safety(
+            "scene", version=self.scene.version, table_z_cm=self.cfg.arm.table_z_cm,
+            obstacles=[o.model_dump() for o in self.scene.message.obstacles],
+            **({"requester": requester.record()} if requester is not None else {}),
+        )  # fmt: skip
 
     def release(self, slot: Slot) -> None:
         """Give the slot back: a no-op once its motion has started (its end frees the slot)."""
@@ -422,6 +462,15 @@ def _summary(plan: Plan) -> PlanSummary:
         arm_clearance_cm=None if plan.arm_clearance_cm is None else float(plan.arm_clearance_cm),
         plan_time_s=float(plan.plan_time_s),
     )
+
+
+def gripper_width_mm(cfg: DaemonConfig, req: GripperRequest) -> float:
+    """The width a gripper request asks for: its `mm`, or open / close as far as the
+    gripper's limits go."""
+    if req.mm is not None:
+        return req.mm
+    lim = cfg.arm.limits.gripper_mm
+    return lim.high if req.action == "open" else lim.low
 
 
 def held_radius_cm(width_mm: float) -> float:

@@ -54,7 +54,6 @@ from daemon.supervisor import Supervisor
 from daemon.task_runner import TaskRunner
 from daemon.wire import events as wire
 from daemon.wire.keys import make_zenoh_config
-from daemon.wire.schema import SceneMessage
 from planner.scene import Obstacles
 
 log = structlog.get_logger("daemon")
@@ -87,10 +86,8 @@ class Daemon:
         self.publisher = StatePublisher(cfg, self.sup, lambda: self.api, self.journal)
         self.sink = EventSink(self.journal, lambda: self.api)
         scene = SceneState.of(1, obstacles or Obstacles.none())
-        self.motions = Motions(
-            cfg, self.sup, self.journal, self.sink, self._loop_ready, self.planner, scene
-        )
         room = (cfg, self.sup, self.journal, self.sink, self._loop_ready)
+        self.motions = Motions(*room, self.planner, scene)
         points = PointsFile(cfg.points_path)  # PointsFileError: refused at start, file kept
         self.tasks = TaskRunner(*room, self.motions, points)
         self.handlers = Handlers(*room, self.motions, self._on_loop_event, points, self.tasks)
@@ -122,12 +119,7 @@ class Daemon:
                 record_refusal=functools.partial(record_refusal, self.journal),
             )  # fmt: skip
             self.journal.safety("daemon_started", port=self.port, robot=self.cfg.robot)
-            scene = self.motions.scene  # the scene it starts with: a report reads plans in it
-            self.journal.safety(
-                "scene", version=scene.version, table_z_cm=self.cfg.arm.table_z_cm,
-                obstacles=[o.model_dump() for o in SceneMessage.of_arrays(
-                    scene.obstacles.centers_cm, scene.obstacles.diameters_cm).obstacles],
-            )  # fmt: skip
+            self.motions.record_scene()  # the scene it starts with
             log.info("daemon_started", port=self.port, robot=self.cfg.robot)
             await stop.wait()
         finally:

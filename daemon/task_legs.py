@@ -11,9 +11,10 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TypedDict, assert_never
+from typing import ClassVar, TypedDict, assert_never
 
 from daemon.task_check import CheckedTask
+from daemon.wire.events import TaskAction
 from daemon.wire.schema import GripperRequest, Target
 from daemon.wire.task import (
     GripperStep,
@@ -44,6 +45,8 @@ class _Leg:
 class Home(_Leg):
     """Home the arm, as `cmd/home`."""
 
+    action: ClassVar[TaskAction] = "home"
+
 
 @dataclass(frozen=True, kw_only=True)
 class Move(_Leg):
@@ -51,6 +54,7 @@ class Move(_Leg):
     segment from where the arm is (an approach's way in and out). `point`: the name the step
     moved to, if it named one."""
 
+    action: ClassVar[TaskAction] = "move"
     target: Target
     straight: bool
     point: str | None = None
@@ -58,11 +62,13 @@ class Move(_Leg):
 
 @dataclass(frozen=True, kw_only=True)
 class Gripper(_Leg):
+    action: ClassVar[TaskAction] = "gripper"
     command: GripperRequest
 
 
 @dataclass(frozen=True, kw_only=True)
 class Wait(_Leg):
+    action: ClassVar[TaskAction] = "wait"
     wait_s: float
 
 

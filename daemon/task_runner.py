@@ -24,14 +24,14 @@ import numpy as np
 
 from daemon.api import RequestContext, Requester
 from daemon.executor import Measured
-from daemon.motions import Motions, SceneState, Slot, goal_of
+from daemon.motions import Motions, Slot, goal_of, gripper_width_mm
 from daemon.points import PointsFile
 from daemon.rooms import Room
 from daemon.task_check import TaskProblems, check_task, task_obstacles
 from daemon.task_legs import Gripper, Home, Leg, Move, Wait, task_legs
-from daemon.wire.events import TaskAction, TaskEndedDetails, TaskStepDetails
+from daemon.wire.events import TaskEndedDetails, TaskStepDetails
 from daemon.wire.schema import MoveOptions, MoveRequest, Reply, Target
-from daemon.wire.task import Task
+from daemon.wire.task import HomeStep, Task, step_text
 from drivers.labvolt5250.model import JointPosition
 
 AT_TARGET_CM = 0.01  # a move leg's target this close to the tool point: already there
@@ -53,6 +53,10 @@ class TaskRunner(Room):
         first leg may go (the legs then run on their own)."""
         if self._running is not None and not self._running.done():
             return self.refused(ctx, "busy", "a task is running: stop it first")
+        homes_first = isinstance(task.steps[0], HomeStep)  # then it may start unhomed
+        refusal = self.sup.refuse_home() if homes_first else self.sup.refuse_motion()
+        if refusal is not None:  # before the judging: asked again when the slot is taken
+            return self.refused(ctx, refusal.code, refusal.message)
         limit = self.cfg.api.max_obstacles
         if len(task.obstacles) > limit:
             why = f"the task's scene has {len(task.obstacles)} obstacles; at most {limit}"
@@ -76,20 +80,14 @@ class TaskRunner(Room):
             said += f" (and {more} more)" if more > 0 else ""
             return self.refused(ctx, checked.problems[0].code, f"task {task.name!r}: {said}")
         legs = task_legs(checked)
-        homes_first = isinstance(legs[0], Home)
         slot = await self.motions.reserve(ctx, keep=True, homes_first=homes_first)
         if isinstance(slot, Reply):
             return slot
-        version = self.motions.scene.version + 1
-        taken = slot.executor.change_scene(version, slot.ticket)
+        taken = self.motions.set_scene(slot.executor, obstacles, ctx.requester, slot.ticket)
         if taken is not None:
             self.motions.release(slot)
             return self.refused(ctx, taken.code, taken.message)
-        self.motions.scene = SceneState.of(version, obstacles)
-        self.journal.safety(
-            "scene", requester=ctx.requester.record(), version=version, table_z_cm=table_z,
-            obstacles=[o.model_dump() for o in task.obstacles],
-        )  # fmt: skip
+        version = self.motions.scene.version
         run_id = uuid.uuid4().hex[:12]
         self.journal.safety(
             "task_started", run_id=run_id, name=task.name, legs=len(legs),
@@ -131,7 +129,7 @@ class TaskRunner(Room):
         finally:
             self.motions.release(slot)
             outcome: Literal["done", "aborted"] = "done" if done == len(legs) else "aborted"
-            step = None if outcome == "done" or at is None else _number(at)
+            step = None if outcome == "done" or at is None else step_text(at.step)
             reason = None if outcome == "done" else why
             details = TaskEndedDetails(
                 run_id=run_id, name=name, outcome=outcome, legs_done=done, of=len(legs),
@@ -165,10 +163,7 @@ class TaskRunner(Room):
                 )
                 return await self._arrival(reply)
             case Gripper(command=command):
-                lim = self.cfg.arm.limits.gripper_mm
-                mm = command.mm
-                if mm is None:
-                    mm = lim.high if command.action == "open" else lim.low
+                mm = gripper_width_mm(self.cfg, command)
                 reply = await self.motions.start_tool_fixed(ctx, slot, gripper_mm=mm)
                 return await self._arrival(reply)
             case Wait(wait_s=wait_s):
@@ -204,7 +199,7 @@ class TaskRunner(Room):
         """A leg's own deadline: as long as a move request may wait for its plan and start."""
         now = time.monotonic()
         c, p = self.cfg.control, self.cfg.planner
-        budget_s = max(p.budget_s("default"), p.budget_s("paper")) + c.start_timeout_s + 5.0
+        budget_s = p.budget_s(p.preset) + c.start_timeout_s + 5.0  # its legs plan p.preset
         return RequestContext("cmd/task", requester, now, now + budget_s)
 
     def _step(
@@ -213,37 +208,16 @@ class TaskRunner(Room):
         index: int,
         of: int,
         leg: Leg,
-        outcome: str,
+        outcome: Literal["started", "done", "aborted"],
         motion_id: str | None = None,
         reason: str | None = None,
     ) -> None:
-        details = TaskStepDetails.model_validate(
-            {
-                "run_id": run_id, "index": index, "of": of, "step": _number(leg),
-                "line": leg.line, "action": _action(leg), "outcome": outcome,
-                "motion_id": motion_id, "reason": reason,
-            }
+        details = TaskStepDetails(
+            run_id=run_id, index=index, of=of, step=step_text(leg.step), line=leg.line,
+            action=leg.action, outcome=outcome, motion_id=motion_id, reason=reason,
         )  # fmt: skip
         self.journal.safety("task_step", **details.model_dump())
         self.sink.event(details)
-
-
-def _action(leg: Leg) -> TaskAction:
-    match leg:
-        case Home():
-            return "home"
-        case Move():
-            return "move"
-        case Gripper():
-            return "gripper"
-        case Wait():
-            return "wait"
-        case _:
-            assert_never(leg)
-
-
-def _number(leg: Leg) -> str:
-    return ".".join(str(n) for n in leg.step)
 
 
 def _pose(joints_deg: dict[str, float], gripper_mm: float) -> JointPosition:

@@ -240,6 +240,8 @@ def test_a_task_that_homes_first_runs_on_an_unhomed_arm(
     _rig, client = rig_client
     watch = Watch(client)
     watch.wait_mode("unhomed", 60)
+    # the position read since the link came up (before it, nothing is reserved: "re-reading")
+    wait_for(lambda: watch.states[-1]["counts"] is not None, 10, "a reading of the arm")
     moves = {"name": "m", "steps": [{"move": {"xyz_cm": [30.0, 0.0, 40.0]}}]}
     refused = client.request_json("cmd/task", moves)
     assert refused["error"]["code"] == "not_homed", refused

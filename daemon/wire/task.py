@@ -36,11 +36,16 @@ StepNumber = tuple[int, ...]
 """A step's place, 1-based, outermost first: (3, 2) is step 2 of the repeat at step 3."""
 
 
+def step_text(number: StepNumber) -> str:
+    """`3.2`: a step's number as operators write nested steps (and `task_step` gives it)."""
+    return ".".join(str(n) for n in number)
+
+
 def step_where(number: StepNumber, line: int | None) -> str:
     """`step 3.2 (line 14)`, or `step 3.2` for a step that came without a file: how every
-    message names a step (operators number nested steps so)."""
+    message names a step."""
     at = f" (line {line})" if line is not None else ""
-    return f"step {'.'.join(str(n) for n in number)}{at}"
+    return f"step {step_text(number)}{at}"
 
 
 def did_you_mean(word: str, known: Iterable[str]) -> str:
