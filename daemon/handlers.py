@@ -21,6 +21,7 @@ from daemon.motions import Motions, goal_of, gripper_width_mm, obstacles_of
 from daemon.planning import Goal
 from daemon.points import PointsFile, PointsFileError
 from daemon.rooms import Room
+from daemon.state_publisher import joints_deg, xyz_cm
 from daemon.task_runner import TaskRunner
 from daemon.wire import api_table
 from daemon.wire.points import ForgetRequest, PointsReply, TaughtPoint, TeachRequest
@@ -29,7 +30,6 @@ from daemon.wire.schema import (
     ErrorCode,
     GripperRequest,
     JogRequest,
-    JointsDeg,
     MoveOptions,
     MoveRequest,
     Reply,
@@ -53,6 +53,9 @@ class Handlers(Room):
     points: PointsFile
     tasks: TaskRunner
     _reset: asyncio.Future[ResetDone | ResetFailed] | None = field(init=False, default=None)
+    # one change of the points file at a time (PointsFile is not thread-safe; reads see the
+    # points before a change or after it, never half of one)
+    _points_written: asyncio.Lock = field(init=False, default_factory=asyncio.Lock)
 
     # ------------------------------------------------------------ the table
 
@@ -226,17 +229,19 @@ class Handlers(Room):
         if measured is None:
             return self.refused(ctx, "link_down", "no measured position of the arm yet")
         pose = measured.position
-        xyz = self.cfg.arm.fk(pose)
+        joints = joints_deg(pose)
+        assert joints is not None
         point = TaughtPoint(
             name=req.name,
-            joints_deg=JointsDeg.model_validate(pose.as_dict()),
+            joints_deg=joints,
             gripper_mm=pose.gripper_mm,
-            xyz_cm=(float(xyz[0]), float(xyz[1]), float(xyz[2])),
+            xyz_cm=xyz_cm(self.cfg.arm.fk(pose)),
             pitch_deg=pose.wrist_pitch,
             taught_at=time.time(),
         )
         try:
-            self.points.teach(point)
+            async with self._points_written:  # the file's fsyncs off the daemon's loop
+                await asyncio.to_thread(self.points.teach, point)
         except PointsFileError as exc:
             return self.refused(ctx, "invalid_request", str(exc))
         self.journal.safety("point_taught", requester=ctx.requester.record(), **point.model_dump())
@@ -247,7 +252,8 @@ class Handlers(Room):
 
     async def on_forget(self, req: ForgetRequest, ctx: RequestContext) -> Reply:
         try:
-            point = self.points.forget(req.name)
+            async with self._points_written:
+                point = await asyncio.to_thread(self.points.forget, req.name)
         except PointsFileError as exc:
             return self.refused(ctx, "invalid_request", str(exc))
         if point is None:

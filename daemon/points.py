@@ -34,8 +34,9 @@ _FILE = TypeAdapter(_File)
 
 
 class PointsFile:
-    """Taught points by name, held in memory and on disk; not thread-safe (the daemon's
-    loop is its one user)."""
+    """Taught points by name, held in memory and on disk. One change at a time (the daemon's
+    handlers make them one by one, off their loop); a change replaces the points whole, so a
+    read meanwhile sees them before it or after it."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
