@@ -31,6 +31,7 @@ from daemon.journal_motions import NO_OBSTACLES_CM, Counts, Motion, Outcome
 from daemon.wire.schema import PlanSummary
 from drivers.labvolt5250.model import ArmModel
 from planner import spline
+from planner.scene import Obstacles
 
 FloatArray = NDArray[np.float64]
 RunningOutcome = Outcome | None  # None: no outcome journalled yet
@@ -132,12 +133,17 @@ def path_length_cm(points_cm: FloatArray) -> float:
     return float(np.linalg.norm(np.diff(points_cm, axis=0), axis=1).sum())
 
 
+def points_clearance_cm(points_cm: FloatArray, obstacles: Obstacles) -> float | None:
+    """The least surface distance from the points to the spheres (None: no sphere)."""
+    if not len(obstacles):
+        return None
+    c, r = obstacles.centers_cm, obstacles.radii_cm
+    return float((np.linalg.norm(points_cm[:, None, :] - c[None], axis=2) - r[None]).min())
+
+
 def _clearance_cm(motion: Motion, points_cm: FloatArray) -> float | None:
     scene = motion.scene
-    if scene is None or not len(scene.obstacles):
-        return None
-    c, r = scene.obstacles.centers_cm, scene.obstacles.radii_cm
-    return float((np.linalg.norm(points_cm[:, None, :] - c[None], axis=2) - r[None]).min())
+    return None if scene is None else points_clearance_cm(points_cm, scene.obstacles)
 
 
 def _duration_s(motion: Motion) -> float:

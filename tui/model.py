@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.text import Text
 
+from daemon.report import path_length_cm, points_clearance_cm
 from daemon.wire import events
 from daemon.wire.schema import (
     EVENT_ONLY_FAULTS,
@@ -34,7 +35,7 @@ from daemon.wire.schema import (
 from drivers.labvolt5250.model import ArmModel, JointLimitViolation, Unreachable
 from planner import bezier, spline
 from planner.presets import Preset
-from planner.scene import Scene, load_scene, parse_scene
+from planner.scene import Obstacles, Scene, load_scene, parse_scene
 
 Vec3 = tuple[float, float, float]
 MOVING_MODES: frozenset[str] = frozenset({"moving", "stopping"})
@@ -429,17 +430,14 @@ class Model:
         if tr is None or tr[0] != motion_id or len(tr[2]) < 2:
             return said
         pts = np.array(tr[2])
-        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-        said += f": executed {length:.2f} cm in {stamp - tr[1]:.2f} s"
+        said += f": executed {path_length_cm(pts):.2f} cm in {stamp - tr[1]:.2f} s"
         plan = self.plans.pop(motion_id, None)
         if plan is not None:
             said += f" (planned {plan.length_cm:.2f} cm, {plan.duration_s:.2f} s)"
-        obstacles = self.task.obstacles if self.task is not None else ()
-        if obstacles:
-            c = np.array([o.center_cm for o in obstacles])
-            r = np.array([o.diameter_cm / 2 for o in obstacles])
-            gap = float((np.linalg.norm(pts[:, None, :] - c[None], axis=2) - r[None]).min())
-            said += f", clearance {gap:.2f} cm"
+        if self.task is not None:
+            spheres = Obstacles.of_diameters(*SceneMessage(obstacles=self.task.obstacles).arrays())
+            gap = points_clearance_cm(pts, spheres)
+            said += "" if gap is None else f", clearance {gap:.2f} cm"
         return said
 
     def apply_reply(self, what: str, reply: Reply, stamp: float) -> Text:
