@@ -401,17 +401,10 @@ class Model:
                 return self._line(ev.stamp, f"controller link lost: {d.message}", "bold red")
             case events.TaskStepEvent(details=d):
                 self.task_step = d
-                where = f"step {d.step}" + (f" (line {d.line})" if d.line is not None else "")
-                text = f"task leg {d.index}/{d.of} {d.action}, {where}: {d.outcome}"
+                text = f"task leg {d.index}/{d.of} {d.action}, {d.where}: {d.outcome}"
                 if d.reason:
                     text += f": {d.reason}"
-                style = (
-                    "bold yellow"
-                    if d.outcome == "aborted"
-                    else "green"
-                    if d.outcome == "done"
-                    else ""
-                )
+                style = {"aborted": "bold yellow", "done": "green"}.get(d.outcome, "")
                 return self._line(ev.stamp, text, style)
             case events.TaskEndedEvent(details=d):
                 self.task_step = None

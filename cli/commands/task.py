@@ -14,7 +14,7 @@ from cli.commands import common
 
 if TYPE_CHECKING:
     from cli.commands.waiting import Outcome
-    from daemon.wire.events import Event
+    from daemon.wire.events import Event, TaskStepDetails
 
 HELP = "run a task file (pick and place, taught points) in the daemon and follow it"
 
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         def judge(e: Event) -> Outcome | None:
             match e:
                 case TaskStepEvent(details=d) if d.run_id == run_id:
-                    _show_step(e, args.json)
+                    _show_step(d, args.json)
                 case TaskEndedEvent(details=d) if d.run_id == run_id:
                     if args.json:
                         print(e.model_dump_json(), flush=True)
@@ -77,16 +77,12 @@ def run(args: argparse.Namespace) -> int:
     return outcome_line("task", outcome)
 
 
-def _show_step(e: Event, as_json: bool) -> None:
-    from daemon.wire.events import TaskStepEvent
-
-    assert isinstance(e, TaskStepEvent)
-    d = e.details
+def _show_step(d: TaskStepDetails, as_json: bool) -> None:
+    """A leg as it ended (its start is not said: one line a leg)."""
     if d.outcome == "started":
-        return  # said when it ends: one line a leg
+        return
     if as_json:
         print(json.dumps(d.model_dump(mode="json")), flush=True)
         return
-    where = f"step {d.step}" + (f" (line {d.line})" if d.line is not None else "")
     why = f": {d.reason}" if d.reason else ""
-    print(f"  leg {d.index}/{d.of} {d.action:7} {where}: {d.outcome}{why}", flush=True)
+    print(f"  leg {d.index}/{d.of} {d.action:7} {d.where}: {d.outcome}{why}", flush=True)

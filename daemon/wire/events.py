@@ -98,6 +98,11 @@ class TaskStepDetails(Message):
     motion_id: str | None = None  # a move's or a gripper's motion
     reason: str | None = None  # with `aborted`
 
+    @property
+    def where(self) -> str:
+        """`step 3.2 (line 14)`, as every refusal names a task's step."""
+        return f"step {self.step}" + (f" (line {self.line})" if self.line is not None else "")
+
 
 class TaskEndedDetails(Message):
     """A task ended: every leg done, or aborted at `step` for `reason`."""
