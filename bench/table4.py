@@ -19,26 +19,40 @@ if __package__ in (None, ""):
     sys.path[0] = str(Path(__file__).resolve().parent.parent)  # as bench/stream.py
 
 import argparse
-import json
 import subprocess
 import tempfile
 import threading
+from dataclasses import dataclass
 from typing import Any
 
 from bench.harness import connect, home, running, wait_for
 from cli.launch import labvolt_argv
+from daemon.config import load_config
+from daemon.journal import read_records
+from daemon.journal_motions import motions_of
+from daemon.report import report_motion
 from planner.scene import load_scene
 
 REPO = Path(__file__).resolve().parents[1]
 CASES = ("paper_case1", "paper_case2")
 
 
-def run_case(tmp: Path, case: str, margin_cm: float) -> tuple[Path, list[str]]:
+@dataclass(frozen=True)
+class Ran:
+    """One motion asked of a case: the motion it ran, or the daemon's refusal."""
+
+    case: str
+    what: str
+    motion_id: str | None = None
+    refusal: str | None = None
+
+
+def run_case(tmp: Path, case: str, margin_cm: float) -> tuple[Path, list[Ran]]:
     """One daemon and fake robot on the case's scene: to the start, then the case three
-    times (unoptimised, the paper's swarm, the default), back to the start between them."""
+    times (unoptimised, our default planner, the paper's swarm), back to the start between."""
     scene_path = REPO / "scenes" / f"{case}.toml"
     scene = load_scene(scene_path)
-    said: list[str] = []
+    ran: list[Ran] = []
     env = {"LABVOLT_PLANNER__MARGIN_CM": str(margin_cm)}
     with running(tmp, scene_path, env=env) as r:
         client = connect(r.endpoint)
@@ -53,19 +67,15 @@ def run_case(tmp: Path, case: str, margin_cm: float) -> tuple[Path, list[str]]:
             client.subscribe_json("state", on_state)
             home(client, lambda: modes[-1] if modes else None)
 
-            def move(xyz: Any, options: dict[str, Any], what: str) -> None:
+            def move(xyz: Any, options: dict[str, Any], what: str) -> Ran:
                 body = {"target": {"xyz_cm": [float(v) for v in xyz]}, "options": options}
                 reply = client.request_json("cmd/move", body, timeout=60)
                 if not reply.get("ok"):
-                    said.append(
-                        f"{case} {what}: refused ({reply['error']['code']}): "
-                        f"{reply['error']['message']}"
-                    )
-                    return
+                    why = f"refused ({reply['error']['code']}): {reply['error']['message']}"
+                    return Ran(case, what, refusal=why)
                 wait_for(lambda: modes and modes[-1] == "moving", 10, f"{what} moving")
                 wait_for(lambda: modes and modes[-1] == "idle", 120, f"{what} done")
-                if what != "to the start":
-                    said.append(f"{case} {what}: motion {reply['motion_id']}")
+                return Ran(case, what, motion_id=reply["motion_id"])
 
             # the paper's swarm last: of two "with" motions of a case, the table takes the last
             for what, options in (
@@ -74,10 +84,10 @@ def run_case(tmp: Path, case: str, margin_cm: float) -> tuple[Path, list[str]]:
                 ("with the paper's swarm", {"preset": "paper"}),
             ):
                 move(scene.start_cm, {}, "to the start")
-                move(scene.goal_cm, options, what)
+                ran.append(move(scene.goal_cm, options, what))
         finally:
             client.close()
-    return r.journal, said
+    return r.journal, ran
 
 
 def main() -> int:
@@ -87,32 +97,30 @@ def main() -> int:
     p.add_argument("--margin-cm", type=float, default=0.0, help="the planner's margin (default 0)")
     p.add_argument("--keep", type=Path, help="keep the journals here")
     args = p.parse_args()
+    arm = load_config().arm  # the bench's daemons run with the defaults
     with tempfile.TemporaryDirectory(prefix="labvolt-table4-") as tmp_dir:
         tmp = Path(tmp_dir)
         journal = (args.keep or tmp) / "table4.jsonl"
         journal.parent.mkdir(parents=True, exist_ok=True)
-        lines: list[str] = []
+        ran: list[Ran] = []
         for case in CASES:
             (tmp / case).mkdir()
-            j, said = run_case(tmp / case, case, args.margin_cm)
-            lines += said
+            j, of_case = run_case(tmp / case, case, args.margin_cm)
+            ran += of_case
             with journal.open("a") as out:
                 out.write(j.read_text())
-        for line in lines:  # each motion: planned against executed, from the journal alone
-            if ": refused" in line:
-                print(line, flush=True)
+        motions = motions_of(read_records(journal))
+        for x in ran:  # each motion: planned against executed, from the journal alone
+            motion = motions.by_id(x.motion_id) if x.motion_id is not None else None
+            if motion is None:
+                print(f"{x.case} {x.what}: {x.refusal}", flush=True)
                 continue
-            head, mid = line.rsplit(" motion ", 1)
-            out = subprocess.run(
-                [*labvolt_argv("report", "--journal", str(journal), "--motion", mid, "--json")],
-                cwd=REPO, capture_output=True, text=True, check=True,
-            )  # fmt: skip
-            doc = json.loads(out.stdout)
-            pl, ex = doc["planned"], doc["executed"]
+            rep = report_motion(motion, arm)
+            pl, ex = rep.planned, rep.executed
             print(
-                f"{head} {mid}: {pl['length_cm']:.3f} cm, {pl['duration_s']:.3f} s planned; "
-                f"{ex['length_cm']:.3f} cm, {ex['duration_s']:.3f} s executed "
-                f"({100 * (ex['length_cm'] / pl['length_cm'] - 1):+.3f} % in length)",
+                f"{x.case} {x.what}: {x.motion_id}: {pl.length_cm:.3f} cm, {pl.duration_s:.3f} s "
+                f"planned; {ex.length_cm:.3f} cm, {ex.duration_s:.3f} s executed "
+                f"({100 * (ex.length_cm / pl.length_cm - 1):+.3f} % in length)",
                 flush=True,
             )
         report = subprocess.run(
