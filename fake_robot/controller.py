@@ -75,6 +75,14 @@ class FakeRobotSettings(BaseModel):
     # whatever held it there, as the paper's cubes stand at its start and goal points), or
     # fall straight onto the table below (True). The emulator is not a physics engine.
     released_objects_fall: bool = False
+    # ASSUMED: how the host receives what the controller sends, through its USB-serial
+    # adapter (an FTDI one was used): in USB packets of up to this many bytes (62 data bytes a
+    # packet on FTDI's full-speed chips), each handed over once its last byte has arrived
+    # over the wire, and a line's end at once (the adapter's event character set to the line
+    # feed). No byte reaches the host before the wire brought it and every line ends when its
+    # last byte arrives, so a line's timing is the wire's; 1: every byte alone, as a UART
+    # without a FIFO hands it over (a wake of the fake robot and of the reader a byte).
+    adapter_packet_bytes: int = Field(default=62, ge=1)
 
 
 class ObstaclesLike(Protocol):

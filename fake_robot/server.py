@@ -6,8 +6,10 @@ bytes and time. One thread runs one `select` loop that
 * reads what the client wrote and releases it to the command parser one byte per byte-time
   (a command really takes ~1.04 ms a byte to arrive), on absolute deadlines;
 * advances the controller's simulated time from the wall clock (t = seconds since start);
-* writes replies one byte-time apart, on absolute deadlines (sleeping a fixed time per byte
-  loses ~9 % of the rate here, deadlines lose ~0.1 %: measured on this project's machine);
+* writes replies as the host's adapter hands them over: each packet (up to
+  `adapter_packet_bytes`, never past a line's end) once its last byte has had its byte-time
+  on the wire, on absolute deadlines (sleeping a fixed time per byte loses ~9 % of the rate
+  here, deadlines lose ~0.1 %: measured on this project's machine);
 * wakes only when something is due: a reply byte, the received byte that completes a line
   (the bytes before it only fill the parser's buffer), the controller's next event (an
   arrival, a switch, a homing step), a fault, a record sample; not on a fixed tick;
@@ -432,7 +434,7 @@ class FakeRobotServer:
     def _timeout(self) -> float:
         wake = self._due
         if self._tx and not self._tx_blocked:
-            wake = min(wake, self._tx_clock + self.byte_time)
+            wake = min(wake, self._tx_clock + self._packet_bytes() * self.byte_time)
         return max(0.0, wake - self.now())
 
     def _read_pty(self, now: float) -> None:
@@ -526,8 +528,11 @@ class FakeRobotServer:
         if self.byte_time == 0:
             n = len(self._tx)
         else:
-            # a byte is written once it would have fully arrived over the wire
-            n = min(len(self._tx), int((now - self._tx_clock) / self.byte_time + 1e-9))
+            # a packet is written once its last byte would have fully arrived over the wire
+            arrived = min(len(self._tx), int((now - self._tx_clock) / self.byte_time + 1e-9))
+            n = 0
+            while n < arrived and n + self._packet_bytes(n) <= arrived:
+                n += self._packet_bytes(n)
         if n <= 0:
             return
         try:
@@ -540,6 +545,14 @@ class FakeRobotServer:
         self._tx_blocked = False
         del self._tx[:written]
         self._tx_clock += written * self.byte_time
+
+    def _packet_bytes(self, start: int = 0) -> int:
+        """The size of the packet that begins `start` bytes into the reply queue: up to the
+        adapter's packet, ended early by a line feed (or by the queue's end, as the adapter's
+        latency timer would hand over the rest)."""
+        end = min(len(self._tx), start + self.controller.settings.adapter_packet_bytes)
+        line_end = self._tx.find(b"\n", start, end)
+        return (line_end + 1 if line_end >= 0 else end) - start
 
     # ---- faults -----------------------------------------------------------------------
 

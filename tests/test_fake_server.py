@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import select
 import signal
 import socket
 import statistics
@@ -208,6 +209,51 @@ def test_moving_it_wakes_only_when_something_is_due(link: Path) -> None:
         assert srv.error is None
     assert elapsed > 0.5
     assert wakes <= 30 * elapsed + 40, (wakes, elapsed)  # idle wakes at 20 Hz, 6 bytes, the line
+
+
+def _reply_reads(port: serial.Serial, line: bytes) -> tuple[list[tuple[float, int]], float]:
+    """Send `line`; each read of its one-line reply as (seconds after the send, bytes)."""
+    port.write(line)
+    t0, reads, got = time.monotonic(), [], b""
+    while not got.endswith(b"\n"):
+        assert select.select([port.fileno()], [], [], 2.0)[0], f"no more of the reply: {got!r}"
+        chunk = os.read(port.fileno(), 256)
+        if chunk:
+            reads.append((time.monotonic() - t0, len(chunk)))
+            got += chunk
+    return reads, t0
+
+
+@pytest.mark.wire_timing
+@pytest.mark.parametrize("packet_bytes", [62, 8, 1])
+def test_a_reply_reaches_the_host_in_the_adapters_packets_none_before_its_wire_time(
+    link: Path, packet_bytes: int
+) -> None:
+    """A reply is handed over as the adapter would: in packets of up to its size, each once
+    its last byte has had its wire time, a line's end at once. 1 is a byte at a time."""
+    settings = FAST.model_copy(update={"adapter_packet_bytes": packet_bytes})
+    with FakeRobotServer(link, baud=9600, settings=settings) as srv, open_port(link) as port:
+        port.write(b"REMOTE\r")
+        assert port.readline() == b">OK\r\n"
+        time.sleep(0.05)
+        reply = b"P 0 0 0 0 0 0 0 0\r\n"  # the answer to GET POS at power-on
+        wakes = srv.wakes
+        reads, _ = _reply_reads(port, b"GET POS\r")
+        wakes = srv.wakes - wakes
+        assert srv.error is None
+    byte_s = 10 / 9600
+    sizes = [n for _, n in reads]
+    assert sum(sizes) == len(reply)
+    if packet_bytes >= len(reply):
+        assert sizes == [len(reply)]  # the whole line in one packet (a lagging reader: still one)
+    # nothing before the wire brought it: the request's 8 bytes in, then the reply's bytes out
+    total = 0
+    for t, n in reads:
+        total += n
+        assert t >= (8 + total) * byte_s - 0.5e-3, (reads, total)
+    # the fake robot's own cost: a wake a packet, not a byte
+    if packet_bytes == 62:
+        assert wakes <= 6, wakes
 
 
 def test_record_has_rx_tx_counts_and_collisions(link: Path, tmp_path: Path) -> None:
