@@ -162,6 +162,12 @@ class ControlSection(_Section):
     """The fixed-rate streaming loop and its safety tolerances."""
 
     rate_hz: float = Field(10.0, gt=0, le=1000)
+    # at rest (homed or not, nothing held, moving, stopping or homing, every reading in,
+    # and no request nor a moved reading for rest_after_s) the loop ticks at this rate:
+    # a GET POS and a `state` each (at least twice a controller.watchdog_s); the first
+    # request brings rate_hz back at once. None: always rate_hz
+    rest_rate_hz: float | None = Field(2.0, gt=0, le=1000)
+    rest_after_s: float = Field(2.0, ge=0)
     # a joint further than this from where it was commanded one tick earlier is a fault:
     # the arm is blocked (collision suspect) and must be homed again.
     following_error_deg: float = Field(4.0, gt=0)
@@ -283,6 +289,12 @@ class DaemonConfig(BaseSettings):
                 f"{self.period_s * 1e3:.0f} ms) does not feed controller.watchdog_s={dog:g}: "
                 f"use at least {2 / dog:g} Hz"
             )
+        rest = self.control.rest_rate_hz
+        if rest is not None and rest > self.control.rate_hz:
+            raise ValueError(
+                f"control.rest_rate_hz={rest:g} is faster than control.rate_hz="
+                f"{self.control.rate_hz:g}: at rest the loop ticks slower, never faster"
+            )
         return self
 
     @classmethod
@@ -303,6 +315,16 @@ class DaemonConfig(BaseSettings):
     @property
     def period_s(self) -> float:
         return 1.0 / self.control.rate_hz
+
+    @property
+    def rest_period_s(self) -> float | None:
+        """A tick's period at rest: the rest rate's, never longer than a configured watchdog
+        allows (half its time, as for rate_hz); None: the loop never rests."""
+        hz = self.control.rest_rate_hz
+        if hz is None:
+            return None
+        dog = self.controller.watchdog_s
+        return 1.0 / hz if dog is None else min(1.0 / hz, dog / 2)
 
     @property
     def journal_path(self) -> Path:

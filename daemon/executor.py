@@ -84,6 +84,8 @@ def core_settings(cfg: DaemonConfig) -> loop_core.CoreSettings:
         position_tolerance_deg=c.position_tolerance_deg,
         reply_timeout_s=cfg.serial.reply_timeout_s,
         controller=cfg.controller,
+        rest_period_s=cfg.rest_period_s,
+        rest_after_s=c.rest_after_s,
     )
 
 
@@ -139,6 +141,10 @@ class Executor:
         self._ticks: list[Request[PositionReading]] = []
         self._stop_req: Request[None] | None = None  # the STOP whose >OK the core awaits
         self._tick_sent = 0
+        # at rest the loop sleeps on this until its next tick; a request that stirs the core
+        # (under the lock) and every driver event set it, so the full rate is back at once
+        self._wake = threading.Event()
+        self._resting = False
         self.measured: Measured | None = None
         self.realtime: dict[str, str | None] = {}  # thread -> why not real-time (None: it is)
 
@@ -225,12 +231,14 @@ class Executor:
     # ------------------------------------------------------------ other threads' side
 
     def _heard(self, event: DriverEvent, _t: float) -> None:
-        """Driver events arrive on the serial reader thread; the tick applies them."""
+        """Driver events arrive on the serial reader thread; the tick applies them (a resting
+        loop ticks at once)."""
         if isinstance(event, BadLine):
             self.stats.error()
         if loop_core.heeds(event):
             with contextlib.suppress(queue.Full):  # a flood of events: the tick is behind
                 self._heard_q.put_nowait(event)
+            self._wake.set()  # read only by a resting loop's sleep
 
     # ------------------------------------------------------------ the loop
 
@@ -238,19 +246,28 @@ class Executor:
         self._promote()
         spin = self.realtime.get(threading.current_thread().name) is not None
         deadline = previous = time.monotonic()
+        period, resting = self.period, False
         while self._running.is_set():
-            _sleep_until(deadline, spin)
+            if not resting:
+                _sleep_until(deadline, spin)
+            elif self._wake.wait(max(0.0, deadline - time.monotonic())):
+                deadline = time.monotonic()  # stirred at rest: this tick now, the rate full
             woke = time.monotonic()
-            # late = the gap since the previous tick beyond a period, whether this one woke
+            # late = the gap since the previous tick beyond its period, whether this one woke
             # late or the previous one ran long: the arm has waited that long for a setpoint
-            late, previous = woke - previous - self.period, woke
+            late, previous = woke - previous - period, woke
             self._tick_sent = 0
             try:
                 self._tick(late)
             except Exception as exc:  # a bug must stop motion, not kill the thread silently
                 self._bug(exc)
-            deadline, overran = next_deadline(deadline, time.monotonic(), self.period)
-            self.stats.tick(deadline - self.period, woke, self._tick_sent, overran)
+            with self._lock:
+                self._wake.clear()
+                period = self.core.period_s(time.monotonic())
+                self._resting = resting = period > self.period
+            scheduled = deadline
+            deadline, overran = next_deadline(deadline, time.monotonic(), period)
+            self.stats.tick(scheduled, woke, self._tick_sent, overran)
 
     def _tick(self, late_s: float) -> None:
         with self._lock:
@@ -280,7 +297,11 @@ class Executor:
 
     def _step(self, inp: CoreInput) -> list[CoreOutput]:
         with self._lock:
-            return self._step_locked(inp)
+            outs = self._step_locked(inp)
+            if self._resting and loop_core.stirs(inp):
+                self._resting = False
+                self._wake.set()
+            return outs
 
     def _step_locked(self, inp: CoreInput) -> list[CoreOutput]:
         outs = self.core.step(inp, time.monotonic())

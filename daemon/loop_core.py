@@ -28,10 +28,14 @@ Safety rules kept here:
   really clear: the published state is never `idle` while a latch holds.
 - When the controller falls silent, STOP is queued behind what is already on the line, so a
   controller that wakes runs no more than the bytes already sent, then stops.
+- The loop ticks slower only at rest (`period_s`): never while anything holds the slot,
+  moves, stops, homes or re-syncs, nor while a reading is missing; any request, driver event
+  or reading that shows the arm moved brings the full rate back before its own effect.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal, assert_never
@@ -74,6 +78,9 @@ class CoreSettings:
     reply_timeout_s: float
     controller: ControllerAssumptions = field(default_factory=ControllerAssumptions)
     stop_repeat_s: float = 1.0  # with nothing known to move, one STOP a second is enough
+    # at rest (see LoopCore.period_s) a tick every this long instead of period_s; None: never
+    rest_period_s: float | None = None
+    rest_after_s: float = 2.0  # nothing asked of the loop and the arm still for this long
 
     @property
     def reply_budget_s(self) -> float:
@@ -436,6 +443,7 @@ class LoopCore:
     _missed: int = 0
     _jobs: list[JobKind] = field(default_factory=list)  # queued or running, in order
     _home_steps: int = 0
+    _stirred_at: float = -math.inf  # the last request, driver event or reading that moved
     _out: list[CoreOutput] = field(default_factory=list)
 
     # ------------------------------------------------------------ what the shell reads
@@ -469,6 +477,30 @@ class LoopCore:
     def holds(self, ticket: Ticket) -> bool:
         return self.holder == ticket
 
+    def period_s(self, now: float) -> float:
+        """How long until the next tick. At rest, the rest period: nothing holds the slot or
+        waits to start, no motion, stop, job or re-sync is under way, the link is up with
+        every reading in, and for `rest_after_s` no request, driver event or moved reading
+        came. An arm that stands still needs no setpoint; its reading every rest period still
+        shows it standing, and the first request brings the full rate back (the shell wakes
+        at once: `stirs`)."""
+        rest = self.settings.rest_period_s
+        if (
+            rest is None
+            or now - self._stirred_at < self.settings.rest_after_s
+            or self.holder is not None
+            or self._pending is not None
+            or self._motion is not None
+            or self._stopping
+            or self._stop_asked
+            or self._sync_wanted
+            or self._jobs
+            or not self.connected
+            or self._missed
+        ):
+            return self.settings.period_s
+        return max(rest, self.settings.period_s)
+
     @property
     def jobs(self) -> Sequence[JobKind]:
         return tuple(self._jobs)
@@ -478,6 +510,8 @@ class LoopCore:
     def step(self, inp: CoreInput, now: float) -> list[CoreOutput]:
         """Apply one input at time `now` (monotonic s); what to do about it, in order."""
         self._out = []
+        if stirs(inp):
+            self._stirred_at = now
         match inp:
             case Reserve(ticket=t, replace=replace, keep=keep):
                 self._reserve(t, replace, keep, now)
@@ -868,6 +902,8 @@ class LoopCore:
 
     def _reading(self, r: ReadingIn) -> None:
         self._missed = 0
+        if self.measured is not None and self.measured[0] != r.counts:
+            self._stirred_at = r.t  # the arm moved (pushed at rest?): watched at the full rate
         self.measured = (r.counts, r.position, r.t)
         if r.following_error is not None and self._motion is not None:
             self._fault("following_error", r.following_error)
@@ -977,6 +1013,12 @@ class LoopCore:
 
     def _emit(self, event: loop_events.LoopEvent) -> None:
         self._out.append(Emit(event))
+
+
+def stirs(inp: CoreInput) -> bool:
+    """Whether an input wakes a resting loop: anything but the loop's own ticks, writes and
+    readings (a reading that shows the arm moved wakes it too: `_reading`)."""
+    return not isinstance(inp, Tick | Sent | ReadingIn | ReadingFailed)
 
 
 def heeds(event: driver.DriverEvent) -> bool:

@@ -136,6 +136,7 @@ class FakeRobotServer:
         self._link_up = False
         self._record: _RecordWriter | None = None
         self._next_sample = 0.0
+        self._counts_logged: tuple[int, ...] | None = None  # the record's last counts line
         self._collisions_logged = 0
         self._object_events_logged = 0
         self._control: socket.socket | None = None
@@ -405,7 +406,8 @@ class FakeRobotServer:
         with self._lock:
             self._fire_timers(now)
             self._deliver_rx(now)
-            if now >= self._event_due or (self._record is not None and now >= self._next_sample):
+            sample = self._record is not None and now >= self._next_sample
+            if now >= self._event_due or (sample and self.controller.moving):
                 self._advance(now)
             self._release_pending(now)
             self._record_tick(now)
@@ -427,8 +429,8 @@ class FakeRobotServer:
             due = min(due, min(p.release for p in self._pending))
         if self._timers:
             due = min(due, self._timers[0].t)
-        if self._record is not None:
-            due = min(due, self._next_sample)
+        if self._record is not None and self.controller.moving:
+            due = min(due, self._next_sample)  # at rest the counts change only in a full turn
         return due
 
     def _timeout(self) -> float:
@@ -631,8 +633,13 @@ class FakeRobotServer:
         for o in changes[self._object_events_logged :]:
             self._record.put(json.dumps({"t": round(o.t, 4), "object": o.as_dict()}))
         self._object_events_logged = len(changes)
+        moving = self.controller.moving
+        if (now >= self._next_sample and moving) or (
+            not moving and self.controller.counts != self._counts_logged
+        ):  # at 50 Hz while the axes move; at rest only a change (a motion's end, a fault)
+            self._counts_logged = self.controller.counts
+            self._log(now, counts=list(self._counts_logged))
         if now >= self._next_sample:
-            self._log(now, counts=list(self.controller.counts))
             held = self.controller.held_sample()
             if held is not None:
                 self._log(now, object=held.as_dict())
@@ -654,15 +661,18 @@ class _RecordWriter:
         self._thread_setup = thread_setup
         self._lines: deque[str] = deque()  # appended by one thread, taken by this one
         self._closing = threading.Event()
+        self._handed = threading.Event()  # a line was handed over since the last batch
         self._thread = threading.Thread(target=self._run, name="fake-robot-record", daemon=True)
         self._thread.start()
 
     def put(self, line: str) -> None:
         self._lines.append(line)
+        self._handed.set()  # no waiter while the writer gathers a batch: no wake-up then
 
     def close(self) -> None:
         """Write everything handed over, then close."""
         self._closing.set()
+        self._handed.set()
         self._thread.join(timeout=10)
         self._file.close()
 
@@ -670,7 +680,9 @@ class _RecordWriter:
         if self._thread_setup is not None:
             self._thread_setup("record")
         while True:
+            self._handed.wait()  # nothing handed over: asleep (an arm at rest writes nothing)
             closing = self._closing.wait(RECORD_FLUSH_S)
+            self._handed.clear()  # before taking the lines: one handed over after is kept
             batch = []
             with contextlib.suppress(IndexError):
                 while True:

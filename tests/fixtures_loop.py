@@ -74,6 +74,10 @@ SETTINGS = CoreSettings(
         homing_after_link_loss="if_counts_match",
         homing_counts_tolerance=50,
     ),
+    # the core may say "rest"; the simulated shell ticks every PERIOD_S all the same (a tick
+    # earlier than asked is always allowed) and notes each RUN of a tick the core called rest
+    rest_period_s=0.5,
+    rest_after_s=0.3,
 )
 JOINT_SPEED_DEG_S = 30.0  # the test's plans: never faster than this on any joint
 
@@ -107,6 +111,7 @@ class SimLoop:
     _seen_events: int = 0
     _seen_progress: int = 0
     _done: list[CoreInput] = field(default_factory=list)
+    runs_at_rest: list[RunOnWire] = field(default_factory=list)  # must stay empty
 
     def __post_init__(self) -> None:
         s = self.line.session
@@ -139,6 +144,8 @@ class SimLoop:
 
     def tick(self, late_s: float = 0.0) -> None:
         """One tick of the loop, then one period of the line."""
+        resting = self.core.period_s(self.now) > PERIOD_S  # as the shell slept to this tick
+        first_run = len(self.runs)
         for inp in self._collect():
             self.step(inp)
         self._advance_jobs()
@@ -151,6 +158,8 @@ class SimLoop:
         # the tick's snapshot, as `state` publishes it: taken after the tick's write
         mode = published_mode("idle", self.core.activity)
         self.runs[before:] = [dataclasses.replace(r, mode=mode) for r in self.runs[before:]]
+        if resting:
+            self.runs_at_rest += self.runs[first_run:]
         self.line.run_until(self.now + PERIOD_S)
 
     def ticks(self, n: int) -> None:

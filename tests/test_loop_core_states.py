@@ -14,7 +14,8 @@ against the emulated controller (tests/fixtures_loop.py). After every step it ch
   and a motion refused never moved;
 - no setpoint on the wire beyond a joint limit, none faster than the plan's joint speed;
 - the driver's e-stop latch is never held while the loop thinks it clear (nothing published
-  `idle` under a latch).
+  `idle` under a latch);
+- no RUN at a tick the loop had slowed to at rest: setpoints flow only at the full rate.
 
 The findings of a hostile test of the daemon are kept below as shrunk examples.
 (The journal and the planner worker are the daemon's, not the loop's: their failures are
@@ -253,6 +254,10 @@ class LoopMachine(RuleBasedStateMachine):
         self._checked_runs = len(sim.runs)
 
     _checked_runs = 0
+
+    @invariant()
+    def no_setpoint_at_a_tick_the_loop_rested_to(self) -> None:
+        assert not self.sim.runs_at_rest, self.sim.runs_at_rest
 
     @invariant()
     def the_streaming_motion_holds_the_slot(self) -> None:
