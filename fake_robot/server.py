@@ -429,8 +429,10 @@ class FakeRobotServer:
             due = min(due, min(p.release for p in self._pending))
         if self._timers:
             due = min(due, self._timers[0].t)
-        if self._record is not None and self.controller.moving:
-            due = min(due, self._next_sample)  # at rest the counts change only in a full turn
+        if self._record is not None and (
+            self.controller.moving or self.controller.counts != self._counts_logged
+        ):  # at rest with the counts on record, no sample is due
+            due = min(due, self._next_sample)
         return due
 
     def _timeout(self) -> float:
@@ -633,13 +635,12 @@ class FakeRobotServer:
         for o in changes[self._object_events_logged :]:
             self._record.put(json.dumps({"t": round(o.t, 4), "object": o.as_dict()}))
         self._object_events_logged = len(changes)
-        moving = self.controller.moving
-        if (now >= self._next_sample and moving) or (
-            not moving and self.controller.counts != self._counts_logged
-        ):  # at 50 Hz while the axes move; at rest only a change (a motion's end, a fault)
-            self._counts_logged = self.controller.counts
-            self._log(now, counts=list(self._counts_logged))
         if now >= self._next_sample:
+            # at 50 Hz while the axes move, and once more at rest: a motion's end, a fault
+            counts = self.controller.counts
+            if self.controller.moving or counts != self._counts_logged:
+                self._counts_logged = counts
+                self._log(now, counts=list(counts))
             held = self.controller.held_sample()
             if held is not None:
                 self._log(now, object=held.as_dict())

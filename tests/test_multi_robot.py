@@ -52,7 +52,9 @@ def test_one_client_commands_both_arms_at_once(lab: Lab) -> None:
     }
     for r, (_, watch) in arms.items():
         watch.wait_done(replies[r], 40)
-    spans = {r: (runs(lab.rigs[r])[0][0], runs(lab.rigs[r])[-1][0]) for r in ROBOTS}
+    # each fake robot's `t` counts from its own start: compared on the wall clock
+    t0 = {r: float(lab.rigs[r].records()[0]["started_unix_s"]) for r in ROBOTS}
+    spans = {r: (t0[r] + runs(lab.rigs[r])[0][0], t0[r] + runs(lab.rigs[r])[-1][0]) for r in ROBOTS}
     overlap = min(s[1] for s in spans.values()) - max(s[0] for s in spans.values())
     assert overlap > 1.0, f"the two arms did not stream at the same time: {spans}"
     zid = arms["arm1"][0].zid
