@@ -1,12 +1,15 @@
 """`labvolt demo`: the main job in one command. Starts the fake robot and the daemon (one
 child, `labvolt daemon --fake`, in a process group of its own), then the TUI with the paper's
-case 2 loaded: `h` homes, `enter` runs it. Quitting the TUI stops everything it started."""
+case 2 loaded: `h` homes, `enter` runs it. Quitting the TUI stops everything it started.
+
+`--arms N`: a classroom of N emulated arms (robots arm1..armN), each daemon a Zenoh client of
+one `labvolt router` on loopback (cli/lab.py); `--acl` makes the router ask every session to
+log in and enforce the classroom's access control (cli/classroom.py)."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import shutil
 import signal
 import subprocess
@@ -17,79 +20,71 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.launch import daemon_argv
+from cli.lab import Daemon, Lab, start_fake_daemon, stop_all
 
 if TYPE_CHECKING:
     from tui.app import LabvoltApp
+    from tui.feed import ZenohFeed
+    from tui.model import Task
 
 HELP = "run the fake robot, the daemon and the TUI with the paper's case 2: h homes, enter runs"
 REPO = Path(__file__).resolve().parents[2]
 CASE2 = REPO / "scenes" / "paper_case2.toml"
+MAX_ARMS = 64
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cli.classroom import INSTRUCTOR
     from cli.commands.common import add_robot, epilog
-    from daemon.wire.keys import default_endpoint
 
     p.epilog = epilog(
         "labvolt demo   # then h homes, enter runs case 2, q quits and stops all",
         "labvolt demo --endpoint tcp/127.0.0.1:7450 --scene scenes/paper_case1.toml",
+        "labvolt demo --arms 4 --acl   # a classroom: arm1..arm4, student1..student4, instructor",
     )
     p.add_argument(
         "--endpoint",
-        default=default_endpoint(),
+        default=None,
         metavar="ENDPOINT",
         help="Zenoh endpoint the demo's daemon listens on ($LABVOLT_ENDPOINT, else "
-        "tcp/127.0.0.1:7447)",
+        "tcp/127.0.0.1:7447); with --arms, its router's (else a free loopback port)",
     )
     add_robot(p)
     p.add_argument("--scene", type=Path, default=CASE2, help="scene (the paper's case 2)")
     p.add_argument(
         "--keep", action="store_true", help="keep the daemon's journal and logs (path printed)"
     )
-
-
-def _die_with_parent() -> None:
-    """In the child: SIGTERM when the demo dies, however it dies (Linux)."""
-    with contextlib.suppress(Exception):
-        import ctypes
-
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-def start_daemon(endpoint: str, robot: str, scene: Path, tmp: Path) -> subprocess.Popen[bytes]:
-    cmd = daemon_argv(
-        fake=True,
-        listen=endpoint,
-        robot=robot,
-        scene=scene,
-        journal=tmp / "journal.jsonl",
-        log_file=tmp / "daemon.log",
+    p.add_argument(
+        "--arms",
+        type=_arms,
+        default=None,
+        metavar="N",
+        help="a classroom: N emulated arms, robots arm1..armN, behind one router (the TUI "
+        "follows arm1; d switches)",
     )
-    with open(tmp / "daemon.out", "wb") as out:
-        return subprocess.Popen(
-            cmd,
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,  # terminal signals reach the TUI only; we stop it ourselves
-            preexec_fn=_die_with_parent,
-        )
+    p.add_argument(
+        "--acl",
+        action="store_true",
+        help="the classroom's router asks every session to log in and enforces its access "
+        "control: studentK commands armK only, the instructor every arm (docs/security.md)",
+    )
+    p.add_argument(
+        "--login",
+        default=None,
+        metavar="NAME",
+        help=f"with --acl: the login the TUI uses ({INSTRUCTOR}, or studentK: it follows armK)",
+    )
+
+
+def _arms(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= MAX_ARMS:
+        raise argparse.ArgumentTypeError(f"a number of arms from 1 to {MAX_ARMS}")
+    return int(text)
 
 
 def stop_daemon(proc: subprocess.Popen[bytes], timeout: float = 15.0) -> None:
     """SIGINT (it stops its fake robot and removes its pty), then the whole group killed."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, signal.SIGKILL)  # anything of its group still there
+    stop_all([proc], timeout, signal.SIGINT)
 
 
 def port_in_use(endpoint: str) -> bool:
@@ -110,13 +105,21 @@ def port_in_use(endpoint: str) -> bool:
     return False
 
 
-def _leave_if_it_dies(
-    daemon: subprocess.Popen[bytes], app: LabvoltApp, quitting: threading.Event
-) -> None:
-    """The demo's daemon exited by itself (refused to start: another daemon for this robot
-    on this machine, say): the TUI would wait for it for ever, so it leaves, and the demo
-    prints the daemon's own reason."""
-    daemon.wait()
+def demo_app(feed: ZenohFeed, task: Task, scene: Path, classroom: bool) -> LabvoltApp:
+    """The demo's TUI, made here only: a classroom's starts in the lab view of every arm."""
+    from tui.app import LabvoltApp
+
+    # AT MERGE (the lab view): LabvoltApp(feed, task, ..., start_in_lab=classroom)
+    return LabvoltApp(feed, task, scene_dirs=[scene.parent, REPO / "scenes"])
+
+
+def _leave_if_it_dies(lab: Lab, app: LabvoltApp, quitting: threading.Event) -> None:
+    """A daemon (or the router) exited by itself (refused to start: another daemon for this
+    robot on this machine, say): the TUI would wait for it for ever, so it leaves, and the
+    demo prints its own reason."""
+    procs = lab.procs()
+    while all(p.poll() is None for p in procs) and not quitting.wait(0.2):
+        pass
     end = time.monotonic() + 30
     while not app.is_running and not quitting.is_set() and time.monotonic() < end:
         time.sleep(0.05)  # it died before the app had started
@@ -125,55 +128,108 @@ def _leave_if_it_dies(
             app.call_from_thread(app.exit, None, 1)
 
 
+def _fail(message: str) -> int:
+    print(f"labvolt demo: {message}", file=sys.stderr)
+    return 2
+
+
 def run(args: argparse.Namespace) -> int:
     from planner.scene import SceneError
-    from tui.app import LabvoltApp
-    from tui.feed import ZenohFeed
     from tui.model import Task
 
     try:
         task = Task.load(args.scene)
     except SceneError as exc:
-        print(f"labvolt demo: {exc}", file=sys.stderr)
-        return 2
-    if port_in_use(args.endpoint):
-        print(
-            f"labvolt demo: {args.endpoint} is in use (another daemon?); "
-            "choose another with --endpoint tcp/127.0.0.1:PORT",
-            file=sys.stderr,
+        return _fail(str(exc))
+    classroom = args.arms is not None or args.acl
+    if args.login is not None:
+        refused = _login_refused(args.login, args.arms or 1, args.acl)
+        if refused:
+            return _fail(refused)
+    endpoint = args.endpoint
+    if endpoint is None and not classroom:
+        from daemon.wire.keys import default_endpoint
+
+        endpoint = default_endpoint()
+    if endpoint is not None and port_in_use(endpoint):
+        return _fail(
+            f"{endpoint} is in use (another daemon?); "
+            "choose another with --endpoint tcp/127.0.0.1:PORT"
         )
-        return 2
-    tmp = Path(tempfile.mkdtemp(prefix="labvolt-demo-"))
-    daemon = start_daemon(args.endpoint, args.robot, args.scene, tmp)
+    lab = Lab(Path(tempfile.mkdtemp(prefix="labvolt-demo-")))
     code = 0
     quitting = threading.Event()
     try:
-        feed = ZenohFeed(args.robot, [args.endpoint])
-        app = LabvoltApp(feed, task, scene_dirs=[args.scene.parent, REPO / "scenes"])
+        feed = _start(lab, args, endpoint) if classroom else _start_one(lab, args, endpoint)
+        app = demo_app(feed, task, args.scene, classroom)
 
         def hang_up() -> None:  # the terminal closed: the app leaves at once, after this
-            stop_daemon(daemon)
+            lab.stop()
             if not args.keep:
-                shutil.rmtree(tmp, ignore_errors=True)
+                shutil.rmtree(lab.folder, ignore_errors=True)
 
         app.on_hang_up = hang_up
-        threading.Thread(
-            target=_leave_if_it_dies, args=(daemon, app, quitting), daemon=True
-        ).start()
+        threading.Thread(target=_leave_if_it_dies, args=(lab, app, quitting), daemon=True).start()
         app.run()
         quitting.set()
-        if daemon.poll() is not None and daemon.returncode not in (0, -signal.SIGINT):
+        if lab.exited_early():
             code = 1
+    except RuntimeError as exc:  # the router did not start
+        print(f"labvolt demo: {exc}", file=sys.stderr)
+        code = 1
     finally:
         quitting.set()
-        stop_daemon(daemon)
+        lab.stop()
         if code or args.keep:
             print(
-                f"labvolt demo: the daemon's output, log and journal are in {tmp}", file=sys.stderr
+                f"labvolt demo: the daemon's output, log and journal are in {lab.folder}",
+                file=sys.stderr,
             )
         else:
-            shutil.rmtree(tmp, ignore_errors=True)
-    if code:
-        tail = (tmp / "daemon.out").read_text(errors="replace").strip().splitlines()[-5:]
-        print("labvolt demo: the daemon exited early:\n  " + "\n  ".join(tail), file=sys.stderr)
+            shutil.rmtree(lab.folder, ignore_errors=True)
+    for said in lab.exited_early():
+        print(f"labvolt demo: {said}", file=sys.stderr)
     return code
+
+
+def _login_refused(login: str, arms: int, acl: bool) -> str | None:
+    from cli.classroom import INSTRUCTOR, robot_of
+
+    if not acl:
+        return "--login is the classroom's (--acl): without it nobody logs in"
+    if login != INSTRUCTOR and robot_of(login, arms) is None:
+        return f"--login {login}: the TUI logs in as {INSTRUCTOR} or student1..student{arms}"
+    return None
+
+
+def _start_one(lab: Lab, args: argparse.Namespace, endpoint: str) -> ZenohFeed:
+    """Today's demo: one daemon, listening on `endpoint` itself, and the TUI its peer."""
+    from tui.feed import ZenohFeed
+
+    proc = start_fake_daemon(args.robot, args.scene, lab.folder, listen=endpoint)
+    lab.daemons[args.robot] = Daemon(proc, lab.folder)
+    return ZenohFeed(args.robot, [endpoint])
+
+
+def _start(lab: Lab, args: argparse.Namespace, endpoint: str | None) -> ZenohFeed:
+    """A classroom: its router and arms, and the TUI logged in as `--login` (following that
+    student's own arm, else arm1)."""
+    from cli.classroom import INSTRUCTOR, robot_of, start_classroom
+    from cli.lab import free_port
+    from tui.feed import ZenohFeed
+
+    arms = args.arms or 1
+    where = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    room = start_classroom(lab, where, arms, args.scene, args.acl)
+    login = args.login or INSTRUCTOR
+    robot = robot_of(login, arms) or "arm1"
+    lines = [f"{arms} arm(s), {room.robots[0]}..{room.robots[-1]}, behind the router at {where}"]
+    if room.logins is not None:
+        lines += [
+            f"logins in {room.logins.folder}: users.txt (the router's dictionary), and a "
+            "client config a login (instructor.json5, student1.json5, ...)",
+            f"e.g. labvolt home --robot arm1 --zenoh-config {room.logins.config('student1')}",
+            f"the TUI logs in as {login}",
+        ]
+    print("labvolt demo: " + "\n  ".join(lines), file=sys.stderr, flush=True)
+    return ZenohFeed(robot, config_file=room.config(login))
