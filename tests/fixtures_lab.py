@@ -32,8 +32,12 @@ PASSWORDS = {
     "lab2": "lab2-pw",  # lab 2's router, logging in at lab 1
     "bob": "bob-pw",  # operator at lab 2
     "oscar": "oscar-pw",  # observer at lab 2
+    "student1": "student1-pw",  # the classroom's (deploy/router-classroom.json5)
+    "student2": "student2-pw",
+    "instructor": "instructor-pw",
 }
 LAB1_USERS = ("arm1", "arm2", "alice", "olga", "lab2")
+CLASSROOM_USERS = ("arm1", "arm2", "student1", "student2", "instructor")
 LAB2_USERS = ("bob", "oscar")
 
 
@@ -205,16 +209,23 @@ class Lab:
 
 
 @contextlib.contextmanager
-def make_lab(tmp: Path, robots: tuple[str, ...] = ("arm1",), far: bool = False) -> Iterator[Lab]:
-    """Router 1 (deploy/router.json5) with a daemon per robot behind it; with `far`, router
-    2 (deploy/router-lab2.json5) linked to router 1, logging in there as lab2."""
+def make_lab(
+    tmp: Path,
+    robots: tuple[str, ...] = ("arm1",),
+    far: bool = False,
+    template: str = "router.json5",
+    users: tuple[str, ...] = LAB1_USERS,
+) -> Iterator[Lab]:
+    """Router 1 (deploy/router.json5, or `template` there, with `users`' logins) with a
+    daemon per robot behind it; with `far`, router 2 (deploy/router-lab2.json5) linked to
+    router 1, logging in there as lab2."""
     e1 = endpoint(free_port())
     conf1 = derived(
-        DEPLOY / "router.json5",
+        DEPLOY / template,
         {
             "listen/endpoints": [e1],
             "transport/auth/usrpwd/dictionary_file": str(
-                write_dictionary(tmp / "users.txt", LAB1_USERS)
+                write_dictionary(tmp / "users.txt", users)
             ),
         },
     )

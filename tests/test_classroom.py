@@ -1,0 +1,143 @@
+"""A classroom's access control, against a real router: deploy/router-classroom.json5 (only
+its endpoint and dictionary changed) with the daemons of arm1 and arm2 behind it, each
+logged in as its robot. student1 commands arm1 only, watches and e-stops any arm; the
+instructor commands every arm. What the fake robots record is what moved. The shipped
+files are the ones `labvolt demo --arms 4 --acl` writes (cli/classroom.py).
+
+    .venv/bin/python -m pytest tests/test_classroom.py -v
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from cli.classroom import access_control, logins, write_logins
+from cli.lab import client_config
+from daemon.wire.client import Client, NoDaemon
+from tests.conftest import Watch, runs, wait_for
+from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, derived, make_lab
+
+CASE1_START = [22.26, -32.88, 25.56]
+CASE1_GOAL = [54.521, 20.685, 15.028]
+ROBOTS = ("arm1", "arm2")
+
+
+def _zenoh_json(text: str) -> dict[str, object]:
+    """A config as Zenoh reads it (its defaults filled in), whatever its spelling."""
+    out: dict[str, object] = json.loads(str(zenoh.Config.from_json5(text)))
+    return out
+
+
+def test_the_shipped_router_has_the_rules_the_demo_writes() -> None:
+    shipped = _zenoh_json((DEPLOY / "router-classroom.json5").read_text())
+    written = _zenoh_json(json.dumps({"mode": "router", "access_control": access_control(4)}))
+    assert shipped["access_control"] == written["access_control"]
+
+
+def test_the_shipped_student_config_is_the_one_the_demo_writes(tmp_path: Path) -> None:
+    router = "tcp/lab1.example.org:7447"
+    shipped = _zenoh_json((DEPLOY / "student1.json5").read_text())
+    assert shipped == _zenoh_json(client_config(router, "student1", "CHANGE-ME"))
+    room = write_logins(tmp_path / "logins", router, 2)
+    users = [line.split(":", 1)[0] for line in room.dictionary.read_text().splitlines()]
+    assert users == logins(2) == ["arm1", "arm2", "student1", "student2", "instructor"]
+    for path in [room.dictionary, *(room.config(u) for u in users)]:
+        assert path.stat().st_mode & 0o777 == 0o600, path
+    written = _zenoh_json(room.config("student1").read_text())
+    password = written["transport"]["auth"]["usrpwd"].pop("password")  # type: ignore[index]
+    shipped["transport"]["auth"]["usrpwd"].pop("password")  # type: ignore[index]
+    assert written == shipped
+    assert f"student1:{password}" in room.dictionary.read_text().splitlines()
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    tmp = tmp_path_factory.mktemp("classroom")
+    with make_lab(tmp, ROBOTS, template="router-classroom.json5", users=CLASSROOM_USERS) as lab:
+        yield lab
+
+
+def views(lab: Lab, user: str) -> dict[str, tuple[Client, Watch]]:
+    """`user`'s one session, a view and a watch of each arm, every daemon seen."""
+    c = lab.client(user, "arm1")
+    out = {}
+    for r in ROBOTS:
+        v = c if r == "arm1" else c.for_robot(r)
+        assert v.wait_alive(30), f"{user} never saw {r}"
+        out[r] = (v, Watch(v))
+    return out
+
+
+def homed(client: Client, watch: Watch) -> None:
+    wait_for(lambda: watch.mode() not in (None, "disconnected"), 30, "the controller")
+    if watch.mode() in ("estop", "fault"):
+        assert client.request_json("cmd/reset")["ok"]
+        wait_for(lambda: watch.mode() in ("idle", "unhomed"), 5, "reset")
+    if watch.mode() == "unhomed":
+        assert client.request_json("cmd/home")["ok"]
+    watch.wait_mode("idle", 20)
+
+
+@pytest.mark.process
+def test_a_student_commands_their_own_arm_only_and_may_stop_any(room: Lab) -> None:
+    student = views(room, "student1")
+    teacher = views(room, "instructor")
+    own, own_watch = student["arm1"]
+    other, other_watch = student["arm2"]
+    # their own arm: home, move, stop
+    homed(own, own_watch)
+    assert own.request_json("cmd/move", {"target": {"xyz_cm": CASE1_GOAL}})["ok"]
+    n = len(runs(room.rigs["arm1"]))
+    wait_for(lambda: len(runs(room.rigs["arm1"])) >= n + 3, 10, "arm1 streaming")
+    assert own.request_json("cmd/stop")["ok"]
+    own_watch.wait_mode("idle", 10)
+    # the other arm, moving at the instructor's command: watched, never commanded
+    homed(*teacher["arm2"])
+    moving = teacher["arm2"][0].request_json("cmd/move", {"target": {"xyz_cm": CASE1_GOAL}})
+    assert moving["ok"], moving
+    other_watch.wait_mode("moving", 10)
+    seq = other_watch.states[-1]["seq"]
+    for key, body in (("cmd/move", {"target": {"xyz_cm": CASE1_START}}), ("cmd/stop", None),
+                      ("cmd/home", None), ("cmd/scene", {"obstacles": []})):  # fmt: skip
+        t0 = time.monotonic()
+        with pytest.raises(NoDaemon):  # dropped at the router: no reply, at once
+            other.request_json(key, body, timeout=2.0)
+        assert time.monotonic() - t0 < 1.0, f"{key}: the denial took long"
+        assert other_watch.mode() == "moving", f"arm2 is {other_watch.mode()} after {key}"
+    wait_for(lambda: other_watch.states[-1]["seq"] > seq + 3, 5, "arm2's state at student1")
+    assert other_watch.mode() == "moving"
+    assert not any(
+        e["kind"] == "motion_aborted" for e in other_watch.events
+    ), other_watch.events
+    # any arm's e-stop, not its reset
+    assert other.request_json("cmd/estop")["ok"]
+    other_watch.wait_mode("estop", 2)
+    with pytest.raises(NoDaemon):
+        other.request_json("cmd/reset", timeout=2.0)
+    assert other_watch.mode() == "estop"
+    assert teacher["arm2"][0].request_json("cmd/reset")["ok"]
+    teacher["arm2"][1].wait_mode("idle", 10)
+
+
+@pytest.mark.process
+def test_the_instructor_commands_every_arm(room: Lab) -> None:
+    teacher = views(room, "instructor")
+    for r in ROBOTS:
+        homed(*teacher[r])
+    replies = {
+        r: v.request_json("cmd/move", {"target": {"xyz_cm": CASE1_START}})
+        for r, (v, _) in teacher.items()
+    }
+    for r, (v, w) in teacher.items():
+        assert replies[r]["ok"], replies[r]
+        w.wait_done(replies[r], 60)
+        assert v.request_json("cmd/estop")["ok"]
+        w.wait_mode("estop", 2)
+        assert v.request_json("cmd/reset")["ok"]
+        w.wait_mode("idle", 10)
