@@ -32,7 +32,6 @@ if __package__ in (None, ""):
 
 import argparse
 import contextlib
-import json
 import os
 import signal
 import subprocess
@@ -46,60 +45,28 @@ from functools import partial
 from typing import Any
 
 from bench.fleet_stats import ArmCost, Sample, Timing, mean_cost, slope, timing
-from bench.harness import BAUD, family, free_port, own_cpu_s, planner_workers, pss_mb, rss_mb
-from cli.launch import daemon_argv, fake_robot_argv, labvolt_argv
+from bench.harness import BAUD, family, own_cpu_s, planner_workers, pss_mb, rss_mb
+from cli.lab import client_config, free_port, router_config, start_router, stop_all
+from cli.launch import daemon_argv, fake_robot_argv
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE = REPO / "scenes" / "paper_case1.toml"
 GOALS = ([54.521, 20.685, 15.028], [21.62, -27.067, 20.614])
 STARTUP_S = 180.0  # sixteen daemons importing and spawning their workers on two cores
-LOOPBACK_ONLY = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
-
-
-def client_config(router: str) -> str:
-    """A Zenoh client of the router: how daemons and clients sit behind one (PITFALLS.md)."""
-    return json.dumps(
-        {"mode": "client", "connect": {"endpoints": [router]}, "scouting": LOOPBACK_ONLY}
-    )
-
-
-def router_config(router: str) -> str:
-    return json.dumps(
-        {"mode": "router", "listen": {"endpoints": [router]}, "scouting": LOOPBACK_ONLY}
-    )
-
-
-def stop_all(procs: list[subprocess.Popen[Any]], timeout_s: float = 15.0) -> None:
-    """SIGTERM to all at once, then SIGKILL to whoever is left after `timeout_s`; all reaped."""
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    end = time.monotonic() + timeout_s
-    for p in procs:
-        try:
-            p.wait(max(0.0, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 @contextlib.contextmanager
-def lab_router(tmp: Path) -> Iterator[tuple[subprocess.Popen[str], str]]:
-    """`labvolt router` on a free loopback port, until it says it listens there."""
+def lab_router(tmp: Path) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    """`labvolt router` on a free loopback port, once it listens there (cli/lab.py)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     conf = tmp / "router.json5"
     conf.write_text(router_config(endpoint))
-    proc = subprocess.Popen(
-        labvolt_argv("router", "--config", str(conf)), stdout=subprocess.PIPE, text=True
-    )
     try:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            if "listening" in line and endpoint in line:
-                break
-        else:
-            raise SystemExit("bench: the router never listened")
+        proc = start_router(conf, tmp / "router.out", endpoint)
+    except RuntimeError as exc:
+        raise SystemExit(f"bench: {exc}") from exc
+    try:
         yield proc, endpoint
     finally:
         stop_all([proc])
@@ -262,7 +229,7 @@ def daemon_side(daemon_pid: int) -> tuple[list[int], list[int]]:
     return [p for p in family(daemon_pid) if p not in workers], sorted(workers)
 
 
-def snapshot(arms: list[Arm], router: subprocess.Popen[str]) -> Window:
+def snapshot(arms: list[Arm], router: subprocess.Popen[bytes]) -> Window:
     per_arm = []
     for a in arms:
         own, workers = daemon_side(a.daemon.pid)
@@ -305,7 +272,7 @@ class Result:
 
 
 def run_n(
-    tmp: Path, n: int, router: tuple[subprocess.Popen[str], str], args: argparse.Namespace
+    tmp: Path, n: int, router: tuple[subprocess.Popen[bytes], str], args: argparse.Namespace
 ) -> Result:
     proc, endpoint = router
     robots = [f"arm{k}" for k in range(1, n + 1)]

@@ -11,7 +11,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -20,18 +19,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cli.lab import free_port
 from cli.launch import daemon_argv, fake_robot_argv, stop_process
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
 BAUD = 9600
 TICK = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(pred: Any, timeout: float, what: str) -> Any:

@@ -10,7 +10,6 @@ import json
 import multiprocessing.process
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -23,6 +22,7 @@ import pytest
 import zenoh
 
 import tests.profiles  # noqa: F401  (hypothesis's profile, loaded before any test module)
+from cli.lab import free_port as free_port  # the tests import it from here
 from cli.launch import FakeSetting, daemon_argv, fake_robot_argv, stop_process
 from daemon.journal import read_records
 from daemon.wire.client import Client
@@ -87,12 +87,6 @@ def _in_memory_unless_marked(request: pytest.FixtureRequest) -> Iterator[None]:
         mp.setattr(os, "openpty", _refuse("a pty"))
         mp.setattr(zenoh, "open", _refuse("a Zenoh session"))
         yield
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(predicate: Any, timeout: float, what: str, step: float = 0.02) -> Any:

@@ -21,7 +21,7 @@ from cli.classroom import access_control, logins, write_logins
 from cli.lab import client_config
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import Watch, runs, wait_for
-from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, derived, make_lab
+from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, make_lab
 
 CASE1_START = [22.26, -32.88, 25.56]
 CASE1_GOAL = [54.521, 20.685, 15.028]
@@ -112,9 +112,7 @@ def test_a_student_commands_their_own_arm_only_and_may_stop_any(room: Lab) -> No
         assert other_watch.mode() == "moving", f"arm2 is {other_watch.mode()} after {key}"
     wait_for(lambda: other_watch.states[-1]["seq"] > seq + 3, 5, "arm2's state at student1")
     assert other_watch.mode() == "moving"
-    assert not any(
-        e["kind"] == "motion_aborted" for e in other_watch.events
-    ), other_watch.events
+    assert not any(e["kind"] == "motion_aborted" for e in other_watch.events), other_watch.events
     # any arm's e-stop, not its reset
     assert other.request_json("cmd/estop")["ok"]
     other_watch.wait_mode("estop", 2)

@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from cli.launch import labvolt_argv
+from daemon.wire.client import Client
 from tests.conftest import REPO, free_port
 
 TMUX = shutil.which("tmux")
@@ -104,10 +105,10 @@ def _tree(pids: list[int]) -> list[int]:
     return out
 
 
-def demo_command(tmux: Tmux, endpoint: str) -> str:
+def demo_command(tmux: Tmux, endpoint: str, *more: str) -> str:
     # COLUMNS/LINES (pytest's own) would win over the terminal's real size
     env = f"env -u COLUMNS -u LINES XDG_STATE_HOME={tmux.state}"
-    return f"cd {REPO} && {env} {shlex.join(labvolt_argv('demo', '--endpoint', endpoint))}"
+    return f"cd {REPO} && {env} {shlex.join(labvolt_argv('demo', '--endpoint', endpoint, *more))}"
 
 
 def start_demo(tmux: Tmux) -> tuple[str, list[int], set[Path]]:
@@ -188,3 +189,82 @@ def test_a_daemon_that_will_not_start_ends_the_demo_with_its_reason(
     assert folder, said  # kept for the operator to read; this test's to remove
     shutil.rmtree(folder[0], ignore_errors=True)
     nothing_left(endpoint, [], set())
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below `pid` now (children of children too, whatever their session)."""
+    parent: dict[int, int] = {}
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            fields = Path(stat).read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parent[int(stat.split("/")[2])] = int(fields[1])
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+def _running(pid: int) -> bool:
+    """There, and not a zombie waiting for its new parent to reap it."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def start_classroom(tmux: Tmux, *more: str) -> tuple[list[int], set[Path]]:
+    """`labvolt demo --arms 4 [more]` in a 120x40 tmux window, up until a Zenoh client of
+    its router (the instructor, with --acl) sees every arm ready: everything the demo
+    started, and its folders and its fake robots'."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = demo_command(tmux, endpoint, "--arms", "4", *more).replace(" && ", " && exec ")
+    t0 = time.monotonic()
+    tmux.run("new-session", "-d", "-x", "120", "-y", "40", "-s", "demo", cmd)
+    demo = int(tmux.run("display", "-p", "-t", "demo", "#{pane_pid}"))
+    tmux.wait("UNHOMED", 90)
+    kids = _descendants(demo)
+    router = next(p for p in kids if "router" in _args(p))
+    folder = Path(_args(router)[_args(router).index("--config") + 1]).parent
+    login = folder / "logins" / "instructor.json5" if "--acl" in more else folder / "client.json5"
+    with Client("arm1", config_file=login) as c:
+        for robot in ("arm1", "arm2", "arm3", "arm4"):
+            assert c.for_robot(robot).wait_ready(120), f"{robot} never came up"
+    print(f"labvolt demo --arms 4 {' '.join(more)}: every arm ready in "
+          f"{time.monotonic() - t0:.1f} s")  # fmt: skip
+    started = _descendants(demo)
+    fakes = {
+        Path(a).parent for p in started for a in _args(p) if a.startswith("/tmp/labvolt-fake-")
+    }
+    assert len([p for p in started if "daemon" in _args(p)]) == 4 and len(fakes) == 4, started
+    return started, {folder, *fakes}
+
+
+def classroom_left(started: list[int], folders: set[Path]) -> None:
+    deadline = time.monotonic() + 30
+    while any(_running(p) for p in started) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [" ".join(_args(p)) for p in started if _running(p)]
+    assert left == [], f"left running: {left}"
+    assert [f for f in folders if f.exists()] == [], "a pty link or temporary folder is left"
+
+
+@pytest.mark.parametrize("more", [(), ("--acl",)], ids=["open", "acl"])
+def test_a_classroom_of_four_arms_ends_at_q(tmux: Tmux, more: tuple[str, ...]) -> None:
+    started, folders = start_classroom(tmux, *more)
+    tmux.run("send-keys", "-t", "demo", "q")
+    end = time.monotonic() + 40
+    while tmux.alive():
+        assert time.monotonic() < end, "the demo did not end after q:\n" + tmux.screen()
+        time.sleep(0.2)
+    classroom_left(started, folders)
+
+
+def test_a_closed_terminal_stops_the_classroom_too(tmux: Tmux) -> None:
+    started, folders = start_classroom(tmux, "--acl")
+    tmux.run("kill-server")
+    classroom_left(started, folders)
