@@ -10,6 +10,7 @@ files are the ones `labvolt demo --arms 4 --acl` writes (cli/classroom.py).
 from __future__ import annotations
 
 import json
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,6 +20,7 @@ import zenoh
 
 from cli.classroom import access_control, logins, write_logins
 from cli.lab import client_config
+from cli.launch import labvolt_argv
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import Watch, runs, wait_for
 from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, make_lab
@@ -113,6 +115,12 @@ def test_a_student_commands_their_own_arm_only_and_may_stop_any(room: Lab) -> No
     wait_for(lambda: other_watch.states[-1]["seq"] > seq + 3, 5, "arm2's state at student1")
     assert other_watch.mode() == "moving"
     assert not any(e["kind"] == "motion_aborted" for e in other_watch.events), other_watch.events
+    denied = subprocess.run(
+        labvolt_argv("stop", "--robot", "arm2", "--zenoh-config", str(room.config("student1"))),
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert denied.returncode == 1 and "access control" in denied.stderr, denied.stderr
+    assert other_watch.mode() == "moving"
     # any arm's e-stop, not its reset
     assert other.request_json("cmd/estop")["ok"]
     other_watch.wait_mode("estop", 2)
@@ -121,6 +129,14 @@ def test_a_student_commands_their_own_arm_only_and_may_stop_any(room: Lab) -> No
     assert other_watch.mode() == "estop"
     assert teacher["arm2"][0].request_json("cmd/reset")["ok"]
     teacher["arm2"][1].wait_mode("idle", 10)
+    # of student1's requests arm2's daemon saw the e-stop only: the rest never passed
+    journal = room.rigs["arm2"].journal_records()
+    seen = [
+        r.get("key")
+        for r in journal
+        if r.get("kind") == "request" and r["requester"]["zid"] == other.zid
+    ]
+    assert seen == ["cmd/estop"], seen
 
 
 @pytest.mark.process
