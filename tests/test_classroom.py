@@ -155,3 +155,19 @@ def test_the_instructor_commands_every_arm(room: Lab) -> None:
         w.wait_mode("estop", 2)
         assert v.request_json("cmd/reset")["ok"]
         w.wait_mode("idle", 10)
+
+
+@pytest.mark.process  # `labvolt demo`, refusing before it starts anything
+@pytest.mark.parametrize(
+    ("more", "said"),
+    [(("--login", "student1"), "without it nobody logs in"),
+     (("--arms", "2", "--acl", "--login", "student3"), "instructor or student1..student2"),
+     (("--arms", "2", "--acl", "--login", "arm1"), "instructor or student1..student2"),
+     (("--arms", "0"), "a number of arms from 1 to 64")],
+    ids=["login-without-acl", "no-such-student", "a-daemons-login", "no-arms"],
+)  # fmt: skip
+def test_the_demo_refuses_a_login_or_a_classroom_it_cannot_have(
+    more: tuple[str, ...], said: str
+) -> None:
+    done = subprocess.run(labvolt_argv("demo", *more), capture_output=True, text=True, timeout=30)
+    assert done.returncode == 2 and said in done.stderr, done.stderr

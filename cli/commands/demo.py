@@ -11,8 +11,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -20,7 +18,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.lab import Daemon, Lab, start_fake_daemon, stop_all
+from cli.lab import Daemon, Lab, start_fake_daemon
 
 if TYPE_CHECKING:
     from tui.app import LabvoltApp
@@ -82,11 +80,6 @@ def _arms(text: str) -> int:
     return int(text)
 
 
-def stop_daemon(proc: subprocess.Popen[bytes], timeout: float = 15.0) -> None:
-    """SIGINT (it stops its fake robot and removes its pty), then the whole group killed."""
-    stop_all([proc], timeout, signal.SIGINT)
-
-
 def port_in_use(endpoint: str) -> bool:
     """A `tcp/HOST:PORT` endpoint something already listens on (another daemon, maybe of a
     real arm: the demo must not drive that one)."""
@@ -146,11 +139,10 @@ def run(args: argparse.Namespace) -> int:
         refused = _login_refused(args.login, args.arms or 1, args.acl)
         if refused:
             return _fail(refused)
-    endpoint = args.endpoint
-    if endpoint is None and not classroom:
-        from daemon.wire.keys import default_endpoint
+    from daemon.wire.keys import default_endpoint
 
-        endpoint = default_endpoint()
+    # one arm: where its daemon listens, as ever; a classroom: its router's, else a free port
+    endpoint: str | None = args.endpoint if classroom else args.endpoint or default_endpoint()
     if endpoint is not None and port_in_use(endpoint):
         return _fail(
             f"{endpoint} is in use (another daemon?); "
@@ -160,7 +152,10 @@ def run(args: argparse.Namespace) -> int:
     code = 0
     quitting = threading.Event()
     try:
-        feed = _start(lab, args, endpoint) if classroom else _start_one(lab, args, endpoint)
+        if classroom or endpoint is None:
+            feed = _start(lab, args, endpoint)
+        else:
+            feed = _start_one(lab, args, endpoint)
         app = demo_app(feed, task, args.scene, classroom)
 
         def hang_up() -> None:  # the terminal closed: the app leaves at once, after this
