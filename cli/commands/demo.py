@@ -15,6 +15,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -34,6 +35,7 @@ MAX_ARMS = 64
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from cli.classroom import INSTRUCTOR
     from cli.commands.common import add_robot, epilog
+    from daemon.wire.keys import default_endpoint
 
     p.epilog = epilog(
         "labvolt demo   # then h homes, enter runs case 2, q quits and stops all",
@@ -42,7 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--endpoint",
-        default=None,
+        default=default_endpoint(),
+        action=_Given,
         metavar="ENDPOINT",
         help="Zenoh endpoint the demo's daemon listens on ($LABVOLT_ENDPOINT, else "
         "tcp/127.0.0.1:7447); with --arms, its router's (else a free loopback port)",
@@ -72,6 +75,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help=f"with --acl: the login the TUI uses ({INSTRUCTOR}, or studentK: it follows armK)",
     )
+
+
+class _Given(argparse.Action):
+    """Stores the value, and that it was given (a classroom's router takes a free port
+    unless told one)."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[object] | None,
+        option_string: str | None = None,
+    ) -> None:
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"{self.dest}_given", True)
 
 
 def _arms(text: str) -> int:
@@ -139,10 +157,9 @@ def run(args: argparse.Namespace) -> int:
         refused = _login_refused(args.login, args.arms or 1, args.acl)
         if refused:
             return _fail(refused)
-    from daemon.wire.keys import default_endpoint
-
     # one arm: where its daemon listens, as ever; a classroom: its router's, else a free port
-    endpoint: str | None = args.endpoint if classroom else args.endpoint or default_endpoint()
+    given = getattr(args, "endpoint_given", False)
+    endpoint: str | None = args.endpoint if given or not classroom else None
     if endpoint is not None and port_in_use(endpoint):
         return _fail(
             f"{endpoint} is in use (another daemon?); "
