@@ -20,7 +20,7 @@ import zenoh
 
 from cli.launch import daemon_argv, labvolt_argv, stop_process
 from daemon.wire.client import Client
-from tests.conftest import REPO, STARTUP_S, Rig, free_port, wait_for
+from tests.conftest import REPO, STARTUP_S, Rig, Watch, free_port, wait_for
 
 DEPLOY = REPO / "deploy"
 # every login of the tests' dictionaries (the names deploy/router*.json5 give roles to)
@@ -253,3 +253,14 @@ def make_lab(
         finally:
             for c in lab.clients:
                 c.close()
+
+
+def ready(operator: Client, watch: Watch) -> None:
+    """The arm homed and idle (whatever an earlier test left: an e-stop is reset)."""
+    wait_for(lambda: watch.mode() not in (None, "disconnected"), 15, "the controller")
+    if watch.mode() in ("estop", "fault"):
+        assert operator.request_json("cmd/reset")["ok"]
+        wait_for(lambda: watch.mode() in ("idle", "unhomed"), 5, "reset")
+    if watch.mode() == "unhomed":
+        assert operator.request_json("cmd/home")["ok"]
+    watch.wait_mode("idle", 15)

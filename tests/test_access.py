@@ -20,7 +20,7 @@ import zenoh
 from cli.launch import labvolt_argv
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import REPO, Watch, runs, wait_for
-from tests.fixtures_lab import Lab, client_config, make_lab, open_client
+from tests.fixtures_lab import Lab, client_config, make_lab, open_client, ready
 
 pytestmark = pytest.mark.process  # starts processes, ptys or Zenoh sessions
 
@@ -49,17 +49,6 @@ def observer(lab: Lab) -> Client:
 @pytest.fixture(scope="module")
 def watch(operator: Client) -> Watch:
     return Watch(operator)
-
-
-def ready(operator: Client, watch: Watch) -> None:
-    """The arm homed and idle (whatever an earlier test left: an e-stop is reset)."""
-    wait_for(lambda: watch.mode() not in (None, "disconnected"), 15, "the controller")
-    if watch.mode() in ("estop", "fault"):
-        assert operator.request_json("cmd/reset")["ok"]
-        wait_for(lambda: watch.mode() in ("idle", "unhomed"), 5, "reset")
-    if watch.mode() == "unhomed":
-        assert operator.request_json("cmd/home")["ok"]
-    watch.wait_mode("idle", 15)
 
 
 def requests_of(lab: Lab, zid: str) -> list[dict[str, object]]:

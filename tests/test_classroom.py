@@ -23,7 +23,7 @@ from cli.lab import client_config
 from cli.launch import labvolt_argv
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import Watch, runs, wait_for
-from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, make_lab
+from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, make_lab, ready
 
 CASE1_START = [22.26, -32.88, 25.56]
 CASE1_GOAL = [54.521, 20.685, 15.028]
@@ -76,16 +76,6 @@ def views(lab: Lab, user: str) -> dict[str, tuple[Client, Watch]]:
     return out
 
 
-def homed(client: Client, watch: Watch) -> None:
-    wait_for(lambda: watch.mode() not in (None, "disconnected"), 30, "the controller")
-    if watch.mode() in ("estop", "fault"):
-        assert client.request_json("cmd/reset")["ok"]
-        wait_for(lambda: watch.mode() in ("idle", "unhomed"), 5, "reset")
-    if watch.mode() == "unhomed":
-        assert client.request_json("cmd/home")["ok"]
-    watch.wait_mode("idle", 20)
-
-
 @pytest.mark.process
 def test_a_student_commands_their_own_arm_only_and_may_stop_any(room: Lab) -> None:
     student = views(room, "student1")
@@ -93,14 +83,14 @@ def test_a_student_commands_their_own_arm_only_and_may_stop_any(room: Lab) -> No
     own, own_watch = student["arm1"]
     other, other_watch = student["arm2"]
     # their own arm: home, move, stop
-    homed(own, own_watch)
+    ready(own, own_watch)
     assert own.request_json("cmd/move", {"target": {"xyz_cm": CASE1_GOAL}})["ok"]
     n = len(runs(room.rigs["arm1"]))
     wait_for(lambda: len(runs(room.rigs["arm1"])) >= n + 3, 10, "arm1 streaming")
     assert own.request_json("cmd/stop")["ok"]
     own_watch.wait_mode("idle", 10)
     # the other arm, moving at the instructor's command: watched, never commanded
-    homed(*teacher["arm2"])
+    ready(*teacher["arm2"])
     moving = teacher["arm2"][0].request_json("cmd/move", {"target": {"xyz_cm": CASE1_GOAL}})
     assert moving["ok"], moving
     other_watch.wait_mode("moving", 10)
@@ -143,7 +133,7 @@ def test_a_student_commands_their_own_arm_only_and_may_stop_any(room: Lab) -> No
 def test_the_instructor_commands_every_arm(room: Lab) -> None:
     teacher = views(room, "instructor")
     for r in ROBOTS:
-        homed(*teacher[r])
+        ready(*teacher[r])
     replies = {
         r: v.request_json("cmd/move", {"target": {"xyz_cm": CASE1_START}})
         for r, (v, _) in teacher.items()
