@@ -44,9 +44,8 @@ def robot_of(login: str, arms: int) -> str | None:
 
 def logins(arms: int) -> list[str]:
     """Every login of the classroom: the daemons, the students, the instructor."""
-    return [robot(k) for k in range(1, arms + 1)] + [
-        student(k) for k in range(1, arms + 1)
-    ] + [INSTRUCTOR]  # fmt: skip
+    ks = range(1, arms + 1)
+    return [*map(robot, ks), *map(student, ks), INSTRUCTOR]
 
 
 def _rule(id_: str, flows: list[str], messages: list[str], keys: list[str]) -> dict[str, Any]:

@@ -5,6 +5,10 @@ nothing it started is left (no process, no pty link, no temporary folder). Each 
 gets a state directory of its own (XDG_STATE_HOME): a daemon for arm1 that another test run
 on this machine holds must not stop ours (the daemon's one-per-robot lock lives there).
 
+A classroom (`--arms 4`, open and with `--acl`) is started the same way, until a Zenoh client
+of its router (the instructor, with --acl) sees every arm ready; after q, or the terminal
+closed, nothing below the demo's process is left, nor its folders.
+
 `LABVOLT_DEMO_CAPTURE=FILE` also writes the final screen there (the README's screenshot)."""
 
 from __future__ import annotations
