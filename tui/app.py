@@ -3,7 +3,8 @@
 Everything shown comes from the daemon's public keys (through tui.feed): `state` at the
 control rate, `events`, the liveliness token, and the replies to this UI's own requests.
 No Zenoh call runs on the event loop. E-stop (`space`, `e`) is caught before any screen,
-dialog or focused input sees the key: it cannot be swallowed.
+dialog or focused input sees the key: it cannot be swallowed. In the lab view (tui/lab.py,
+`l`) it goes to the arm selected there, and the single-arm view's keys are off.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ from daemon.wire.schema import GripperRequest, JogRequest, Reply, State
 from drivers.labvolt5250.model import JOINTS, ArmModel
 from tui.feed import Feed
 from tui.footer import KeysFooter
-from tui.keys import JOG_STEP_DEG, KEYS, bindings
+from tui.keys import JOG_STEP_DEG, KEYS, LAB_KEYS, bindings
+from tui.lab import LabScreen
 from tui.model import (
     LATCHED_CODES,
     Model,
@@ -59,6 +61,8 @@ from tui.task_runner import TaskRunner
 from tui.views import Picture, SceneView, arm_points, executed_array
 
 ESTOP_KEYS = frozenset({"space", "e", "E"})
+# the single-arm view's actions: off (not in the footer, nor the palette) in the lab view
+MAIN_ACTIONS = frozenset(k.action.partition("(")[0] for k in KEYS) - {"estop", "quit"}
 
 
 class LabvoltApp(App[None]):
@@ -78,7 +82,9 @@ class LabvoltApp(App[None]):
         arm: ArmModel | None = None,
         live: bool = True,
         scene_dirs: Iterable[Path] = (),
+        start_in_lab: bool = False,
     ) -> None:
+        """`start_in_lab`: the lab view first (every arm on the network), not the arm's."""
         super().__init__()
         self.feed = feed
         self.arm = arm or ArmModel()
@@ -86,6 +92,7 @@ class LabvoltApp(App[None]):
         self.model = Model(robot=feed.robot, where=feed.where, task=task)
         self.live = live
         self.scene_dirs = list(scene_dirs)
+        self.start_in_lab = start_in_lab
         self.selected = 0  # the joint the arrows and [ ] jog
         self.on_hang_up: Callable[[], None] | None = None  # `labvolt demo` stops its daemon
         self._last_state_at: float | None = None
@@ -132,6 +139,8 @@ class LabvoltApp(App[None]):
         self.redraw()
         if self.live:
             self.set_interval(0.5, self._check_stale)
+        if self.start_in_lab:
+            self.action_lab()
         await self.feed.start(self)
 
     def _hang_up(self) -> None:
@@ -159,10 +168,27 @@ class LabvoltApp(App[None]):
         await super().on_event(event)
 
     def get_system_commands(self, screen: Screen[object]) -> Iterable[SystemCommand]:
+        lab = self._lab_screen()
         for k in KEYS:
-            if k.palette is not None:
+            if k.palette is not None and self.check_action(k.action.partition("(")[0], ()):
                 yield SystemCommand(*k.palette, functools.partial(self.run_action, k.action))
+        if lab is not None:
+            for k in LAB_KEYS:
+                if k.palette is not None:
+                    run = functools.partial(self.run_action, k.action, lab)
+                    yield SystemCommand(*k.palette, run)
         yield from super().get_system_commands(screen)
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        """The single-arm view's keys are off in the lab view (it has keys of its own)."""
+        return not (action in MAIN_ACTIONS and self._lab_screen() is not None)
+
+    def _lab_screen(self) -> LabScreen | None:
+        """The lab view, when it is the screen shown (under the palette, say, too)."""
+        for screen in reversed(self.screen_stack):
+            if isinstance(screen, LabScreen):
+                return screen
+        return None
 
     # ---- the feed (called on the loop) ------------------------------------------
 
@@ -232,7 +258,7 @@ class LabvoltApp(App[None]):
             self.query_one("#log", RichLog).write(line)
 
     def _check_stale(self) -> None:
-        if self._drawable():
+        if self._drawable() and self._lab_screen() is None:
             self._banner()
 
     def _drawable(self) -> bool:
@@ -244,8 +270,9 @@ class LabvoltApp(App[None]):
     # ---- drawing ------------------------------------------------------------------
 
     def redraw(self) -> None:
-        """Every panel and view from the model (queries by id: Textual caches those)."""
-        if not self._drawable():
+        """Every panel and view from the model (queries by id: Textual caches those); not
+        while the lab view hides them (drawn again when it goes)."""
+        if not self._drawable() or self._lab_screen() is not None:
             return
         m = self.model
         self.query_one("#topbar", TopBar).show(m)
@@ -313,6 +340,10 @@ class LabvoltApp(App[None]):
         return reply
 
     def action_estop(self) -> None:
+        lab = self._lab_screen()
+        if lab is not None:
+            lab.estop_selected()
+            return
         self.estop_pressed_at = self.estop_shown_from = time.monotonic()
         self.run_worker(self._estop(), group="estop")
 
@@ -412,6 +443,15 @@ class LabvoltApp(App[None]):
         if robot is None or robot == self.model.robot:
             return
         self.run_worker(self._switch(robot), group="cmd")
+
+    def action_lab(self) -> None:
+        """The lab view over this one; it goes with the robot to follow, or None."""
+        if self._lab_screen() is None:
+            self.push_screen(LabScreen(self.feed, lambda: self.model), self._lab_left)
+
+    def _lab_left(self, robot: str | None) -> None:
+        self._robot_chosen(robot)
+        self.redraw()
 
     async def _switch(self, robot: str) -> None:
         robots = set(self.model.robots)

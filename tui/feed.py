@@ -6,9 +6,11 @@ app's event loop: callbacks hand each message to the loop with `call_soon_thread
 has a thread of its own so a slow plan can never queue ahead of it.
 
 A feed delivers to a `Sink` (the app): `feed_state`, `feed_event`, `feed_alive`,
-`feed_reply`, all called on the app's loop. A `RecordedFeed` replays a JSON-lines file (as
-`ZenohFeed(record=...)` writes it) or a fixed list: the same messages in the same order,
-hence the same screen (snapshot tests, demos without a daemon).
+`feed_reply`, all called on the app's loop. The lab view's messages, every arm's, go to a
+LabInbox instead (tui/lab_inbox.py), which the lab screen empties on its own timer. A
+`RecordedFeed` replays a JSON-lines file (as `ZenohFeed(record=...)` writes it) or a fixed
+list: the same messages in the same order, hence the same screen (snapshot tests, demos
+without a daemon).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import contextlib
 import json
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,10 +29,12 @@ from typing import IO, Any, Protocol
 from pydantic import BaseModel
 
 from daemon.wire.api_table import ESTOP
-from daemon.wire.client import Client, NoDaemon
+from daemon.wire.client import Client, NoDaemon, Subscription
 from daemon.wire.events import Event, parse_event
 from daemon.wire.keys import default_endpoint
+from daemon.wire.lab import StopResult, stop_all
 from daemon.wire.schema import Reply, State
+from tui.lab_inbox import LabInbox
 
 
 class Sink(Protocol):
@@ -48,8 +52,11 @@ class Feed(Protocol):
     async def request(
         self, key: str, body: BaseModel | None = None, timeout: float = 10.0, what: str = ""
     ) -> Reply: ...
-    async def estop(self) -> Reply: ...
+    async def estop(self, robot: str | None = None) -> Reply: ...
+    async def stop_all(self, robots: Sequence[str], timeout_s: float) -> tuple[StopResult, ...]: ...
     async def switch(self, robot: str) -> None: ...
+    async def follow_lab(self, inbox: LabInbox) -> None: ...
+    async def leave_lab(self, inbox: LabInbox) -> None: ...
     def close(self) -> None: ...
 
 
@@ -79,6 +86,11 @@ class ZenohFeed:
         self._record_lock = threading.Lock()
         self._t0 = time.monotonic()
         self._closed = False
+        # the lab view's inbox and its subscriptions (every arm's state and events), on the
+        # session of the moment: declared again on the new one when the UI switches robot
+        self._lab_lock = threading.Lock()
+        self._lab: LabInbox | None = None
+        self._lab_subs: list[Subscription] = []
 
     def _client_for(self, robot: str) -> Client:
         return Client(robot, self._connect, self._listen, self._config)
@@ -94,12 +106,41 @@ class ZenohFeed:
         client.on_state(self._on_state)
         client.on_events(self._on_event)
         client.on_alive(self._on_alive)
+        with self._lab_lock:
+            self._client = client
+            self._lab_subs = self._lab_subscriptions(client, self._lab)
         return client
+
+    @staticmethod
+    def _lab_subscriptions(client: Client | None, inbox: LabInbox | None) -> list[Subscription]:
+        if client is None or inbox is None:
+            return []
+        return [client.on_every_state(inbox.put_state), client.on_every_event(inbox.put_event)]
+
+    def _follow_lab(self, inbox: LabInbox, follow: bool) -> None:
+        with self._lab_lock:
+            if not follow and inbox is not self._lab:
+                return  # another inbox's turn already (a lab view left and entered again)
+            old, self._lab_subs, self._lab = self._lab_subs, [], inbox if follow else None
+            for sub in old:
+                sub.close()
+            self._lab_subs = self._lab_subscriptions(self._client, self._lab)
+
+    async def follow_lab(self, inbox: LabInbox) -> None:
+        """Every arm's `state` and `events` into `inbox`, one subscription each for the
+        whole network (`labvolt/*/state`), until `leave_lab(inbox)`."""
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._pool, self._follow_lab, inbox, True)
+
+    async def leave_lab(self, inbox: LabInbox) -> None:
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._pool, self._follow_lab, inbox, False)
 
     async def switch(self, robot: str) -> None:
         """Follow another daemon: a new session for it (rare, and simplest to get right)."""
         assert self._loop is not None
-        old, self._client = self._client, None
+        with self._lab_lock:
+            old, self._client, self._lab_subs = self._client, None, []  # closed with `old`
         self.robot = robot
         if old is not None:
             await self._loop.run_in_executor(self._pool, old.close)
@@ -139,10 +180,19 @@ class ZenohFeed:
 
     # ---- requests -------------------------------------------------------------------
 
-    def _request(self, key: str, body: BaseModel | None, timeout: float, what: str) -> Reply:
+    def _connected(self) -> Client:
         client = self._client
         if client is None:
             raise NoDaemon("not connected to Zenoh yet")
+        return client
+
+    def _request(
+        self, key: str, body: BaseModel | None, timeout: float, what: str, robot: str | None = None
+    ) -> Reply:
+        client = self._connected()
+        if robot is not None and robot != client.robot:
+            with client.for_robot(robot) as other:
+                return other.request(key, body, timeout)  # the lab's: not this UI's recording
         reply = client.request(key, body, timeout)
         if what:  # what the operator sees (a reply shown on the screen): replayable
             rec = {"key": key, "what": what, "stamp": time.time()}
@@ -155,14 +205,23 @@ class ZenohFeed:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._pool, self._request, key, body, timeout, what)
 
-    async def estop(self) -> Reply:
+    async def estop(self, robot: str | None = None) -> Reply:
+        """cmd/estop to the robot followed (or to `robot`, over the same session), on the
+        e-stop's own thread: never queued behind a plan."""
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(
-            self._estop_pool, self._request, ESTOP.key, None, 2.0, "e-stop"
+            self._estop_pool, self._request, ESTOP.key, None, 2.0, "e-stop", robot
         )
+
+    async def stop_all(self, robots: Sequence[str], timeout_s: float) -> tuple[StopResult, ...]:
+        """A controlled stop of every arm in `robots` at once (daemon/wire/lab.py), off the
+        loop and off the request threads (a stop is never queued behind a plan either)."""
+        return await asyncio.to_thread(lambda: stop_all(self._connected(), robots, timeout_s))
 
     def close(self) -> None:
         self._closed = True
+        with self._lab_lock:
+            self._lab, self._lab_subs = None, []  # closed with the client
         if self._client is not None:
             self._client.close()
         self._client = None
@@ -253,11 +312,22 @@ class RecordedFeed:
         self.requests.append(key)
         return Reply.refuse("link_down", "a recording is playing: there is no daemon to ask")
 
-    async def estop(self) -> Reply:
+    async def estop(self, robot: str | None = None) -> Reply:
         return await self.request(ESTOP.key)
+
+    async def stop_all(self, robots: Sequence[str], timeout_s: float) -> tuple[StopResult, ...]:
+        said = "a recording is playing: there is no daemon to ask"
+        self.requests += ["cmd/stop"] * len(robots)
+        return tuple(StopResult(r, "refused", "link_down", said) for r in sorted(robots))
 
     async def switch(self, robot: str) -> None:
         self.robot = robot
+
+    async def follow_lab(self, inbox: LabInbox) -> None:
+        """A recording holds one arm's messages, delivered to the app: the lab stays empty."""
+
+    async def leave_lab(self, inbox: LabInbox) -> None:
+        pass
 
     def close(self) -> None:
         if self._task is not None:

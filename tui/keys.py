@@ -1,8 +1,10 @@
 """The operator's keys, defined once: the app's bindings (so its footer) and its command
-palette come from KEYS, and a test holds the README's key table to it."""
+palette come from KEYS, the lab view's from LAB_KEYS, and a test holds the README's key
+tables to them."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from textual.binding import Binding, BindingType
@@ -63,14 +65,34 @@ KEYS: tuple[Key, ...] = (
         ("Scene", "Choose a scene file or edit start, goal, obstacles (o)")),
     Key(("d",), "daemons", "Daemons", "the daemons on the network: follow another robot",
         ("Daemons", "List the daemons on the network, switch robot (d)")),
+    Key(("l",), "lab", "Lab", "the lab view: every arm on the network, one row each (its keys "
+        "below)", ("Lab view", "Every arm on the network, one row each (l)"),
+        shown=False),  # not in the footer: it is full at 80 columns
     Key(("q",), "quit", "Quit", "quit", None),
 )  # fmt: skip
 # Textual's own key for its command palette (App.COMMAND_PALETTE_BINDING), in the README too
 PALETTE_DESCRIPTION = "the command palette: every action above"
 
+# the lab view's own keys (tui/lab.py); space and e are the app's, sent to the selected arm
+LAB_KEYS: tuple[Key, ...] = (
+    Key(("up",), "cursor(-1)", "Arm", "select an arm",
+        ("Previous arm", "Select the arm above (up)"), "↑↓"),
+    Key(("down",), "cursor(1)", "Arm", "select an arm",
+        ("Next arm", "Select the arm below (down)"), shown=False),
+    Key(("enter",), "follow", "Follow", "follow the selected arm in the single-arm view",
+        ("Follow", "Follow the selected arm in the single-arm view (enter)")),
+    Key(("S",), "stop_all", "Stop all",
+        "stop all: a controlled stop to every arm at once, each answering within 2 s; its "
+        "column says per arm: stopped, refused (the daemon's code), or not yours (no reply: "
+        "behind an access-control router, an arm this login may not command)",
+        ("Stop all", "Controlled stop of every arm this login may command (S)"), "S"),
+    Key(("l", "escape"), "main", "Main", "back to the single-arm view, the arm it followed",
+        ("Single-arm view", "Back to the arm followed (l or escape)")),
+)  # fmt: skip
 
-def bindings() -> list[BindingType]:
-    """The app's BINDINGS: each key of KEYS, the first of an action's keys in the footer."""
+
+def bindings(keys: Iterable[Key] = KEYS) -> list[BindingType]:
+    """BINDINGS of `keys` (the app's: KEYS), the first of an action's keys in the footer."""
     return [
         Binding(
             key,
@@ -80,6 +102,6 @@ def bindings() -> list[BindingType]:
             key_display=k.key_display if i == 0 else None,
             priority=k.priority,
         )
-        for k in KEYS
+        for k in keys
         for i, key in enumerate(k.keys)
     ]

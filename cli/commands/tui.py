@@ -17,6 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "labvolt tui",
         "labvolt tui --scene scenes/paper_case2.toml",
         "labvolt tui --robot arm2 --connect tcp/10.0.0.5:7447",
+        "labvolt tui --lab --zenoh-config operator.json5   # every arm behind the lab's router",
         "labvolt tui --replay session.jsonl   # a --record file, no daemon",
     )
     add_endpoints(p)
@@ -24,6 +25,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", type=Path, help="append every message received to FILE (JSON lines)")
     p.add_argument(
         "--replay", type=Path, help="play a --record file instead of connecting (no daemon)"
+    )
+    p.add_argument(
+        "--lab",
+        action="store_true",
+        help="start in the lab view: every arm on the network, one row each (l toggles)",
     )
 
 
@@ -55,5 +61,11 @@ def run(args: argparse.Namespace) -> int:
             return 2
     else:
         feed = ZenohFeed(args.robot, args.connect, args.listen, args.zenoh_config, args.record)
-    LabvoltApp(feed, task, live=args.replay is None, scene_dirs=scene_dirs(args.scene)).run()
+    LabvoltApp(
+        feed,
+        task,
+        live=args.replay is None,
+        scene_dirs=scene_dirs(args.scene),
+        start_in_lab=args.lab,
+    ).run()
     return 0

@@ -70,9 +70,11 @@ from daemon.wire.events import (
 from daemon.wire.keys import (
     ALIVE_PATTERN,
     default_endpoint,
+    every_robot,
     make_zenoh_config,
     prefix,
     request_attachment,
+    robot_of,
     robot_of_alive_key,
 )
 from daemon.wire.schema import (
@@ -475,6 +477,15 @@ class Client:
         closed."""
         return self._subscribe(EVENTS.key, lambda data: callback(EVENTS.parse(data)))
 
+    def on_every_state(self, callback: Callable[[str, State], None]) -> Subscription:
+        """Call `callback(robot, state)` (on a Zenoh thread) with every daemon's `state` on
+        the network: one subscription for a whole lab, whichever robot this client is of."""
+        return self._subscribe_every(STATE.key, lambda r, data: callback(r, STATE.parse(data)))
+
+    def on_every_event(self, callback: Callable[[str, Event], None]) -> Subscription:
+        """Call `callback(robot, event)` (on a Zenoh thread) with every daemon's events."""
+        return self._subscribe_every(EVENTS.key, lambda r, data: callback(r, EVENTS.parse(data)))
+
     # ---- which daemons are there -------------------------------------------------
 
     def robots(self, timeout: float = 1.0) -> list[str]:
@@ -537,6 +548,14 @@ class Client:
             deliver(sample.payload.to_bytes())
 
         return self._keep(self.session.declare_subscriber(self.prefix + key, on_sample))
+
+    def _subscribe_every(self, key: str, deliver: Callable[[str, bytes], None]) -> Subscription:
+        def on_sample(sample: zenoh.Sample) -> None:
+            robot = robot_of(str(sample.key_expr), key)
+            if robot is not None:
+                deliver(robot, sample.payload.to_bytes())
+
+        return self._keep(self.session.declare_subscriber(every_robot(key), on_sample))
 
     def _keep(self, subscriber: zenoh.Subscriber[Any]) -> Subscription:
         sub = Subscription(self, subscriber)

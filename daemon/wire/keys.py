@@ -28,7 +28,15 @@ def default_endpoint() -> str:
 
 
 # the keys under labvolt/<robot>/ are in daemon/wire/api_table.py
-ALIVE_PATTERN = "labvolt/*/alive"
+
+
+def every_robot(key: str) -> str:
+    """`key` of every robot on the network (`state` -> `labvolt/*/state`): one subscription
+    for a whole lab, cheaper than one a robot."""
+    return f"labvolt/*/{key}"
+
+
+ALIVE_PATTERN = every_robot("alive")
 """Every daemon's liveliness token: one per robot id."""
 
 
@@ -36,12 +44,18 @@ def prefix(robot: str) -> str:
     return f"labvolt/{robot}/"
 
 
+def robot_of(key_expr: str, key: str) -> str | None:
+    """`labvolt/<robot>/<key>` -> robot; None for any other key expression."""
+    head, sep, rest = key_expr.partition("/")
+    robot, sep2, tail = rest.partition("/")
+    if head == "labvolt" and sep and sep2 and robot and tail == key:
+        return robot
+    return None
+
+
 def robot_of_alive_key(key: str) -> str | None:
     """`labvolt/<robot>/alive` -> robot; None for any other key."""
-    parts = key.split("/")
-    if len(parts) == 3 and parts[0] == "labvolt" and parts[2] == "alive" and parts[1]:
-        return parts[1]
-    return None
+    return robot_of(key, "alive")
 
 
 def request_attachment(timeout_s: float) -> bytes:
