@@ -18,6 +18,8 @@ from typing import Any
 
 import zenoh
 
+from bench.fleet import client_config as client_mode_config
+from bench.fleet import router_config as open_router_config
 from cli.launch import daemon_argv, labvolt_argv, stop_process
 from daemon.wire.client import Client
 from tests.conftest import REPO, STARTUP_S, Rig, free_port, wait_for
@@ -151,10 +153,15 @@ class LabRig(Rig):
 
 @contextlib.contextmanager
 def lab_rig(
-    tmp: Path, robot: str, router_endpoint: str, config_text: str | None = None
+    tmp: Path,
+    robot: str,
+    router_endpoint: str,
+    config_text: str | None = None,
+    env: dict[str, str] | None = None,
 ) -> Iterator[LabRig]:
     """Robot `robot`'s fake robot and daemon, the daemon logging in to the router as `robot`
-    (deploy/daemon-arm1.json5 with this robot's name and password), or with `config_text`."""
+    (deploy/daemon-arm1.json5 with this robot's name and password), or with `config_text`;
+    `env`: the daemon's extra LABVOLT_* settings."""
     d = tmp / robot
     d.mkdir()
     conf = d / "daemon.json5"
@@ -175,7 +182,7 @@ def lab_rig(
     r.robot, r.zenoh_config = robot, conf
     try:
         r.start_fake()
-        r.start_daemon()
+        r.start_daemon(env)
         yield r
     finally:
         r.stop()
@@ -242,3 +249,31 @@ def make_lab(tmp: Path, robots: tuple[str, ...] = ("arm1",), far: bool = False) 
         finally:
             for c in lab.clients:
                 c.close()
+
+
+@dataclass
+class OpenLab:
+    """A router with no logins and no access control, a daemon per robot behind it, and a
+    client's config file for it (client mode, no credentials)."""
+
+    router: Router
+    rigs: dict[str, LabRig]
+    client_config: Path
+
+
+@contextlib.contextmanager
+def open_lab(
+    tmp: Path, robots: tuple[str, ...], env: dict[str, str] | None = None
+) -> Iterator[OpenLab]:
+    """A lab where every login may command every arm (bench/fleet.py's router and client
+    configs): each daemon a Zenoh client of the router, with `env` (QUICK_MOTIONS, say)."""
+    e = endpoint(free_port())
+    conf = tmp / "client.json5"
+    conf.write_text(client_mode_config(e))
+    with contextlib.ExitStack() as stack:
+        r = stack.enter_context(router(tmp, "router", open_router_config(e), e))
+        rigs = {
+            robot: stack.enter_context(lab_rig(tmp, robot, e, conf.read_text(), env))
+            for robot in robots
+        }
+        yield OpenLab(r, rigs, conf)

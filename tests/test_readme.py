@@ -1,6 +1,6 @@
 """The README's "first ten minutes": near the top, short, says what a scene is before the
 word is used anywhere else, and names only keys the terminal UI binds, to the actions it
-says they do. Its key table is the terminal UI's keys (tui/keys.py)."""
+says they do. Its key tables are the terminal UI's keys and its lab view's (tui/keys.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from textual.keys import _character_to_key
 
 from tests.conftest import REPO
 from tui.app import LabvoltApp
-from tui.keys import KEYS, PALETTE_DESCRIPTION
+from tui.keys import KEYS, LAB_KEYS, PALETTE_DESCRIPTION, Key
 
 README = (REPO / "README.md").read_text()
 SAID = {  # what the section says each key does -> the app's action
@@ -55,12 +55,12 @@ def test_every_key_it_names_is_bound_to_what_it_says() -> None:
         assert bound.get(key) == action, (key, bound.get(key))
 
 
-def key_table() -> list[tuple[frozenset[str], str]]:
-    """The rows of the README's table headed "| key | action |", wherever it is: (the keys
-    named in the row's first cell, as Textual names them; its second cell)."""
+def key_table(head: str = "action") -> list[tuple[frozenset[str], str]]:
+    """The rows of the README's table headed "| key | action |" (or `head`), wherever it is:
+    (the keys named in the row's first cell, as Textual names them; its second cell)."""
     lines = README.splitlines()
     start = next(
-        i for i, line in enumerate(lines) if re.fullmatch(r"\|\s*key\s*\|\s*action\s*\|", line)
+        i for i, line in enumerate(lines) if re.fullmatch(rf"\|\s*key\s*\|\s*{head}\s*\|", line)
     )
     rows = []
     for line in lines[start + 2 :]:
@@ -75,11 +75,20 @@ def key_table() -> list[tuple[frozenset[str], str]]:
 def test_the_key_table_is_the_apps_keys() -> None:
     """Row by row, in the footer's order: the keys bound to each action and what the README
     says it does (consecutive actions with the same words share a row), then the palette's."""
+    rows = table_rows(KEYS)
+    rows.append((frozenset({App.COMMAND_PALETTE_BINDING}), PALETTE_DESCRIPTION))
+    assert key_table() == rows
+
+
+def table_rows(keys: tuple[Key, ...]) -> list[tuple[frozenset[str], str]]:
     rows: list[tuple[frozenset[str], str]] = []
-    for k in KEYS:
+    for k in keys:
         if rows and rows[-1][1] == k.description:
             rows[-1] = (rows[-1][0] | set(k.keys), k.description)
         else:
             rows.append((frozenset(k.keys), k.description))
-    rows.append((frozenset({App.COMMAND_PALETTE_BINDING}), PALETTE_DESCRIPTION))
-    assert key_table() == rows
+    return rows
+
+
+def test_the_lab_key_table_is_the_lab_views_keys() -> None:
+    assert key_table("in the lab view") == table_rows(LAB_KEYS)

@@ -132,7 +132,7 @@ class LabScreen(Screen[str | None]):
         self._head(m, len(rows))
         table = self.query_one(DataTable)
         if list(rows) != list(self._shown):  # arms came or went: the rows anew, in order
-            selected = self.selected()
+            selected = self.selected() or m.robot  # at first, the arm followed
             table.clear()
             for robot, row in rows.items():
                 table.add_row(*row, key=robot)

@@ -41,7 +41,7 @@ class TopBar(Panel):
             t.append(f"  scene {m.task.name}", style="grey70")
         others = sorted(m.robots - {m.robot})
         if others:
-            t.append(f"  daemons: {', '.join(others)} (d)", style="grey70")
+            t.append(f"  daemons: {', '.join(others)} (d; l: lab view)", style="grey70")
         self.put(t)
 
 

@@ -1,16 +1,22 @@
-"""The lab view's pure parts: the rows folded from every arm's messages and alive tokens, the
-inbox that coalesces them between two redraws, the keys' spelling. No terminal, no daemon:
-tests/test_tui_lab.py drives the screen against four real daemons."""
+"""The lab view without a daemon: the rows folded from every arm's messages and alive tokens,
+the inbox that coalesces them between two redraws, and the screen's keys over a recorded feed
+that refuses every request (and counts them). tests/test_tui_lab.py drives the screen against
+four real daemons."""
 
 from __future__ import annotations
 
 import threading
 
+from textual.widgets import DataTable, Static
+from textual.widgets._footer import FooterKey
+
 from daemon.wire.keys import every_robot, robot_of
 from daemon.wire.lab import StopResult
 from daemon.wire.schema import FaultInfo, MotionInfo, Reply
 from tests.test_tui_units import event, state
-from tui.lab import cells, stop_cell
+from tui.app import LabvoltApp
+from tui.feed import RecordedFeed
+from tui.lab import LabScreen, cells, stop_cell
 from tui.lab_inbox import LabInbox
 from tui.lab_model import GONE_KEEP_S, LabModel, natural_key, stop_summary
 
@@ -141,3 +147,57 @@ def test_every_robots_keys() -> None:
     assert robot_of("labvolt/arm7/events", "state") is None
     assert robot_of("labvolt/arm7/cmd/stop", "cmd/stop") == "arm7"
     assert robot_of("labvolt//state", "state") is None
+
+
+def test_labvolt_tui_lab_starts_in_the_lab_view() -> None:
+    from cli.main import build_parser
+
+    assert build_parser().parse_args(["tui", "--lab"]).lab is True
+    assert build_parser().parse_args(["tui"]).lab is False
+
+
+async def test_the_lab_views_keys_and_only_those() -> None:
+    """Started in the lab view: its keys in the footer and the palette, the single-arm view's
+    off; e-stop goes to the selected arm, S to every arm (each refused here: a recording),
+    enter follows the selected arm, l goes back and forth."""
+    feed = RecordedFeed([], paced=False)
+    app = LabvoltApp(feed, live=False, start_in_lab=True)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        assert isinstance(app.screen, LabScreen)
+        app.model.robots |= {"arm1", "arm2", "arm10"}
+        await pilot.pause(0.4)
+        table = app.screen.query_one(DataTable)
+        assert [str(k.value) for k in table.rows] == ["arm1", "arm2", "arm10"]
+        shown = {k.key_display for k in app.query(FooterKey)} | {
+            k.key_display for k in app.screen.query(FooterKey)
+        }
+        assert {"space/e", "↑↓", "⏎", "S", "l", "q"} <= shown, shown
+        titles = {c.title for c in app.get_system_commands(app.screen)}
+        assert {"E-stop", "Follow", "Stop all", "Single-arm view", "Next arm"} <= titles
+        assert not {"Home", "Run", "Jog +", "Lab view"} & titles
+        await pilot.press("h", "p", "g", "o", "d")  # the single-arm view's: off here
+        assert feed.requests == [] and isinstance(app.screen, LabScreen)
+        await pilot.press("down")
+        assert app.screen.selected() == "arm2"
+        await pilot.press("e")
+        await pilot.pause(0.3)
+        assert feed.requests == ["cmd/estop"]
+        assert "E-STOP arm2 refused (link_down" in str(
+            app.screen.query_one("#lab-said", Static).render()
+        )
+        await pilot.press("S")
+        await pilot.pause(0.4)
+        assert feed.requests.count("cmd/stop") == 3
+        assert {table.get_cell(r, "stop").plain for r in ("arm1", "arm2", "arm10")} == {
+            "refused (link_down)"
+        }
+        await pilot.press("enter")
+        await pilot.pause(0.3)
+        assert not isinstance(app.screen, LabScreen) and app.model.robot == "arm2"
+        await pilot.press("l")
+        await pilot.pause(0.3)
+        assert isinstance(app.screen, LabScreen) and app.screen.selected() == "arm2"
+        await pilot.press("escape")
+        await pilot.pause(0.3)
+        assert not isinstance(app.screen, LabScreen) and app.model.robot == "arm2"
