@@ -23,6 +23,7 @@ if __package__ in (None, ""):
 
 import argparse
 import asyncio
+import contextlib
 import shlex
 import shutil
 import statistics
@@ -30,6 +31,8 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 from bench.harness import REPO, connect, cpu_s, home, running, wait_for
@@ -94,22 +97,47 @@ def summary(name: str, xs: list[float]) -> str:
     )
 
 
+@dataclass(frozen=True)
+class Pane:
+    """`labvolt tui` in a tmux session of its own: `pid` is the TUI's process."""
+
+    base: list[str]  # tmux -S SOCKET
+    pid: int
+
+    def send(self, *keys: str) -> None:
+        subprocess.run([*self.base, "send-keys", "-t", "b", *keys], check=True)
+
+    def text(self) -> str:
+        """The screen as text (colours dropped)."""
+        shot = subprocess.run([*self.base, "capture-pane", "-p", "-t", "b"],
+                              capture_output=True, text=True, check=True)  # fmt: skip
+        return shot.stdout
+
+
+@contextlib.contextmanager
+def tmux_tui(tmux: str, *args: str, size: tuple[int, int] = (120, 40)) -> Iterator[Pane]:
+    """`labvolt tui ARGS` in a real terminal (tmux, `size` columns x rows), killed on exit."""
+    sock = Path(tempfile.mkdtemp(prefix="lv-tmux-"))  # not -L: its socket would stay
+    base = [tmux, "-S", str(sock / "sock")]
+    cmd = f"cd {REPO} && exec env -u COLUMNS -u LINES {shlex.join(labvolt_argv('tui', *args))}"
+    x, y = (str(n) for n in size)
+    subprocess.run([*base, "new-session", "-d", "-x", x, "-y", y, "-s", "b", cmd], check=True)
+    try:
+        pane = subprocess.run([*base, "display", "-p", "-t", "b", "#{pane_pid}"],
+                              capture_output=True, text=True, check=True)  # fmt: skip
+        yield Pane(base, int(pane.stdout.strip()))
+    finally:
+        subprocess.run([*base, "kill-server"], check=False)
+        shutil.rmtree(sock, ignore_errors=True)
+
+
 def tmux_part(endpoint: str, client: Client, seen: Seen, seconds: float, trials: int) -> None:
     tmux = shutil.which("tmux")
     if tmux is None:
         print("tmux: not installed, real-terminal part skipped")
         return
-    sock = Path(tempfile.mkdtemp(prefix="lv-tmux-"))  # not -L: its socket would stay
-    base = [tmux, "-S", str(sock / "sock")]
-    tui = labvolt_argv("tui", "--connect", endpoint, "--scene", str(CASE2))
-    cmd = f"cd {REPO} && exec env -u COLUMNS -u LINES {shlex.join(tui)}"
-    subprocess.run(
-        [*base, "new-session", "-d", "-x", "120", "-y", "40", "-s", "b", cmd], check=True
-    )
-    try:
-        pane = subprocess.run([*base, "display", "-p", "-t", "b", "#{pane_pid}"],
-                              capture_output=True, text=True, check=True)  # fmt: skip
-        pid = int(pane.stdout.strip())
+    with tmux_tui(tmux, "--connect", endpoint, "--scene", str(CASE2)) as pane:
+        pid = pane.pid
         time.sleep(3.0)  # started, connected, first frames drawn
         c0, t0 = cpu_s(pid), time.monotonic()
         time.sleep(seconds)
@@ -126,7 +154,7 @@ def tmux_part(endpoint: str, client: Client, seen: Seen, seconds: float, trials:
             start_move(client, seen, i + k)
             seen.arm()
             t_key = time.monotonic()
-            subprocess.run([*base, "send-keys", "-t", "b", "Space"], check=True)
+            pane.send("Space")
             wait_for(lambda: seen.estop_state_at is not None, 5, "estop state")
             assert seen.estop_state_at is not None and seen.estop_event_at is not None
             state_lat.append(seen.estop_state_at - t_key)
@@ -135,9 +163,6 @@ def tmux_part(endpoint: str, client: Client, seen: Seen, seconds: float, trials:
         if trials:
             print(summary("tmux key -> estop event", event_lat))
             print(summary("tmux key -> first estop state", state_lat))
-    finally:
-        subprocess.run([*base, "kill-server"], check=False)
-        shutil.rmtree(sock, ignore_errors=True)
 
 
 def pilot_part(endpoint: str, client: Client, seen: Seen, trials: int) -> None:

@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from textual.widgets import DataTable, Static
+from textual.widgets import Static
 
 from daemon.wire.client import Client
 from daemon.wire.lab import stop_all
@@ -61,12 +61,7 @@ def screen(app: LabvoltApp) -> LabScreen:
 
 def cell(app: LabvoltApp, robot: str, column: str) -> str:
     """What the lab's table shows in `robot`'s row, `column`."""
-    if not isinstance(app.screen, LabScreen):
-        return ""
-    table = app.screen.query_one(DataTable)
-    if robot not in {str(k.value) for k in table.rows}:
-        return ""
-    return str(table.get_cell(robot, column).plain)
+    return app.screen.cell(robot, column) if isinstance(app.screen, LabScreen) else ""
 
 
 def modes(app: LabvoltApp) -> dict[str, str]:
@@ -86,7 +81,7 @@ async def test_rows_modes_progress_following_and_the_selected_arms_estop(
     app = lab_app(lab)
     async with app.run_test(size=(120, 30)) as pilot:
         await until(pilot, lambda: set(modes(app).values()) == {"unhomed"}, STARTUP_S, "4 rows")
-        assert [str(k.value) for k in screen(app).query_one(DataTable).rows] == list(ROBOTS)
+        assert screen(app).robots() == list(ROBOTS)
         assert "4 arms" in str(screen(app).query_one("#lab-head", Static).render())
         assert cell(app, "arm1", "arm") == "arm1 ◀"  # the arm the single-arm view follows
         assert cell(app, "arm1", "daemon") == "alive" and "Hz" in cell(app, "arm1", "link")
@@ -131,9 +126,8 @@ async def test_rows_modes_progress_following_and_the_selected_arms_estop(
         # moving again, slowly; the e-stop of the selected row (arm2) latches arm2 alone
         await asyncio.to_thread(move_all, arms, CASE1_GOAL, 0.3)
         await until(pilot, lambda: set(modes(app).values()) == {"moving"}, 20, "all moving")
-        table = screen(app).query_one(DataTable)
         await pilot.press("up")  # from arm3 to arm2
-        assert screen(app).selected() == "arm2", table.cursor_row
+        assert screen(app).selected() == "arm2"
         await pilot.press("space")
         await until(pilot, lambda: cell(app, "arm2", "estop") == "LATCHED", 5, "arm2 latched")
         arms["arm2"][1].wait_mode("estop", 5)

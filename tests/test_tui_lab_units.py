@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import threading
 
-from textual.widgets import DataTable, Static
+from textual.widgets import Static
 from textual.widgets._footer import FooterKey
 
 from daemon.wire.keys import every_robot, robot_of
@@ -167,13 +167,13 @@ async def test_the_lab_views_keys_and_only_those() -> None:
         assert isinstance(app.screen, LabScreen)
         app.model.robots |= {"arm1", "arm2", "arm10"}
         await pilot.pause(0.4)
-        table = app.screen.query_one(DataTable)
-        assert [str(k.value) for k in table.rows] == ["arm1", "arm2", "arm10"]
+        lab = app.screen
+        assert lab.robots() == ["arm1", "arm2", "arm10"] and lab.selected() == "arm1"
         shown = {k.key_display for k in app.query(FooterKey)} | {
             k.key_display for k in app.screen.query(FooterKey)
         }
         assert {"space/e", "↑↓", "⏎", "S", "l", "q"} <= shown, shown
-        titles = {c.title for c in app.get_system_commands(app.screen)}
+        titles = {c.title for c in app.get_system_commands(app.screen_stack[-1])}
         assert {"E-stop", "Follow", "Stop all", "Single-arm view", "Next arm"} <= titles
         assert not {"Home", "Run", "Jog +", "Lab view"} & titles
         await pilot.press("h", "p", "g", "o", "d")  # the single-arm view's: off here
@@ -189,9 +189,7 @@ async def test_the_lab_views_keys_and_only_those() -> None:
         await pilot.press("S")
         await pilot.pause(0.4)
         assert feed.requests.count("cmd/stop") == 3
-        assert {table.get_cell(r, "stop").plain for r in ("arm1", "arm2", "arm10")} == {
-            "refused (link_down)"
-        }
+        assert {lab.cell(r, "stop") for r in ("arm1", "arm2", "arm10")} == {"refused (link_down)"}
         await pilot.press("enter")
         await pilot.pause(0.3)
         assert not isinstance(app.screen, LabScreen) and app.model.robot == "arm2"

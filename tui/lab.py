@@ -1,11 +1,13 @@
 """The lab view: every arm on the network on one screen, one row an arm (tui/lab_model.py).
 
 It follows every daemon's `state` and `events` through one wildcard subscription each (the
-feed's, into a LabInbox) and redraws the table at most REFRESH_S apart, only the cells that
-changed: sixteen arms at 10 Hz cost a few redraws a second, not 160. Rows come and go with the
-daemons' `alive` tokens (the app's model keeps those). `enter` follows the selected arm in the
-single-arm view (the app's own switch), space/e e-stop it (the app catches those keys before
-any widget and hands them here), `S` stops every arm at once (daemon/wire/lab.py).
+feed's, into a LabInbox) and redraws at most REFRESH_S apart, and then only the rows whose
+text changed (a row is one line of text, as the main view's panels: no table re-rendering
+every cell for one that changed): sixteen arms at 10 Hz cost a few row redraws a second,
+not 160. Rows come and go with the daemons' `alive` tokens (the app's model keeps those).
+`enter` follows the selected arm in the single-arm view (the app's own switch), space/e
+e-stop it (the app catches those keys before any widget and hands them here), `S` stops
+every arm at once (daemon/wire/lab.py).
 """
 
 from __future__ import annotations
@@ -15,10 +17,13 @@ from collections.abc import Callable
 from typing import ClassVar, assert_never
 
 from rich.text import Text
+from textual import events
 from textual.app import ComposeResult
 from textual.binding import BindingType
+from textual.containers import VerticalScroll
+from textual.message import Message
 from textual.screen import Screen
-from textual.widgets import DataTable, Footer, Static
+from textual.widgets import Footer
 
 from daemon.wire.client import NoDaemon
 from daemon.wire.lab import STOP_DEADLINE_S
@@ -27,9 +32,10 @@ from tui.keys import LAB_KEYS, bindings
 from tui.lab_inbox import LabInbox
 from tui.lab_model import LabModel, Row, StopShown, stop_summary
 from tui.model import MODE_STYLE, Model
+from tui.panels import Panel
 
-REFRESH_S = 0.25  # the table at most this often: messages between two redraws are folded
-# the table's columns: key, header, width (fixed: a changed cell is redrawn, never laid out)
+REFRESH_S = 0.25  # the rows at most this often: messages between two redraws are folded
+# the table's columns: key, header, width
 COLUMNS: tuple[tuple[str, str, int], ...] = (
     ("arm", "arm", 8),
     ("mode", "mode", 14),
@@ -43,7 +49,7 @@ COLUMNS: tuple[tuple[str, str, int], ...] = (
 
 
 def cells(row: Row) -> tuple[Text, ...]:
-    """A row's cells, in COLUMNS' order (Text: a DataTable would read a str as markup)."""
+    """A row's cells, in COLUMNS' order."""
     link = row.link
     if link.silent_s is not None:
         link_cell = Text(f"stale {link.silent_s}s", style="bold black on yellow")
@@ -62,6 +68,41 @@ def cells(row: Row) -> tuple[Text, ...]:
         stop_cell(row.stop),
         Text(row.fault, style="bold red"),
     )
+
+
+def line(cells: tuple[Text, ...]) -> Text:
+    """Cells side by side, each cut or padded to its column's width."""
+    out = Text(" ")
+    for (_, _, width), cell in zip(COLUMNS, cells, strict=True):
+        cell = cell.copy()
+        cell.truncate(width, overflow="ellipsis", pad=True)
+        out.append_text(cell)
+        out.append(" ")
+    return out
+
+
+HEADER = line(tuple(Text(label, style="bold grey70") for _, label, _ in COLUMNS))
+
+
+class ArmLine(Panel):
+    """One arm's row; a click selects it."""
+
+    DEFAULT_CSS = """
+    ArmLine { height: 1; text-wrap: nowrap; text-overflow: ellipsis; }
+    ArmLine.-selected { background: $accent 40%; }
+    """
+
+    class Clicked(Message):
+        def __init__(self, robot: str) -> None:
+            super().__init__()
+            self.robot = robot
+
+    def __init__(self, robot: str) -> None:
+        super().__init__()
+        self.robot = robot
+
+    def on_click(self, event: events.Click) -> None:
+        self.post_message(self.Clicked(self.robot))
 
 
 def stop_cell(stop: StopShown) -> Text:
@@ -86,7 +127,8 @@ class LabScreen(Screen[str | None]):
 
     DEFAULT_CSS = """
     LabScreen #lab-head { height: 1; background: $panel; }
-    LabScreen #lab-table { height: 1fr; }
+    LabScreen #lab-columns { height: 1; text-wrap: nowrap; text-overflow: ellipsis; }
+    LabScreen #lab-rows { height: 1fr; }
     LabScreen #lab-said { height: 1; }
     """
     BINDINGS: ClassVar[list[BindingType]] = bindings(LAB_KEYS)
@@ -98,20 +140,19 @@ class LabScreen(Screen[str | None]):
         self.model = model
         self.lab = LabModel()
         self.inbox = LabInbox()
-        self._shown: dict[str, tuple[Text, ...]] = {}  # what the table shows, by robot
+        self._shown: dict[str, tuple[Text, ...]] = {}  # what the rows show, by robot
+        self._lines: dict[str, ArmLine] = {}
+        self._selected: str | None = None
 
     def compose(self) -> ComposeResult:
-        yield Static(id="lab-head")
-        table: DataTable[Text] = DataTable(id="lab-table", cursor_type="row", zebra_stripes=True)
-        table.can_focus = False  # the screen's keys move its cursor: nothing takes them first
-        yield table
-        yield Static(id="lab-said")
+        yield Panel(id="lab-head")
+        yield Panel(id="lab-columns")
+        yield VerticalScroll(id="lab-rows", can_focus=False)
+        yield Panel(id="lab-said")
         yield Footer(compact=True)
 
     def on_mount(self) -> None:
-        table = self.query_one(DataTable)
-        for key, label, width in COLUMNS:
-            table.add_column(Text(label), width=width, key=key)
+        self.query_one("#lab-columns", Panel).put(HEADER)
         self.app.run_worker(self.feed.follow_lab(self.inbox), group="lab")
         self.set_interval(REFRESH_S, self.refresh_rows)
         self.refresh_rows()
@@ -130,20 +171,18 @@ class LabScreen(Screen[str | None]):
             self.lab.apply_state(robot, state, at)
         rows = {r.robot: cells(r) for r in self.lab.rows(now, m.robot)}
         self._head(m, len(rows))
-        table = self.query_one(DataTable)
-        if list(rows) != list(self._shown):  # arms came or went: the rows anew, in order
-            selected = self.selected() or m.robot  # at first, the arm followed
-            table.clear()
-            for robot, row in rows.items():
-                table.add_row(*row, key=robot)
-            if selected in rows:
-                table.move_cursor(row=list(rows).index(selected))
-        else:
-            for robot, row in rows.items():
-                for (key, _, _), old, new in zip(COLUMNS, self._shown[robot], row, strict=True):
-                    if old != new:
-                        table.update_cell(robot, key, new)
+        if list(rows) != list(self._lines):  # arms came or went: the rows anew, in order
+            box = self.query_one("#lab-rows", VerticalScroll)
+            box.remove_children()
+            self._lines = {robot: ArmLine(robot) for robot in rows}
+            box.mount_all(self._lines.values())
+        for robot, row in rows.items():
+            if row != self._shown.get(robot):
+                self._lines[robot].put(line(row))
         self._shown = rows
+        robots = list(rows)
+        if self._selected not in rows:  # at first the arm followed; the next one if it went
+            self.select(m.robot if m.robot in rows else robots[0] if robots else None)
 
     def _head(self, m: Model, n: int) -> None:
         t = Text(" labvolt lab ", style="bold")
@@ -152,30 +191,50 @@ class LabScreen(Screen[str | None]):
                      style="grey70")  # fmt: skip
         else:
             t.append(f" waiting for labvolt/*/alive on {m.where}: no daemon yet", style="grey70")
-        self.query_one("#lab-head", Static).update(t)
+        self.query_one("#lab-head", Panel).put(t)
+
+    def robots(self) -> list[str]:
+        """The arms with a row, top to bottom."""
+        return list(self._shown)
 
     def selected(self) -> str | None:
-        table = self.query_one(DataTable)
-        robots = list(self._shown)
-        row = table.cursor_row
-        return robots[row] if 0 <= row < len(robots) else None
+        return self._selected
+
+    def select(self, robot: str | None) -> None:
+        self._selected = robot
+        for r, arm_line in self._lines.items():
+            arm_line.set_class(r == robot, "-selected")
+        if robot in self._lines:
+            self._lines[robot].scroll_visible(animate=False)
+
+    def cell(self, robot: str, column: str) -> str:
+        """What `robot`'s row shows in `column` (a COLUMNS key), as plain text; "" if no row."""
+        row = self._shown.get(robot)
+        if row is None:
+            return ""
+        keys = [key for key, _, _ in COLUMNS]
+        return row[keys.index(column)].plain
 
     def say(self, text: str, style: str = "") -> None:
-        self.query_one("#lab-said", Static).update(Text(text, style=style))
+        self.query_one("#lab-said", Panel).put(Text(text, style=style))
 
     # ---- keys ---------------------------------------------------------------------
 
     def action_cursor(self, step: int) -> None:
-        table = self.query_one(DataTable)
-        if table.row_count:
-            table.move_cursor(row=(table.cursor_row + step) % table.row_count)
+        robots = list(self._lines)
+        if robots:
+            at = robots.index(self._selected) if self._selected in robots else -step
+            self.select(robots[(at + step) % len(robots)])
 
     def action_follow(self) -> None:
         self._leave(self.selected())
 
-    def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
-        """A click on the selected row follows it, as enter does."""
-        self._leave(None if event.row_key.value is None else str(event.row_key.value))
+    def on_arm_line_clicked(self, event: ArmLine.Clicked) -> None:
+        """A click selects a row; a click on the selected one follows it, as enter does."""
+        if event.robot == self._selected:
+            self._leave(event.robot)
+        else:
+            self.select(event.robot)
 
     def action_main(self) -> None:
         self._leave(None)

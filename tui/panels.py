@@ -20,7 +20,7 @@ class Panel(Static):
     changed (10 Hz of identical text is free), with no layout pass (which costs far more
     than the text itself)."""
 
-    def __init__(self, *, id: str) -> None:
+    def __init__(self, *, id: str | None = None) -> None:
         super().__init__(id=id)
         self._shown: str | None = None
 
