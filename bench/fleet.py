@@ -211,6 +211,15 @@ def wait_modes(observer: Observer, want: str, timeout_s: float) -> None:
         time.sleep(0.05)
 
 
+def home_all(observer: Observer, operator: Client, robots: list[str]) -> None:
+    """Every arm homed (each once its daemon has reached its controller), all at once."""
+    wait_modes(observer, "unhomed", STARTUP_S)
+    for r in robots:
+        if not operator.for_robot(r).request_json("cmd/home")["ok"]:
+            raise SystemExit(f"bench: {r} refused cmd/home")
+    wait_modes(observer, "idle", 60)
+
+
 class Mover(threading.Thread):
     """One arm back and forth between the goals until `stop`; counts the moves it finished."""
 
@@ -313,11 +322,7 @@ def run_n(
         observer = Observer(endpoint, robots, tmp / "observer.json5")
         operator = Client(robots[0], config_file=tmp / "observer.json5")
         try:
-            wait_modes(observer, "unhomed", STARTUP_S)
-            for r in robots:
-                if not operator.for_robot(r).request_json("cmd/home")["ok"]:
-                    raise SystemExit(f"bench: {r} refused cmd/home")
-            wait_modes(observer, "idle", 60)
+            home_all(observer, operator, robots)
             time.sleep(1.0)
             a = snapshot(arms, proc)
             time.sleep(args.rest_seconds)
@@ -396,6 +401,11 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def unwind_on_sigterm() -> None:
+    """SIGTERM unwinds like Ctrl-C, so every `finally` stops what it started."""
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
@@ -411,8 +421,7 @@ def main() -> None:
     )
     args = p.parse_args()
     sizes = [int(x) for x in args.arms.split(",")]
-    # SIGTERM unwinds like Ctrl-C, so every `finally` stops what it started
-    signal.signal(signal.SIGTERM, _interrupt)
+    unwind_on_sigterm()
     results = []
     with (
         tempfile.TemporaryDirectory(prefix="labvolt-fleet-") as tmp,

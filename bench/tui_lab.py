@@ -21,12 +21,11 @@ if __package__ in (None, ""):
 
 import argparse
 import shutil
-import signal
 import tempfile
 import threading
 import time
 
-from bench.fleet import STARTUP_S, Mover, Observer, lab_arms, lab_router, wait_modes
+from bench.fleet import Mover, Observer, home_all, lab_arms, lab_router, unwind_on_sigterm
 from bench.harness import cpu_s
 from bench.tui import tmux_tui
 from daemon.wire.client import Client
@@ -47,11 +46,7 @@ def run(tmp: Path, args: argparse.Namespace, tmux: str) -> None:
         stop = threading.Event()
         movers: list[Mover] = []
         try:
-            wait_modes(observer, "unhomed", STARTUP_S)
-            for r in robots:
-                if not operator.for_robot(r).request_json("cmd/home")["ok"]:
-                    raise SystemExit(f"bench: {r} refused cmd/home")
-            wait_modes(observer, "idle", 60)
+            home_all(observer, operator, robots)
             conf = tmp / "observer.json5"  # the TUI: a client of the router like the observer
             with tmux_tui(tmux, "--lab", "--zenoh-config", str(conf)) as pane:
                 time.sleep(5.0)  # started, connected, every row drawn
@@ -78,10 +73,6 @@ def run(tmp: Path, args: argparse.Namespace, tmux: str) -> None:
           f"({moves} moves in {args.seconds:g} s; target < 15 %)")  # fmt: skip
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arms", type=int, default=16, help="arms in the lab (default 16)")
@@ -91,7 +82,7 @@ def main() -> None:
     tmux = shutil.which("tmux")
     if tmux is None:
         raise SystemExit("bench: tmux is not installed")
-    signal.signal(signal.SIGTERM, _interrupt)  # unwinds like Ctrl-C: every `finally` runs
+    unwind_on_sigterm()
     with tempfile.TemporaryDirectory(prefix="labvolt-tui-lab-") as tmp:
         run(Path(tmp), args, tmux)
 
