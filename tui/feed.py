@@ -139,8 +139,7 @@ class ZenohFeed:
     async def switch(self, robot: str) -> None:
         """Follow another daemon: a new session for it (rare, and simplest to get right)."""
         assert self._loop is not None
-        with self._lab_lock:
-            old, self._client, self._lab_subs = self._client, None, []  # closed with `old`
+        old, self._client = self._client, None  # its lab subscriptions close with it
         self.robot = robot
         if old is not None:
             await self._loop.run_in_executor(self._pool, old.close)

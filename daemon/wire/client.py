@@ -6,8 +6,10 @@ action client's goal handle does: the daemon's reply (`ok`, `error`, `motion_id`
 `wait(timeout)` for its Outcome (done, aborted and why, a fault, an e-stop, refused) and
 `cancel()` (cmd/stop). `latest_state()` is the last `state` received; `on_state()` and
 `on_events()` deliver State and Event to a callback, through a Subscription that closes
-when its `with` block ends. `request_json()` and `subscribe_json()` speak raw JSON, for
-tools (and tests) that must send what a model would refuse. docs/client.md has an example.
+when its `with` block ends; `on_every_state()` and `on_every_event()` every daemon's on the
+network, through one wildcard subscription (a lab: daemon/wire/lab.py stops them all).
+`request_json()` and `subscribe_json()` speak raw JSON, for tools (and tests) that must send
+what a model would refuse. docs/client.md has an example.
 
 It waits for the daemon's `alive` token before the first request (a peer that has just
 connected may not have learnt the daemon's queryables yet), attaches its timeout (the
