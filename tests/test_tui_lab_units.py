@@ -16,7 +16,7 @@ from daemon.wire.schema import FaultInfo, MotionInfo, Reply
 from tests.test_tui_units import event, state
 from tui.app import LabvoltApp
 from tui.feed import RecordedFeed
-from tui.lab import LabScreen, cells, stop_cell
+from tui.lab import LabScreen, cells, column, stop_cell
 from tui.lab_inbox import LabInbox
 from tui.lab_model import GONE_KEEP_S, LabModel, natural_key, stop_summary
 
@@ -72,7 +72,7 @@ def test_no_state_for_over_a_second_is_stale() -> None:
     lab.apply_state("arm1", state("idle"), 12.3)
     assert lab.rows(13.2)[0].link.silent_s is None
     assert lab.rows(14.0)[0].link.silent_s == 1
-    assert "stale 1s" in cells(lab.rows(14.0)[0])[4].plain
+    assert column(cells(lab.rows(14.0)[0]), "link").plain == "stale 1s"
 
 
 def test_estop_latches_from_the_event_or_the_reply_and_only_that_arm() -> None:
@@ -83,7 +83,7 @@ def test_estop_latches_from_the_event_or_the_reply_and_only_that_arm() -> None:
     rows = {r.robot: r for r in lab.rows(0.2)}
     assert rows["arm2"].estop and rows["arm2"].mode == "estop"
     assert not rows["arm1"].estop and rows["arm1"].mode == "moving"
-    assert cells(rows["arm2"])[2].plain == "LATCHED"
+    assert column(cells(rows["arm2"]), "estop").plain == "LATCHED"
     lab.apply_event("arm2", event("reset"))
     lab.apply_state("arm2", state("idle", seq=5), 0.5)
     assert not {r.robot: r for r in lab.rows(0.6)}["arm2"].estop

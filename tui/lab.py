@@ -35,17 +35,18 @@ from tui.model import MODE_STYLE, Model
 from tui.panels import Panel
 
 REFRESH_S = 0.25  # the rows at most this often: messages between two redraws are folded
-# the table's columns: key, header, width
+# the table's columns: key, header, width; at 80 columns the first six show whole
 COLUMNS: tuple[tuple[str, str, int], ...] = (
     ("arm", "arm", 8),
     ("mode", "mode", 14),
     ("estop", "e-stop", 7),
     ("progress", "progress", 10),
+    ("stop", "stop all", 20),
     ("link", "link", 14),
     ("daemon", "daemon", 8),
-    ("stop", "stop all", 20),
     ("fault", "fault", 28),
 )
+COLUMN_KEYS = tuple(key for key, _, _ in COLUMNS)
 
 
 def cells(row: Row) -> tuple[Text, ...]:
@@ -63,11 +64,16 @@ def cells(row: Row) -> tuple[Text, ...]:
         Text(f" {row.mode.upper()} ", style=MODE_STYLE.get(row.mode, "bold")),
         Text("LATCHED", style="bold white on red") if row.estop else Text(""),
         Text(row.progress),
+        stop_cell(row.stop),
         link_cell,
         Text("alive", style="green") if row.gone_s is None else Text(f"gone {row.gone_s}s"),
-        stop_cell(row.stop),
         Text(row.fault, style="bold red"),
     )
+
+
+def column(row_cells: tuple[Text, ...], key: str) -> Text:
+    """The cell of `row_cells` in the column `key`."""
+    return row_cells[COLUMN_KEYS.index(key)]
 
 
 def line(cells: tuple[Text, ...]) -> Text:
@@ -207,13 +213,10 @@ class LabScreen(Screen[str | None]):
         if robot in self._lines:
             self._lines[robot].scroll_visible(animate=False)
 
-    def cell(self, robot: str, column: str) -> str:
-        """What `robot`'s row shows in `column` (a COLUMNS key), as plain text; "" if no row."""
+    def cell(self, robot: str, key: str) -> str:
+        """What `robot`'s row shows in the column `key`, as plain text; "" if no row."""
         row = self._shown.get(robot)
-        if row is None:
-            return ""
-        keys = [key for key, _, _ in COLUMNS]
-        return row[keys.index(column)].plain
+        return "" if row is None else column(row, key).plain
 
     def say(self, text: str, style: str = "") -> None:
         self.query_one("#lab-said", Panel).put(Text(text, style=style))
