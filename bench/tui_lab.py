@@ -4,9 +4,11 @@ N fake robots at 9600 baud and N daemons (arm1..armN, each a Zenoh client of one
 router` on loopback: bench/fleet.py's lab), the TUI in tmux (a real terminal, 120x40) in
 the lab view as a Zenoh client of the router, as a teacher runs it. It homes every arm, then
 measures the TUI's CPU (/proc of its process, % of one core) over `--rest-seconds` with
-every arm at rest (state at 10 Hz each) and over `--seconds` with every arm moving back
-and forth between the paper goals (bench/fleet.py's movers), and prints the lab view as it
-was on the screen at the end. The target: under 15 % of a core with 16 arms.
+every arm at rest (state at 10 Hz each) and over `--seconds` with every arm moving: one
+slow move each (`--speed-scale`), all planned before the window, so that sixteen planners
+do not starve the machine while the TUI is measured, and every row changes at every tick.
+It prints the lab view as it was on the screen then, and stops every arm with stop_all.
+The target: under 15 % of a core with 16 arms.
 
     .venv/bin/python bench/tui_lab.py [--arms 16] [--seconds 30] [--rest-seconds 10]
 """
@@ -22,13 +24,22 @@ if __package__ in (None, ""):
 import argparse
 import shutil
 import tempfile
-import threading
 import time
 
-from bench.fleet import Mover, Observer, home_all, lab_arms, lab_router, unwind_on_sigterm
-from bench.harness import cpu_s
+from bench.fleet import (
+    GOALS,
+    Observer,
+    home_all,
+    lab_arms,
+    lab_router,
+    unwind_on_sigterm,
+    wait_modes,
+)
+from bench.harness import cpu_s, wait_for
 from bench.tui import tmux_tui
 from daemon.wire.client import Client
+from daemon.wire.lab import stop_all
+from tui.lab_model import stop_summary
 
 
 def cpu_pct(pid: int, seconds: float) -> float:
@@ -38,39 +49,50 @@ def cpu_pct(pid: int, seconds: float) -> float:
     return 100 * (cpu_s(pid) - c0) / (time.monotonic() - t0)
 
 
+def start_slow_moves(operator: Client, robots: list[str], scale: float) -> float:
+    """One slow move an arm (to the first paper goal), all streaming at once and no plan
+    made while they do: what the TUI is measured against. The shortest move's duration."""
+    durations = []
+    for r in robots:
+        body = {"target": {"xyz_cm": GOALS[0]}, "options": {"speed_scale": scale}}
+        reply = operator.for_robot(r).request_json("cmd/move", body, timeout=60)
+        if not reply.get("ok"):
+            raise SystemExit(f"bench: {r} refused the move: {reply}")
+        durations.append(float(reply["plan"]["duration_s"]))
+    return min(durations)
+
+
 def run(tmp: Path, args: argparse.Namespace, tmux: str) -> None:
     robots = [f"arm{k}" for k in range(1, args.arms + 1)]
+    conf = tmp / "observer.json5"  # the TUI: a client of the router like the observer
     with lab_router(tmp) as (_, endpoint), lab_arms(tmp, args.arms, endpoint, False):
-        observer = Observer(endpoint, robots, tmp / "observer.json5")
-        operator = Client(robots[0], config_file=tmp / "observer.json5")
-        stop = threading.Event()
-        movers: list[Mover] = []
+        observer = Observer(endpoint, robots, conf)
+        operator = Client(robots[0], config_file=conf)
         try:
             home_all(observer, operator, robots)
-            conf = tmp / "observer.json5"  # the TUI: a client of the router like the observer
             with tmux_tui(tmux, "--lab", "--zenoh-config", str(conf)) as pane:
-                time.sleep(5.0)  # started, connected, every row drawn
+                wait_for(lambda: f"{args.arms} arms" in pane.text(), 120, "every row drawn")
+                time.sleep(2.0)
                 rest = cpu_pct(pane.pid, args.rest_seconds)
-                movers = [
-                    Mover(operator.for_robot(r), observer.arms[r], observer.lock, stop)
-                    for r in robots
-                ]
-                for m in movers:
-                    m.start()
-                time.sleep(2.0)  # every arm's first plan and start
+                shortest_s = start_slow_moves(operator, robots, args.speed_scale)
+                wait_modes(observer, "moving", 30)
+                if shortest_s < args.seconds + 10:
+                    print(f"bench: the shortest move lasts {shortest_s:.0f} s: lower --speed-scale")
                 moving = cpu_pct(pane.pid, args.seconds)
+                still = sum(m == "moving" for m in observer.modes())
                 screen = pane.text()
-                moves = sum(m.moves for m in movers)
+                t0 = time.monotonic()
+                stopped = stop_all(operator, robots)
+                stop_s = time.monotonic() - t0
+                wait_modes(observer, "idle", 30)
         finally:
-            stop.set()
-            for m in movers:
-                m.join(60)
             operator.close()
             observer.close()
     print(screen.rstrip())
     print(f"\nbench/tui_lab.py: {args.arms} arms at 10 Hz, the TUI in the lab view (tmux 120x40)")
     print(f"TUI CPU (one core): every arm at rest {rest:.1f} %, every arm moving {moving:.1f} % "
-          f"({moves} moves in {args.seconds:g} s; target < 15 %)")  # fmt: skip
+          f"({still} of {args.arms} still moving at the window's end; target < 15 %)")  # fmt: skip
+    print(f"{stop_summary(stopped)} in {stop_s * 1e3:.0f} ms (daemon/wire/lab.py stop_all)")
 
 
 def main() -> None:
@@ -78,6 +100,9 @@ def main() -> None:
     ap.add_argument("--arms", type=int, default=16, help="arms in the lab (default 16)")
     ap.add_argument("--seconds", type=float, default=30.0, help="moving window (default 30)")
     ap.add_argument("--rest-seconds", type=float, default=10.0, help="rest window (default 10)")
+    ap.add_argument(
+        "--speed-scale", type=float, default=0.1, help="of the moves measured (default 0.1)"
+    )
     args = ap.parse_args()
     tmux = shutil.which("tmux")
     if tmux is None:
