@@ -166,7 +166,7 @@ class LabScreen(Screen[str | None]):
     # ---- the table ----------------------------------------------------------------
 
     def refresh_rows(self) -> None:
-        """Everything that came since the last time, folded, and the cells that changed."""
+        """Everything that came since the last time, folded, and the rows that changed."""
         mail = self.inbox.take()
         now = time.monotonic()
         m = self.model()
