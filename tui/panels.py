@@ -20,7 +20,7 @@ class Panel(Static):
     changed (10 Hz of identical text is free), with no layout pass (which costs far more
     than the text itself)."""
 
-    def __init__(self, *, id: str) -> None:
+    def __init__(self, *, id: str | None = None) -> None:
         super().__init__(id=id)
         self._shown: str | None = None
 
@@ -41,7 +41,7 @@ class TopBar(Panel):
             t.append(f"  scene {m.task.name}", style="grey70")
         others = sorted(m.robots - {m.robot})
         if others:
-            t.append(f"  daemons: {', '.join(others)} (d)", style="grey70")
+            t.append(f"  daemons: {', '.join(others)} (d; l: lab view)", style="grey70")
         self.put(t)
 
 

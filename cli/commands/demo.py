@@ -120,8 +120,9 @@ def demo_app(feed: ZenohFeed, task: Task, scene: Path, classroom: bool) -> Labvo
     """The demo's TUI, made here only: a classroom's starts in the lab view of every arm."""
     from tui.app import LabvoltApp
 
-    # AT MERGE (the lab view): LabvoltApp(feed, task, ..., start_in_lab=classroom)
-    return LabvoltApp(feed, task, scene_dirs=[scene.parent, REPO / "scenes"])
+    return LabvoltApp(
+        feed, task, scene_dirs=[scene.parent, REPO / "scenes"], start_in_lab=classroom
+    )
 
 
 def _leave_if_it_dies(lab: Lab, app: LabvoltApp, quitting: threading.Event) -> None:

@@ -6,8 +6,10 @@ action client's goal handle does: the daemon's reply (`ok`, `error`, `motion_id`
 `wait(timeout)` for its Outcome (done, aborted and why, a fault, an e-stop, refused) and
 `cancel()` (cmd/stop). `latest_state()` is the last `state` received; `on_state()` and
 `on_events()` deliver State and Event to a callback, through a Subscription that closes
-when its `with` block ends. `request_json()` and `subscribe_json()` speak raw JSON, for
-tools (and tests) that must send what a model would refuse. docs/client.md has an example.
+when its `with` block ends; `on_every_state()` and `on_every_event()` every daemon's on the
+network, through one wildcard subscription (a lab: daemon/wire/lab.py stops them all).
+`request_json()` and `subscribe_json()` speak raw JSON, for tools (and tests) that must send
+what a model would refuse. docs/client.md has an example.
 
 It waits for the daemon's `alive` token before the first request (a peer that has just
 connected may not have learnt the daemon's queryables yet), attaches its timeout (the
@@ -70,9 +72,11 @@ from daemon.wire.events import (
 from daemon.wire.keys import (
     ALIVE_PATTERN,
     default_endpoint,
+    every_robot,
     make_zenoh_config,
     prefix,
     request_attachment,
+    robot_of,
     robot_of_alive_key,
 )
 from daemon.wire.schema import (
@@ -475,6 +479,15 @@ class Client:
         closed."""
         return self._subscribe(EVENTS.key, lambda data: callback(EVENTS.parse(data)))
 
+    def on_every_state(self, callback: Callable[[str, State], None]) -> Subscription:
+        """Call `callback(robot, state)` (on a Zenoh thread) with every daemon's `state` on
+        the network: one subscription for a whole lab, whichever robot this client is of."""
+        return self._subscribe_every(STATE.key, lambda r, data: callback(r, STATE.parse(data)))
+
+    def on_every_event(self, callback: Callable[[str, Event], None]) -> Subscription:
+        """Call `callback(robot, event)` (on a Zenoh thread) with every daemon's events."""
+        return self._subscribe_every(EVENTS.key, lambda r, data: callback(r, EVENTS.parse(data)))
+
     # ---- which daemons are there -------------------------------------------------
 
     def robots(self, timeout: float = 1.0) -> list[str]:
@@ -537,6 +550,14 @@ class Client:
             deliver(sample.payload.to_bytes())
 
         return self._keep(self.session.declare_subscriber(self.prefix + key, on_sample))
+
+    def _subscribe_every(self, key: str, deliver: Callable[[str, bytes], None]) -> Subscription:
+        def on_sample(sample: zenoh.Sample) -> None:
+            robot = robot_of(str(sample.key_expr), key)
+            if robot is not None:
+                deliver(robot, sample.payload.to_bytes())
+
+        return self._keep(self.session.declare_subscriber(every_robot(key), on_sample))
 
     def _keep(self, subscriber: zenoh.Subscriber[Any]) -> Subscription:
         sub = Subscription(self, subscriber)
