@@ -24,6 +24,10 @@ from cli.launch import labvolt_argv
 from daemon.wire.client import Client, NoDaemon
 from tests.conftest import Watch, runs, wait_for
 from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, make_lab, ready
+from tests.test_tui_pilot import until
+from tui.app import LabvoltApp
+from tui.feed import ZenohFeed
+from tui.lab import LabScreen
 
 CASE1_START = [22.26, -32.88, 25.56]
 CASE1_GOAL = [54.521, 20.685, 15.028]
@@ -145,6 +149,50 @@ def test_the_instructor_commands_every_arm(room: Lab) -> None:
         w.wait_mode("estop", 2)
         assert v.request_json("cmd/reset")["ok"]
         w.wait_mode("idle", 10)
+
+
+@pytest.mark.process
+async def test_stop_all_in_a_student_s_lab_view_stops_their_own_arm_only(room: Lab) -> None:
+    """The lab view at student1's login: both arms moving at the instructor's command, `S`
+    stops arm1 (answered) and not arm2 (no reply: the router drops it), which moves on."""
+    teacher = views(room, "instructor")
+    for r in ROBOTS:
+        ready(*teacher[r])
+    aborted_before = {r: teacher[r][1].kinds().count("motion_aborted") for r in ROBOTS}
+    for r, (view, _) in teacher.items():
+        body = {"target": {"xyz_cm": CASE1_GOAL}, "options": {"speed_scale": 0.3}}
+        assert view.request_json("cmd/move", body)["ok"], r
+    app = LabvoltApp(ZenohFeed("arm1", config_file=room.config("student1")), start_in_lab=True)
+    async with app.run_test(size=(120, 30)) as pilot:
+        await until(
+            pilot, lambda: [lab_cell(app, r, "mode") for r in ROBOTS] == ["moving"] * 2, 30,
+            "both arms moving in student1's lab view",
+        )  # fmt: skip
+        await pilot.press("S")
+        await until(
+            pilot,
+            lambda: (
+                lab_cell(app, "arm1", "stop").startswith("stopped")
+                and lab_cell(app, "arm2", "stop") == "not yours (no reply)"
+            ),
+            10,
+            "stop all's answers",
+        )
+        teacher["arm1"][1].wait_mode("idle", 10)  # stopped long before the slow move's end
+        assert teacher["arm2"][1].mode() == "moving"
+        await pilot.pause(1.0)
+        assert teacher["arm2"][1].mode() == "moving"
+        assert lab_cell(app, "arm2", "mode") == "moving"  # still watched
+    kinds = {r: teacher[r][1].kinds().count("motion_aborted") for r in ROBOTS}
+    assert kinds == {"arm1": aborted_before["arm1"] + 1, "arm2": aborted_before["arm2"]}
+    assert teacher["arm2"][0].request_json("cmd/stop")["ok"]  # the instructor may
+    teacher["arm2"][1].wait_mode("idle", 10)
+
+
+def lab_cell(app: LabvoltApp, robot: str, column: str) -> str:
+    return (
+        app.screen.cell(robot, column).strip().lower() if isinstance(app.screen, LabScreen) else ""
+    )
 
 
 @pytest.mark.process  # `labvolt demo`, refusing before it starts anything
