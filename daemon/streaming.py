@@ -67,6 +67,9 @@ class LoopReport:
     errors: int
 
 
+RATE_WINDOW_S = 3.0  # what the published rate and link use average over
+
+
 class LoopStats:
     """Rate, period jitter (wake time minus deadline), overruns and link utilisation."""
 
@@ -95,10 +98,16 @@ class LoopStats:
 
     def report(self) -> LoopReport:
         late = np.asarray(self._lateness, dtype=float) * 1000.0
-        if len(self._wakes) >= 2:
-            span = self._wakes[-1] - self._wakes[0]
-            rate = (len(self._wakes) - 1) / span if span > 0 else 0.0
-            tx_util = sum(list(self._tx)[1:]) * self.byte_s / span if span > 0 else 0.0
+        # the rate and the link's use over the last RATE_WINDOW_S: at the rest rate the
+        # window of ticks spans minutes, and a moving arm's 10 Hz must show at once
+        n = 1
+        while n < len(self._wakes) and self._wakes[-1] - self._wakes[-1 - n] <= RATE_WINDOW_S:
+            n += 1
+        if n >= 2:
+            span = self._wakes[-1] - self._wakes[-n]
+            rate = (n - 1) / span if span > 0 else 0.0
+            recent_tx = sum(self._tx[-k] for k in range(1, n))
+            tx_util = recent_tx * self.byte_s / span if span > 0 else 0.0
         else:
             rate, tx_util = 0.0, 0.0
 

@@ -96,7 +96,7 @@ def test_a_full_disk_stops_motion_and_every_motion_that_ran_is_journalled(
     # ticks over wall time (`seq` counts the loop's ticks: a late or skipped one shows)
     tick_hz = (window[-1]["seq"] - window[0]["seq"]) / (window[-1]["stamp"] - window[0]["stamp"])
     assert abs(tick_hz - 10.0) < 0.02, tick_hz
-    link_hz = [s["link"]["rate_hz"] for s in window]  # the loop's own, over its last 60 s
+    link_hz = [s["link"]["rate_hz"] for s in window]  # the loop's own, over its last 3 s
     assert min(link_hz) > 9.9, min(link_hz)
 
     # space again: the journal writes what it kept, after a gap record
