@@ -195,12 +195,30 @@ class Controller:
     @property
     def counts(self) -> Counts6:
         """What the encoders report (controller order)."""
-        c = np.rint(self._true - self._offset).astype(int)
+        return self._counts_of(self._true)
+
+    def counts_at(self, t: float) -> Counts6:
+        """What the encoders report at `t` (not before the last `advance`), without running
+        the controller there: with no event due before `t`, the axes move in straight lines
+        from where the last advance left them, so a record sample needs no advance (nor its
+        collision checks)."""
+        m = self._motion
+        return self.counts if m is None or t <= self._now else self._counts_of(
+            self._position_at(m, t)
+        )
+
+    def _counts_of(self, true: np.ndarray) -> Counts6:
+        c = np.rint(true - self._offset).astype(int)
         return (int(c[0]), int(c[1]), int(c[2]), int(c[3]), int(c[4]), int(c[5]))
 
     @property
     def moving(self) -> bool:
         return self._motion is not None
+
+    @property
+    def holding(self) -> bool:
+        """The gripper holds a cube (it moves with the tool: its samples need an advance)."""
+        return self._cubes.held is not None
 
     @property
     def object_events(self) -> list[ObjectEvent]:

@@ -53,6 +53,9 @@ BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
 RECORD_PERIOD_S = 0.02  # counts in the record at 50 Hz
 RECORD_FLUSH_S = 0.02  # the record's lines reach its file this often
 IDLE_WAKE_S = 0.05
+# while the axes move the controller runs (and checks its collisions) at every command and
+# event, and at least this often: what the record says of a collision is never later
+ADVANCE_EVERY_S = 0.1
 
 
 @dataclass
@@ -136,6 +139,7 @@ class FakeRobotServer:
         self._link_up = False
         self._record: _RecordWriter | None = None
         self._next_sample = 0.0
+        self._advanced_at = 0.0  # when the pacing loop last ran the controller
         self._counts_logged: tuple[int, ...] | None = None  # the record's last counts line
         self._collisions_logged = 0
         self._object_events_logged = 0
@@ -230,6 +234,7 @@ class FakeRobotServer:
     def state(self) -> dict[str, Any]:
         """A snapshot for tests and the control channel."""
         with self._lock:
+            self._catch_up()
             c = self.controller
             return {
                 "t": round(self.now(), 4),
@@ -253,6 +258,7 @@ class FakeRobotServer:
 
     def collisions(self) -> list[dict[str, Any]]:
         with self._lock:
+            self._catch_up()
             return [{"t": e.t, **e.as_dict()} for e in self.controller.collisions]
 
     # ---- pty --------------------------------------------------------------------------
@@ -407,8 +413,12 @@ class FakeRobotServer:
             self._fire_timers(now)
             self._deliver_rx(now)
             sample = self._record is not None and now >= self._next_sample
-            if now >= self._event_due or (sample and self.controller.moving):
-                self._advance(now)
+            if (
+                now >= self._event_due
+                or (sample and self.controller.holding)
+                or (self.controller.moving and now >= self._advanced_at + ADVANCE_EVERY_S)
+            ):
+                self._advance(now)  # (a sample of the counts alone needs none: counts_at)
             self._release_pending(now)
             self._record_tick(now)
             self._due = self._next_due(now)
@@ -419,12 +429,22 @@ class FakeRobotServer:
         nothing is due, so a wake for a byte alone leaves it (and its numpy) be."""
         self._emit(self.controller.advance(now), now)
         self._event_due = self.controller.next_event_s()
+        self._advanced_at = now
+
+    def _catch_up(self) -> None:
+        """From another thread, under the lock: the controller run up to now (what it sends
+        meanwhile is written by the pacing loop, woken for it)."""
+        if self._thread is not None and self.controller.moving:
+            self._advance(self.now())
+            self._wake()
 
     def _next_due(self, now: float) -> float:
         """The next moment anything but a reply byte is due. It changes only in a full turn of
         the loop (what could change it from outside, an injection or a control request, makes
         one), so the wakes between only write bytes."""
         due = min(now + IDLE_WAKE_S, self._rx_due, self._event_due)
+        if self.controller.moving:
+            due = min(due, self._advanced_at + ADVANCE_EVERY_S)
         if self._pending:
             due = min(due, min(p.release for p in self._pending))
         if self._timers:
@@ -637,7 +657,7 @@ class FakeRobotServer:
         self._object_events_logged = len(changes)
         if now >= self._next_sample:
             # at 50 Hz while the axes move, and once more at rest: a motion's end, a fault
-            counts = self.controller.counts
+            counts = self.controller.counts_at(now)
             if self.controller.moving or counts != self._counts_logged:
                 self._counts_logged = counts
                 self._log(now, counts=list(counts))
