@@ -203,9 +203,9 @@ class Controller:
         from where the last advance left them, so a record sample needs no advance (nor its
         collision checks)."""
         m = self._motion
-        return self.counts if m is None or t <= self._now else self._counts_of(
-            self._position_at(m, t)
-        )
+        if m is None or t <= self._now:
+            return self.counts
+        return self._counts_of(self._position_at(m, t))
 
     def _counts_of(self, true: np.ndarray) -> Counts6:
         c = np.rint(true - self._offset).astype(int)
