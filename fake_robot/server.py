@@ -52,7 +52,7 @@ from fake_robot.faults import Fault, FaultSpecError, parse_faults
 BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
 RECORD_PERIOD_S = 0.02  # counts in the record at 50 Hz
 RECORD_FLUSH_S = 0.02  # the record's lines reach its file this often
-IDLE_WAKE_S = 0.05
+IDLE_WAKE_S = 0.25  # a full turn at least this often (everything due has its own deadline)
 # while the axes move the controller runs (and checks its collisions) at every command and
 # event, and at least this often: what the record says of a collision is never later
 ADVANCE_EVERY_S = 0.1

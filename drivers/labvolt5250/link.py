@@ -64,8 +64,10 @@ class LinkSettings(BaseModel):
     dsrdtr: bool = False
     line_ending: Literal["CR", "CRLF"] = "CR"
     max_line_bytes: int = Field(DEFAULT_MAX_LINE, ge=16)
-    # how long one read waits for a first byte: bounds how fast the thread notices stop/unplug
-    poll_s: float = Field(0.02, gt=0, le=1.0)
+    # how long one read waits for a first byte; a close or a failed write wakes it at once
+    # (pyserial's cancel_read), and an unplugged adapter fails the read itself, so this only
+    # paces the presence check of an idle line
+    poll_s: float = Field(0.25, gt=0, le=1.0)
     # a write that cannot complete in this time means the line is dead (flow stuck, adapter gone)
     write_timeout_s: float = Field(1.0, gt=0)
     # a device path that no longer exists is an unplugged adapter, even before a read fails
@@ -136,6 +138,7 @@ class SerialLink:
     def close(self) -> None:
         """Stop the thread and close the port; safe to call twice."""
         self._stopping.set()
+        self._wake_reader()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
         self._close_port()
@@ -172,17 +175,29 @@ class SerialLink:
             try:
                 written = _write_now(port, data)
             except BlockingIOError:
-                self._broken = "the serial line does not drain (the kernel's buffer is full)"
-                raise LinkDownError(self._broken) from None
+                raise self._break(
+                    "the serial line does not drain (the kernel's buffer is full)"
+                ) from None
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 # TypeError/AttributeError: pyserial's fd vanished under a concurrent close
-                self._broken = f"write failed: {exc}"
-                raise LinkDownError(self._broken) from exc
+                raise self._break(f"write failed: {exc}") from exc
             if written != len(data):
-                self._broken = f"short write ({written} of {len(data)} bytes)"
-                raise LinkDownError(self._broken)
+                raise self._break(f"short write ({written} of {len(data)} bytes)")
         self.bytes_sent += len(data)
         return len(data)
+
+    def _break(self, reason: str) -> LinkDownError:
+        """The line is dead (under the write lock): the reader, woken now, reports it."""
+        self._broken = reason
+        self._wake_reader()
+        return LinkDownError(reason)
+
+    def _wake_reader(self) -> None:
+        """End the reader's wait for a byte now (pyserial's abort pipe)."""
+        port = self._port
+        if port is not None:
+            with contextlib.suppress(AttributeError, OSError, serial.SerialException):
+                port.cancel_read()
 
     # ---- the reader thread ---------------------------------------------------------
 
