@@ -208,7 +208,7 @@ def test_moving_it_wakes_only_when_something_is_due(link: Path) -> None:
         elapsed, wakes = time.monotonic() - t, srv.wakes - wakes
         assert srv.error is None
     assert elapsed > 0.5
-    assert wakes <= 30 * elapsed + 40, (wakes, elapsed)  # a run every 0.1 s, the idle wakes, the reply, the line
+    assert wakes <= 30 * elapsed + 40, (wakes, elapsed)  # runs, idle wakes, the reply, the line
 
 
 def _reply_reads(port: serial.Serial, line: bytes) -> tuple[list[tuple[float, int]], float]:
