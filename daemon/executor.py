@@ -264,6 +264,8 @@ class Executor:
             with self._lock:
                 self._wake.clear()
                 period = self.core.period_s(time.monotonic())
+                if not (self._heard_q.empty() and self._jobs_done.empty()):
+                    period = self.period  # something came during the tick: the next is due
                 self._resting = resting = period > self.period
             scheduled = deadline
             deadline, overran = next_deadline(deadline, time.monotonic(), period)
