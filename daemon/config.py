@@ -165,8 +165,8 @@ class ControlSection(_Section):
     # at rest (homed or not, nothing held, moving, stopping or homing, every reading in,
     # and no request nor a moved reading for rest_after_s) the loop ticks at this rate:
     # a GET POS and a `state` each (at least twice a controller.watchdog_s); the first
-    # request brings rate_hz back at once. None: always rate_hz
-    rest_rate_hz: float | None = Field(2.0, gt=0, le=1000)
+    # request brings rate_hz back at once. Equal to rate_hz: the loop never slows
+    rest_rate_hz: float = Field(2.0, gt=0, le=1000)
     rest_after_s: float = Field(2.0, ge=0)
     # a joint further than this from where it was commanded one tick earlier is a fault:
     # the arm is blocked (collision suspect) and must be homed again.
@@ -289,8 +289,12 @@ class DaemonConfig(BaseSettings):
                 f"{self.period_s * 1e3:.0f} ms) does not feed controller.watchdog_s={dog:g}: "
                 f"use at least {2 / dog:g} Hz"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _rests_slower(self) -> DaemonConfig:
         rest = self.control.rest_rate_hz
-        if rest is not None and rest > self.control.rate_hz:
+        if rest > self.control.rate_hz:
             raise ValueError(
                 f"control.rest_rate_hz={rest:g} is faster than control.rate_hz="
                 f"{self.control.rate_hz:g}: at rest the loop ticks slower, never faster"
@@ -317,14 +321,12 @@ class DaemonConfig(BaseSettings):
         return 1.0 / self.control.rate_hz
 
     @property
-    def rest_period_s(self) -> float | None:
+    def rest_period_s(self) -> float:
         """A tick's period at rest: the rest rate's, never longer than a configured watchdog
-        allows (half its time, as for rate_hz); None: the loop never rests."""
-        hz = self.control.rest_rate_hz
-        if hz is None:
-            return None
+        allows (half its time, as for rate_hz)."""
         dog = self.controller.watchdog_s
-        return 1.0 / hz if dog is None else min(1.0 / hz, dog / 2)
+        rest = 1.0 / self.control.rest_rate_hz
+        return rest if dog is None else min(rest, dog / 2)
 
     @property
     def journal_path(self) -> Path:

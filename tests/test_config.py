@@ -182,6 +182,14 @@ def test_a_configured_watchdog_must_be_fed_by_the_tick_rate() -> None:
         load_config(None, **{"controller.watchdog_s": 0.15})
 
 
+def test_the_rest_rate_is_slower_and_still_feeds_a_watchdog() -> None:
+    assert load_config().rest_period_s == 0.5  # 2 Hz at rest by default
+    assert load_config(None, **{"controller.watchdog_s": 0.5}).rest_period_s == 0.25
+    assert load_config(None, **{"control.rest_rate_hz": 10}).rest_period_s == 0.1  # never slower
+    with pytest.raises(ConfigError, match=r"rest_rate_hz=20 is faster than control.rate_hz=10"):
+        load_config(None, **{"control.rest_rate_hz": 20})
+
+
 def test_the_scene_files_table_is_the_one_table(tmp_path: Path) -> None:
     scene = tmp_path / "scene.toml"
     cfg = with_scene_table(load_config(), 4.0, scene)
