@@ -40,6 +40,7 @@ COMMANDS: dict[str, str] = {
     "report": "report",
     "fake-robot": "fake_robot",
     "router": "router",
+    "planner-host": "planner_host",
     "tui": "tui",
     "demo": "demo",
 }

@@ -125,6 +125,10 @@ class PlannerSection(_Section):
     max_restarts: int = Field(5, ge=0)
     restart_window_s: float = Field(60.0, gt=0)
     spawn_timeout_s: float = Field(60.0, gt=0)  # a worker not ready this long has failed
+    # a planner host's socket (`labvolt planner-host`): it forks the worker from numpy, scipy
+    # and the planner loaded once for every daemon of the machine; unset, or where it cannot,
+    # the daemon spawns its own worker
+    host_socket: Path | None = None
 
     @model_validator(mode="after")
     def _backoff_order(self) -> PlannerSection:

@@ -32,7 +32,6 @@ import heapq
 import itertools
 import multiprocessing
 import os
-import signal
 import threading
 import time
 from collections import deque
@@ -41,13 +40,16 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from multiprocessing.connection import Connection
-from typing import Any, TypeVar, assert_never
+from pathlib import Path
+from typing import Any, Protocol, TypeVar, assert_never
 
 import structlog
 
 from daemon.plan_worker import Goal as Goal  # the daemon's names for them: service.py, tests
 from daemon.plan_worker import PlanJob as PlanJob
 from daemon.plan_worker import WorkerRefusal, worker_main
+from daemon.planner_host import BLAS_THREADS, HostedWorker, HostUnavailable, fork_worker
+from daemon.planner_host import exit_words as exit_words  # tests name it here
 from daemon.supervisor import Refused
 from planner.results import Plan
 
@@ -144,17 +146,6 @@ class RestartPolicy:
         )
 
 
-def exit_words(code: int | None) -> str:
-    """A process's exit status for a person."""
-    if code is None:
-        return "still running"
-    if code < 0:
-        with contextlib.suppress(ValueError):
-            return f"killed by {signal.Signals(-code).name}"
-        return f"killed by signal {-code}"
-    return f"exited with status {code}"
-
-
 # ---------------------------------------------------------------- the worker (daemon side)
 
 
@@ -172,6 +163,63 @@ class _Overran:
     pass
 
 
+class WorkerProcess(Protocol):
+    """A worker's process as the planner watches it: spawned by the daemon, or forked for it
+    by the planner host (daemon/planner_host.py)."""
+
+    @property
+    def pid(self) -> int: ...
+
+    @property
+    def sentinel(self) -> int:
+        """Readable once the process has ended."""
+        ...
+
+    def kill(self) -> None:
+        """SIGKILL, at once; nothing if it has ended."""
+        ...
+
+    def join(self, timeout_s: float) -> bool:
+        """Wait up to `timeout_s` for it to end; True once it has."""
+        ...
+
+    def exit_words(self) -> str: ...
+
+    def close(self) -> None: ...
+
+
+class _Spawned:
+    """A multiprocessing spawn-context Process as a WorkerProcess."""
+
+    def __init__(self, proc: Any) -> None:
+        self.proc = proc
+
+    @property
+    def pid(self) -> int:
+        pid: int = self.proc.pid
+        return pid
+
+    @property
+    def sentinel(self) -> int:
+        fd: int = self.proc.sentinel
+        return fd
+
+    def kill(self) -> None:
+        with contextlib.suppress(OSError):
+            self.proc.kill()
+
+    def join(self, timeout_s: float) -> bool:
+        self.proc.join(timeout_s)
+        return self.proc.exitcode is not None
+
+    def exit_words(self) -> str:
+        return exit_words(self.proc.exitcode)
+
+    def close(self) -> None:
+        with contextlib.suppress(ValueError):  # still running after SIGKILL: leave it be
+            self.proc.close()
+
+
 @dataclass
 class _Worker:
     """One started worker process and the daemon's end of its pipe. Its blocking methods run
@@ -180,7 +228,7 @@ class _Worker:
     Only the planner's thread waits for the process (reaps it), and only after saying so
     under the lock: a kill never reaches a pid that a reaped process left free for another."""
 
-    proc: Any  # multiprocessing's spawn-context Process
+    proc: WorkerProcess
     conn: Connection
     lost: bool = False  # done with (Planner._lose): not used, and retired once
     _lock: threading.Lock = field(default_factory=threading.Lock)
@@ -188,8 +236,7 @@ class _Worker:
 
     @property
     def pid(self) -> int:
-        pid: int = self.proc.pid
-        return pid
+        return self.proc.pid
 
     def call(self, job: PlanJob, timeout_s: float, nice: int) -> Plan | Refused | _Died | _Overran:
         with contextlib.suppress(OSError):  # below the daemon's own needs CAP_SYS_NICE
@@ -203,7 +250,8 @@ class _Worker:
                 return Refused(result.code, result.message)
             return result
         except (EOFError, OSError):  # the process is gone (BrokenPipeError is an OSError)
-            return _Died(exit_words(self._wait(1.0)))
+            self._wait(1.0)
+            return _Died(self.proc.exit_words())
         except Exception as exc:  # an answer that cannot be read: the pipe is out of step
             return _Died(f"its answer could not be read: {exc!r}")
 
@@ -211,27 +259,23 @@ class _Worker:
         """At once, from any thread (a signal, never a wait)."""
         with self._lock:
             if not self._reaping:
-                with contextlib.suppress(OSError):
-                    self.proc.kill()
+                self.proc.kill()
 
     def reap(self) -> str:
         """Wait for the process to end (killing it if it still runs after a moment) and free
         its pipe and handles; what became of it."""
-        if self._wait(1.0) is None:
+        if not self._wait(1.0):
             self.proc.kill()
             self.proc.join(5.0)
-        words = exit_words(self.proc.exitcode)
+        words = self.proc.exit_words()
         self.conn.close()
-        with contextlib.suppress(ValueError):  # still running after SIGKILL: leave it be
-            self.proc.close()
+        self.proc.close()
         return words
 
-    def _wait(self, timeout_s: float) -> int | None:
+    def _wait(self, timeout_s: float) -> bool:
         with self._lock:
             self._reaping = True
-        self.proc.join(timeout_s)
-        code: int | None = self.proc.exitcode
-        return code
+        return self.proc.join(timeout_s)
 
 
 # ---------------------------------------------------------------- the pool (daemon side)
@@ -251,7 +295,8 @@ class Planner:
 
     `on_health` hears PlannerDown and PlannerUp (on the event loop); `spawned` is called
     with each new worker's pid, in the planner's thread, as soon as it has started (a seam
-    for tests that kill it there)."""
+    for tests that kill it there). `host_socket`: a planner host's (daemon/planner_host.py),
+    which forks the workers; where it cannot, the daemon spawns its own."""
 
     def __init__(
         self,
@@ -263,8 +308,10 @@ class Planner:
         restart: RestartSettings | None = None,
         on_health: Callable[[PlannerHealth], None] | None = None,
         spawned: Callable[[int], None] | None = None,
+        host_socket: Path | None = None,
     ) -> None:
         self.queue_size = queue_size
+        self.host_socket = host_socket
         self.kill_grace_s = kill_grace_s
         self.nice = nice
         self.move_nice = move_nice  # None: moves at `nice` too
@@ -479,7 +526,10 @@ class Planner:
             self._watch(worker)
             up = self._policy.started(time.monotonic())
             if up is not None:
-                log.info("planner_worker_started", pid=worker.pid, down_s=round(up.down_s, 3))
+                log.info(
+                    "planner_worker_started", pid=worker.pid, down_s=round(up.down_s, 3),
+                    forked_by_host=isinstance(worker.proc, HostedWorker),
+                )  # fmt: skip
                 self._health(up)
 
     async def _failed(self, reason: str) -> None:
@@ -543,22 +593,16 @@ class Planner:
     def _start_worker(self) -> _Worker:
         """In the planner's thread: a new worker process, once it says it is ready."""
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(
-            target=worker_main, args=(child,), name="labvolt-planner", daemon=True
-        )
-        # small matrices: one BLAS thread each (more only contend for the same two cores)
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            os.environ.setdefault(var, "1")
-        worker = _Worker(proc, parent)
+        worker: _Worker | None = None
         try:
             with self._lock:  # close() kills the process being started under this lock
                 if self._closing:
                     raise SpawnFailed("the daemon is stopping")
-                proc.start()
+                worker = _Worker(self._hosted(child) or self._spawn(child), parent)
                 self._starting = worker
         finally:
             child.close()
-            if proc.pid is None:  # never started
+            if worker is None:  # never started
                 parent.close()
         why = ""
         try:
@@ -580,6 +624,30 @@ class Planner:
             words = worker.reap()
             raise SpawnFailed("the daemon is stopping" if closing else f"{why} ({words})")
         return worker
+
+    def _hosted(self, child: Connection) -> HostedWorker | None:
+        """A worker forked by the planner host; None where none is configured or it could
+        not fork one (logged: the daemon then spawns its own)."""
+        if self.host_socket is None:
+            return None
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        try:
+            return fork_worker(self.host_socket, child.fileno(), nice)
+        except HostUnavailable as exc:
+            log.warning("planner_host_unavailable", socket=str(self.host_socket), why=str(exc))
+            return None
+
+    def _spawn(self, child: Connection) -> _Spawned:
+        """A worker spawned by the daemon itself (a fresh interpreter: never fork a threaded
+        process)."""
+        proc = self._ctx.Process(
+            target=worker_main, args=(child,), name="labvolt-planner", daemon=True
+        )
+        # small matrices: one BLAS thread each (more only contend for the same two cores)
+        for var in BLAS_THREADS:
+            os.environ.setdefault(var, "1")
+        proc.start()
+        return _Spawned(proc)
 
 
 def _settle(future: asyncio.Future[Plan], outcome: Plan | Refused) -> None:

@@ -77,6 +77,7 @@ class Daemon:
         self.planner = Planner(
             p.queue_size, p.kill_grace_s, p.worker_nice, move_nice=cfg.control.process_nice,
             restart=p.restart_settings(), on_health=self._planner_health,
+            host_socket=p.host_socket,
         )  # fmt: skip
         self._session = session
         self._own_session = session is None

@@ -54,6 +54,20 @@ def job(
     )  # fmt: skip
 
 
+def shell_of_spheres() -> Obstacles:
+    """10^5 small spheres 6-7 cm around the tool's straight path to GOAL: a plan the worker
+    must be killed to stop within its budget (test_the_budget_holds_for_any_scene_size)."""
+    rng = np.random.default_rng(0)
+    a, b = np.asarray(ARM.fk(HOME)), np.array(GOAL[0])
+    axis = (b - a) / np.linalg.norm(b - a)
+    side = rng.normal(size=(100_000, 3))
+    side -= (side @ axis)[:, None] * axis
+    side /= np.linalg.norm(side, axis=1)[:, None]
+    along = rng.uniform(0.0, 1.0, (100_000, 1)) * (b - a)
+    centers = a + along + rng.uniform(6.0, 7.0, (100_000, 1)) * side
+    return Obstacles(centers, np.full(len(centers), 0.01))
+
+
 @pytest.fixture
 async def planner() -> AsyncIterator[Planner]:
     p = Planner(queue_size=2, kill_grace_s=0.3, nice=0)
@@ -75,15 +89,7 @@ async def test_the_budget_holds_for_any_scene_size(planner: Planner) -> None:
     own checks are not enough (its first exact clearances, where no certain bound can rule a
     sphere out, take ~1.4 s here), the kill is. Spheres out of reach would not do (the
     planner drops them), nor far from the path (the bounds skip them: it stops in time)."""
-    rng = np.random.default_rng(0)
-    a, b = np.asarray(ARM.fk(HOME)), np.array(GOAL[0])
-    axis = (b - a) / np.linalg.norm(b - a)
-    side = rng.normal(size=(100_000, 3))
-    side -= (side @ axis)[:, None] * axis
-    side /= np.linalg.norm(side, axis=1)[:, None]
-    along = rng.uniform(0.0, 1.0, (100_000, 1)) * (b - a)
-    centers = a + along + rng.uniform(6.0, 7.0, (100_000, 1)) * side
-    many = Obstacles(centers, np.full(len(centers), 0.01))
+    many = shell_of_spheres()
     t0 = time.monotonic()
     with pytest.raises(Refused) as err:
         await planner.plan(lambda: job(many, 0.3), urgent=True, deadline=time.monotonic() + 10)
