@@ -39,14 +39,21 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
 from bench.fleet_stats import ArmCost, Sample, Timing, mean_cost, slope, timing
 from bench.harness import BAUD, family, own_cpu_s, planner_workers, pss_mb, rss_mb
-from cli.lab import client_config, free_port, router_config, start_router, stop_all
+from cli.lab import (
+    client_config,
+    free_port,
+    router_config,
+    start_planner_host,
+    start_router,
+    stop_all,
+)
 from cli.launch import daemon_argv, fake_robot_argv
 from daemon.wire.client import Client
 
@@ -72,6 +79,22 @@ def lab_router(tmp: Path) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
         stop_all([proc])
 
 
+@contextlib.contextmanager
+def lab_planner_host(tmp: Path, on: bool) -> Iterator[subprocess.Popen[bytes] | None]:
+    """`labvolt planner-host` for every daemon of the lab (`--workers host`), or None."""
+    if not on:
+        yield None
+        return
+    try:
+        proc = start_planner_host(tmp / "planner.sock", tmp / "planner-host.out")
+    except RuntimeError as exc:
+        raise SystemExit(f"bench: {exc}") from exc
+    try:
+        yield proc
+    finally:
+        stop_all([proc])
+
+
 @dataclass
 class Arm:
     robot: str
@@ -80,7 +103,9 @@ class Arm:
 
 
 @contextlib.contextmanager
-def lab_arms(tmp: Path, n: int, router: str, record: bool) -> Iterator[list[Arm]]:
+def lab_arms(
+    tmp: Path, n: int, router: str, record: bool, host: Path | None
+) -> Iterator[list[Arm]]:
     """N fake robots, then N daemons on them behind the router; the daemons stopped first."""
     fakes: list[subprocess.Popen[bytes]] = []
     daemons: list[subprocess.Popen[bytes]] = []
@@ -115,6 +140,8 @@ def lab_arms(tmp: Path, n: int, router: str, record: bool) -> Iterator[list[Arm]
             )
             # its own state folder: the robot lock of a daemon the user runs is not ours
             env = {**os.environ, "XDG_STATE_HOME": str(link.parent / "state")}
+            if host is not None:  # its planner worker forked by the lab's planner host
+                env["LABVOLT_PLANNER__HOST_SOCKET"] = str(host)
             daemons.append(subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL))
         yield [Arm(f"arm{k}", f, d) for k, (f, d) in enumerate(zip(fakes, daemons, strict=True), 1)]
     finally:
@@ -238,16 +265,30 @@ def daemon_side(daemon_pid: int) -> tuple[list[int], list[int]]:
     return [p for p in family(daemon_pid) if p not in workers], sorted(workers)
 
 
-def snapshot(arms: list[Arm], router: subprocess.Popen[bytes]) -> Window:
+def hosted_share(host: subprocess.Popen[bytes] | None, n: int, of: Callable[[int], float]) -> float:
+    """An arm's share of the planner host and the workers it forked: the whole over N (a
+    hosted worker is not its daemon's child, and an arm's mean is what is reported)."""
+    return 0.0 if host is None else sum(of(p) for p in family(host.pid)) / n
+
+
+def snapshot(
+    arms: list[Arm], router: subprocess.Popen[bytes], host: subprocess.Popen[bytes] | None
+) -> Window:
     per_arm = []
+    hosted = hosted_share(host, len(arms), own_cpu_s)
     for a in arms:
         own, workers = daemon_side(a.daemon.pid)
         cpu = [sum(own_cpu_s(p) for p in pids) for pids in (own, workers, [a.fake.pid])]
-        per_arm.append((cpu[0], cpu[1], cpu[2]))
+        per_arm.append((cpu[0], cpu[1] + hosted, cpu[2]))
     return Window(time.monotonic(), per_arm, own_cpu_s(router.pid), time.process_time())
 
 
-def costs(a: Window, b: Window, arms: list[Arm] | None = None) -> list[ArmCost]:
+def costs(
+    a: Window,
+    b: Window,
+    arms: list[Arm] | None = None,
+    host: subprocess.Popen[bytes] | None = None,
+) -> list[ArmCost]:
     """Per arm over [a, b], as CPU seconds per second; with `arms`, its memory now."""
     wall = b.t_s - a.t_s
     out = []
@@ -260,6 +301,8 @@ def costs(a: Window, b: Window, arms: list[Arm] | None = None) -> list[ArmCost]:
             for name, pids in (("daemon", own), ("worker", workers), ("fake", fake)):
                 mem[f"{name}_rss_mib"] = sum(rss_mb(p) for p in pids)
                 mem[f"{name}_pss_mib"] = sum(pss_mb(p) for p in pids)
+            mem["worker_rss_mib"] += hosted_share(host, len(arms), rss_mb)
+            mem["worker_pss_mib"] += hosted_share(host, len(arms), pss_mb)
         out.append(ArmCost(d, w, f, **mem))
     return out
 
@@ -285,15 +328,18 @@ def run_n(
 ) -> Result:
     proc, endpoint = router
     robots = [f"arm{k}" for k in range(1, n + 1)]
-    with lab_arms(tmp, n, endpoint, args.record) as arms:
+    with (
+        lab_planner_host(tmp, args.workers == "host") as host,
+        lab_arms(tmp, n, endpoint, args.record, tmp / "planner.sock" if host else None) as arms,
+    ):
         observer = Observer(endpoint, robots, tmp / "observer.json5")
         operator = Client(robots[0], config_file=tmp / "observer.json5")
         try:
             home_all(observer, operator, robots)
             time.sleep(1.0)
-            a = snapshot(arms, proc)
+            a = snapshot(arms, proc, host)
             time.sleep(args.rest_seconds)
-            b = snapshot(arms, proc)
+            b = snapshot(arms, proc, host)
             rest = costs(a, b)
             stop = threading.Event()
             movers = [
@@ -302,10 +348,10 @@ def run_n(
             for m in movers:
                 m.start()
             time.sleep(2.0)  # every arm's first plan and start
-            c = snapshot(arms, proc)
+            c = snapshot(arms, proc, host)
             time.sleep(args.seconds)
-            d = snapshot(arms, proc)
-            moving = costs(c, d, arms)
+            d = snapshot(arms, proc, host)
+            moving = costs(c, d, arms, host)
             stop.set()
             for m in movers:
                 m.join(60)
@@ -332,8 +378,10 @@ def _counts(c: Counter[str]) -> str:
 
 
 def print_tables(results: list[Result], args: argparse.Namespace) -> None:
+    workers = "forked by one planner host" if args.workers == "host" else "each daemon's own"
     print(f"\nbench/fleet.py: {args.seconds:g} s moving, {args.rest_seconds:g} s at rest, "
-          f"{args.rate:g} Hz, {BAUD} baud, record {'on' if args.record else 'off'}\n")  # fmt: skip
+          f"{args.rate:g} Hz, {BAUD} baud, record {'on' if args.record else 'off'}, planner "
+          f"workers {workers}\n")  # fmt: skip
     print("| arms | state Hz min / mean | seq gaps | stamp jitter p99 | arrival jitter p99 "
           "| moves (refused) | faults | router CPU rest / moving | bench CPU |")  # fmt: skip
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -345,7 +393,8 @@ def print_tables(results: list[Result], args: argparse.Namespace) -> None:
               f"| {r.router_rest:.1%} / {r.router_moving:.1%} "
               f"| {r.bench_moving:.1%} |")  # fmt: skip
     print("\nper arm (mean): CPU in % of one core, daemon (with its resource tracker) / planner "
-          "worker / fake robot = total; memory in MiB, the same three = total\n")  # fmt: skip
+          "worker (with the planner host over N) / fake robot = total; memory in MiB, the "
+          "same three = total\n")  # fmt: skip
     print("| arms | CPU moving | CPU at rest | RSS | PSS |")
     print("|---:|---|---|---|---|")
     for r in results:
@@ -386,6 +435,11 @@ def main() -> None:
     p.add_argument(
         "--no-record", dest="record", action="store_false", help="fake robots without their record"
     )
+    p.add_argument(
+        "--workers", choices=("host", "each"), default="host",
+        help="planner workers forked by one `labvolt planner-host` for the lab (default, as "
+        "`labvolt demo --arms N` runs them), or each spawned by its daemon",
+    )  # fmt: skip
     args = p.parse_args()
     sizes = [int(x) for x in args.arms.split(",")]
     unwind_on_sigterm()

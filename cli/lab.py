@@ -15,7 +15,7 @@ import signal
 import socket
 import subprocess
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +24,7 @@ from cli.launch import daemon_argv, labvolt_argv
 
 # nothing found by surprise: every session is told where the router is
 LOOPBACK_ONLY = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
-ROUTER_STARTUP_S = 30.0
+STARTUP_S = 30.0  # a router or planner host not up by then has failed
 
 
 def free_port() -> int:
@@ -68,21 +68,43 @@ def start_router(
     """`labvolt router --config CONFIG`, its output in `output`, once it says it listens on
     `endpoint`. `own_group`: in a session of its own, dying with this process (the demo's:
     a terminal's signals reach the TUI only, and the demo stops it)."""
+    return _start_until(
+        labvolt_argv("router", "--config", str(config)), output, "the router", own_group,
+        lambda said: any("listening" in x and endpoint in x for x in said.splitlines()),
+    )  # fmt: skip
+
+
+def start_planner_host(
+    socket_path: Path, output: Path, *, own_group: bool = False
+) -> subprocess.Popen[bytes]:
+    """`labvolt planner-host` on `socket_path`, its output in `output`, once it serves: the
+    lab's daemons (`LABVOLT_PLANNER__HOST_SOCKET`) then fork their planner workers from it.
+    `own_group` as for start_router."""
+    return _start_until(
+        labvolt_argv("planner-host", "--socket", str(socket_path)), output,
+        "the planner host", own_group, lambda said: "forking workers" in said,
+    )  # fmt: skip
+
+
+def _start_until(
+    argv: list[str], output: Path, name: str, own_group: bool, up: Callable[[str], bool]
+) -> subprocess.Popen[bytes]:
+    """A lab's service, once `up` holds of what it said (its output, in `output`)."""
     with open(output, "wb") as out:
         proc = subprocess.Popen(
-            labvolt_argv("router", "--config", str(config)),
+            argv,
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=own_group,
             preexec_fn=die_with_parent if own_group else None,
         )
-    end = time.monotonic() + ROUTER_STARTUP_S
-    while not any("listening" in x and endpoint in x for x in output.read_text().splitlines()):
+    end = time.monotonic() + STARTUP_S
+    while not up(output.read_text(errors="replace")):
         if proc.poll() is not None or time.monotonic() > end:
             stop_all([proc])
             said = output.read_text(errors="replace").strip().splitlines()[-3:]
-            raise RuntimeError("the router did not start: " + " / ".join(said or ["?"]))
+            raise RuntimeError(f"{name} did not start: " + " / ".join(said or ["?"]))
         time.sleep(0.05)
     return proc
 
