@@ -74,7 +74,7 @@ TOUR = "## A tour"
 
 ENV = {**QUICK_MOTIONS, "LABVOLT_CONTROL__SETTLE_TIMEOUT_S": "10"}  # nothing here is about speed
 MOVES = ("move", "jog", "gripper", "teach", "task")
-SERVERS = ("daemon", "fake-robot")
+SERVERS = ("daemon", "fake-robot", "planner-host")
 
 
 @dataclass(frozen=True)
@@ -343,10 +343,11 @@ def test_every_example_runs_as_written(bench: Bench, example: Example, tmp_path:
     if example.command in SERVERS:  # an endpoint and a state directory of its own
         env = {**env, "LABVOLT_ENDPOINT": f"tcp/127.0.0.1:{free_port()}"}
         env["XDG_STATE_HOME"] = str(tmp_path / "state")
-        if "--link" in example.words:
-            link = Path(example.words[example.words.index("--link") + 1])
-            if link.exists():
-                pytest.skip(f"{link} is in use on this machine")
+        for flag in ("--link", "--socket"):
+            if flag in example.words:
+                made = Path(example.words[example.words.index(flag) + 1])
+                if made.exists():
+                    pytest.skip(f"{made} is in use on this machine")
     homed = bench.watch.kinds().count("homed")
     proc = bench.shell(example, env)
     if "--follow" in example.words:
@@ -368,11 +369,12 @@ def test_every_example_runs_as_written(bench: Bench, example: Example, tmp_path:
 def _serves(
     example: Example, proc: subprocess.Popen[str], env: dict[str, str]
 ) -> tuple[int, str, str]:
-    """A server example: it comes up (the fake robot's pty, the daemon's token), then
-    Ctrl-C stops it with status 0."""
-    if example.command == "fake-robot":
-        link = Path(example.words[example.words.index("--link") + 1])
-        wait_for(lambda: link.exists() or proc.poll() is not None, 30, f"{link}")
+    """A server example: it comes up (the fake robot's pty, the planner host's socket, the
+    daemon's token), then Ctrl-C stops it with status 0."""
+    if example.command in ("fake-robot", "planner-host"):
+        flag = "--link" if example.command == "fake-robot" else "--socket"
+        made = Path(example.words[example.words.index(flag) + 1])
+        wait_for(lambda: made.exists() or proc.poll() is not None, 30, f"{made}")
     else:
         with contextlib.closing(Client(connect=[env["LABVOLT_ENDPOINT"]])) as c:
             wait_for(lambda: c.wait_alive(1) or proc.poll() is not None, STARTUP_S, "its daemon")

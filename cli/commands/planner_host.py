@@ -20,8 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from daemon.planner_host import MAX_WORKERS
 
     p.epilog = epilog(
-        "labvolt planner-host --socket /run/user/1000/labvolt-planner.sock",
-        "LABVOLT_PLANNER__HOST_SOCKET=/run/user/1000/labvolt-planner.sock labvolt daemon ...",
+        "labvolt planner-host --socket /tmp/labvolt-planner.sock",
+        "LABVOLT_PLANNER__HOST_SOCKET=/tmp/labvolt-planner.sock labvolt daemon ...",
     )
     p.add_argument(
         "--socket", type=Path, required=True, metavar="PATH",
