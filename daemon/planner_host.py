@@ -68,10 +68,11 @@ class HostedWorker:
     """A worker the host forked, watched by the daemon through its pidfd: what the daemon's
     planner needs of a process (daemon/planning.py's WorkerProcess)."""
 
-    def __init__(self, pid: int, pidfd: int, conn: socket.socket) -> None:
+    def __init__(self, pid: int, pidfd: int, conn: socket.socket, said: bytes = b"") -> None:
         self._pid = pid
         self._pidfd = pidfd
         self._conn = conn  # the host writes the exit status here once it has reaped it
+        self._said = said  # what the host said after the pid, read with it
         self._ended = False
         self._code: int | None = None
         self._closed = False
@@ -117,7 +118,7 @@ class HostedWorker:
         """The host's word on how it ended: it reaps the process as soon as it has ended."""
         try:
             self._conn.settimeout(1.0)
-            said = _read_line(self._conn)
+            said = self._said if self._said.endswith(b"\n") else self._said + _read_line(self._conn)
             code = json.loads(said)["exit"]
             return code if isinstance(code, int) else None
         except (OSError, ValueError, KeyError, TypeError):
@@ -139,8 +140,9 @@ def fork_worker(path: Path, job_fd: int, nice: int) -> HostedWorker:
             msg, fds, _, _ = socket.recv_fds(conn, MAX_MESSAGE_BYTES, 1)
         except OSError as exc:
             raise HostUnavailable(f"the planner host at {path} did not answer: {exc}") from None
+        first, _, rest = msg.partition(b"\n")  # a worker that ended at once: its exit too
         try:
-            reply = json.loads(msg)
+            reply = json.loads(first)
             if not isinstance(reply, dict):
                 raise ValueError(reply)
             if "error" in reply:
@@ -156,7 +158,7 @@ def fork_worker(path: Path, job_fd: int, nice: int) -> HostedWorker:
             for fd in fds:
                 os.close(fd)
             raise
-        return HostedWorker(pid, fds[0], conn)
+        return HostedWorker(pid, fds[0], conn, rest)
     except BaseException:
         conn.close()
         raise
@@ -286,7 +288,12 @@ def _answer(
         pid = os.fork()
         if pid == 0:
             _be_worker(fds[0], nice)
-        pidfd = os.pidfd_open(pid)  # before any reaping: it names this process only
+        try:
+            pidfd = os.pidfd_open(pid)  # before any reaping: it names this process only
+        except OSError:  # out of descriptors: no worker that nobody could watch
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            raise
         child = _Child(pid, pidfd, conn)
         with contextlib.suppress(OSError):  # the daemon gave up: the worker sees its pipe close
             socket.send_fds(conn, [json.dumps({"pid": pid}).encode() + b"\n"], [pidfd])

@@ -15,6 +15,7 @@ import random
 import signal
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
@@ -22,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from cli.launch import labvolt_argv, stop_process
-from daemon.planner_host import WORKER_NAME
+from daemon.planner_host import WORKER_NAME, fork_worker
 from daemon.planning import Planner
 from daemon.supervisor import Refused
 from planner.results import Plan
@@ -246,3 +247,37 @@ def test_the_host_refuses_what_is_not_a_request_and_serves_on(tmp_path: Path) ->
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.bind(str(stale))  # a socket file nobody listens on, as a killed host leaves
     stop_process(start_host(stale).proc)
+
+
+def test_a_worker_that_ended_at_once_its_exit_read_with_its_pid(tmp_path: Path) -> None:
+    """The host's reply and the worker's exit status can arrive in one read (a worker that
+    died as it started): the pid is taken, and the exit status kept for the daemon's wait.
+    A host that stands in for the real one, on a real socket, says both lines at once."""
+    sock = tmp_path / "planner.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(sock))
+    server.listen(1)
+    r, w = os.pipe()
+    os.close(w)  # its "process" has ended: a pidfd would poll readable, and so does this
+
+    def host() -> None:
+        conn, _ = server.accept()
+        _, fds, _, _ = socket.recv_fds(conn, 256, 1)
+        for fd in fds:
+            os.close(fd)
+        socket.send_fds(conn, [b'{"pid": 4242}\n{"exit": -9}\n'], [r])
+        conn.close()
+
+    t = threading.Thread(target=host)
+    t.start()
+    a, b = socket.socketpair()
+    try:
+        worker = fork_worker(sock, b.fileno(), 0)
+        t.join(5)
+        assert worker.pid == 4242
+        assert worker.join(1.0) and worker.exit_words() == "killed by SIGKILL"
+        worker.close()
+    finally:
+        for s in (a, b, server):
+            s.close()
+        os.close(r)
