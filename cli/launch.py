@@ -34,11 +34,16 @@ def fake_robot_argv(
     faults: str | None = None,
     settings: Mapping[str, FakeSetting] | None = None,
     controller_json: str | None = None,
+    arms: int = 1,
 ) -> list[str]:
     """`labvolt fake-robot`: its pty's symlink at `link`, paced at `baud` (0: unpaced);
     `faults` in the grammar of fake_robot/faults.py; `controller_json` the controller it
-    emulates (a ControllerAssumptions as JSON: what the daemon that starts it assumes)."""
+    emulates (a ControllerAssumptions as JSON: what the daemon that starts it assumes).
+    `arms` > 1: that many arms in the one process, `link`, `record` and `control` each with
+    `{arm}` in it (cli/commands/fake_robot.py)."""
     argv = labvolt_argv("fake-robot", "--link", str(link), "--baud", str(baud))
+    if arms != 1:
+        argv += ["--arms", str(arms)]
     argv += _given(
         ("--control", control),
         ("--scene", scene),

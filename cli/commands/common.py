@@ -32,6 +32,11 @@ EXIT_STATUSES = """exit status:
   4  labvolt daemon: another daemon already serves this robot"""
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_\-]+")  # the daemon's `robot` setting's pattern
+# the most arms one `labvolt demo --arms` or `labvolt fake-robot --arms` runs: each emulated
+# arm holds up to 8 file descriptors in the one emulator process (its pty pair, the spare
+# pair of an unplug fault, a wake pipe, its control socket, its record) and 2 threads, so
+# 64 arms stay well inside the default limit of 1024 open files; a classroom is far smaller
+MAX_ARMS = 64
 FIND_DAEMON_S = 0.8  # a client says "no daemon" within this long (plus its start-up)
 
 
@@ -76,6 +81,13 @@ def robot_id(text: str) -> str:
             f"{text!r} is not a robot id (letters, digits, '_' and '-' only)"
         )
     return text
+
+
+def arms_count(text: str) -> int:
+    """`--arms N`: a whole number from 1 to MAX_ARMS."""
+    if not text.isdigit() or not 1 <= int(text) <= MAX_ARMS:
+        raise argparse.ArgumentTypeError(f"a number of arms from 1 to {MAX_ARMS}")
+    return int(text)
 
 
 def add_robot(p: argparse.ArgumentParser, default: str | None = None) -> None:

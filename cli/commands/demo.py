@@ -29,12 +29,11 @@ if TYPE_CHECKING:
 HELP = "run the fake robot, the daemon and the TUI with the paper's case 2: h homes, enter runs"
 REPO = Path(__file__).resolve().parents[2]
 CASE2 = REPO / "scenes" / "paper_case2.toml"
-MAX_ARMS = 64
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from cli.classroom import INSTRUCTOR
-    from cli.commands.common import add_robot, epilog
+    from cli.commands.common import add_robot, arms_count, epilog
     from daemon.wire.keys import default_endpoint
 
     p.epilog = epilog(
@@ -57,7 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--arms",
-        type=_arms,
+        type=arms_count,
         default=None,
         metavar="N",
         help="a classroom: N emulated arms, robots arm1..armN, behind one router (the TUI "
@@ -90,12 +89,6 @@ class _Given(argparse.Action):
     ) -> None:
         setattr(namespace, self.dest, values)
         setattr(namespace, f"{self.dest}_given", True)
-
-
-def _arms(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= MAX_ARMS:
-        raise argparse.ArgumentTypeError(f"a number of arms from 1 to {MAX_ARMS}")
-    return int(text)
 
 
 def port_in_use(endpoint: str) -> bool:

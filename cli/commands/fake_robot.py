@@ -1,17 +1,31 @@
-"""`labvolt fake-robot`: the controller emulator on a pty, until SIGINT/SIGTERM."""
+"""`labvolt fake-robot`: the controller emulator on a pty, until SIGINT/SIGTERM.
+
+`--arms N` runs N emulated arms (arm1..armN) in this one process, each with its own pty,
+controller, record and control socket, exactly as N separate `labvolt fake-robot` would:
+a classroom's emulators then share one interpreter and its imports (numpy, pydantic: most
+of an emulator's memory) instead of paying for them once an arm.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from fake_robot.controller import FakeRobotSettings
+    from fake_robot.controller import FakeRobotSettings, SceneLike
+    from fake_robot.faults import Fault
+    from fake_robot.server import FakeRobotServer
+
+ARM = "{arm}"  # in a per-arm path of --arms N: the arm's robot id (arm1, arm2, ...)
+UNIX_PATH_MAX = 108  # sockaddr_un's sun_path on Linux, its terminating NUL included
 
 HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-in for the arm)"
 
@@ -24,9 +38,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "labvolt fake-robot --link /tmp/lv5250 --config labvolt.toml   # its [controller]",
         "labvolt fake-robot --link /tmp/lv5250 --scene scenes/paper_case1.toml "
         '--record /tmp/record.jsonl --faults "garbage@2s:20,drop@5s:2s"',
+        "labvolt fake-robot --arms 3 --link /tmp/lab/{arm}/lv5250 "
+        "--control /tmp/lab/{arm}/control.sock   # arm1..arm3 in one process",
     )
     parser.add_argument(
-        "--link", required=True, help="symlink to create for the device, e.g. /tmp/lv5250"
+        "--link",
+        required=True,
+        help="symlink to create for the device, e.g. /tmp/lv5250; with --arms N, with {arm} "
+        "in it (its directory must exist)",
+    )
+    from cli.commands.common import MAX_ARMS, arms_count
+
+    parser.add_argument(
+        "--arms",
+        type=arms_count,
+        default=1,
+        metavar="N",
+        help=f"emulate N arms, arm1..armN (1 to {MAX_ARMS}), in this one process: each its "
+        "own pty, controller, record and control socket; --link, --record and --control "
+        "then name each arm's with {arm} (scene, faults, settings, baud and controller are "
+        "every arm's)",
     )
     parser.add_argument(
         "--baud", type=int, default=9600, help="pacing in baud; 0 = no pacing (default 9600)"
@@ -45,10 +76,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--record",
         help="write a JSON-lines record (rx, tx, counts at 50 Hz, collisions, objects; "
-        "docs/cli.md)",
+        "docs/cli.md); with --arms N, with {arm} in it",
     )
     parser.add_argument(
-        "--control", help="UNIX socket for run-time faults and state (one JSON object a line)"
+        "--control",
+        help="UNIX socket for run-time faults and state (one JSON object a line); with --arms "
+        "N, with {arm} in it",
     )
     parser.add_argument(
         "--realtime-priority",
@@ -121,18 +154,67 @@ def settings(args: argparse.Namespace) -> FakeRobotSettings:
         raise ValueError(f"--set: {format_validation_error(exc, FakeRobotSettings)}") from None
 
 
+@dataclass(frozen=True)
+class ArmPaths:
+    """One emulated arm's files: its robot id, its pty's symlink, its record and socket."""
+
+    robot: str
+    link: Path
+    record: Path | None
+    control: Path | None
+
+
+def arm_paths(args: argparse.Namespace) -> list[ArmPaths]:
+    """Each arm's paths, `{arm}` replaced by its robot id. With more than one arm every
+    per-arm path must hold `{arm}` (else every arm would share one file: refused, naming
+    the option); each is checked writable here, before any pty is made (ValueError)."""
+    from cli.classroom import robot
+    from daemon.config import check_writable
+
+    given = {"--link": args.link, "--record": args.record, "--control": args.control}
+    if args.arms > 1:
+        for option, template in given.items():
+            if template is not None and ARM not in template:
+                raise ValueError(
+                    f"{option} {template}: with --arms {args.arms} each arm needs its own, "
+                    f"so the path takes {ARM} (e.g. /tmp/lab/{ARM}/lv5250)"
+                )
+
+    def each(template: str | None, name: str) -> Path | None:
+        return None if template is None else Path(template.replace(ARM, name))
+
+    out = []
+    for k in range(1, args.arms + 1):
+        name = robot(k)
+        arm = ArmPaths(
+            name, Path(args.link.replace(ARM, name)), each(args.record, name),
+            each(args.control, name),
+        )  # fmt: skip
+        for option, path in (("--link", arm.link), ("--record", arm.record),
+                             ("--control", arm.control)):  # fmt: skip
+            if path is None:
+                continue
+            if option == "--link" and path.exists() and not path.is_symlink():
+                raise ValueError(f"--link={path} exists and is not a symlink; not replacing it")
+            if option == "--control" and len(os.fsencode(path)) >= UNIX_PATH_MAX:
+                raise ValueError(f"--control={path}: longer than a UNIX socket's path may be")
+            if not (path.exists() or path.is_symlink()):  # what is there is replaced at start
+                check_writable(path, option, make_parents=False)
+        out.append(arm)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
-    from daemon.realtime import promote_current_thread
     from fake_robot.faults import FaultSpecError, parse_faults
-    from fake_robot.server import FakeRobotServer
 
     done = threading.Event()
-    prio = args.realtime_priority
     # before the pty exists: a Ctrl-C as soon as it appears must stop the server (and remove
     # the pty's link), not leave the command as "interrupted" with its threads running
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
+    servers: list[tuple[str, FakeRobotServer]] = []
     try:
+        arms = arm_paths(args)
         emulated = settings(args)
         faults = parse_faults(args.faults)
         scene = None
@@ -140,14 +222,54 @@ def run(args: argparse.Namespace) -> int:
             from planner.scene import load_scene
 
             scene = load_scene(args.scene)
-        server = FakeRobotServer(
-            args.link,
+        make = _server_factory(args, emulated, scene, faults, done.set)
+        for arm in arms:
+            try:
+                servers.append((arm.robot, make(arm).start()))
+            except OSError as exc:
+                raise OSError(f"{arm.robot}: {exc}" if args.arms > 1 else str(exc)) from None
+    except (ValueError, FaultSpecError, OSError) as exc:
+        _stop(servers)
+        print(f"labvolt fake-robot: {exc}", file=sys.stderr)
+        return 2
+    if args.arms == 1:
+        ready = args.link.replace(ARM, arms[0].robot)
+    else:
+        ready = f"{arms[0].robot}..{arms[-1].robot} at {args.link}"
+    print(f"fake-robot: {ready} ready at {args.baud} baud", file=sys.stderr, flush=True)
+    try:
+        done.wait()  # a signal, or a server's thread ended
+        failed = [(name, s.error) for name, s in servers if s.error is not None]
+        for name, error in failed:
+            which = f"{name}'s server" if args.arms > 1 else "server"
+            print(f"labvolt fake-robot: {which} failed: {error!r}", file=sys.stderr)
+        return 1 if failed else 0
+    finally:
+        _stop(servers)
+
+
+def _server_factory(
+    args: argparse.Namespace,
+    emulated: FakeRobotSettings,
+    scene: SceneLike | None,
+    faults: list[Fault],
+    on_end: Callable[[], object],
+) -> Callable[[ArmPaths], FakeRobotServer]:
+    """An arm's server, made alike for every arm but for its paths."""
+    from daemon.realtime import promote_current_thread
+    from fake_robot.server import FakeRobotServer
+
+    prio = args.realtime_priority
+
+    def make(arm: ArmPaths) -> FakeRobotServer:
+        return FakeRobotServer(
+            arm.link,
             baud=args.baud,
             settings=emulated,
             scene=scene,
             faults=faults,
-            record=args.record,
-            control_path=args.control,
+            record=arm.record,
+            control_path=arm.control,
             # the emulated controller has a CPU of its own: on a loaded machine its threads
             # ask for SCHED_FIFO (above the daemon's loop), as the hardware would run. Every
             # thread of this process is real-time, and the main thread sleeps until the end:
@@ -156,18 +278,13 @@ def run(args: argparse.Namespace) -> int:
             thread_setup=lambda role: promote_current_thread(
                 None if prio is None else prio - (role == "record")
             ),
-            on_end=done.set,
+            on_end=on_end,
         )
-        server.start()
-    except (ValueError, FaultSpecError, OSError) as exc:
-        print(f"labvolt fake-robot: {exc}", file=sys.stderr)
-        return 2
-    print(f"fake-robot: {args.link} ready at {args.baud} baud", file=sys.stderr, flush=True)
-    try:
-        done.wait()  # a signal, or the server's thread ended
-        if server.error is not None:
-            print(f"labvolt fake-robot: server failed: {server.error!r}", file=sys.stderr)
-            return 1
-    finally:
+
+    return make
+
+
+def _stop(servers: list[tuple[str, FakeRobotServer]]) -> None:
+    """Every arm stopped, its link and socket removed: all of them, whichever fails."""
+    for _, server in servers:
         server.stop()
-    return 0
