@@ -12,7 +12,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cli.lab import Daemon, Lab, client_config, router_config, start_fake_daemon, start_router
+from cli.lab import (
+    Daemon,
+    Lab,
+    client_config,
+    emulated_link,
+    router_config,
+    start_daemon,
+    start_emulator,
+    start_router,
+)
 
 INSTRUCTOR = "instructor"
 # what every student and the instructor may do beyond commanding: watch, read the scene,
@@ -163,8 +172,16 @@ class Classroom:
 
 def start_classroom(lab: Lab, endpoint: str, arms: int, scene: Path, acl: bool) -> Classroom:
     """The router on `endpoint` (with `acl`: logins and access control), up before any
-    daemon connects; then every arm's daemon at once, each logged in as its robot. What is
-    started is added to `lab` as it starts, so that `lab.stop()` stops it whatever fails."""
+    daemon connects; one fake robot process for every arm (its ptys up before any daemon
+    opens one); then every arm's daemon at once on its arm's pty, each logged in as its
+    robot. What is started is added to `lab` as it starts, so that `lab.stop()` stops it
+    whatever fails (RuntimeError: the router or the fake robots did not start)."""
+    from daemon.config import ConfigError, load_config
+
+    try:  # what each daemon will assume (its defaults and LABVOLT_* variables, no --config)
+        assumed = load_config()
+    except ConfigError as exc:
+        raise RuntimeError(f"the daemons' settings: {exc}") from None
     logins = write_logins(lab.folder / "logins", endpoint, arms) if acl else None
     anyone = lab.folder / "client.json5"
     anyone.write_text(client_config(endpoint))
@@ -177,8 +194,19 @@ def start_classroom(lab: Lab, endpoint: str, arms: int, scene: Path, acl: bool) 
     )
     lab.router = start_router(conf, lab.folder / "router.out", endpoint, own_group=True)
     for r in room.robots:
+        (lab.folder / r).mkdir()
+    lab.emulator = start_emulator(
+        lab.folder,
+        arms,
+        scene,
+        controller_json=assumed.controller.model_dump_json(),
+        baud=assumed.serial.baud,
+        own_group=True,
+    )
+    for r in room.robots:
         folder = lab.folder / r
-        folder.mkdir()
-        proc = start_fake_daemon(r, scene, folder, zenoh_config=room.config(r))
+        proc = start_daemon(
+            r, scene, folder, port=emulated_link(lab.folder, r), zenoh_config=room.config(r)
+        )
         lab.daemons[r] = Daemon(proc, folder)
     return room

@@ -15,16 +15,18 @@ import signal
 import socket
 import subprocess
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cli.launch import daemon_argv, labvolt_argv
+from cli.launch import ARM, FakeSetting, daemon_argv, fake_robot_argv, labvolt_argv
 
 # nothing found by surprise: every session is told where the router is
 LOOPBACK_ONLY = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
-ROUTER_STARTUP_S = 30.0
+# how long the router or the fake robots may take to say they are up (imports on a loaded
+# two-core machine)
+STARTUP_S = 30.0
 
 
 def free_port() -> int:
@@ -68,38 +70,91 @@ def start_router(
     """`labvolt router --config CONFIG`, its output in `output`, once it says it listens on
     `endpoint`. `own_group`: in a session of its own, dying with this process (the demo's:
     a terminal's signals reach the TUI only, and the demo stops it)."""
+    proc = _start(labvolt_argv("router", "--config", str(config)), output, own_group)
+    _said(proc, output, lambda x: "listening" in x and endpoint in x, "the router")
+    return proc
+
+
+def start_emulator(
+    folder: Path,
+    arms: int,
+    scene: Path | None,
+    *,
+    controller_json: str | None = None,
+    baud: int = 9600,
+    record: bool = False,
+    settings: Mapping[str, FakeSetting] | None = None,
+    own_group: bool = False,
+) -> subprocess.Popen[bytes]:
+    """One `labvolt fake-robot --arms N` for every arm of a lab, each arm's pty at
+    `folder/armK/lv5250` (its control socket, and with `record` its record, beside it; the
+    folders must exist), its output in `folder/fake-robot.out`, once it says every pty is
+    up. One process for all: each arm's emulator then costs a few MiB, not an interpreter
+    with numpy and pydantic of its own. `controller_json`: the controller the daemons assume
+    (cli/fake_child.py gives `daemon --fake`'s its own the same way); `own_group` as
+    start_router's."""
+    per_arm = folder / ARM
+    argv = fake_robot_argv(
+        per_arm / "lv5250",
+        baud=baud,
+        control=per_arm / "control.sock",
+        scene=scene,
+        record=per_arm / "record.jsonl" if record else None,
+        settings=settings,
+        controller_json=controller_json,
+        arms=arms,
+    )
+    proc = _start(argv, folder / "fake-robot.out", own_group)
+    _said(proc, folder / "fake-robot.out", lambda x: "ready at" in x, "the fake robots")
+    return proc
+
+
+def emulated_link(folder: Path, robot: str) -> Path:
+    """Where start_emulator's pty of `robot` is."""
+    return folder / robot / "lv5250"
+
+
+def _start(argv: list[str], output: Path, own_group: bool) -> subprocess.Popen[bytes]:
     with open(output, "wb") as out:
-        proc = subprocess.Popen(
-            labvolt_argv("router", "--config", str(config)),
+        return subprocess.Popen(
+            argv,
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=own_group,
             preexec_fn=die_with_parent if own_group else None,
         )
-    end = time.monotonic() + ROUTER_STARTUP_S
-    while not any("listening" in x and endpoint in x for x in output.read_text().splitlines()):
+
+
+def _said(
+    proc: subprocess.Popen[bytes], output: Path, ready: Callable[[str], bool], what: str
+) -> None:
+    """Wait until `proc` says (a line of `output`) it is ready; if it ends or takes longer
+    than STARTUP_S, it is stopped and RuntimeError says its last lines."""
+    end = time.monotonic() + STARTUP_S
+    while not any(ready(x) for x in output.read_text(errors="replace").splitlines()):
         if proc.poll() is not None or time.monotonic() > end:
             stop_all([proc])
             said = output.read_text(errors="replace").strip().splitlines()[-3:]
-            raise RuntimeError("the router did not start: " + " / ".join(said or ["?"]))
+            raise RuntimeError(f"{what} did not start: " + " / ".join(said or ["?"]))
         time.sleep(0.05)
-    return proc
 
 
-def start_fake_daemon(
+def start_daemon(
     robot: str,
     scene: Path,
     folder: Path,
     *,
+    port: Path | None = None,
     listen: str | None = None,
     zenoh_config: Path | None = None,
 ) -> subprocess.Popen[bytes]:
-    """`labvolt daemon --fake` for `robot`, its journal, log and output in `folder`, in a
-    session of its own (a terminal's signals reach the TUI only: we stop it ourselves), and
-    dying with this process."""
+    """`labvolt daemon` for `robot` on the serial `port`, else (`--fake`) on a fake robot of
+    its own; its journal, log and output in `folder`, in a session of its own (a terminal's
+    signals reach the TUI only: we stop it ourselves), and dying with this process."""
     cmd = daemon_argv(
-        fake=True,
+        port=port,
+        fake=port is None,
         listen=listen,
         robot=robot,
         zenoh_config=zenoh_config,
@@ -127,22 +182,26 @@ class Daemon:
 @dataclass
 class Lab:
     """What was started for a lab, and so is to be stopped: the daemons by robot, the
-    router (none for one daemon that listens itself)."""
+    fake robots' one process (none where each daemon runs its own: `--fake`), the router
+    (none for one daemon that listens itself)."""
 
     folder: Path
     daemons: dict[str, Daemon] = field(default_factory=dict)
+    emulator: subprocess.Popen[bytes] | None = None
     router: subprocess.Popen[bytes] | None = None
 
     def procs(self) -> list[subprocess.Popen[bytes]]:
         own = [d.proc for d in self.daemons.values()]
-        return own + ([self.router] if self.router is not None else [])
+        return own + [p for p in (self.emulator, self.router) if p is not None]
 
     def stop(self) -> None:
-        """The daemons all at once (SIGINT: each stops its fake robot and removes its
-        pty), then the router; nothing of their process groups is left."""
+        """The daemons all at once (SIGINT: each lets go of its arm, and stops its fake
+        robot if it runs one), then the fake robots (removing every pty's link), then the
+        router; nothing of their process groups is left."""
         stop_all([d.proc for d in self.daemons.values()], 15.0, signal.SIGINT)
-        if self.router is not None:
-            stop_all([self.router])
+        for p in (self.emulator, self.router):
+            if p is not None:
+                stop_all([p])
 
     def exited_early(self) -> list[str]:
         """What ended by itself (not stopped here), each with the last lines it said."""
@@ -151,10 +210,10 @@ class Lab:
             if d.proc.poll() is not None and d.proc.returncode not in (0, -signal.SIGINT):
                 who = "the daemon" if len(self.daemons) == 1 else f"{robot}'s daemon"
                 out.append(f"{who} exited early:\n  " + "\n  ".join(_tail(d.folder / "daemon.out")))
-        r = self.router
-        if r is not None and r.poll() is not None and r.returncode not in (0, -signal.SIGTERM):
-            said = _tail(self.folder / "router.out")
-            out.append("the router exited early:\n  " + "\n  ".join(said))
+        for p, who, said in ((self.emulator, "the fake robots", "fake-robot.out"),
+                             (self.router, "the router", "router.out")):  # fmt: skip
+            if p is not None and p.poll() is not None and p.returncode not in (0, -signal.SIGTERM):
+                out.append(f"{who} exited early:\n  " + "\n  ".join(_tail(self.folder / said)))
         return out
 
 

@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+ARM = "{arm}"  # in a per-arm path of `labvolt fake-robot --arms N`: that arm's robot id
 # a setting of the fake robot (fake_robot.controller.FakeRobotSettings), by name
 FakeSetting = bool | int | float | str
 

@@ -18,12 +18,14 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from cli.classroom import access_control, logins, write_logins
-from cli.lab import client_config
+from cli.classroom import access_control, logins, start_classroom, write_logins
+from cli.lab import Lab as Started
+from cli.lab import client_config, emulated_link
 from cli.launch import labvolt_argv
 from daemon.wire.client import Client, NoDaemon
-from tests.conftest import Watch, runs, wait_for
+from tests.conftest import REPO, STARTUP_S, Watch, free_port, runs, wait_for
 from tests.fixtures_lab import CLASSROOM_USERS, DEPLOY, Lab, make_lab, ready
+from tests.test_tui_demo import _descendants, _running
 from tests.test_tui_pilot import until
 from tui.app import LabvoltApp
 from tui.feed import ZenohFeed
@@ -67,6 +69,54 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
     tmp = tmp_path_factory.mktemp("classroom")
     with make_lab(tmp, ROBOTS, template="router-classroom.json5", users=CLASSROOM_USERS) as lab:
         yield lab
+
+
+def _commands() -> dict[int, list[str]]:
+    """Every process's command line, by pid."""
+    out = {}
+    for path in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            out[int(path.parent.name)] = path.read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+    return out
+
+
+@pytest.mark.process
+def test_the_demo_s_classroom_runs_one_fake_robot_process_for_every_arm(tmp_path: Path) -> None:
+    """What `labvolt demo --arms 2 --acl` starts (cli/classroom.py): the router, one
+    `labvolt fake-robot --arms 2`, and a daemon an arm on its arm's pty; the logins hold
+    (student1 homes arm1, arm2 refuses them); stopped, nothing is left, nor a pty's link."""
+    lab = Started(tmp_path / "lab")
+    lab.folder.mkdir()
+    scene = REPO / "scenes" / "paper_case1.toml"
+    try:
+        room = start_classroom(lab, f"tcp/127.0.0.1:{free_port()}", 2, scene, acl=True)
+        theirs = {
+            pid: argv for pid, argv in _commands().items() if str(lab.folder) in " ".join(argv)
+        }
+        emulators = [pid for pid, argv in theirs.items() if "fake-robot" in argv]
+        daemons = [pid for pid, argv in theirs.items() if "daemon" in argv]
+        assert lab.emulator is not None and emulators == [lab.emulator.pid], theirs
+        assert sorted(daemons) == sorted(d.proc.pid for d in lab.daemons.values()), theirs
+        for pid in daemons:
+            assert "--fake" not in theirs[pid] and "--port" in theirs[pid], theirs[pid]
+        assert all(emulated_link(lab.folder, r).is_symlink() for r in room.robots)
+        with Client("arm1", config_file=room.config("student1")) as student:
+            assert student.wait_ready(STARTUP_S), "arm1 never came up"
+            assert student.request_json("cmd/home")["ok"]
+            arm2 = student.for_robot("arm2")
+            with Client("arm2", config_file=room.config("instructor")) as teacher:
+                assert teacher.wait_ready(STARTUP_S), "arm2 never came up"
+            with pytest.raises(NoDaemon):
+                arm2.request_json("cmd/home", timeout=2.0)
+        started = [*theirs, *(kid for p in daemons for kid in _descendants(p))]
+        assert len(started) >= len(theirs) + 2, "no planner workers?"
+    finally:
+        lab.stop()
+    wait_for(lambda: not any(map(_running, started)), 30, "every process it started to end")
+    assert not any(emulated_link(lab.folder, r).is_symlink() for r in ("arm1", "arm2"))
+    assert lab.exited_early() == []
 
 
 def views(lab: Lab, user: str) -> dict[str, tuple[Client, Watch]]:

@@ -7,9 +7,10 @@ on this machine holds must not stop ours (the daemon's one-per-robot lock lives 
 
 A classroom (`--arms 3 --acl`, ended by q; `--arms 2` open, ended by closing the terminal) is
 started the same way, until a Zenoh client of its router (the instructor, with --acl) sees
-every arm ready; then nothing below the demo's process is left, nor its folders. (Every arm
-is a daemon, its planner worker and a fake robot starting on two shared cores: the classroom
-of four is shown in docs/tui.md and measured in bench/tui_lab.py.)
+every arm ready; then nothing below the demo's process is left, nor its folder. (Every arm
+is a daemon and its planner worker, with one fake robot process for them all, starting on
+two shared cores: the classroom of four is shown in docs/tui.md and measured in
+bench/tui_lab.py.)
 
 `LABVOLT_DEMO_CAPTURE=FILE` also writes the final screen there (the README's screenshot)."""
 
@@ -226,7 +227,7 @@ def _running(pid: int) -> bool:
 def start_classroom(tmux: Tmux, arms: int, *more: str) -> tuple[list[int], set[Path]]:
     """`labvolt demo --arms N [more]` in a 120x40 tmux window, up until a Zenoh client of
     its router (the instructor, with --acl) sees every arm ready: everything the demo
-    started, and its folders and its fake robots'."""
+    started (N daemons on the ptys of one fake robot process), and its folder."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = demo_command(tmux, endpoint, "--arms", str(arms), *more).replace(" && ", " && exec ")
     t0 = time.monotonic()
@@ -244,12 +245,11 @@ def start_classroom(tmux: Tmux, arms: int, *more: str) -> tuple[list[int], set[P
     print(f"labvolt demo --arms {arms} {' '.join(more)}: every arm ready in "
           f"{time.monotonic() - t0:.1f} s")  # fmt: skip
     started = _descendants(demo)
-    fakes = {
-        Path(a).parent for p in started for a in _args(p) if a.startswith("/tmp/labvolt-fake-")
-    }
+    emulators = [p for p in started if "fake-robot" in _args(p)]
     daemons = [p for p in started if "daemon" in _args(p)]
-    assert len(daemons) == arms and len(fakes) == arms, started
-    return started, {folder, *fakes}
+    assert len(daemons) == arms and len(emulators) == 1, started  # one for every arm
+    assert "--port" in _args(daemons[0]) and "--fake" not in _args(daemons[0])
+    return started, {folder}
 
 
 def classroom_left(started: list[int], folders: set[Path]) -> None:

@@ -3,8 +3,10 @@ child, `labvolt daemon --fake`, in a process group of its own), then the TUI wit
 case 2 loaded: `h` homes, `enter` runs it. Quitting the TUI stops everything it started.
 
 `--arms N`: a classroom of N emulated arms (robots arm1..armN), each daemon a Zenoh client of
-one `labvolt router` on loopback (cli/lab.py); `--acl` makes the router ask every session to
-log in and enforce the classroom's access control (cli/classroom.py)."""
+one `labvolt router` on loopback (cli/lab.py) and on its own pty of one `labvolt fake-robot
+--arms N` that emulates every arm (one interpreter for all: a few MiB an arm); `--acl` makes
+the router ask every session to log in and enforce the classroom's access control
+(cli/classroom.py)."""
 
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.lab import Daemon, Lab, start_fake_daemon
+from cli.lab import Daemon, Lab, start_daemon
 
 if TYPE_CHECKING:
     from tui.app import LabvoltApp
@@ -180,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         quitting.set()
         if lab.exited_early():
             code = 1
-    except RuntimeError as exc:  # the router did not start
+    except RuntimeError as exc:  # the router, the fake robots or the daemons' settings
         print(f"labvolt demo: {exc}", file=sys.stderr)
         code = 1
     finally:
@@ -212,7 +214,7 @@ def _start_one(lab: Lab, args: argparse.Namespace, endpoint: str) -> ZenohFeed:
     """Today's demo: one daemon, listening on `endpoint` itself, and the TUI its peer."""
     from tui.feed import ZenohFeed
 
-    proc = start_fake_daemon(args.robot, args.scene, lab.folder, listen=endpoint)
+    proc = start_daemon(args.robot, args.scene, lab.folder, listen=endpoint)
     lab.daemons[args.robot] = Daemon(proc, lab.folder)
     return ZenohFeed(args.robot, [endpoint])
 

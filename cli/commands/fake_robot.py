@@ -19,12 +19,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cli.launch import ARM
+
 if TYPE_CHECKING:
     from fake_robot.controller import FakeRobotSettings, SceneLike
     from fake_robot.faults import Fault
     from fake_robot.server import FakeRobotServer
 
-ARM = "{arm}"  # in a per-arm path of --arms N: the arm's robot id (arm1, arm2, ...)
 UNIX_PATH_MAX = 108  # sockaddr_un's sun_path on Linux, its terminating NUL included
 
 HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-in for the arm)"
