@@ -1,16 +1,21 @@
 """A lab of N arms behind one router: what each arm costs, at rest and moving, as N grows.
 
-For each N of `--arms` in turn: N fake robots at 9600 baud and N daemons (robots arm1..armN,
-each a Zenoh client of one `labvolt router` on loopback), one observer session following
+For each N of `--arms` in turn: N emulated arms at 9600 baud (one `labvolt fake-robot --arms
+N` process for all, as `labvolt demo --arms N` runs them; `--emulators each`: a process an
+arm, the old layout, for comparison) and N daemons (robots arm1..armN, each a Zenoh client
+of one `labvolt router` on loopback), one observer session following
 every arm's `state` and `events`, one operator session commanding them. It homes every arm,
 measures `--rest-seconds` at rest, then moves all arms at once back and forth between the
 paper goals through case 1's obstacles (whole-arm plans, as bench/stream.py) and measures
 `--seconds` of it. Sources:
 
 * CPU: /proc/<pid>/stat of each arm's daemon, its planner worker and its fake robot (and of
-  the router), the difference over the window, in % of one core;
+  the router), the difference over the window, in % of one core; the shared fake robot
+  process's divided by N, each arm's share;
 * memory: VmRSS (/proc/<pid>/status) and Pss (/proc/<pid>/smaps_rollup) at the moving
-  window's end (bench/fleet_stats.py says which is which);
+  window's end (bench/fleet_stats.py says which is which); the shared fake robot process's
+  PSS divided by N, each arm's share, and its RSS given once, whole (RSS counts every page
+  the process maps, however many arms share it: divided by N it would mean nothing);
 * rate, seq gaps, publish-stamp jitter: the `state` messages' `seq` and `stamp`; arrival
   jitter: the observer's monotonic clock at each (same process as the operator);
 * faults: `fault` events, and arms that ended in mode `fault`.
@@ -18,6 +23,7 @@ paper goals through case 1's obstacles (whole-arm plans, as bench/stream.py) and
 Everything it starts it stops, on Ctrl-C, SIGTERM or an error too.
 
     .venv/bin/python bench/fleet.py [--arms 1,2,4,8,16] [--seconds 30] [--rest-seconds 10]
+        [--emulators shared|each]
 """
 
 from __future__ import annotations
@@ -46,8 +52,16 @@ from typing import Any
 
 from bench.fleet_stats import ArmCost, Sample, Timing, mean_cost, slope, timing
 from bench.harness import BAUD, family, own_cpu_s, planner_workers, pss_mb, rss_mb
-from cli.lab import client_config, free_port, router_config, start_router, stop_all
-from cli.launch import daemon_argv, fake_robot_argv
+from cli.lab import (
+    client_config,
+    emulated_link,
+    free_port,
+    router_config,
+    start_emulator,
+    start_router,
+    stop_all,
+)
+from cli.launch import FakeSetting, daemon_argv, fake_robot_argv
 from daemon.wire.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
@@ -72,42 +86,55 @@ def lab_router(tmp: Path) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
         stop_all([proc])
 
 
+EMULATORS = ("shared", "each")  # --emulators: one fake robot process for all, or one an arm
+
+
 @dataclass
 class Arm:
     robot: str
-    fake: subprocess.Popen[bytes]
+    fake: subprocess.Popen[bytes]  # its fake robot's process: with "shared", every arm's
     daemon: subprocess.Popen[bytes]
+    fake_arms: int  # how many arms that process emulates (its cost is theirs in equal parts)
 
 
 @contextlib.contextmanager
-def lab_arms(tmp: Path, n: int, router: str, record: bool) -> Iterator[list[Arm]]:
-    """N fake robots, then N daemons on them behind the router; the daemons stopped first."""
+def lab_arms(
+    tmp: Path, n: int, router: str, record: bool, emulators: str = "shared"
+) -> Iterator[list[Arm]]:
+    """N emulated arms, then N daemons on them behind the router; the daemons stopped
+    first. `emulators`: "shared", one `labvolt fake-robot --arms N` (as `labvolt demo
+    --arms N` runs them), or "each", a fake robot process an arm."""
     fakes: list[subprocess.Popen[bytes]] = []
     daemons: list[subprocess.Popen[bytes]] = []
     conf = tmp / "daemon.json5"
     conf.write_text(client_config(router))
+    robots = [f"arm{k}" for k in range(1, n + 1)]
+    settings: dict[str, FakeSetting] = {"hardhome_duration_s": 0.5}
     try:
-        for k in range(1, n + 1):
-            d = tmp / f"arm{k}"
-            d.mkdir()
-            argv = fake_robot_argv(
-                d / "lv5250",
-                baud=BAUD,
-                scene=SCENE,
-                record=d / "record.jsonl" if record else None,
-                settings={"hardhome_duration_s": 0.5},
-            )
-            fakes.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL))
-        for k, fake in enumerate(fakes, 1):
-            link = tmp / f"arm{k}" / "lv5250"
+        for r in robots:
+            (tmp / r).mkdir()
+        if emulators == "shared":
+            try:
+                fakes.append(start_emulator(tmp, n, SCENE, record=record, settings=settings))
+            except RuntimeError as exc:
+                raise SystemExit(f"bench: {exc}") from exc
+        else:
+            for r in robots:
+                link = emulated_link(tmp, r)
+                rec = link.parent / "record.jsonl" if record else None
+                argv = fake_robot_argv(link, baud=BAUD, scene=SCENE, record=rec, settings=settings)
+                fakes.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL))
+        for k, r in enumerate(robots):
+            fake = fakes[k % len(fakes)]
+            link = emulated_link(tmp, r)
             end = time.monotonic() + STARTUP_S
             while not link.exists():
                 if fake.poll() is not None or time.monotonic() > end:
-                    raise SystemExit(f"bench: fake robot arm{k} never came up")
+                    raise SystemExit(f"bench: fake robot {r} never came up")
                 time.sleep(0.05)
             argv = daemon_argv(
                 port=link,
-                robot=f"arm{k}",
+                robot=r,
                 zenoh_config=conf,
                 journal=link.parent / "journal.jsonl",
                 log_file=link.parent / "daemon.log",
@@ -116,7 +143,11 @@ def lab_arms(tmp: Path, n: int, router: str, record: bool) -> Iterator[list[Arm]
             # its own state folder: the robot lock of a daemon the user runs is not ours
             env = {**os.environ, "XDG_STATE_HOME": str(link.parent / "state")}
             daemons.append(subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL))
-        yield [Arm(f"arm{k}", f, d) for k, (f, d) in enumerate(zip(fakes, daemons, strict=True), 1)]
+        shared_by = n // len(fakes)
+        yield [
+            Arm(r, fakes[k % len(fakes)], d, shared_by)
+            for k, (r, d) in enumerate(zip(robots, daemons, strict=True))
+        ]
     finally:
         stop_all(daemons)
         stop_all(fakes)
@@ -242,13 +273,15 @@ def snapshot(arms: list[Arm], router: subprocess.Popen[bytes]) -> Window:
     per_arm = []
     for a in arms:
         own, workers = daemon_side(a.daemon.pid)
-        cpu = [sum(own_cpu_s(p) for p in pids) for pids in (own, workers, [a.fake.pid])]
-        per_arm.append((cpu[0], cpu[1], cpu[2]))
+        cpu = [sum(own_cpu_s(p) for p in pids) for pids in (own, workers)]
+        per_arm.append((cpu[0], cpu[1], own_cpu_s(a.fake.pid) / a.fake_arms))
     return Window(time.monotonic(), per_arm, own_cpu_s(router.pid), time.process_time())
 
 
 def costs(a: Window, b: Window, arms: list[Arm] | None = None) -> list[ArmCost]:
-    """Per arm over [a, b], as CPU seconds per second; with `arms`, its memory now."""
+    """Per arm over [a, b], as CPU seconds per second; with `arms`, its memory now. A fake
+    robot process that emulates several arms counts for each its CPU and PSS divided by
+    their number, and no RSS (its pages are shared among them: Result says it whole)."""
     wall = b.t_s - a.t_s
     out = []
     for k, (x, y) in enumerate(zip(a.arms, b.arms, strict=True)):
@@ -256,10 +289,12 @@ def costs(a: Window, b: Window, arms: list[Arm] | None = None) -> list[ArmCost]:
         mem: dict[str, float] = {}
         if arms is not None:
             own, workers = daemon_side(arms[k].daemon.pid)
-            fake = [arms[k].fake.pid]
-            for name, pids in (("daemon", own), ("worker", workers), ("fake", fake)):
+            for name, pids in (("daemon", own), ("worker", workers)):
                 mem[f"{name}_rss_mib"] = sum(rss_mb(p) for p in pids)
                 mem[f"{name}_pss_mib"] = sum(pss_mb(p) for p in pids)
+            fake, shared_by = arms[k].fake.pid, arms[k].fake_arms
+            mem["fake_rss_mib"] = rss_mb(fake) if shared_by == 1 else 0.0
+            mem["fake_pss_mib"] = pss_mb(fake) / shared_by
         out.append(ArmCost(d, w, f, **mem))
     return out
 
@@ -278,6 +313,7 @@ class Result:
     moves: int
     refused: Counter[str]
     faults: Counter[str]
+    emulator_rss_mib: float | None  # the one fake robot process of every arm, whole
 
 
 def run_n(
@@ -285,7 +321,7 @@ def run_n(
 ) -> Result:
     proc, endpoint = router
     robots = [f"arm{k}" for k in range(1, n + 1)]
-    with lab_arms(tmp, n, endpoint, args.record) as arms:
+    with lab_arms(tmp, n, endpoint, args.record, args.emulators) as arms:
         observer = Observer(endpoint, robots, tmp / "observer.json5")
         operator = Client(robots[0], config_file=tmp / "observer.json5")
         try:
@@ -306,6 +342,7 @@ def run_n(
             time.sleep(args.seconds)
             d = snapshot(arms, proc)
             moving = costs(c, d, arms)
+            shared = rss_mb(arms[0].fake.pid) if args.emulators == "shared" else None
             stop.set()
             for m in movers:
                 m.join(60)
@@ -322,6 +359,7 @@ def run_n(
         (b.router_s - a.router_s) / rest_wall, (d.router_s - c.router_s) / moving_wall,
         (d.bench_s - c.bench_s) / moving_wall,
         sum(m.moves for m in movers), sum((m.refused for m in movers), Counter[str]()), faults,
+        shared,
     )  # fmt: skip
 
 
@@ -333,7 +371,8 @@ def _counts(c: Counter[str]) -> str:
 
 def print_tables(results: list[Result], args: argparse.Namespace) -> None:
     print(f"\nbench/fleet.py: {args.seconds:g} s moving, {args.rest_seconds:g} s at rest, "
-          f"{args.rate:g} Hz, {BAUD} baud, record {'on' if args.record else 'off'}\n")  # fmt: skip
+          f"{args.rate:g} Hz, {BAUD} baud, record {'on' if args.record else 'off'}, "
+          f"fake robots: {args.emulators}\n")  # fmt: skip
     print("| arms | state Hz min / mean | seq gaps | stamp jitter p99 | arrival jitter p99 "
           "| moves (refused) | faults | router CPU rest / moving | bench CPU |")  # fmt: skip
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -344,17 +383,26 @@ def print_tables(results: list[Result], args: argparse.Namespace) -> None:
               f"| {r.moves} ({_counts(r.refused)}) | {_counts(r.faults)} "
               f"| {r.router_rest:.1%} / {r.router_moving:.1%} "
               f"| {r.bench_moving:.1%} |")  # fmt: skip
+    shared = args.emulators == "shared"
     print("\nper arm (mean): CPU in % of one core, daemon (with its resource tracker) / planner "
-          "worker / fake robot = total; memory in MiB, the same three = total\n")  # fmt: skip
+          "worker / fake robot = total; memory in MiB, the same three = total"
+          + ("; the fake robots are one process for all N arms (fake-robot --arms N): its CPU "
+             "and PSS count N-th to each arm, its RSS (every page it maps, shared by all "
+             "arms: not divisible) is given whole, in the RSS column, and left out of the "
+             "RSS total" if shared else "; a fake robot process an arm (--emulators each)")
+          + "\n")  # fmt: skip
     print("| arms | CPU moving | CPU at rest | RSS | PSS |")
     print("|---:|---|---|---|---|")
     for r in results:
         m, s = r.moving, r.rest
+        rss = (f"{m.daemon_rss_mib:.0f} / {m.worker_rss_mib:.0f} / "
+               + (f"({r.emulator_rss_mib:.0f} whole) = {m.rss_mib:.0f} + fake robots"
+                  if r.emulator_rss_mib is not None
+                  else f"{m.fake_rss_mib:.0f} = {m.rss_mib:.0f}"))  # fmt: skip
         print(f"| {r.n} | {m.daemon_cpu_s:.1%} / {m.worker_cpu_s:.1%} / {m.fake_cpu_s:.1%} "
               f"= **{m.cpu_s:.1%}** | {s.daemon_cpu_s:.1%} / {s.worker_cpu_s:.1%} / "
-              f"{s.fake_cpu_s:.1%} = **{s.cpu_s:.1%}** | {m.daemon_rss_mib:.0f} / "
-              f"{m.worker_rss_mib:.0f} / {m.fake_rss_mib:.0f} = {m.rss_mib:.0f} "
-              f"| {m.daemon_pss_mib:.0f} / {m.worker_pss_mib:.0f} / {m.fake_pss_mib:.0f} "
+              f"{s.fake_cpu_s:.1%} = **{s.cpu_s:.1%}** | {rss} "
+              f"| {m.daemon_pss_mib:.0f} / {m.worker_pss_mib:.0f} / {m.fake_pss_mib:.1f} "
               f"= **{m.pss_mib:.0f}** |")  # fmt: skip
     ns = [r.n for r in results]
     moving = slope(ns, [r.moving_total for r in results])
@@ -385,6 +433,13 @@ def main() -> None:
     )
     p.add_argument(
         "--no-record", dest="record", action="store_false", help="fake robots without their record"
+    )
+    p.add_argument(
+        "--emulators",
+        choices=EMULATORS,
+        default="shared",
+        help="shared: one `labvolt fake-robot --arms N` for every arm, as `labvolt demo --arms "
+        "N` runs them (default); each: a fake robot process an arm, for comparison",
     )
     args = p.parse_args()
     sizes = [int(x) for x in args.arms.split(",")]
