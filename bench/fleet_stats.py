@@ -2,7 +2,8 @@
 
 An arm's cost is its three processes together: its daemon, the daemon's planner worker, its
 fake robot (a fake robot process shared by N arms: an N-th of its CPU and PSS; its RSS is
-not divisible, so an arm's RSS leaves it out, and bench/fleet.py prints it whole). RSS counts every page each process maps; PSS splits each shared page among the
+not divisible, so an arm's RSS leaves it out, and bench/fleet.py prints it whole).
+RSS counts every page each process maps; PSS splits each shared page among the
 processes that map it (the daemons, their workers and the fake robots all map the same
 interpreter and libraries), so PSS is what one more arm adds to the machine's memory.
 """

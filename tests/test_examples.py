@@ -344,7 +344,7 @@ def test_every_example_runs_as_written(bench: Bench, example: Example, tmp_path:
         env = {**env, "LABVOLT_ENDPOINT": f"tcp/127.0.0.1:{free_port()}"}
         env["XDG_STATE_HOME"] = str(tmp_path / "state")
         if "--link" in example.words:
-            link = Path(example.words[example.words.index("--link") + 1])
+            link = _link(example)
             if link.exists():
                 pytest.skip(f"{link} is in use on this machine")
     homed = bench.watch.kinds().count("homed")
@@ -365,13 +365,18 @@ def test_every_example_runs_as_written(bench: Bench, example: Example, tmp_path:
         wait_for(lambda: bench.watch.kinds().count("homed") > homed, 30, "homed")
 
 
+def _link(example: Example) -> Path:
+    """A fake robot example's link (its first arm's, with `--arms`)."""
+    return Path(example.words[example.words.index("--link") + 1].replace("{arm}", "arm1"))
+
+
 def _serves(
     example: Example, proc: subprocess.Popen[str], env: dict[str, str]
 ) -> tuple[int, str, str]:
     """A server example: it comes up (the fake robot's pty, the daemon's token), then
     Ctrl-C stops it with status 0."""
     if example.command == "fake-robot":
-        link = Path(example.words[example.words.index("--link") + 1])
+        link = _link(example)
         wait_for(lambda: link.exists() or proc.poll() is not None, 30, f"{link}")
     else:
         with contextlib.closing(Client(connect=[env["LABVOLT_ENDPOINT"]])) as c:

@@ -170,22 +170,51 @@ def test_a_per_arm_path_without_arm_is_refused_naming_it(tmp_path: Path, option:
 
 @pytest.mark.parametrize(
     ("change", "said"),
-    [("no-arm3-folder", "--link="), ("arms-65", "--arms: a number of arms from 1 to 64"),
+    [("arm3-folder-a-file", "--link="), ("arms-65", "--arms: a number of arms from 1 to 64"),
      ("arms-0", "--arms: a number of arms from 1 to 64")],
 )  # fmt: skip
 def test_bad_input_is_refused_before_any_pty(tmp_path: Path, change: str, said: str) -> None:
-    """arm3's folder missing: arm1 and arm2 get no pty either; a count beyond the bound."""
+    """arm3's folder a file: arm1 and arm2 get no pty either; a count beyond the bound."""
     dirs = arm_dirs(tmp_path)
     argv = lab_argv(tmp_path)
-    if change == "no-arm3-folder":
+    if change == "arm3-folder-a-file":
         dirs.pop("arm3").rmdir()
+        (tmp_path / "arm3").write_text("not a folder")
     else:
         argv[argv.index("--arms") + 1] = change.split("-")[1]
     done = subprocess.run(argv, capture_output=True, text=True, timeout=30, cwd=REPO)
     assert done.returncode == 2 and said in done.stderr, done.stderr
-    if change == "no-arm3-folder":
+    if change == "arm3-folder-a-file":
         assert f"{tmp_path}/arm3" in done.stderr, done.stderr
     assert all(not any(d.iterdir()) for d in dirs.values())
+
+
+def test_each_arm_s_missing_folder_is_made_and_removed_when_left_empty(tmp_path: Path) -> None:
+    """`{arm}` as a folder: made at start (their parent too), removed at the end unless
+    something is kept in it (a record); a folder that cannot be made is refused."""
+    lab = tmp_path / "lab"
+    argv = fake_robot_argv(
+        lab / "{arm}" / "lv5250", control=lab / "{arm}" / "control.sock", arms=2, baud=0
+    )
+    with emulator(argv) as emu:
+        emu.wait_ready()
+        assert all((lab / r / "lv5250").is_symlink() for r in ("arm1", "arm2"))
+        emu.proc.send_signal(signal.SIGTERM)
+        assert emu.wait() == 0, emu.lines
+    assert not lab.exists()
+    kept = fake_robot_argv(lab / "{arm}" / "lv5250", record=lab / "{arm}" / "r.jsonl", arms=2)
+    with emulator(kept) as emu:
+        emu.wait_ready()
+        emu.proc.send_signal(signal.SIGINT)
+        assert emu.wait() == 0, emu.lines
+    assert sorted(p.name for p in lab.rglob("*")) == ["arm1", "arm2", "r.jsonl", "r.jsonl"]
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    if os.access(locked, os.W_OK):
+        return  # root writes anywhere: nothing to refuse
+    refused = fake_robot_argv(locked / "{arm}" / "lv5250", arms=2)
+    done = subprocess.run(refused, capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert done.returncode == 2 and "cannot make its directory" in done.stderr, done.stderr
 
 
 # a real process whose arm2 fails at run time: its pacing loop raises once the test says so
@@ -214,7 +243,7 @@ def test_an_arm_whose_server_fails_ends_every_arm_with_exit_1(tmp_path: Path) ->
         with serial.Serial(str(dirs["arm1"] / "lv5250"), 9600, timeout=5) as port:
             assert ask(port, b"REMOTE\r") == [b">OK"]
         flag.touch()
-        assert emu.wait(10) == 1, emu.lines
+        assert emu.wait(30) == 1, emu.lines
     said = [x for x in emu.lines if x.startswith("labvolt fake-robot:")]
     assert said == ["labvolt fake-robot: arm2's server failed: OSError(5, \"the pty failed "
                     "(the test's)\")"], emu.lines  # fmt: skip

@@ -9,6 +9,7 @@ of an emulator's memory) instead of paying for them once an arm.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -40,13 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "labvolt fake-robot --link /tmp/lv5250 --scene scenes/paper_case1.toml "
         '--record /tmp/record.jsonl --faults "garbage@2s:20,drop@5s:2s"',
         "labvolt fake-robot --arms 3 --link /tmp/lab/{arm}/lv5250 "
-        "--control /tmp/lab/{arm}/control.sock   # arm1..arm3 in one process",
+        "--control /tmp/lab/{arm}/control.sock   # arm1..arm3, one process",
     )
     parser.add_argument(
         "--link",
         required=True,
         help="symlink to create for the device, e.g. /tmp/lv5250; with --arms N, with {arm} "
-        "in it (its directory must exist)",
+        "in it (a directory named by {arm} is made if missing)",
     )
     from cli.commands.common import MAX_ARMS, arms_count
 
@@ -165,10 +166,13 @@ class ArmPaths:
     control: Path | None
 
 
-def arm_paths(args: argparse.Namespace) -> list[ArmPaths]:
-    """Each arm's paths, `{arm}` replaced by its robot id. With more than one arm every
-    per-arm path must hold `{arm}` (else every arm would share one file: refused, naming
-    the option); each is checked writable here, before any pty is made (ValueError)."""
+def arm_paths(args: argparse.Namespace) -> tuple[list[ArmPaths], list[Path]]:
+    """Each arm's paths, `{arm}` replaced by its robot id, and the directories to make for
+    them. With more than one arm every per-arm path must hold `{arm}` (else every arm would
+    share one file: refused, naming the option). Each is checked here, before any pty is
+    made (ValueError): a file its directory must take; a directory of its own (`{arm}` in
+    the directory's part: /tmp/lab/{arm}/lv5250) is made at start if it is missing, so its
+    nearest existing parent must be a directory this user may write in."""
     from cli.classroom import robot
     from daemon.config import check_writable
 
@@ -180,29 +184,45 @@ def arm_paths(args: argparse.Namespace) -> list[ArmPaths]:
                     f"{option} {template}: with --arms {args.arms} each arm needs its own, "
                     f"so the path takes {ARM} (e.g. /tmp/lab/{ARM}/lv5250)"
                 )
-
-    def each(template: str | None, name: str) -> Path | None:
-        return None if template is None else Path(template.replace(ARM, name))
-
-    out = []
+    arms, missing = [], set()
     for k in range(1, args.arms + 1):
         name = robot(k)
-        arm = ArmPaths(
-            name, Path(args.link.replace(ARM, name)), each(args.record, name),
-            each(args.control, name),
-        )  # fmt: skip
-        for option, path in (("--link", arm.link), ("--record", arm.record),
-                             ("--control", arm.control)):  # fmt: skip
+        each = {o: None if t is None else Path(t.replace(ARM, name)) for o, t in given.items()}
+        link = each["--link"]
+        assert link is not None
+        arms.append(ArmPaths(name, link, each["--record"], each["--control"]))
+        for option, path in each.items():
             if path is None:
                 continue
             if option == "--link" and path.exists() and not path.is_symlink():
                 raise ValueError(f"--link={path} exists and is not a symlink; not replacing it")
             if option == "--control" and len(os.fsencode(path)) >= UNIX_PATH_MAX:
                 raise ValueError(f"--control={path}: longer than a UNIX socket's path may be")
-            if not (path.exists() or path.is_symlink()):  # what is there is replaced at start
+            if ARM in str(Path(given[option]).parent) and not path.parent.exists():
+                _can_make(path.parent, f"{option}={path}")
+                missing.add(path.parent)
+            elif not (path.exists() or path.is_symlink()):  # what is there is replaced
                 check_writable(path, option, make_parents=False)
-        out.append(arm)
-    return out
+    return arms, sorted(missing)
+
+
+def _can_make(folder: Path, where: str) -> None:
+    """Refuse a directory that could not be made: its nearest existing parent must be a
+    directory this user may write in."""
+    parent = next(p for p in folder.parents if p.exists())
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{where}: cannot make its directory {folder} ({parent} is not writable)")
+
+
+def _make_dirs(folders: list[Path]) -> list[Path]:
+    """Make `folders` (their missing parents too); what was made, parents first."""
+    made = []
+    for folder in folders:
+        for d in [*reversed(folder.parents), folder]:
+            if not d.exists():
+                d.mkdir()
+                made.append(d)
+    return made
 
 
 def run(args: argparse.Namespace) -> int:
@@ -214,8 +234,9 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     servers: list[tuple[str, FakeRobotServer]] = []
+    made: list[Path] = []
     try:
-        arms = arm_paths(args)
+        arms, missing = arm_paths(args)
         emulated = settings(args)
         faults = parse_faults(args.faults)
         scene = None
@@ -224,13 +245,14 @@ def run(args: argparse.Namespace) -> int:
 
             scene = load_scene(args.scene)
         make = _server_factory(args, emulated, scene, faults, done.set)
+        made = _make_dirs(missing)
         for arm in arms:
             try:
                 servers.append((arm.robot, make(arm).start()))
             except OSError as exc:
                 raise OSError(f"{arm.robot}: {exc}" if args.arms > 1 else str(exc)) from None
     except (ValueError, FaultSpecError, OSError) as exc:
-        _stop(servers)
+        _stop(servers, made)
         print(f"labvolt fake-robot: {exc}", file=sys.stderr)
         return 2
     if args.arms == 1:
@@ -246,7 +268,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"labvolt fake-robot: {which} failed: {error!r}", file=sys.stderr)
         return 1 if failed else 0
     finally:
-        _stop(servers)
+        _stop(servers, made)
 
 
 def _server_factory(
@@ -285,7 +307,11 @@ def _server_factory(
     return make
 
 
-def _stop(servers: list[tuple[str, FakeRobotServer]]) -> None:
-    """Every arm stopped, its link and socket removed: all of them, whichever fails."""
+def _stop(servers: list[tuple[str, FakeRobotServer]], made: list[Path]) -> None:
+    """Every arm stopped, its link and socket removed: all of them, whichever fails; then
+    the directories made for them, those left empty (a record keeps its own)."""
     for _, server in servers:
         server.stop()
+    for d in reversed(made):
+        with contextlib.suppress(OSError):
+            d.rmdir()
