@@ -1,7 +1,9 @@
 """What bench/fleet.py prints, from what it sampled: pure (no clock, no process, no I/O).
 
 An arm's cost is its three processes together: its daemon, the daemon's planner worker, its
-fake robot. RSS counts every page each process maps; PSS splits each shared page among the
+fake robot (a fake robot process shared by N arms: an N-th of its CPU and PSS; its RSS is
+not divisible, so an arm's RSS leaves it out, and bench/fleet.py prints it whole).
+RSS counts every page each process maps; PSS splits each shared page among the
 processes that map it (the daemons, their workers and the fake robots all map the same
 interpreter and libraries), so PSS is what one more arm adds to the machine's memory.
 """
@@ -41,10 +43,6 @@ class ArmCost:
     @property
     def cpu_s(self) -> float:
         return self.daemon_cpu_s + self.worker_cpu_s + self.fake_cpu_s
-
-    @property
-    def rss_mib(self) -> float:
-        return self.daemon_rss_mib + self.worker_rss_mib + self.fake_rss_mib
 
     @property
     def pss_mib(self) -> float:

@@ -20,11 +20,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cli.launch import daemon_argv, labvolt_argv
+from cli.launch import ARM, FakeSetting, daemon_argv, fake_robot_argv, labvolt_argv
 
 # nothing found by surprise: every session is told where the router is
 LOOPBACK_ONLY = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
-STARTUP_S = 30.0  # a router or planner host not up by then has failed
+# how long the router, the fake robots or the planner host may take to say they are up
+# (imports on a loaded two-core machine)
+STARTUP_S = 30.0
 
 
 def free_port() -> int:
@@ -68,10 +70,9 @@ def start_router(
     """`labvolt router --config CONFIG`, its output in `output`, once it says it listens on
     `endpoint`. `own_group`: in a session of its own, dying with this process (the demo's:
     a terminal's signals reach the TUI only, and the demo stops it)."""
-    return _start_until(
-        labvolt_argv("router", "--config", str(config)), output, "the router", own_group,
-        lambda said: any("listening" in x and endpoint in x for x in said.splitlines()),
-    )  # fmt: skip
+    proc = _start(labvolt_argv("router", "--config", str(config)), output, own_group)
+    _said(proc, output, lambda x: "listening" in x and endpoint in x, "the router")
+    return proc
 
 
 def start_planner_host(
@@ -79,19 +80,54 @@ def start_planner_host(
 ) -> subprocess.Popen[bytes]:
     """`labvolt planner-host` on `socket_path`, its output in `output`, once it serves: the
     lab's daemons (`LABVOLT_PLANNER__HOST_SOCKET`) then fork their planner workers from it.
-    `own_group` as for start_router."""
-    return _start_until(
-        labvolt_argv("planner-host", "--socket", str(socket_path)), output,
-        "the planner host", own_group, lambda said: "forking workers" in said,
-    )  # fmt: skip
+    `own_group` as start_router's."""
+    proc = _start(labvolt_argv("planner-host", "--socket", str(socket_path)), output, own_group)
+    _said(proc, output, lambda x: "forking workers" in x, "the planner host")
+    return proc
 
 
-def _start_until(
-    argv: list[str], output: Path, name: str, own_group: bool, up: Callable[[str], bool]
+def start_emulator(
+    folder: Path,
+    arms: int,
+    scene: Path | None,
+    *,
+    controller_json: str | None = None,
+    baud: int = 9600,
+    record: bool = False,
+    settings: Mapping[str, FakeSetting] | None = None,
+    own_group: bool = False,
 ) -> subprocess.Popen[bytes]:
-    """A lab's service, once `up` holds of what it said (its output, in `output`)."""
+    """One `labvolt fake-robot --arms N` for every arm of a lab, each arm's pty at
+    `folder/armK/lv5250` (its control socket, and with `record` its record, beside it; the
+    folders must exist), its output in `folder/fake-robot.out`, once it says every pty is
+    up. One process for all: each arm's emulator then costs a few MiB, not an interpreter
+    with numpy and pydantic of its own. `controller_json`: the controller the daemons assume
+    (cli/fake_child.py gives `daemon --fake`'s its own the same way); `own_group` as
+    start_router's."""
+    per_arm = folder / ARM
+    argv = fake_robot_argv(
+        per_arm / "lv5250",
+        baud=baud,
+        control=per_arm / "control.sock",
+        scene=scene,
+        record=per_arm / "record.jsonl" if record else None,
+        settings=settings,
+        controller_json=controller_json,
+        arms=arms,
+    )
+    proc = _start(argv, folder / "fake-robot.out", own_group)
+    _said(proc, folder / "fake-robot.out", lambda x: "ready at" in x, "the fake robots")
+    return proc
+
+
+def emulated_link(folder: Path, robot: str) -> Path:
+    """Where start_emulator's pty of `robot` is."""
+    return folder / robot / "lv5250"
+
+
+def _start(argv: list[str], output: Path, own_group: bool) -> subprocess.Popen[bytes]:
     with open(output, "wb") as out:
-        proc = subprocess.Popen(
+        return subprocess.Popen(
             argv,
             stdin=subprocess.DEVNULL,
             stdout=out,
@@ -99,29 +135,39 @@ def _start_until(
             start_new_session=own_group,
             preexec_fn=die_with_parent if own_group else None,
         )
+
+
+def _said(
+    proc: subprocess.Popen[bytes], output: Path, ready: Callable[[str], bool], what: str
+) -> None:
+    """Wait until `proc` says (a line of `output`) it is ready; if it ends or takes longer
+    than STARTUP_S, it is stopped and RuntimeError says its last lines."""
     end = time.monotonic() + STARTUP_S
-    while not up(output.read_text(errors="replace")):
+    while not any(ready(x) for x in output.read_text(errors="replace").splitlines()):
         if proc.poll() is not None or time.monotonic() > end:
             stop_all([proc])
             said = output.read_text(errors="replace").strip().splitlines()[-3:]
-            raise RuntimeError(f"{name} did not start: " + " / ".join(said or ["?"]))
+            raise RuntimeError(f"{what} did not start: " + " / ".join(said or ["?"]))
         time.sleep(0.05)
-    return proc
 
 
-def start_fake_daemon(
+def start_daemon(
     robot: str,
     scene: Path,
     folder: Path,
     *,
+    port: Path | None = None,
     listen: str | None = None,
     zenoh_config: Path | None = None,
+    planner_host: Path | None = None,
 ) -> subprocess.Popen[bytes]:
-    """`labvolt daemon --fake` for `robot`, its journal, log and output in `folder`, in a
-    session of its own (a terminal's signals reach the TUI only: we stop it ourselves), and
-    dying with this process."""
+    """`labvolt daemon` for `robot` on the serial `port`, else (`--fake`) on a fake robot of
+    its own; its journal, log and output in `folder`, in a session of its own (a terminal's
+    signals reach the TUI only: we stop it ourselves), and dying with this process.
+    `planner_host`: the socket of the planner host its worker is forked by."""
     cmd = daemon_argv(
-        fake=True,
+        port=port,
+        fake=port is None,
         listen=listen,
         robot=robot,
         zenoh_config=zenoh_config,
@@ -129,9 +175,13 @@ def start_fake_daemon(
         journal=folder / "journal.jsonl",
         log_file=folder / "daemon.log",
     )
+    env = None
+    if planner_host is not None:
+        env = {**os.environ, "LABVOLT_PLANNER__HOST_SOCKET": str(planner_host)}
     with open(folder / "daemon.out", "wb") as out:
         return subprocess.Popen(
             cmd,
+            env=env,
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
@@ -149,22 +199,30 @@ class Daemon:
 @dataclass
 class Lab:
     """What was started for a lab, and so is to be stopped: the daemons by robot, the
-    router (none for one daemon that listens itself)."""
+    fake robots' one process (none where each daemon runs its own: `--fake`), the planner
+    host (none where each daemon spawns its worker), the router (none for one daemon that
+    listens itself)."""
 
     folder: Path
     daemons: dict[str, Daemon] = field(default_factory=dict)
+    emulator: subprocess.Popen[bytes] | None = None
+    planner_host: subprocess.Popen[bytes] | None = None
     router: subprocess.Popen[bytes] | None = None
 
     def procs(self) -> list[subprocess.Popen[bytes]]:
         own = [d.proc for d in self.daemons.values()]
-        return own + ([self.router] if self.router is not None else [])
+        shared = (self.emulator, self.planner_host, self.router)
+        return own + [p for p in shared if p is not None]
 
     def stop(self) -> None:
-        """The daemons all at once (SIGINT: each stops its fake robot and removes its
-        pty), then the router; nothing of their process groups is left."""
+        """The daemons all at once (SIGINT: each lets go of its arm, and stops its fake
+        robot if it runs one), then the fake robots (removing every pty's link), the planner
+        host (its workers ended with their daemons), then the router; nothing of their
+        process groups is left."""
         stop_all([d.proc for d in self.daemons.values()], 15.0, signal.SIGINT)
-        if self.router is not None:
-            stop_all([self.router])
+        for p in (self.emulator, self.planner_host, self.router):
+            if p is not None:
+                stop_all([p])
 
     def exited_early(self) -> list[str]:
         """What ended by itself (not stopped here), each with the last lines it said."""
@@ -173,10 +231,10 @@ class Lab:
             if d.proc.poll() is not None and d.proc.returncode not in (0, -signal.SIGINT):
                 who = "the daemon" if len(self.daemons) == 1 else f"{robot}'s daemon"
                 out.append(f"{who} exited early:\n  " + "\n  ".join(_tail(d.folder / "daemon.out")))
-        r = self.router
-        if r is not None and r.poll() is not None and r.returncode not in (0, -signal.SIGTERM):
-            said = _tail(self.folder / "router.out")
-            out.append("the router exited early:\n  " + "\n  ".join(said))
+        for p, who, said in ((self.emulator, "the fake robots", "fake-robot.out"),
+                             (self.router, "the router", "router.out")):  # fmt: skip
+            if p is not None and p.poll() is not None and p.returncode not in (0, -signal.SIGTERM):
+                out.append(f"{who} exited early:\n  " + "\n  ".join(_tail(self.folder / said)))
         return out
 
 

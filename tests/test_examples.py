@@ -214,7 +214,8 @@ class Bench:
     scene: dict[str, Any]  # the daemon's own obstacles, as `cmd/scene` takes them
 
     def ready(self, example: Example) -> None:
-        """No latched e-stop or fault; for a motion, a homed arm in the daemon's scene."""
+        """No latched e-stop or fault; for a motion, a homed arm in the daemon's scene; for
+        `forget NAME`, a point NAME to forget."""
         if self.watch.mode() in ("estop", "fault"):
             reply = self.client.request_json("cmd/reset")
             assert reply["ok"], reply
@@ -228,6 +229,9 @@ class Bench:
             assert reply["ok"], reply
             wait_for(lambda: self.watch.kinds().count("homed") > homed, 30, "homed")
             self.watch.wait_mode("idle", 10)
+        if example.command == "forget":  # its point taught here, whichever example ran before
+            reply = self.client.request_json("cmd/teach", {"name": example.words[2]})
+            assert reply["ok"], reply
 
     def shell(self, example: Example, env: dict[str, str]) -> subprocess.Popen[str]:
         script = "\n".join([*example.exports, example.text])
@@ -343,11 +347,9 @@ def test_every_example_runs_as_written(bench: Bench, example: Example, tmp_path:
     if example.command in SERVERS:  # an endpoint and a state directory of its own
         env = {**env, "LABVOLT_ENDPOINT": f"tcp/127.0.0.1:{free_port()}"}
         env["XDG_STATE_HOME"] = str(tmp_path / "state")
-        for flag in ("--link", "--socket"):
-            if flag in example.words:
-                made = Path(example.words[example.words.index(flag) + 1])
-                if made.exists():
-                    pytest.skip(f"{made} is in use on this machine")
+        made = _made(example)
+        if made is not None and made.exists():
+            pytest.skip(f"{made} is in use on this machine")
     homed = bench.watch.kinds().count("homed")
     proc = bench.shell(example, env)
     if "--follow" in example.words:
@@ -366,14 +368,22 @@ def test_every_example_runs_as_written(bench: Bench, example: Example, tmp_path:
         wait_for(lambda: bench.watch.kinds().count("homed") > homed, 30, "homed")
 
 
+def _made(example: Example) -> Path | None:
+    """What a server example makes, to see it up: a fake robot's link (its first arm's, with
+    `--arms`), a planner host's socket; None for a daemon (its token says it)."""
+    flag = {"fake-robot": "--link", "planner-host": "--socket"}.get(example.command)
+    if flag is None or flag not in example.words:
+        return None
+    return Path(example.words[example.words.index(flag) + 1].replace("{arm}", "arm1"))
+
+
 def _serves(
     example: Example, proc: subprocess.Popen[str], env: dict[str, str]
 ) -> tuple[int, str, str]:
     """A server example: it comes up (the fake robot's pty, the planner host's socket, the
     daemon's token), then Ctrl-C stops it with status 0."""
-    if example.command in ("fake-robot", "planner-host"):
-        flag = "--link" if example.command == "fake-robot" else "--socket"
-        made = Path(example.words[example.words.index(flag) + 1])
+    made = _made(example)
+    if made is not None:
         wait_for(lambda: made.exists() or proc.poll() is not None, 30, f"{made}")
     else:
         with contextlib.closing(Client(connect=[env["LABVOLT_ENDPOINT"]])) as c:

@@ -3,8 +3,10 @@ child, `labvolt daemon --fake`, in a process group of its own), then the TUI wit
 case 2 loaded: `h` homes, `enter` runs it. Quitting the TUI stops everything it started.
 
 `--arms N`: a classroom of N emulated arms (robots arm1..armN), each daemon a Zenoh client of
-one `labvolt router` on loopback (cli/lab.py); `--acl` makes the router ask every session to
-log in and enforce the classroom's access control (cli/classroom.py)."""
+one `labvolt router` on loopback (cli/lab.py) and on its own pty of one `labvolt fake-robot
+--arms N` that emulates every arm (one interpreter for all: a few MiB an arm); `--acl` makes
+the router ask every session to log in and enforce the classroom's access control
+(cli/classroom.py)."""
 
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.lab import Daemon, Lab, start_fake_daemon
+from cli.lab import Daemon, Lab, start_daemon
 
 if TYPE_CHECKING:
     from tui.app import LabvoltApp
@@ -29,12 +31,11 @@ if TYPE_CHECKING:
 HELP = "run the fake robot, the daemon and the TUI with the paper's case 2: h homes, enter runs"
 REPO = Path(__file__).resolve().parents[2]
 CASE2 = REPO / "scenes" / "paper_case2.toml"
-MAX_ARMS = 64
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from cli.classroom import INSTRUCTOR
-    from cli.commands.common import add_robot, epilog
+    from cli.commands.common import add_robot, arms_count, epilog
     from daemon.wire.keys import default_endpoint
 
     p.epilog = epilog(
@@ -57,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--arms",
-        type=_arms,
+        type=arms_count,
         default=None,
         metavar="N",
         help="a classroom: N emulated arms, robots arm1..armN, behind one router (the TUI "
@@ -90,12 +91,6 @@ class _Given(argparse.Action):
     ) -> None:
         setattr(namespace, self.dest, values)
         setattr(namespace, f"{self.dest}_given", True)
-
-
-def _arms(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= MAX_ARMS:
-        raise argparse.ArgumentTypeError(f"a number of arms from 1 to {MAX_ARMS}")
-    return int(text)
 
 
 def port_in_use(endpoint: str) -> bool:
@@ -187,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         quitting.set()
         if lab.exited_early():
             code = 1
-    except RuntimeError as exc:  # the router did not start
+    except RuntimeError as exc:  # the router, the fake robots or the daemons' settings
         print(f"labvolt demo: {exc}", file=sys.stderr)
         code = 1
     finally:
@@ -219,7 +214,7 @@ def _start_one(lab: Lab, args: argparse.Namespace, endpoint: str) -> ZenohFeed:
     """Today's demo: one daemon, listening on `endpoint` itself, and the TUI its peer."""
     from tui.feed import ZenohFeed
 
-    proc = start_fake_daemon(args.robot, args.scene, lab.folder, listen=endpoint)
+    proc = start_daemon(args.robot, args.scene, lab.folder, listen=endpoint)
     lab.daemons[args.robot] = Daemon(proc, lab.folder)
     return ZenohFeed(args.robot, [endpoint])
 

@@ -1,17 +1,33 @@
-"""`labvolt fake-robot`: the controller emulator on a pty, until SIGINT/SIGTERM."""
+"""`labvolt fake-robot`: the controller emulator on a pty, until SIGINT/SIGTERM.
+
+`--arms N` runs N emulated arms (arm1..armN) in this one process, each with its own pty,
+controller, record and control socket, exactly as N separate `labvolt fake-robot` would:
+a classroom's emulators then share one interpreter and its imports (numpy, pydantic: most
+of an emulator's memory) instead of paying for them once an arm.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cli.launch import ARM
+
 if TYPE_CHECKING:
-    from fake_robot.controller import FakeRobotSettings
+    from fake_robot.controller import FakeRobotSettings, SceneLike
+    from fake_robot.faults import Fault
+    from fake_robot.server import FakeRobotServer
+
+UNIX_PATH_MAX = 108  # sockaddr_un's sun_path on Linux, its terminating NUL included
 
 HELP = "run the Lab-Volt 5250 controller emulator on a pseudo-terminal (a stand-in for the arm)"
 
@@ -24,9 +40,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "labvolt fake-robot --link /tmp/lv5250 --config labvolt.toml   # its [controller]",
         "labvolt fake-robot --link /tmp/lv5250 --scene scenes/paper_case1.toml "
         '--record /tmp/record.jsonl --faults "garbage@2s:20,drop@5s:2s"',
+        "labvolt fake-robot --arms 3 --link /tmp/lab/{arm}/lv5250 "
+        "--control /tmp/lab/{arm}/control.sock   # arm1..arm3, one process",
     )
     parser.add_argument(
-        "--link", required=True, help="symlink to create for the device, e.g. /tmp/lv5250"
+        "--link",
+        required=True,
+        help="symlink to create for the device, e.g. /tmp/lv5250; with --arms N, with {arm} "
+        "in it (a directory named by {arm} is made if missing)",
+    )
+    from cli.commands.common import MAX_ARMS, arms_count
+
+    parser.add_argument(
+        "--arms",
+        type=arms_count,
+        default=1,
+        metavar="N",
+        help=f"emulate N arms, arm1..armN (1 to {MAX_ARMS}), in this one process: each its "
+        "own pty, controller, record and control socket; --link, --record and --control "
+        "then name each arm's with {arm} (scene, faults, settings, baud and controller are "
+        "every arm's)",
     )
     parser.add_argument(
         "--baud", type=int, default=9600, help="pacing in baud; 0 = no pacing (default 9600)"
@@ -45,10 +78,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--record",
         help="write a JSON-lines record (rx, tx, counts at 50 Hz, collisions, objects; "
-        "docs/cli.md)",
+        "docs/cli.md); with --arms N, with {arm} in it",
     )
     parser.add_argument(
-        "--control", help="UNIX socket for run-time faults and state (one JSON object a line)"
+        "--control",
+        help="UNIX socket for run-time faults and state (one JSON object a line); with --arms "
+        "N, with {arm} in it",
     )
     parser.add_argument(
         "--realtime-priority",
@@ -121,18 +156,87 @@ def settings(args: argparse.Namespace) -> FakeRobotSettings:
         raise ValueError(f"--set: {format_validation_error(exc, FakeRobotSettings)}") from None
 
 
+@dataclass(frozen=True)
+class ArmPaths:
+    """One emulated arm's files: its robot id, its pty's symlink, its record and socket."""
+
+    robot: str
+    link: Path
+    record: Path | None
+    control: Path | None
+
+
+def arm_paths(args: argparse.Namespace) -> tuple[list[ArmPaths], list[Path]]:
+    """Each arm's paths, `{arm}` replaced by its robot id, and the directories to make for
+    them. With more than one arm every per-arm path must hold `{arm}` (else every arm would
+    share one file: refused, naming the option). Each is checked here, before any pty is
+    made (ValueError): a file its directory must take; a directory of its own (`{arm}` in
+    the directory's part: /tmp/lab/{arm}/lv5250) is made at start if it is missing, so its
+    nearest existing parent must be a directory this user may write in."""
+    from cli.classroom import robot
+    from daemon.config import check_writable
+
+    given = {"--link": args.link, "--record": args.record, "--control": args.control}
+    if args.arms > 1:
+        for option, template in given.items():
+            if template is not None and ARM not in template:
+                raise ValueError(
+                    f"{option} {template}: with --arms {args.arms} each arm needs its own, "
+                    f"so the path takes {ARM} (e.g. /tmp/lab/{ARM}/lv5250)"
+                )
+    arms, missing = [], set()
+    for k in range(1, args.arms + 1):
+        name = robot(k)
+        each = {o: None if t is None else Path(t.replace(ARM, name)) for o, t in given.items()}
+        link = each["--link"]
+        assert link is not None
+        arms.append(ArmPaths(name, link, each["--record"], each["--control"]))
+        for option, path in each.items():
+            if path is None:
+                continue
+            if option == "--link" and path.exists() and not path.is_symlink():
+                raise ValueError(f"--link={path} exists and is not a symlink; not replacing it")
+            if option == "--control" and len(os.fsencode(path)) >= UNIX_PATH_MAX:
+                raise ValueError(f"--control={path}: longer than a UNIX socket's path may be")
+            if ARM in str(Path(given[option]).parent) and not path.parent.exists():
+                _can_make(path.parent, f"{option}={path}")
+                missing.add(path.parent)
+            elif not (path.exists() or path.is_symlink()):  # what is there is replaced
+                check_writable(path, option, make_parents=False)
+    return arms, sorted(missing)
+
+
+def _can_make(folder: Path, where: str) -> None:
+    """Refuse a directory that could not be made: its nearest existing parent must be a
+    directory this user may write in."""
+    parent = next(p for p in folder.parents if p.exists())
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{where}: cannot make its directory {folder} ({parent} is not writable)")
+
+
+def _make_dirs(folders: list[Path]) -> list[Path]:
+    """Make `folders` (their missing parents too); what was made, parents first."""
+    made = []
+    for folder in folders:
+        for d in [*reversed(folder.parents), folder]:
+            if not d.exists():
+                d.mkdir()
+                made.append(d)
+    return made
+
+
 def run(args: argparse.Namespace) -> int:
-    from daemon.realtime import promote_current_thread
     from fake_robot.faults import FaultSpecError, parse_faults
-    from fake_robot.server import FakeRobotServer
 
     done = threading.Event()
-    prio = args.realtime_priority
     # before the pty exists: a Ctrl-C as soon as it appears must stop the server (and remove
     # the pty's link), not leave the command as "interrupted" with its threads running
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
+    servers: list[tuple[str, FakeRobotServer]] = []
+    made: list[Path] = []
     try:
+        arms, missing = arm_paths(args)
         emulated = settings(args)
         faults = parse_faults(args.faults)
         scene = None
@@ -140,14 +244,55 @@ def run(args: argparse.Namespace) -> int:
             from planner.scene import load_scene
 
             scene = load_scene(args.scene)
-        server = FakeRobotServer(
-            args.link,
+        make = _server_factory(args, emulated, scene, faults, done.set)
+        made = _make_dirs(missing)
+        for arm in arms:
+            try:
+                servers.append((arm.robot, make(arm).start()))
+            except OSError as exc:
+                raise OSError(f"{arm.robot}: {exc}" if args.arms > 1 else str(exc)) from None
+    except (ValueError, FaultSpecError, OSError) as exc:
+        _stop(servers, made)
+        print(f"labvolt fake-robot: {exc}", file=sys.stderr)
+        return 2
+    if args.arms == 1:
+        ready = args.link.replace(ARM, arms[0].robot)
+    else:
+        ready = f"{arms[0].robot}..{arms[-1].robot} at {args.link}"
+    print(f"fake-robot: {ready} ready at {args.baud} baud", file=sys.stderr, flush=True)
+    try:
+        done.wait()  # a signal, or a server's thread ended
+        failed = [(name, s.error) for name, s in servers if s.error is not None]
+        for name, error in failed:
+            which = f"{name}'s server" if args.arms > 1 else "server"
+            print(f"labvolt fake-robot: {which} failed: {error!r}", file=sys.stderr)
+        return 1 if failed else 0
+    finally:
+        _stop(servers, made)
+
+
+def _server_factory(
+    args: argparse.Namespace,
+    emulated: FakeRobotSettings,
+    scene: SceneLike | None,
+    faults: list[Fault],
+    on_end: Callable[[], object],
+) -> Callable[[ArmPaths], FakeRobotServer]:
+    """An arm's server, made alike for every arm but for its paths."""
+    from daemon.realtime import promote_current_thread
+    from fake_robot.server import FakeRobotServer
+
+    prio = args.realtime_priority
+
+    def make(arm: ArmPaths) -> FakeRobotServer:
+        return FakeRobotServer(
+            arm.link,
             baud=args.baud,
             settings=emulated,
             scene=scene,
             faults=faults,
-            record=args.record,
-            control_path=args.control,
+            record=arm.record,
+            control_path=arm.control,
             # the emulated controller has a CPU of its own: on a loaded machine its threads
             # ask for SCHED_FIFO (above the daemon's loop), as the hardware would run. Every
             # thread of this process is real-time, and the main thread sleeps until the end:
@@ -156,18 +301,17 @@ def run(args: argparse.Namespace) -> int:
             thread_setup=lambda role: promote_current_thread(
                 None if prio is None else prio - (role == "record")
             ),
-            on_end=done.set,
+            on_end=on_end,
         )
-        server.start()
-    except (ValueError, FaultSpecError, OSError) as exc:
-        print(f"labvolt fake-robot: {exc}", file=sys.stderr)
-        return 2
-    print(f"fake-robot: {args.link} ready at {args.baud} baud", file=sys.stderr, flush=True)
-    try:
-        done.wait()  # a signal, or the server's thread ended
-        if server.error is not None:
-            print(f"labvolt fake-robot: server failed: {server.error!r}", file=sys.stderr)
-            return 1
-    finally:
+
+    return make
+
+
+def _stop(servers: list[tuple[str, FakeRobotServer]], made: list[Path]) -> None:
+    """Every arm stopped, its link and socket removed: all of them, whichever fails; then
+    the directories made for them, those left empty (a record keeps its own)."""
+    for _, server in servers:
         server.stop()
-    return 0
+    for d in reversed(made):
+        with contextlib.suppress(OSError):
+            d.rmdir()
