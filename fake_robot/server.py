@@ -22,6 +22,7 @@ bytes and time. One thread runs one `select` loop that
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -96,13 +97,19 @@ class FakeRobotServer:
         seed: int = 0,
         thread_setup: Callable[[str], object] | None = None,
         on_end: Callable[[], object] | None = None,
+        threads: SharedThreads | None = None,
     ) -> None:
         if baud < 0:
             raise ValueError(f"baud must be >= 0 (0 = no pacing), got {baud}")
         # run first on each of the server's threads, with its role ("pacing" or "record"):
-        # e.g. its scheduling priority
+        # e.g. its scheduling priority (shared threads: theirs, given to SharedThreads)
         self._thread_setup = thread_setup
         self._on_end = on_end  # called when the pacing thread ends, for whatever reason
+        self._shared = threads  # None: a pacing thread and a record writer of its own
+        self._loop: PacingLoop | None = None
+        self._writer: RecordWriter | None = None
+        self._poked = False  # woken from another thread: a full turn at the next wake
+        self._wake_at_s = 0.0  # when the loop is next due to turn it (its own clock)
         self.link_path = Path(link_path)
         self.baud = baud
         self.byte_time = BITS_PER_BYTE / baud if baud else 0.0
@@ -113,9 +120,6 @@ class FakeRobotServer:
         self._rng = random.Random(seed)
         self._lock = threading.RLock()
         self._inbox: queue.Queue[Fault] = queue.Queue()
-        self._wake_r, self._wake_w = -1, -1
-        self._thread: threading.Thread | None = None
-        self._running = False
         self._master = -1
         self._slave = -1
         self._t0 = 0.0
@@ -137,7 +141,7 @@ class FakeRobotServer:
         self._drop_prefixed: dict[str, int] = {}  # dropreply with TEXT: lines left to drop
         self._spare: tuple[int, int] | None = None  # unplugged: the device it comes back as
         self._link_up = False
-        self._record: _RecordWriter | None = None
+        self._record: RecordFile | None = None
         self._next_sample = 0.0
         self._advanced_at = 0.0  # when the pacing loop last ran the controller
         self._counts_logged: tuple[int, ...] | None = None  # the record's last counts line
@@ -153,39 +157,41 @@ class FakeRobotServer:
     # ---- life cycle -------------------------------------------------------------------
 
     def start(self) -> FakeRobotServer:
-        """Open the pty and symlink (ready for clients on return), then start the loop thread."""
-        if self._thread is not None:
+        """Open the pty and symlink (ready for clients on return), then join the pacing loop
+        (its own thread, or the shared one)."""
+        if self._loop is not None:
             raise RuntimeError("server already started")
-        self._t0 = time.monotonic()
+        shared = self._shared
+        self._loop = shared.loop if shared else PacingLoop(self._thread_setup)
+        self._writer = shared.writer if shared else RecordWriter(self._thread_setup)
+        # the loop's clock: the arms of one loop share it, and so the record's 50 Hz grid
+        self._t0 = self._loop.t0
+        started_s = self.now()
         # the link last: whoever waits for it to appear (`labvolt daemon --fake`) knows the
         # server has its record and control socket; one that fails leaves nothing behind
         try:
             if self._record_path is not None:
-                self._record = _RecordWriter(self._record_path, self._thread_setup)
+                self._record = self._writer.open(self._record_path)
                 # the wall clock of t = 0, so a reader can place the record among its events
                 self._log(0.0, started_unix_s=round(time.time() - (time.monotonic() - self._t0), 6))
             if self._control_path is not None:
                 self._open_control()
-            self._wake_r, self._wake_w = os.pipe()
-            os.set_blocking(self._wake_r, False)
             self._open_pty()
         except BaseException:
             self.stop()
             raise
         for f in self._initial:
-            self._schedule(f, f.at)
-        self._running = True
-        self._thread = threading.Thread(target=self._run, name="fake-robot", daemon=True)
-        self._thread.start()
+            self._schedule(f, started_s + f.at)
+        self._loop.add(self)
         return self
 
     def stop(self) -> None:
-        """Stop the loop, close everything and remove the symlink (idempotent)."""
-        self._running = False
-        if self._thread is not None:
-            self._wake()
-            self._thread.join(timeout=5)
-            self._thread = None
+        """Leave the loop, close everything and remove the symlink (idempotent)."""
+        if self._loop is not None:
+            if self._shared is None:
+                self._loop.stop()  # its thread ends: on_end, as for whatever reason it ends
+            self._loop.remove(self)
+            self._loop = None
         self._close_pty()
         if self._spare is not None:
             for fd in self._spare:
@@ -200,13 +206,13 @@ class FakeRobotServer:
             with contextlib.suppress(FileNotFoundError):
                 assert self._control_path is not None
                 self._control_path.unlink()
-        for fd in (self._wake_r, self._wake_w):
-            if fd >= 0:
-                os.close(fd)
-        self._wake_r = self._wake_w = -1
         if self._record is not None:
-            self._record.close()
+            assert self._writer is not None
+            self._writer.close(self._record)
             self._record = None
+        if self._writer is not None and self._shared is None:
+            self._writer.stop()
+        self._writer = None
 
     def __enter__(self) -> FakeRobotServer:
         return self.start()
@@ -368,41 +374,28 @@ class FakeRobotServer:
     # ---- loop -------------------------------------------------------------------------
 
     def _wake(self) -> None:
-        if self._wake_w >= 0:
-            with contextlib.suppress(OSError):
-                os.write(self._wake_w, b"x")
+        """A full turn at the loop's next wake, which is now (from any thread)."""
+        self._poked = True
+        if self._loop is not None:
+            self._loop.wake()
 
-    def _run(self) -> None:
-        if self._thread_setup is not None:
-            self._thread_setup("pacing")
-        try:
-            while self._running:
-                self._step()
-        except BaseException as exc:  # surfaced to tests via .error; the loop must not die silently
-            self.error = exc
-            raise
-        finally:
-            if self._on_end is not None:
-                self._on_end()
-
-    def _step(self) -> None:
-        fds = [self._wake_r]
-        if self._master >= 0:
-            fds.append(self._master)
+    def _watched(self) -> tuple[list[int], list[int]]:
+        """What the loop selects on for this arm: read (its pty, its control socket and
+        clients) and write (its pty, while a reply waits for a reader or is unpaced)."""
+        fds = [self._master] if self._master >= 0 else []
         if self._control is not None:
             fds.append(self._control.fileno())
         fds += list(self._clients)
         want_write = self._tx and (self._tx_blocked or self.byte_time == 0)
-        wfds = [self._master] if self._master >= 0 and want_write else []
-        ready, _writable, _ = select.select(fds, wfds, [], self._timeout())
+        return fds, [self._master] if self._master >= 0 and want_write else []
+
+    def _turn(self, ready: list[int], poked: bool) -> None:
+        """One wake of this arm: `ready` its descriptors the select returned."""
         self.wakes += 1
         now = self.now()
-        if not ready and now < self._due:
+        if not ready and not poked and now < self._due:
             self._write_tx(now)  # a reply byte's time, and nothing else's: the common wake
             return
-        if self._wake_r in ready:
-            with contextlib.suppress(BlockingIOError):
-                os.read(self._wake_r, 4096)
         while not self._inbox.empty():
             f = self._inbox.get_nowait()
             self._schedule(f, now + f.at)
@@ -434,7 +427,7 @@ class FakeRobotServer:
     def _catch_up(self) -> None:
         """From another thread, under the lock: the controller run up to now (what it sends
         meanwhile is written by the pacing loop, woken for it)."""
-        if self._thread is not None and self.controller.moving:
+        if self._loop is not None and self.controller.moving:
             self._advance(self.now())
             self._wake()
 
@@ -455,11 +448,13 @@ class FakeRobotServer:
             due = min(due, self._next_sample)
         return due
 
-    def _timeout(self) -> float:
+    def _wake_at(self) -> float:
+        """When this arm is next due (its own clock): anything but a reply byte, or the
+        reply's next packet."""
         wake = self._due
         if self._tx and not self._tx_blocked:
             wake = min(wake, self._tx_clock + self._packet_bytes() * self.byte_time)
-        return max(0.0, wake - self.now())
+        return wake
 
     def _read_pty(self, now: float) -> None:
         try:
@@ -669,33 +664,160 @@ class FakeRobotServer:
                 self._next_sample = now + RECORD_PERIOD_S
 
 
-class _RecordWriter:
-    """The record's own thread: the pacing loop hands it lines and never waits for the disk
+class PacingLoop:
+    """The pacing thread: one `select` over every pty, control socket and client of its
+    arms, waking at the earliest moment any arm is due (each arm's turn is what a loop of
+    its own would do at that wake). One arm's loop is its own; `labvolt fake-robot --arms
+    N`'s N arms share one, with one clock, so the 50 Hz record grid is common to all and
+    one wake serves every arm's sample. An arm that raises in its turn ends the loop (its
+    `error` says why) and every arm's `on_end` is called."""
+
+    def __init__(self, thread_setup: Callable[[str], object] | None = None) -> None:
+        self.t0 = time.monotonic()
+        self._thread_setup = thread_setup
+        self._arms: list[FakeRobotServer] = []
+        self._failed: list[FakeRobotServer] = []  # the arm whose turn raised, ending the loop
+        # held while the loop turns its arms and while an arm joins or leaves: an arm that
+        # has left is never turned again, so its files may be closed then
+        self._members = threading.Lock()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="fake-robot", daemon=True)
+        self._thread.start()
+
+    def add(self, arm: FakeRobotServer) -> None:
+        with self._members:
+            self._arms.append(arm)
+        self.wake()
+
+    def remove(self, arm: FakeRobotServer) -> None:
+        with self._members:
+            if arm in self._arms:
+                self._arms.remove(arm)
+        self.wake()
+
+    def wake(self) -> None:
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"x")
+
+    def stop(self) -> None:
+        """End the thread (idempotent)."""
+        if self._running:
+            self._running = False
+            self.wake()
+            self._thread.join(timeout=5)
+            for fd in (self._wake_r, self._wake_w):
+                os.close(fd)
+
+    def _run(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup("pacing")
+        try:
+            while self._running:
+                self._step()
+        finally:  # for whatever reason: a stop, or an arm's turn raised
+            with self._members:
+                ended = [*self._failed, *self._arms]
+            for arm in ended:
+                if arm._on_end is not None:
+                    arm._on_end()
+
+    def _step(self) -> None:
+        """One wake: every arm whose moment, descriptor or poke it is, turned."""
+        with self._members:
+            arms = list(self._arms)
+        rfds, wfds, wake_at = [self._wake_r], [], math.inf
+        for arm in arms:
+            r, w = arm._watched()
+            rfds += r
+            wfds += w
+            arm._wake_at_s = arm._wake_at()
+            wake_at = min(wake_at, self.t0 + arm._wake_at_s)
+        timeout = max(0.0, wake_at - time.monotonic()) if arms else None
+        try:
+            ready, writable, _ = select.select(rfds, wfds, [], timeout)
+        except OSError as exc:  # an arm left and closed a descriptor meanwhile: look again
+            if exc.errno == errno.EBADF:
+                return
+            raise
+        if self._wake_r in ready:
+            with contextlib.suppress(BlockingIOError):
+                os.read(self._wake_r, 4096)
+        hit = set(ready) | set(writable)
+        with self._members:
+            for arm in [a for a in arms if a in self._arms]:
+                own, out = arm._watched()
+                mine = [fd for fd in own if fd in hit]
+                poked, arm._poked = arm._poked, False
+                if not (mine or poked or any(fd in hit for fd in out)) and (
+                    time.monotonic() - self.t0 < arm._wake_at_s
+                ):
+                    continue
+                try:
+                    arm._turn(mine, poked)
+                except BaseException as exc:  # the loop must not die silently
+                    arm.error = exc
+                    self._arms.remove(arm)
+                    self._failed.append(arm)
+                    raise
+
+
+class RecordFile:
+    """One arm's record, written by a RecordWriter."""
+
+    def __init__(self, path: Path, writer: RecordWriter) -> None:
+        self.file: IO[str] = path.open("w", encoding="utf-8")
+        self._writer = writer
+
+    def put(self, line: str) -> None:
+        self._writer.put(self, line)
+
+
+class RecordWriter:
+    """The records' thread: the pacing loop hands it lines and never waits for the disk
     (a real controller does not stall while its host's disk is busy: on this machine a
     write() to a file sometimes blocked for 100-300 ms while other processes fsync'd).
     It writes what was handed over every RECORD_FLUSH_S, flushed, so live readers see the
     record within tens of milliseconds; a hand-over wakes nobody (a wake-up per line, with
-    the GIL handed back and forth each time, cost the pacing loop more than the lines)."""
+    the GIL handed back and forth each time, cost the pacing loop more than the lines).
+    One arm's writer is its own; the arms of one PacingLoop share one (started with the
+    first record opened)."""
 
-    def __init__(self, path: Path, thread_setup: Callable[[str], object] | None) -> None:
-        self._file: IO[str] = path.open("w", encoding="utf-8")
+    def __init__(self, thread_setup: Callable[[str], object] | None = None) -> None:
         self._thread_setup = thread_setup
-        self._lines: deque[str] = deque()  # appended by one thread, taken by this one
+        # appended by the pacing thread, taken by this one: a line, or a close's signal
+        self._lines: deque[tuple[RecordFile, str | threading.Event]] = deque()
         self._closing = threading.Event()
         self._handed = threading.Event()  # a line was handed over since the last batch
-        self._thread = threading.Thread(target=self._run, name="fake-robot-record", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
 
-    def put(self, line: str) -> None:
-        self._lines.append(line)
+    def open(self, path: Path) -> RecordFile:
+        record = RecordFile(path, self)
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="fake-robot-record", daemon=True)
+            self._thread.start()
+        return record
+
+    def put(self, record: RecordFile, line: str) -> None:
+        self._lines.append((record, line))
         self._handed.set()  # no waiter while the writer gathers a batch: no wake-up then
 
-    def close(self) -> None:
-        """Write everything handed over, then close."""
+    def close(self, record: RecordFile) -> None:
+        """Write everything handed over for `record`, then close it."""
+        written = threading.Event()
+        self._lines.append((record, written))
+        self._handed.set()
+        if self._thread is not None and self._thread.is_alive():
+            written.wait(timeout=10)
+        record.file.close()
+
+    def stop(self) -> None:
+        """Write everything handed over, then end the thread."""
         self._closing.set()
         self._handed.set()
-        self._thread.join(timeout=10)
-        self._file.close()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
 
     def _run(self) -> None:
         if self._thread_setup is not None:
@@ -704,12 +826,37 @@ class _RecordWriter:
             self._handed.wait()  # nothing handed over: asleep (an arm at rest writes nothing)
             closing = self._closing.wait(RECORD_FLUSH_S)
             self._handed.clear()  # before taking the lines: one handed over after is kept
-            batch = []
+            batch: dict[RecordFile, list[str]] = {}
+            closed: list[threading.Event] = []
             with contextlib.suppress(IndexError):
                 while True:
-                    batch.append(self._lines.popleft())
-            if batch:
-                self._file.write("".join(f"{line}\n" for line in batch))
-                self._file.flush()
+                    record, item = self._lines.popleft()
+                    if isinstance(item, str):
+                        batch.setdefault(record, []).append(item)
+                    else:
+                        closed.append(item)
+            for record, lines in batch.items():
+                record.file.write("".join(f"{line}\n" for line in lines))
+                record.file.flush()
+            for written in closed:
+                written.set()
             if closing:
                 return
+
+
+@dataclass(frozen=True)
+class SharedThreads:
+    """The threads several arms' servers share (`FakeRobotServer(threads=...)`): one pacing
+    loop and one record writer, each started with `thread_setup` run first on it."""
+
+    loop: PacingLoop
+    writer: RecordWriter
+
+    @classmethod
+    def start(cls, thread_setup: Callable[[str], object] | None = None) -> SharedThreads:
+        return cls(PacingLoop(thread_setup), RecordWriter(thread_setup))
+
+    def stop(self) -> None:
+        """After every arm's server has stopped."""
+        self.loop.stop()
+        self.writer.stop()

@@ -217,17 +217,18 @@ def test_each_arm_s_missing_folder_is_made_and_removed_when_left_empty(tmp_path:
     assert done.returncode == 2 and "cannot make its directory" in done.stderr, done.stderr
 
 
-# a real process whose arm2 fails at run time: its pacing loop raises once the test says so
+# a real process whose arm2 fails at run time: its turn of the pacing loop raises once the
+# test says so
 FAILING_ARM2 = """
 import sys
 from pathlib import Path
 from fake_robot import server
-step = server.FakeRobotServer._step
-def failing(self):
+turn = server.FakeRobotServer._turn
+def failing(self, *args):
     if self.link_path.parent.name == "arm2" and Path(sys.argv[1]).exists():
         raise OSError(5, "the pty failed (the test's)")
-    step(self)
-server.FakeRobotServer._step = failing
+    turn(self, *args)
+server.FakeRobotServer._turn = failing
 from cli.main import main
 sys.exit(main(sys.argv[2:]))
 """

@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -25,7 +25,7 @@ from cli.launch import ARM
 if TYPE_CHECKING:
     from fake_robot.controller import FakeRobotSettings, SceneLike
     from fake_robot.faults import Fault
-    from fake_robot.server import FakeRobotServer
+    from fake_robot.server import FakeRobotServer, SharedThreads
 
 UNIX_PATH_MAX = 108  # sockaddr_un's sun_path on Linux, its terminating NUL included
 
@@ -233,8 +233,7 @@ def run(args: argparse.Namespace) -> int:
     # the pty's link), not leave the command as "interrupted" with its threads running
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    servers: list[tuple[str, FakeRobotServer]] = []
-    made: list[Path] = []
+    lab = _Running()
     try:
         arms, missing = arm_paths(args)
         emulated = settings(args)
@@ -244,15 +243,15 @@ def run(args: argparse.Namespace) -> int:
             from planner.scene import load_scene
 
             scene = load_scene(args.scene)
-        make = _server_factory(args, emulated, scene, faults, done.set)
-        made = _make_dirs(missing)
+        make = _server_factory(args, lab, emulated, scene, faults, done.set)
+        lab.made = _make_dirs(missing)
         for arm in arms:
             try:
-                servers.append((arm.robot, make(arm).start()))
+                lab.servers.append((arm.robot, make(arm).start()))
             except OSError as exc:
                 raise OSError(f"{arm.robot}: {exc}" if args.arms > 1 else str(exc)) from None
     except (ValueError, FaultSpecError, OSError) as exc:
-        _stop(servers, made)
+        lab.stop()
         print(f"labvolt fake-robot: {exc}", file=sys.stderr)
         return 2
     if args.arms == 1:
@@ -261,28 +260,63 @@ def run(args: argparse.Namespace) -> int:
         ready = f"{arms[0].robot}..{arms[-1].robot} at {args.link}"
     print(f"fake-robot: {ready} ready at {args.baud} baud", file=sys.stderr, flush=True)
     try:
-        done.wait()  # a signal, or a server's thread ended
-        failed = [(name, s.error) for name, s in servers if s.error is not None]
-        for name, error in failed:
-            which = f"{name}'s server" if args.arms > 1 else "server"
-            print(f"labvolt fake-robot: {which} failed: {error!r}", file=sys.stderr)
-        return 1 if failed else 0
+        done.wait()  # a signal, or the pacing thread ended
     finally:
-        _stop(servers, made)
+        lab.stop()  # its thread joined: what it said of a failure is said before ours
+    failed = [(name, s.error) for name, s in lab.servers if s.error is not None]
+    for name, error in failed:
+        which = f"{name}'s server" if args.arms > 1 else "server"
+        print(f"labvolt fake-robot: {which} failed: {error!r}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+@dataclass
+class _Running:
+    """What run() started, to be stopped whatever fails: the arms' servers, the threads
+    they share (more than one arm), the directories made for them."""
+
+    servers: list[tuple[str, FakeRobotServer]] = field(default_factory=list)
+    shared: SharedThreads | None = None
+    made: list[Path] = field(default_factory=list)
+
+    def stop(self) -> None:
+        """Every arm stopped, its link and socket removed: all of them, whichever fails;
+        then their threads, and the directories made for them that are left empty (a
+        record keeps its own)."""
+        for _, server in self.servers:
+            server.stop()
+        if self.shared is not None:
+            self.shared.stop()
+        for d in reversed(self.made):
+            with contextlib.suppress(OSError):
+                d.rmdir()
 
 
 def _server_factory(
     args: argparse.Namespace,
+    lab: _Running,
     emulated: FakeRobotSettings,
     scene: SceneLike | None,
     faults: list[Fault],
     on_end: Callable[[], object],
 ) -> Callable[[ArmPaths], FakeRobotServer]:
-    """An arm's server, made alike for every arm but for its paths."""
+    """An arm's server, made alike for every arm but for its paths. More than one arm share
+    one pacing thread and one record writer (`lab.shared`): a wake serves every arm due."""
     from daemon.realtime import promote_current_thread
-    from fake_robot.server import FakeRobotServer
+    from fake_robot.server import FakeRobotServer, SharedThreads
 
     prio = args.realtime_priority
+
+    # the emulated controller has a CPU of its own: on a loaded machine its threads ask for
+    # SCHED_FIFO (above the daemon's loop), as the hardware would run. Every thread of this
+    # process is real-time, and the main thread sleeps until the end: a normal-priority
+    # thread waiting for the GIL makes a real-time holder hand it over and wait until that
+    # thread gets a CPU (seen: 100-200 ms stalls under load)
+    def thread_setup(role: str) -> object:
+        return promote_current_thread(None if prio is None else prio - (role == "record"))
+
+    if args.arms > 1:
+        lab.shared = SharedThreads.start(thread_setup)
 
     def make(arm: ArmPaths) -> FakeRobotServer:
         return FakeRobotServer(
@@ -293,25 +327,9 @@ def _server_factory(
             faults=faults,
             record=arm.record,
             control_path=arm.control,
-            # the emulated controller has a CPU of its own: on a loaded machine its threads
-            # ask for SCHED_FIFO (above the daemon's loop), as the hardware would run. Every
-            # thread of this process is real-time, and the main thread sleeps until the end:
-            # a normal-priority thread waiting for the GIL makes a real-time holder hand it
-            # over and wait until that thread gets a CPU (seen: 100-200 ms stalls under load)
-            thread_setup=lambda role: promote_current_thread(
-                None if prio is None else prio - (role == "record")
-            ),
+            thread_setup=thread_setup,
             on_end=on_end,
+            threads=lab.shared,
         )
 
     return make
-
-
-def _stop(servers: list[tuple[str, FakeRobotServer]], made: list[Path]) -> None:
-    """Every arm stopped, its link and socket removed: all of them, whichever fails; then
-    the directories made for them, those left empty (a record keeps its own)."""
-    for _, server in servers:
-        server.stop()
-    for d in reversed(made):
-        with contextlib.suppress(OSError):
-            d.rmdir()
