@@ -1,11 +1,14 @@
 """The fake robot's I/O shell: a raw pty behind a stable symlink, paced like a 9600-baud line.
 
 Everything the controller decides lives in `controller.Controller`; this module only moves
-bytes and time. One thread runs one `select` loop that
+bytes and time. One thread (`PacingLoop`) runs one `select` loop, for one arm or for every
+arm of a `labvolt fake-robot --arms N` (`SharedThreads`: one wake serves every arm due at
+it, and a record sample is due at the same moments for all), and for each arm it
 
 * reads what the client wrote and releases it to the command parser one byte per byte-time
   (a command really takes ~1.04 ms a byte to arrive), on absolute deadlines;
-* advances the controller's simulated time from the wall clock (t = seconds since start);
+* advances the controller's simulated time from the wall clock (t = seconds since start;
+  the arms of one loop share its start);
 * writes replies as the host's adapter hands them over: each packet (up to
   `adapter_packet_bytes`, never past a line's end) once its last byte has had its byte-time
   on the wire, on absolute deadlines (sleeping a fixed time per byte loses ~9 % of the rate
