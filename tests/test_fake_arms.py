@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -250,3 +251,47 @@ def test_an_arm_whose_server_fails_ends_every_arm_with_exit_1(tmp_path: Path) ->
                     "(the test's)\")"], emu.lines  # fmt: skip
     for d in dirs.values():
         assert not (d / "lv5250").is_symlink() and not (d / "control.sock").exists(), d
+
+
+@pytest.mark.wire_timing
+def test_arms_sharing_one_pacing_thread_each_take_their_wire_time(tmp_path: Path) -> None:
+    """Three arms of one SharedThreads, each sent a 50-byte line at once: each reply comes
+    after that arm's own bytes' wire time (not sooner because another arm's wake came
+    first), and none waits for the others' (three lines' time)."""
+    from fake_robot.server import FakeRobotServer, SharedThreads
+    from tests.test_fake_server import FAST
+
+    shared = SharedThreads.start()
+    links = [tmp_path / f"lv{k}" for k in range(3)]
+    servers = [FakeRobotServer(x, baud=9600, settings=FAST, threads=shared) for x in links]
+    line = b"RUN 50 0 0 0 0 0 0 0 0 1 " + b"X" * 24 + b"\r"  # 50 bytes, an unknown command
+    took: dict[int, float] = {}
+
+    def one(k: int, port: serial.Serial) -> None:
+        t = time.monotonic()
+        port.write(line)
+        assert port.readline() == b">ERR\r\n"
+        took[k] = time.monotonic() - t
+
+    try:
+        for s in servers:
+            s.start()
+        ports = [serial.Serial(str(x), 9600, timeout=2.0) for x in links]
+        for p in ports:
+            p.write(b"REMOTE\r")
+            assert p.readline() == b">OK\r\n"
+        clients = [threading.Thread(target=one, args=(k, p)) for k, p in enumerate(ports)]
+        for c in clients:
+            c.start()
+        for c in clients:
+            c.join(5)
+        for p in ports:
+            p.close()
+    finally:
+        for s in servers:
+            s.stop()
+        shared.stop()
+    wire_s = (50 + 6) * 10 / 9600
+    assert all(wire_s <= took[k] < 3 * wire_s for k in range(3)), took
+    assert all(s.error is None for s in servers)
+    assert not any(x.exists() for x in links)
