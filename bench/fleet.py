@@ -124,8 +124,8 @@ def lab_arms(
                 rec = link.parent / "record.jsonl" if record else None
                 argv = fake_robot_argv(link, baud=BAUD, scene=SCENE, record=rec, settings=settings)
                 fakes.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL))
-        for k, r in enumerate(robots):
-            fake = fakes[k % len(fakes)]
+        arm_fakes = fakes * n if emulators == "shared" else fakes  # each arm's process
+        for r, fake in zip(robots, arm_fakes, strict=True):
             link = emulated_link(tmp, r)
             end = time.monotonic() + STARTUP_S
             while not link.exists():
@@ -143,11 +143,8 @@ def lab_arms(
             # its own state folder: the robot lock of a daemon the user runs is not ours
             env = {**os.environ, "XDG_STATE_HOME": str(link.parent / "state")}
             daemons.append(subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL))
-        shared_by = n // len(fakes)
-        yield [
-            Arm(r, fakes[k % len(fakes)], d, shared_by)
-            for k, (r, d) in enumerate(zip(robots, daemons, strict=True))
-        ]
+        shared_by = n if emulators == "shared" else 1
+        yield [Arm(r, f, d, shared_by) for r, f, d in zip(robots, arm_fakes, daemons, strict=True)]
     finally:
         stop_all(daemons)
         stop_all(fakes)
