@@ -111,14 +111,13 @@ class LoopStats:
         else:
             rate, tx_util = 0.0, 0.0
 
-        def pct(p: float) -> float:
-            return float(np.percentile(late, p)) if late.size else 0.0
-
+        # both at once: a report is made every tick, and each percentile call sorts anew
+        p50, p99 = (float(x) for x in np.percentile(late, (50, 99))) if late.size else (0.0, 0.0)
         return LoopReport(
             ticks=self.ticks,
             rate_hz=rate,
-            jitter_p50_ms=pct(50),
-            jitter_p99_ms=pct(99),
+            jitter_p50_ms=p50,
+            jitter_p99_ms=p99,
             jitter_max_ms=float(late.max()) if late.size else 0.0,
             overruns=self.overruns,
             tx_utilization=tx_util,
