@@ -1,12 +1,13 @@
 """The planner host: one pre-loaded parent that forks the planner workers of every daemon on a
 machine, so a lab of N arms loads numpy, scipy and the planner once instead of N times.
 
-A worker the daemon spawns imports numpy, scipy and the planner itself: 52 MiB of memory of
-its own (measured), 830 MiB for sixteen arms. A worker forked from a parent that imported
-them shares those pages until it writes to them; after a few plans a forked worker owns about
-10 MiB. The host imports what a worker runs, freezes the garbage collector's view of it (a
-collection then never writes the headers of those objects, which would un-share their
-pages), and forks one worker for each request on its UNIX socket.
+A worker the daemon spawns imports numpy, scipy and the planner itself: 53 MiB of memory of
+its own, 850 MiB for sixteen arms. A worker forked from a parent that imported them shares
+those pages until it writes to them: in a lab of sixteen the host and its workers come to 16
+MiB an arm (bench/fleet.py, docs/benchmarks.md). The host imports what a worker runs,
+freezes the garbage collector's view of it (a collection then never writes the headers of
+those objects, which would un-share their pages), and forks one worker for each request on
+its UNIX socket.
 
 Forking is only safe from a process with one thread: the host never starts another, and
 checks before each fork that it has not. It runs no job itself. A request carries the
