@@ -11,11 +11,13 @@ its UNIX socket.
 
 Forking is only safe from a process with one thread: the host never starts another, and
 checks before each fork that it has not. It runs no job itself. A request carries the
-worker's end of the daemon's pipe (a descriptor passed with SCM_RIGHTS) and a niceness,
-nothing pickled: the daemon's jobs then go to its worker exactly as to one it spawned. The
-reply is the worker's pid and a pidfd, opened before the host could reap the process, so the
-daemon signals and watches that process and never one that reused its pid. When the worker
-ends the host reaps it and writes its exit status on the request's connection.
+worker's end of the daemon's pipe (a descriptor passed with SCM_RIGHTS), a niceness and the
+digest of the daemon's planner code (a host that loaded other code, before an upgrade,
+refuses it, and the daemon spawns its own worker). Nothing is pickled: the daemon's jobs go
+to its worker exactly as to one it spawned. The reply is the worker's pid and a pidfd,
+opened before the host could reap the process, so the daemon signals and watches that
+process and never one that reused its pid. When the worker ends the host reaps it and
+writes its exit status on the request's connection.
 
 Only this user's processes are served (SO_PEERCRED), the socket is made 0600, and the host
 stops serving at SIGINT/SIGTERM while the workers it forked go on serving their daemons (each
@@ -26,7 +28,9 @@ worker (daemon/planning.py): the host saves memory, the arm never depends on it.
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
+import hashlib
 import json
 import os
 import select
@@ -56,6 +60,23 @@ def exit_words(code: int | None) -> str:
             return f"killed by {signal.Signals(-code).name}"
         return f"killed by signal {-code}"
     return f"exited with status {code}"
+
+
+@functools.cache
+def code_version() -> str:
+    """A digest of the code a worker runs (the planner, the arm's model, the worker and this
+    module) as this process found it on disk: a host started before an upgrade keeps the old
+    code loaded, and serves no daemon started after it."""
+    root = Path(__file__).resolve().parents[1]
+    packages = [
+        *(root / "planner").rglob("*.py"),
+        *(root / "drivers" / "labvolt5250").rglob("*.py"),
+    ]
+    files = [*sorted(packages), root / "daemon" / "plan_worker.py", Path(__file__).resolve()]
+    digest = hashlib.sha256()
+    for f in files:
+        digest.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 class HostUnavailable(Exception):
@@ -137,7 +158,8 @@ def fork_worker(path: Path, job_fd: int, nice: int) -> HostedWorker:
         except OSError as exc:
             raise HostUnavailable(f"no planner host at {path}: {exc.strerror or exc}") from None
         try:
-            socket.send_fds(conn, [json.dumps({"nice": nice}).encode() + b"\n"], [job_fd])
+            request = {"nice": nice, "code": code_version()}
+            socket.send_fds(conn, [json.dumps(request).encode() + b"\n"], [job_fd])
             msg, fds, _, _ = socket.recv_fds(conn, MAX_MESSAGE_BYTES, 1)
         except OSError as exc:
             raise HostUnavailable(f"the planner host at {path} did not answer: {exc}") from None
@@ -190,6 +212,7 @@ def preload() -> None:
     planner runs with one, and a forked child would not have the threads of a pool anyway."""
     for var in BLAS_THREADS:
         os.environ.setdefault(var, "1")
+    code_version()  # the code as it is loaded now
     import daemon.plan_worker  # noqa: F401
     from planner.plan import load_solvers
 
@@ -323,6 +346,11 @@ def _refusal(
         return "a request names its niceness, an integer in [-20, 19]"
     if len(fds) != 1:
         return f"a request passes one descriptor (its pipe), not {len(fds)}"
+    if request.get("code") != code_version():
+        return (
+            f"this host runs other planner code ({code_version()}) than the daemon's "
+            f"({request.get('code')}): restart the planner host after an upgrade"
+        )
     if workers >= max_workers:
         return f"{workers} workers already run (at most {max_workers})"
     if threading.active_count() != 1 or len(os.listdir("/proc/self/task")) != 1:

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from cli.launch import labvolt_argv, stop_process
-from daemon.planner_host import WORKER_NAME, fork_worker
+from daemon.planner_host import WORKER_NAME, code_version, fork_worker
 from daemon.planning import Planner
 from daemon.supervisor import Refused
 from planner.results import Plan
@@ -212,21 +212,24 @@ def test_the_host_refuses_what_is_not_a_request_and_serves_on(tmp_path: Path) ->
     h = start_host(tmp_path / "planner.sock", "--max-workers", "1")
     r, w = os.pipe()
     try:
+        good = json.dumps({"nice": 0, "code": code_version()}).encode() + b"\n"
         cases = [
             (b"not json\n", [r], "one JSON object"),
             (b'{"nice": "low"}\n', [r], "niceness"),
             (b'{"nice": 40}\n', [r], "niceness"),
-            (b'{"nice": 0}\n', [], "one descriptor"),
+            (good, [], "one descriptor"),
+            (b'{"nice": 0, "code": "0123456789abcdef"}\n', [r], "other planner code"),
+            (b'{"nice": 0}\n', [r], "restart the planner host after an upgrade"),
         ]
         for payload, fds, words in cases:
             reply = ask(h.socket, payload, fds)
             assert words in str(reply.get("error")), (payload, reply)
         assert h.children() == set()
         a, b = socket.socketpair()
-        reply = ask(h.socket, b'{"nice": 0}\n', [b.fileno()])
+        reply = ask(h.socket, good, [b.fileno()])
         assert isinstance(reply.get("pid"), int) and h.children() == {reply["pid"]}
         b.close()
-        full = ask(h.socket, b'{"nice": 0}\n', [r])  # --max-workers 1
+        full = ask(h.socket, good, [r])  # --max-workers 1
         assert "at most 1" in str(full.get("error")), full
         a.close()  # its daemon gone: the worker ends and is reaped
         deadline = time.monotonic() + 5

@@ -93,15 +93,20 @@ async def test_rows_modes_progress_following_and_the_selected_arms_estop(
         await until(pilot, lambda: app.model.mode == "unhomed", 20, "arm3's state")
         await pilot.press("h")
         await until(pilot, lambda: app.model.mode == "homing", 10, "arm3 homing")
+        await until(pilot, lambda: app.model.mode == "idle", 30, "arm3 homed")
         await pilot.press("l")
+        await until(pilot, lambda: cell(app, "arm3", "mode").strip() == "IDLE", 10, "the lab")
+        # a homing the lab view follows from its start (one that began before the view was up
+        # can end before its first row is drawn, on a loaded machine): its progress, then idle
+        assert arms["arm3"][0].request_json("cmd/home")["ok"]
         seen: set[str] = set()
 
-        def arm3_homed() -> bool:
+        def arm3_homing() -> bool:
             seen.add(cell(app, "arm3", "progress"))
-            return cell(app, "arm3", "mode").strip() == "IDLE"
+            return any(s.startswith("homing") for s in seen)
 
-        await until(pilot, arm3_homed, 30, "arm3 idle in the lab")
-        assert any(s.startswith("homing") for s in seen), seen
+        await until(pilot, arm3_homing, 10, "arm3's homing progress in the lab")
+        await until(pilot, lambda: cell(app, "arm3", "mode").strip() == "IDLE", 30, "arm3 idle")
         assert cell(app, "arm3", "arm") == "arm3 ◀"
         assert arms["arm1"][1].mode() == "unhomed", "the h went to another arm"
         for robot in ("arm1", "arm2", "arm4"):  # the others homed by the operator

@@ -29,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument(
         "--max-workers", type=int, default=MAX_WORKERS, metavar="N",
-        help=f"workers running at once, at most (default {MAX_WORKERS}); beyond: refused",
+        help=f"workers running at once, at most (default: {MAX_WORKERS}); beyond: refused",
     )  # fmt: skip
 
 
