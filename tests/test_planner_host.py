@@ -147,6 +147,10 @@ async def test_killed_again_and_again_every_request_is_answered_in_time(host: Ho
 
     try:
         await asyncio.gather(client(True), client(False), killer())
+        # the hook disarmed: the killer's last turn may have armed it for the next start, and
+        # a forked worker can say it is ready before that kill lands (it is then heard dead,
+        # and a plan sent to it meanwhile is answered `fault`, as any worker's death)
+        hook.n = 0
         heard_by = time.monotonic() + 5.0
         while p.failures < len(killed | set(hook.killed)) and time.monotonic() < heard_by:
             await asyncio.sleep(0.05)
