@@ -223,6 +223,7 @@ def preload() -> None:
 
 def serve(path: Path, *, max_workers: int = MAX_WORKERS, ready: Callable[[], None]) -> None:
     """Listen on `path` and fork a worker for each request, until SIGINT or SIGTERM."""
+    _replace_stale(path)  # a live host is refused at once, not after seconds of imports
     preload()
     wake_r, wake_w = os.pipe()
     for fd in (wake_r, wake_w):
@@ -265,8 +266,8 @@ def serve(path: Path, *, max_workers: int = MAX_WORKERS, ready: Callable[[], Non
         os.close(wake_w)
 
 
-def _listen(path: Path) -> socket.socket:
-    """The socket, 0600; a stale one (nobody listening) is replaced, a live one refused."""
+def _replace_stale(path: Path) -> None:
+    """A socket nobody listens on (a killed host's) is removed; OSError if one listens."""
     if path.exists():
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
@@ -277,6 +278,11 @@ def _listen(path: Path) -> socket.socket:
             raise OSError(f"a planner host already listens at {path}")
         finally:
             probe.close()
+
+
+def _listen(path: Path) -> socket.socket:
+    """The socket, 0600 (what was stale at the start may have been replaced since)."""
+    _replace_stale(path)
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o177)
     try:
