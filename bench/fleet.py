@@ -434,8 +434,9 @@ def print_tables(results: list[Result], args: argparse.Namespace) -> None:
               f"| {r.router_rest:.1%} / {r.router_moving:.1%} "
               f"| {r.bench_moving:.1%} |")  # fmt: skip
     shared, host = args.emulators == "shared", args.workers == "host"
-    print("\nper arm (mean): CPU in % of one core, daemon (with its resource tracker) / planner "
-          "worker / fake robot = total; PSS in MiB, the same three = total. "
+    print("\nper arm (mean): CPU in % of one core, daemon (with multiprocessing's resource "
+          "tracker, where it spawns its own worker) / planner worker / fake robot = total; PSS "
+          "in MiB, the same three = total. "
           + ("The fake robots are one process for all N arms (fake-robot --arms N): each arm "
              "counts an N-th of its CPU and PSS. " if shared else "A fake robot process an "
              "arm (--emulators each). ")

@@ -280,10 +280,12 @@ def test_record_has_rx_tx_counts_and_collisions(link: Path, tmp_path: Path) -> N
     assert any(x.get("rx") == "remote" for x in lines)
     assert any(x.get("tx") == ">END" for x in lines)
     samples = [x["t"] for x in lines if "counts" in x]
-    # 50 Hz: spaced a period apart, never in a burst; a starved process skips samples rather
-    # than catching up, so a gap may be longer, but not the typical one
+    # 50 Hz on a grid, never in a burst: a starved process skips samples rather than catching
+    # up, so a gap may be longer, but not the typical one; and a sample taken late (seen: 10 ms,
+    # the first, on a loaded machine) is followed by one on time, a gap that much shorter. A
+    # burst, samples caught up in one wake, would be well under a millisecond apart
     gaps = [b - a for a, b in itertools.pairwise(samples)]
-    assert len(samples) >= 5 and min(gaps) > 0.01, gaps
+    assert len(samples) >= 5 and min(gaps) > 0.005, gaps
     assert 0.015 < statistics.median(gaps) < 0.03, gaps
     hits = [x["collision"] for x in lines if "collision" in x]
     assert hits and hits[-1]["obstacle"] == 0 and hits[-1]["link"] == "gripper"
