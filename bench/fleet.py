@@ -47,7 +47,7 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -74,35 +74,39 @@ STARTUP_S = 180.0  # sixteen daemons importing and spawning their workers on two
 
 
 @contextlib.contextmanager
-def lab_router(tmp: Path) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
-    """`labvolt router` on a free loopback port, once it listens there (cli/lab.py)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = tmp / "router.json5"
-    conf.write_text(router_config(endpoint))
+def running(start: Callable[[], subprocess.Popen[bytes]]) -> Iterator[subprocess.Popen[bytes]]:
+    """A lab's service (cli/lab.py starts it, up once it says so), stopped at the end; one
+    that does not start ends the bench, saying why."""
     try:
-        proc = start_router(conf, tmp / "router.out", endpoint)
-    except RuntimeError as exc:
-        raise SystemExit(f"bench: {exc}") from exc
-    try:
-        yield proc, endpoint
-    finally:
-        stop_all([proc])
-
-
-@contextlib.contextmanager
-def lab_planner_host(tmp: Path, on: bool) -> Iterator[subprocess.Popen[bytes] | None]:
-    """`labvolt planner-host` for every daemon of the lab (`--workers host`), or None."""
-    if not on:
-        yield None
-        return
-    try:
-        proc = start_planner_host(tmp / "planner.sock", tmp / "planner-host.out")
+        proc = start()
     except RuntimeError as exc:
         raise SystemExit(f"bench: {exc}") from exc
     try:
         yield proc
     finally:
         stop_all([proc])
+
+
+@contextlib.contextmanager
+def lab_router(tmp: Path) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    """`labvolt router` on a free loopback port, once it listens there."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = tmp / "router.json5"
+    conf.write_text(router_config(endpoint))
+    with running(lambda: start_router(conf, tmp / "router.out", endpoint)) as proc:
+        yield proc, endpoint
+
+
+@contextlib.contextmanager
+def lab_planner_host(tmp: Path, on: bool) -> Iterator[tuple[subprocess.Popen[bytes], Path] | None]:
+    """`labvolt planner-host` for every daemon of the lab and its socket (`--workers host`),
+    or None."""
+    if not on:
+        yield None
+        return
+    sock = tmp / "planner.sock"
+    with running(lambda: start_planner_host(sock, tmp / "planner-host.out")) as proc:
+        yield proc, sock
 
 
 EMULATORS = ("shared", "each")  # --emulators: one fake robot process for all, or one an arm
@@ -367,11 +371,12 @@ def run_n(
     proc, endpoint = router
     robots = [f"arm{k}" for k in range(1, n + 1)]
     with (
-        lab_planner_host(tmp, args.workers == "host") as host,
+        lab_planner_host(tmp, args.workers == "host") as planner,
         lab_arms(
-            tmp, n, endpoint, args.record, args.emulators, tmp / "planner.sock" if host else None
+            tmp, n, endpoint, args.record, args.emulators, planner[1] if planner else None
         ) as arms,
     ):
+        host = planner[0] if planner else None
         observer = Observer(endpoint, robots, tmp / "observer.json5")
         operator = Client(robots[0], config_file=tmp / "observer.json5")
         try:

@@ -165,26 +165,29 @@ def fork_worker(path: Path, job_fd: int, nice: int) -> HostedWorker:
             raise HostUnavailable(f"the planner host at {path} did not answer: {exc}") from None
         first, _, rest = msg.partition(b"\n")  # a worker that ended at once: its exit too
         try:
-            reply = json.loads(first)
-            if not isinstance(reply, dict):
-                raise ValueError(reply)
-            if "error" in reply:
-                raise HostUnavailable(f"the planner host refused: {reply['error']}")
-            pid = reply["pid"]
-            if not isinstance(pid, int) or len(fds) != 1:
-                raise ValueError(reply)
-        except (ValueError, KeyError):
-            for fd in fds:
-                os.close(fd)
-            raise HostUnavailable(f"the planner host said {msg[:80]!r}, not a worker") from None
+            return HostedWorker(_worker_pid(first, fds), fds[0], conn, rest)
         except HostUnavailable:
             for fd in fds:
                 os.close(fd)
             raise
-        return HostedWorker(pid, fds[0], conn, rest)
     except BaseException:
         conn.close()
         raise
+
+
+def _worker_pid(reply_line: bytes, fds: list[int]) -> int:
+    """The pid the host's reply names, with its pidfd in `fds`; HostUnavailable saying what
+    the host said instead."""
+    try:
+        reply: Any = json.loads(reply_line)
+    except ValueError:
+        reply = None
+    if isinstance(reply, dict) and "error" in reply:
+        raise HostUnavailable(f"the planner host refused: {reply['error']}")
+    pid = reply.get("pid") if isinstance(reply, dict) else None
+    if not isinstance(pid, int) or len(fds) != 1:
+        raise HostUnavailable(f"the planner host said {reply_line[:80]!r}, not a worker")
+    return pid
 
 
 def _read_line(conn: socket.socket) -> bytes:
@@ -309,12 +312,11 @@ def _answer(
     try:
         conn.settimeout(REQUEST_TIMEOUT_S)
         msg, fds, _, _ = socket.recv_fds(conn, MAX_MESSAGE_BYTES, 1)
-        why = _refusal(conn, msg, fds, len(children), max_workers)
-        if why:
-            conn.sendall(json.dumps({"error": why}).encode() + b"\n")
+        nice = _judge(conn, msg, fds, len(children), max_workers)
+        if isinstance(nice, str):
+            conn.sendall(json.dumps({"error": nice}).encode() + b"\n")
             conn.close()
             return None
-        nice = json.loads(msg)["nice"]
         pid = os.fork()
         if pid == 0:
             _be_worker(fds[0], nice)
@@ -336,10 +338,10 @@ def _answer(
             os.close(fd)
 
 
-def _refusal(
+def _judge(
     conn: socket.socket, msg: bytes, fds: list[int], workers: int, max_workers: int
-) -> str:
-    """Why this request gets no worker ("" if it gets one)."""
+) -> int | str:
+    """The niceness this request's worker starts at, or why it gets none."""
     uid = struct.unpack("3i", conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, 12))[1]
     if uid != os.getuid():
         return f"uid {uid} is not this host's user"
@@ -361,7 +363,7 @@ def _refusal(
         return f"{workers} workers already run (at most {max_workers})"
     if threading.active_count() != 1 or len(os.listdir("/proc/self/task")) != 1:
         return "the host has more than one thread: forking it would not be safe"
-    return ""
+    return nice
 
 
 def _be_worker(job_fd: int, nice: int) -> None:

@@ -48,8 +48,13 @@ import structlog
 from daemon.plan_worker import Goal as Goal  # the daemon's names for them: service.py, tests
 from daemon.plan_worker import PlanJob as PlanJob
 from daemon.plan_worker import WorkerRefusal, worker_main
-from daemon.planner_host import BLAS_THREADS, HostedWorker, HostUnavailable, fork_worker
-from daemon.planner_host import exit_words as exit_words  # tests name it here
+from daemon.planner_host import (
+    BLAS_THREADS,
+    HostedWorker,
+    HostUnavailable,
+    exit_words,
+    fork_worker,
+)
 from daemon.supervisor import Refused
 from planner.results import Plan
 

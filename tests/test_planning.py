@@ -22,6 +22,7 @@ import pytest
 
 from bench.harness import planner_workers
 from daemon.config import load_config
+from daemon.planner_host import exit_words
 from daemon.planning import (
     PlanJob,
     Planner,
@@ -30,7 +31,6 @@ from daemon.planning import (
     PlannerUp,
     RestartPolicy,
     RestartSettings,
-    exit_words,
 )
 from daemon.supervisor import Refused
 from planner.presets import Preset
